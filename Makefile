@@ -1,0 +1,66 @@
+# defgrasp: `make demo` runs the pipeline on a small built-in configuration; `make test` runs every test.
+SHELL := bash
+.SHELLFLAGS := -eo pipefail -c
+.DELETE_ON_ERROR:
+.DEFAULT_GOAL := help
+
+# Build cache and Python environment live outside the clone (shared by clones on this machine),
+# so a second build or CI run rebuilds only what changed. Override any of these on the command line.
+DEFGRASP_CACHE ?= $(or $(XDG_CACHE_HOME),$(HOME)/.cache)/defgrasp
+VENV ?= $(DEFGRASP_CACHE)/venv
+CARGO_TARGET_DIR ?= $(DEFGRASP_CACHE)/target
+export DEFGRASP_CACHE VENV CARGO_TARGET_DIR
+export VIRTUAL_ENV := $(VENV)
+export PATH := $(VENV)/bin:$(PATH)
+export LIBTORCH_USE_PYTORCH := 1
+export OMP_WAIT_POLICY ?= PASSIVE
+CARGO ?= cargo
+BIN := $(CARGO_TARGET_DIR)/release
+STAGES := meshgen antipodal femsim graphify train predict evaluate refine
+
+.PHONY: help setup build test test-unit test-e2e bench bench-meshgen bench-antipodal bench-femsim \
+        bench-graphify bench-nn bench-evaluate schemas fmt demo
+
+help:
+	@echo "make demo    run the whole pipeline on a small built-in configuration (out/demo/REPORT.md)"
+	@echo "make test    install what is missing, then run every test (unit, torch, end-to-end)"
+	@echo "make setup   install Debian packages and the torch $(or $(TORCH_VERSION),2.13.0) venv ($(VENV))"
+	@echo "make build   build every stage binary in release mode (target/release/<stage>)"
+	@echo "make bench   run the benchmarks (bench-meshgen, bench-femsim, bench-nn, ...)"
+	@echo "make schemas regenerate schemas/ from the table specs in lib/core"
+
+setup:
+	@bash pipelines/setup.sh
+
+build: setup
+	$(CARGO) build --release --workspace --bins
+
+# Every test of the workspace (torch crates included), then the end-to-end tests of the binaries.
+test: setup
+	$(CARGO) test --release --workspace --exclude defgrasp-e2e
+	$(CARGO) build --release --workspace --bins
+	$(CARGO) test --release -p defgrasp-e2e
+
+schemas: setup
+	DEFGRASP_UPDATE_SCHEMAS=1 $(CARGO) test --release -p defgrasp-core --test schemas
+
+fmt:
+	$(CARGO) fmt --all
+
+bench: bench-meshgen bench-antipodal bench-femsim bench-graphify bench-evaluate bench-nn
+
+bench-meshgen: setup
+	$(CARGO) bench -p defgrasp-geom --bench meshgen
+bench-antipodal: setup
+	$(CARGO) bench -p defgrasp-grasp --bench antipodal
+bench-femsim: setup
+	$(CARGO) bench -p defgrasp-fem --bench femsim
+bench-graphify: setup
+	$(CARGO) bench -p defgrasp-graph --bench graphify
+bench-evaluate: setup
+	$(CARGO) bench -p defgrasp-eval --bench evaluate
+bench-nn: setup
+	$(CARGO) bench -p defgrasp-nn --bench nn
+
+-include pipelines/demo.mk
+-include pipelines/paper.mk

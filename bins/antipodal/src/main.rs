@@ -1,0 +1,7 @@
+//! `antipodal`: see `antipodal --help`.
+
+use std::process::ExitCode;
+
+fn main() -> ExitCode {
+    defgrasp_cli::run_main("antipodal", || Err(defgrasp_cli::anyhow::anyhow!("this stage is not built yet")))
+}

@@ -1,0 +1,7 @@
+//! `meshgen`: see `meshgen --help`.
+
+use std::process::ExitCode;
+
+fn main() -> ExitCode {
+    defgrasp_cli::run_main("meshgen", || Err(defgrasp_cli::anyhow::anyhow!("this stage is not built yet")))
+}

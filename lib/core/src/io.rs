@@ -1,0 +1,469 @@
+//! Reading and writing tables: Parquet, Arrow IPC files, Arrow IPC streams on stdin/stdout, and
+//! directories of Parquet shards read as one table.
+//!
+//! A location is a path whose extension picks the format (`.parquet`, `.arrow`/`.ipc`), `-` for an
+//! Arrow IPC *stream* on stdin/stdout (so stages pipe), or (for reading) a directory of shards.
+//! Writes go to a hidden temporary file beside the target that is renamed over it only when the
+//! table is complete: an error, a panic or a `kill -9` never leaves a partial file at the target.
+
+use std::collections::HashMap;
+use std::fs::File;
+use std::io::{BufReader, BufWriter, IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow_array::RecordBatch;
+use arrow_ipc::reader::{FileReader, StreamReader};
+use arrow_ipc::writer::{FileWriter, StreamWriter};
+use arrow_schema::SchemaRef;
+use parquet::arrow::ArrowWriter;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::basic::Compression;
+use parquet::file::metadata::KeyValue;
+use parquet::file::properties::WriterProperties;
+
+use crate::schema::TableSpec;
+use crate::schema::access::AccessError;
+
+/// Where a table comes from or goes to.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Location {
+    /// `-`: an Arrow IPC stream on stdin (reading) or stdout (writing).
+    Stdio,
+    Path(PathBuf),
+}
+
+impl Location {
+    pub fn parse(s: &str) -> Self {
+        if s == "-" { Location::Stdio } else { Location::Path(PathBuf::from(s)) }
+    }
+    /// How the location is named in messages.
+    pub fn display(&self) -> String {
+        match self {
+            Location::Stdio => "-".to_string(),
+            Location::Path(p) => p.display().to_string(),
+        }
+    }
+}
+
+impl std::str::FromStr for Location {
+    type Err = std::convert::Infallible;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(Location::parse(s))
+    }
+}
+
+impl std::fmt::Display for Location {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.display())
+    }
+}
+
+/// An I/O failure, naming the file.
+#[derive(Debug, thiserror::Error)]
+pub enum IoError {
+    #[error("reading '{path}': {cause}")]
+    Read { path: String, cause: String },
+    #[error("writing '{path}': {cause}")]
+    Write { path: String, cause: String },
+    /// The reader of our stdout went away (`| head`): not an error for a Unix filter.
+    #[error("broken pipe")]
+    BrokenPipe,
+}
+
+impl IoError {
+    fn read(path: &str, cause: impl std::fmt::Display) -> Self {
+        IoError::Read { path: path.to_string(), cause: cause.to_string() }
+    }
+    fn write(path: &str, cause: impl std::fmt::Display) -> Self {
+        IoError::Write { path: path.to_string(), cause: cause.to_string() }
+    }
+    /// Whether this is a bad-input error (exit status 2) rather than an internal failure.
+    pub fn is_bad_input(&self) -> bool {
+        matches!(self, IoError::Read { .. })
+    }
+}
+
+/// A table read from one location: its schema, batches and file-level metadata (provenance).
+#[derive(Debug, Clone)]
+pub struct Table {
+    pub source: Location,
+    pub schema: SchemaRef,
+    pub batches: Vec<RecordBatch>,
+    pub metadata: HashMap<String, String>,
+}
+
+impl Table {
+    pub fn num_rows(&self) -> usize {
+        self.batches.iter().map(|b| b.num_rows()).sum()
+    }
+
+    /// All rows as one batch.
+    pub fn concat(&self) -> RecordBatch {
+        arrow_select::concat::concat_batches(&self.schema, &self.batches).expect("batches share the table schema")
+    }
+
+    /// Converts the rows with a table module's `from_batch`, naming the file in any error.
+    pub fn rows<T>(&self, from_batch: impl Fn(&RecordBatch) -> Result<Vec<T>, AccessError>) -> Result<Vec<T>, IoError> {
+        from_batch(&self.concat()).map_err(|e| IoError::read(&self.source.display(), e))
+    }
+}
+
+/// Reads a whole table and, when `spec` is given, checks its schema first.
+pub fn read_table(location: &Location, spec: Option<&TableSpec>) -> Result<Table, IoError> {
+    let name = location.display();
+    let (schema, batches) = match location {
+        Location::Stdio => {
+            let stdin = std::io::stdin();
+            if stdin.is_terminal() {
+                return Err(IoError::read("-", "standard input is a terminal; pipe an Arrow IPC stream into it or pass a file"));
+            }
+            let reader = StreamReader::try_new(BufReader::new(stdin.lock()), None)
+                .map_err(|e| IoError::read("-", format!("not an Arrow IPC stream ({e})")))?;
+            collect(&name, reader.schema(), reader)?
+        }
+        Location::Path(p) if p.is_dir() => read_dir(p, spec)?,
+        Location::Path(p) => read_file(p, spec)?,
+    };
+    if let Some(spec) = spec {
+        spec.check(&schema).map_err(|e| IoError::read(&name, e))?;
+    }
+    let metadata = schema.metadata().clone();
+    Ok(Table { source: location.clone(), schema, batches, metadata: metadata.into() })
+}
+
+/// Reads a table and converts it to typed rows.
+pub fn read_rows<T>(
+    location: &Location,
+    spec: &TableSpec,
+    from_batch: impl Fn(&RecordBatch) -> Result<Vec<T>, AccessError>,
+) -> Result<Vec<T>, IoError> {
+    read_table(location, Some(spec))?.rows(from_batch)
+}
+
+fn collect<I>(name: &str, schema: SchemaRef, reader: I) -> Result<(SchemaRef, Vec<RecordBatch>), IoError>
+where
+    I: Iterator<Item = Result<RecordBatch, arrow_schema::ArrowError>>,
+{
+    let batches = reader
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| IoError::read(name, format!("truncated or corrupt data ({e})")))?;
+    Ok((schema, batches))
+}
+
+fn read_file(p: &Path, spec: Option<&TableSpec>) -> Result<(SchemaRef, Vec<RecordBatch>), IoError> {
+    let name = p.display().to_string();
+    let file = File::open(p).map_err(|e| IoError::read(&name, e))?;
+    let len = file.metadata().map_err(|e| IoError::read(&name, e))?.len();
+    if len == 0 {
+        return Err(IoError::read(&name, "file is empty (0 bytes)"));
+    }
+    match Format::of(p) {
+        Some(Format::Parquet) => {
+            let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+                .map_err(|e| IoError::read(&name, format!("not a valid Parquet file: truncated or corrupt ({e})")))?;
+            let schema = builder.schema().clone();
+            // Check before decoding, so a wrong file fails fast with the column named.
+            if let Some(spec) = spec {
+                spec.check(&schema).map_err(|e| IoError::read(&name, e))?;
+            }
+            let reader = builder.with_batch_size(8192).build().map_err(|e| IoError::read(&name, e))?;
+            collect(&name, schema, reader)
+        }
+        Some(Format::Ipc) => match FileReader::try_new(BufReader::new(file), None) {
+            Ok(reader) => {
+                let schema = reader.schema();
+                collect(&name, schema, reader)
+            }
+            Err(_) => {
+                let file = File::open(p).map_err(|e| IoError::read(&name, e))?;
+                let reader = StreamReader::try_new(BufReader::new(file), None)
+                    .map_err(|e| IoError::read(&name, format!("not a valid Arrow IPC file: truncated or corrupt ({e})")))?;
+                let schema = reader.schema();
+                collect(&name, schema, reader)
+            }
+        },
+        None => Err(IoError::read(&name, "unknown table format: use a .parquet or .arrow file, a directory of .parquet shards, or - for stdin")),
+    }
+}
+
+/// The table files of a shard directory, in name order (hidden and temporary files skipped).
+pub fn shard_files(dir: &Path) -> Result<Vec<PathBuf>, IoError> {
+    let name = dir.display().to_string();
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| IoError::read(&name, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            let hidden = p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with('.'));
+            !hidden && p.is_file() && Format::of(p).is_some()
+        })
+        .collect();
+    files.sort();
+    Ok(files)
+}
+
+fn read_dir(dir: &Path, spec: Option<&TableSpec>) -> Result<(SchemaRef, Vec<RecordBatch>), IoError> {
+    let name = dir.display().to_string();
+    let files = shard_files(dir)?;
+    if files.is_empty() {
+        return Err(IoError::read(&name, "directory holds no .parquet or .arrow shards"));
+    }
+    let mut schema: Option<SchemaRef> = None;
+    let mut batches = Vec::new();
+    for f in files {
+        let (s, b) = read_file(&f, spec)?;
+        match &schema {
+            None => schema = Some(s),
+            Some(first) => {
+                if first.fields() != s.fields() {
+                    return Err(IoError::read(&f.display().to_string(), format!("shard's columns differ from the first shard of '{name}'")));
+                }
+            }
+        }
+        batches.extend(b);
+    }
+    let schema = schema.expect("at least one shard");
+    // Batches must carry the common schema (metadata may differ between shards).
+    let batches = batches.into_iter().map(|b| b.with_schema(schema.clone()).expect("same fields")).collect();
+    Ok((schema, batches))
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Format {
+    Parquet,
+    Ipc,
+}
+
+impl Format {
+    fn of(p: &Path) -> Option<Self> {
+        match p.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()).as_deref() {
+            Some("parquet" | "pq") => Some(Format::Parquet),
+            Some("arrow" | "ipc" | "feather") => Some(Format::Ipc),
+            _ => None,
+        }
+    }
+}
+
+enum Sink {
+    Parquet(ArrowWriter<BufWriter<File>>),
+    Ipc(FileWriter<BufWriter<File>>),
+    Stream(StreamWriter<BufWriter<std::io::Stdout>>),
+}
+
+/// A table being written. Rows can be appended batch by batch (`femsim` writes rows as they
+/// finish); the target path only appears when [`TableWriter::finish`] succeeds.
+pub struct TableWriter {
+    sink: Option<Sink>,
+    schema: SchemaRef,
+    target: Location,
+    tmp: Option<tempfile::TempPath>,
+}
+
+fn write_err(target: &Location, e: impl std::fmt::Display) -> IoError {
+    let msg = e.to_string();
+    if target == &Location::Stdio && (msg.contains("Broken pipe") || msg.contains("broken pipe")) {
+        return IoError::BrokenPipe;
+    }
+    IoError::write(&target.display(), msg)
+}
+
+impl TableWriter {
+    /// Opens a writer for `schema` (its metadata, e.g. provenance, is stored in the file).
+    pub fn create(target: &Location, schema: SchemaRef) -> Result<Self, IoError> {
+        let name = target.display();
+        match target {
+            Location::Stdio => {
+                let stdout = std::io::stdout();
+                if stdout.is_terminal() {
+                    return Err(IoError::write(
+                        "-",
+                        "refusing to write binary Arrow data to a terminal; pipe it into the next stage or pass -o FILE.parquet",
+                    ));
+                }
+                let w = StreamWriter::try_new(BufWriter::new(stdout), &schema).map_err(|e| write_err(target, e))?;
+                Ok(TableWriter { sink: Some(Sink::Stream(w)), schema, target: target.clone(), tmp: None })
+            }
+            Location::Path(p) => {
+                let format = Format::of(p).ok_or_else(|| {
+                    IoError::write(&name, "unknown table format: name the output .parquet or .arrow, or - for stdout")
+                })?;
+                if p.is_dir() {
+                    return Err(IoError::write(&name, "is a directory; name a .parquet file inside it"));
+                }
+                let dir = match p.parent() {
+                    Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+                    _ => PathBuf::from("."),
+                };
+                if !dir.is_dir() {
+                    return Err(IoError::write(&name, format!("directory '{}' does not exist", dir.display())));
+                }
+                let stem = p.file_name().and_then(|n| n.to_str()).unwrap_or("table");
+                let tmp = tempfile::Builder::new()
+                    .prefix(&format!(".{stem}."))
+                    .suffix(".partial")
+                    .tempfile_in(&dir)
+                    .map_err(|e| IoError::write(&name, e))?;
+                let (file, tmp_path) = tmp.into_parts();
+                let w = BufWriter::new(file);
+                let sink = match format {
+                    Format::Parquet => {
+                        let kv: Vec<KeyValue> =
+                            schema.metadata().iter().map(|(k, v)| KeyValue::new(k.clone(), v.clone())).collect();
+                        let props = WriterProperties::builder()
+                            .set_compression(Compression::SNAPPY)
+                            .set_key_value_metadata(if kv.is_empty() { None } else { Some(kv) })
+                            .build();
+                        Sink::Parquet(ArrowWriter::try_new(w, schema.clone(), Some(props)).map_err(|e| write_err(target, e))?)
+                    }
+                    Format::Ipc => Sink::Ipc(FileWriter::try_new(w, &schema).map_err(|e| write_err(target, e))?),
+                };
+                Ok(TableWriter { sink: Some(sink), schema, target: target.clone(), tmp: Some(tmp_path) })
+            }
+        }
+    }
+
+    pub fn schema(&self) -> &SchemaRef {
+        &self.schema
+    }
+
+    /// Appends rows. The batch must have this table's columns (its own metadata is ignored).
+    pub fn write(&mut self, batch: &RecordBatch) -> Result<(), IoError> {
+        let batch = batch.clone().with_schema(self.schema.clone()).map_err(|e| write_err(&self.target, e))?;
+        let target = self.target.clone();
+        match self.sink.as_mut().expect("writer not finished") {
+            Sink::Parquet(w) => {
+                w.write(&batch).map_err(|e| write_err(&target, e))?;
+                // One row group per written batch keeps memory flat for long runs.
+                w.flush().map_err(|e| write_err(&target, e))
+            }
+            Sink::Ipc(w) => w.write(&batch).map_err(|e| write_err(&target, e)),
+            Sink::Stream(w) => {
+                w.write(&batch).map_err(|e| write_err(&target, e))?;
+                w.get_mut().flush().map_err(|e| write_err(&target, e))
+            }
+        }
+    }
+
+    /// Completes the file and moves it to the target path.
+    pub fn finish(mut self) -> Result<(), IoError> {
+        let target = self.target.clone();
+        match self.sink.take().expect("writer not finished") {
+            Sink::Parquet(w) => {
+                let mut inner = w.into_inner().map_err(|e| write_err(&target, e))?;
+                inner.flush().map_err(|e| write_err(&target, e))?;
+                inner.get_ref().sync_all().map_err(|e| write_err(&target, e))?;
+            }
+            Sink::Ipc(mut w) => {
+                w.finish().map_err(|e| write_err(&target, e))?;
+                let mut inner = w.into_inner().map_err(|e| write_err(&target, e))?;
+                inner.flush().map_err(|e| write_err(&target, e))?;
+                inner.get_ref().sync_all().map_err(|e| write_err(&target, e))?;
+            }
+            Sink::Stream(mut w) => {
+                w.finish().map_err(|e| write_err(&target, e))?;
+                w.get_mut().flush().map_err(|e| write_err(&target, e))?;
+            }
+        }
+        if let (Some(tmp), Location::Path(p)) = (self.tmp.take(), &target) {
+            tmp.persist(p).map_err(|e| write_err(&target, e.error))?;
+        }
+        Ok(())
+    }
+}
+
+/// Writes one batch as a complete table (atomically, for paths).
+pub fn write_table(target: &Location, batch: &RecordBatch) -> Result<(), IoError> {
+    let mut w = TableWriter::create(target, batch.schema())?;
+    w.write(batch)?;
+    w.finish()
+}
+
+/// Attaches metadata (e.g. provenance) to a batch's schema.
+pub fn with_metadata(batch: RecordBatch, metadata: HashMap<String, String>) -> RecordBatch {
+    let schema = Arc::new(batch.schema().as_ref().clone().with_metadata(metadata));
+    batch.with_schema(schema).expect("same fields")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::schema::grasps::{self, GraspRow};
+
+    fn sample(n: u32) -> Vec<GraspRow> {
+        (0..n)
+            .map(|i| GraspRow {
+                object_id: format!("obj-{}", i % 3),
+                grasp_id: i,
+                pose: std::array::from_fn(|k| (k as f64) * 0.1 + i as f64),
+                width: 0.05,
+                finger_q: [0.01, 0.02],
+                contacts: [0.0, 0.025, 0.0, 0.0, -0.025, 0.0],
+                status: "ok".into(),
+            })
+            .collect()
+    }
+
+    #[test]
+    fn parquet_and_ipc_round_trip_with_metadata() {
+        let dir = tempfile::tempdir().unwrap();
+        let rows = sample(7);
+        let meta: HashMap<String, String> = [("defgrasp.stage".to_string(), "test".to_string())].into();
+        let batch = with_metadata(grasps::to_batch(&rows), meta);
+        for name in ["g.parquet", "g.arrow"] {
+            let loc = Location::Path(dir.path().join(name));
+            write_table(&loc, &batch).unwrap();
+            let t = read_table(&loc, Some(&grasps::spec())).unwrap();
+            assert_eq!(t.metadata.get("defgrasp.stage").map(String::as_str), Some("test"), "{name}");
+            assert_eq!(t.rows(grasps::from_batch).unwrap(), rows, "{name}");
+        }
+        // no temporary files are left behind
+        let left: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(left.len(), 2, "{left:?}");
+    }
+
+    #[test]
+    fn shard_directory_reads_as_one_table() {
+        let dir = tempfile::tempdir().unwrap();
+        let rows = sample(9);
+        for (k, chunk) in rows.chunks(4).enumerate() {
+            write_table(&Location::Path(dir.path().join(format!("part-{k:03}.parquet"))), &grasps::to_batch(chunk)).unwrap();
+        }
+        std::fs::write(dir.path().join(".part-999.parquet.partial"), b"junk").unwrap();
+        let t = read_table(&Location::Path(dir.path().to_path_buf()), Some(&grasps::spec())).unwrap();
+        assert_eq!(t.rows(grasps::from_batch).unwrap(), rows);
+    }
+
+    #[test]
+    fn empty_truncated_and_wrong_files_name_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let empty = dir.path().join("empty.parquet");
+        std::fs::write(&empty, b"").unwrap();
+        let e = read_table(&Location::Path(empty.clone()), None).unwrap_err().to_string();
+        assert!(e.contains("empty.parquet") && e.contains("empty"), "{e}");
+
+        let good = dir.path().join("good.parquet");
+        write_table(&Location::Path(good.clone()), &grasps::to_batch(&sample(50))).unwrap();
+        let bytes = std::fs::read(&good).unwrap();
+        let cut = dir.path().join("cut.parquet");
+        std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+        let e = read_table(&Location::Path(cut), None).unwrap_err();
+        assert!(e.is_bad_input());
+        assert!(e.to_string().starts_with("reading '") && e.to_string().contains("cut.parquet"), "{e}");
+
+        let e = read_table(&Location::Path(good), Some(&crate::schema::objects::spec())).unwrap_err().to_string();
+        assert!(e.contains("good.parquet") && e.contains("missing column 'category'"), "{e}");
+    }
+
+    #[test]
+    fn failed_write_leaves_no_target() {
+        let dir = tempfile::tempdir().unwrap();
+        let target = dir.path().join("out.parquet");
+        {
+            let mut w = TableWriter::create(&Location::Path(target.clone()), grasps::spec().schema()).unwrap();
+            w.write(&grasps::to_batch(&sample(3))).unwrap();
+            // dropped without finish(): as on an error path
+        }
+        assert!(!target.exists());
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0, "temporary file removed on drop");
+    }
+}

@@ -1,0 +1,1 @@
+//! defgrasp-eval (under construction).

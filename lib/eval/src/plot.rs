@@ -1,0 +1,280 @@
+//! PNG charts for reports: lines (loss curves), scatter (predicted vs true), box plots
+//! (refinement groups) and grouped bars (per-object scores), all drawn with `plotters` on its
+//! bitmap backend (text through the system fontconfig).
+//!
+//! Every function writes one PNG of [`SIZE`] pixels, creating the parent directory; non-finite
+//! values are left out of the drawing rather than failing it.
+//!
+//! ```no_run
+//! use defgrasp_eval::plot;
+//! let loss = vec![(1.0, 0.9), (2.0, 0.5), (3.0, 0.3)];
+//! plot::line_plot("out/loss.png", "training loss", "epoch", "MSE", &[("train", loss)]).unwrap();
+//! plot::box_plot("out/q.png", "ground-truth Q", &[("all", vec![1.0, 2.0, 3.0]), ("low", vec![0.5, 0.7, 0.9])]).unwrap();
+//! ```
+
+use std::error::Error;
+use std::path::Path;
+
+use plotters::coord::ranged1d::{AsRangedCoord, ValueFormatter};
+use plotters::prelude::*;
+
+/// Image size, pixels.
+pub const SIZE: (u32, u32) = (960, 640);
+
+/// A chart that could not be drawn or written.
+#[derive(Debug, thiserror::Error)]
+#[error("plotting '{path}': {cause}")]
+pub struct PlotError {
+    pub path: String,
+    pub cause: String,
+}
+
+type DrawResult = Result<(), Box<dyn Error>>;
+
+fn run(path: &Path, draw: impl FnOnce(&Path) -> DrawResult) -> Result<(), PlotError> {
+    let err = |cause: String| PlotError { path: path.display().to_string(), cause };
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| err(e.to_string()))?;
+    }
+    draw(path).map_err(|e| err(e.to_string()))
+}
+
+/// Finite (min, max) of the values, padded by 5 % (a unit span around a single value);
+/// (0, 1) when there is no finite value.
+fn padded_range(values: impl Iterator<Item = f64>) -> (f64, f64) {
+    let (lo, hi) = values.filter(|v| v.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
+    if lo > hi {
+        return (0.0, 1.0);
+    }
+    let pad = if hi > lo { 0.05 * (hi - lo) } else { 0.5 * lo.abs().max(1e-12) };
+    (lo - pad, hi + pad)
+}
+
+fn color(i: usize) -> RGBColor {
+    // Tableau-like, distinguishable in print
+    const C: [(u8, u8, u8); 8] =
+        [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75), (227, 119, 194), (127, 127, 127)];
+    let (r, g, b) = C[i % C.len()];
+    RGBColor(r, g, b)
+}
+
+fn finite(points: &[(f64, f64)]) -> impl Iterator<Item = (f64, f64)> + '_ {
+    points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite())
+}
+
+fn lines_on<Y>(path: &Path, title: &str, x_label: &str, y_label: &str, series: &[(&str, Vec<(f64, f64)>)], y: Y) -> DrawResult
+where
+    Y: AsRangedCoord<Value = f64>,
+    Y::CoordDescType: ValueFormatter<f64>,
+{
+    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
+    root.fill(&WHITE)?;
+    let (x0, x1) = padded_range(series.iter().flat_map(|s| s.1.iter().map(|p| p.0)));
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 24))
+        .margin(16)
+        .x_label_area_size(48)
+        .y_label_area_size(80)
+        .build_cartesian_2d(x0..x1, y)?;
+    chart.configure_mesh().x_desc(x_label).y_desc(y_label).draw()?;
+    for (i, (name, pts)) in series.iter().enumerate() {
+        let c = color(i);
+        chart
+            .draw_series(LineSeries::new(finite(pts), c.stroke_width(2)))?
+            .label(*name)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+    }
+    if series.len() > 1 || series.iter().any(|s| !s.0.is_empty()) {
+        chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
+    }
+    root.present()?;
+    Ok(())
+}
+
+/// Line chart of one or more named series of (x, y) points.
+pub fn line_plot(path: impl AsRef<Path>, title: &str, x_label: &str, y_label: &str, series: &[(&str, Vec<(f64, f64)>)]) -> Result<(), PlotError> {
+    run(path.as_ref(), |p| {
+        let (y0, y1) = padded_range(series.iter().flat_map(|s| s.1.iter().map(|p| p.1)));
+        lines_on(p, title, x_label, y_label, series, y0..y1)
+    })
+}
+
+/// Line chart with a log₁₀ y axis (loss curves); points with y ≤ 0 are left out.
+pub fn line_plot_log_y(path: impl AsRef<Path>, title: &str, x_label: &str, y_label: &str, series: &[(&str, Vec<(f64, f64)>)]) -> Result<(), PlotError> {
+    let positive: Vec<(&str, Vec<(f64, f64)>)> =
+        series.iter().map(|(n, pts)| (*n, pts.iter().copied().filter(|p| p.1 > 0.0).collect())).collect();
+    run(path.as_ref(), |p| {
+        let ys = positive.iter().flat_map(|s| s.1.iter().map(|p| p.1)).filter(|v| v.is_finite());
+        let (lo, hi) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
+        let (lo, hi) = if lo <= hi { (lo / 1.5, hi * 1.5) } else { (0.1, 1.0) };
+        lines_on(p, title, x_label, y_label, &positive, (lo..hi).log_scale())
+    })
+}
+
+/// Scatter chart of named point series; `diagonal` adds the y = x line (predicted vs true).
+pub fn scatter_plot(
+    path: impl AsRef<Path>,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[(&str, Vec<(f64, f64)>)],
+    diagonal: bool,
+) -> Result<(), PlotError> {
+    run(path.as_ref(), |p| {
+        let root = BitMapBackend::new(p, SIZE).into_drawing_area();
+        root.fill(&WHITE)?;
+        let xs = series.iter().flat_map(|s| finite(&s.1).map(|p| p.0).collect::<Vec<_>>());
+        let ys = series.iter().flat_map(|s| finite(&s.1).map(|p| p.1).collect::<Vec<_>>());
+        let ((mut x0, mut x1), (mut y0, mut y1)) = (padded_range(xs), padded_range(ys));
+        if diagonal {
+            // one square range, so the y = x line is the diagonal of the chart
+            let (lo, hi) = (x0.min(y0), x1.max(y1));
+            (x0, x1, y0, y1) = (lo, hi, lo, hi);
+        }
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 24))
+            .margin(16)
+            .x_label_area_size(48)
+            .y_label_area_size(80)
+            .build_cartesian_2d(x0..x1, y0..y1)?;
+        chart.configure_mesh().x_desc(x_label).y_desc(y_label).draw()?;
+        if diagonal {
+            chart.draw_series(LineSeries::new([(x0, x0), (x1, x1)], BLACK.mix(0.5).stroke_width(1)))?;
+        }
+        for (i, (name, pts)) in series.iter().enumerate() {
+            let c = color(i);
+            chart
+                .draw_series(finite(pts).map(|q| Circle::new(q, 2, c.mix(0.6).filled())))?
+                .label(*name)
+                .legend(move |(x, y)| Circle::new((x + 10, y), 4, c.filled()));
+        }
+        if !series.is_empty() {
+            chart.configure_series_labels().position(SeriesLabelPosition::UpperLeft).background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
+        }
+        root.present()?;
+        Ok(())
+    })
+}
+
+/// Box plot (median, quartiles, whiskers at 1.5 IQR) of named groups of values.
+pub fn box_plot(path: impl AsRef<Path>, title: &str, groups: &[(&str, Vec<f64>)]) -> Result<(), PlotError> {
+    box_plot_labeled(path, title, "", groups)
+}
+
+/// [`box_plot`] with a y-axis description.
+pub fn box_plot_labeled(path: impl AsRef<Path>, title: &str, y_label: &str, groups: &[(&str, Vec<f64>)]) -> Result<(), PlotError> {
+    run(path.as_ref(), |p| {
+        let root = BitMapBackend::new(p, SIZE).into_drawing_area();
+        root.fill(&WHITE)?;
+        let names: Vec<&str> = groups.iter().map(|g| g.0).collect();
+        let clean: Vec<Vec<f64>> = groups.iter().map(|g| g.1.iter().copied().filter(|v| v.is_finite()).collect()).collect();
+        let (y0, y1) = padded_range(clean.iter().flatten().copied());
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 24))
+            .margin(16)
+            .x_label_area_size(48)
+            .y_label_area_size(80)
+            .build_cartesian_2d(names[..].into_segmented(), y0 as f32..y1 as f32)?;
+        chart.configure_mesh().y_desc(y_label).light_line_style(WHITE).draw()?;
+        chart.draw_series(names.iter().zip(&clean).enumerate().filter(|(_, (_, v))| !v.is_empty()).map(|(i, (name, v))| {
+            Boxplot::new_vertical(SegmentValue::CenterOf(name), &Quartiles::new(v)).width(40).style(color(i).stroke_width(2))
+        }))?;
+        root.present()?;
+        Ok(())
+    })
+}
+
+/// Grouped bar chart: one cluster per category, one bar per series (`series[s].1[c]` is the
+/// value of series s for category c; missing or non-finite values draw no bar).
+pub fn bar_plot(
+    path: impl AsRef<Path>,
+    title: &str,
+    y_label: &str,
+    categories: &[&str],
+    series: &[(&str, Vec<f64>)],
+) -> Result<(), PlotError> {
+    run(path.as_ref(), |p| {
+        let root = BitMapBackend::new(p, SIZE).into_drawing_area();
+        root.fill(&WHITE)?;
+        let n = categories.len().max(1);
+        let (mut y0, mut y1) = padded_range(series.iter().flat_map(|s| s.1.iter().copied()).chain([0.0]));
+        if y0 >= 0.0 {
+            y0 = 0.0;
+        }
+        if y1 <= 0.0 {
+            y1 = 0.0;
+        }
+        let longest = categories.iter().map(|c| c.chars().count()).max().unwrap_or(1) as u32;
+        let rotate = n > 6 || longest > 14;
+        let label_area = if rotate { (longest * 7 + 20).min(260) } else { 48 };
+        let keys: Vec<f64> = (0..n).map(|i| i as f64).collect();
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 24))
+            .margin(16)
+            .x_label_area_size(label_area)
+            .y_label_area_size(80)
+            .build_cartesian_2d((-0.5..n as f64 - 0.5).with_key_points(keys), y0..y1)?;
+        let label = |x: &f64| {
+            let i = x.round();
+            if (x - i).abs() < 1e-6 && i >= 0.0 { categories.get(i as usize).map(|s| s.to_string()).unwrap_or_default() } else { String::new() }
+        };
+        let style = if rotate {
+            TextStyle::from(("sans-serif", 13).into_font()).transform(FontTransform::Rotate90)
+        } else {
+            TextStyle::from(("sans-serif", 14).into_font())
+        };
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .x_label_formatter(&label)
+            .x_label_style(style)
+            .y_desc(y_label)
+            .draw()?;
+        let width = 0.8 / series.len().max(1) as f64;
+        for (s, (name, values)) in series.iter().enumerate() {
+            let c = color(s);
+            let bars = values.iter().enumerate().take(n).filter(|(_, v)| v.is_finite()).map(|(i, &v)| {
+                let x = i as f64 - 0.4 + s as f64 * width;
+                Rectangle::new([(x, 0.0), (x + width * 0.95, v)], c.filled())
+            });
+            chart
+                .draw_series(bars)?
+                .label(*name)
+                .legend(move |(x, y)| Rectangle::new([(x, y - 6), (x + 12, y + 6)], c.filled()));
+        }
+        chart.draw_series(LineSeries::new([(-0.5, 0.0), (n as f64 - 0.5, 0.0)], BLACK.stroke_width(1)))?;
+        if !series.is_empty() {
+            chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
+        }
+        root.present()?;
+        Ok(())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn is_png(p: &Path) -> bool {
+        std::fs::read(p).map(|b| b.len() > 1000 && b.starts_with(b"\x89PNG")).unwrap_or(false)
+    }
+
+    #[test]
+    fn every_chart_kind_writes_a_png() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path().join("nested");
+        let curve: Vec<(f64, f64)> = (1..50).map(|i| (i as f64, 1.0 / i as f64)).collect();
+        line_plot(d.join("line.png"), "loss", "epoch", "MSE", &[("train", curve.clone()), ("val", vec![(1.0, f64::NAN), (2.0, 0.4)])]).unwrap();
+        line_plot_log_y(d.join("log.png"), "loss", "epoch", "MSE", &[("train", curve)]).unwrap();
+        let pts: Vec<(f64, f64)> = (0..500).map(|i| (i as f64, i as f64 * 1.1 + (i % 7) as f64)).collect();
+        scatter_plot(d.join("scatter.png"), "Q", "true", "predicted", &[("level", pts)], true).unwrap();
+        box_plot(d.join("box.png"), "Q", &[("all", vec![1.0, 2.0, 3.0, 4.0, 10.0]), ("low", vec![0.5, 0.7]), ("empty", vec![])]).unwrap();
+        bar_plot(d.join("bar.png"), "τ per object", "τ", &["cylinder-r0.020-h0.080", "b"], &[("τ_s", vec![0.5, -0.2]), ("τ_d", vec![0.3, f64::NAN])]).unwrap();
+        for f in ["line", "log", "scatter", "box", "bar"] {
+            assert!(is_png(&d.join(format!("{f}.png"))), "{f}.png");
+        }
+        // empty inputs still give a (blank) chart
+        scatter_plot(d.join("empty.png"), "none", "x", "y", &[], false).unwrap();
+        assert!(is_png(&d.join("empty.png")));
+    }
+}

@@ -1,0 +1,275 @@
+//! Per-sample scores: one predicted sample joined to its ground truth and reduced to scalars.
+//!
+//! A sample is one (object, grasp, Young's modulus, substep). For each the scorer keeps
+//! - Q_stress = mean over the object's vertices of the von Mises stress (Pa), predicted and true;
+//! - Q_def = mean over the vertices of the displacement norm ‖u‖ (m), predicted and true;
+//! - the same stress mean over only the vertices whose *true* stress exceeds the mask threshold
+//!   (500 Pa by default; the authors' pooled τ), `None` where no vertex does;
+//! - the per-vertex errors' means: mean ‖u_pred − u_true‖ (m) and mean |σ_pred − σ_true| (Pa).
+//!
+//! [`Scorer`] does the join: it holds the predictions keyed by [`SampleKey`] and consumes the truth
+//! table batch by batch, so the (usually larger) truth table is never held as rows.
+//! Every failure names the object, grasp, modulus and substep of the offending sample.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::fmt;
+
+use defgrasp_core::schema::preds::PredRow;
+use defgrasp_core::schema::sims::SimRow;
+use rayon::prelude::*;
+
+use crate::EvalError;
+
+/// The authors' "under stress" threshold for the pooled stress τ, Pa.
+pub const STRESS_MASK_PA: f64 = 500.0;
+
+/// Join key of `preds` and `sims`. The modulus is kept as its IEEE-754 bits: moduli are positive,
+/// so the bits order like the values, and keys written by one stage and read by another match
+/// exactly or not at all (no tolerance is applied).
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct SampleKey {
+    pub object_id: String,
+    pub grasp_id: u32,
+    pub modulus_bits: u64,
+    pub substep: u16,
+}
+
+impl SampleKey {
+    pub fn new(object_id: &str, grasp_id: u32, youngs_modulus: f64, substep: u16) -> Self {
+        SampleKey { object_id: object_id.to_string(), grasp_id, modulus_bits: youngs_modulus.to_bits(), substep }
+    }
+    pub fn of_pred(r: &PredRow) -> Self {
+        Self::new(&r.object_id, r.grasp_id, r.youngs_modulus, r.substep)
+    }
+    pub fn of_sim(r: &SimRow) -> Self {
+        Self::new(&r.object_id, r.grasp_id, r.youngs_modulus, r.substep)
+    }
+    /// Young's modulus, Pa.
+    pub fn youngs_modulus(&self) -> f64 {
+        f64::from_bits(self.modulus_bits)
+    }
+}
+
+impl fmt::Display for SampleKey {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "object '{}' grasp {} (E = {:e} Pa, substep {})", self.object_id, self.grasp_id, self.youngs_modulus(), self.substep)
+    }
+}
+
+/// One sample reduced to what the metrics need. Stress in Pa, displacement in m.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SampleScore {
+    pub key: SampleKey,
+    /// The preds row's `split` value (`train` / `test`).
+    pub split: String,
+    pub n_vertices: usize,
+    pub pred_stress_mean: f64,
+    pub true_stress_mean: f64,
+    pub pred_def_mean: f64,
+    pub true_def_mean: f64,
+    /// Means over the vertices whose true stress exceeds the mask; `None` where none does.
+    pub pred_stress_masked: Option<f64>,
+    pub true_stress_masked: Option<f64>,
+    /// Mean over vertices of ‖u_pred − u_true‖, m.
+    pub mae_def: f64,
+    /// Mean over vertices of |σ_pred − σ_true|, Pa.
+    pub mae_stress: f64,
+}
+
+fn first_non_finite(values: impl Iterator<Item = f32>) -> Option<(usize, f32)> {
+    values.enumerate().find(|(_, v)| !v.is_finite())
+}
+
+fn check_finite(key: &SampleKey, table: &'static str, stress: &[f32], disp: &[[f32; 3]]) -> Result<(), EvalError> {
+    if let Some((vertex, value)) = first_non_finite(stress.iter().copied()) {
+        return Err(EvalError::NotFinite { key: key.clone(), table, column: "stress", vertex, value });
+    }
+    if let Some((i, value)) = first_non_finite(disp.iter().flatten().copied()) {
+        return Err(EvalError::NotFinite { key: key.clone(), table, column: "displacement", vertex: i / 3, value });
+    }
+    Ok(())
+}
+
+/// Scores one prediction against its ground truth (same key assumed).
+pub fn score_sample(pred: &PredRow, truth: &SimRow, stress_mask_pa: f64) -> Result<SampleScore, EvalError> {
+    let key = SampleKey::of_pred(pred);
+    let n = truth.stress.len();
+    let counts = [
+        ("preds", "stress", pred.stress.len()),
+        ("preds", "displacement", pred.displacement.len()),
+        ("truth", "displacement", truth.displacement.len()),
+    ];
+    if let Some((table, column, m)) = counts.into_iter().find(|c| c.2 != n) {
+        return Err(EvalError::VertexCount { key, detail: format!("{table} '{column}' has {m} vertices, the truth's 'stress' has {n}") });
+    }
+    if n == 0 {
+        return Err(EvalError::VertexCount { key, detail: "no vertices".into() });
+    }
+    check_finite(&key, "preds", &pred.stress, &pred.displacement)?;
+    check_finite(&key, "truth", &truth.stress, &truth.displacement)?;
+
+    let norm = |u: &[f32; 3]| (u[0] as f64).hypot(u[1] as f64).hypot(u[2] as f64);
+    let (mut ps, mut ts, mut pd, mut td, mut ed, mut es) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    let (mut pm, mut tm, mut nm) = (0.0, 0.0, 0usize);
+    for i in 0..n {
+        let (sp, st) = (pred.stress[i] as f64, truth.stress[i] as f64);
+        let (up, ut) = (&pred.displacement[i], &truth.displacement[i]);
+        ps += sp;
+        ts += st;
+        pd += norm(up);
+        td += norm(ut);
+        es += (sp - st).abs();
+        ed += norm(&[up[0] - ut[0], up[1] - ut[1], up[2] - ut[2]]);
+        if st > stress_mask_pa {
+            pm += sp;
+            tm += st;
+            nm += 1;
+        }
+    }
+    let nf = n as f64;
+    let masked = |s: f64| (nm > 0).then(|| s / nm as f64);
+    Ok(SampleScore {
+        key,
+        split: pred.split.clone(),
+        n_vertices: n,
+        pred_stress_mean: ps / nf,
+        true_stress_mean: ts / nf,
+        pred_def_mean: pd / nf,
+        true_def_mean: td / nf,
+        pred_stress_masked: masked(pm),
+        true_stress_masked: masked(tm),
+        mae_def: ed / nf,
+        mae_stress: es / nf,
+    })
+}
+
+/// The join of one predictions table with the truth, fed the truth in pieces.
+pub struct Scorer {
+    pending: BTreeMap<SampleKey, PredRow>,
+    done: BTreeSet<SampleKey>,
+    scores: Vec<SampleScore>,
+    stress_mask_pa: f64,
+}
+
+impl Scorer {
+    /// Indexes the predictions; a key given twice is an error.
+    pub fn new(preds: impl IntoIterator<Item = PredRow>, stress_mask_pa: f64) -> Result<Self, EvalError> {
+        let mut pending = BTreeMap::new();
+        for row in preds {
+            let key = SampleKey::of_pred(&row);
+            if pending.contains_key(&key) {
+                return Err(EvalError::Duplicate { table: "preds", key });
+            }
+            pending.insert(key, row);
+        }
+        Ok(Scorer { pending, done: BTreeSet::new(), scores: Vec::new(), stress_mask_pa })
+    }
+
+    /// Predictions not matched by any truth row yet.
+    pub fn pending(&self) -> usize {
+        self.pending.len()
+    }
+
+    /// Scores the predictions these truth rows match (in parallel); other truth rows are ignored.
+    pub fn add_truth(&mut self, truth: &[SimRow]) -> Result<(), EvalError> {
+        let mut matched = Vec::new();
+        for row in truth {
+            let key = SampleKey::of_sim(row);
+            match self.pending.remove(&key) {
+                Some(pred) => {
+                    self.done.insert(key);
+                    matched.push((pred, row));
+                }
+                None if self.done.contains(&key) => return Err(EvalError::Duplicate { table: "truth", key }),
+                None => {}
+            }
+        }
+        let mask = self.stress_mask_pa;
+        let scored: Vec<SampleScore> =
+            matched.par_iter().map(|(p, t)| score_sample(p, t, mask)).collect::<Result<_, _>>()?;
+        self.scores.extend(scored);
+        Ok(())
+    }
+
+    /// All scores, sorted by key; an error names the first prediction the truth never matched.
+    pub fn finish(self) -> Result<Vec<SampleScore>, EvalError> {
+        if let Some((key, _)) = self.pending.into_iter().next() {
+            return Err(EvalError::MissingTruth { key });
+        }
+        let mut scores = self.scores;
+        scores.sort_by(|a, b| a.key.cmp(&b.key));
+        Ok(scores)
+    }
+}
+
+/// Joins and scores in one call (both tables in memory).
+pub fn score_all(preds: Vec<PredRow>, truth: &[SimRow], stress_mask_pa: f64) -> Result<Vec<SampleScore>, EvalError> {
+    let mut s = Scorer::new(preds, stress_mask_pa)?;
+    s.add_truth(truth)?;
+    s.finish()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) fn sim(obj: &str, g: u32, e: f64, s: u16, stress: Vec<f32>, disp: Vec<[f32; 3]>) -> SimRow {
+        SimRow {
+            object_id: obj.into(),
+            grasp_id: g,
+            youngs_modulus: e,
+            poisson_ratio: 0.3,
+            substep: s,
+            force: 0.3 * s as f64,
+            stress,
+            displacement: disp,
+            finger_disp: [0.0; 2],
+            finger_force: [0.0; 2],
+            strain_energy: 0.0,
+            newton_iters: 1,
+            status: "ok".into(),
+        }
+    }
+
+    pub(crate) fn pred(obj: &str, g: u32, e: f64, s: u16, stress: Vec<f32>, disp: Vec<[f32; 3]>) -> PredRow {
+        PredRow { object_id: obj.into(), grasp_id: g, youngs_modulus: e, substep: s, split: "test".into(), stress, displacement: disp }
+    }
+
+    #[test]
+    fn reduces_fields_by_hand() {
+        let t = sim("a", 1, 1e5, 2, vec![100.0, 1000.0, 2000.0], vec![[0.001, 0.0, 0.0], [0.0, 0.002, 0.0], [0.0, 0.0, 0.0]]);
+        let p = pred("a", 1, 1e5, 2, vec![200.0, 900.0, 2600.0], vec![[0.001, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.003, 0.004]]);
+        let s = score_sample(&p, &t, STRESS_MASK_PA).unwrap();
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * b.abs().max(1e-9);
+        assert!(close(s.true_stress_mean, 3100.0 / 3.0) && close(s.pred_stress_mean, 3700.0 / 3.0));
+        assert!(close(s.true_def_mean, 0.001) && close(s.pred_def_mean, 0.006 / 3.0));
+        assert!(close(s.mae_stress, (100.0 + 100.0 + 600.0) / 3.0));
+        assert!(close(s.mae_def, (0.0 + 0.002 + 0.005) / 3.0));
+        // vertices 1 and 2 exceed 500 Pa in the truth
+        assert!(close(s.true_stress_masked.unwrap(), 1500.0) && close(s.pred_stress_masked.unwrap(), 1750.0));
+        let quiet = sim("a", 1, 1e5, 2, vec![1.0; 3], vec![[0.0; 3]; 3]);
+        assert_eq!(score_sample(&p, &quiet, STRESS_MASK_PA).unwrap().pred_stress_masked, None);
+    }
+
+    #[test]
+    fn join_errors_name_the_sample() {
+        let t = vec![sim("a", 1, 1e5, 1, vec![1.0; 2], vec![[0.0; 3]; 2])];
+        let missing = score_all(vec![pred("a", 2, 1e5, 1, vec![1.0; 2], vec![[0.0; 3]; 2])], &t, 500.0).unwrap_err();
+        assert!(missing.to_string().contains("object 'a' grasp 2"), "{missing}");
+        let count = score_all(vec![pred("a", 1, 1e5, 1, vec![1.0; 3], vec![[0.0; 3]; 3])], &t, 500.0).unwrap_err();
+        assert!(matches!(count, EvalError::VertexCount { .. }) && count.to_string().contains("grasp 1"), "{count}");
+        let nan = score_all(vec![pred("a", 1, 1e5, 1, vec![1.0, f32::NAN], vec![[0.0; 3]; 2])], &t, 500.0).unwrap_err();
+        assert!(nan.to_string().contains("object 'a' grasp 1") && nan.to_string().contains("NaN"), "{nan}");
+        let inf = score_all(vec![pred("a", 1, 1e5, 1, vec![1.0; 2], vec![[0.0, f32::INFINITY, 0.0]; 2])], &t, 500.0).unwrap_err();
+        assert!(inf.to_string().contains("displacement at vertex 0"), "{inf}");
+        let p = pred("a", 1, 1e5, 1, vec![1.0; 2], vec![[0.0; 3]; 2]);
+        let dup = Scorer::new(vec![p.clone(), p.clone()], 500.0).err().unwrap();
+        assert!(dup.to_string().contains("twice"), "{dup}");
+        let mut s = Scorer::new(vec![p], 500.0).unwrap();
+        s.add_truth(&t).unwrap();
+        assert!(s.add_truth(&t).is_err(), "a truth row given twice is an error");
+        // truth rows without a prediction are fine
+        let extra = [t[0].clone(), sim("b", 9, 1e5, 1, vec![1.0], vec![[0.0; 3]])];
+        assert_eq!(score_all(vec![pred("a", 1, 1e5, 1, vec![1.0; 2], vec![[0.0; 3]; 2])], &extra, 500.0).unwrap().len(), 1);
+    }
+}

@@ -1,0 +1,353 @@
+//! Projected Newton on the incremental potential of one load step, with the finger closure
+//! eliminated by a Schur complement, a Levenberg–Marquardt shift in the linear system only,
+//! an exact/conservative CCD step bound, backtracking Armijo line search, lagged friction
+//! passes and load-increment bisection.
+
+use nalgebra::Point3;
+
+use crate::contact::{Barrier, ClosureLimit, ContactParams, Friction, FrictionContact, Pad, Work, tangent_basis};
+use crate::elastic::Elastic;
+use crate::energy::Energy;
+use crate::material::Snh;
+use crate::mesh::FemMesh;
+use crate::system::LinearSystem;
+
+/// Solver tolerances and limits.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Settings {
+    /// Converged when ‖g‖_∞ ≤ this (N) on free DOFs (default 1e-6 · max force).
+    pub tol_force: f64,
+    /// … and the Newton step ‖p‖_∞ ≤ this (m) (default 1e-6 · mean edge length), or the
+    /// Newton decrement −gᵀp ≤ tol_force · tol_disp.
+    pub tol_disp: f64,
+    /// Newton iterations per friction pass.
+    pub max_newton: usize,
+    /// Friction lagging passes per load step.
+    pub max_lag_passes: usize,
+    /// Lagging stops when max |Δλ| ≤ this · max λ.
+    pub lag_tol: f64,
+    /// Load-increment halvings before giving up.
+    pub max_bisections: usize,
+}
+
+impl Settings {
+    pub fn new(max_force: f64, h_mean: f64) -> Self {
+        Settings { tol_force: 1e-6 * max_force.max(1e-3), tol_disp: 1e-6 * h_mean, max_newton: 100, max_lag_passes: 3, lag_tol: 1e-2, max_bisections: 5 }
+    }
+}
+
+/// Why a load step failed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SolveError {
+    #[error("Newton did not converge in {iters} iterations (‖g‖∞ = {residual:e} N)")]
+    NotConverged { iters: usize, residual: f64 },
+    #[error("line search failed (‖g‖∞ = {residual:e} N)")]
+    LineSearch { residual: f64 },
+    #[error("Cholesky failed even with the largest regularisation")]
+    Factor,
+    #[error("contact slipped during the solve")]
+    Slip,
+}
+
+/// Everything fixed during a ramp.
+pub struct Scene<'a> {
+    pub mesh: &'a FemMesh,
+    pub system: &'a LinearSystem,
+    pub material: Snh,
+    /// Rigid pads (empty: no contact, s stays 0).
+    pub pads: Vec<Pad>,
+    pub contact: ContactParams,
+    /// Closure limit (m from first contact), `f64::INFINITY` for none.
+    pub s_max: f64,
+    /// Nodal external force pattern (3 n_vertices, N), scaled per load step (tests).
+    pub external: Option<Vec<f64>>,
+    pub settings: Settings,
+}
+
+/// The solver state: DOFs `[u, s]` and the barrier stiffness in use.
+#[derive(Debug, Clone, PartialEq)]
+pub struct State {
+    pub x: Vec<f64>,
+    pub kappa: f64,
+    /// No converged contact state yet (friction starts from an area-weighted estimate).
+    pub first: bool,
+}
+
+impl State {
+    pub fn new(mesh: &FemMesh, kappa: f64) -> Self {
+        State { x: vec![0.0; 3 * mesh.n_vertices() + 1], kappa, first: true }
+    }
+}
+
+/// Checked after every Newton step; returning true aborts the step as a slip.
+pub type Monitor<'m> = &'m dyn Fn(&[f64]) -> bool;
+
+fn inf_norm(v: &[f64]) -> f64 {
+    v.iter().fold(0.0f64, |m, x| m.max(x.abs()))
+}
+
+impl Scene<'_> {
+    pub fn elastic(&self) -> Elastic<'_> {
+        Elastic { mesh: self.mesh, material: self.material }
+    }
+
+    pub fn barrier(&self, kappa: f64) -> Barrier<'_> {
+        Barrier { mesh: self.mesh, pads: &self.pads, kappa, dhat: self.contact.dhat }
+    }
+
+    fn closure_limit(&self) -> Option<ClosureLimit> {
+        if self.s_max.is_finite() && !self.pads.is_empty() {
+            // stiff enough to hold 10× the largest load at 10 % of its activation distance
+            let dh = (0.1 * self.s_max.abs()).max(self.contact.dhat);
+            Some(ClosureLimit { s_max: self.s_max, kappa: 1e7 * self.settings.tol_force / dh, dhat: dh })
+        } else {
+            None
+        }
+    }
+
+    /// Friction contacts lagged at `lag` (normal forces and tangents), anchored at `anchor`.
+    /// With `estimate = Some(total force)`, λ is the force shared by lumped area among the
+    /// active vertices of each pad instead of the barrier force.
+    pub fn lag_friction(&self, lag: &[f64], anchor: &[f64], kappa: f64, estimate: Option<f64>) -> Vec<FrictionContact> {
+        if self.contact.mu == 0.0 || self.pads.is_empty() {
+            return Vec::new();
+        }
+        let b = self.barrier(kappa);
+        let s = lag[lag.len() - 1];
+        let s0 = anchor[anchor.len() - 1];
+        let mut out = Vec::new();
+        let mut area = vec![0.0; self.pads.len()];
+        for (k, &i) in self.mesh.surface.iter().enumerate() {
+            let p = self.mesh.position(lag, i);
+            for (f, pad) in self.pads.iter().enumerate() {
+                let g = pad.gap(&p, s);
+                if g.d < self.contact.dhat {
+                    let lambda = if estimate.is_some() { self.mesh.surface_area[k] } else { b.normal_force(k, g.d) };
+                    area[f] += self.mesh.surface_area[k];
+                    let anchor_p: Point3<f64> = self.mesh.position(anchor, i);
+                    out.push(FrictionContact { vertex: i, pad: f, lambda, tangent: tangent_basis(&g.n), anchor: anchor_p, anchor_s: s0 });
+                }
+            }
+        }
+        if let Some(total) = estimate {
+            let per_pad = total / self.pads.len() as f64;
+            for c in out.iter_mut() {
+                c.lambda *= per_pad / area[c.pad];
+            }
+        }
+        out
+    }
+
+    fn terms<'s>(&'s self, kappa: f64, contacts: &'s [FrictionContact], work: Work<'s>, limit: &'s Option<ClosureLimit>) -> Vec<Box<dyn Energy + 's>> {
+        let mut t: Vec<Box<dyn Energy + 's>> = vec![Box::new(self.elastic()), Box::new(work)];
+        if !self.pads.is_empty() {
+            t.push(Box::new(self.barrier(kappa)));
+        }
+        if !contacts.is_empty() {
+            t.push(Box::new(Friction { mesh: self.mesh, pads: &self.pads, contacts, mu: self.contact.mu, eps_u: self.contact.eps_u }));
+        }
+        if let Some(l) = limit {
+            t.push(Box::new(ClosureLimit { s_max: l.s_max, kappa: l.kappa, dhat: l.dhat }));
+        }
+        t
+    }
+
+    /// Gradient of the total potential at `x` for total force `force` (reactions at fixed
+    /// DOFs are its entries there), with the given friction contacts.
+    pub fn gradient(&self, x: &[f64], kappa: f64, force: f64, ext_scale: f64, contacts: &[FrictionContact]) -> Vec<f64> {
+        let ext: Option<Vec<f64>> = self.external.as_ref().map(|f| f.iter().map(|v| v * ext_scale).collect());
+        let limit = self.closure_limit();
+        let terms = self.terms(kappa, contacts, Work { force, external: ext.as_deref() }, &limit);
+        let mut g = vec![0.0; x.len()];
+        for t in &terms {
+            t.gradient(x, &mut g);
+        }
+        g
+    }
+
+    /// One Newton solve with fixed friction contacts. Returns the iterations used.
+    pub fn newton(&self, state: &mut State, force: f64, ext_scale: f64, contacts: &[FrictionContact], monitor: Monitor) -> Result<usize, SolveError> {
+        let set = &self.settings;
+        let n = self.system.n;
+        let has_pads = !self.pads.is_empty();
+        let ext: Option<Vec<f64>> = self.external.as_ref().map(|f| f.iter().map(|v| v * ext_scale).collect());
+        let limit = self.closure_limit();
+        let terms = self.terms(state.kappa, contacts, Work { force, external: ext.as_deref() }, &limit);
+        let barrier = self.barrier(state.kappa);
+        let mut project = false;
+        let mut g = vec![0.0; n + 1];
+        let mut iters = 0;
+        let mut ginf = f64::INFINITY;
+        while iters < set.max_newton {
+            iters += 1;
+            let x = &state.x;
+            g.iter_mut().for_each(|v| *v = 0.0);
+            for t in &terms {
+                t.gradient(x, &mut g);
+            }
+            for (gi, &f) in g.iter_mut().zip(&self.system.fixed) {
+                if f {
+                    *gi = 0.0;
+                }
+            }
+            if !has_pads {
+                g[n] = 0.0;
+            }
+            ginf = inf_norm(&g);
+            if !ginf.is_finite() {
+                return Err(SolveError::LineSearch { residual: ginf });
+            }
+            // assemble and factor (projecting on demand)
+            let (factor, asm) = loop {
+                let mut asm = self.system.new_assembly();
+                for t in &terms {
+                    t.hessian(x, project, &mut asm);
+                }
+                let mean = self.system.mean_diagonal(&asm.values).abs().max(1e-300);
+                let mut shift = 1e-8 * mean;
+                let mut got = None;
+                while shift <= 1e-2 * mean {
+                    match self.system.factor(&asm.values, shift) {
+                        Ok(f) => {
+                            got = Some(f);
+                            break;
+                        }
+                        Err(_) if !project => break,
+                        Err(_) => shift *= 10.0,
+                    }
+                }
+                match got {
+                    Some(f) => break (f, asm),
+                    None if !project => project = true,
+                    None => return Err(SolveError::Factor),
+                }
+            };
+            let mut rhs = vec![g[..n].iter().map(|v| -v).collect::<Vec<f64>>(), asm.k_us.clone()];
+            factor.solve(&mut rhs);
+            let (y, z) = (&rhs[0], &rhs[1]);
+            let mut ds = 0.0;
+            if has_pads {
+                let kz: f64 = asm.k_us.iter().zip(z).map(|(a, b)| a * b).sum();
+                let ky: f64 = asm.k_us.iter().zip(y).map(|(a, b)| a * b).sum();
+                let schur = asm.k_ss - kz;
+                if asm.k_ss > 0.0 && schur > 1e-12 * asm.k_ss {
+                    ds = (-g[n] - ky) / schur;
+                } else if g[n] < 0.0 {
+                    // no pad in barrier range: approach (the CCD bound stops it short of contact)
+                    ds = barrier.min_gap(x).max(self.contact.dhat);
+                }
+            }
+            let mut p: Vec<f64> = y.iter().zip(z).map(|(a, b)| a - b * ds).collect();
+            p.push(ds);
+            let gp: f64 = g.iter().zip(&p).map(|(a, b)| a * b).sum();
+            if gp >= 0.0 {
+                if !project {
+                    project = true;
+                    iters -= 1;
+                    continue;
+                }
+                return Err(SolveError::LineSearch { residual: ginf });
+            }
+            let pinf = inf_norm(&p);
+            if ginf <= set.tol_force && (pinf <= set.tol_disp || -gp <= set.tol_force * set.tol_disp) {
+                return Ok(iters);
+            }
+            // CCD and stroke bound
+            let mut amax: f64 = 1.0;
+            if has_pads {
+                amax = amax.min(barrier.max_step(x, &p));
+                if let Some(l) = &limit {
+                    if ds > 0.0 {
+                        amax = amax.min(0.9 * (l.s_max - x[n]) / ds);
+                    }
+                }
+            }
+            let mut alpha = amax;
+            let mut accepted = None;
+            for _ in 0..30 {
+                let xn: Vec<f64> = x.iter().zip(&p).map(|(a, b)| a + alpha * b).collect();
+                let de: f64 = terms.iter().map(|t| t.delta(x, &xn)).sum();
+                if de.is_finite() && de <= 1e-4 * alpha * gp {
+                    accepted = Some(xn);
+                    break;
+                }
+                alpha *= 0.5;
+            }
+            match accepted {
+                Some(xn) => state.x = xn,
+                None => {
+                    if ginf <= 100.0 * set.tol_force {
+                        return Ok(iters); // stagnation at round-off
+                    }
+                    if !project {
+                        project = true;
+                        continue;
+                    }
+                    return Err(SolveError::LineSearch { residual: ginf });
+                }
+            }
+            if alpha < 0.5 * amax.min(1.0) || amax < 0.5 {
+                project = true;
+            }
+            if monitor(&state.x) {
+                return Err(SolveError::Slip);
+            }
+        }
+        Err(SolveError::NotConverged { iters, residual: ginf })
+    }
+
+    /// One load step at total force `force` (and external load scale `ext_scale`), with the
+    /// friction lagging loop. Returns the Newton iterations used.
+    pub fn step(&self, state: &mut State, force: f64, ext_scale: f64, monitor: Monitor) -> Result<usize, SolveError> {
+        let anchor = state.x.clone();
+        let mut contacts = self.lag_friction(&state.x, &anchor, state.kappa, if state.first { Some(force) } else { None });
+        let mut total = 0;
+        for _pass in 0..self.settings.max_lag_passes.max(1) {
+            total += self.newton(state, force, ext_scale, &contacts, monitor)?;
+            if self.contact.mu == 0.0 || self.pads.is_empty() {
+                break;
+            }
+            let new = self.lag_friction(&state.x, &anchor, state.kappa, None);
+            let key = |c: &FrictionContact| c.vertex * self.pads.len() + c.pad;
+            let mut old = std::collections::HashMap::new();
+            for c in &contacts {
+                old.insert(key(c), c.lambda);
+            }
+            let max_new = new.iter().fold(0.0f64, |m, c| m.max(c.lambda));
+            let mut change = 0.0f64;
+            for c in &new {
+                change = change.max((c.lambda - old.remove(&key(c)).unwrap_or(0.0)).abs());
+            }
+            for (_, l) in old {
+                change = change.max(l);
+            }
+            contacts = new;
+            if change <= self.settings.lag_tol * max_new {
+                break;
+            }
+        }
+        state.first = false;
+        Ok(total)
+    }
+
+    /// Advances from load (f0, e0) to (f1, e1), halving the increment on failure.
+    pub fn advance(&self, state: &mut State, from: (f64, f64), to: (f64, f64), monitor: Monitor) -> Result<usize, (SolveError, usize)> {
+        self.advance_rec(state, from, to, 0, monitor)
+    }
+
+    fn advance_rec(&self, state: &mut State, from: (f64, f64), to: (f64, f64), depth: usize, monitor: Monitor) -> Result<usize, (SolveError, usize)> {
+        let saved = state.clone();
+        match self.step(state, to.0, to.1, monitor) {
+            Ok(it) => Ok(it),
+            Err(SolveError::Slip) => Err((SolveError::Slip, 0)),
+            Err(e) if depth >= self.settings.max_bisections => Err((e, 0)),
+            Err(_) => {
+                *state = saved;
+                let mid = ((from.0 + to.0) / 2.0, (from.1 + to.1) / 2.0);
+                let a = self.advance_rec(state, from, mid, depth + 1, monitor)?;
+                let b = self.advance_rec(state, mid, to, depth + 1, monitor).map_err(|(e, i)| (e, i + a))?;
+                Ok(a + b)
+            }
+        }
+    }
+}

@@ -1,0 +1,265 @@
+//! From `objects`, `grasps` and `sims` to `graphs` rows: grouping the substeps of one (grasp,
+//! material), excluding unstable grasps, drawing the splits and assembling each row.
+
+use std::collections::HashMap;
+
+use defgrasp_core::schema::graphs::GraphRow;
+use defgrasp_core::schema::grasps::GraspRow;
+use defgrasp_core::schema::objects::ObjectRow;
+use defgrasp_core::schema::sims::SimRow;
+use defgrasp_grasp::gripper::{PAD_MESH_SPACING, PadMesh, Pose, pad_surface_mesh};
+
+use crate::GraphError;
+use crate::multigraph::{DEFAULT_CONTACT_RADIUS, GraspGraph, ObjectGraph, place_pads};
+use crate::splits::{RowSplits, SplitItem, Splits};
+
+/// The status of a stable simulation row (and of a usable grasp).
+pub const STATUS_OK: &str = "ok";
+
+/// What the graph stage is configured with.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Config {
+    /// Contact radius ε (m).
+    pub contact_radius: f64,
+    /// Vertex spacing of the pad surface mesh (m).
+    pub pad_spacing: f64,
+    /// Seed of the split draws.
+    pub seed: u64,
+    /// Explicit object-level test set (replaces the per-category draw).
+    pub test_objects: Option<Vec<String>>,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config { contact_radius: DEFAULT_CONTACT_RADIUS, pad_spacing: PAD_MESH_SPACING, seed: 0, test_objects: None }
+    }
+}
+
+/// The `sims` rows of one (object, grasp, Young's modulus, Poisson ratio), sorted by substep:
+/// the source of one `graphs` row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimGroup {
+    pub object_id: String,
+    pub grasp_id: u32,
+    pub youngs_modulus: f64,
+    pub poisson_ratio: f64,
+    /// Ascending substeps, each once.
+    pub sims: Vec<SimRow>,
+}
+
+impl SimGroup {
+    /// The status of the first substep that is not `ok`, if any: such a grasp is unstable and
+    /// its row is excluded.
+    pub fn unstable_status(&self) -> Option<&str> {
+        self.sims.iter().map(|s| s.status.as_str()).find(|s| *s != STATUS_OK)
+    }
+}
+
+/// Groups `sims` rows by (object, grasp, modulus, Poisson ratio), substeps sorted; groups are
+/// ordered by object id, grasp id, modulus, ratio (whatever the input order or sharding).
+pub fn group_sims(sims: impl IntoIterator<Item = SimRow>) -> Result<Vec<SimGroup>, GraphError> {
+    let mut index: HashMap<(String, u32, u64, u64), usize> = HashMap::new();
+    let mut groups: Vec<SimGroup> = Vec::new();
+    for s in sims {
+        let key = (s.object_id.clone(), s.grasp_id, s.youngs_modulus.to_bits(), s.poisson_ratio.to_bits());
+        let at = *index.entry(key).or_insert_with(|| {
+            groups.push(SimGroup {
+                object_id: s.object_id.clone(),
+                grasp_id: s.grasp_id,
+                youngs_modulus: s.youngs_modulus,
+                poisson_ratio: s.poisson_ratio,
+                sims: Vec::new(),
+            });
+            groups.len() - 1
+        });
+        groups[at].sims.push(s);
+    }
+    for g in &mut groups {
+        g.sims.sort_by_key(|s| s.substep);
+        if let Some(w) = g.sims.windows(2).find(|w| w[0].substep == w[1].substep) {
+            return Err(GraphError::DuplicateSubstep {
+                object_id: g.object_id.clone(),
+                grasp_id: g.grasp_id,
+                youngs_modulus: g.youngs_modulus,
+                substep: w[0].substep,
+            });
+        }
+    }
+    groups.sort_by(|a, b| {
+        (&a.object_id, a.grasp_id)
+            .cmp(&(&b.object_id, b.grasp_id))
+            .then(a.youngs_modulus.total_cmp(&b.youngs_modulus))
+            .then(a.poisson_ratio.total_cmp(&b.poisson_ratio))
+    });
+    Ok(groups)
+}
+
+/// Checks that every substep of `group` has one stress and one displacement per object vertex.
+pub fn check_targets(group: &SimGroup, n_object: usize) -> Result<(), GraphError> {
+    for s in &group.sims {
+        for (column, found) in [("stress", s.stress.len()), ("displacement", s.displacement.len())] {
+            if found != n_object {
+                return Err(GraphError::Targets {
+                    object_id: group.object_id.clone(),
+                    grasp_id: group.grasp_id,
+                    substep: s.substep,
+                    column,
+                    found,
+                    expected: n_object,
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// One `graphs` row: the graph's structure, the grasp's pose and closures, and the group's
+/// forces and targets (moved, in substep order).
+pub fn graph_row(object: &ObjectRow, grasp: &GraspRow, group: SimGroup, graph: &GraspGraph, splits: RowSplits) -> Result<GraphRow, GraphError> {
+    check_targets(&group, graph.n_object)?;
+    let (mut substep, mut force, mut stress, mut displacement) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for s in group.sims {
+        substep.push(s.substep);
+        force.push(s.force);
+        stress.push(s.stress);
+        displacement.push(s.displacement);
+    }
+    Ok(GraphRow {
+        object_id: group.object_id,
+        category: object.category.clone(),
+        grasp_id: group.grasp_id,
+        youngs_modulus: group.youngs_modulus,
+        poisson_ratio: group.poisson_ratio,
+        pose: grasp.pose,
+        finger_q: grasp.finger_q,
+        n_object: graph.n_object as u32,
+        node_type: graph.node_type.clone(),
+        position: graph.positions.iter().map(|p| [p.x, p.y, p.z]).collect(),
+        direction: graph.direction.iter().map(|d| [d.x as f32, d.y as f32, d.z as f32]).collect(),
+        mesh_edges: graph.mesh_edges.clone(),
+        contact_edges: graph.contact_edges.clone(),
+        substep,
+        force,
+        stress,
+        displacement,
+        split_grasp: splits.grasp.as_str().into(),
+        split_modulus: splits.modulus.as_str().into(),
+        split_object: splits.object.as_str().into(),
+    })
+}
+
+/// The graph stage over whole input tables: lookups, the object halves of the graphs, the pad
+/// mesh and the splits. [`Graphify::row`] is `&self` and thread-safe, so rows can be built in
+/// parallel.
+#[derive(Debug)]
+pub struct Graphify {
+    config: Config,
+    objects: HashMap<String, (ObjectRow, ObjectGraph)>,
+    grasps: HashMap<(String, u32), GraspRow>,
+    pad: PadMesh,
+    /// The splits, drawn over the stable groups of the whole input.
+    pub splits: Splits,
+}
+
+impl Graphify {
+    /// Indexes the tables and draws the splits over the stable ones among `groups` (pass every
+    /// group of the input, also when building only a shard, so that every shard agrees).
+    /// Fails on duplicate keys, sims of unknown objects or grasps, targets of the wrong length
+    /// and unknown `test_objects`.
+    pub fn new(objects: Vec<ObjectRow>, grasps: Vec<GraspRow>, groups: &[SimGroup], config: Config) -> Result<Self, GraphError> {
+        if !(config.contact_radius > 0.0 && config.contact_radius.is_finite()) {
+            return Err(GraphError::Config(format!("contact radius must be positive, got {} m", config.contact_radius)));
+        }
+        if !(config.pad_spacing > 0.0 && config.pad_spacing.is_finite()) {
+            return Err(GraphError::Config(format!("pad spacing must be positive, got {} m", config.pad_spacing)));
+        }
+        let mut by_id = HashMap::with_capacity(objects.len());
+        for o in objects {
+            if by_id.contains_key(&o.object_id) {
+                return Err(GraphError::Duplicate { table: "objects", key: format!("object '{}'", o.object_id) });
+            }
+            let g = ObjectGraph::new(&o, config.contact_radius)?;
+            by_id.insert(o.object_id.clone(), (o, g));
+        }
+        let mut grasp_map = HashMap::with_capacity(grasps.len());
+        for g in grasps {
+            let key = (g.object_id.clone(), g.grasp_id);
+            if grasp_map.contains_key(&key) {
+                return Err(GraphError::Duplicate { table: "grasps", key: format!("object '{}' grasp {}", key.0, key.1) });
+            }
+            grasp_map.insert(key, g);
+        }
+        let mut items = Vec::new();
+        for grp in groups {
+            let Some((obj, og)) = by_id.get(&grp.object_id) else {
+                return Err(GraphError::UnknownObject { object_id: grp.object_id.clone(), grasp_id: grp.grasp_id });
+            };
+            let Some(grasp) = grasp_map.get(&(grp.object_id.clone(), grp.grasp_id)) else {
+                return Err(GraphError::UnknownGrasp { object_id: grp.object_id.clone(), grasp_id: grp.grasp_id });
+            };
+            if exclusion(grasp, grp).is_none() {
+                check_targets(grp, og.n_object())?;
+                items.push(SplitItem {
+                    object_id: grp.object_id.clone(),
+                    category: obj.category.clone(),
+                    grasp_id: grp.grasp_id,
+                    youngs_modulus: grp.youngs_modulus,
+                });
+            }
+        }
+        if let Some(list) = &config.test_objects {
+            if let Some(unknown) = list.iter().find(|id| !by_id.contains_key(*id)) {
+                return Err(GraphError::UnknownTestObject { object_id: unknown.clone() });
+            }
+        }
+        let splits = Splits::draw(&items, config.seed, config.test_objects.as_deref());
+        let pad = pad_surface_mesh(config.pad_spacing);
+        Ok(Graphify { config, objects: by_id, grasps: grasp_map, pad, splits })
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
+    /// The pad surface mesh every graph uses.
+    pub fn pad(&self) -> &PadMesh {
+        &self.pad
+    }
+
+    /// Why `group`'s row is excluded (its grasp is not `ok`, or a substep is unstable), if it is.
+    /// Reasons are the status values, grasp statuses prefixed with `grasp:`.
+    pub fn exclusion(&self, group: &SimGroup) -> Option<String> {
+        let grasp = self.grasps.get(&(group.object_id.clone(), group.grasp_id))?;
+        exclusion(grasp, group)
+    }
+
+    /// The multigraph of grasp `grasp_id` of `object_id`.
+    pub fn graph(&self, object_id: &str, grasp_id: u32) -> Option<GraspGraph> {
+        let (_, og) = self.objects.get(object_id)?;
+        let grasp = self.grasps.get(&(object_id.to_string(), grasp_id))?;
+        let pads = place_pads(&self.pad, &Pose::from_row_major(&grasp.pose), grasp.finger_q);
+        Some(og.with_pads(&pads, self.config.contact_radius))
+    }
+
+    /// The `graphs` row of a stable group (see [`Graphify::exclusion`]).
+    pub fn row(&self, group: SimGroup) -> Result<GraphRow, GraphError> {
+        let (object, _) = self
+            .objects
+            .get(&group.object_id)
+            .ok_or_else(|| GraphError::UnknownObject { object_id: group.object_id.clone(), grasp_id: group.grasp_id })?;
+        let grasp = self
+            .grasps
+            .get(&(group.object_id.clone(), group.grasp_id))
+            .ok_or_else(|| GraphError::UnknownGrasp { object_id: group.object_id.clone(), grasp_id: group.grasp_id })?;
+        let graph = self.graph(&group.object_id, group.grasp_id).expect("object and grasp checked above");
+        let splits = self.splits.of(&group.object_id, group.grasp_id, group.youngs_modulus);
+        graph_row(object, grasp, group, &graph, splits)
+    }
+}
+
+fn exclusion(grasp: &GraspRow, group: &SimGroup) -> Option<String> {
+    if grasp.status != STATUS_OK {
+        return Some(format!("grasp:{}", grasp.status));
+    }
+    group.unstable_status().map(str::to_string)
+}

@@ -1,0 +1,177 @@
+//! The model's configuration: architecture size, the ablation switches of the paper and the
+//! variants of the authors' code, and the feature options. Stored as `config.json` in every
+//! model directory, so a model is always rebuilt exactly as it was trained.
+
+use serde::{Deserialize, Serialize};
+
+/// Which fields the decoder predicts (the paper's joint model and its two single-head ablations).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Heads {
+    /// Stress (1) and displacement (3): the paper's model.
+    Both,
+    /// Stress only; the displacement of a prediction is NaN.
+    StressOnly,
+    /// Displacement only; the stress of a prediction is NaN.
+    DisplacementOnly,
+}
+
+impl Heads {
+    /// Output columns of the decoder, as indices into `[stress, dx, dy, dz]`.
+    pub fn columns(self) -> &'static [i64] {
+        match self {
+            Heads::Both => &[0, 1, 2, 3],
+            Heads::StressOnly => &[0],
+            Heads::DisplacementOnly => &[1, 2, 3],
+        }
+    }
+    pub fn has_stress(self) -> bool {
+        self != Heads::DisplacementOnly
+    }
+    pub fn has_displacement(self) -> bool {
+        self != Heads::StressOnly
+    }
+}
+
+/// Where the grasp force enters the graph.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ForcePlacement {
+    /// A feature of every contact edge (the paper's design).
+    ContactEdges,
+    /// A feature of every node instead (the paper's "force on all nodes" ablation).
+    AllNodes,
+}
+
+/// How the input features are built from a `graphs` row (see [`crate::features`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FeatureConfig {
+    pub force_placement: ForcePlacement,
+    /// Divide the total grasp force F_g by the number of undirected contact edges |E^C| (the
+    /// paper's design); `false` is the "force not distributed" ablation (F_g itself).
+    pub force_per_contact_edge: bool,
+    /// Young's modulus on object mesh edges as log10(E / Pa) instead of E in Pa.
+    pub log_modulus: bool,
+}
+
+/// The full model configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    /// Width of every latent vector and of every hidden MLP layer.
+    pub latent: i64,
+    /// Number of message-passing blocks L (also the receptive field in hops).
+    pub blocks: i64,
+    /// Hidden layers of every MLP (each followed by ReLU).
+    pub mlp_hidden_layers: i64,
+    /// One processor block reused for all L steps (the authors' TF2 code) instead of L blocks
+    /// with their own weights (MeshGraphNets, the authors' TF1 code).
+    pub shared_blocks: bool,
+    /// One edge MLP shared by mesh and contact edges inside a block (the authors' TF2 code).
+    pub shared_edge_mlp: bool,
+    /// LayerNorm after every encoder and processor MLP (MeshGraphNets; off in the authors' code).
+    pub layer_norm: bool,
+    pub heads: Heads,
+    /// Stress targets as log10(1 + σ / Pa) instead of σ in Pa.
+    pub log_stress: bool,
+    /// Standard deviation of the Gaussian noise added to interior-node positions during training
+    /// (m); the displacement target is corrected by the same amount.
+    pub noise_std: f64,
+    pub features: FeatureConfig,
+}
+
+/// Named configurations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Preset {
+    /// The paper: latent 128, 15 blocks with their own weights, 2 hidden layers, no LayerNorm.
+    Paper,
+    /// A CPU-sized model for demos and tests: latent 64, 5 blocks, otherwise as `paper`.
+    Small,
+}
+
+impl std::str::FromStr for Preset {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "paper" => Ok(Preset::Paper),
+            "small" => Ok(Preset::Small),
+            _ => Err(format!("preset '{s}' is not one of paper, small")),
+        }
+    }
+}
+
+impl ModelConfig {
+    pub fn preset(p: Preset) -> Self {
+        match p {
+            Preset::Paper => ModelConfig {
+                latent: 128,
+                blocks: 15,
+                mlp_hidden_layers: 2,
+                shared_blocks: false,
+                shared_edge_mlp: false,
+                layer_norm: false,
+                heads: Heads::Both,
+                log_stress: false,
+                noise_std: 3e-6,
+                features: FeatureConfig {
+                    force_placement: ForcePlacement::ContactEdges,
+                    force_per_contact_edge: true,
+                    log_modulus: false,
+                },
+            },
+            Preset::Small => ModelConfig { latent: 64, blocks: 5, ..ModelConfig::preset(Preset::Paper) },
+        }
+    }
+
+    /// Width of the node features.
+    pub fn node_features(&self) -> i64 {
+        9 + i64::from(self.features.force_placement == ForcePlacement::AllNodes)
+    }
+    /// Width of the mesh-edge features: displacement (3), length, modulus.
+    pub fn mesh_edge_features(&self) -> i64 {
+        5
+    }
+    /// Width of the contact-edge features: displacement (3), length[, force].
+    pub fn contact_edge_features(&self) -> i64 {
+        4 + i64::from(self.features.force_placement == ForcePlacement::ContactEdges)
+    }
+    /// Width of the decoder output.
+    pub fn outputs(&self) -> i64 {
+        self.heads.columns().len() as i64
+    }
+
+    /// Checks the sizes; the message names the field.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.latent < 1 {
+            return Err(format!("latent must be at least 1, got {}", self.latent));
+        }
+        if self.blocks < 0 {
+            return Err(format!("blocks must be at least 0, got {}", self.blocks));
+        }
+        if self.mlp_hidden_layers < 0 {
+            return Err(format!("mlp_hidden_layers must be at least 0, got {}", self.mlp_hidden_layers));
+        }
+        if !(self.noise_std >= 0.0 && self.noise_std.is_finite()) {
+            return Err(format!("noise_std must be a finite value ≥ 0 m, got {}", self.noise_std));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_round_trip_through_json() {
+        for p in [Preset::Paper, Preset::Small] {
+            let c = ModelConfig::preset(p);
+            let s = serde_json::to_string(&c).unwrap();
+            assert_eq!(serde_json::from_str::<ModelConfig>(&s).unwrap(), c);
+            c.validate().unwrap();
+        }
+        let paper = ModelConfig::preset(Preset::Paper);
+        assert_eq!((paper.latent, paper.blocks, paper.mlp_hidden_layers), (128, 15, 2));
+        assert_eq!((paper.node_features(), paper.mesh_edge_features(), paper.contact_edge_features()), (9, 5, 5));
+    }
+}

@@ -1,0 +1,226 @@
+//! The task model: features → normalisers → Encode-Process-Decode → denormalised stress and
+//! displacement per object vertex; the training loss; saving and loading a model directory.
+//!
+//! A model directory holds `config.json` (the [`ModelConfig`]), `weights.safetensors` (the
+//! network, names as in [`crate::model`]) and `normalizers.safetensors` (`node.mean`,
+//! `node.std`, `mesh_edge.*`, `contact_edge.*`, `output.*`); `train` adds its history and state.
+
+use std::path::{Path, PathBuf};
+
+use tch::{Device, Kind, Tensor, nn};
+
+use crate::config::{Heads, ModelConfig};
+use crate::features::{Features, features};
+use crate::graph::GraphInput;
+use crate::model::{EdgeIndex, EncodeProcessDecode, encode_process_decode, weight_kind};
+use crate::normalize::Normalizers;
+
+/// Version tag of the model directory format.
+pub const MODEL_FORMAT: &str = "defgrasp-nn-model/1";
+pub const CONFIG_FILE: &str = "config.json";
+pub const WEIGHTS_FILE: &str = "weights.safetensors";
+pub const NORMALIZERS_FILE: &str = "normalizers.safetensors";
+
+#[derive(Debug, thiserror::Error)]
+pub enum NnError {
+    #[error("'{path}': {cause}")]
+    File { path: String, cause: String },
+    #[error("model config: {0}")]
+    Config(String),
+    #[error(transparent)]
+    Graph(#[from] crate::graph::GraphError),
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+}
+
+fn file_err(path: &Path, cause: impl std::fmt::Display) -> NnError {
+    NnError::File { path: path.display().to_string(), cause: cause.to_string() }
+}
+
+/// Predicted fields of the object nodes, in SI units; differentiable with respect to the
+/// positions and forces they were computed from.
+#[derive(Debug)]
+pub struct Prediction {
+    /// (No,) Pa, ≥ 0 (NaN for a displacement-only model).
+    pub stress: Tensor,
+    /// (No, 3) m (NaN for a stress-only model).
+    pub displacement: Tensor,
+}
+
+/// The DefGraspNets model: configuration, network weights and normalisers.
+#[derive(Debug)]
+pub struct GraspNet {
+    pub config: ModelConfig,
+    /// The network's parameters (trainable).
+    pub vs: nn::VarStore,
+    pub net: EncodeProcessDecode,
+    pub norms: Normalizers,
+}
+
+impl GraspNet {
+    /// A freshly initialised model (normalisers at mean 0, std 1).
+    pub fn new(config: ModelConfig, device: Device) -> Result<Self, NnError> {
+        config.validate().map_err(NnError::Config)?;
+        let vs = nn::VarStore::new(device);
+        let (dn, dm, dc) = (config.node_features(), config.mesh_edge_features(), config.contact_edge_features());
+        let net = encode_process_decode(vs.root(), &config, dn, dm, dc);
+        let norms = Normalizers::new(device, dn, dm, dc);
+        Ok(GraspNet { config, vs, net, norms })
+    }
+
+    pub fn device(&self) -> Device {
+        self.vs.device()
+    }
+
+    /// Raw input features (see [`crate::features`]).
+    pub fn features(&self, g: &GraphInput, positions: &Tensor, force: &Tensor) -> Features {
+        features(g, positions, force, &self.config.features)
+    }
+
+    /// Normalised decoder outputs of the object nodes: (No, outputs), columns as
+    /// [`Heads::columns`].
+    pub fn forward_normalized(&self, g: &GraphInput, positions: &Tensor, force: &Tensor) -> Tensor {
+        let f = self.features(g, positions, force);
+        self.forward_features(g, &f)
+    }
+
+    /// As [`GraspNet::forward_normalized`] from raw features already computed.
+    pub fn forward_features(&self, g: &GraphInput, f: &Features) -> Tensor {
+        let k = weight_kind(&self.net);
+        let node = self.norms.node.normalize(&f.node).to_kind(k);
+        let mesh = self.norms.mesh_edge.normalize(&f.mesh_edge).to_kind(k);
+        let contact = self.norms.contact_edge.normalize(&f.contact_edge).to_kind(k);
+        let idx = EdgeIndex {
+            mesh_senders: &g.mesh_senders,
+            mesh_receivers: &g.mesh_receivers,
+            contact_senders: &g.contact_senders,
+            contact_receivers: &g.contact_receivers,
+        };
+        self.net.forward(&node, &mesh, &contact, &idx, Some(&g.object_index)).to_kind(Kind::Float)
+    }
+
+    /// `[stress, dx, dy, dz]` targets (Pa, m; (No, 4)) as the network sees them: stress
+    /// log-transformed when configured, then normalised, restricted to the model's heads.
+    pub fn normalized_targets(&self, targets: &Tensor) -> Tensor {
+        let t = if self.config.log_stress {
+            let s = (targets.narrow(1, 0, 1).clamp_min(0.0) + 1.0).log10();
+            Tensor::cat(&[s, targets.narrow(1, 1, 3)], 1)
+        } else {
+            targets.shallow_clone()
+        };
+        self.head_select(&self.norms.output.normalize(&t))
+    }
+
+    fn head_select(&self, x: &Tensor) -> Tensor {
+        match self.config.heads {
+            Heads::Both => x.shallow_clone(),
+            h => x.index_select(1, &Tensor::from_slice(h.columns()).to_device(x.device())),
+        }
+    }
+
+    /// Denormalised predictions from normalised outputs ((No, outputs)).
+    pub fn denormalize(&self, out: &Tensor) -> Prediction {
+        let no = out.size()[0];
+        let cols = Tensor::from_slice(self.config.heads.columns()).to_device(out.device());
+        let mean = self.norms.output.mean.index_select(0, &cols);
+        let std = self.norms.output.std.index_select(0, &cols);
+        let y = out * std + mean;
+        let nan = |shape: &[i64]| Tensor::full(shape, f64::NAN, (Kind::Float, out.device()));
+        let (stress, displacement) = match self.config.heads {
+            Heads::Both => (y.narrow(1, 0, 1).squeeze_dim(1), y.narrow(1, 1, 3)),
+            Heads::StressOnly => (y.squeeze_dim(1), nan(&[no, 3])),
+            Heads::DisplacementOnly => (nan(&[no]), y),
+        };
+        let stress = if self.config.log_stress { (Tensor::from(10.0f32).to_device(out.device()).pow(&stress) - 1.0).relu() } else { stress.relu() };
+        Prediction { stress, displacement }
+    }
+
+    /// Predicted fields of the object nodes of `g` at node positions `positions` ((N, 3), m) and
+    /// total grasp forces `force` ((G,), N).
+    pub fn predict(&self, g: &GraphInput, positions: &Tensor, force: &Tensor) -> Prediction {
+        self.denormalize(&self.forward_normalized(g, positions, force))
+    }
+
+    /// The training loss: mean over object nodes of the squared error of the normalised stress
+    /// plus the squared norm of the normalised displacement error (equal weights).
+    pub fn loss(&self, g: &GraphInput, positions: &Tensor, force: &Tensor, targets: &Tensor) -> Tensor {
+        let out = self.forward_normalized(g, positions, force);
+        loss_of(&out, &self.normalized_targets(targets))
+    }
+
+    /// The loss with the configured Gaussian noise on interior-node positions (m); the
+    /// displacement targets are reduced by the same noise, so the network learns to undo it
+    /// (the authors' `noise_on_adjacent_step`).
+    pub fn noisy_loss(&self, g: &GraphInput, positions: &Tensor, force: &Tensor, targets: &Tensor) -> Tensor {
+        if self.config.noise_std == 0.0 {
+            return self.loss(g, positions, force, targets);
+        }
+        let interior = g.node_type.eq(defgrasp_core::schema::graphs::NODE_INTERIOR as i64).to_kind(Kind::Float).unsqueeze(1);
+        let noise = positions.randn_like() * self.config.noise_std * interior;
+        let noisy = positions + &noise;
+        let obj_noise = noise.index_select(0, &g.object_index);
+        let targets = Tensor::cat(&[targets.narrow(1, 0, 1), targets.narrow(1, 1, 3) - obj_noise], 1);
+        self.loss(g, &noisy, force, &targets)
+    }
+
+    /// Converts the network (not the normalisers) to `kind` for inference, e.g. `Kind::BFloat16`.
+    pub fn set_kind(&mut self, kind: Kind) {
+        self.vs.set_kind(kind);
+    }
+
+    /// Writes `config.json`, `weights.safetensors` and `normalizers.safetensors` into `dir`
+    /// (created if needed), each atomically.
+    pub fn save(&self, dir: &Path) -> Result<(), NnError> {
+        std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
+        let cfg = serde_json::json!({"format": MODEL_FORMAT, "model": self.config});
+        write_atomic(&dir.join(CONFIG_FILE), |p| {
+            std::fs::write(p, serde_json::to_string_pretty(&cfg).expect("config serialises")).map_err(|e| file_err(p, e))
+        })?;
+        write_atomic(&dir.join(WEIGHTS_FILE), |p| self.vs.save(p).map_err(|e| file_err(p, e)))?;
+        write_atomic(&dir.join(NORMALIZERS_FILE), |p| self.norms.vs.save(p).map_err(|e| file_err(p, e)))?;
+        Ok(())
+    }
+
+    /// Loads a model directory written by [`GraspNet::save`] (or by the PyTorch reference).
+    pub fn load(dir: &Path, device: Device) -> Result<Self, NnError> {
+        let config = read_config(dir)?;
+        let mut m = GraspNet::new(config, device)?;
+        let w = dir.join(WEIGHTS_FILE);
+        m.vs.load(&w).map_err(|e| file_err(&w, e))?;
+        let n = dir.join(NORMALIZERS_FILE);
+        m.norms.vs.load(&n).map_err(|e| file_err(&n, e))?;
+        Ok(m)
+    }
+}
+
+/// Reads and checks `DIR/config.json`.
+pub fn read_config(dir: &Path) -> Result<ModelConfig, NnError> {
+    let p = dir.join(CONFIG_FILE);
+    let text = std::fs::read_to_string(&p).map_err(|e| file_err(&p, format!("{e} (is this a model directory written by `train`?)")))?;
+    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| file_err(&p, e))?;
+    match v.get("format").and_then(|f| f.as_str()) {
+        Some(MODEL_FORMAT) => {}
+        other => return Err(file_err(&p, format!("format is {other:?}, expected \"{MODEL_FORMAT}\""))),
+    }
+    let cfg: ModelConfig = serde_json::from_value(v["model"].clone()).map_err(|e| file_err(&p, format!("'model': {e}")))?;
+    cfg.validate().map_err(|e| file_err(&p, e))?;
+    Ok(cfg)
+}
+
+/// Loss of normalised outputs against normalised targets, both (No, k).
+pub fn loss_of(out: &Tensor, targets: &Tensor) -> Tensor {
+    (out - targets).square().sum_dim_intlist([1i64].as_slice(), false, Kind::Float).mean(Kind::Float)
+}
+
+/// Writes through `write` to a hidden temporary name beside `target` (same extension), then
+/// renames it over `target`.
+pub fn write_atomic(target: &Path, write: impl FnOnce(&Path) -> Result<(), NnError>) -> Result<(), NnError> {
+    let name = target.file_name().and_then(|n| n.to_str()).unwrap_or("file");
+    let tmp: PathBuf = target.with_file_name(format!(".tmp-{}-{name}", std::process::id()));
+    let r = write(&tmp);
+    if r.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+        return r;
+    }
+    std::fs::rename(&tmp, target).map_err(|e| file_err(target, e))
+}

@@ -1,0 +1,402 @@
+//! Training: a data set of (row, substep) samples, the normaliser pre-pass, Adam with an
+//! exponential learning-rate decay from `lr_start` to `lr_end` over the whole run, validation
+//! after every epoch, and a checkpoint per epoch (model files, `state.json`, `history.parquet`,
+//! `loss.png`) from which `--resume` continues.
+//!
+//! Cost: every epoch is one forward and backward pass per training sample; a sample of a graph
+//! with N nodes and E directed edges costs about 2·latent²·(3L + 1)·(3E + N) flops forward
+//! (plus about twice that backward).
+
+use std::path::Path;
+use std::time::Instant;
+
+use arrow_array::RecordBatch;
+use arrow_schema::DataType;
+use defgrasp_core::rng;
+use rand::seq::SliceRandom;
+use defgrasp_core::schema::graphs::GraphRow;
+use defgrasp_core::schema::{ColumnSpec, TableSpec, access, build};
+use serde::{Deserialize, Serialize};
+use tch::nn::OptimizerConfig;
+use tch::{Device, Kind, Tensor, nn};
+
+use crate::graph::{GraphInput, targets};
+use crate::net::{GraspNet, NnError, write_atomic};
+use crate::normalize::Accumulators;
+
+pub const STATE_FILE: &str = "state.json";
+pub const HISTORY_FILE: &str = "history.parquet";
+pub const PLOT_FILE: &str = "loss.png";
+
+/// Options of one training run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainOptions {
+    pub epochs: usize,
+    pub lr_start: f64,
+    pub lr_end: f64,
+    /// Samples per optimiser step (their graphs are joined into one disjoint union).
+    pub batch_size: usize,
+    /// At most this many training samples (a seeded random subset), for short runs.
+    pub max_samples: Option<usize>,
+    /// At most this many validation samples (a seeded random subset of the held-out split).
+    pub max_val_samples: usize,
+    pub seed: u64,
+}
+
+impl Default for TrainOptions {
+    fn default() -> Self {
+        TrainOptions { epochs: 25, lr_start: 5e-5, lr_end: 1e-6, batch_size: 1, max_samples: None, max_val_samples: 1000, seed: 0 }
+    }
+}
+
+/// One (row, substep) training sample.
+pub type Sample = (usize, usize);
+
+/// Rows as tensors on one device.
+#[derive(Debug)]
+pub struct Dataset {
+    pub graphs: Vec<GraphInput>,
+    /// (N, 3) m per row.
+    pub positions: Vec<Tensor>,
+    /// N per row and substep.
+    pub forces: Vec<Vec<f32>>,
+    /// (n_substeps, No, 4) per row: `[stress (Pa), displacement (m)]`.
+    pub targets: Vec<Tensor>,
+}
+
+impl Dataset {
+    pub fn new(rows: &[GraphRow], device: Device) -> Result<Self, NnError> {
+        let mut d = Dataset { graphs: vec![], positions: vec![], forces: vec![], targets: vec![] };
+        for r in rows {
+            d.graphs.push(GraphInput::from_row(r, device)?);
+            d.positions.push(GraphInput::positions(r, device));
+            d.forces.push(r.force.iter().map(|&f| f as f32).collect());
+            let t: Vec<Tensor> = (0..r.force.len()).map(|s| targets(r, s)).collect();
+            let t = if t.is_empty() { Tensor::zeros([0, r.n_object as i64, 4], (Kind::Float, Device::Cpu)) } else { Tensor::stack(&t, 0) };
+            d.targets.push(t.to_device(device));
+        }
+        Ok(d)
+    }
+
+    /// The batch of `samples`: graph union, positions, forces and targets.
+    pub fn batch(&self, samples: &[Sample]) -> (GraphInput, Tensor, Tensor, Tensor) {
+        let parts: Vec<&GraphInput> = samples.iter().map(|&(r, _)| &self.graphs[r]).collect();
+        let g = GraphInput::union(&parts);
+        let pos = Tensor::cat(&samples.iter().map(|&(r, _)| &self.positions[r]).collect::<Vec<_>>(), 0);
+        let f: Vec<f32> = samples.iter().map(|&(r, s)| self.forces[r][s]).collect();
+        let force = Tensor::from_slice(&f).to_device(g.device());
+        let t = Tensor::cat(&samples.iter().map(|&(r, s)| self.targets[r].get(s as i64)).collect::<Vec<_>>(), 0);
+        (g, pos, force, t)
+    }
+}
+
+/// The samples of the rows whose `split_column` is `split`.
+pub fn samples_of(rows: &[GraphRow], split_column: &str, split: &str) -> Vec<Sample> {
+    rows.iter()
+        .enumerate()
+        .filter(|(_, r)| r.split(split_column) == Some(split))
+        .flat_map(|(i, r)| (0..r.force.len()).map(move |s| (i, s)))
+        .collect()
+}
+
+/// A seeded random subset of at most `n` samples (all of them, in order, when there are fewer).
+pub fn subset(samples: &[Sample], n: usize, seed: u64, key: &str) -> Vec<Sample> {
+    if samples.len() <= n {
+        return samples.to_vec();
+    }
+    let mut s = samples.to_vec();
+    s.shuffle(&mut rng::stream(seed, key));
+    s.truncate(n);
+    s.sort_unstable();
+    s
+}
+
+/// The normaliser pre-pass: statistics of every input and output over `samples` (outputs over
+/// object nodes only, as the loss sees them).
+pub fn fit_normalizers(model: &mut GraspNet, data: &Dataset, samples: &[Sample]) {
+    let c = &model.config;
+    let mut acc = Accumulators::new(c.node_features(), c.mesh_edge_features(), c.contact_edge_features());
+    tch::no_grad(|| {
+        for &(r, s) in samples {
+            let g = &data.graphs[r];
+            let force = Tensor::from_slice(&[data.forces[r][s]]).to_device(g.device());
+            let f = model.features(g, &data.positions[r], &force);
+            acc.node.add(&f.node, 1.0);
+            acc.mesh_edge.add(&f.mesh_edge, 1.0);
+            acc.contact_edge.add(&f.contact_edge, 1.0);
+            let t = data.targets[r].get(s as i64);
+            let t = if model.config.log_stress {
+                Tensor::cat(&[(t.narrow(1, 0, 1).clamp_min(0.0) + 1.0).log10(), t.narrow(1, 1, 3)], 1)
+            } else {
+                t
+            };
+            acc.output.add(&t, 1.0);
+        }
+    });
+    model.norms.node.set(&acc.node);
+    model.norms.mesh_edge.set(&acc.mesh_edge);
+    model.norms.contact_edge.set(&acc.contact_edge);
+    model.norms.output.set(&acc.output);
+}
+
+/// Where a run stands (`state.json`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainState {
+    pub epochs_done: usize,
+    pub steps_done: u64,
+    pub seed: u64,
+}
+
+impl TrainState {
+    pub fn load(dir: &Path) -> Result<Self, NnError> {
+        let p = dir.join(STATE_FILE);
+        let text = std::fs::read_to_string(&p).map_err(|e| NnError::File { path: p.display().to_string(), cause: format!("{e} (nothing to resume)") })?;
+        serde_json::from_str(&text).map_err(|e| NnError::File { path: p.display().to_string(), cause: e.to_string() })
+    }
+    pub fn save(&self, dir: &Path) -> Result<(), NnError> {
+        let p = dir.join(STATE_FILE);
+        write_atomic(&p, |t| {
+            std::fs::write(t, serde_json::to_string_pretty(self).expect("state serialises"))
+                .map_err(|e| NnError::File { path: t.display().to_string(), cause: e.to_string() })
+        })
+    }
+}
+
+/// One row of `history.parquet`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpochRecord {
+    /// 1-based.
+    pub epoch: u32,
+    /// Optimiser steps done at the end of this epoch.
+    pub steps: u32,
+    /// Learning rate of the epoch's last step.
+    pub lr: f64,
+    /// Mean training loss over the epoch's samples (with input noise).
+    pub train_loss: f64,
+    /// Mean loss over the validation samples (NaN when there are none).
+    pub val_loss: f64,
+    pub train_samples: u32,
+    pub val_samples: u32,
+    /// Wall time of the epoch, s.
+    pub seconds: f64,
+}
+
+/// The `history` table: one row per epoch.
+pub fn history_spec() -> TableSpec {
+    let c = |name, data_type, unit, doc| ColumnSpec { name, data_type, nullable: false, unit, doc };
+    TableSpec {
+        name: "history",
+        doc: "Training history of a model directory: one row per epoch. Written by `train`.",
+        columns: vec![
+            c("epoch", DataType::UInt32, "-", "epoch number, from 1"),
+            c("steps", DataType::UInt32, "-", "optimiser steps done at the end of the epoch"),
+            c("lr", DataType::Float64, "-", "learning rate of the epoch's last step"),
+            c("train_loss", DataType::Float64, "-", "mean training loss (normalised MSE, with input noise)"),
+            c("val_loss", DataType::Float64, "-", "mean loss on the held-out split (NaN without one)"),
+            c("train_samples", DataType::UInt32, "-", "training samples (row, substep) per epoch"),
+            c("val_samples", DataType::UInt32, "-", "validation samples"),
+            c("seconds", DataType::Float64, "s", "wall time of the epoch, validation included"),
+        ],
+    }
+}
+
+pub fn history_to_batch(h: &[EpochRecord]) -> RecordBatch {
+    macro_rules! col {
+        ($f:ident, $b:path) => {
+            $b(&h.iter().map(|r| r.$f).collect::<Vec<_>>())
+        };
+    }
+    RecordBatch::try_new(
+        history_spec().schema(),
+        vec![
+            col!(epoch, build::u32s),
+            col!(steps, build::u32s),
+            col!(lr, build::f64s),
+            col!(train_loss, build::f64s),
+            col!(val_loss, build::f64s),
+            col!(train_samples, build::u32s),
+            col!(val_samples, build::u32s),
+            col!(seconds, build::f64s),
+        ],
+    )
+    .expect("history columns match the history schema")
+}
+
+pub fn history_from_batch(b: &RecordBatch) -> Result<Vec<EpochRecord>, access::AccessError> {
+    let (epoch, steps, lr) = (access::u32s(b, "epoch")?, access::u32s(b, "steps")?, access::f64s(b, "lr")?);
+    let (tl, vl) = (access::f64s(b, "train_loss")?, access::f64s(b, "val_loss")?);
+    let (ts, vs, sec) = (access::u32s(b, "train_samples")?, access::u32s(b, "val_samples")?, access::f64s(b, "seconds")?);
+    Ok((0..epoch.len())
+        .map(|i| EpochRecord {
+            epoch: epoch[i],
+            steps: steps[i],
+            lr: lr[i],
+            train_loss: tl[i],
+            val_loss: vl[i],
+            train_samples: ts[i],
+            val_samples: vs[i],
+            seconds: sec[i],
+        })
+        .collect())
+}
+
+/// Reads `DIR/history.parquet` (empty when absent).
+pub fn load_history(dir: &Path) -> Result<Vec<EpochRecord>, NnError> {
+    let p = dir.join(HISTORY_FILE);
+    if !p.exists() {
+        return Ok(vec![]);
+    }
+    let loc = defgrasp_core::Location::Path(p.clone());
+    defgrasp_core::io::read_rows(&loc, &history_spec(), history_from_batch)
+        .map_err(|e| NnError::File { path: p.display().to_string(), cause: e.to_string() })
+}
+
+/// The learning rate at `step` of `total` steps: exponential from `start` to `end`.
+pub fn learning_rate(start: f64, end: f64, step: u64, total: u64) -> f64 {
+    if total <= 1 {
+        return start;
+    }
+    start * (end / start).powf(step as f64 / (total - 1) as f64)
+}
+
+/// What the training loop reports as it goes.
+#[derive(Debug)]
+pub enum Event<'a> {
+    /// An epoch starts: its number (1-based) and how many optimiser steps it has.
+    EpochStart { epoch: usize, steps: usize },
+    /// An optimiser step finished: samples in it, its loss, the running mean over the epoch.
+    Step { samples: usize, loss: f64, mean_loss: f64 },
+    /// An epoch finished and was checkpointed.
+    EpochEnd(&'a EpochRecord),
+}
+
+/// Mean loss over `samples` without noise or gradients, `batch` samples per pass.
+pub fn evaluate_loss(model: &GraspNet, data: &Dataset, samples: &[Sample], batch: usize) -> f64 {
+    if samples.is_empty() {
+        return f64::NAN;
+    }
+    tch::no_grad(|| {
+        let mut sum = 0.0;
+        let mut nodes = 0.0;
+        for chunk in samples.chunks(batch.max(1)) {
+            let (g, pos, force, t) = data.batch(chunk);
+            let n = g.n_object() as f64;
+            sum += model.loss(&g, &pos, &force, &t).double_value(&[]) * n;
+            nodes += n;
+        }
+        sum / nodes
+    })
+}
+
+/// Trains `model` in place from `state` up to `opts.epochs`, checkpointing into `dir` after
+/// every epoch; returns the whole history (`history` holds the epochs of earlier runs).
+#[allow(clippy::too_many_arguments)]
+pub fn train(
+    model: &mut GraspNet,
+    data: &Dataset,
+    train_samples: &[Sample],
+    val_samples: &[Sample],
+    opts: &TrainOptions,
+    dir: &Path,
+    mut state: TrainState,
+    mut history: Vec<EpochRecord>,
+    on_event: &mut dyn FnMut(Event),
+) -> Result<Vec<EpochRecord>, NnError> {
+    let b = opts.batch_size.max(1);
+    let steps_per_epoch = train_samples.len().div_ceil(b) as u64;
+    let total = steps_per_epoch * opts.epochs as u64;
+    let mut opt = nn::Adam::default().build(&model.vs, opts.lr_start)?;
+    tch::manual_seed(opts.seed as i64 ^ state.epochs_done as i64);
+    for epoch in state.epochs_done + 1..=opts.epochs {
+        let t0 = Instant::now();
+        let mut order = train_samples.to_vec();
+        order.shuffle(&mut rng::stream(opts.seed, &format!("epoch-{epoch}")));
+        on_event(Event::EpochStart { epoch, steps: steps_per_epoch as usize });
+        let (mut sum, mut nodes) = (0.0, 0.0);
+        let mut lr = opts.lr_start;
+        for chunk in order.chunks(b) {
+            lr = learning_rate(opts.lr_start, opts.lr_end, state.steps_done, total);
+            opt.set_lr(lr);
+            let (g, pos, force, t) = data.batch(chunk);
+            let loss = model.noisy_loss(&g, &pos, &force, &t);
+            opt.backward_step(&loss);
+            let l = loss.double_value(&[]);
+            let n = g.n_object() as f64;
+            sum += l * n;
+            nodes += n;
+            state.steps_done += 1;
+            on_event(Event::Step { samples: chunk.len(), loss: l, mean_loss: sum / nodes });
+        }
+        let val_loss = evaluate_loss(model, data, val_samples, 4 * b);
+        state.epochs_done = epoch;
+        state.seed = opts.seed;
+        let rec = EpochRecord {
+            epoch: epoch as u32,
+            steps: state.steps_done as u32,
+            lr,
+            train_loss: if nodes > 0.0 { sum / nodes } else { f64::NAN },
+            val_loss,
+            train_samples: train_samples.len() as u32,
+            val_samples: val_samples.len() as u32,
+            seconds: t0.elapsed().as_secs_f64(),
+        };
+        history.push(rec);
+        checkpoint(model, dir, &state, &history)?;
+        on_event(Event::EpochEnd(history.last().expect("just pushed")));
+    }
+    Ok(history)
+}
+
+/// Writes the model, `state.json`, `history.parquet` and `loss.png` into `dir`.
+pub fn checkpoint(model: &GraspNet, dir: &Path, state: &TrainState, history: &[EpochRecord]) -> Result<(), NnError> {
+    model.save(dir)?;
+    let loc = defgrasp_core::Location::Path(dir.join(HISTORY_FILE));
+    defgrasp_core::io::write_table(&loc, &history_to_batch(history))
+        .map_err(|e| NnError::File { path: loc.display(), cause: e.to_string() })?;
+    let png = dir.join(PLOT_FILE);
+    write_atomic(&png, |p| plot_history(history, p))?;
+    state.save(dir)
+}
+
+/// Draws the training and validation loss per epoch (log scale) as a PNG.
+pub fn plot_history(history: &[EpochRecord], path: &Path) -> Result<(), NnError> {
+    use plotters::prelude::*;
+    let err = |e: &dyn std::fmt::Display| NnError::File { path: path.display().to_string(), cause: format!("plotting: {e}") };
+    let series = |f: fn(&EpochRecord) -> f64| -> Vec<(f64, f64)> {
+        history.iter().map(|r| (r.epoch as f64, f(r))).filter(|(_, v)| v.is_finite() && *v > 0.0).collect()
+    };
+    let train = series(|r| r.train_loss);
+    let val = series(|r| r.val_loss);
+    let all: Vec<f64> = train.iter().chain(&val).map(|p| p.1).collect();
+    let (lo, hi) = all.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+    let (lo, hi) = if lo.is_finite() { (lo / 1.5, hi * 1.5) } else { (1e-3, 1.0) };
+    let x_max = history.last().map_or(1.0, |r| r.epoch as f64).max(1.0);
+    // ".png" is what the bitmap backend keys the encoder on; the temporary name keeps it
+    let root = BitMapBackend::new(path, (800, 500)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("training and validation loss", ("sans-serif", 22))
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(70)
+        .build_cartesian_2d(0.0..x_max + 0.5, (lo..hi).log_scale())
+        .map_err(|e| err(&e))?;
+    chart.configure_mesh().x_desc("epoch").y_desc("loss (normalised MSE)").y_label_formatter(&|v| format!("{v:.1e}")).draw().map_err(|e| err(&e))?;
+    chart
+        .draw_series(LineSeries::new(train.clone(), BLUE.stroke_width(2)))
+        .map_err(|e| err(&e))?
+        .label("train")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
+    chart.draw_series(train.iter().map(|&p| Circle::new(p, 3, BLUE.filled()))).map_err(|e| err(&e))?;
+    if !val.is_empty() {
+        chart
+            .draw_series(LineSeries::new(val.clone(), RED.stroke_width(2)))
+            .map_err(|e| err(&e))?
+            .label("validation")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
+        chart.draw_series(val.iter().map(|&p| Circle::new(p, 3, RED.filled()))).map_err(|e| err(&e))?;
+    }
+    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(|e| err(&e))?;
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
+}
