@@ -145,7 +145,7 @@ mod tests {
         let thin = [Point3::new(0.0, 0.001, FACE_CENTER_Z), Point3::new(0.0, -0.001, FACE_CENTER_Z)];
         assert!(matches!(first_contact(&thin, &pose), Err(ContactError::TravelExceeded { finger: 0, .. })));
         // an object reaching into the open pad of finger 1
-        let into = [Point3::new(0.0, 0.0, FACE_CENTER_Z), Point3::new(0.0, -0.046, FACE_CENTER_Z)];
+        let into = [Point3::new(0.0, 0.02, FACE_CENTER_Z), Point3::new(0.0, -0.046, FACE_CENTER_Z)];
         match first_contact(&into, &pose) {
             Err(ContactError::OpenPadPenetrates { finger: 1, depth }) => assert!((depth - (0.046 - PAD_INNER_OPEN)).abs() < 1e-12),
             other => panic!("{other:?}"),

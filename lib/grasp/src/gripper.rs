@@ -31,6 +31,10 @@ pub const PAD_FILLET: f64 = 0.004;
 pub const FINGER_TRAVEL: f64 = 0.04;
 /// Extra squeeze added to the first-contact finger positions (the paper's p_g offset, m).
 pub const FIRST_CONTACT_SQUEEZE: f64 = 0.0005;
+/// Hand height (m, along the approach axis) at which the sampler puts the grasp axis: the
+/// original sampler's fingertip standoff (0.1 m), 14.6 mm nearer the fingertips than the flat
+/// faces' centre, which leaves room between the object and the palm.
+pub const DEFAULT_GRASP_DEPTH: f64 = 0.1;
 /// Largest antipodal width the sampler keeps (m).
 pub const MAX_GRASP_WIDTH: f64 = 0.08;
 /// Hand body (palm) half extents (m) and centre in the hand frame.
@@ -207,7 +211,20 @@ pub fn pad_surface_mesh(spacing: f64) -> PadMesh {
     let pad = pad_box(&Pose::identity(), 0, 0.0);
     let (h, r) = (pad.half, pad.radius);
     let grids = [axis_grid(h.x, r, spacing), axis_grid(h.y, r, spacing), axis_grid(h.z, r, spacing)];
+    let (vertices, triangles) = lattice_surface(&grids, |q| {
+        let core = Vector3::new(q.x.clamp(-h.x, h.x), q.y.clamp(-h.y, h.y), q.z.clamp(-h.z, h.z));
+        let off = q - core;
+        pad.center + core + off * (r / off.norm())
+    });
+    PadMesh { vertices, triangles }
+}
+
+/// The closed surface of the box lattice `grids[0] × grids[1] × grids[2]` (each axis's sorted
+/// coordinates), its points moved by `map`, with outward triangles (for a `map` that keeps the
+/// box's orientation). Lattice points shared by faces are one vertex, so the surface is closed.
+pub(crate) fn lattice_surface(grids: &[Vec<f64>; 3], map: impl Fn(&Vector3<f64>) -> Point3<f64>) -> (Vec<Point3<f64>>, Vec<[u32; 3]>) {
     let n = [grids[0].len(), grids[1].len(), grids[2].len()];
+    assert!(n.iter().all(|&k| k >= 2), "a box lattice needs at least two coordinates per axis");
     let on_boundary = |i: [usize; 3]| (0..3).any(|k| i[k] == 0 || i[k] == n[k] - 1);
     // lattice index -> vertex index, for boundary lattice points only
     let mut index = vec![u32::MAX; n[0] * n[1] * n[2]];
@@ -220,17 +237,13 @@ pub fn pad_surface_mesh(spacing: f64) -> PadMesh {
                 if !on_boundary(i) {
                     continue;
                 }
-                let q = Vector3::new(grids[0][a], grids[1][b], grids[2][c]);
-                let core = Vector3::new(q.x.clamp(-h.x, h.x), q.y.clamp(-h.y, h.y), q.z.clamp(-h.z, h.z));
-                let off = q - core;
-                let local = core + off * (r / off.norm());
                 index[lin(i)] = vertices.len() as u32;
-                vertices.push(pad.center + local);
+                vertices.push(map(&Vector3::new(grids[0][a], grids[1][b], grids[2][c])));
             }
         }
     }
     let mut triangles = Vec::new();
-    // each face: normal axis k at side s (0 = −, 1 = +); (u, v) = the other two axes in the
+    // each face: normal axis k at side 0 (−) or 1 (+); (u, v) = the other two axes in the
     // right-handed order (k+1, k+2), so e_u × e_v = e_k
     for k in 0..3 {
         let (ua, va) = ((k + 1) % 3, (k + 2) % 3);
@@ -257,7 +270,7 @@ pub fn pad_surface_mesh(spacing: f64) -> PadMesh {
             }
         }
     }
-    PadMesh { vertices, triangles }
+    (vertices, triangles)
 }
 
 /// A hand-frame pad vertex of finger 0 at q = 0 moved to `finger` closed by `q`, in the hand

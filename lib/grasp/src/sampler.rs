@@ -6,11 +6,13 @@
 //! with 0 < |p2 − p1| ≤ [`MAX_GRASP_WIDTH`] are kept and give `rotations` poses, turned about a by
 //! the angles −π + 2πk/rotations ({−π, −π/2, 0, π/2} for 4):
 //!
-//! R = R_align(ŷ → a) · R_y(angle), t = (p1 + p2)/2 − R·(0, 0, [`FACE_CENTER_Z`]),
+//! R = R_align(ŷ → a) · R_y(angle), t = (p1 + p2)/2 − R·(0, 0, depth),
 //!
 //! so the hand's closing axis +y runs from p1 to p2 (finger 0 on p2's side), the approach axis is
-//! +z, and the centres of the two flat contact faces lie on the grasp axis, their midpoint at the
-//! contacts' midpoint. A pose is rejected, in this order, if the open gripper's pads or its palm
+//! +z, and the grasp axis crosses both flat contact faces at hand height z = depth (by default
+//! [`DEFAULT_GRASP_DEPTH`] = 0.1 m, the authors' sampler's value, 14.6 mm nearer the fingertips
+//! than the faces' centre [`FACE_CENTER_Z`]; at the centre a 7.4 cm sphere finds no pose clear of
+//! the palm). A pose is rejected, in this order, if the open gripper's pads or its palm
 //! intersect the object, if the closing region ([`CLOSING_REGION_HALF`] at
 //! [`CLOSING_REGION_CENTER`]) misses it, or if [`first_contact`] fails. Rounds repeat until
 //! `count` grasps are found or `max_points` surface points have been drawn.
@@ -30,7 +32,7 @@ use nalgebra::{Matrix3, Point3, Rotation3, Unit, Vector3};
 use rayon::prelude::*;
 
 use crate::contact::{ContactError, FACE_CENTER_Z, contact_width, first_contact};
-use crate::gripper::{CLOSING_REGION_CENTER, CLOSING_REGION_HALF, MAX_GRASP_WIDTH, Pose, RoundedBox, pad_box, palm_box};
+use crate::gripper::{CLOSING_REGION_CENTER, CLOSING_REGION_HALF, DEFAULT_GRASP_DEPTH, MAX_GRASP_WIDTH, Pose, RoundedBox, pad_box, palm_box};
 use crate::surface::ObjectSurface;
 
 /// Sampler settings (the `antipodal` flags).
@@ -44,11 +46,14 @@ pub struct SamplerConfig {
     pub friction_cone_deg: f64,
     /// Give up on an object after this many surface points.
     pub max_points: usize,
+    /// Hand-frame height (m, along the approach axis) at which the grasp axis crosses the pads'
+    /// flat contact faces; within [`crate::contact::FACE_Z`].
+    pub grasp_depth: f64,
 }
 
 impl Default for SamplerConfig {
     fn default() -> Self {
-        SamplerConfig { count: 100, rotations: 4, friction_cone_deg: 0.0, max_points: 5000 }
+        SamplerConfig { count: 100, rotations: 4, friction_cone_deg: 0.0, max_points: 5000, grasp_depth: DEFAULT_GRASP_DEPTH }
     }
 }
 
@@ -169,8 +174,13 @@ pub fn align_closing_axis(axis: &Vector3<f64>) -> Matrix3<f64> {
 /// a rotation `angle` (rad) about the axis: closing axis along `axis`, the contact faces' centres
 /// on the axis and their midpoint at `centre`.
 pub fn grasp_pose(axis: &Vector3<f64>, centre: &Point3<f64>, angle: f64) -> Pose {
+    grasp_pose_at(axis, centre, angle, FACE_CENTER_Z)
+}
+
+/// [`grasp_pose`] with the hand point (0, 0, `depth`) at `centre` instead of the faces' centre.
+pub fn grasp_pose_at(axis: &Vector3<f64>, centre: &Point3<f64>, angle: f64, depth: f64) -> Pose {
     let rotation = align_closing_axis(axis) * Rotation3::from_axis_angle(&Vector3::y_axis(), angle).into_inner();
-    let translation = centre.coords - rotation * Vector3::new(0.0, 0.0, FACE_CENTER_Z);
+    let translation = centre.coords - rotation * Vector3::new(0.0, 0.0, depth);
     Pose { rotation, translation }
 }
 
@@ -231,19 +241,21 @@ fn unusable(object_id: &str, status: String) -> GraspRow {
 
 /// Samples up to `cfg.count` antipodal grasps of one object (see the module docs).
 pub fn sample_grasps(object: &ObjectRow, cfg: &SamplerConfig, seed: u64) -> SampleResult {
-    let mut result = SampleResult { rows: Vec::new(), found: 0, rejections: Rejections::default(), points: 0, rounds: 0 };
-    let surface = match ObjectSurface::from_object(object) {
-        Ok(s) => s,
-        Err(e) => {
-            result.rows.push(unusable(&object.object_id, format!("bad_mesh: {e}")));
-            return result;
-        }
-    };
-    sample_surface(&surface, &object.object_id, cfg, seed, result)
+    match ObjectSurface::from_object(object) {
+        Ok(surface) => sample_surface(&surface, &object.object_id, cfg, seed),
+        Err(e) => SampleResult {
+            rows: vec![unusable(&object.object_id, format!("bad_mesh: {e}"))],
+            found: 0,
+            rejections: Rejections::default(),
+            points: 0,
+            rounds: 0,
+        },
+    }
 }
 
 /// [`sample_grasps`] on an already built surface.
-pub fn sample_surface(surface: &ObjectSurface, object_id: &str, cfg: &SamplerConfig, seed: u64, mut result: SampleResult) -> SampleResult {
+pub fn sample_surface(surface: &ObjectSurface, object_id: &str, cfg: &SamplerConfig, seed: u64) -> SampleResult {
+    let mut result = SampleResult { rows: Vec::new(), found: 0, rejections: Rejections::default(), points: 0, rounds: 0 };
     let rotations = cfg.rotations.max(1);
     let angles = rotation_angles(rotations);
     let per_round = (cfg.count / rotations).max(1);
@@ -274,7 +286,7 @@ pub fn sample_surface(surface: &ObjectSurface, object_id: &str, cfg: &SamplerCon
             }
             let centre = Point3::from((p1.coords + p2.coords) / 2.0);
             for &angle in &angles {
-                let pose = grasp_pose(&axis, &centre, angle);
+                let pose = grasp_pose_at(&axis, &centre, angle, cfg.grasp_depth);
                 match check_pose(surface, &pose) {
                     Ok(q) => {
                         rows.push(GraspRow {

@@ -4,9 +4,9 @@
 use defgrasp_core::rng::{RngExt, StreamRng};
 use defgrasp_core::schema::objects::ObjectRow;
 use nalgebra::{Point3, Vector3};
-use parry3d_f64::math::{Pose as PPose, Rot3, Vector as PVec};
+use parry3d_f64::math::{Pose as PPose, Vector as PVec};
 use parry3d_f64::query::{self, PointQuery, Ray, RayCast};
-use parry3d_f64::shape::{Cuboid, RoundShape, Shape, TriMesh, TriMeshFlags};
+use parry3d_f64::shape::{Cuboid, RoundShape, Shape, TriMesh, TriMeshFlags, Triangle};
 
 use crate::gripper::RoundedBox;
 
@@ -91,7 +91,7 @@ impl ObjectSurface {
             cumulative_area.push(area);
             normals.push(if twice > 0.0 { n / twice } else { Vector3::zeros() });
         }
-        if !(area > 0.0) {
+        if area.is_nan() || area <= 0.0 {
             return Err(SurfaceError::ZeroArea);
         }
         let (lo, hi) = verts.iter().fold((verts[0].coords, verts[0].coords), |(lo, hi), p| (lo.inf(&p.coords), hi.sup(&p.coords)));
@@ -128,25 +128,32 @@ impl ObjectSurface {
 
     /// Whether the solid object and the solid (rounded) box overlap: the surfaces cross, the
     /// box lies inside the object, or the object lies inside the box.
+    ///
+    /// The surface test runs in the box's frame: triangles whose box-frame bounds miss the box
+    /// are culled (the gripper's boxes are large next to an object, so a world-frame bounding
+    /// box of the rotated box would keep most triangles), and the rest go to parry's exact
+    /// triangle–box test.
     pub fn intersects(&self, b: &RoundedBox) -> bool {
-        let m = &b.axes;
-        let mat = parry3d_f64::math::Mat3::from_cols(
-            PVec::new(m[(0, 0)], m[(1, 0)], m[(2, 0)]),
-            PVec::new(m[(0, 1)], m[(1, 1)], m[(2, 1)]),
-            PVec::new(m[(0, 2)], m[(1, 2)], m[(2, 2)]),
-        );
-        let pose = PPose::from_parts(pv(&b.center), Rot3::from_mat3(&mat));
+        let rt = b.axes.transpose();
+        let local: Vec<Vector3<f64>> = self.vertices.iter().map(|v| rt * (v - b.center)).collect();
+        let reach = b.half.add_scalar(b.radius);
         let cuboid = Cuboid::new(vv(&b.half));
-        let shape: &dyn Shape;
-        let round;
-        if b.radius > 0.0 {
-            round = RoundShape { inner_shape: cuboid, border_radius: b.radius };
-            shape = &round;
-        } else {
-            shape = &cuboid;
+        let round = RoundShape { inner_shape: cuboid, border_radius: b.radius };
+        let shape: &dyn Shape = if b.radius > 0.0 { &round } else { &cuboid };
+        let identity = PPose::identity();
+        for t in &self.faces {
+            let [p, q, r] = t.map(|i| &local[i as usize]);
+            let separated = (0..3).any(|k| p[k].min(q[k]).min(r[k]) > reach[k] || p[k].max(q[k]).max(r[k]) < -reach[k]);
+            if separated {
+                continue;
+            }
+            let tri = Triangle::new(vv(p), vv(q), vv(r));
+            // an unsupported pair cannot happen for these shapes; count it as a collision
+            if query::intersection_test(&identity, &tri, &identity, shape).map(|i| i.intersecting).unwrap_or(true) {
+                return true;
+            }
         }
-        let crossing = query::intersection_test(&PPose::identity(), &self.mesh, &pose, shape).map(|i| i.intersecting).unwrap_or(true);
-        crossing || self.contains(&b.center) || b.sdf(&self.vertices[0]).0 <= 0.0
+        self.contains(&b.center)
     }
 }
 

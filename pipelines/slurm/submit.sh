@@ -1,0 +1,58 @@
+#!/usr/bin/env bash
+# Spread femsim over a Slurm job array, then build the graphs from the shard directory (no merge
+# step: every defgrasp reader takes a directory of Parquet shards as one table).
+#
+#   pipelines/slurm/submit.sh [--dry-run] [--shards N] [--youngs LIST] [--partition P] \
+#       OBJECTS.parquet GRASPS.parquet OUTDIR
+#
+# Writes OUTDIR/sims/part-KKKK.parquet (one per array task, each `femsim --shard K/N`) and then
+# OUTDIR/graphs.parquet. With --dry-run it prints the sbatch commands instead of submitting them.
+# BIN (default: target/release of this checkout) must be visible on the compute nodes.
+set -euo pipefail
+
+here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
+root=$(cd "$here/../.." && pwd)
+dry=0 shards=32 youngs=5e5 partition="" time_femsim=04:00:00 time_graphify=01:00:00
+BIN=${BIN:-$root/target/release}
+while [ $# -gt 0 ]; do
+  case $1 in
+    --dry-run) dry=1; shift ;;
+    --shards) shards=$2; shift 2 ;;
+    --youngs) youngs=$2; shift 2 ;;
+    --partition) partition=$2; shift 2 ;;
+    -h|--help) sed -n '2,12p' "$0"; exit 0 ;;
+    -*) echo "submit.sh: error: unknown option $1" >&2; exit 2 ;;
+    *) break ;;
+  esac
+done
+if [ $# -ne 3 ]; then
+  echo "submit.sh: error: need OBJECTS GRASPS OUTDIR (see --help)" >&2
+  exit 2
+fi
+objects=$1 grasps=$2 out=$3
+case $shards in ''|*[!0-9]*|0) echo "submit.sh: error: --shards must be a positive integer" >&2; exit 2 ;; esac
+for f in "$objects" "$grasps"; do
+  [ -e "$f" ] || [ $dry -eq 1 ] || { echo "submit.sh: error: '$f' does not exist" >&2; exit 2; }
+done
+
+part=()
+[ -n "$partition" ] && part=(--partition "$partition")
+femsim_cmd=(sbatch --parsable "${part[@]}" --job-name defgrasp-femsim --array "0-$((shards - 1))"
+  --cpus-per-task 4 --time "$time_femsim" --output "$out/logs/femsim-%a.log"
+  "$here/femsim.sbatch" "$BIN" "$objects" "$grasps" "$out" "$shards" "$youngs")
+run() {
+  if [ $dry -eq 1 ]; then printf '%q ' "$@"; echo; else "$@"; fi
+}
+if [ $dry -eq 1 ]; then
+  echo "mkdir -p $out/sims $out/logs"
+  run "${femsim_cmd[@]}"
+  jid='$FEMSIM_JOB'
+else
+  mkdir -p "$out/sims" "$out/logs"
+  jid=$("${femsim_cmd[@]}")
+  echo "submitted femsim array job $jid ($shards shards)" >&2
+fi
+graphify_cmd=(sbatch --parsable "${part[@]}" --job-name defgrasp-graphify --dependency "afterok:$jid"
+  --cpus-per-task 4 --time "$time_graphify" --output "$out/logs/graphify.log"
+  --wrap "$BIN/graphify --objects $objects --grasps $grasps --sims $out/sims -o $out/graphs.parquet")
+run "${graphify_cmd[@]}"
