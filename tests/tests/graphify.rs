@@ -205,6 +205,39 @@ fn same_seed_same_rows_and_stdout_streams() {
 }
 
 #[test]
+fn sims_from_stdin_give_the_same_rows() {
+    let dir = tempfile::tempdir().unwrap();
+    fixture(dir.path());
+    ok(dir.path(), &args(&["-o", "files.parquet"]));
+    // one .arrow file of all sims; the IPC file format is the stream format between a header
+    // (magic, zero padding) and a footer, so dropping the header gives the stream stdin expects
+    let t = read_table(&Location::Path(dir.path().join("sims")), None).unwrap();
+    write_table(&Location::Path(dir.path().join("all.arrow")), &t.concat()).unwrap();
+    let bytes = std::fs::read(dir.path().join("all.arrow")).unwrap();
+    assert_eq!(&bytes[..6], b"ARROW1");
+    let header = 6 + bytes[6..].iter().position(|&b| b != 0).unwrap();
+    let mut child = Command::new(bin())
+        .current_dir(dir.path())
+        .args(["--objects", "objects.parquet", "--grasps", "grasps.parquet", "--sims", "-", "-o", "stdin.parquet"])
+        .stdin(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    use std::io::Write;
+    let _ = child.stdin.take().unwrap().write_all(&bytes[header..]); // a failure shows in stderr below
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("23 rows from 120 sims rows, 1 excluded"), "{err}");
+    let k = |r: &GraphRow| (r.object_id.clone(), r.grasp_id, r.youngs_modulus.to_bits());
+    let mut a = rows(&dir.path().join("files.parquet"));
+    let mut b = rows(&dir.path().join("stdin.parquet"));
+    a.sort_by_key(k);
+    b.sort_by_key(k);
+    assert_eq!(a, b);
+}
+
+#[test]
 fn shards_partition_the_rows_and_agree_on_splits() {
     let dir = tempfile::tempdir().unwrap();
     fixture(dir.path());

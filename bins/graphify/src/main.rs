@@ -7,8 +7,12 @@
 //! are counted, not written.
 //!
 //! Cost grows with rows × (object vertices + pad vertices) for the graphs, plus rows × substeps
-//! × object vertices for copying targets (which dominates at 50 substeps); contact edges use a
-//! grid, not all pairs. Memory holds the whole `sims` table once.
+//! × object vertices for decoding, copying and writing targets (which dominates at 50
+//! substeps); contact edges use a grid, not all pairs. `sims` is read twice: first only its key
+//! columns (to draw the splits over the whole input and count exclusions), then streamed, each
+//! (grasp, modulus) built as soon as all its substeps have arrived, so memory holds only the
+//! incomplete groups (a few when `sims` is written grasp by grasp). `--sims -` is read once,
+//! whole, into memory. Rows are written in the order their groups complete.
 
 use std::collections::BTreeMap;
 use std::process::ExitCode;
@@ -17,14 +21,17 @@ use std::time::Instant;
 use clap::Parser;
 use defgrasp_cli::{QuietArg, SeedArg, ShardArg, ThreadsArg, anyhow, bad_input};
 use defgrasp_core::io::{self, Location, TableWriter};
-use defgrasp_core::schema::{graphs, grasps, objects, sims};
+use defgrasp_core::schema::{access, graphs, grasps, objects, sims};
 use defgrasp_core::Provenance;
-use defgrasp_graph::{Config, GraphError, Graphify, META_CONTACT_RADIUS, META_PAD_SPACING, SplitCounts, group_sims};
+use defgrasp_graph::{
+    Assembler, Config, GraphError, Graphify, META_CONTACT_RADIUS, META_PAD_SPACING, SIM_KEY_COLUMNS, SimGroup, SimKey, SplitCounts,
+    group_sims, summarize,
+};
 use rayon::prelude::*;
 
 const EXAMPLES: &str = "Examples:
   graphify --objects objects.parquet --grasps grasps.parquet --sims sims/ -o graphs.parquet
-  graphify --objects o.parquet --grasps g.parquet --sims s.parquet --contact-radius 0.003 -o graphs.parquet
+  graphify --objects o.parquet --grasps g.parquet --sims s.parquet --contact-radius 0.003 -o -
   graphify ... --test-objects mustard,lemon,strawberry -o graphs.parquet   # held-out real objects
   graphify ... --shard 3/8 -o graphs/part-003.parquet                      # one job of an array";
 
@@ -67,8 +74,15 @@ struct Args {
     output: Location,
 }
 
-/// Rows built and written per batch (one Parquet row group): bounds memory to a few dozen rows.
+/// Rows built and written per batch (one Parquet row group), at most: bounds memory to a few
+/// dozen rows...
 const CHUNK: usize = 32;
+/// ...or to this many bytes of targets (rows of large meshes), whichever comes first.
+const CHUNK_BYTES: usize = 64 << 20;
+
+fn target_bytes(g: &SimGroup) -> usize {
+    g.sims.iter().map(|s| s.stress.len() * 4 + s.displacement.len() * 12).sum()
+}
 
 fn main() -> ExitCode {
     defgrasp_cli::run_main("graphify", || run(Args::parse()))
@@ -81,10 +95,8 @@ fn run(args: Args) -> anyhow::Result<()> {
     if stdin_inputs > 1 {
         return Err(bad_input("only one of --objects, --grasps, --sims can be - (stdin)"));
     }
-    if let Some(ids) = &args.test_objects {
-        if ids.iter().any(|s| s.trim().is_empty()) {
-            return Err(bad_input("--test-objects: empty object id in the list"));
-        }
+    if args.test_objects.iter().flatten().any(|s| s.trim().is_empty()) {
+        return Err(bad_input("--test-objects: empty object id in the list"));
     }
     let quiet = args.quiet.quiet;
     let mut prov = Provenance::new("graphify", env!("CARGO_PKG_VERSION")).seed(args.seed.seed);
@@ -95,14 +107,6 @@ fn run(args: Args) -> anyhow::Result<()> {
     let t = io::read_table(&args.grasps, Some(&grasps::spec()))?;
     prov.input(&t);
     let grasp_rows = t.rows(grasps::from_batch)?;
-    let mut t = io::read_table(&args.sims, Some(&sims::spec()))?;
-    prov.input(&t);
-    // convert batch by batch, releasing each Arrow batch as its rows are made
-    let mut sim_rows = Vec::new();
-    for b in std::mem::take(&mut t.batches) {
-        sim_rows.extend(sims::from_batch(&b).map_err(|e| io::IoError::Read { path: args.sims.display(), cause: e.to_string() })?);
-    }
-    let n_sim_rows = sim_rows.len();
 
     let input_error = |e: GraphError| {
         let path = match &e {
@@ -116,55 +120,122 @@ fn run(args: Args) -> anyhow::Result<()> {
             None => bad_input(e.to_string()),
         }
     };
-    let groups = group_sims(sim_rows).map_err(input_error)?;
+    let sims_error = |e: defgrasp_core::schema::access::AccessError| {
+        anyhow::Error::from(io::IoError::Read { path: args.sims.display(), cause: e.to_string() })
+    };
+
+    // Plan from the key columns (first pass), so that the targets are only decoded once, in the
+    // second pass, and held only until their group is complete. Stdin cannot be read twice: it
+    // is read whole.
+    let n_sim_rows;
+    let (infos, mut in_memory) = if args.sims == Location::Stdio {
+        let mut rows = Vec::new();
+        let t = io::stream_batches(&args.sims, Some(&sims::spec()), None, |b| {
+            rows.extend(sims::from_batch(&b).map_err(sims_error)?);
+            anyhow::Ok(())
+        })?;
+        prov.input(&t);
+        n_sim_rows = rows.len();
+        let groups = group_sims(rows).map_err(input_error)?;
+        (groups.iter().map(SimGroup::info).collect::<Vec<_>>(), Some(groups))
+    } else {
+        let mut keys = Vec::new();
+        let t = io::stream_batches(&args.sims, Some(&sims::spec()), Some(&SIM_KEY_COLUMNS), |b| {
+            let ids = access::strings(&b, "object_id").map_err(sims_error)?;
+            let gid = access::u32s(&b, "grasp_id").map_err(sims_error)?;
+            let e = access::f64s(&b, "youngs_modulus").map_err(sims_error)?;
+            let nu = access::f64s(&b, "poisson_ratio").map_err(sims_error)?;
+            let sub = access::u16s(&b, "substep").map_err(sims_error)?;
+            let st = access::strings(&b, "status").map_err(sims_error)?;
+            for (i, (object_id, status)) in ids.into_iter().zip(st).enumerate() {
+                keys.push(SimKey { object_id, grasp_id: gid[i], youngs_modulus: e[i], poisson_ratio: nu[i], substep: sub[i], status });
+            }
+            anyhow::Ok(())
+        })?;
+        prov.input(&t);
+        n_sim_rows = keys.len();
+        (summarize(keys).map_err(input_error)?, None)
+    };
     let config = Config {
         contact_radius: args.contact_radius,
         pad_spacing: args.pad_spacing,
         seed: args.seed.seed,
         test_objects: args.test_objects.clone(),
     };
-    let gf = Graphify::new(object_rows, grasp_rows, &groups, config).map_err(input_error)?;
-    let groups = args.shard.shard.select(groups);
+    let gf = Graphify::new(object_rows, grasp_rows, &infos, config).map_err(input_error)?;
+    let mut excluded: BTreeMap<String, usize> = BTreeMap::new();
+    let mut wanted = Vec::new();
+    for info in args.shard.shard.select(infos) {
+        match gf.exclusion(&info) {
+            Some(reason) => *excluded.entry(reason).or_default() += 1,
+            None => wanted.push(info),
+        }
+    }
 
     let mut meta = prov.to_metadata();
     meta.insert(META_CONTACT_RADIUS.into(), args.contact_radius.to_string());
     meta.insert(META_PAD_SPACING.into(), args.pad_spacing.to_string());
     let schema = std::sync::Arc::new(graphs::spec().schema().as_ref().clone().with_metadata(meta));
     let mut writer = TableWriter::create(&args.output, schema)?;
-
-    let bar = defgrasp_cli::progress(groups.len() as u64, "graphify", quiet);
-    let mut excluded: BTreeMap<String, usize> = BTreeMap::new();
+    let bar = defgrasp_cli::progress(wanted.len() as u64, "graphify", quiet);
     let mut stats = Stats::default();
-    let mut rest = groups.into_iter();
-    loop {
-        let chunk: Vec<_> = rest.by_ref().take(CHUNK).collect();
-        if chunk.is_empty() {
-            break;
+    // builds a chunk of complete groups in parallel and writes it as one row group
+    let mut flush = |ready: &mut Vec<SimGroup>| -> anyhow::Result<()> {
+        if ready.is_empty() {
+            return Ok(());
         }
+        let chunk = std::mem::take(ready);
         let n = chunk.len() as u64;
-        let built: Vec<Result<graphs::GraphRow, String>> = chunk
-            .into_par_iter()
-            .map(|g| match gf.exclusion(&g) {
-                Some(reason) => Ok(Err(reason)),
-                None => gf.row(g).map(Ok),
-            })
-            .collect::<Result<_, _>>()
-            .map_err(input_error)?;
-        let mut rows = Vec::with_capacity(built.len());
-        for r in built {
-            match r {
-                Ok(row) => {
-                    stats.add(&row, &gf);
-                    rows.push(row);
+        let rows: Vec<graphs::GraphRow> = chunk.into_par_iter().map(|g| gf.row(g)).collect::<Result<_, _>>().map_err(input_error)?;
+        for r in &rows {
+            stats.add(r, &gf);
+        }
+        writer.write(&graphs::to_batch(&rows))?;
+        bar.inc(n);
+        Ok(())
+    };
+    let mut ready = Vec::with_capacity(CHUNK);
+    let mut ready_bytes = 0usize;
+    match in_memory.take() {
+        Some(groups) => {
+            let keep: std::collections::HashSet<_> =
+                wanted.iter().map(|g| (g.object_id.clone(), g.grasp_id, g.youngs_modulus.to_bits(), g.poisson_ratio.to_bits())).collect();
+            for g in groups {
+                if keep.contains(&(g.object_id.clone(), g.grasp_id, g.youngs_modulus.to_bits(), g.poisson_ratio.to_bits())) {
+                    ready_bytes += target_bytes(&g);
+                    ready.push(g);
+                    if ready.len() >= CHUNK || ready_bytes >= CHUNK_BYTES {
+                        flush(&mut ready)?;
+                        ready_bytes = 0;
+                    }
                 }
-                Err(reason) => *excluded.entry(reason).or_default() += 1,
             }
         }
-        if !rows.is_empty() {
-            writer.write(&graphs::to_batch(&rows))?;
+        None => {
+            let mut asm = Assembler::new(&wanted);
+            io::stream_batches(&args.sims, Some(&sims::spec()), None, |b| {
+                for row in sims::from_batch(&b).map_err(sims_error)? {
+                    if let Some(g) = asm.push(row) {
+                        ready_bytes += target_bytes(&g);
+                        ready.push(g);
+                        if ready.len() >= CHUNK || ready_bytes >= CHUNK_BYTES {
+                            flush(&mut ready)?;
+                            ready_bytes = 0;
+                        }
+                    }
+                }
+                anyhow::Ok(())
+            })?;
+            if asm.incomplete() > 0 {
+                return Err(bad_input(format!(
+                    "reading '{}': {} (grasp, modulus) groups were incomplete on the second pass: did the table change while graphify ran?",
+                    args.sims.display(),
+                    asm.incomplete()
+                )));
+            }
         }
-        bar.inc(n);
     }
+    flush(&mut ready)?;
     bar.finish_and_clear();
     writer.finish()?;
 

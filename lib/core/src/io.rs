@@ -384,6 +384,139 @@ pub fn with_metadata(batch: RecordBatch, metadata: HashMap<String, String>) -> R
     batch.with_schema(schema).expect("same fields")
 }
 
+/// Reads a table batch by batch, handing each to `f` and keeping none, so memory stays at one
+/// batch whatever the table's size (stages that pass over large tables, e.g. `graphify` over
+/// `sims`, twice). The schema is checked against `spec` first (for each shard of a directory).
+/// With `columns`, batches hold only those top-level columns, in that order; Parquet files then
+/// decode nothing else. Returns the table's full schema and metadata (no batches).
+pub fn stream_batches<E: From<IoError>>(
+    location: &Location,
+    spec: Option<&TableSpec>,
+    columns: Option<&[&str]>,
+    mut f: impl FnMut(RecordBatch) -> Result<(), E>,
+) -> Result<Table, E> {
+    let name = location.display();
+    let check = |name: &str, schema: &SchemaRef| -> Result<Option<Vec<usize>>, IoError> {
+        if let Some(spec) = spec {
+            spec.check(schema).map_err(|e| IoError::read(name, e))?;
+        }
+        columns
+            .map(|cols| {
+                cols.iter()
+                    .map(|c| schema.index_of(c).map_err(|_| IoError::read(name, format!("missing column '{c}'"))))
+                    .collect::<Result<Vec<_>, _>>()
+            })
+            .transpose()
+    };
+    let project = |name: &str, b: RecordBatch, idx: &Option<Vec<usize>>| -> Result<RecordBatch, IoError> {
+        match idx {
+            Some(i) => b.project(i).map_err(|e| IoError::read(name, e)),
+            None => Ok(b),
+        }
+    };
+    let each_file = |p: &Path, f: &mut dyn FnMut(RecordBatch) -> Result<(), E>| -> Result<SchemaRef, E> {
+        let pname = p.display().to_string();
+        let file = File::open(p).map_err(|e| IoError::read(&pname, e))?;
+        if file.metadata().map_err(|e| IoError::read(&pname, e))?.len() == 0 {
+            return Err(IoError::read(&pname, "file is empty (0 bytes)").into());
+        }
+        match Format::of(p) {
+            Some(Format::Parquet) => {
+                let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+                    .map_err(|e| IoError::read(&pname, format!("not a valid Parquet file: truncated or corrupt ({e})")))?;
+                let schema = builder.schema().clone();
+                let idx = check(&pname, &schema)?;
+                let builder = match &idx {
+                    Some(i) => {
+                        // ProjectionMask keeps file order: decode the columns, then reorder
+                        let mask = parquet::arrow::ProjectionMask::roots(builder.parquet_schema(), i.iter().copied());
+                        builder.with_projection(mask)
+                    }
+                    None => builder,
+                };
+                let reader = builder.with_batch_size(1024).build().map_err(|e| IoError::read(&pname, e))?;
+                let order: Option<Vec<usize>> = idx.as_ref().map(|i| {
+                    let mut sorted = i.clone();
+                    sorted.sort_unstable();
+                    i.iter().map(|c| sorted.iter().position(|s| s == c).expect("projected")).collect()
+                });
+                for b in reader {
+                    let b = b.map_err(|e| IoError::read(&pname, format!("truncated or corrupt data ({e})")))?;
+                    f(project(&pname, b, &order)?)?;
+                }
+                Ok(schema)
+            }
+            Some(Format::Ipc) => {
+                let ipc_file = FileReader::try_new(BufReader::new(file), None);
+                let (schema, batches): (SchemaRef, Box<dyn Iterator<Item = Result<RecordBatch, arrow_schema::ArrowError>>>) =
+                    match ipc_file {
+                        Ok(r) => (r.schema(), Box::new(r)),
+                        Err(_) => {
+                            let file = File::open(p).map_err(|e| IoError::read(&pname, e))?;
+                            let r = StreamReader::try_new(BufReader::new(file), None).map_err(|e| {
+                                IoError::read(&pname, format!("not a valid Arrow IPC file: truncated or corrupt ({e})"))
+                            })?;
+                            (r.schema(), Box::new(r))
+                        }
+                    };
+                let idx = check(&pname, &schema)?;
+                for b in batches {
+                    let b = b.map_err(|e| IoError::read(&pname, format!("truncated or corrupt data ({e})")))?;
+                    f(project(&pname, b, &idx)?)?;
+                }
+                Ok(schema)
+            }
+            None => Err(IoError::read(
+                &pname,
+                "unknown table format: use a .parquet or .arrow file, a directory of .parquet shards, or - for stdin",
+            )
+            .into()),
+        }
+    };
+    let schema = match location {
+        Location::Stdio => {
+            let stdin = std::io::stdin();
+            if stdin.is_terminal() {
+                return Err(IoError::read("-", "standard input is a terminal; pipe an Arrow IPC stream into it or pass a file").into());
+            }
+            let reader = StreamReader::try_new(BufReader::new(stdin.lock()), None)
+                .map_err(|e| IoError::read("-", format!("not an Arrow IPC stream ({e})")))?;
+            let schema = reader.schema();
+            let idx = check("-", &schema)?;
+            for b in reader {
+                let b = b.map_err(|e| IoError::read("-", format!("truncated or corrupt data ({e})")))?;
+                f(project("-", b, &idx)?)?;
+            }
+            schema
+        }
+        Location::Path(p) if p.is_dir() => {
+            let files = shard_files(p)?;
+            if files.is_empty() {
+                return Err(IoError::read(&name, "directory holds no .parquet or .arrow shards").into());
+            }
+            let mut first: Option<SchemaRef> = None;
+            for file in files {
+                let s = each_file(&file, &mut f)?;
+                match &first {
+                    None => first = Some(s),
+                    Some(fs) if fs.fields() != s.fields() => {
+                        return Err(IoError::read(
+                            &file.display().to_string(),
+                            format!("shard's columns differ from the first shard of '{name}'"),
+                        )
+                        .into());
+                    }
+                    Some(_) => {}
+                }
+            }
+            first.expect("at least one shard")
+        }
+        Location::Path(p) => each_file(p, &mut f)?,
+    };
+    let metadata = schema.metadata().clone();
+    Ok(Table { source: location.clone(), schema, batches: Vec::new(), metadata: metadata.into() })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -452,6 +585,37 @@ mod tests {
 
         let e = read_table(&Location::Path(good), Some(&crate::schema::objects::spec())).unwrap_err().to_string();
         assert!(e.contains("good.parquet") && e.contains("missing column 'category'"), "{e}");
+    }
+
+    #[test]
+    fn streamed_batches_match_the_table_with_and_without_projection() {
+        let dir = tempfile::tempdir().unwrap();
+        let rows = sample(9);
+        for (k, chunk) in rows.chunks(4).enumerate() {
+            let ext = if k == 1 { "arrow" } else { "parquet" };
+            write_table(&Location::Path(dir.path().join(format!("part-{k:03}.{ext}"))), &grasps::to_batch(chunk)).unwrap();
+        }
+        let loc = Location::Path(dir.path().to_path_buf());
+        let mut seen = Vec::new();
+        let t = stream_batches::<IoError>(&loc, Some(&grasps::spec()), None, |b| {
+            seen.extend(grasps::from_batch(&b).unwrap());
+            Ok(())
+        })
+        .unwrap();
+        assert_eq!(seen, rows);
+        assert!(t.batches.is_empty() && t.schema.field_with_name("pose").is_ok());
+        // projection: only the columns asked for, in the order asked for
+        let mut keys = Vec::new();
+        stream_batches::<IoError>(&loc, None, Some(&["status", "grasp_id"]), |b| {
+            assert_eq!(b.num_columns(), 2);
+            assert_eq!(b.schema().field(0).name(), "status");
+            keys.extend(crate::schema::access::u32s(&b, "grasp_id").unwrap());
+            Ok(())
+        })
+        .unwrap();
+        assert_eq!(keys, (0..9).collect::<Vec<u32>>());
+        let e = stream_batches::<IoError>(&loc, None, Some(&["nope"]), |_| Ok(())).unwrap_err().to_string();
+        assert!(e.contains("missing column 'nope'"), "{e}");
     }
 
     #[test]

@@ -30,6 +30,7 @@ fn writer(table: &str) -> &'static str {
         "graphs" => "`graphify`",
         "preds" => "`predict`",
         "metrics" => "`evaluate`",
+        "refined" => "`refine`",
         _ => "",
     }
 }

@@ -4,46 +4,82 @@
 //! The predicate is strict, `|x_o − x_g| < ε` (the paper's "closer than ε"; the authors' code uses
 //! `<` on distances in float64), evaluated on squared distances in f64.
 //!
-//! Cost: building a [`PointGrid`] is O(n log n) (one sort of cell keys); a query visits the
-//! cells overlapping its ball, so all contacts of m gripper points cost O(m · points per cell ·
-//! cells per ball) — with the cell size equal to ε, 27 cells per query.
+//! Cost: building a [`PointGrid`] is O(n + cells) (a counting sort into a dense grid over the
+//! points' bounding box); a query visits the cells overlapping its ball (with cells of side ε,
+//! at most 3 × 3 runs of 3 cells) and returns at once when the ball misses the box, so the
+//! contacts of m gripper points cost O(m · points per ball).
 
-use std::collections::HashMap;
+use nalgebra::{Point3, Vector3};
 
-use nalgebra::Point3;
+/// Most cells a grid allocates (its cell size grows beyond the one asked for to stay under).
+const MAX_CELLS: usize = 1 << 22;
 
-/// Points bucketed into cubic cells of side `cell`, for radius queries.
+/// Points bucketed into the cubic cells of a dense grid over their bounding box, for radius
+/// queries. Cells are stored x-major, z fastest, so the cells of one (x, y) column that a ball
+/// overlaps are one contiguous run of points.
 #[derive(Debug, Clone)]
 pub struct PointGrid {
     cell: f64,
+    origin: Vector3<f64>,
+    dims: [usize; 3],
     points: Vec<Point3<f64>>,
-    /// Point indices sorted by cell; `cells` maps a cell to its range in `order`.
+    /// Point indices sorted by cell; the points of cell c are `order[start[c]..start[c + 1]]`.
     order: Vec<u32>,
-    cells: HashMap<[i64; 3], (u32, u32)>,
+    start: Vec<u32>,
 }
 
 impl PointGrid {
-    /// Buckets `points` into cells of side `cell` (m, > 0; the query radius is a good choice).
+    /// Buckets `points` into cells of side `cell` (m, > 0; the query radius is a good choice;
+    /// it is enlarged when the bounding box would need more than 4M cells).
     /// Non-finite points are left out (they are never within any radius).
     pub fn new(points: &[Point3<f64>], cell: f64) -> Self {
         assert!(cell > 0.0 && cell.is_finite(), "grid cell size must be positive, got {cell}");
-        let key = |p: &Point3<f64>| [(p.x / cell).floor() as i64, (p.y / cell).floor() as i64, (p.z / cell).floor() as i64];
-        let mut keyed: Vec<([i64; 3], u32)> = points
-            .iter()
-            .enumerate()
-            .filter(|(_, p)| p.coords.iter().all(|c| c.is_finite()))
-            .map(|(i, p)| (key(p), i as u32))
-            .collect();
-        keyed.sort_unstable();
-        let mut cells = HashMap::new();
-        let mut start = 0usize;
-        for k in 1..=keyed.len() {
-            if k == keyed.len() || keyed[k].0 != keyed[start].0 {
-                cells.insert(keyed[start].0, (start as u32, k as u32));
-                start = k;
-            }
+        let finite: Vec<u32> =
+            (0..points.len() as u32).filter(|&i| points[i as usize].coords.iter().all(|c| c.is_finite())).collect();
+        let (mut lo, mut hi) = (Vector3::repeat(f64::INFINITY), Vector3::repeat(f64::NEG_INFINITY));
+        for &i in &finite {
+            lo = lo.inf(&points[i as usize].coords);
+            hi = hi.sup(&points[i as usize].coords);
         }
-        PointGrid { cell, points: points.to_vec(), order: keyed.into_iter().map(|(_, i)| i).collect(), cells }
+        if finite.is_empty() {
+            (lo, hi) = (Vector3::zeros(), Vector3::zeros());
+        }
+        let extent = hi - lo;
+        let mut cell = cell;
+        let count = |cell: f64| extent.map(|e| (e / cell).floor() as usize + 1);
+        while count(cell).iter().product::<usize>() > MAX_CELLS {
+            cell *= 1.25;
+        }
+        let n = count(cell);
+        let dims = [n.x, n.y, n.z];
+        let mut grid = PointGrid { cell, origin: lo, dims, points: points.to_vec(), order: Vec::new(), start: Vec::new() };
+        let cells: Vec<usize> = finite.iter().map(|&i| grid.cell_of(&points[i as usize])).collect();
+        // counting sort by cell
+        let mut start = vec![0u32; dims.iter().product::<usize>() + 1];
+        for &c in &cells {
+            start[c + 1] += 1;
+        }
+        for c in 1..start.len() {
+            start[c] += start[c - 1];
+        }
+        let mut fill = start.clone();
+        let mut order = vec![0u32; finite.len()];
+        for (&i, &c) in finite.iter().zip(&cells) {
+            order[fill[c] as usize] = i;
+            fill[c] += 1;
+        }
+        grid.order = order;
+        grid.start = start;
+        grid
+    }
+
+    fn coord(&self, x: f64, k: usize) -> i64 {
+        ((x - self.origin[k]) / self.cell).floor() as i64
+    }
+
+    fn cell_of(&self, p: &Point3<f64>) -> usize {
+        let c: [usize; 3] = std::array::from_fn(|k| (self.coord(p[k], k).max(0) as usize).min(self.dims[k] - 1));
+        (c[0] * self.dims[1] + c[1]) * self.dims[2] + c[2]
     }
 
     pub fn len(&self) -> usize {
@@ -62,33 +98,28 @@ impl PointGrid {
     /// Calls `f(index, squared distance)` for every point strictly closer than `radius` to `q`,
     /// in no particular order. Any radius works; the cost is lowest when it is about the cell size.
     pub fn for_each_within(&self, q: &Point3<f64>, radius: f64, mut f: impl FnMut(usize, f64)) {
-        if !(radius > 0.0) || !q.coords.iter().all(|c| c.is_finite()) {
+        if self.order.is_empty() || radius.is_nan() || radius <= 0.0 || !q.coords.iter().all(|c| c.is_finite()) {
             return;
         }
         let r2 = radius * radius;
-        let mut visit = |range: (u32, u32)| {
-            for &i in &self.order[range.0 as usize..range.1 as usize] {
-                let d2 = (self.points[i as usize] - q).norm_squared();
-                if d2 < r2 {
-                    f(i as usize, d2);
-                }
+        let mut lo = [0usize; 3];
+        let mut hi = [0usize; 3];
+        for k in 0..3 {
+            let (a, b) = (self.coord(q[k] - radius, k), self.coord(q[k] + radius, k));
+            if b < 0 || a >= self.dims[k] as i64 {
+                return; // the ball misses the bounding box
             }
-        };
-        let lo: Vec<i64> = (0..3).map(|k| ((q[k] - radius) / self.cell).floor() as i64).collect();
-        let hi: Vec<i64> = (0..3).map(|k| ((q[k] + radius) / self.cell).floor() as i64).collect();
-        let span: i128 = (0..3).map(|k| (hi[k] - lo[k] + 1) as i128).product();
-        if span > self.cells.len() as i128 {
-            // a ball much larger than the cells: scanning the occupied cells is cheaper
-            for &range in self.cells.values() {
-                visit(range);
-            }
-            return;
+            lo[k] = a.max(0) as usize;
+            hi[k] = (b as usize).min(self.dims[k] - 1);
         }
         for x in lo[0]..=hi[0] {
             for y in lo[1]..=hi[1] {
-                for z in lo[2]..=hi[2] {
-                    if let Some(&range) = self.cells.get(&[x, y, z]) {
-                        visit(range);
+                let column = (x * self.dims[1] + y) * self.dims[2];
+                let run = self.start[column + lo[2]] as usize..self.start[column + hi[2] + 1] as usize;
+                for &i in &self.order[run] {
+                    let d2 = (self.points[i as usize] - q).norm_squared();
+                    if d2 < r2 {
+                        f(i as usize, d2);
                     }
                 }
             }
@@ -108,7 +139,7 @@ impl PointGrid {
 /// object's surface points), `j` indexes `b` (the gripper points). The grid is built over `a`
 /// with cells of side `radius`.
 pub fn contact_edges(a: &[Point3<f64>], b: &[Point3<f64>], radius: f64) -> Vec<[u32; 2]> {
-    if a.is_empty() || b.is_empty() || !(radius > 0.0) || !radius.is_finite() {
+    if a.is_empty() || b.is_empty() || radius.is_nan() || radius <= 0.0 || !radius.is_finite() {
         return Vec::new();
     }
     pairs_within(&PointGrid::new(a, radius), b, radius)

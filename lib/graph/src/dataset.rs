@@ -55,6 +55,149 @@ impl SimGroup {
     }
 }
 
+impl SimGroup {
+    /// What the splits and exclusions need of this group.
+    pub fn info(&self) -> GroupInfo {
+        GroupInfo {
+            object_id: self.object_id.clone(),
+            grasp_id: self.grasp_id,
+            youngs_modulus: self.youngs_modulus,
+            poisson_ratio: self.poisson_ratio,
+            substeps: self.sims.iter().map(|s| s.substep).collect(),
+            unstable: self.unstable_status().map(str::to_string),
+        }
+    }
+}
+
+/// The key columns of one `sims` row (no targets): enough to plan the whole table in a first
+/// pass that decodes only these columns.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimKey {
+    pub object_id: String,
+    pub grasp_id: u32,
+    pub youngs_modulus: f64,
+    pub poisson_ratio: f64,
+    pub substep: u16,
+    pub status: String,
+}
+
+/// The `sims` columns a [`SimKey`] is read from.
+pub const SIM_KEY_COLUMNS: [&str; 6] = ["object_id", "grasp_id", "youngs_modulus", "poisson_ratio", "substep", "status"];
+
+/// One (object, grasp, modulus, ratio) of `sims` without its targets.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GroupInfo {
+    pub object_id: String,
+    pub grasp_id: u32,
+    pub youngs_modulus: f64,
+    pub poisson_ratio: f64,
+    /// Ascending, each once.
+    pub substeps: Vec<u16>,
+    /// The first status other than `ok` in substep order, if any.
+    pub unstable: Option<String>,
+}
+
+type GroupKey = (String, u32, u64, u64);
+
+fn group_key(object_id: &str, grasp_id: u32, e: f64, nu: f64) -> GroupKey {
+    (object_id.to_string(), grasp_id, e.to_bits(), nu.to_bits())
+}
+
+impl GroupInfo {
+    fn key(&self) -> GroupKey {
+        group_key(&self.object_id, self.grasp_id, self.youngs_modulus, self.poisson_ratio)
+    }
+}
+
+fn group_order(a: (&str, u32, f64, f64), b: (&str, u32, f64, f64)) -> std::cmp::Ordering {
+    (a.0, a.1).cmp(&(b.0, b.1)).then(a.2.total_cmp(&b.2)).then(a.3.total_cmp(&b.3))
+}
+
+/// Groups key rows like [`group_sims`] groups full rows (same order, same checks).
+pub fn summarize(keys: impl IntoIterator<Item = SimKey>) -> Result<Vec<GroupInfo>, GraphError> {
+    let mut index: HashMap<GroupKey, usize> = HashMap::new();
+    let mut groups: Vec<(GroupInfo, Vec<(u16, String)>)> = Vec::new();
+    for k in keys {
+        let at = *index.entry(group_key(&k.object_id, k.grasp_id, k.youngs_modulus, k.poisson_ratio)).or_insert_with(|| {
+            groups.push((
+                GroupInfo {
+                    object_id: k.object_id.clone(),
+                    grasp_id: k.grasp_id,
+                    youngs_modulus: k.youngs_modulus,
+                    poisson_ratio: k.poisson_ratio,
+                    substeps: Vec::new(),
+                    unstable: None,
+                },
+                Vec::new(),
+            ));
+            groups.len() - 1
+        });
+        groups[at].1.push((k.substep, k.status));
+    }
+    let mut out = Vec::with_capacity(groups.len());
+    for (mut info, mut steps) in groups {
+        steps.sort_by_key(|s| s.0);
+        if let Some(w) = steps.windows(2).find(|w| w[0].0 == w[1].0) {
+            return Err(GraphError::DuplicateSubstep {
+                object_id: info.object_id,
+                grasp_id: info.grasp_id,
+                youngs_modulus: info.youngs_modulus,
+                substep: w[0].0,
+            });
+        }
+        info.unstable = steps.iter().map(|s| &s.1).find(|s| *s != STATUS_OK).cloned();
+        info.substeps = steps.into_iter().map(|s| s.0).collect();
+        out.push(info);
+    }
+    out.sort_by(|a, b| {
+        group_order((&a.object_id, a.grasp_id, a.youngs_modulus, a.poisson_ratio), (&b.object_id, b.grasp_id, b.youngs_modulus, b.poisson_ratio))
+    });
+    Ok(out)
+}
+
+/// Collects streamed `sims` rows into the groups of `wanted` and hands each group over as soon
+/// as all its substeps have arrived, so memory holds only incomplete groups (few, when `sims`
+/// is written grasp by grasp as `femsim` does). Rows of other groups are dropped.
+#[derive(Debug)]
+pub struct Assembler {
+    expected: HashMap<GroupKey, usize>,
+    pending: HashMap<GroupKey, Vec<SimRow>>,
+}
+
+impl Assembler {
+    pub fn new(wanted: &[GroupInfo]) -> Self {
+        Assembler { expected: wanted.iter().map(|g| (g.key(), g.substeps.len())).collect(), pending: HashMap::new() }
+    }
+
+    /// Adds one row; returns its group when this row completes it.
+    pub fn push(&mut self, row: SimRow) -> Option<SimGroup> {
+        let key = group_key(&row.object_id, row.grasp_id, row.youngs_modulus, row.poisson_ratio);
+        let &n = self.expected.get(&key)?;
+        let rows = self.pending.entry(key.clone()).or_default();
+        rows.push(row);
+        if rows.len() < n {
+            return None;
+        }
+        let mut sims = self.pending.remove(&key).expect("pending group");
+        self.expected.remove(&key);
+        sims.sort_by_key(|s| s.substep);
+        let first = &sims[0];
+        Some(SimGroup {
+            object_id: first.object_id.clone(),
+            grasp_id: first.grasp_id,
+            youngs_modulus: first.youngs_modulus,
+            poisson_ratio: first.poisson_ratio,
+            sims,
+        })
+    }
+
+    /// Groups still waiting for rows (after the last row: groups the second pass did not see
+    /// complete, i.e. the input changed between passes).
+    pub fn incomplete(&self) -> usize {
+        self.expected.len()
+    }
+}
+
 /// Groups `sims` rows by (object, grasp, modulus, Poisson ratio), substeps sorted; groups are
 /// ordered by object id, grasp id, modulus, ratio (whatever the input order or sharding).
 pub fn group_sims(sims: impl IntoIterator<Item = SimRow>) -> Result<Vec<SimGroup>, GraphError> {
@@ -86,10 +229,7 @@ pub fn group_sims(sims: impl IntoIterator<Item = SimRow>) -> Result<Vec<SimGroup
         }
     }
     groups.sort_by(|a, b| {
-        (&a.object_id, a.grasp_id)
-            .cmp(&(&b.object_id, b.grasp_id))
-            .then(a.youngs_modulus.total_cmp(&b.youngs_modulus))
-            .then(a.poisson_ratio.total_cmp(&b.poisson_ratio))
+        group_order((&a.object_id, a.grasp_id, a.youngs_modulus, a.poisson_ratio), (&b.object_id, b.grasp_id, b.youngs_modulus, b.poisson_ratio))
     });
     Ok(groups)
 }
@@ -164,9 +304,9 @@ pub struct Graphify {
 impl Graphify {
     /// Indexes the tables and draws the splits over the stable ones among `groups` (pass every
     /// group of the input, also when building only a shard, so that every shard agrees).
-    /// Fails on duplicate keys, sims of unknown objects or grasps, targets of the wrong length
-    /// and unknown `test_objects`.
-    pub fn new(objects: Vec<ObjectRow>, grasps: Vec<GraspRow>, groups: &[SimGroup], config: Config) -> Result<Self, GraphError> {
+    /// Fails on duplicate keys, sims of unknown objects or grasps and unknown `test_objects`
+    /// (target lengths are checked by [`Graphify::row`]).
+    pub fn new(objects: Vec<ObjectRow>, grasps: Vec<GraspRow>, groups: &[GroupInfo], config: Config) -> Result<Self, GraphError> {
         if !(config.contact_radius > 0.0 && config.contact_radius.is_finite()) {
             return Err(GraphError::Config(format!("contact radius must be positive, got {} m", config.contact_radius)));
         }
@@ -191,14 +331,13 @@ impl Graphify {
         }
         let mut items = Vec::new();
         for grp in groups {
-            let Some((obj, og)) = by_id.get(&grp.object_id) else {
+            let Some((obj, _)) = by_id.get(&grp.object_id) else {
                 return Err(GraphError::UnknownObject { object_id: grp.object_id.clone(), grasp_id: grp.grasp_id });
             };
             let Some(grasp) = grasp_map.get(&(grp.object_id.clone(), grp.grasp_id)) else {
                 return Err(GraphError::UnknownGrasp { object_id: grp.object_id.clone(), grasp_id: grp.grasp_id });
             };
             if exclusion(grasp, grp).is_none() {
-                check_targets(grp, og.n_object())?;
                 items.push(SplitItem {
                     object_id: grp.object_id.clone(),
                     category: obj.category.clone(),
@@ -207,10 +346,8 @@ impl Graphify {
                 });
             }
         }
-        if let Some(list) = &config.test_objects {
-            if let Some(unknown) = list.iter().find(|id| !by_id.contains_key(*id)) {
-                return Err(GraphError::UnknownTestObject { object_id: unknown.clone() });
-            }
+        if let Some(unknown) = config.test_objects.iter().flatten().find(|id| !by_id.contains_key(*id)) {
+            return Err(GraphError::UnknownTestObject { object_id: unknown.clone() });
         }
         let splits = Splits::draw(&items, config.seed, config.test_objects.as_deref());
         let pad = pad_surface_mesh(config.pad_spacing);
@@ -228,7 +365,7 @@ impl Graphify {
 
     /// Why `group`'s row is excluded (its grasp is not `ok`, or a substep is unstable), if it is.
     /// Reasons are the status values, grasp statuses prefixed with `grasp:`.
-    pub fn exclusion(&self, group: &SimGroup) -> Option<String> {
+    pub fn exclusion(&self, group: &GroupInfo) -> Option<String> {
         let grasp = self.grasps.get(&(group.object_id.clone(), group.grasp_id))?;
         exclusion(grasp, group)
     }
@@ -241,7 +378,8 @@ impl Graphify {
         Some(og.with_pads(&pads, self.config.contact_radius))
     }
 
-    /// The `graphs` row of a stable group (see [`Graphify::exclusion`]).
+    /// The `graphs` row of a stable group (see [`Graphify::exclusion`]); fails when a substep's
+    /// targets do not have one value per object vertex.
     pub fn row(&self, group: SimGroup) -> Result<GraphRow, GraphError> {
         let (object, _) = self
             .objects
@@ -257,9 +395,9 @@ impl Graphify {
     }
 }
 
-fn exclusion(grasp: &GraspRow, group: &SimGroup) -> Option<String> {
+fn exclusion(grasp: &GraspRow, group: &GroupInfo) -> Option<String> {
     if grasp.status != STATUS_OK {
         return Some(format!("grasp:{}", grasp.status));
     }
-    group.unstable_status().map(str::to_string)
+    group.unstable.clone()
 }

@@ -13,8 +13,10 @@
 //!   positions, node types, closing directions, mesh edges, contact edges;
 //! - [`contact_edges`] / [`PointGrid`]: pairs closer than ε by a uniform grid, not all pairs;
 //! - [`tet_edges`], [`triangle_edges`]: unique undirected edges;
-//! - [`group_sims`], [`Graphify`], [`graph_row`]: `sims` rows grouped per (grasp, material),
-//!   unstable grasps excluded, targets copied in substep order, split columns from [`Splits`].
+//! - [`group_sims`] / [`summarize`] + [`Assembler`], [`Graphify`], [`graph_row`]: `sims` rows
+//!   grouped per (grasp, material) — in memory, or planned from the key columns and then
+//!   streamed — unstable grasps excluded, targets copied in substep order, split columns from
+//!   [`Splits`].
 //!
 //! `refine` reuses [`ObjectGraph`] and [`place_pads`] to rebuild the graph of a moved grasp;
 //! the edge and node *features* (edge vectors, lengths, E, F_g/|E^C|) are computed from these
@@ -85,7 +87,9 @@ pub mod synthetic;
 mod two_tet_tests;
 
 pub use contact::{PointGrid, contact_edges};
-pub use dataset::{Config, Graphify, STATUS_OK, SimGroup, check_targets, graph_row, group_sims};
+pub use dataset::{
+    Assembler, Config, GroupInfo, Graphify, SIM_KEY_COLUMNS, STATUS_OK, SimGroup, SimKey, check_targets, graph_row, group_sims, summarize,
+};
 pub use edges::{tet_edges, triangle_edges};
 pub use multigraph::{DEFAULT_CONTACT_RADIUS, GraspGraph, ObjectGraph, PlacedPad, build_graph, place_pads};
 pub use splits::{RowSplits, Split, SplitCounts, Splits};

@@ -130,6 +130,10 @@ fn grasp(object_id: &str, grasp_id: u32, status: &str) -> GraspRow {
     }
 }
 
+fn infos(groups: &[SimGroup]) -> Vec<GroupInfo> {
+    groups.iter().map(SimGroup::info).collect()
+}
+
 fn shuffled(mut v: Vec<SimRow>) -> Vec<SimRow> {
     // a fixed permutation that moves every row: reverse, then rotate
     v.reverse();
@@ -142,7 +146,7 @@ fn targets_are_copied_in_substep_order() {
     let obj = two_tets("t", "tet");
     let groups = group_sims(shuffled(ramp_sims("t", 3, 5e5, 5, 7))).unwrap();
     assert_eq!(groups.len(), 1);
-    let gf = Graphify::new(vec![obj], vec![grasp("t", 3, "ok")], &groups, Config::default()).unwrap();
+    let gf = Graphify::new(vec![obj], vec![grasp("t", 3, "ok")], &infos(&groups), Config::default()).unwrap();
     let row = gf.row(groups[0].clone()).unwrap();
     assert_eq!(row.substep, (1..=7).collect::<Vec<u16>>());
     for (k, s) in row.substep.iter().enumerate() {
@@ -171,13 +175,14 @@ fn wrong_target_lengths_and_duplicate_substeps_are_errors() {
     let mut sims = ramp_sims("t", 0, 5e5, 5, 3);
     sims[1].stress.pop();
     let groups = group_sims(sims).unwrap();
-    let e = Graphify::new(vec![two_tets("t", "tet")], vec![grasp("t", 0, "ok")], &groups, Config::default()).unwrap_err();
+    let gf = Graphify::new(vec![two_tets("t", "tet")], vec![grasp("t", 0, "ok")], &infos(&groups), Config::default()).unwrap();
+    let e = gf.row(groups[0].clone()).unwrap_err();
     assert!(e.to_string().contains("substep 2: column 'stress' has 4 values, the object has 5 vertices"), "{e}");
     let mut sims = ramp_sims("t", 0, 5e5, 5, 3);
     sims[2].substep = 1;
     assert!(matches!(group_sims(sims), Err(GraphError::DuplicateSubstep { substep: 1, .. })));
     let groups = group_sims(ramp_sims("u", 0, 5e5, 5, 3)).unwrap();
-    let e = Graphify::new(vec![two_tets("t", "tet")], vec![grasp("t", 0, "ok")], &groups, Config::default()).unwrap_err();
+    let e = Graphify::new(vec![two_tets("t", "tet")], vec![grasp("t", 0, "ok")], &infos(&groups), Config::default()).unwrap_err();
     assert_eq!(e.to_string(), "sims: object 'u' (grasp 0) has no row in objects");
 }
 
@@ -209,11 +214,11 @@ fn unstable_rows_are_excluded_with_their_reason() {
     let (objects, grasps, sims) = dataset(5);
     let groups = group_sims(sims).unwrap();
     assert_eq!(groups.len(), 8 * 5 * 3);
-    let gf = Graphify::new(objects, grasps, &groups, Config::default()).unwrap();
+    let gf = Graphify::new(objects, grasps, &infos(&groups), Config::default()).unwrap();
     let mut reasons = std::collections::BTreeMap::<String, usize>::new();
     let mut kept = 0;
     for g in &groups {
-        match gf.exclusion(g) {
+        match gf.exclusion(&g.info()) {
             Some(r) => *reasons.entry(r).or_default() += 1,
             None => {
                 assert!(g.sims.iter().all(|s| s.status == "ok"));
@@ -232,8 +237,8 @@ fn splits_are_disjoint_and_reproducible() {
     let build = |sims: Vec<SimRow>, seed: u64| {
         let groups = group_sims(sims).unwrap();
         let cfg = Config { seed, ..Config::default() };
-        let gf = Graphify::new(objects.clone(), grasps.clone(), &groups, cfg).unwrap();
-        let rows: Vec<_> = groups.into_iter().filter(|g| gf.exclusion(g).is_none()).map(|g| gf.row(g).unwrap()).collect();
+        let gf = Graphify::new(objects.clone(), grasps.clone(), &infos(&groups), cfg).unwrap();
+        let rows: Vec<_> = groups.into_iter().filter(|g| gf.exclusion(&g.info()).is_none()).map(|g| gf.row(g).unwrap()).collect();
         (gf.splits.clone(), rows)
     };
     let (splits, rows) = build(sims.clone(), 11);
@@ -271,9 +276,35 @@ fn test_objects_override_and_unknown_ids_are_errors() {
     let (objects, grasps, sims) = dataset(3);
     let groups = group_sims(sims).unwrap();
     let cfg = Config { test_objects: Some(vec!["b1".into()]), ..Config::default() };
-    let gf = Graphify::new(objects.clone(), grasps.clone(), &groups, cfg).unwrap();
+    let gf = Graphify::new(objects.clone(), grasps.clone(), &infos(&groups), cfg).unwrap();
     assert_eq!(gf.splits.test_objects.iter().collect::<Vec<_>>(), vec!["b1"]);
     let cfg = Config { test_objects: Some(vec!["nope".into()]), ..Config::default() };
-    let e = Graphify::new(objects, grasps, &groups, cfg).unwrap_err();
+    let e = Graphify::new(objects, grasps, &infos(&groups), cfg).unwrap_err();
     assert_eq!(e.to_string(), "test object 'nope' is not in objects");
+}
+
+#[test]
+fn the_key_pass_and_the_streamed_pass_agree_with_grouping_in_memory() {
+    let (_, _, sims) = dataset(4);
+    let sims = shuffled(sims);
+    let groups = group_sims(sims.clone()).unwrap();
+    let keys = sims.iter().map(|s| SimKey {
+        object_id: s.object_id.clone(),
+        grasp_id: s.grasp_id,
+        youngs_modulus: s.youngs_modulus,
+        poisson_ratio: s.poisson_ratio,
+        substep: s.substep,
+        status: s.status.clone(),
+    });
+    let planned = summarize(keys).unwrap();
+    assert_eq!(planned, infos(&groups));
+    assert!(planned.iter().filter(|g| g.unstable.as_deref() == Some("slip")).count() == 8);
+    // stream rows interleaved across groups: every wanted group comes out whole, others never
+    let wanted: Vec<GroupInfo> = planned.iter().filter(|g| g.unstable.is_none()).cloned().collect();
+    let mut asm = Assembler::new(&wanted);
+    let mut out: Vec<SimGroup> = sims.into_iter().filter_map(|r| asm.push(r)).collect();
+    assert_eq!(asm.incomplete(), 0);
+    out.sort_by(|a, b| (&a.object_id, a.grasp_id, a.youngs_modulus.to_bits()).cmp(&(&b.object_id, b.grasp_id, b.youngs_modulus.to_bits())));
+    let expect: Vec<SimGroup> = groups.into_iter().filter(|g| g.unstable_status().is_none()).collect();
+    assert_eq!(out, expect);
 }

@@ -15,6 +15,7 @@ pub mod grasps;
 pub mod metrics;
 pub mod objects;
 pub mod preds;
+pub mod refined;
 pub mod sims;
 
 use std::fmt;
@@ -136,7 +137,7 @@ pub(crate) fn col(name: &'static str, data_type: DataType, unit: &'static str, d
 
 /// Every table of the pipeline, in pipeline order (used to generate `schemas/`).
 pub fn all_tables() -> Vec<TableSpec> {
-    vec![objects::spec(), grasps::spec(), sims::spec(), graphs::spec(), preds::spec(), metrics::spec()]
+    vec![objects::spec(), grasps::spec(), sims::spec(), graphs::spec(), preds::spec(), metrics::spec(), refined::spec()]
 }
 
 /// Markdown documentation of one table, as written to `schemas/<table>.md`.
