@@ -3,6 +3,8 @@
 //! the seeded stream of each (family, index), so ids (which print millimetres) say exactly what
 //! each object is and a family does not depend on which other families are requested.
 
+use std::f64::consts::PI;
+
 use defgrasp_core::rng::{RngExt, stream};
 
 use crate::shape::Shape;
@@ -19,6 +21,16 @@ pub fn family(name: &str, per_family: usize, seed: u64) -> Option<Vec<Shape>> {
         return None;
     }
     Some((0..per_family).map(|i| instance(name, i, seed)).collect())
+}
+
+/// The thinnest wall (whole mm, from `want` up to `limit`) that a 1000-vertex lattice resolves
+/// with two cells across it, so tubes and cups mesh near the default size.
+fn resolvable_wall(want: f64, limit: f64, volume: impl Fn(f64) -> f64) -> f64 {
+    let mut t = (want * 1e3).round() * 1e-3;
+    while t < limit && t < 2.0 * (2.6 * volume(t) / 1000.0).cbrt() {
+        t += 1e-3;
+    }
+    (t * 1e3).round() * 1e-3
 }
 
 /// Instance `i` of family `name`.
@@ -45,9 +57,10 @@ fn instance(name: &str, i: usize, seed: u64) -> Shape {
             }
         }
         "annulus" => {
-            let outer = mm(20, 39);
-            let wall = (outer * 1e3 * (0.4 + 0.2 * mm(0, 1000))).round() * 1e-3;
-            Shape::Annulus { outer, inner: outer - wall, height: mm(30, 100) }
+            let (outer, height) = (mm(20, 39), mm(30, 100));
+            let frac = 0.4 + 0.2 * mm(0, 1000);
+            let wall = resolvable_wall(outer * frac, outer * 0.7, |t| PI * (outer * outer - (outer - t).powi(2)) * height);
+            Shape::Annulus { outer, inner: outer - wall, height }
         }
         "prism" => {
             let sides = 3 + (i as u32 % 6);
@@ -56,9 +69,10 @@ fn instance(name: &str, i: usize, seed: u64) -> Shape {
             Shape::Prism { sides, radius, height, fillet }
         }
         "cup" => {
-            let radius = mm(25, 39);
-            let wall = (radius * 1e3 * (0.3 + 0.1 * mm(0, 1000))).round() * 1e-3;
-            Shape::Cup { radius, height: mm(40, 110), wall }
+            let (radius, height) = (mm(25, 39), mm(40, 110));
+            let frac = 0.3 + 0.1 * mm(0, 1000);
+            let wall = resolvable_wall(radius * frac, radius * 0.6, |t| PI * radius * radius * height - PI * (radius - t).powi(2) * (height - t));
+            Shape::Cup { radius, height, wall }
         }
         _ => unreachable!("checked by family()"),
     }
@@ -84,5 +98,21 @@ mod tests {
             }
         }
         assert!(family("teapot", 1, 0).is_none());
+    }
+}
+
+#[cfg(test)]
+mod determinism_tests {
+    use super::*;
+    use crate::{MeshOptions, mesh_shape};
+
+    #[test]
+    fn same_seed_same_meshes() {
+        let opts = MeshOptions { target_vertices: 400, edge_length: None };
+        for name in FAMILIES {
+            let a: Vec<_> = family(name, 2, 11).unwrap().iter().map(|s| mesh_shape(s, &opts).unwrap()).collect();
+            let b: Vec<_> = family(name, 2, 11).unwrap().iter().map(|s| mesh_shape(s, &opts).unwrap()).collect();
+            assert_eq!(a, b, "{name}");
+        }
     }
 }

@@ -6,7 +6,16 @@
 //! - [`mesh_shape`]: isosurface stuffing on a body-centred cubic lattice (Labelle & Shewchuk
 //!   2007), lattice-aligned for planar faces, with crease snapping and guarded smoothing, giving an
 //!   `objects` row with its quality report (dihedral angles, volume error, Hausdorff distance);
+//! - [`family`]: the seeded default families (`meshgen family`);
+//! - [`import`]: OBJ/STL/PLY reading, welding, orientation repair, fast generalized winding
+//!   number inside test, [`mesh_file`];
+//! - [`export`]: VTU (with extra point fields, [`write_vtu`]) and Gmsh MSH 2.2;
+//! - [`sample_surface`]: area-uniform points on an object's boundary (Chamfer distances);
 //! - [`quality`]: volumes, dihedral angles, boundary extraction, manifold checks.
+//!
+//! Boundary vertices on curved patches sit about half a chord sagitta outside the true surface
+//! (so the mesh volume matches the analytic one); vertices on planar faces and creases lie on
+//! them exactly.
 //!
 //! ```
 //! use defgrasp_geom::{mesh_shape, MeshOptions, Shape};
@@ -17,11 +26,17 @@
 //! It does not mesh with grading (uniform lattices only) and does not repair self-intersecting
 //! input beyond what the winding-number inside test tolerates.
 
+pub mod export;
 pub mod family;
+pub mod import;
 pub mod mesher;
 pub mod quality;
+pub mod sample;
 pub mod shape;
 pub mod stuffing;
 
+pub use export::{PointField, write_msh, write_vtu};
+pub use import::{mesh_file, mesh_surface, read_surface};
 pub use mesher::{MeshError, MeshOptions, mesh_shape};
+pub use sample::sample_surface;
 pub use shape::{Crease, Shape};

@@ -63,6 +63,9 @@ pub(crate) struct Domain<'a> {
     pub min_wall: Option<f64>,
     /// Expected Euler characteristic of the boundary, when known.
     pub euler: Option<i64>,
+    /// Offset curved-surface vertices outward so the mesh volume matches `volume` (needs a
+    /// signed `f`).
+    pub match_volume: bool,
 }
 
 /// A finished mesh with its quality report, in the domain's frame (not yet centred).
@@ -102,6 +105,7 @@ pub fn mesh_shape(shape: &Shape, opts: &MeshOptions) -> Result<ObjectRow, MeshEr
         volume: shape.volume(),
         min_wall: shape.min_wall(),
         euler: Some(shape.euler_characteristic()),
+        match_volume: true,
     };
     let b = mesh_domain(&dom, opts)?;
     Ok(into_row(b, shape.id(), shape.category().into(), shape.params_json()))
@@ -139,8 +143,20 @@ pub(crate) fn into_row(b: Built, object_id: String, category: String, params: St
 }
 
 const MARGIN: usize = 2;
+/// Boundary vertices within this many edge lengths of a crease may snap onto it ...
+const SNAP_RADIUS: f64 = 1.0;
+/// Lattice cells across the thinnest wall (coarser lattices can perforate it).
+const WALL_CELLS: f64 = 1.6;
+/// ... unless an earlier snapped vertex lies within this many edge lengths of the target.
+const SNAP_SPACING: f64 = 0.45;
 
 fn lattice_for(dom: &Domain, h: [f64; 3]) -> Lattice {
+    lattice_shifted(dom, h, 0.0)
+}
+
+/// [`lattice_for`] with unaligned axes shifted by `shift` cells off centre (a second knob on the
+/// vertex count: symmetric shapes on a centred lattice gain vertices in whole symmetric shells).
+fn lattice_shifted(dom: &Domain, h: [f64; 3], shift: f64) -> Lattice {
     let mut origin = [0.0; 3];
     let mut hh = [0.0; 3];
     let mut n = [0usize; 3];
@@ -150,8 +166,9 @@ fn lattice_for(dom: &Domain, h: [f64; 3]) -> Lattice {
         hh[d] = if dom.aligned[d] { len / cells as f64 } else { h[d] };
         // Unaligned axes: centre the lattice on the box so symmetric shapes mesh symmetrically.
         let slack = cells as f64 * hh[d] - len;
-        origin[d] = dom.center[d] - dom.half[d] - 0.5 * slack - MARGIN as f64 * hh[d];
-        n[d] = cells + 2 * MARGIN;
+        let extra = if dom.aligned[d] || shift == 0.0 { 0 } else { 1 };
+        origin[d] = dom.center[d] - dom.half[d] - 0.5 * slack - (MARGIN as f64 + if extra > 0 { shift } else { 0.0 }) * hh[d];
+        n[d] = cells + 2 * MARGIN + extra;
     }
     Lattice { origin, h: hh, n }
 }
@@ -160,16 +177,9 @@ fn scale(dom: &Domain) -> f64 {
     dom.half.iter().copied().fold(0.0, f64::max)
 }
 
-/// Vertices a stuffing of `lat` would keep.
+/// Vertices a stuffing of `lat` would keep (about).
 fn count_vertices(dom: &Domain, lat: &Lattice) -> usize {
-    let s = stuff(dom.f, lat, 1e-12 * scale(dom));
-    let mut used = vec![false; s.vertices.len()];
-    for t in &s.tets {
-        for &v in t {
-            used[v as usize] = true;
-        }
-    }
-    used.iter().filter(|&&u| u).count()
+    crate::stuffing::count_vertices(dom.f, lat, 1e-12 * scale(dom))
 }
 
 /// Lattice spacing meeting the vertex target (or the requested edge length).
@@ -185,7 +195,7 @@ fn choose_lattice(dom: &Domain, opts: &MeshOptions) -> Result<Lattice, MeshError
         return Err(MeshError::InvalidOptions(format!("target of {target} vertices is too small (at least 20)")));
     }
     let t = target as f64;
-    let mut h = (2.0 * dom.volume / t).cbrt();
+    let h = (2.0 * dom.volume / t).cbrt();
     if dom.aligned.iter().all(|&a| a) {
         // Every axis aligned (cuboid): the count is a known function of the cell counts, so pick
         // the most isotropic cell counts whose count is within 4 % of the target.
@@ -212,28 +222,75 @@ fn choose_lattice(dom: &Domain, opts: &MeshOptions) -> Result<Lattice, MeshError
         let n = best.unwrap().1;
         return Ok(lattice_for(dom, [0, 1, 2].map(|d| len[d] / n[d] as f64)));
     }
-    // Secant iteration on log N(h) ≈ a − 3 log h.
+    // Secant iteration on log N(h) ≈ a − 3 log h over the unaligned spacing, with the cell
+    // counts of aligned axes held fixed (they make N jump); up to three such counts are tried.
+    let h0 = h;
+    let len = dom.half.map(|b| 2.0 * b);
     let mut best: Option<(f64, Lattice)> = None;
-    let mut prev: Option<(f64, f64)> = None;
-    for _ in 0..10 {
-        let lat = lattice_for(dom, [h; 3]);
-        let n = count_vertices(dom, &lat) as f64;
-        let err = (n - t).abs() / t;
-        if best.as_ref().is_none_or(|(e, _)| err < *e) {
-            best = Some((err, lat));
+    for shift in [0i64, -1, 1] {
+        let cells = len.map(|l| ((l / h0).round() as i64 + shift).max(1) as f64);
+        let fixed_h = |d: usize| len[d] / cells[d];
+        let haligned = (0..3).filter(|&d| dom.aligned[d]).map(fixed_h).fold(f64::NAN, f64::max);
+        let mut h = if haligned.is_nan() { h0 } else { haligned };
+        let mut prev: Option<(f64, f64)> = None;
+        let (mut lo_h, mut hi_h) = (0.0f64, f64::INFINITY);
+        for _ in 0..8 {
+            if !haligned.is_nan() {
+                h = h.clamp(0.75 * haligned, 1.33 * haligned);
+            }
+            let lat = lattice_for(dom, [0, 1, 2].map(|d| if dom.aligned[d] { fixed_h(d) } else { h }));
+            let n = count_vertices(dom, &lat) as f64;
+            let err = (n - t).abs() / t;
+            if best.as_ref().is_none_or(|(e, _)| err < *e) {
+                best = Some((err, lat));
+            }
+            if err < 0.03 {
+                break;
+            }
+            let slope = match prev {
+                Some((ph, pn)) if (h.ln() - ph.ln()).abs() > 1e-9 => {
+                    let s = (n.ln() - pn.ln()) / (h.ln() - ph.ln());
+                    if s < -0.5 && s > -6.0 { s } else { -2.0 }
+                }
+                _ => -2.0,
+            };
+            // Keep a bracket [h giving too many, h giving too few] and bisect when the secant
+            // step leaves it (N(h) is a step function at small cell counts).
+            if n > t {
+                lo_h = lo_h.max(h);
+            } else {
+                hi_h = hi_h.min(h);
+            }
+            let mut hn = h * ((t.ln() - n.ln()) / slope).exp().clamp(0.7, 1.4);
+            if hi_h.is_finite() && lo_h > 0.0 && !(hn > lo_h && hn < hi_h) {
+                hn = 0.5 * (lo_h + hi_h);
+            }
+            if (hn - h).abs() < 1e-6 * h {
+                break;
+            }
+            prev = Some((h, n));
+            h = hn;
         }
-        if err < 0.02 {
+        if best.as_ref().is_some_and(|(e, _)| *e < 0.04) || haligned.is_nan() {
             break;
         }
-        let slope = match prev {
-            Some((ph, pn)) if (h.ln() - ph.ln()).abs() > 1e-9 => {
-                let s = (n.ln() - pn.ln()) / (h.ln() - ph.ln());
-                if s < -1.0 && s > -6.0 { s } else { -3.0 }
+    }
+    // Still off: the count jumps over the target; try shifted lattices near the best spacing.
+    if best.as_ref().is_some_and(|(e, _)| *e >= 0.04) {
+        let base = best.as_ref().unwrap().1;
+        for shift in [0.25, 0.5, 0.125, 0.375] {
+            for f in [1.0, 0.98, 1.02, 0.96, 1.04] {
+                let hs = [0, 1, 2].map(|d| if dom.aligned[d] { base.h[d] } else { base.h[d] * f });
+                let lat = lattice_shifted(dom, hs, shift);
+                let err = (count_vertices(dom, &lat) as f64 - t).abs() / t;
+                if err < best.as_ref().unwrap().0 {
+                    best = Some((err, lat));
+                }
             }
-            _ => -3.0,
-        };
-        prev = Some((h, n));
-        h *= ((t.ln() - n.ln()) / slope).exp().clamp(0.7, 1.4);
+            if best.as_ref().unwrap().0 < 0.04 {
+                break;
+            }
+        }
     }
     Ok(best.unwrap().1)
 }
@@ -244,8 +301,13 @@ pub(crate) fn mesh_domain(dom: &Domain, opts: &MeshOptions) -> Result<Built, Mes
     let hmax = lat.h.iter().copied().fold(0.0, f64::max);
     // Thin walls: refine until the wall is resolved (about two lattice cells across).
     if let Some(t) = dom.min_wall {
-        let need = t / 2.0;
+        let need = t / WALL_CELLS;
         if hmax > need {
+            // Refine automatically, unless that multiplies the requested size beyond reason.
+            let estimate = 2.6 * dom.volume / need.powi(3);
+            if opts.edge_length.is_none() && estimate > 8.0 * opts.target_vertices as f64 {
+                return Err(MeshError::WallsNotResolved { wall: t, h: hmax, needed: need });
+            }
             lat = lattice_for(dom, [need; 3]);
         }
     }
@@ -315,8 +377,39 @@ fn build(dom: &Domain, lat: &Lattice) -> Result<Built, MeshError> {
     }
     let adj = vertex_tets(vertices.len(), &tets);
     let mut fixed = vec![false; vertices.len()];
-    snap_creases(dom, &mut vertices, &tets, &adj, &is_surface, &mut fixed, h, l);
     smooth(dom, &mut vertices, &tets, &faces, &adj, &is_surface, &fixed);
+    let before_snap = vertices.clone();
+    let on_crease = fixed.clone();
+    snap_creases(dom, &mut vertices, &tets, &adj, &faces, &is_surface, &mut fixed, h, l);
+    smooth(dom, &mut vertices, &tets, &faces, &adj, &is_surface, &fixed);
+    // Where a snap left a tet outside the angle targets, undo the snaps of its vertices.
+    let mut undone = false;
+    for t in &tets {
+        let (lo, hi) = tet_dihedral_range(t.map(|v| vertices[v as usize]));
+        if lo >= 10.0 && hi <= 165.0 {
+            continue;
+        }
+        for &v in t {
+            let v = v as usize;
+            if fixed[v] && !on_crease[v] {
+                let q0 = badness(star_quality(v, &vertices, &tets, &adj));
+                let snapped = vertices[v];
+                vertices[v] = before_snap[v];
+                if badness(star_quality(v, &vertices, &tets, &adj)) > q0 {
+                    fixed[v] = false;
+                    undone = true;
+                } else {
+                    vertices[v] = snapped;
+                }
+            }
+        }
+    }
+    if undone {
+        smooth(dom, &mut vertices, &tets, &faces, &adj, &is_surface, &fixed);
+    }
+    if dom.match_volume {
+        match_volume(dom, &mut vertices, &tets, &faces, &adj, &fixed);
+    }
 
     // Checks: positive tets, one component, closed outward manifold of the expected genus.
     let vol_min = tets.iter().map(|t| quality::tet_volume_of(&vertices, t)).fold(f64::INFINITY, f64::min);
@@ -330,10 +423,10 @@ fn build(dom: &Domain, lat: &Lattice) -> Result<Built, MeshError> {
     if !check.is_closed_manifold() {
         return Err(MeshError::Topology(format!("boundary is not a closed 2-manifold: {check:?}")));
     }
-    if let Some(e) = dom.euler {
-        if check.euler != e {
-            return Err(MeshError::Topology(format!("boundary has Euler characteristic {} instead of {e} (perforated wall?)", check.euler)));
-        }
+    if let Some(e) = dom.euler
+        && check.euler != e
+    {
+        return Err(MeshError::Topology(format!("boundary has Euler characteristic {} instead of {e} (perforated wall?)", check.euler)));
     }
     let volume = mesh_volume(&vertices, &tets);
     let (min_dihedral, max_dihedral) = dihedral_range(&vertices, &tets);
@@ -366,8 +459,8 @@ fn star_quality(v: usize, pos: &[[f64; 3]], tets: &[[u32; 4]], adj: &[Vec<u32>])
 }
 
 fn badness(q: (f64, f64, f64)) -> f64 {
-    // Distance from the angle targets, in degrees (lower is better).
-    if q.2 <= 0.0 { f64::INFINITY } else { (180.0 - q.1).min(q.0) }
+    // Worst angle margin in degrees (higher is better); inverted is worst of all.
+    if q.2 <= 0.0 { f64::NEG_INFINITY } else { (180.0 - q.1).min(q.0) }
 }
 
 /// Moves boundary vertices near a sharp crease onto it, keeping every tet's quality acceptable.
@@ -377,6 +470,7 @@ fn snap_creases(
     pos: &mut [[f64; 3]],
     tets: &[[u32; 4]],
     adj: &[Vec<u32>],
+    faces: &[[u32; 3]],
     is_surface: &[bool],
     fixed: &mut [bool],
     h: f64,
@@ -385,9 +479,47 @@ fn snap_creases(
     if dom.creases.is_empty() {
         return;
     }
+    // Corners (crease segment ends) first, each onto its nearest boundary vertex, then the
+    // creases themselves.
+    let mut corners: Vec<[f64; 3]> = Vec::new();
+    for c in &dom.creases {
+        if let Crease::Segment { a, b } = *c {
+            for p in [a, b] {
+                if !corners.iter().any(|q| quality::norm(quality::sub(*q, p)) < 1e-12 * l) {
+                    corners.push(p);
+                }
+            }
+        }
+    }
+    for &cp in &corners {
+        let mut near: Vec<(f64, usize)> = (0..pos.len())
+            .filter(|&v| is_surface[v])
+            .map(|v| (quality::norm(quality::sub(cp, pos[v])), v))
+            .filter(|&(d, _)| d < 1.2 * h)
+            .collect();
+        near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        for (d, v) in near {
+            if fixed[v] && d > 1e-9 * l {
+                continue;
+            }
+            if d <= 1e-9 * l {
+                fixed[v] = true;
+                break;
+            }
+            let old = pos[v];
+            let q0 = star_quality(v, pos, tets, adj);
+            pos[v] = cp;
+            let q1 = star_quality(v, pos, tets, adj);
+            if q1.2 > 1e-9 * h.powi(3) && q1.0 >= q0.0.min(6.0) {
+                fixed[v] = true;
+                break;
+            }
+            pos[v] = old;
+        }
+    }
     let mut cand: Vec<(f64, usize, [f64; 3])> = Vec::new();
     for v in 0..pos.len() {
-        if !is_surface[v] {
+        if !is_surface[v] || fixed[v] {
             continue;
         }
         let mut best: Option<(f64, [f64; 3])> = None;
@@ -401,7 +533,7 @@ fn snap_creases(
         if let Some((d, cp)) = best {
             if d <= 1e-9 * l {
                 fixed[v] = true;
-            } else if d < 0.55 * h {
+            } else if d < SNAP_RADIUS * h {
                 cand.push((d, v, cp));
             }
         }
@@ -409,18 +541,70 @@ fn snap_creases(
     cand.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
     let mut snapped: Vec<[f64; 3]> = pos.iter().enumerate().filter(|(v, _)| fixed[*v]).map(|(_, p)| *p).collect();
     for (_, v, cp) in cand {
-        if snapped.iter().any(|s| quality::norm(quality::sub(*s, cp)) < 0.4 * h) {
+        if snapped.iter().any(|s| quality::norm(quality::sub(*s, cp)) < SNAP_SPACING * h) {
             continue;
         }
         let old = pos[v];
         let q0 = star_quality(v, pos, tets, adj);
         pos[v] = cp;
         let q1 = star_quality(v, pos, tets, adj);
-        if q1.2 > 1e-9 * h.powi(3) && q1.0 >= q0.0.min(9.0) && q1.1 <= q0.1.max(168.0) {
+        if q1.2 > 1e-9 * h.powi(3) && q1.0 >= q0.0.min(7.0) && q1.1 <= q0.1.max(170.0) {
             fixed[v] = true;
             snapped.push(cp);
         } else {
             pos[v] = old;
+        }
+    }
+    // Gaps: crease points farther than 0.1 h from every boundary edge whose two ends are both
+    // on creases get the nearest free boundary vertex moved onto them (same guard, looser).
+    let seg_dist = |p: [f64; 3], a: [f64; 3], b: [f64; 3]| {
+        let d = quality::sub(b, a);
+        let t = (quality::dot(quality::sub(p, a), d) / quality::dot(d, d)).clamp(0.0, 1.0);
+        quality::norm(quality::sub(p, [a[0] + t * d[0], a[1] + t * d[1], a[2] + t * d[2]]))
+    };
+    for c in &dom.creases {
+        let fine = c.samples(0.1 * h);
+        for sp in c.samples(0.25 * h) {
+            let covered = faces.iter().any(|f| {
+                (0..3).any(|k| {
+                    let (a, b) = (f[k] as usize, f[(k + 1) % 3] as usize);
+                    fixed[a] && fixed[b] && seg_dist(sp, pos[a], pos[b]) < 0.1 * h
+                })
+            });
+            if covered {
+                continue;
+            }
+            let mut near: Vec<(f64, usize)> = (0..pos.len())
+                .filter(|&v| is_surface[v] && !fixed[v])
+                .map(|v| (quality::norm(quality::sub(sp, pos[v])), v))
+                .filter(|&(d, _)| d < 1.2 * h)
+                .collect();
+            near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            // Any crease point within 0.3 h of the gap will do; take the best-shaped move.
+            let targets: Vec<[f64; 3]> = fine.iter().copied().filter(|q| quality::norm(quality::sub(*q, sp)) < 0.3 * h).collect();
+            let mut done = false;
+            for (_, v) in near.into_iter().take(8) {
+                let old = pos[v];
+                let q0 = star_quality(v, pos, tets, adj);
+                let mut best: Option<(f64, [f64; 3])> = None;
+                for &tp in &targets {
+                    pos[v] = tp;
+                    let q1 = star_quality(v, pos, tets, adj);
+                    if q1.2 > 1e-9 * h.powi(3) && q1.0 >= q0.0.min(5.0) && q1.1 <= q0.1.max(172.0) && best.is_none_or(|(b, _)| badness(q1) > b) {
+                        best = Some((badness(q1), tp));
+                    }
+                }
+                pos[v] = old;
+                if let Some((_, tp)) = best {
+                    pos[v] = tp;
+                    fixed[v] = true;
+                    snapped.push(tp);
+                    done = true;
+                }
+                if done {
+                    break;
+                }
+            }
         }
     }
 }
@@ -464,8 +648,18 @@ fn smooth(
     }
     for _pass in 0..8 {
         let mut moved = 0;
+        // Only vertices of tets outside 15°..160° are worth a look.
+        let mut todo = vec![false; nv];
+        for t in tets {
+            let (lo, hi) = tet_dihedral_range(t.map(|w| pos[w as usize]));
+            if lo < 15.0 || hi > 160.0 {
+                for &w in t {
+                    todo[w as usize] = true;
+                }
+            }
+        }
         for v in 0..nv {
-            if fixed[v] {
+            if fixed[v] || !todo[v] {
                 continue;
             }
             let q0 = star_quality(v, pos, tets, adj);
@@ -485,14 +679,22 @@ fn smooth(
             let c = c.map(|x| x / list.len() as f64);
             let old = pos[v];
             let mut best = (badness(q0), old);
-            for step in [1.0, 0.5, 0.25] {
-                let mut p = [0, 1, 2].map(|d| old[d] + step * (c[d] - old[d]));
-                if is_surface[v] {
-                    p = (dom.project)(p);
+            let reach = list.iter().map(|&w| quality::norm(quality::sub(pos[w as usize], old))).fold(0.0, f64::max);
+            let mut trials: Vec<[f64; 3]> = [1.0, 0.5, 0.25].iter().map(|&t| [0, 1, 2].map(|d| old[d] + t * (c[d] - old[d]))).collect();
+            for step in [0.1] {
+                for d in 0..3 {
+                    for sgn in [-1.0, 1.0] {
+                        let mut p = old;
+                        p[d] += sgn * step * reach;
+                        trials.push(p);
+                    }
                 }
+            }
+            for p in trials {
+                let p = if is_surface[v] { (dom.project)(p) } else { p };
                 pos[v] = p;
                 let b = badness(star_quality(v, pos, tets, adj));
-                if b > best.0 + 1e-9 {
+                if b > best.0 + 0.01 {
                     best = (b, p);
                 }
             }
@@ -507,18 +709,86 @@ fn smooth(
     }
 }
 
+/// Chords of a convex curved surface cut inside it, so a mesh with every boundary vertex on the
+/// surface loses volume (about (e/R)²/4 for edge e and curvature radius R: 1–2 % at 1000
+/// vertices). Each boundary vertex off the creases moves outward along the surface normal by
+/// c × (the smallest depth below the surface of its incident triangles' centroids), c chosen so
+/// the volume matches; planar patches (depth 0) do not move. The vertices end up about half a
+/// chord sagitta outside the surface, which also halves the Hausdorff distance.
+fn match_volume(dom: &Domain, pos: &mut [[f64; 3]], tets: &[[u32; 4]], faces: &[[u32; 3]], adj: &[Vec<u32>], fixed: &[bool]) {
+    let nv = pos.len();
+    let l = scale(dom);
+    for _round in 0..2 {
+        let eps = 1e-7 * l;
+        let grad = |p: [f64; 3]| {
+            let g = [0, 1, 2].map(|d| {
+                let (mut a, mut b) = (p, p);
+                a[d] += eps;
+                b[d] -= eps;
+                (dom.f.value(a) - dom.f.value(b)) / (2.0 * eps)
+            });
+            let n = quality::norm(g);
+            if n > 1e-12 { g.map(|x| x / n) } else { [0.0; 3] }
+        };
+        let normals: Vec<[f64; 3]> = (0..nv).map(|v| if fixed[v] { [0.0; 3] } else { grad(pos[v]) }).collect();
+        // Depth per vertex: mean centroid depth of the incident faces that face the same way as
+        // the surface at the vertex (faces across a crease or chamfer do not count).
+        let mut dsum = vec![0.0; nv];
+        let mut dcnt = vec![0usize; nv];
+        let mut depth = vec![f64::INFINITY; nv];
+        let mut area = vec![0.0; nv];
+        for f in faces {
+            let p = f.map(|v| pos[v as usize]);
+            let c = [0, 1, 2].map(|d| (p[0][d] + p[1][d] + p[2][d]) / 3.0);
+            let dep = (-dom.f.value(c)).max(0.0);
+            let nrm = quality::cross(quality::sub(p[1], p[0]), quality::sub(p[2], p[0]));
+            let a = 0.5 * quality::norm(nrm);
+            for &v in f {
+                let v = v as usize;
+                area[v] += a / 3.0;
+                if quality::dot(nrm, normals[v]) > 0.82 * 2.0 * a {
+                    dsum[v] += dep;
+                    dcnt[v] += 1;
+                }
+            }
+        }
+        for v in 0..nv {
+            if area[v] > 0.0 {
+                depth[v] = if dcnt[v] > 0 { dsum[v] / dcnt[v] as f64 } else { 0.0 };
+            }
+        }
+        let deficit = dom.volume - mesh_volume(pos, tets);
+        let rate: f64 = (0..nv).filter(|&v| depth[v].is_finite() && !fixed[v]).map(|v| depth[v] * area[v]).sum();
+        if rate <= 0.0 || deficit.abs() < 1e-6 * dom.volume {
+            return;
+        }
+        let c = (deficit / rate).clamp(-3.0, 3.0);
+        for v in 0..nv {
+            if !depth[v].is_finite() || fixed[v] || depth[v] == 0.0 {
+                continue;
+            }
+            let p = pos[v];
+            let g = normals[v];
+            let gn = 1.0;
+            let step = c * depth[v] / gn;
+            let q0 = star_quality(v, pos, tets, adj);
+            pos[v] = [0, 1, 2].map(|d| p[d] + step * g[d]);
+            let q1 = star_quality(v, pos, tets, adj);
+            if q1.2 <= 0.0 || q1.0 < q0.0.min(12.0) || q1.1 > q0.1.max(160.0) {
+                pos[v] = p;
+            }
+        }
+    }
+}
+
 /// Two-sided Hausdorff distance between the mesh boundary and the true surface, sampled at the
-/// boundary vertices, edge midpoints and face centroids (mesh → surface) and at their projections
+/// boundary vertices and face centroids (mesh → surface) and at their projections
 /// onto the surface plus points along the creases (surface → mesh).
 fn hausdorff(dom: &Domain, pos: &[[f64; 3]], faces: &[[u32; 3]], h: f64) -> f64 {
     let mut samples: Vec<[f64; 3]> = Vec::with_capacity(faces.len() * 4);
     for f in faces {
         let p = f.map(|v| pos[v as usize]);
         samples.push(p[0]);
-        for k in 0..3 {
-            let (a, b) = (p[k], p[(k + 1) % 3]);
-            samples.push([0, 1, 2].map(|d| 0.5 * (a[d] + b[d])));
-        }
         samples.push([0, 1, 2].map(|d| (p[0][d] + p[1][d] + p[2][d]) / 3.0));
     }
     use rayon::prelude::*;
@@ -558,6 +828,7 @@ mod tests {
             volume: shape.volume(),
             min_wall: None,
             euler: Some(2),
+            match_volume: true,
         };
         let lat = lattice_for(&dom, [0.05 / 7.0, 0.04 / 6.0, 0.03 / 5.0]);
         let (a, b, c) = (7, 6, 5);

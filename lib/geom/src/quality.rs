@@ -1,7 +1,36 @@
 //! Tet-mesh measures: volumes, dihedral angles, boundary extraction, connectivity and the
 //! closed-manifold check.
 
-use std::collections::HashMap;
+use std::collections::HashMap as StdHashMap;
+use std::hash::{BuildHasherDefault, Hasher};
+
+/// Multiply-rotate hasher for small integer keys (vertex ids): the default SipHash dominated
+/// the mesher's face and edge maps.
+#[derive(Default, Clone, Copy)]
+pub struct IdHasher(u64);
+
+impl Hasher for IdHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(b as u64);
+        }
+    }
+    fn write_u32(&mut self, i: u32) {
+        self.write_u64(i as u64);
+    }
+    fn write_u64(&mut self, i: u64) {
+        self.0 = (self.0.rotate_left(5) ^ i).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
+    fn write_usize(&mut self, i: usize) {
+        self.write_u64(i as u64);
+    }
+}
+
+/// A hash map keyed by vertex ids.
+pub type HashMap<K, V> = StdHashMap<K, V, BuildHasherDefault<IdHasher>>;
 
 pub(crate) fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
@@ -27,16 +56,17 @@ pub fn tet_dihedral_range(p: [[f64; 3]; 4]) -> (f64, f64) {
     // between the normals of the two faces sharing it (faces opposite k and l).
     let faces = [[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]];
     let n: Vec<[f64; 3]> = faces.iter().map(|f| cross(sub(p[f[1]], p[f[0]]), sub(p[f[2]], p[f[0]]))).collect();
-    let (mut lo, mut hi) = (180.0f64, 0.0f64);
+    // The dihedral angle π − acos(c) grows with c, so two acos calls suffice.
+    let (mut clo, mut chi) = (f64::INFINITY, f64::NEG_INFINITY);
     for k in 0..4 {
         for l in k + 1..4 {
             let c = dot(n[k], n[l]) / (norm(n[k]) * norm(n[l]));
-            let ang = 180.0 - c.clamp(-1.0, 1.0).acos().to_degrees();
-            lo = lo.min(ang);
-            hi = hi.max(ang);
+            clo = clo.min(c);
+            chi = chi.max(c);
         }
     }
-    (lo, hi)
+    let ang = |c: f64| 180.0 - c.clamp(-1.0, 1.0).acos().to_degrees();
+    (ang(clo), ang(chi))
 }
 
 /// (min, max) dihedral angle over all tets (degrees).
@@ -69,7 +99,7 @@ fn face_key(f: [u32; 3]) -> [u32; 3] {
 
 /// Boundary triangles (faces in exactly one tet), outward for positively oriented tets.
 pub fn boundary_faces(tets: &[[u32; 4]]) -> Vec<[u32; 3]> {
-    let mut count: HashMap<[u32; 3], (u32, [u32; 3])> = HashMap::with_capacity(tets.len() * 3);
+    let mut count: HashMap<[u32; 3], (u32, [u32; 3])> = HashMap::with_capacity_and_hasher(tets.len() * 3, Default::default());
     for t in tets {
         for f in tet_faces(t) {
             count.entry(face_key(f)).and_modify(|e| e.0 += 1).or_insert((1, f));
@@ -90,7 +120,7 @@ pub fn tet_components(tets: &[[u32; 4]]) -> (Vec<usize>, usize) {
         }
         x
     }
-    let mut first: HashMap<[u32; 3], usize> = HashMap::with_capacity(tets.len() * 3);
+    let mut first: HashMap<[u32; 3], usize> = HashMap::with_capacity_and_hasher(tets.len() * 3, Default::default());
     for (i, t) in tets.iter().enumerate() {
         for f in tet_faces(t) {
             if let Some(&j) = first.get(&face_key(f)) {
@@ -104,11 +134,11 @@ pub fn tet_components(tets: &[[u32; 4]]) -> (Vec<usize>, usize) {
         }
     }
     let mut label = vec![usize::MAX; tets.len()];
-    let mut roots: HashMap<usize, usize> = HashMap::new();
-    for i in 0..tets.len() {
+    let mut roots: HashMap<usize, usize> = HashMap::default();
+    for (i, l) in label.iter_mut().enumerate() {
         let r = find(&mut parent, i);
         let n = roots.len();
-        label[i] = *roots.entry(r).or_insert(n);
+        *l = *roots.entry(r).or_insert(n);
     }
     let n = roots.len();
     (label, n)
@@ -135,9 +165,9 @@ impl SurfaceCheck {
 
 /// Checks that `faces` form a closed, consistently oriented 2-manifold.
 pub fn check_surface(faces: &[[u32; 3]]) -> SurfaceCheck {
-    let mut und: HashMap<(u32, u32), u32> = HashMap::new();
-    let mut dir: HashMap<(u32, u32), u32> = HashMap::new();
-    let mut verts: HashMap<u32, Vec<(u32, u32)>> = HashMap::new();
+    let mut und: HashMap<(u32, u32), u32> = HashMap::default();
+    let mut dir: HashMap<(u32, u32), u32> = HashMap::default();
+    let mut verts: HashMap<u32, Vec<(u32, u32)>> = HashMap::default();
     for f in faces {
         for e in 0..3 {
             let (a, b) = (f[e], f[(e + 1) % 3]);
@@ -156,11 +186,8 @@ pub fn check_surface(faces: &[[u32; 3]]) -> SurfaceCheck {
         let start = link[0].0;
         let mut cur = start;
         let mut steps = 0;
-        loop {
-            match next.get(&cur) {
-                Some(&n) => cur = n,
-                None => break,
-            }
+        while let Some(&n) = next.get(&cur) {
+            cur = n;
             steps += 1;
             if cur == start || steps > link.len() {
                 break;

@@ -102,7 +102,9 @@ fn polygon(n: u32, r: f64) -> Vec<[f64; 2]> {
     .collect()
 }
 
-/// Exact signed distance to a convex polygon (counter-clockwise vertices).
+/// Exact signed distance to a convex polygon (counter-clockwise vertices); the reference for
+/// [`regular_polygon_sdf`].
+#[cfg(test)]
 fn polygon_sdf(poly: &[[f64; 2]], p: [f64; 2]) -> f64 {
     let n = poly.len();
     let mut inside = f64::NEG_INFINITY;
@@ -119,6 +121,19 @@ fn polygon_sdf(poly: &[[f64; 2]], p: [f64; 2]) -> f64 {
         outside = outside.min((c[0] * c[0] + c[1] * c[1]).sqrt());
     }
     if inside <= 0.0 { inside } else { outside }
+}
+
+/// Exact signed distance to the regular polygon with `n` sides, apothem `a` and a vertex on +x:
+/// fold `p` into the sector of its nearest edge, where the edge is the vertical segment x = a,
+/// |y| ≤ a tan(π/n).
+fn regular_polygon_sdf(n: u32, a: f64, p: [f64; 2]) -> f64 {
+    let sector = 2.0 * PI / n as f64;
+    let phi = p[1].atan2(p[0]).rem_euclid(2.0 * PI);
+    let k = (phi / sector).floor();
+    let (s, c) = (-(k + 0.5) * sector).sin_cos();
+    let (x, y) = (c * p[0] - s * p[1], (s * p[0] + c * p[1]).abs());
+    let half = a * (PI / n as f64).tan();
+    if y <= half { x - a } else { ((x - a).powi(2) + (y - half).powi(2)).sqrt() }
 }
 
 fn fmt(x: f64) -> String {
@@ -278,9 +293,8 @@ impl Shape {
                 box_sdf(&[(rho - 0.5 * (outer + inner)).abs() - 0.5 * (outer - inner), p[2].abs() - 0.5 * height])
             }
             Shape::Prism { sides, radius, height, fillet: f } => {
-                let apothem = radius * (PI / sides as f64).cos();
-                let poly = polygon(sides, (apothem - f) / (PI / sides as f64).cos());
-                box_sdf(&[polygon_sdf(&poly, [p[0], p[1]]), p[2].abs() - (0.5 * height - f)]) - f
+                let apothem = radius * (PI / sides as f64).cos() - f;
+                box_sdf(&[regular_polygon_sdf(sides, apothem, [p[0], p[1]]), p[2].abs() - (0.5 * height - f)]) - f
             }
             Shape::Cup { radius, height, wall } => {
                 let outer = box_sdf(&[rho - radius, p[2].abs() - 0.5 * height]);
@@ -323,14 +337,14 @@ impl Shape {
                 }
                 v
             }
-            Shape::Cylinder { radius, height, fillet } if fillet == 0.0 => {
+            Shape::Cylinder { radius, height, fillet: 0.0 } => {
                 vec![Crease::Circle { z: 0.5 * height, r: radius }, Crease::Circle { z: -0.5 * height, r: radius }]
             }
             Shape::Annulus { outer, inner, height } => [outer, inner]
                 .iter()
                 .flat_map(|&r| [Crease::Circle { z: 0.5 * height, r }, Crease::Circle { z: -0.5 * height, r }])
                 .collect(),
-            Shape::Prism { sides, radius, height, fillet } if fillet == 0.0 => {
+            Shape::Prism { sides, radius, height, fillet: 0.0 } => {
                 let poly = polygon(sides, radius);
                 let hz = 0.5 * height;
                 let mut v = Vec::new();
@@ -379,10 +393,8 @@ impl Shape {
             }
             let g = [0, 1, 2].map(|d| {
                 let mut a = q;
-                let mut b = q;
                 a[d] += eps;
-                b[d] -= eps;
-                (self.sdf(a) - self.sdf(b)) / (2.0 * eps)
+                (self.sdf(a) - f) / eps
             });
             let g2 = g[0] * g[0] + g[1] * g[1] + g[2] * g[2];
             if g2 < 1e-20 {
@@ -441,6 +453,20 @@ mod tests {
         for s in shapes {
             let (a, m) = (s.volume(), mc_volume(&s));
             assert!((a - m).abs() / a < 0.01, "{s:?}: analytic {a} vs sampled {m}");
+        }
+    }
+
+    #[test]
+    fn regular_polygon_distance_matches_the_general_one() {
+        for n in 3..9u32 {
+            let poly = polygon(n, 0.02);
+            let a = 0.02 * (PI / n as f64).cos();
+            for i in 0..400 {
+                let t = i as f64 * 0.7;
+                let r = 0.001 + 0.04 * ((i * 37 % 101) as f64 / 101.0);
+                let p = [r * t.cos(), r * t.sin()];
+                assert!((regular_polygon_sdf(n, a, p) - polygon_sdf(&poly, p)).abs() < 1e-12, "{n} {p:?}");
+            }
         }
     }
 

@@ -7,11 +7,9 @@
 //! along the diagonal through their smallest vertex id (Dompierre et al. 1999), which keeps
 //! neighbouring stencils conforming and always admits a three-tet prism split.
 
-use std::collections::HashMap;
-
 use rayon::prelude::*;
 
-use crate::quality::tet_volume;
+use crate::quality::{HashMap, tet_volume};
 
 /// An implicit solid: negative inside, positive outside, zero on the surface.
 pub trait Implicit: Sync {
@@ -76,12 +74,14 @@ impl Lattice {
     }
 }
 
-/// Finds the crossing of `f` on the segment a→b (fa < 0 < fb or the reverse).
-fn crossing(f: &dyn Implicit, a: [f64; 3], b: [f64; 3], fa: f64, fb: f64) -> [f64; 3] {
+/// Finds the crossing of `f` on the segment a→b (fa < 0 < fb or the reverse); `precise` false
+/// settles for a few refinement steps (enough to decide warping when only counting vertices).
+fn crossing(f: &dyn Implicit, a: [f64; 3], b: [f64; 3], fa: f64, fb: f64, precise: bool) -> [f64; 3] {
     let lerp = |t: f64| [0, 1, 2].map(|d| a[d] + t * (b[d] - a[d]));
+    let iters = if precise { (22, 60) } else { (6, 2) };
     let (mut t0, mut t1, mut f0, mut f1) = (0.0, 1.0, fa, fb);
     if f.sign_only() {
-        for _ in 0..22 {
+        for _ in 0..iters.0 {
             let tm = 0.5 * (t0 + t1);
             let fm = f.value(lerp(tm));
             if (fm < 0.0) == (f0 < 0.0) {
@@ -95,7 +95,7 @@ fn crossing(f: &dyn Implicit, a: [f64; 3], b: [f64; 3], fa: f64, fb: f64) -> [f6
     }
     // Illinois regula falsi: superlinear on smooth implicits, bracketing always.
     let mut side = 0;
-    for _ in 0..60 {
+    for _ in 0..iters.1 {
         let tm = (t0 * f1 - t1 * f0) / (f1 - f0);
         let fm = f.value(lerp(tm));
         if fm == 0.0 || (t1 - t0) < 1e-13 {
@@ -134,6 +134,21 @@ struct Cut {
 /// Stuffs the solid `f` on lattice `lat`. `snap` is the magnitude below which a lattice value
 /// counts as zero (vertex on the surface).
 pub fn stuff(f: &dyn Implicit, lat: &Lattice, snap: f64) -> Stuffed {
+    stuff_with(f, lat, snap, true)
+}
+
+/// About how many vertices [`stuff`] keeps on `lat`: inside and on-surface lattice vertices plus
+/// the cut points that survive warping (crossings found approximately). Cheap: no stencils.
+pub fn count_vertices(f: &dyn Implicit, lat: &Lattice, snap: f64) -> usize {
+    stuff_impl(f, lat, snap, true, true).vertices.len()
+}
+
+/// [`stuff`] with a choice of crossing precision (`false`: approximate).
+pub fn stuff_with(f: &dyn Implicit, lat: &Lattice, snap: f64, precise: bool) -> Stuffed {
+    stuff_impl(f, lat, snap, precise, false)
+}
+
+fn stuff_impl(f: &dyn Implicit, lat: &Lattice, snap: f64, precise: bool, count_only: bool) -> Stuffed {
     let nc = lat.n_corners();
     let nlat = nc + lat.n_centres();
     let mut pos: Vec<[f64; 3]> = (0..nlat as u32).map(|i| lat.position(i)).collect();
@@ -199,7 +214,7 @@ pub fn stuff(f: &dyn Implicit, lat: &Lattice, snap: f64) -> Stuffed {
     let mut cuts: Vec<Cut> = edges
         .par_iter()
         .map(|&(u, v, black)| {
-            let p = crossing(f, pos[u as usize], pos[v as usize], val[u as usize], val[v as usize]);
+            let p = crossing(f, pos[u as usize], pos[v as usize], val[u as usize], val[v as usize], precise);
             Cut { u, v, pos: p, black, active: true }
         })
         .collect();
@@ -245,7 +260,11 @@ pub fn stuff(f: &dyn Implicit, lat: &Lattice, snap: f64) -> Stuffed {
         s = e;
     }
 
-    let mut cut_id: HashMap<(u32, u32), u32> = HashMap::with_capacity(cuts.len());
+    if count_only {
+        let n = val.iter().filter(|&&x| x <= 0.0).count() + cuts.iter().filter(|c| c.active).count();
+        return Stuffed { vertices: vec![[0.0; 3]; n], ..Default::default() };
+    }
+    let mut cut_id: HashMap<(u32, u32), u32> = HashMap::with_capacity_and_hasher(cuts.len(), Default::default());
     for c in cuts.iter().filter(|c| c.active) {
         cut_id.insert((c.u, c.v), pos.len() as u32);
         pos.push(c.pos);
