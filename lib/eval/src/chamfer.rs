@@ -13,6 +13,8 @@
 //! [`sampling_floor`] measures it for one object so a table can state it.
 //! Nearest neighbours come from the exact k-d tree in [`crate::kdtree`].
 
+use std::collections::BTreeMap;
+
 use defgrasp_core::rng::{RngExt, StreamRng, stream};
 use defgrasp_core::schema::objects::ObjectRow;
 use rayon::prelude::*;
@@ -109,7 +111,7 @@ pub fn sample_surface(vertices: &[[f64; 3]], faces: &[[u32; 3]], n: usize, origi
         total += triangle_area(a, b, c);
         cum.push(total);
     }
-    if !(total > 0.0) {
+    if total.is_nan() || total <= 0.0 {
         return Vec::new();
     }
     (0..n)
@@ -160,6 +162,32 @@ pub fn nearest_object<'a>(test: &Cloud, train: &'a [Cloud]) -> Option<(&'a str, 
         .filter(|c| !c.points.is_empty())
         .map(|c| (c.object_id.as_str(), if c.object_id == test.object_id { 0.0 } else { test.chamfer(c).sum() }))
         .min_by(|a, b| a.1.total_cmp(&b.1))
+}
+
+/// A test object's nearest training object by Chamfer distance.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NearestTrain {
+    pub nearest: String,
+    /// d_C to `nearest`, m (0 when the test object is itself a training object).
+    pub d_c: f64,
+    /// [`sampling_floor`] of the test object, m.
+    pub floor: f64,
+}
+
+/// d_C of every test object against the training objects, with `samples` points per surface.
+/// Test objects without a surface, or with no training object to compare, are left out.
+pub fn nearest_train(test: &[&ObjectRow], train: &[&ObjectRow], samples: usize, seed: u64) -> BTreeMap<String, NearestTrain> {
+    let train_clouds: Vec<Cloud> = train.par_iter().map(|o| Cloud::new(o, samples, seed)).collect();
+    test.iter()
+        .filter_map(|o| {
+            let cloud = Cloud::new(o, samples, seed);
+            if cloud.points.is_empty() {
+                return None;
+            }
+            let (nearest, d_c) = nearest_object(&cloud, &train_clouds)?;
+            Some((o.object_id.clone(), NearestTrain { nearest: nearest.to_string(), d_c, floor: sampling_floor(o, samples, seed) }))
+        })
+        .collect()
 }
 
 /// Chamfer distance (m) between two independent samplings of the same object: the estimator's floor.

@@ -156,9 +156,71 @@ pub fn scatter_plot(
     })
 }
 
-/// Box plot (median, quartiles, whiskers at 1.5 IQR) of named groups of values.
+/// Box plot of named groups of values: box from the first to the third quartile with the
+/// median (percentiles interpolated linearly, as numpy's default), whiskers to the most extreme
+/// values within 1.5 IQR of the box, and the values beyond drawn as points (matplotlib's
+/// convention). Empty groups draw nothing.
 pub fn box_plot(path: impl AsRef<Path>, title: &str, groups: &[(&str, Vec<f64>)]) -> Result<(), PlotError> {
     box_plot_labeled(path, title, "", groups)
+}
+
+/// Linear-interpolation percentile of sorted values (numpy's default), `q` in [0, 1].
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    let h = q * (sorted.len() - 1) as f64;
+    let (lo, hi) = (h.floor() as usize, h.ceil() as usize);
+    sorted[lo] + (h - lo as f64) * (sorted[hi] - sorted[lo])
+}
+
+/// The five numbers a box shows and the outliers: (whisker low, q1, median, q3, whisker high).
+fn box_stats(values: &[f64]) -> Option<([f64; 5], Vec<f64>)> {
+    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let (q1, med, q3) = (percentile(&v, 0.25), percentile(&v, 0.5), percentile(&v, 0.75));
+    let (lo_fence, hi_fence) = (q1 - 1.5 * (q3 - q1), q3 + 1.5 * (q3 - q1));
+    let lo = v.iter().copied().find(|&x| x >= lo_fence).unwrap_or(q1);
+    let hi = v.iter().rev().copied().find(|&x| x <= hi_fence).unwrap_or(q3);
+    let outliers = v.iter().copied().filter(|&x| x < lo_fence || x > hi_fence).collect();
+    Some(([lo, q1, med, q3, hi], outliers))
+}
+
+type CategoryChart<'a, 'b> = ChartContext<'a, BitMapBackend<'b>, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>;
+
+/// A chart whose x axis is `categories` at x = 0, 1, …, named under the axis (rotated when long).
+fn category_chart<'a, 'b>(
+    root: &'a DrawingArea<BitMapBackend<'b>, plotters::coord::Shift>,
+    title: &str,
+    y_label: &str,
+    categories: &[&str],
+    (y0, y1): (f64, f64),
+) -> Result<CategoryChart<'a, 'b>, Box<dyn Error>> {
+    let n = categories.len().max(1);
+    let longest = categories.iter().map(|c| c.chars().count()).max().unwrap_or(1) as u32;
+    let rotate = n > 6 || longest > 14;
+    let label_area = if rotate { (longest * 7 + 20).min(260) } else { 48 };
+    let mut chart = ChartBuilder::on(root)
+        .caption(title, ("sans-serif", 24))
+        .margin(16)
+        .x_label_area_size(label_area)
+        .y_label_area_size(80)
+        .build_cartesian_2d(-0.5..n as f64 - 0.5, y0..y1)?;
+    chart.configure_mesh().disable_x_mesh().x_labels(0).y_desc(y_label).draw()?;
+    // names drawn by hand: plotters puts f64 ticks at round numbers only
+    let size = if rotate { 13 } else { 14 };
+    for (i, name) in categories.iter().enumerate() {
+        let (px, py) = chart.backend_coord(&(i as f64, y0));
+        let font = ("sans-serif", size).into_font();
+        if rotate {
+            let style = TextStyle::from(font.transform(FontTransform::Rotate90)).color(&BLACK);
+            root.draw(&Text::new(name.to_string(), (px + size / 2, py + 6), style))?;
+        } else {
+            let w = (name.chars().count() as i32 * size) / 2;
+            root.draw(&Text::new(name.to_string(), (px - w / 2, py + 8), TextStyle::from(font).color(&BLACK)))?;
+        }
+    }
+    Ok(chart)
 }
 
 /// [`box_plot`] with a y-axis description.
@@ -167,18 +229,24 @@ pub fn box_plot_labeled(path: impl AsRef<Path>, title: &str, y_label: &str, grou
         let root = BitMapBackend::new(p, SIZE).into_drawing_area();
         root.fill(&WHITE)?;
         let names: Vec<&str> = groups.iter().map(|g| g.0).collect();
-        let clean: Vec<Vec<f64>> = groups.iter().map(|g| g.1.iter().copied().filter(|v| v.is_finite()).collect()).collect();
-        let (y0, y1) = padded_range(clean.iter().flatten().copied());
-        let mut chart = ChartBuilder::on(&root)
-            .caption(title, ("sans-serif", 24))
-            .margin(16)
-            .x_label_area_size(48)
-            .y_label_area_size(80)
-            .build_cartesian_2d(names[..].into_segmented(), y0 as f32..y1 as f32)?;
-        chart.configure_mesh().y_desc(y_label).light_line_style(WHITE).draw()?;
-        chart.draw_series(names.iter().zip(&clean).enumerate().filter(|(_, (_, v))| !v.is_empty()).map(|(i, (name, v))| {
-            Boxplot::new_vertical(SegmentValue::CenterOf(name), &Quartiles::new(v)).width(40).style(color(i).stroke_width(2))
-        }))?;
+        let range = padded_range(groups.iter().flat_map(|g| g.1.iter().copied()));
+        let mut chart = category_chart(&root, title, y_label, &names, range)?;
+        for (i, (_, values)) in groups.iter().enumerate() {
+            let Some(([lo, q1, med, q3, hi], outliers)) = box_stats(values) else { continue };
+            let (c, x) = (color(i), i as f64);
+            let (w, cap) = (0.3, 0.12);
+            let line = |pts: Vec<(f64, f64)>| PathElement::new(pts, c.stroke_width(2));
+            chart.draw_series([Rectangle::new([(x - w, q1), (x + w, q3)], c.mix(0.25).filled())])?;
+            chart.draw_series([Rectangle::new([(x - w, q1), (x + w, q3)], c.stroke_width(2))])?;
+            chart.draw_series([
+                line(vec![(x - w, med), (x + w, med)]),
+                line(vec![(x, q3), (x, hi)]),
+                line(vec![(x, q1), (x, lo)]),
+                line(vec![(x - cap, hi), (x + cap, hi)]),
+                line(vec![(x - cap, lo), (x + cap, lo)]),
+            ])?;
+            chart.draw_series(outliers.into_iter().map(|y| Circle::new((x, y), 3, c.stroke_width(1))))?;
+        }
         root.present()?;
         Ok(())
     })
@@ -197,39 +265,10 @@ pub fn bar_plot(
         let root = BitMapBackend::new(p, SIZE).into_drawing_area();
         root.fill(&WHITE)?;
         let n = categories.len().max(1);
-        let (mut y0, mut y1) = padded_range(series.iter().flat_map(|s| s.1.iter().copied()).chain([0.0]));
-        if y0 >= 0.0 {
-            y0 = 0.0;
-        }
-        if y1 <= 0.0 {
-            y1 = 0.0;
-        }
-        let longest = categories.iter().map(|c| c.chars().count()).max().unwrap_or(1) as u32;
-        let rotate = n > 6 || longest > 14;
-        let label_area = if rotate { (longest * 7 + 20).min(260) } else { 48 };
-        let keys: Vec<f64> = (0..n).map(|i| i as f64).collect();
-        let mut chart = ChartBuilder::on(&root)
-            .caption(title, ("sans-serif", 24))
-            .margin(16)
-            .x_label_area_size(label_area)
-            .y_label_area_size(80)
-            .build_cartesian_2d((-0.5..n as f64 - 0.5).with_key_points(keys), y0..y1)?;
-        let label = |x: &f64| {
-            let i = x.round();
-            if (x - i).abs() < 1e-6 && i >= 0.0 { categories.get(i as usize).map(|s| s.to_string()).unwrap_or_default() } else { String::new() }
-        };
-        let style = if rotate {
-            TextStyle::from(("sans-serif", 13).into_font()).transform(FontTransform::Rotate90)
-        } else {
-            TextStyle::from(("sans-serif", 14).into_font())
-        };
-        chart
-            .configure_mesh()
-            .disable_x_mesh()
-            .x_label_formatter(&label)
-            .x_label_style(style)
-            .y_desc(y_label)
-            .draw()?;
+        let (y0, y1) = padded_range(series.iter().flat_map(|s| s.1.iter().copied()).chain([0.0]));
+        // room above the bars for the legend
+        let y1 = y1 + 0.15 * (y1 - y0);
+        let mut chart = category_chart(&root, title, y_label, categories, (y0, y1))?;
         let width = 0.8 / series.len().max(1) as f64;
         for (s, (name, values)) in series.iter().enumerate() {
             let c = color(s);
@@ -244,7 +283,7 @@ pub fn bar_plot(
         }
         chart.draw_series(LineSeries::new([(-0.5, 0.0), (n as f64 - 0.5, 0.0)], BLACK.stroke_width(1)))?;
         if !series.is_empty() {
-            chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
+            chart.configure_series_labels().position(SeriesLabelPosition::UpperRight).background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
         }
         root.present()?;
         Ok(())
@@ -273,6 +312,12 @@ mod tests {
         for f in ["line", "log", "scatter", "box", "bar"] {
             assert!(is_png(&d.join(format!("{f}.png"))), "{f}.png");
         }
+        // box statistics as numpy / matplotlib compute them
+        let (five, out) = box_stats(&[1.0, 2.0, 3.0, 4.0, 10.0]).unwrap();
+        assert_eq!(five, [1.0, 2.0, 3.0, 4.0, 4.0]);
+        assert_eq!(out, vec![10.0]);
+        assert_eq!(percentile(&[1.0, 2.0, 3.0, 4.0], 0.25), 1.75);
+        assert!(box_stats(&[f64::NAN]).is_none());
         // empty inputs still give a (blank) chart
         scatter_plot(d.join("empty.png"), "none", "x", "y", &[], false).unwrap();
         assert!(is_png(&d.join("empty.png")));

@@ -99,7 +99,7 @@ impl LevelReport {
         let mut push = |group: &str, metric: &str, value: f64, n: usize| {
             rows.push(MetricRow { split: self.level.clone(), group: group.into(), metric: metric.into(), value, n: n.min(u32::MAX as usize) as u32 });
         };
-        let mut summary_rows = |group: &str, s: &Summary, push: &mut dyn FnMut(&str, &str, f64, usize)| {
+        let summary_rows = |group: &str, s: &Summary, push: &mut dyn FnMut(&str, &str, f64, usize)| {
             push(group, "samples", s.samples as f64, s.samples);
             push(group, "kendall_tau_stress", s.tau_stress.value, s.tau_stress.n);
             push(group, "kendall_tau_deformation", s.tau_deformation.value, s.tau_deformation.n);
@@ -246,8 +246,16 @@ fn file_stem(s: &str) -> String {
 pub fn write_plots(dir: &Path, report: &LevelReport, scores: &[SampleScore], max_points: usize) -> Result<Vec<PathBuf>, PlotError> {
     let stem = file_stem(&report.level);
     let stride = scores.len().div_ceil(max_points.max(1)).max(1);
-    let pick = |f: fn(&SampleScore) -> (f64, f64)| scores.iter().step_by(stride).map(f).collect::<Vec<_>>();
     let label = level_label(&report.level);
+    // one colour per test object while they are few enough to tell apart, else one series
+    let by_object = report.objects.len() <= 8;
+    let series = |f: fn(&SampleScore) -> (f64, f64)| -> Vec<(&str, Vec<(f64, f64)>)> {
+        let mut m: BTreeMap<&str, Vec<(f64, f64)>> = BTreeMap::new();
+        for s in scores.iter().step_by(stride) {
+            m.entry(if by_object { s.key.object_id.as_str() } else { report.level.as_str() }).or_default().push(f(s));
+        }
+        m.into_iter().collect()
+    };
     let mut files = Vec::new();
 
     let p = dir.join(format!("{stem}_q_stress.png"));
@@ -256,7 +264,7 @@ pub fn write_plots(dir: &Path, report: &LevelReport, scores: &[SampleScore], max
         &format!("Q_stress, {label}: τ_s = {}", f2(report.all.tau_stress.value)),
         "true mean von Mises stress (kPa)",
         "predicted (kPa)",
-        &[(report.level.as_str(), pick(|s| (s.true_stress_mean * 1e-3, s.pred_stress_mean * 1e-3)))],
+        &series(|s| (s.true_stress_mean * 1e-3, s.pred_stress_mean * 1e-3)),
         true,
     )?;
     files.push(p);
@@ -267,7 +275,7 @@ pub fn write_plots(dir: &Path, report: &LevelReport, scores: &[SampleScore], max
         &format!("Q_def, {label}: τ_d = {}", f2(report.all.tau_deformation.value)),
         "true mean displacement norm (mm)",
         "predicted (mm)",
-        &[(report.level.as_str(), pick(|s| (s.true_def_mean * 1e3, s.pred_def_mean * 1e3)))],
+        &series(|s| (s.true_def_mean * 1e3, s.pred_def_mean * 1e3)),
         true,
     )?;
     files.push(p);
@@ -286,4 +294,31 @@ pub fn write_plots(dir: &Path, report: &LevelReport, scores: &[SampleScore], max
     )?;
     files.push(p);
     Ok(files)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn levels_and_paper_values() {
+        assert_eq!(canonical_level("grasp"), "split_grasp");
+        assert_eq!(canonical_level("split_real"), "split_real");
+        assert_eq!(level_label("split_modulus"), "unseen elastic moduli");
+        assert_eq!(level_label("split_real"), "unseen real objects");
+        assert_eq!(paper_taus("split_object"), Some((0.48, 0.54)));
+        assert_eq!(paper_taus("split_real"), None);
+        assert_eq!(paper_object("scan-Lemon-02").map(|p| p.1[0]), Some(3.30));
+        assert_eq!(paper_object("cuboid-01"), None);
+        assert_eq!(file_stem("split grasp/x"), "split_grasp_x");
+    }
+
+    #[test]
+    fn empty_level_gives_nan_rows_not_a_panic() {
+        let r = LevelReport::new("split_grasp", &[], &Options::default(), &BTreeMap::new(), 0);
+        let rows = r.metric_rows();
+        let tau = rows.iter().find(|r| r.metric == "kendall_tau_stress").unwrap();
+        assert!(tau.value.is_nan() && tau.n == 0);
+        assert!(markdown(&[r], &Options::default()).contains("| – | 0.78 |"));
+    }
 }

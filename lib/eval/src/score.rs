@@ -7,18 +7,22 @@
 //!   (500 Pa by default; the authors' pooled τ), `None` where no vertex does;
 //! - the per-vertex errors' means: mean ‖u_pred − u_true‖ (m) and mean |σ_pred − σ_true| (Pa).
 //!
-//! [`Scorer`] does the join: it holds the predictions keyed by [`SampleKey`] and consumes the truth
-//! table batch by batch, so the (usually larger) truth table is never held as rows.
+//! [`Scorer`] does the join: it holds the predictions keyed by [`SampleKey`] (their fields left in
+//! the Arrow buffers they were read into) and consumes the truth table batch by batch, so the
+//! (usually larger) truth table is never held in memory and no field value is copied.
 //! Every failure names the object, grasp, modulus and substep of the offending sample.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt;
 
+use arrow_array::RecordBatch;
+use defgrasp_core::schema::access::{self, AccessError};
 use defgrasp_core::schema::preds::PredRow;
 use defgrasp_core::schema::sims::SimRow;
 use rayon::prelude::*;
 
 use crate::EvalError;
+use crate::fields::{FieldColumns, FieldsRef};
 
 /// The authors' "under stress" threshold for the pooled stress τ, Pa.
 pub const STRESS_MASK_PA: f64 = 500.0;
@@ -80,11 +84,11 @@ fn first_non_finite(values: impl Iterator<Item = f32>) -> Option<(usize, f32)> {
     values.enumerate().find(|(_, v)| !v.is_finite())
 }
 
-fn check_finite(key: &SampleKey, table: &'static str, stress: &[f32], disp: &[[f32; 3]]) -> Result<(), EvalError> {
+fn check_finite(key: &SampleKey, table: &'static str, stress: &[f32], disp: &[f32]) -> Result<(), EvalError> {
     if let Some((vertex, value)) = first_non_finite(stress.iter().copied()) {
         return Err(EvalError::NotFinite { key: key.clone(), table, column: "stress", vertex, value });
     }
-    if let Some((i, value)) = first_non_finite(disp.iter().flatten().copied()) {
+    if let Some((i, value)) = first_non_finite(disp.iter().copied()) {
         return Err(EvalError::NotFinite { key: key.clone(), table, column: "displacement", vertex: i / 3, value });
     }
     Ok(())
@@ -92,12 +96,17 @@ fn check_finite(key: &SampleKey, table: &'static str, stress: &[f32], disp: &[[f
 
 /// Scores one prediction against its ground truth (same key assumed).
 pub fn score_sample(pred: &PredRow, truth: &SimRow, stress_mask_pa: f64) -> Result<SampleScore, EvalError> {
-    let key = SampleKey::of_pred(pred);
+    score_fields(SampleKey::of_pred(pred), &pred.split, FieldsRef::of_pred(pred), FieldsRef::of_sim(truth), stress_mask_pa)
+}
+
+/// Scores one sample's predicted fields against the true ones.
+pub fn score_fields(key: SampleKey, split: &str, pred: FieldsRef<'_>, truth: FieldsRef<'_>, stress_mask_pa: f64) -> Result<SampleScore, EvalError> {
     let n = truth.stress.len();
+    // displacement slices hold whole vectors (3 floats each) by construction
     let counts = [
         ("preds", "stress", pred.stress.len()),
-        ("preds", "displacement", pred.displacement.len()),
-        ("truth", "displacement", truth.displacement.len()),
+        ("preds", "displacement", pred.n_displacements()),
+        ("truth", "displacement", truth.n_displacements()),
     ];
     if let Some((table, column, m)) = counts.into_iter().find(|c| c.2 != n) {
         return Err(EvalError::VertexCount { key, detail: format!("{table} '{column}' has {m} vertices, the truth's 'stress' has {n}") });
@@ -105,21 +114,27 @@ pub fn score_sample(pred: &PredRow, truth: &SimRow, stress_mask_pa: f64) -> Resu
     if n == 0 {
         return Err(EvalError::VertexCount { key, detail: "no vertices".into() });
     }
-    check_finite(&key, "preds", &pred.stress, &pred.displacement)?;
-    check_finite(&key, "truth", &truth.stress, &truth.displacement)?;
+    check_finite(&key, "preds", pred.stress, pred.displacement)?;
+    check_finite(&key, "truth", truth.stress, truth.displacement)?;
 
-    let norm = |u: &[f32; 3]| (u[0] as f64).hypot(u[1] as f64).hypot(u[2] as f64);
+    // f32 inputs squared in f64 cannot overflow: a plain sqrt is exact enough and 10× cheaper than hypot
+    let norm = |u: &[f32]| {
+        let (x, y, z) = (u[0] as f64, u[1] as f64, u[2] as f64);
+        (x * x + y * y + z * z).sqrt()
+    };
     let (mut ps, mut ts, mut pd, mut td, mut ed, mut es) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
     let (mut pm, mut tm, mut nm) = (0.0, 0.0, 0usize);
-    for i in 0..n {
-        let (sp, st) = (pred.stress[i] as f64, truth.stress[i] as f64);
-        let (up, ut) = (&pred.displacement[i], &truth.displacement[i]);
+    let pu = pred.displacement.chunks_exact(3);
+    let tu = truth.displacement.chunks_exact(3);
+    for (((&sp, &st), up), ut) in pred.stress.iter().zip(truth.stress).zip(pu).zip(tu) {
+        let (sp, st) = (sp as f64, st as f64);
         ps += sp;
         ts += st;
         pd += norm(up);
         td += norm(ut);
         es += (sp - st).abs();
-        ed += norm(&[up[0] - ut[0], up[1] - ut[1], up[2] - ut[2]]);
+        let (dx, dy, dz) = (up[0] as f64 - ut[0] as f64, up[1] as f64 - ut[1] as f64, up[2] as f64 - ut[2] as f64);
+        ed += (dx * dx + dy * dy + dz * dz).sqrt();
         if st > stress_mask_pa {
             pm += sp;
             tm += st;
@@ -130,7 +145,7 @@ pub fn score_sample(pred: &PredRow, truth: &SimRow, stress_mask_pa: f64) -> Resu
     let masked = |s: f64| (nm > 0).then(|| s / nm as f64);
     Ok(SampleScore {
         key,
-        split: pred.split.clone(),
+        split: split.to_string(),
         n_vertices: n,
         pred_stress_mean: ps / nf,
         true_stress_mean: ts / nf,
@@ -143,26 +158,92 @@ pub fn score_sample(pred: &PredRow, truth: &SimRow, stress_mask_pa: f64) -> Resu
     })
 }
 
+/// The join keys of a batch of `preds` or `sims` rows.
+pub fn batch_keys(batch: &RecordBatch) -> Result<Vec<SampleKey>, AccessError> {
+    let ids = access::strings(batch, "object_id")?;
+    let g = access::u32s(batch, "grasp_id")?;
+    let e = access::f64s(batch, "youngs_modulus")?;
+    let s = access::u16s(batch, "substep")?;
+    Ok(ids
+        .into_iter()
+        .enumerate()
+        .map(|(i, object_id)| SampleKey { object_id, grasp_id: g[i], modulus_bits: e[i].to_bits(), substep: s[i] })
+        .collect())
+}
+
+/// A batch of predictions as the scorer stores them: keys, `split` values and fields in place.
+pub struct PredBatch {
+    pub keys: Vec<SampleKey>,
+    pub splits: Vec<String>,
+    pub fields: FieldColumns,
+}
+
+impl PredBatch {
+    /// Reads a `preds` record batch without copying its fields.
+    pub fn from_batch(batch: &RecordBatch) -> Result<Self, AccessError> {
+        Ok(PredBatch { keys: batch_keys(batch)?, splits: access::strings(batch, "split")?, fields: FieldColumns::from_batch(batch)? })
+    }
+
+    pub fn from_rows(rows: &[PredRow]) -> Self {
+        PredBatch {
+            keys: rows.iter().map(SampleKey::of_pred).collect(),
+            splits: rows.iter().map(|r| r.split.clone()).collect(),
+            fields: FieldColumns::from_fields(rows.iter().map(FieldsRef::of_pred)),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.keys.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.keys.is_empty()
+    }
+}
+
 /// The join of one predictions table with the truth, fed the truth in pieces.
 pub struct Scorer {
-    pending: BTreeMap<SampleKey, PredRow>,
+    /// Stored predictions: per batch its `split` values and fields (keys moved into `pending`).
+    preds: Vec<(Vec<String>, FieldColumns)>,
+    pending: BTreeMap<SampleKey, (u32, u32)>,
     done: BTreeSet<SampleKey>,
     scores: Vec<SampleScore>,
     stress_mask_pa: f64,
 }
 
 impl Scorer {
+    /// A scorer without predictions yet ([`Scorer::add_preds`]).
+    pub fn empty(stress_mask_pa: f64) -> Self {
+        Scorer { preds: Vec::new(), pending: BTreeMap::new(), done: BTreeSet::new(), scores: Vec::new(), stress_mask_pa }
+    }
+
     /// Indexes the predictions; a key given twice is an error.
     pub fn new(preds: impl IntoIterator<Item = PredRow>, stress_mask_pa: f64) -> Result<Self, EvalError> {
-        let mut pending = BTreeMap::new();
-        for row in preds {
-            let key = SampleKey::of_pred(&row);
-            if pending.contains_key(&key) {
+        let rows: Vec<PredRow> = preds.into_iter().collect();
+        let mut s = Self::empty(stress_mask_pa);
+        s.add_preds(PredBatch::from_rows(&rows), |_| true)?;
+        Ok(s)
+    }
+
+    /// Adds the rows `keep` selects (by row index) of a batch of predictions; a batch with none
+    /// selected is not kept.
+    pub fn add_preds(&mut self, batch: PredBatch, keep: impl Fn(usize) -> bool) -> Result<(), EvalError> {
+        let b = self.preds.len() as u32;
+        let mut any = false;
+        for (i, key) in batch.keys.into_iter().enumerate() {
+            if !keep(i) {
+                continue;
+            }
+            if self.pending.contains_key(&key) || self.done.contains(&key) {
                 return Err(EvalError::Duplicate { table: "preds", key });
             }
-            pending.insert(key, row);
+            self.pending.insert(key, (b, i as u32));
+            any = true;
         }
-        Ok(Scorer { pending, done: BTreeSet::new(), scores: Vec::new(), stress_mask_pa })
+        if any {
+            self.preds.push((batch.splits, batch.fields));
+        }
+        Ok(())
     }
 
     /// Predictions not matched by any truth row yet.
@@ -172,21 +253,37 @@ impl Scorer {
 
     /// Scores the predictions these truth rows match (in parallel); other truth rows are ignored.
     pub fn add_truth(&mut self, truth: &[SimRow]) -> Result<(), EvalError> {
+        let keys: Vec<SampleKey> = truth.iter().map(SampleKey::of_sim).collect();
+        self.add_truth_fields(&keys, &FieldColumns::from_fields(truth.iter().map(FieldsRef::of_sim)))
+    }
+
+    /// [`Scorer::add_truth`] for a `sims` record batch, read in place.
+    pub fn add_truth_batch(&mut self, batch: &RecordBatch) -> Result<(), EvalError> {
+        let keys = batch_keys(batch)?;
+        self.add_truth_fields(&keys, &FieldColumns::from_batch(batch)?)
+    }
+
+    /// Truth rows given as keys and fields (row i of `fields` is `keys[i]`).
+    pub fn add_truth_fields(&mut self, keys: &[SampleKey], fields: &FieldColumns) -> Result<(), EvalError> {
         let mut matched = Vec::new();
-        for row in truth {
-            let key = SampleKey::of_sim(row);
-            match self.pending.remove(&key) {
-                Some(pred) => {
-                    self.done.insert(key);
-                    matched.push((pred, row));
+        for (row, key) in keys.iter().enumerate() {
+            match self.pending.remove(key) {
+                Some(at) => {
+                    self.done.insert(key.clone());
+                    matched.push((key, at, row));
                 }
-                None if self.done.contains(&key) => return Err(EvalError::Duplicate { table: "truth", key }),
+                None if self.done.contains(key) => return Err(EvalError::Duplicate { table: "truth", key: key.clone() }),
                 None => {}
             }
         }
-        let mask = self.stress_mask_pa;
-        let scored: Vec<SampleScore> =
-            matched.par_iter().map(|(p, t)| score_sample(p, t, mask)).collect::<Result<_, _>>()?;
+        let (mask, preds) = (self.stress_mask_pa, &self.preds);
+        let scored: Vec<SampleScore> = matched
+            .par_iter()
+            .map(|&(key, (b, i), row)| {
+                let (splits, cols) = &preds[b as usize];
+                score_fields(key.clone(), &splits[i as usize], cols.get(i as usize), fields.get(row), mask)
+            })
+            .collect::<Result<_, _>>()?;
         self.scores.extend(scored);
         Ok(())
     }
@@ -240,7 +337,8 @@ mod tests {
         let t = sim("a", 1, 1e5, 2, vec![100.0, 1000.0, 2000.0], vec![[0.001, 0.0, 0.0], [0.0, 0.002, 0.0], [0.0, 0.0, 0.0]]);
         let p = pred("a", 1, 1e5, 2, vec![200.0, 900.0, 2600.0], vec![[0.001, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.003, 0.004]]);
         let s = score_sample(&p, &t, STRESS_MASK_PA).unwrap();
-        let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * b.abs().max(1e-9);
+        // inputs are f32: compare at f32 precision
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-6 * b.abs().max(1e-9);
         assert!(close(s.true_stress_mean, 3100.0 / 3.0) && close(s.pred_stress_mean, 3700.0 / 3.0));
         assert!(close(s.true_def_mean, 0.001) && close(s.pred_def_mean, 0.006 / 3.0));
         assert!(close(s.mae_stress, (100.0 + 100.0 + 600.0) / 3.0));

@@ -206,10 +206,8 @@ pub fn planner(scores: &[&SampleScore], opts: &Options) -> (PlannerHits, Planner
 pub fn summarize(scores: &[&SampleScore], opts: &Options) -> Summary {
     let (taus, groups) = group_taus(scores, opts.min_grasps);
     let traj = trajectories(scores);
-    let (stress_pairs, def_pairs): (Vec<(f64, f64)>, Vec<(f64, f64)>) = (
-        traj.iter().filter_map(|t| Some((t.pred_stress?, t.true_stress?))).collect(),
-        traj.iter().map(|t| (t.pred_deformation, t.true_deformation)).collect(),
-    );
+    let stress_pairs: Vec<(f64, f64)> = traj.iter().filter_map(|t| Some((t.pred_stress?, t.true_stress?))).collect();
+    let def_pairs: Vec<(f64, f64)> = traj.iter().map(|t| (t.pred_deformation, t.true_deformation)).collect();
     let pooled = |pairs: &[(f64, f64)]| {
         let (p, t): (Vec<f64>, Vec<f64>) = pairs.iter().copied().unzip();
         Counted { value: kendall_tau_b(&p, &t), n: pairs.len() }
@@ -236,6 +234,7 @@ mod tests {
     use crate::score::SampleKey;
 
     /// A score with given predicted and true Q (stress Pa, deformation m) and zero errors.
+    #[allow(clippy::too_many_arguments)]
     fn s(obj: &str, g: u32, e: f64, sub: u16, ps: f64, ts: f64, pd: f64, td: f64) -> SampleScore {
         SampleScore {
             key: SampleKey::new(obj, g, e, sub),
