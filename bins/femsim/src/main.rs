@@ -1,7 +1,350 @@
-//! `femsim`: see `femsim --help`.
+//! `femsim`: force-controlled quasi-static FEM squeeze of every grasp, the ground truth.
+//!
+//! Reads `objects` (tet meshes) and `grasps` (hand poses); writes `sims`, one row per (grasp,
+//! Young's modulus, substep) with per-vertex displacement and von Mises stress. Cost grows with
+//! grasps × moduli × substeps × Newton iterations, each a sparse Cholesky of 3 × vertices DOFs
+//! (about vertices^1.5); grasps run in parallel, one per thread.
+//!
+//! Rows are written as each ramp finishes into `.<output>.parts/` beside the output, and merged
+//! atomically at the end, so an interrupted run loses only the ramps in flight; `--resume` skips
+//! ramps already in the parts directory or in an existing output.
 
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::sync::{Arc, OnceLock, mpsc};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use defgrasp_cli::{QuietArg, ShardArg, ThreadsArg, bad_input};
+use defgrasp_core::io::{Location, Table, TableWriter, read_table, with_metadata};
+use defgrasp_core::provenance::Provenance;
+use defgrasp_core::schema::{grasps, objects, sims};
+use defgrasp_fem::sim::{StepOutput, failed_ramp};
+use defgrasp_fem::{FemMesh, Gripper, LinearSystem, SimParams, Status, simulate_grasp};
+use defgrasp_grasp::gripper::Pose;
+use rayon::prelude::*;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "femsim",
+    version,
+    about = "Quasi-static FEM ground truth: squeeze each grasp with a force ramp and record stress and deformation fields",
+    after_help = "Examples:
+  femsim --objects objects.parquet --grasps grasps.parquet -o sims.parquet
+  femsim --objects o.parquet --grasps g.parquet --youngs 5e4,5e5,5e6 --shard 3/8 -j 4 -o sims/part-3.parquet
+  femsim --objects o.parquet --grasps g.parquet --gripper plates --friction 0 -o press.parquet
+  femsim --objects o.parquet --grasps g.parquet --resume -o sims.parquet    # continue an interrupted run"
+)]
+struct Args {
+    /// The `objects` table (tet meshes).
+    #[arg(long, value_name = "PATH")]
+    objects: Location,
+    /// The `grasps` table (poses); grasps whose status is not `ok` are skipped.
+    #[arg(long, value_name = "PATH")]
+    grasps: Location,
+    /// Young's moduli E (Pa), comma-separated: one ramp per grasp and modulus.
+    #[arg(long, value_name = "PA[,PA...]", value_delimiter = ',', default_value = "5e5")]
+    youngs: Vec<f64>,
+    /// Poisson ratio ν (−).
+    #[arg(long, value_name = "NU", default_value_t = 0.3)]
+    poisson: f64,
+    /// Density (kg/m³). No effect (the squeeze is quasi-static with zero gravity); kept for
+    /// the reference simulator's interface and recorded in the provenance command line.
+    #[arg(long, value_name = "KG_PER_M3", default_value_t = 1000.0)]
+    density: f64,
+    /// Coulomb friction coefficient between pads and object (−, 0 allowed).
+    #[arg(long, value_name = "MU", default_value_t = 0.7)]
+    friction: f64,
+    /// Total grasp force F_left + F_right at the last substep (N).
+    #[arg(long, value_name = "N", default_value_t = 15.0)]
+    max_force: f64,
+    /// Load steps of the linear force ramp (count).
+    #[arg(long, value_name = "COUNT", default_value_t = 50)]
+    substeps: usize,
+    /// Pads: `franka` (filleted Franka finger pads) or `plates` (two infinite flat plates).
+    #[arg(long, value_name = "KIND", default_value = "franka", value_parser = ["franka", "plates"])]
+    gripper: String,
+    /// Skip ramps already written (in the parts directory or in an existing output).
+    #[arg(long)]
+    resume: bool,
+    #[command(flatten)]
+    shard: ShardArg,
+    #[command(flatten)]
+    threads: ThreadsArg,
+    #[command(flatten)]
+    quiet: QuietArg,
+    /// Output `sims` table: .parquet or .arrow (written atomically), or - for an Arrow IPC stream on stdout.
+    #[arg(short = 'o', long = "output", value_name = "PATH")]
+    output: Location,
+}
 
 fn main() -> ExitCode {
-    defgrasp_cli::run_main("femsim", || Err(defgrasp_cli::anyhow::anyhow!("this stage is not built yet")))
+    defgrasp_cli::run_main("femsim", || run(Args::parse()))
+}
+
+/// A prepared mesh (shared by every ramp on it) or why it cannot be simulated.
+type MeshEntry = Result<Arc<(FemMesh, LinearSystem)>, String>;
+
+/// One ramp to run: grasp row, modulus index.
+#[derive(Clone, Copy)]
+struct Item {
+    grasp: usize,
+    object: usize,
+    youngs: usize,
+}
+
+/// File name of a ramp's part: object ids may hold any character, so parts are named by an
+/// FNV-1a hash of the id, the grasp id and the modulus bits.
+fn part_name(object_id: &str, grasp_id: u32, e: f64) -> String {
+    let mut h: u64 = 0xcbf29ce484222325;
+    for b in object_id.bytes() {
+        h = (h ^ b as u64).wrapping_mul(0x100000001b3);
+    }
+    format!("{h:016x}-{grasp_id}-{:016x}.arrow", e.to_bits())
+}
+
+fn to_rows(g: &grasps::GraspRow, params: &SimParams, steps: &[StepOutput]) -> Vec<sims::SimRow> {
+    steps
+        .iter()
+        .map(|s| sims::SimRow {
+            object_id: g.object_id.clone(),
+            grasp_id: g.grasp_id,
+            youngs_modulus: params.youngs,
+            poisson_ratio: params.poisson,
+            substep: s.substep as u16,
+            force: s.force,
+            stress: s.stress.iter().map(|&v| v as f32).collect(),
+            displacement: s.displacement.iter().map(|d| d.map(|v| v as f32)).collect(),
+            finger_disp: s.finger_disp,
+            finger_force: s.finger_force,
+            strain_energy: s.strain_energy,
+            newton_iters: s.newton_iters as u32,
+            status: s.status.as_str().to_string(),
+        })
+        .collect()
+}
+
+fn run(args: Args) -> Result<()> {
+    args.threads.init()?;
+    faer::set_global_parallelism(faer::Par::Seq);
+    if args.youngs.is_empty() || args.youngs.iter().any(|&e| !(e > 0.0 && e.is_finite())) {
+        return Err(bad_input("--youngs: every modulus must be a positive number of pascals"));
+    }
+    if !(args.poisson > -1.0 && args.poisson < 0.5) {
+        return Err(bad_input("--poisson must lie in (−1, 0.5)"));
+    }
+    if !(args.friction >= 0.0) || !(args.max_force > 0.0) || args.substeps == 0 {
+        return Err(bad_input("--friction must be ≥ 0, --max-force > 0 and --substeps ≥ 1"));
+    }
+    let gripper = if args.gripper == "plates" { Gripper::Plates } else { Gripper::Franka };
+    let start = Instant::now();
+    let otable = read_table(&args.objects, Some(&objects::spec()))?;
+    let gtable = read_table(&args.grasps, Some(&grasps::spec()))?;
+    let objs = otable.rows(objects::from_batch)?;
+    let grs = gtable.rows(grasps::from_batch)?;
+    let by_id: HashMap<&str, usize> = objs.iter().enumerate().map(|(i, o)| (o.object_id.as_str(), i)).collect();
+    let mut items = Vec::new();
+    let mut skipped = 0usize;
+    for g in args.shard.shard.rows(grs.len()) {
+        let gr = &grs[g];
+        let Some(&o) = by_id.get(gr.object_id.as_str()) else {
+            return Err(bad_input(format!("{}: row {g}: column 'object_id': '{}' is not in {}", args.grasps, gr.object_id, args.objects)));
+        };
+        if gr.status != "ok" {
+            skipped += 1;
+            continue;
+        }
+        for y in 0..args.youngs.len() {
+            items.push(Item { grasp: g, object: o, youngs: y });
+        }
+    }
+    let params_for = |y: usize| SimParams {
+        poisson: args.poisson,
+        friction: args.friction,
+        max_force: args.max_force,
+        substeps: args.substeps,
+        gripper,
+        ..SimParams::new(args.youngs[y])
+    };
+
+    // Output plumbing: parts directory for files, in-order streaming for stdout.
+    let parts: Option<PathBuf> = match &args.output {
+        Location::Path(p) => {
+            let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("sims");
+            Some(p.with_file_name(format!(".{name}.parts")))
+        }
+        Location::Stdio => None,
+    };
+    let mut existing: Option<Table> = None;
+    let mut done: HashSet<String> = HashSet::new();
+    if let Some(dir) = &parts {
+        if dir.is_dir() && !args.resume {
+            std::fs::remove_dir_all(dir).with_context(|| format!("removing stale parts directory '{}'", dir.display()))?;
+        }
+        std::fs::create_dir_all(dir).with_context(|| format!("creating parts directory '{}'", dir.display()))?;
+        if args.resume {
+            for e in std::fs::read_dir(dir)? {
+                let name = e?.file_name().to_string_lossy().to_string();
+                if name.ends_with(".arrow") {
+                    done.insert(name);
+                }
+            }
+            if let Location::Path(p) = &args.output
+                && p.is_file()
+            {
+                let t = read_table(&args.output, Some(&sims::spec()))?;
+                for b in &t.batches {
+                    let ids = defgrasp_core::schema::access::strings(b, "object_id")?;
+                    let gid = defgrasp_core::schema::access::u32s(b, "grasp_id")?;
+                    let e = defgrasp_core::schema::access::f64s(b, "youngs_modulus")?;
+                    for i in 0..ids.len() {
+                        done.insert(format!("old:{}", part_name(&ids[i], gid[i], e[i])));
+                    }
+                }
+                existing = Some(t);
+            }
+        }
+    }
+    let todo: Vec<(usize, Item)> = items
+        .iter()
+        .copied()
+        .enumerate()
+        .filter(|(_, it)| {
+            let n = part_name(&grs[it.grasp].object_id, grs[it.grasp].grasp_id, args.youngs[it.youngs]);
+            !done.contains(&n) && !done.contains(&format!("old:{n}"))
+        })
+        .collect();
+    let resumed = items.len() - todo.len();
+
+    let meshes: Vec<OnceLock<MeshEntry>> = (0..objs.len()).map(|_| OnceLock::new()).collect();
+    let pb = defgrasp_cli::progress(todo.len() as u64, "femsim", args.quiet.quiet);
+    let (tx, rx) = mpsc::channel::<(usize, Vec<sims::SimRow>, Status)>();
+    let mut counts: BTreeMap<String, usize> = BTreeMap::new();
+    let mut write_err: Option<anyhow::Error> = None;
+    let mut prov = Provenance::new("femsim", env!("CARGO_PKG_VERSION"));
+    prov.input(&otable);
+    prov.input(&gtable);
+    let schema = Arc::new(sims::spec().schema().as_ref().clone().with_metadata(prov.to_metadata()));
+    let mut stream = match &parts {
+        None => Some(TableWriter::create(&args.output, schema.clone())?),
+        Some(_) => None,
+    };
+    std::thread::scope(|scope| {
+        let todo = &todo;
+        let meshes = &meshes;
+        let objs = &objs;
+        let grs = &grs;
+        let params_for = &params_for;
+        scope.spawn(move || {
+            todo.par_iter().for_each_with(tx, |tx, &(k, it)| {
+                let params = params_for(it.youngs);
+                let entry = meshes[it.object].get_or_init(|| {
+                    FemMesh::new(&objs[it.object]).map(|m| {
+                        let sys = LinearSystem::new(&m, &[]);
+                        Arc::new((m, sys))
+                    })
+                    .map_err(|e| e.to_string())
+                });
+                let g = &grs[it.grasp];
+                let nv = objs[it.object].vertices.len();
+                let steps = match entry {
+                    // a panic inside one ramp is that ramp's failure, not the run's
+                    Ok(ms) => std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| simulate_grasp(&ms.0, &ms.1, &Pose::from_row_major(&g.pose), &params)))
+                        .unwrap_or_else(|_| failed_ramp(nv, &params, Status::SolverFailure)),
+                    Err(_) => failed_ramp(nv, &params, Status::BadMesh),
+                };
+                let status = steps.last().map_or(Status::Ok, |s| s.status);
+                let _ = tx.send((k, to_rows(g, &params, &steps), status));
+            });
+        });
+        // in-order buffer for streaming output
+        let mut pending: BTreeMap<usize, Vec<sims::SimRow>> = BTreeMap::new();
+        let order: Vec<usize> = todo.iter().map(|(k, _)| *k).collect();
+        let mut next = 0usize;
+        for (k, rows, status) in rx {
+            *counts.entry(status.as_str().to_string()).or_default() += 1;
+            pb.inc(1);
+            if write_err.is_some() {
+                continue;
+            }
+            let res: Result<()> = (|| {
+                match &parts {
+                    Some(dir) => {
+                        let it = items[k];
+                        let name = part_name(&grs[it.grasp].object_id, grs[it.grasp].grasp_id, args.youngs[it.youngs]);
+                        defgrasp_core::io::write_table(&Location::Path(dir.join(name)), &sims::to_batch(&rows))?;
+                    }
+                    None => {
+                        pending.insert(k, rows);
+                        while next < order.len() {
+                            let Some(r) = pending.remove(&order[next]) else { break };
+                            stream.as_mut().unwrap().write(&sims::to_batch(&r))?;
+                            next += 1;
+                        }
+                    }
+                }
+                Ok(())
+            })();
+            if let Err(e) = res {
+                write_err = Some(e);
+            }
+        }
+    });
+    pb.finish_and_clear();
+    if let Some(e) = write_err {
+        return Err(e);
+    }
+    let mut rows_out = 0usize;
+    match (&parts, stream) {
+        (Some(dir), _) => {
+            // merge: an existing output first (resume), then every ramp in input order
+            let mut w = TableWriter::create(&args.output, schema.clone())?;
+            if let Some(t) = &existing {
+                for b in &t.batches {
+                    rows_out += b.num_rows();
+                    w.write(b)?;
+                }
+            }
+            for it in &items {
+                let name = part_name(&grs[it.grasp].object_id, grs[it.grasp].grasp_id, args.youngs[it.youngs]);
+                let path = dir.join(&name);
+                // a part whose rows are already in the existing output is not copied twice
+                if path.is_file() && !done.contains(&format!("old:{name}")) {
+                    let t = read_table(&Location::Path(path), Some(&sims::spec()))?;
+                    for b in &t.batches {
+                        rows_out += b.num_rows();
+                        w.write(&with_metadata(b.clone(), prov.to_metadata()))?;
+                    }
+                }
+            }
+            w.finish()?;
+            remove_parts(dir);
+        }
+        (None, Some(w)) => {
+            rows_out = todo.len() * args.substeps;
+            w.finish()?;
+        }
+        (None, None) => unreachable!(),
+    }
+    let secs = start.elapsed().as_secs_f64();
+    let by_status: Vec<String> = counts.iter().map(|(k, v)| format!("{k} {v}")).collect();
+    defgrasp_cli::summary(
+        "femsim",
+        args.quiet.quiet,
+        format!(
+            "{} ramps simulated ({} resumed, {} grasps skipped as not ok), {rows_out} rows to {} in {secs:.1} s; final status: {}",
+            todo.len(),
+            resumed,
+            skipped,
+            args.output,
+            if by_status.is_empty() { "-".into() } else { by_status.join(", ") }
+        ),
+    );
+    Ok(())
+}
+
+fn remove_parts(dir: &Path) {
+    let _ = std::fs::remove_dir_all(dir);
 }

@@ -111,21 +111,27 @@ pub struct ContactParams {
     pub eps_u: f64,
 }
 
-/// `E_B = κ Σ_{i ∈ S, f} w_i b(d_if)/d̂` between surface vertices and pads.
+/// `E_B = κ Σ_{i ∈ S, f} w_if b(d_if)/d̂` between surface vertices and pads, `w_if` the lumped
+/// rest area of vertex i facing pad f ([`FemMesh::facing_area`]).
 pub struct Barrier<'a> {
     pub mesh: &'a FemMesh,
     pub pads: &'a [Pad],
+    /// `weights[f][k]`: area of surface vertex k facing pad f (m²).
+    pub weights: &'a [Vec<f64>],
     pub kappa: f64,
     pub dhat: f64,
 }
 
 impl Barrier<'_> {
-    /// Visits every active (surface vertex k, pad f) pair with its gap.
+    /// Visits every active (surface vertex k, pad f) pair (gap < d̂, weight > 0) with its gap.
     fn for_active(&self, x: &[f64], mut f: impl FnMut(usize, usize, &Gap)) {
         let s = x[x.len() - 1];
         for (k, &i) in self.mesh.surface.iter().enumerate() {
             let p = self.mesh.position(x, i);
             for (pi, pad) in self.pads.iter().enumerate() {
+                if self.weights[pi][k] <= 0.0 {
+                    continue;
+                }
                 let g = pad.gap(&p, s);
                 if g.d < self.dhat {
                     f(k, pi, &g);
@@ -134,17 +140,22 @@ impl Barrier<'_> {
         }
     }
 
-    /// Nodal normal force λ = −κ w b'(d)/d̂ ≥ 0 of an active pair.
+    /// Nodal normal force λ = −κ w b'(d)/d̂ ≥ 0 of surface vertex k against pad f.
     #[inline]
-    pub fn normal_force(&self, k: usize, d: f64) -> f64 {
-        -self.kappa * self.mesh.surface_area[k] * barrier(d, self.dhat).1 / self.dhat
+    pub fn normal_force(&self, k: usize, f: usize, d: f64) -> f64 {
+        -self.kappa * self.weights[f][k] * barrier(d, self.dhat).1 / self.dhat
     }
 
     /// Sum of the nodal normal forces per pad (N).
     pub fn pad_forces(&self, x: &[f64]) -> Vec<f64> {
         let mut out = vec![0.0; self.pads.len()];
-        self.for_active(x, |k, f, g| out[f] += self.normal_force(k, g.d));
+        self.for_active(x, |k, f, g| out[f] += self.normal_force(k, f, g.d));
         out
+    }
+
+    /// Visits active pairs (surface vertex k, pad f, gap).
+    pub fn active_pairs(&self, x: &[f64], f: impl FnMut(usize, usize, &Gap)) {
+        self.for_active(x, f)
     }
 
     /// Smallest gap over all (vertex, pad) pairs (m).
@@ -212,7 +223,7 @@ impl Barrier<'_> {
 impl Energy for Barrier<'_> {
     fn value(&self, x: &[f64]) -> f64 {
         let mut e = 0.0;
-        self.for_active(x, |k, _, g| e += self.kappa * self.mesh.surface_area[k] * barrier(g.d, self.dhat).0 / self.dhat);
+        self.for_active(x, |k, f, g| e += self.kappa * self.weights[f][k] * barrier(g.d, self.dhat).0 / self.dhat);
         e
     }
 
@@ -220,7 +231,7 @@ impl Energy for Barrier<'_> {
         let ns = x.len() - 1;
         self.for_active(x, |k, f, g| {
             let i = self.mesh.surface[k];
-            let c = self.kappa * self.mesh.surface_area[k] * barrier(g.d, self.dhat).1 / self.dhat;
+            let c = self.kappa * self.weights[f][k] * barrier(g.d, self.dhat).1 / self.dhat;
             for a in 0..3 {
                 grad[3 * i + a] += c * g.n[a];
             }
@@ -233,7 +244,7 @@ impl Energy for Barrier<'_> {
             let i = self.mesh.surface[k];
             let dir = self.pads[f].dir;
             let (_, b1, b2) = barrier(g.d, self.dhat);
-            let w = self.kappa * self.mesh.surface_area[k] / self.dhat;
+            let w = self.kappa * self.weights[f][k] / self.dhat;
             let v = Vector4::new(g.n.x, g.n.y, g.n.z, -g.n.dot(&dir));
             let mut h = v * v.transpose() * (w * b2);
             if let Some(hp) = g.hess {

@@ -97,10 +97,11 @@ pub fn von_mises(s: &Matrix3<f64>) -> f64 {
 macro_rules! psd_projection {
     ($name:ident, $n:literal) => {
         /// Projects a symmetric matrix onto the positive semidefinite cone by clamping negative
-        /// eigenvalues to zero (returns the input unchanged when it is already PSD).
+        /// eigenvalues to zero (returns the input unchanged when it is PSD up to round-off, 1e-12 of the largest |eigenvalue|).
         pub fn $name(m: &SMatrix<f64, $n, $n>) -> SMatrix<f64, $n, $n> {
             let eig = SymmetricEigen::new(*m);
-            if eig.eigenvalues.iter().all(|&l| l >= 0.0) {
+            let big = eig.eigenvalues.iter().fold(0.0f64, |a, l| a.max(l.abs()));
+            if eig.eigenvalues.iter().all(|&l| l >= -1e-12 * big) {
                 return *m;
             }
             let lam = eig.eigenvalues.map(|l| l.max(0.0));

@@ -35,6 +35,10 @@ pub struct FemMesh {
     pub surface: Vec<usize>,
     /// Lumped rest area of each surface vertex: ⅓ of its incident boundary triangles, m².
     pub surface_area: Vec<f64>,
+    /// Boundary triangles (outward), as vertex indices.
+    pub faces: Vec<[usize; 3]>,
+    /// Position of each vertex in `surface` (`u32::MAX` for interior vertices).
+    pub surface_index: Vec<u32>,
     /// Mean edge length of the tets, m.
     pub h_mean: f64,
     /// Mean edge length of the boundary triangles, m.
@@ -97,6 +101,11 @@ impl FemMesh {
         }
         let surface: Vec<usize> = (0..n).filter(|&i| area[i] > 0.0).collect();
         let surface_area = surface.iter().map(|&i| area[i]).collect();
+        let mut surface_index = vec![u32::MAX; n];
+        for (k, &i) in surface.iter().enumerate() {
+            surface_index[i] = k as u32;
+        }
+        let faces = obj.surface_faces.iter().map(|f| f.map(|v| v as usize)).collect();
         let components = count_components(n, &tets);
         if components != 1 {
             return Err(MeshError::Disconnected { components });
@@ -116,6 +125,8 @@ impl FemMesh {
             volume,
             surface,
             surface_area,
+            faces,
+            surface_index,
         })
     }
 
@@ -136,6 +147,23 @@ impl FemMesh {
         let x0 = self.position(u, v[0]);
         let ds = Matrix3::from_columns(&[self.position(u, v[1]) - x0, self.position(u, v[2]) - x0, self.position(u, v[3]) - x0]);
         ds * self.dm_inv[e]
+    }
+
+    /// Lumped rest area of each surface vertex facing a pad that closes along `dir`:
+    /// `Σ_t A_t/3 · max(0, −n_t·dir)` over its boundary triangles (m², one per `surface` entry).
+    /// This is the contact-pressure weight: a pad's pressure acts on the area projected onto its
+    /// face, so faces beside a sharp edge add nothing.
+    pub fn facing_area(&self, dir: &Vector3<f64>) -> Vec<f64> {
+        let mut w = vec![0.0; self.surface.len()];
+        for f in &self.faces {
+            let p = f.map(|v| self.rest[v]);
+            let an = (p[1] - p[0]).cross(&(p[2] - p[0])) / 2.0;
+            let c = (-an.dot(dir)).max(0.0) / 3.0;
+            for &v in f {
+                w[self.surface_index[v] as usize] += c;
+            }
+        }
+        w
     }
 
     /// Total rest volume, m³.

@@ -7,7 +7,7 @@ use nalgebra::{Matrix3, Point3, Vector3};
 use crate::contact::{ContactParams, Pad, PadShape};
 use crate::material::{Snh, von_mises};
 use crate::mesh::FemMesh;
-use crate::solver::{Scene, Settings, SolveError, State};
+use crate::solver::{Scene, Settings, SolveError, State, pad_weights};
 use crate::system::LinearSystem;
 
 /// Which rigid pads squeeze the object.
@@ -40,6 +40,8 @@ pub enum Status {
     NoContact,
     /// The object overlaps a fully-open pad.
     InitialPenetration,
+    /// The mesh cannot be simulated (inverted, disconnected, …).
+    BadMesh,
 }
 
 impl Status {
@@ -54,6 +56,7 @@ impl Status {
             Status::SolverFailure => "solver_failure",
             Status::NoContact => "no_contact",
             Status::InitialPenetration => "initial_penetration",
+            Status::BadMesh => "bad_mesh",
         }
     }
 
@@ -198,14 +201,14 @@ pub fn slipped(scene: &Scene, x: &[f64], kappa: f64, factor: f64) -> bool {
     let n = x.len() - 1;
     let s = x[n];
     let b = scene.barrier(kappa);
-    for pad in &scene.pads {
+    for (fi, pad) in scene.pads.iter().enumerate() {
         let (mut wsum, mut drift) = (0.0, Vector3::zeros());
         let mut pts = Vec::new();
         for (k, &i) in scene.mesh.surface.iter().enumerate() {
             let p = scene.mesh.position(x, i);
             let g = pad.gap(&p, s);
-            if g.d < scene.contact.dhat {
-                let lam = b.normal_force(k, g.d);
+            if g.d < scene.contact.dhat && scene.weights[fi][k] > 0.0 {
+                let lam = b.normal_force(k, fi, g.d);
                 let rel = Vector3::new(x[3 * i], x[3 * i + 1], x[3 * i + 2]) - pad.dir * s;
                 drift += (rel - pad.dir * rel.dot(&pad.dir)) * lam;
                 wsum += lam;
@@ -241,13 +244,12 @@ pub fn run_ramp(scene: &Scene, state: &mut State, loads: &[(f64, f64)]) -> Vec<S
         } else {
             let kap = state.kappa;
             let monitor = |x: &[f64]| slipped(scene, x, kap, 10.0);
-            match scene.advance(state, prev, load, &monitor) {
-                Ok(it) => iters = it,
-                Err((e, it)) => {
-                    iters = it;
-                    status = if e == SolveError::Slip { Status::Slip } else { Status::SolverFailure };
-                }
+            let before = state.iterations;
+            if let Err((e, _)) = scene.advance(state, prev, load, &monitor) {
+                status = if e == SolveError::Slip { Status::Slip } else { Status::SolverFailure };
             }
+            // every iteration spent on this substep, failed attempts included
+            iters = state.iterations - before;
             if status == Status::Ok && !scene.pads.is_empty() {
                 let b = scene.barrier(state.kappa);
                 let forces = b.pad_forces(&state.x);
@@ -296,9 +298,8 @@ pub fn run_ramp(scene: &Scene, state: &mut State, loads: &[(f64, f64)]) -> Vec<S
     out
 }
 
-/// Rows for a grasp that cannot start (all substeps flagged, zero fields).
-pub fn failed_ramp(mesh: &FemMesh, params: &SimParams, status: Status) -> Vec<StepOutput> {
-    let n = mesh.n_vertices();
+/// Rows for a grasp that cannot start (all substeps flagged, zero fields; `n` vertices).
+pub fn failed_ramp(n: usize, params: &SimParams, status: Status) -> Vec<StepOutput> {
     (1..=params.substeps)
         .map(|k| StepOutput {
             substep: k,
@@ -328,18 +329,19 @@ pub fn grasp_scene<'a>(mesh: &'a FemMesh, system: &'a LinearSystem, pose: &Pose,
         mesh,
         system,
         material: Snh::from_youngs(params.youngs, params.poisson),
+        weights: pad_weights(mesh, &pads),
         pads,
         contact: ContactParams { kappa: params.kappa.unwrap_or(params.youngs), dhat, mu: params.friction, eps_u: params.eps_u },
         s_max,
         external: None,
-        settings: Settings::new(params.max_force, mesh.h_mean),
+        settings: Settings { max_total_newton: 40 * params.substeps.max(1), ..Settings::new(params.max_force, mesh.h_mean) },
     })
 }
 
 /// The force ramp of one grasp: `substeps` rows.
 pub fn simulate_grasp(mesh: &FemMesh, system: &LinearSystem, pose: &Pose, params: &SimParams) -> Vec<StepOutput> {
     match grasp_scene(mesh, system, pose, params) {
-        Err(st) => failed_ramp(mesh, params, st),
+        Err(st) => failed_ramp(mesh.n_vertices(), params, st),
         Ok(scene) => {
             let mut state = State::new(mesh, scene.contact.kappa);
             let loads: Vec<(f64, f64)> = (1..=params.substeps).map(|k| (params.max_force * k as f64 / params.substeps as f64, 0.0)).collect();

@@ -18,7 +18,9 @@ pub struct Settings {
     /// Converged when ‖g‖_∞ ≤ this (N) on free DOFs (default 1e-6 · max force).
     pub tol_force: f64,
     /// … and the Newton step ‖p‖_∞ ≤ this (m) (default 1e-6 · mean edge length), or the
-    /// Newton decrement −gᵀp ≤ tol_force · tol_disp.
+    /// Newton decrement −gᵀp ≤ tol_force · tol_disp, or the last full step was ≤ 1e3 · tol_disp
+    /// (quadratic convergence puts the next one below tol_disp); a solve that starts with
+    /// ‖g‖_∞ ≤ tol_force (a lagging pass that changed little) takes no step.
     pub tol_disp: f64,
     /// Newton iterations per friction pass.
     pub max_newton: usize,
@@ -28,11 +30,13 @@ pub struct Settings {
     pub lag_tol: f64,
     /// Load-increment halvings before giving up.
     pub max_bisections: usize,
+    /// Newton iterations for a whole ramp (bounds the cost of a failing grasp).
+    pub max_total_newton: usize,
 }
 
 impl Settings {
     pub fn new(max_force: f64, h_mean: f64) -> Self {
-        Settings { tol_force: 1e-6 * max_force.max(1e-3), tol_disp: 1e-6 * h_mean, max_newton: 100, max_lag_passes: 3, lag_tol: 1e-2, max_bisections: 5 }
+        Settings { tol_force: 1e-6 * max_force.max(1e-3), tol_disp: 1e-6 * h_mean, max_newton: 100, max_lag_passes: 3, lag_tol: 1e-2, max_bisections: 5, max_total_newton: 2000 }
     }
 }
 
@@ -56,6 +60,8 @@ pub struct Scene<'a> {
     pub material: Snh,
     /// Rigid pads (empty: no contact, s stays 0).
     pub pads: Vec<Pad>,
+    /// Contact weight of each surface vertex per pad ([`FemMesh::facing_area`]).
+    pub weights: Vec<Vec<f64>>,
     pub contact: ContactParams,
     /// Closure limit (m from first contact), `f64::INFINITY` for none.
     pub s_max: f64,
@@ -71,19 +77,35 @@ pub struct State {
     pub kappa: f64,
     /// No converged contact state yet (friction starts from an area-weighted estimate).
     pub first: bool,
+    /// Load (total force, external scale) at which `x` is an equilibrium.
+    pub load: (f64, f64),
+    /// The previous equilibrium and its load (for the secant predictor).
+    pub prev: Option<(Vec<f64>, (f64, f64))>,
+    /// Newton iterations spent on this ramp so far.
+    pub iterations: usize,
 }
 
 impl State {
     pub fn new(mesh: &FemMesh, kappa: f64) -> Self {
-        State { x: vec![0.0; 3 * mesh.n_vertices() + 1], kappa, first: true }
+        State { x: vec![0.0; 3 * mesh.n_vertices() + 1], kappa, first: true, load: (0.0, 0.0), prev: None, iterations: 0 }
     }
 }
 
 /// Checked after every Newton step; returning true aborts the step as a slip.
 pub type Monitor<'m> = &'m dyn Fn(&[f64]) -> bool;
 
+fn debug() -> bool {
+    static D: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *D.get_or_init(|| std::env::var_os("DEFGRASP_FEM_DEBUG").is_some())
+}
+
 fn inf_norm(v: &[f64]) -> f64 {
     v.iter().fold(0.0f64, |m, x| m.max(x.abs()))
+}
+
+/// Contact weights of every pad ([`FemMesh::facing_area`] along its closing direction).
+pub fn pad_weights(mesh: &FemMesh, pads: &[Pad]) -> Vec<Vec<f64>> {
+    pads.iter().map(|p| mesh.facing_area(&p.dir)).collect()
 }
 
 impl Scene<'_> {
@@ -92,7 +114,7 @@ impl Scene<'_> {
     }
 
     pub fn barrier(&self, kappa: f64) -> Barrier<'_> {
-        Barrier { mesh: self.mesh, pads: &self.pads, kappa, dhat: self.contact.dhat }
+        Barrier { mesh: self.mesh, pads: &self.pads, weights: &self.weights, kappa, dhat: self.contact.dhat }
     }
 
     fn closure_limit(&self) -> Option<ClosureLimit> {
@@ -121,9 +143,9 @@ impl Scene<'_> {
             let p = self.mesh.position(lag, i);
             for (f, pad) in self.pads.iter().enumerate() {
                 let g = pad.gap(&p, s);
-                if g.d < self.contact.dhat {
-                    let lambda = if estimate.is_some() { self.mesh.surface_area[k] } else { b.normal_force(k, g.d) };
-                    area[f] += self.mesh.surface_area[k];
+                if g.d < self.contact.dhat && self.weights[f][k] > 0.0 {
+                    let lambda = if estimate.is_some() { self.weights[f][k] } else { b.normal_force(k, f, g.d) };
+                    area[f] += self.weights[f][k];
                     let anchor_p: Point3<f64> = self.mesh.position(anchor, i);
                     out.push(FrictionContact { vertex: i, pad: f, lambda, tangent: tangent_basis(&g.n), anchor: anchor_p, anchor_s: s0 });
                 }
@@ -178,8 +200,10 @@ impl Scene<'_> {
         let mut g = vec![0.0; n + 1];
         let mut iters = 0;
         let mut ginf = f64::INFINITY;
-        while iters < set.max_newton {
+        let mut last_full_step = f64::INFINITY;
+        while iters < set.max_newton && state.iterations < set.max_total_newton {
             iters += 1;
+            state.iterations += 1;
             let x = &state.x;
             g.iter_mut().for_each(|v| *v = 0.0);
             for t in &terms {
@@ -196,6 +220,12 @@ impl Scene<'_> {
             ginf = inf_norm(&g);
             if !ginf.is_finite() {
                 return Err(SolveError::LineSearch { residual: ginf });
+            }
+            // Already in equilibrium (a lagging pass that changed little), or a full Newton step
+            // so short that the next one is ~(‖p‖/h)² h below tol_disp (quadratic convergence).
+            if ginf <= set.tol_force && (iters == 1 || last_full_step <= 1e3 * set.tol_disp) {
+                state.iterations -= 1;
+                return Ok(iters - 1);
             }
             // assemble and factor (projecting on demand)
             let (factor, asm) = loop {
@@ -244,6 +274,7 @@ impl Scene<'_> {
                 if !project {
                     project = true;
                     iters -= 1;
+                    state.iterations -= 1;
                     continue;
                 }
                 return Err(SolveError::LineSearch { residual: ginf });
@@ -256,10 +287,10 @@ impl Scene<'_> {
             let mut amax: f64 = 1.0;
             if has_pads {
                 amax = amax.min(barrier.max_step(x, &p));
-                if let Some(l) = &limit {
-                    if ds > 0.0 {
-                        amax = amax.min(0.9 * (l.s_max - x[n]) / ds);
-                    }
+                if let Some(l) = &limit
+                    && ds > 0.0
+                {
+                    amax = amax.min(0.9 * (l.s_max - x[n]) / ds);
                 }
             }
             let mut alpha = amax;
@@ -286,6 +317,7 @@ impl Scene<'_> {
                     return Err(SolveError::LineSearch { residual: ginf });
                 }
             }
+            last_full_step = if alpha == 1.0 { pinf } else { f64::INFINITY };
             if alpha < 0.5 * amax.min(1.0) || amax < 0.5 {
                 project = true;
             }
@@ -301,9 +333,19 @@ impl Scene<'_> {
     pub fn step(&self, state: &mut State, force: f64, ext_scale: f64, monitor: Monitor) -> Result<usize, SolveError> {
         let anchor = state.x.clone();
         let mut contacts = self.lag_friction(&state.x, &anchor, state.kappa, if state.first { Some(force) } else { None });
+        // lagged normal forces scaled to the new load (a predictor for the lagging loop)
+        if !state.first && state.load.0 > 0.0 && ext_scale == state.load.1 {
+            let r = force / state.load.0;
+            contacts.iter_mut().for_each(|c| c.lambda *= r);
+        }
+        self.predict(state, (force, ext_scale));
         let mut total = 0;
         for _pass in 0..self.settings.max_lag_passes.max(1) {
-            total += self.newton(state, force, ext_scale, &contacts, monitor)?;
+            let it = self.newton(state, force, ext_scale, &contacts, monitor)?;
+            if debug() {
+                eprintln!("step F = {force:.3}: pass {_pass}: {it} Newton iterations");
+            }
+            total += it;
             if self.contact.mu == 0.0 || self.pads.is_empty() {
                 break;
             }
@@ -327,7 +369,28 @@ impl Scene<'_> {
             }
         }
         state.first = false;
+        state.prev = Some((anchor, state.load));
+        state.load = (force, ext_scale);
         Ok(total)
+    }
+
+    /// Secant predictor `x + r (x − x_prev)` along a straight force ramp, kept only if it keeps
+    /// every gap ≥ half of the current smallest gap and the barrier finite.
+    fn predict(&self, state: &mut State, to: (f64, f64)) {
+        let Some((px, pl)) = &state.prev else { return };
+        let (from, prev) = (state.load, *pl);
+        if self.pads.is_empty() || to.1 != from.1 || prev.1 != from.1 || from.0 - prev.0 <= 0.0 {
+            return;
+        }
+        let r = (to.0 - from.0) / (from.0 - prev.0);
+        if !(r > 0.0 && r <= 2.0) {
+            return;
+        }
+        let cand: Vec<f64> = state.x.iter().zip(px).map(|(x, p)| x + r * (x - p)).collect();
+        let b = self.barrier(state.kappa);
+        if b.min_gap(&cand) >= 0.5 * b.min_gap(&state.x) && (!self.s_max.is_finite() || cand[cand.len() - 1] < self.s_max - self.contact.dhat) {
+            state.x = cand;
+        }
     }
 
     /// Advances from load (f0, e0) to (f1, e1), halving the increment on failure.
@@ -340,9 +403,11 @@ impl Scene<'_> {
         match self.step(state, to.0, to.1, monitor) {
             Ok(it) => Ok(it),
             Err(SolveError::Slip) => Err((SolveError::Slip, 0)),
-            Err(e) if depth >= self.settings.max_bisections => Err((e, 0)),
+            Err(e) if depth >= self.settings.max_bisections || state.iterations >= self.settings.max_total_newton => Err((e, 0)),
             Err(_) => {
+                let spent = state.iterations;
                 *state = saved;
+                state.iterations = spent;
                 let mid = ((from.0 + to.0) / 2.0, (from.1 + to.1) / 2.0);
                 let a = self.advance_rec(state, from, mid, depth + 1, monitor)?;
                 let b = self.advance_rec(state, mid, to, depth + 1, monitor).map_err(|(e, i)| (e, i + a))?;

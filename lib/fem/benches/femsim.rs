@@ -1,0 +1,115 @@
+//! Seconds per grasp (all substeps) and Newton iterations per substep of the force ramp, Franka
+//! pads, E ∈ {5e4, 5e5, 5e6}, on 1000- and 3000-vertex meshes of each family; then the speed-up
+//! of running grasps in parallel on 1 vs all threads.
+//!
+//! `cargo bench -p defgrasp-fem --bench femsim`. Environment knobs: FEMSIM_BENCH_SIZES
+//! (default "1000,3000"), FEMSIM_BENCH_FAMILIES (default "cuboid,ellipsoid"; also "cylinder"),
+//! FEMSIM_BENCH_SUBSTEPS (default 50), FEMSIM_BENCH_GRASPS (poses per configuration, default 1).
+
+use std::time::Instant;
+
+use defgrasp_fem::sim::{SimParams, Status, simulate_grasp};
+use defgrasp_fem::{FemMesh, LinearSystem};
+use defgrasp_geom::{MeshOptions, Shape, mesh_shape};
+use defgrasp_grasp::gripper::Pose;
+use nalgebra::{Rotation3, Vector3};
+use rayon::prelude::*;
+
+fn env_list(name: &str, default: &str) -> Vec<String> {
+    std::env::var(name).unwrap_or_else(|_| default.into()).split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect()
+}
+
+fn shape(family: &str) -> Shape {
+    match family {
+        "cuboid" => Shape::Cuboid { size: [0.05, 0.04, 0.06] },
+        "ellipsoid" => Shape::Ellipsoid { radii: [0.025, 0.02, 0.03] },
+        "cylinder" => Shape::Cylinder { radius: 0.02, height: 0.07, fillet: 0.0 },
+        other => panic!("unknown family {other}"),
+    }
+}
+
+/// Grasp poses: closing axis along the object's y, approach along z, rotated about the
+/// approach axis by a few angles.
+fn poses(n: usize) -> Vec<Pose> {
+    (0..n)
+        .map(|k| {
+            let r = Rotation3::from_axis_angle(&Vector3::z_axis(), 0.35 * k as f64);
+            Pose { rotation: r.into_inner(), translation: r * Vector3::new(0.0, 0.0, -0.085) }
+        })
+        .collect()
+}
+
+fn main() {
+    faer::set_global_parallelism(faer::Par::Seq);
+    let sizes: Vec<usize> = env_list("FEMSIM_BENCH_SIZES", "1000,3000").iter().map(|s| s.parse().unwrap()).collect();
+    let families = env_list("FEMSIM_BENCH_FAMILIES", "cuboid,ellipsoid");
+    let substeps: usize = std::env::var("FEMSIM_BENCH_SUBSTEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(50);
+    let ngrasps: usize = std::env::var("FEMSIM_BENCH_GRASPS").ok().and_then(|s| s.parse().ok()).unwrap_or(1);
+    let single = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    println!("femsim benchmark: one thread, Franka pads, friction 0.7, 15 N, {substeps} substeps, {ngrasps} pose(s) per row");
+    println!("{:<10} {:>6} {:>6} {:>8} {:>12} {:>14} {:>10}  status", "family", "verts", "tets", "E (Pa)", "s/grasp", "Newton/substep", "max/subst");
+    let mut first_mesh = None;
+    for family in &families {
+        for &n in &sizes {
+            let obj = match mesh_shape(&shape(family), &MeshOptions { target_vertices: n, edge_length: None }) {
+                Ok(o) => o,
+                Err(e) => {
+                    println!("{family:<10} {n:>6}  meshing failed: {e}");
+                    continue;
+                }
+            };
+            let mesh = FemMesh::new(&obj).expect("valid mesh");
+            let t0 = Instant::now();
+            let system = LinearSystem::new(&mesh, &[]);
+            let setup = t0.elapsed().as_secs_f64();
+            for e in [5e4, 5e5, 5e6] {
+                let mut params = SimParams::new(e);
+                params.substeps = substeps;
+                let (mut secs, mut iters, mut maxit) = (0.0, 0usize, 0usize);
+                let mut statuses = Vec::new();
+                for pose in poses(ngrasps) {
+                    let t = Instant::now();
+                    let out = single.install(|| simulate_grasp(&mesh, &system, &pose, &params));
+                    secs += t.elapsed().as_secs_f64();
+                    iters += out.iter().map(|s| s.newton_iters).sum::<usize>();
+                    maxit = maxit.max(out.iter().map(|s| s.newton_iters).max().unwrap_or(0));
+                    statuses.push(out.last().map_or(Status::Ok, |s| s.status).as_str());
+                }
+                println!(
+                    "{family:<10} {:>6} {:>6} {e:>8.0e} {:>12.3} {:>14.2} {maxit:>10}  {}",
+                    mesh.n_vertices(),
+                    mesh.tets.len(),
+                    secs / ngrasps as f64,
+                    iters as f64 / (ngrasps * substeps) as f64,
+                    statuses.join(",")
+                );
+            }
+            println!("{:<10} {:>6}  (pattern + symbolic Cholesky once per mesh: {setup:.3} s)", "", mesh.n_vertices());
+            if first_mesh.is_none() {
+                first_mesh = Some((family.clone(), mesh, system));
+            }
+        }
+    }
+    // parallel speed-up across grasps
+    if let Some((family, mesh, system)) = first_mesh {
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let mut params = SimParams::new(5e5);
+        params.substeps = substeps;
+        let batch = poses(2 * threads);
+        let time = |nt: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(nt).build().unwrap();
+            let t = Instant::now();
+            pool.install(|| batch.par_iter().for_each(|p| {
+                let _ = simulate_grasp(&mesh, &system, p, &params);
+            }));
+            t.elapsed().as_secs_f64()
+        };
+        let (t1, tn) = (time(1), time(threads));
+        println!(
+            "parallel across grasps ({family}, {} vertices, E = 5e5, {} grasps): 1 thread {t1:.2} s, {threads} threads {tn:.2} s, speed-up {:.2}×",
+            mesh.n_vertices(),
+            batch.len(),
+            t1 / tn
+        );
+    }
+}
