@@ -5,14 +5,18 @@ DEMO ?= out/demo
 SEED ?= 0
 DEMO_FAMILIES ?= cuboid,cylinder,ellipsoid,annulus,prism,cup
 DEMO_PER_FAMILY ?= 2
-DEMO_VERTICES ?= 400
-DEMO_GRASPS ?= 12
+DEMO_VERTICES ?= 300
+DEMO_GRASPS ?= 8
 DEMO_YOUNGS ?= 5e4,5e5
 DEMO_SUBSTEPS ?= 50
 DEMO_EPOCHS ?= 4
 DEMO_MAX_SAMPLES ?= 1500
+# Refinement on a shape outside the training categories, checked in femsim.
+DEMO_HELDOUT ?= datasets/shapes/lemon.obj
+DEMO_HELDOUT_GRASPS ?= 16
 DEMO_REFINE_SELECT ?= low:3,high:3,random:3
 DEMO_REFINE_STEPS ?= 6
+DEMO_REFINE_E ?= 5e5
 
 .PHONY: demo demo-clean
 demo: build $(DEMO)/REPORT.md
@@ -57,5 +61,30 @@ $(DEMO)/fields/.done: $(DEMO)/preds.parquet $(DEMO)/sims.parquet $(DEMO)/objects
 	  --preds $(DEMO)/preds.parquet --out-dir $(DEMO)/fields
 	touch $@
 
-$(DEMO)/REPORT.md: $(DEMO)/metrics.parquet $(DEMO)/fields/.done pipelines/report.sh
+$(DEMO)/heldout/objects.parquet: $(DEMO_HELDOUT) $(BIN)/meshgen
+	mkdir -p $(@D)
+	$(BIN)/meshgen import $< --id $(basename $(notdir $<)) --target-vertices $(DEMO_VERTICES) -o $@
+
+$(DEMO)/heldout/grasps.parquet: $(DEMO)/heldout/objects.parquet $(BIN)/antipodal
+	$(BIN)/antipodal -i $< --count $(DEMO_HELDOUT_GRASPS) --seed $(SEED) -o $@
+
+$(DEMO)/heldout/sims.parquet: $(DEMO)/heldout/grasps.parquet $(BIN)/femsim
+	$(BIN)/femsim --objects $(DEMO)/heldout/objects.parquet --grasps $< --youngs $(DEMO_REFINE_E) \
+	  --substeps $(DEMO_SUBSTEPS) -o $@
+
+$(DEMO)/refine/refined.parquet: $(DEMO)/model/config.json $(DEMO)/heldout/grasps.parquet $(BIN)/refine
+	mkdir -p $(@D)
+	$(BIN)/refine --model-dir $(DEMO)/model --objects $(DEMO)/heldout/objects.parquet \
+	  --grasps $(DEMO)/heldout/grasps.parquet --youngs-modulus $(DEMO_REFINE_E) --objective mean-deformation \
+	  --select $(DEMO_REFINE_SELECT) --steps $(DEMO_REFINE_STEPS) --seed $(SEED) -o $@
+
+$(DEMO)/refine/sims.parquet: $(DEMO)/refine/refined.parquet $(BIN)/femsim
+	$(BIN)/femsim --objects $(DEMO)/heldout/objects.parquet --grasps $< --youngs $(DEMO_REFINE_E) \
+	  --substeps $(DEMO_SUBSTEPS) -o $@
+
+$(DEMO)/refine/table.md: $(DEMO)/refine/sims.parquet $(DEMO)/heldout/sims.parquet
+	$(CARGO) run --release -q -p refine --example planner_table -- $(DEMO)/heldout/sims.parquet \
+	  $(DEMO)/refine/refined.parquet $< mean-deformation $(DEMO)/refine/boxplot.png > $@.tmp && mv $@.tmp $@
+
+$(DEMO)/REPORT.md: $(DEMO)/metrics.parquet $(DEMO)/fields/.done $(DEMO)/refine/table.md pipelines/report.sh
 	bash pipelines/report.sh $(DEMO) > $@.tmp && mv $@.tmp $@

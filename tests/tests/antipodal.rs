@@ -33,7 +33,12 @@ fn box_object(id: &str, half: [f64; 3], n: usize) -> ObjectRow {
                         i[v] = b + db;
                         i
                     };
-                    let (p00, p10, p11, p01) = (vertex(at(0, 0)), vertex(at(1, 0)), vertex(at(1, 1)), vertex(at(0, 1)));
+                    let (p00, p10, p11, p01) = (
+                        vertex(at(0, 0)),
+                        vertex(at(1, 0)),
+                        vertex(at(1, 1)),
+                        vertex(at(0, 1)),
+                    );
                     if side == n {
                         faces.extend([[p00, p10, p11], [p00, p11, p01]]);
                     } else {
@@ -66,18 +71,34 @@ fn write_objects(w: &Workdir, name: &str, rows: &[ObjectRow]) {
 }
 
 fn read_grasps(w: &Workdir, name: &str) -> Vec<GraspRow> {
-    read_table(&Location::Path(w.path(name)), Some(&grasps::spec())).unwrap().rows(grasps::from_batch).unwrap()
+    read_table(&Location::Path(w.path(name)), Some(&grasps::spec()))
+        .unwrap()
+        .rows(grasps::from_batch)
+        .unwrap()
 }
 
 fn two_boxes() -> Vec<ObjectRow> {
-    vec![box_object("box-40x30x20", [0.02, 0.015, 0.01], 12), box_object("box-30x30x30", [0.015, 0.015, 0.015], 10)]
+    vec![
+        box_object("box-40x30x20", [0.02, 0.015, 0.01], 12),
+        box_object("box-30x30x30", [0.015, 0.015, 0.015], 10),
+    ]
 }
 
 #[test]
 fn help_names_every_flag_with_units() {
     let w = Workdir::new();
     let out = w.run("antipodal", &["--help"]).ok().stdout();
-    for needle in ["--count", "--rotations", "--friction-cone <DEG>", "--seed", "--shard <K/N>", "--grasp-depth <M>", "-i, --input", "-o, --output", "Examples:"] {
+    for needle in [
+        "--count",
+        "--rotations",
+        "--friction-cone <DEG>",
+        "--seed",
+        "--shard <K/N>",
+        "--grasp-depth <M>",
+        "-i, --input",
+        "-o, --output",
+        "Examples:",
+    ] {
         assert!(out.contains(needle), "--help lacks {needle}:\n{out}");
     }
 }
@@ -86,13 +107,34 @@ fn help_names_every_flag_with_units() {
 fn samples_grasps_for_every_object() {
     let w = Workdir::new();
     write_objects(&w, "objects.parquet", &two_boxes());
-    let run = w.run("antipodal", &["-i", "objects.parquet", "--count", "50", "--seed", "3", "-o", "grasps.parquet"]).ok();
+    let run = w
+        .run(
+            "antipodal",
+            &[
+                "-i",
+                "objects.parquet",
+                "--count",
+                "50",
+                "--seed",
+                "3",
+                "-o",
+                "grasps.parquet",
+            ],
+        )
+        .ok();
     run.stderr_has("antipodal: 2 objects → 100 grasps (per object: min 50, median 50, max 50; 0 short of 50); rejected:");
     let rows = read_grasps(&w, "grasps.parquet");
     assert_eq!(rows.len(), 100);
     for (i, r) in rows.iter().enumerate() {
         assert_eq!(r.status, "ok");
-        assert_eq!(r.object_id, if i < 50 { "box-40x30x20" } else { "box-30x30x30" });
+        assert_eq!(
+            r.object_id,
+            if i < 50 {
+                "box-40x30x20"
+            } else {
+                "box-30x30x30"
+            }
+        );
         assert_eq!(r.grasp_id as usize, i % 50);
         assert!(r.width > 0.0 && r.width <= 0.0889);
         assert!(r.finger_q.iter().all(|&q| q > 0.0 && q <= 0.04));
@@ -104,8 +146,14 @@ fn samples_grasps_for_every_object() {
         assert!((dot - 1.0).abs() < 1e-9);
     }
     let t = read_table(&Location::Path(w.path("grasps.parquet")), None).unwrap();
-    assert_eq!(t.metadata.get("defgrasp.stage").map(String::as_str), Some("antipodal"));
-    assert_eq!(t.metadata.get("defgrasp.seed").map(String::as_str), Some("3"));
+    assert_eq!(
+        t.metadata.get("defgrasp.stage").map(String::as_str),
+        Some("antipodal")
+    );
+    assert_eq!(
+        t.metadata.get("defgrasp.seed").map(String::as_str),
+        Some("3")
+    );
 }
 
 #[test]
@@ -114,20 +162,55 @@ fn same_seed_same_table_any_thread_count_and_shards_cover_it() {
     let mut objs = two_boxes();
     objs.push(box_object("box-50x20x20", [0.025, 0.01, 0.01], 10));
     write_objects(&w, "objects.parquet", &objs);
-    let args = |threads: &'static str, seed: &'static str, out: &'static str| ["-i", "objects.parquet", "--count", "30", "-j", threads, "--seed", seed, "-o", out];
+    let args = |threads: &'static str, seed: &'static str, out: &'static str| {
+        [
+            "-i",
+            "objects.parquet",
+            "--count",
+            "30",
+            "-j",
+            threads,
+            "--seed",
+            seed,
+            "-o",
+            out,
+        ]
+    };
     w.run("antipodal", &args("1", "9", "a.parquet")).ok();
     w.run("antipodal", &args("2", "9", "b.parquet")).ok();
     w.run("antipodal", &args("2", "10", "c.parquet")).ok();
-    let (a, b, c) = (read_grasps(&w, "a.parquet"), read_grasps(&w, "b.parquet"), read_grasps(&w, "c.parquet"));
+    let (a, b, c) = (
+        read_grasps(&w, "a.parquet"),
+        read_grasps(&w, "b.parquet"),
+        read_grasps(&w, "c.parquet"),
+    );
     assert_eq!(a.len(), 90);
     assert_eq!(a, b);
     assert_ne!(a, c);
     std::fs::create_dir(w.path("shards")).unwrap();
     for k in ["0/2", "1/2"] {
         let out = format!("shards/part-{}.parquet", &k[..1]);
-        w.run("antipodal", &["-i", "objects.parquet", "--count", "30", "--seed", "9", "--shard", k, "-o", &out]).ok();
+        w.run(
+            "antipodal",
+            &[
+                "-i",
+                "objects.parquet",
+                "--count",
+                "30",
+                "--seed",
+                "9",
+                "--shard",
+                k,
+                "-o",
+                &out,
+            ],
+        )
+        .ok();
     }
-    let mut sharded = read_table(&Location::Path(w.path("shards")), Some(&grasps::spec())).unwrap().rows(grasps::from_batch).unwrap();
+    let mut sharded = read_table(&Location::Path(w.path("shards")), Some(&grasps::spec()))
+        .unwrap()
+        .rows(grasps::from_batch)
+        .unwrap();
     let key = |r: &GraspRow| (r.object_id.clone(), r.grasp_id);
     sharded.sort_by_key(key);
     let mut whole = a.clone();
@@ -139,7 +222,12 @@ fn same_seed_same_table_any_thread_count_and_shards_cover_it() {
 fn stdout_is_an_arrow_stream() {
     let w = Workdir::new();
     write_objects(&w, "objects.parquet", &two_boxes()[..1]);
-    let run = w.run("antipodal", &["-i", "objects.parquet", "--count", "8", "-q", "-o", "-"]).ok();
+    let run = w
+        .run(
+            "antipodal",
+            &["-i", "objects.parquet", "--count", "8", "-q", "-o", "-"],
+        )
+        .ok();
     assert!(run.stderr().is_empty(), "-q printed: {}", run.stderr());
     std::fs::write(w.path("g.arrow"), &run.output.stdout).unwrap();
     assert_eq!(read_grasps(&w, "g.arrow").len(), 8);
@@ -151,9 +239,25 @@ fn an_object_too_wide_everywhere_gets_a_status_row() {
     let mut objs = two_boxes();
     objs.push(box_object("box-100x100x100", [0.05, 0.05, 0.05], 6));
     write_objects(&w, "objects.parquet", &objs);
-    let run = w.run("antipodal", &["-i", "objects.parquet", "--count", "20", "--max-points", "100", "-o", "grasps.parquet"]).ok();
-    run.stderr_has("box-100x100x100: too_few: 0 of 20 grasps after 100 surface points; rejected: too_wide 100")
-        .stderr_has("3 objects → 40 grasps (per object: min 0, median 20, max 20; 1 short of 20)");
+    let run = w
+        .run(
+            "antipodal",
+            &[
+                "-i",
+                "objects.parquet",
+                "--count",
+                "20",
+                "--max-points",
+                "100",
+                "-o",
+                "grasps.parquet",
+            ],
+        )
+        .ok();
+    run.stderr_has(
+        "box-100x100x100: too_few: 0 of 20 grasps after 100 surface points; rejected: too_wide 100",
+    )
+    .stderr_has("3 objects → 40 grasps (per object: min 0, median 20, max 20; 1 short of 20)");
     let rows = read_grasps(&w, "grasps.parquet");
     assert_eq!(rows.len(), 41);
     let last = rows.last().unwrap();
@@ -167,15 +271,65 @@ fn bad_input_is_named_and_exits_2() {
     let w = Workdir::new();
     write_objects(&w, "objects.parquet", &two_boxes());
     // a grasps table is not an objects table
-    write_table(&Location::Path(w.path("grasps.parquet")), &grasps::to_batch(&[])).unwrap();
-    w.run("antipodal", &["-i", "grasps.parquet", "-o", "out.parquet"]).status(2).stderr_has("antipodal: error: reading 'grasps.parquet'");
-    w.run("antipodal", &["-i", "objects.parquet", "--rotations", "0", "-o", "out.parquet"]).status(2).stderr_has("--rotations must be at least 1");
-    w.run("antipodal", &["-i", "objects.parquet", "--friction-cone", "95", "-o", "out.parquet"]).status(2).stderr_has("--friction-cone");
-    w.run("antipodal", &["-i", "objects.parquet", "--grasp-depth", "0.2", "-o", "out.parquet"]).status(2).stderr_has("--grasp-depth");
+    write_table(
+        &Location::Path(w.path("grasps.parquet")),
+        &grasps::to_batch(&[]),
+    )
+    .unwrap();
+    w.run("antipodal", &["-i", "grasps.parquet", "-o", "out.parquet"])
+        .status(2)
+        .stderr_has("antipodal: error: reading 'grasps.parquet'");
+    w.run(
+        "antipodal",
+        &[
+            "-i",
+            "objects.parquet",
+            "--rotations",
+            "0",
+            "-o",
+            "out.parquet",
+        ],
+    )
+    .status(2)
+    .stderr_has("--rotations must be at least 1");
+    w.run(
+        "antipodal",
+        &[
+            "-i",
+            "objects.parquet",
+            "--friction-cone",
+            "95",
+            "-o",
+            "out.parquet",
+        ],
+    )
+    .status(2)
+    .stderr_has("--friction-cone");
+    w.run(
+        "antipodal",
+        &[
+            "-i",
+            "objects.parquet",
+            "--grasp-depth",
+            "0.2",
+            "-o",
+            "out.parquet",
+        ],
+    )
+    .status(2)
+    .stderr_has("--grasp-depth");
     let dup = vec![two_boxes()[0].clone(), two_boxes()[0].clone()];
     write_objects(&w, "dup.parquet", &dup);
-    w.run("antipodal", &["-i", "dup.parquet", "-o", "out.parquet"]).status(2).stderr_has("column 'object_id' row 1: 'box-40x30x20' repeats row 0");
+    w.run("antipodal", &["-i", "dup.parquet", "-o", "out.parquet"])
+        .status(2)
+        .stderr_has("column 'object_id' row 1: 'box-40x30x20' repeats row 0");
     assert!(!w.path("out.parquet").exists(), "no output on bad input");
     // stdin that is not an Arrow IPC stream
-    w.run_with_stdin("antipodal", &["-i", "-", "-o", "out.parquet"], Some(std::path::Path::new("objects.parquet"))).status(2).stderr_has("not an Arrow IPC stream");
+    w.run_with_stdin(
+        "antipodal",
+        &["-i", "-", "-o", "out.parquet"],
+        Some(std::path::Path::new("objects.parquet")),
+    )
+    .status(2)
+    .stderr_has("not an Arrow IPC stream");
 }

@@ -12,16 +12,34 @@ use defgrasp_core::schema::sims::{self, SimRow};
 
 /// A cube of side `size` centred at the origin: 8 vertices, 6 tets, 12 boundary triangles.
 fn cube(id: &str, size: f64) -> ObjectRow {
-    let vertices: Vec<[f64; 3]> =
-        (0..8u32).map(|i| [(i & 1) as f64, ((i >> 1) & 1) as f64, ((i >> 2) & 1) as f64].map(|c| (c - 0.5) * size)).collect();
+    let vertices: Vec<[f64; 3]> = (0..8u32)
+        .map(|i| {
+            [(i & 1) as f64, ((i >> 1) & 1) as f64, ((i >> 2) & 1) as f64].map(|c| (c - 0.5) * size)
+        })
+        .collect();
     let q = |a: u32, b: u32, c: u32, d: u32| [[a, b, c], [a, c, d]];
     ObjectRow {
         object_id: id.into(),
         category: "cuboid".into(),
         params: format!("{{\"size\": {size}}}"),
         vertices,
-        tets: vec![[0, 1, 3, 7], [0, 3, 2, 7], [0, 2, 6, 7], [0, 6, 4, 7], [0, 4, 5, 7], [0, 5, 1, 7]],
-        surface_faces: [q(0, 2, 3, 1), q(4, 5, 7, 6), q(0, 1, 5, 4), q(2, 6, 7, 3), q(0, 4, 6, 2), q(1, 3, 7, 5)].concat(),
+        tets: vec![
+            [0, 1, 3, 7],
+            [0, 3, 2, 7],
+            [0, 2, 6, 7],
+            [0, 6, 4, 7],
+            [0, 4, 5, 7],
+            [0, 5, 1, 7],
+        ],
+        surface_faces: [
+            q(0, 2, 3, 1),
+            q(4, 5, 7, 6),
+            q(0, 1, 5, 4),
+            q(2, 6, 7, 3),
+            q(0, 4, 6, 2),
+            q(1, 3, 7, 5),
+        ]
+        .concat(),
         is_surface: vec![true; 8],
         volume: size.powi(3),
         min_dihedral_deg: 45.0,
@@ -44,8 +62,12 @@ fn sim(obj: &str, g: u32, e: f64, s: u16) -> SimRow {
         poisson_ratio: 0.3,
         substep: s,
         force: 0.3 * s as f64,
-        stress: (0..8).map(|v| 300.0 * k * f * (1.0 + v as f32 * 0.1)).collect(),
-        displacement: (0..8).map(|v| [1e-4 * k * f, 0.0, 1e-5 * v as f32]).collect(),
+        stress: (0..8)
+            .map(|v| 300.0 * k * f * (1.0 + v as f32 * 0.1))
+            .collect(),
+        displacement: (0..8)
+            .map(|v| [1e-4 * k * f, 0.0, 1e-5 * v as f32])
+            .collect(),
         finger_disp: [0.0; 2],
         finger_force: [0.15 * s as f64; 2],
         strain_energy: 1e-3,
@@ -73,7 +95,11 @@ struct Data {
 
 /// Three cubes; 6 grasps on a and b, 2 on c; two moduli; three substeps.
 fn data() -> Data {
-    let objects = vec![cube("cube-a", 0.04), cube("cube-b", 0.05), cube("cube-c", 0.06)];
+    let objects = vec![
+        cube("cube-a", 0.04),
+        cube("cube-b", 0.05),
+        cube("cube-c", 0.06),
+    ];
     let mut truth = Vec::new();
     for (obj, grasps) in [("cube-a", 6u32), ("cube-b", 6), ("cube-c", 2)] {
         for g in 0..grasps {
@@ -88,13 +114,28 @@ fn data() -> Data {
 }
 
 fn write(w: &Workdir, d: &Data, preds: &[PredRow]) {
-    write_table(&Location::Path(w.path("objects.parquet")), &objects::to_batch(&d.objects)).unwrap();
-    write_table(&Location::Path(w.path("sims.parquet")), &sims::to_batch(&d.truth)).unwrap();
-    write_table(&Location::Path(w.path("preds.parquet")), &preds::to_batch(preds)).unwrap();
+    write_table(
+        &Location::Path(w.path("objects.parquet")),
+        &objects::to_batch(&d.objects),
+    )
+    .unwrap();
+    write_table(
+        &Location::Path(w.path("sims.parquet")),
+        &sims::to_batch(&d.truth),
+    )
+    .unwrap();
+    write_table(
+        &Location::Path(w.path("preds.parquet")),
+        &preds::to_batch(preds),
+    )
+    .unwrap();
 }
 
 fn metric_rows(w: &Workdir, file: &str) -> Vec<MetricRow> {
-    read_table(&Location::Path(w.path(file)), Some(&metrics::spec())).unwrap().rows(metrics::from_batch).unwrap()
+    read_table(&Location::Path(w.path(file)), Some(&metrics::spec()))
+        .unwrap()
+        .rows(metrics::from_batch)
+        .unwrap()
 }
 
 fn get<'a>(rows: &'a [MetricRow], split: &str, group: &str, metric: &str) -> &'a MetricRow {
@@ -108,7 +149,14 @@ fn close(a: f64, b: f64) -> bool {
     (a - b).abs() <= 1e-12
 }
 
-const BASE: [&str; 6] = ["--preds", "preds.parquet", "--truth", "sims.parquet", "--objects", "objects.parquet"];
+const BASE: [&str; 6] = [
+    "--preds",
+    "preds.parquet",
+    "--truth",
+    "sims.parquet",
+    "--objects",
+    "objects.parquet",
+];
 
 #[test]
 fn perfect_predictions_score_one_and_zero_with_tables_and_plots() {
@@ -117,38 +165,83 @@ fn perfect_predictions_score_one_and_zero_with_tables_and_plots() {
     let preds: Vec<PredRow> = d.truth.iter().map(|t| pred_of(t, "test")).collect();
     write(&w, &d, &preds);
     let mut args = BASE.to_vec();
-    args.extend(["-o", "metrics.parquet", "--markdown", "tables.md", "--plots", "plots", "--chamfer-samples", "2000", "-q"]);
+    args.extend([
+        "-o",
+        "metrics.parquet",
+        "--markdown",
+        "tables.md",
+        "--plots",
+        "plots",
+        "--chamfer-samples",
+        "2000",
+        "-q",
+    ]);
     w.run("evaluate", &args).ok();
     let rows = metric_rows(&w, "metrics.parquet");
     let all = |m: &str| get(&rows, "split_grasp", "all", m);
     assert_eq!(all("samples").n as usize, d.truth.len());
-    assert!(close(all("kendall_tau_stress").value, 1.0), "kendall_tau_stress");
-    assert!(close(all("kendall_tau_deformation").value, 1.0), "kendall_tau_deformation");
+    assert!(
+        close(all("kendall_tau_stress").value, 1.0),
+        "kendall_tau_stress"
+    );
+    assert!(
+        close(all("kendall_tau_deformation").value, 1.0),
+        "kendall_tau_deformation"
+    );
     // groups: (a, b) × 2 moduli × 3 substeps ranked; c's 6 groups have 2 grasps and are skipped
-    assert_eq!((all("kendall_groups").value, all("kendall_groups").n), (12.0, 18));
+    assert_eq!(
+        (all("kendall_groups").value, all("kendall_groups").n),
+        (12.0, 18)
+    );
     assert_eq!(all("kendall_groups_skipped").value, 6.0);
     assert_eq!(all("kendall_tau_stress").n, 12);
-    assert!(close(all("kendall_tau_stress_pooled").value, 1.0), "kendall_tau_stress_pooled");
-    assert_eq!(all("kendall_tau_stress_pooled").n, 28, "trajectories: (6 + 6 + 2) grasps × 2 moduli");
+    assert!(
+        close(all("kendall_tau_stress_pooled").value, 1.0),
+        "kendall_tau_stress_pooled"
+    );
+    assert_eq!(
+        all("kendall_tau_stress_pooled").n,
+        28,
+        "trajectories: (6 + 6 + 2) grasps × 2 moduli"
+    );
     assert_eq!(all("mae_deformation_mm").value, 0.0);
     assert_eq!(all("mae_stress_kpa").value, 0.0);
     assert_eq!(all("planner_hit_rate_stress").value, 1.0);
     // at the grasp level every test object is a training object: d_C = 0
     assert_eq!(get(&rows, "split_grasp", "cube-a", "chamfer_mm").value, 0.0);
     assert!(get(&rows, "split_grasp", "cube-a", "chamfer_floor_mm").value > 0.0);
-    assert_eq!(get(&rows, "split_grasp", "cube-c", "kendall_tau_stress").n, 0);
+    assert_eq!(
+        get(&rows, "split_grasp", "cube-c", "kendall_tau_stress").n,
+        0
+    );
 
     let md = std::fs::read_to_string(w.path("tables.md")).unwrap();
-    assert!(md.contains("## Table I") && md.contains("## Table II"), "{md}");
-    assert!(md.contains("| unseen grasps, same object | `split_grasp` | 1.00 | 0.78 | 1.00 | 0.66 |"), "{md}");
-    assert!(md.contains("Kendall τ-b") && md.contains("2000 area-uniform"), "captions carry the definitions:\n{md}");
-    for f in ["split_grasp_q_stress.png", "split_grasp_q_deformation.png", "split_grasp_tau_per_object.png"] {
+    assert!(
+        md.contains("## Table I") && md.contains("## Table II"),
+        "{md}"
+    );
+    assert!(
+        md.contains("| unseen grasps, same object | `split_grasp` | 1.00 | 0.78 | 1.00 | 0.66 |"),
+        "{md}"
+    );
+    assert!(
+        md.contains("Kendall τ-b") && md.contains("2000 area-uniform"),
+        "captions carry the definitions:\n{md}"
+    );
+    for f in [
+        "split_grasp_q_stress.png",
+        "split_grasp_q_deformation.png",
+        "split_grasp_tau_per_object.png",
+    ] {
         let b = std::fs::read(w.path("plots").join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
         assert!(b.starts_with(b"\x89PNG"), "{f}");
     }
     // provenance in the output
     let t = read_table(&Location::Path(w.path("metrics.parquet")), None).unwrap();
-    assert_eq!(t.metadata.get("defgrasp.stage").map(String::as_str), Some("evaluate"));
+    assert_eq!(
+        t.metadata.get("defgrasp.stage").map(String::as_str),
+        Some("evaluate")
+    );
 }
 
 #[test]
@@ -159,7 +252,11 @@ fn levels_train_objects_and_imperfect_rankings() {
     // so τ drops below 1; add errors so MAE is positive.
     let mut preds = Vec::new();
     for t in &d.truth {
-        let split = if t.object_id == "cube-a" { "test" } else { "train" };
+        let split = if t.object_id == "cube-a" {
+            "test"
+        } else {
+            "train"
+        };
         let mut p = pred_of(t, split);
         if t.object_id == "cube-a" {
             let swap = match t.grasp_id {
@@ -175,24 +272,51 @@ fn levels_train_objects_and_imperfect_rankings() {
     }
     write(&w, &d, &preds);
     let mut args = BASE.to_vec();
-    args.extend(["--level", "object", "-o", "m.arrow", "--chamfer-samples", "3000", "--markdown", "t.md"]);
+    args.extend([
+        "--level",
+        "object",
+        "-o",
+        "m.arrow",
+        "--chamfer-samples",
+        "3000",
+        "--markdown",
+        "t.md",
+    ]);
     let run = w.run("evaluate", &args).ok();
-    assert!(run.stderr().contains("split_object:"), "summary line: {}", run.stderr());
+    assert!(
+        run.stderr().contains("split_object:"),
+        "summary line: {}",
+        run.stderr()
+    );
     let rows = metric_rows(&w, "m.arrow");
     let all = |m: &str| get(&rows, "split_object", "all", m);
     assert_eq!(all("samples").n, 36, "only cube-a's test rows are scored");
     let tau = all("kendall_tau_stress").value;
     assert!(tau < 1.0 && tau > 0.0, "{tau}");
     // MAE by hand over the scored rows
-    let scored: Vec<(&PredRow, &SimRow)> = preds.iter().filter(|p| p.split == "test").zip(d.truth.iter().filter(|t| t.object_id == "cube-a")).collect();
+    let scored: Vec<(&PredRow, &SimRow)> = preds
+        .iter()
+        .filter(|p| p.split == "test")
+        .zip(d.truth.iter().filter(|t| t.object_id == "cube-a"))
+        .collect();
     let want: f64 = scored
         .iter()
-        .map(|(p, t)| p.stress.iter().zip(&t.stress).map(|(a, b)| (*a as f64 - *b as f64).abs()).sum::<f64>() / 8.0)
+        .map(|(p, t)| {
+            p.stress
+                .iter()
+                .zip(&t.stress)
+                .map(|(a, b)| (*a as f64 - *b as f64).abs())
+                .sum::<f64>()
+                / 8.0
+        })
         .sum::<f64>()
         / scored.len() as f64
         * 1e-3;
     let mae = all("mae_stress_kpa").value;
-    assert!((mae - want).abs() < 1e-9 * want && want > 1.0, "{mae} vs {want}");
+    assert!(
+        (mae - want).abs() < 1e-9 * want && want > 1.0,
+        "{mae} vs {want}"
+    );
     // d_C: cube-a against cube-b and cube-c (the preds' train rows), cube-b is nearer
     let dc = get(&rows, "split_object", "cube-a", "chamfer_mm");
     assert_eq!(dc.n, 3000);
@@ -200,22 +324,46 @@ fn levels_train_objects_and_imperfect_rankings() {
     assert!(dc.value > 5.0 && dc.value < 15.0, "{}", dc.value);
     let md = std::fs::read_to_string(w.path("t.md")).unwrap();
     assert!(md.contains("| `cube-a` | `cube-b` |"), "{md}");
-    assert!(md.contains("unseen objects, same category") && md.contains("0.48"), "{md}");
+    assert!(
+        md.contains("unseen objects, same category") && md.contains("0.48"),
+        "{md}"
+    );
 
     // explicit training objects override the preds' train rows
     let mut args = BASE.to_vec();
-    args.extend(["--level", "object", "--train-objects", "cube-c", "-o", "m2.parquet", "--chamfer-samples", "3000", "-q"]);
+    args.extend([
+        "--level",
+        "object",
+        "--train-objects",
+        "cube-c",
+        "-o",
+        "m2.parquet",
+        "--chamfer-samples",
+        "3000",
+        "-q",
+    ]);
     w.run("evaluate", &args).ok();
     let rows2 = metric_rows(&w, "m2.parquet");
     assert!(get(&rows2, "split_object", "cube-a", "chamfer_mm").value > dc.value);
 
     // output to stdout as an Arrow IPC stream
     let mut args = BASE.to_vec();
-    args.extend(["--level", "object", "--chamfer-samples", "0", "-o", "-", "-q"]);
+    args.extend([
+        "--level",
+        "object",
+        "--chamfer-samples",
+        "0",
+        "-o",
+        "-",
+        "-q",
+    ]);
     let out = w.run("evaluate", &args).ok();
     std::fs::write(w.path("stdout.arrow"), &out.output.stdout).unwrap();
     let piped = metric_rows(&w, "stdout.arrow");
-    assert_eq!(get(&piped, "split_object", "all", "kendall_tau_stress").value, tau);
+    assert_eq!(
+        get(&piped, "split_object", "all", "kendall_tau_stress").value,
+        tau
+    );
     assert!(!piped.iter().any(|r| r.metric == "chamfer_mm"));
 }
 
@@ -225,12 +373,24 @@ fn expect_bad(preds: Vec<PredRow>, needles: &[&str]) {
     let d = data();
     write(&w, &d, &preds);
     let mut args = BASE.to_vec();
-    args.extend(["-o", "metrics.parquet", "--markdown", "t.md", "--plots", "plots"]);
+    args.extend([
+        "-o",
+        "metrics.parquet",
+        "--markdown",
+        "t.md",
+        "--plots",
+        "plots",
+    ]);
     let mut run = w.run("evaluate", &args).status(2);
     for n in needles {
         run = run.stderr_has(n);
     }
-    assert_eq!(run.stderr().trim().lines().count(), 1, "one line: {}", run.stderr());
+    assert_eq!(
+        run.stderr().trim().lines().count(),
+        1,
+        "one line: {}",
+        run.stderr()
+    );
     for f in ["metrics.parquet", "t.md", "plots"] {
         assert!(!w.path(f).exists(), "{f} written despite bad input");
     }
@@ -243,22 +403,37 @@ fn bad_input_names_object_and_grasp_and_writes_nothing() {
 
     let mut missing = good.clone();
     missing[3].grasp_id = 99;
-    expect_bad(missing, &["object 'cube-a' grasp 99", "no matching row in the truth"]);
+    expect_bad(
+        missing,
+        &["object 'cube-a' grasp 99", "no matching row in the truth"],
+    );
 
     let mut short = good.clone();
     short[40].stress.pop();
     short[40].displacement.pop();
     let (o, g) = (short[40].object_id.clone(), short[40].grasp_id);
-    expect_bad(short, &[&format!("object '{o}' grasp {g}"), "vertex counts differ"]);
+    expect_bad(
+        short,
+        &[&format!("object '{o}' grasp {g}"), "vertex counts differ"],
+    );
 
     let mut nan = good.clone();
     nan[7].displacement[2][1] = f32::NAN;
     let (o, g) = (nan[7].object_id.clone(), nan[7].grasp_id);
-    expect_bad(nan, &[&format!("object '{o}' grasp {g}"), "displacement at vertex 2 is NaN"]);
+    expect_bad(
+        nan,
+        &[
+            &format!("object '{o}' grasp {g}"),
+            "displacement at vertex 2 is NaN",
+        ],
+    );
 
     let mut unknown = good.clone();
     unknown[0].object_id = "sphere-z".into();
-    expect_bad(unknown, &["object 'sphere-z' grasp 0", "not in the objects table"]);
+    expect_bad(
+        unknown,
+        &["object 'sphere-z' grasp 0", "not in the objects table"],
+    );
 
     let mut dup = good;
     dup.push(dup[5].clone());
@@ -276,7 +451,10 @@ fn truth_with_a_different_vertex_count_is_named() {
     write(&w, &d, &preds);
     let mut args = BASE.to_vec();
     args.extend(["-o", "metrics.parquet"]);
-    w.run("evaluate", &args).status(2).stderr_has(&format!("object '{o}' grasp {g}")).stderr_has("vertex counts differ");
+    w.run("evaluate", &args)
+        .status(2)
+        .stderr_has(&format!("object '{o}' grasp {g}"))
+        .stderr_has("vertex counts differ");
     assert!(!w.path("metrics.parquet").exists());
 }
 
@@ -284,7 +462,15 @@ fn truth_with_a_different_vertex_count_is_named() {
 fn help_states_the_definitions() {
     let w = Workdir::new();
     let out = w.run("evaluate", &["--help"]).ok().stdout();
-    for needle in ["Kendall τ-b", "at least 3 grasps", "500 Pa", "centroid frames", "Examples:", "--chamfer-samples", "88 %"] {
+    for needle in [
+        "Kendall τ-b",
+        "at least 3 grasps",
+        "500 Pa",
+        "centroid frames",
+        "Examples:",
+        "--chamfer-samples",
+        "88 %",
+    ] {
         assert!(out.contains(needle), "--help lacks {needle:?}:\n{out}");
     }
 }
@@ -297,25 +483,57 @@ fn several_levels_fill_one_table_i() {
     write(&w, &d, &preds);
     std::fs::copy(w.path("preds.parquet"), w.path("preds2.parquet")).unwrap();
     let args = [
-        "--preds", "preds.parquet", "--level", "grasp", "--preds", "preds2.parquet", "--level", "modulus", "--truth", "sims.parquet",
-        "--objects", "objects.parquet", "-o", "m.parquet", "--markdown", "t.md", "--chamfer-samples", "500", "-q",
+        "--preds",
+        "preds.parquet",
+        "--level",
+        "grasp",
+        "--preds",
+        "preds2.parquet",
+        "--level",
+        "modulus",
+        "--truth",
+        "sims.parquet",
+        "--objects",
+        "objects.parquet",
+        "-o",
+        "m.parquet",
+        "--markdown",
+        "t.md",
+        "--chamfer-samples",
+        "500",
+        "-q",
     ];
     w.run("evaluate", &args).ok();
     let rows = metric_rows(&w, "m.parquet");
     for level in ["split_grasp", "split_modulus"] {
-        assert!(close(get(&rows, level, "all", "kendall_tau_deformation").value, 1.0), "{level}");
+        assert!(
+            close(
+                get(&rows, level, "all", "kendall_tau_deformation").value,
+                1.0
+            ),
+            "{level}"
+        );
     }
     let md = std::fs::read_to_string(w.path("t.md")).unwrap();
-    assert!(md.contains("| unseen grasps, same object | `split_grasp` |") && md.contains("| unseen elastic moduli | `split_modulus` | 1.00 | 0.81 |"), "{md}");
+    assert!(
+        md.contains("| unseen grasps, same object | `split_grasp` |")
+            && md.contains("| unseen elastic moduli | `split_modulus` | 1.00 | 0.81 |"),
+        "{md}"
+    );
 
     // the same level twice is refused
     let mut twice = args.to_vec();
     twice[7] = "grasp";
-    w.run("evaluate", &twice).status(2).stderr_has("level 'split_grasp' given twice");
+    w.run("evaluate", &twice)
+        .status(2)
+        .stderr_has("level 'split_grasp' given twice");
     // no preds rows with the requested split
     let mut train = BASE.to_vec();
     train.extend(["--split", "train", "-o", "x.parquet"]);
-    w.run("evaluate", &train).status(2).stderr_has("no preds rows with split 'train'").stderr_has("test");
+    w.run("evaluate", &train)
+        .status(2)
+        .stderr_has("no preds rows with split 'train'")
+        .stderr_has("test");
     assert!(!w.path("x.parquet").exists());
 }
 
@@ -327,12 +545,32 @@ fn seeded_and_schema_checked() {
     write(&w, &d, &preds);
     let run = |out: &str, seed: &str| {
         let mut args = BASE.to_vec();
-        args.extend(["--level", "object", "--train-objects", "cube-b,cube-c", "--chamfer-samples", "1000", "--seed", seed, "-q", "-o", out]);
+        args.extend([
+            "--level",
+            "object",
+            "--train-objects",
+            "cube-b,cube-c",
+            "--chamfer-samples",
+            "1000",
+            "--seed",
+            seed,
+            "-q",
+            "-o",
+            out,
+        ]);
         w.run("evaluate", &args).ok();
         metric_rows(&w, out)
     };
-    let (a, b, c) = (run("a.parquet", "3"), run("b.parquet", "3"), run("c.parquet", "4"));
-    let bits = |rows: &[MetricRow]| rows.iter().map(|r| (r.group.clone(), r.metric.clone(), r.value.to_bits(), r.n)).collect::<Vec<_>>();
+    let (a, b, c) = (
+        run("a.parquet", "3"),
+        run("b.parquet", "3"),
+        run("c.parquet", "4"),
+    );
+    let bits = |rows: &[MetricRow]| {
+        rows.iter()
+            .map(|r| (r.group.clone(), r.metric.clone(), r.value.to_bits(), r.n))
+            .collect::<Vec<_>>()
+    };
     assert_eq!(bits(&a), bits(&b), "same seed, same metrics (NaN included)");
     let dc = |rows: &[MetricRow]| get(rows, "split_object", "cube-a", "chamfer_mm").value;
     assert_ne!(dc(&a), dc(&c), "the seed drives the surface samples");
@@ -342,9 +580,14 @@ fn seeded_and_schema_checked() {
     let mut args = BASE.to_vec();
     args[1] = "sims.parquet";
     args.extend(["-o", "x.parquet"]);
-    w.run("evaluate", &args).status(2).stderr_has("sims.parquet").stderr_has("missing column 'split'");
+    w.run("evaluate", &args)
+        .status(2)
+        .stderr_has("sims.parquet")
+        .stderr_has("missing column 'split'");
     let mut args = BASE.to_vec();
     args.extend(["--train-objects", "cube-z", "-o", "x.parquet"]);
-    w.run("evaluate", &args).status(2).stderr_has("--train-objects: object 'cube-z'");
+    w.run("evaluate", &args)
+        .status(2)
+        .stderr_has("--train-objects: object 'cube-z'");
     assert!(!w.path("x.parquet").exists());
 }

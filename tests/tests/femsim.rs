@@ -25,7 +25,13 @@ fn box_object(id: &str, l: f64, n: usize) -> ObjectRow {
     }
     let p = |v: u32| vertices[v as usize];
     let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
-    let cross = |a: [f64; 3], b: [f64; 3]| [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+    let cross = |a: [f64; 3], b: [f64; 3]| {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    };
     let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
     let mut tets = Vec::new();
     for k in 0..n - 1 {
@@ -41,7 +47,11 @@ fn box_object(id: &str, l: f64, n: usize) -> ObjectRow {
                     [c(0, 0, 1), c(0, 1, 1)],
                 ] {
                     let mut t = [c(0, 0, 0), a, b, c(1, 1, 1)];
-                    if dot(cross(sub(p(t[1]), p(t[0])), sub(p(t[2]), p(t[0]))), sub(p(t[3]), p(t[0]))) < 0.0 {
+                    if dot(
+                        cross(sub(p(t[1]), p(t[0])), sub(p(t[2]), p(t[0]))),
+                        sub(p(t[3]), p(t[0])),
+                    ) < 0.0
+                    {
                         t.swap(2, 3);
                     }
                     tets.push(t);
@@ -51,16 +61,34 @@ fn box_object(id: &str, l: f64, n: usize) -> ObjectRow {
     }
     let mut count: HashMap<[u32; 3], ([u32; 3], u32)> = HashMap::new();
     for t in &tets {
-        for (f, o) in [([t[1], t[2], t[3]], t[0]), ([t[0], t[2], t[3]], t[1]), ([t[0], t[1], t[3]], t[2]), ([t[0], t[1], t[2]], t[3])] {
+        for (f, o) in [
+            ([t[1], t[2], t[3]], t[0]),
+            ([t[0], t[2], t[3]], t[1]),
+            ([t[0], t[1], t[3]], t[2]),
+            ([t[0], t[1], t[2]], t[3]),
+        ] {
             let mut key = f;
             key.sort();
-            count.entry(key).and_modify(|e| e.1 = u32::MAX).or_insert((f, o));
+            count
+                .entry(key)
+                .and_modify(|e| e.1 = u32::MAX)
+                .or_insert((f, o));
         }
     }
     let mut surface_faces: Vec<[u32; 3]> = count
         .into_values()
         .filter(|(_, o)| *o != u32::MAX)
-        .map(|(f, o)| if dot(cross(sub(p(f[1]), p(f[0])), sub(p(f[2]), p(f[0]))), sub(p(o), p(f[0]))) > 0.0 { [f[0], f[2], f[1]] } else { f })
+        .map(|(f, o)| {
+            if dot(
+                cross(sub(p(f[1]), p(f[0])), sub(p(f[2]), p(f[0]))),
+                sub(p(o), p(f[0])),
+            ) > 0.0
+            {
+                [f[0], f[2], f[1]]
+            } else {
+                f
+            }
+        })
         .collect();
     surface_faces.sort();
     let mut is_surface = vec![false; vertices.len()];
@@ -90,7 +118,9 @@ fn grasp(object: &str, id: u32, t: [f64; 3], status: &str) -> GraspRow {
     GraspRow {
         object_id: object.into(),
         grasp_id: id,
-        pose: [1.0, 0.0, 0.0, t[0], 0.0, 1.0, 0.0, t[1], 0.0, 0.0, 1.0, t[2], 0.0, 0.0, 0.0, 1.0],
+        pose: [
+            1.0, 0.0, 0.0, t[0], 0.0, 1.0, 0.0, t[1], 0.0, 0.0, 1.0, t[2], 0.0, 0.0, 0.0, 1.0,
+        ],
         width: 0.03,
         finger_q: [0.0; 2],
         contacts: [0.0; 6],
@@ -101,16 +131,38 @@ fn grasp(object: &str, id: u32, t: [f64; 3], status: &str) -> GraspRow {
 /// One 3 cm box, three grasps: centred, far off to the side (pads miss), and one marked unusable.
 fn setup(w: &Workdir) {
     let obj = box_object("box", 0.03, 4);
-    write_table(&Location::Path(w.path("objects.parquet")), &objects::to_batch(&[obj])).unwrap();
-    let g = vec![grasp("box", 0, [0.001, 0.0, -0.085], "ok"), grasp("box", 1, [0.2, 0.0, -0.085], "ok"), grasp("box", 2, [0.0, 0.0, -0.085], "collision")];
-    write_table(&Location::Path(w.path("grasps.parquet")), &grasps::to_batch(&g)).unwrap();
+    write_table(
+        &Location::Path(w.path("objects.parquet")),
+        &objects::to_batch(&[obj]),
+    )
+    .unwrap();
+    let g = vec![
+        grasp("box", 0, [0.001, 0.0, -0.085], "ok"),
+        grasp("box", 1, [0.2, 0.0, -0.085], "ok"),
+        grasp("box", 2, [0.0, 0.0, -0.085], "collision"),
+    ];
+    write_table(
+        &Location::Path(w.path("grasps.parquet")),
+        &grasps::to_batch(&g),
+    )
+    .unwrap();
 }
 
 fn read_sims(w: &Workdir, name: &str) -> Vec<SimRow> {
-    read_table(&Location::Path(w.path(name)), Some(&sims::spec())).unwrap().rows(sims::from_batch).unwrap()
+    read_table(&Location::Path(w.path(name)), Some(&sims::spec()))
+        .unwrap()
+        .rows(sims::from_batch)
+        .unwrap()
 }
 
-const BASE: [&str; 6] = ["--objects", "objects.parquet", "--grasps", "grasps.parquet", "--substeps", "5"];
+const BASE: [&str; 6] = [
+    "--objects",
+    "objects.parquet",
+    "--grasps",
+    "grasps.parquet",
+    "--substeps",
+    "5",
+];
 
 fn args<'a>(extra: &[&'a str]) -> Vec<&'a str> {
     let mut v: Vec<&str> = BASE.to_vec();
@@ -123,7 +175,16 @@ fn help_lists_flags_with_units_and_examples() {
     let w = Workdir::new();
     let r = w.run("femsim", &["--help"]).ok();
     let out = r.stdout();
-    for s in ["--youngs", "(Pa)", "--max-force", "(N)", "--resume", "--shard", "--gripper", "Examples:"] {
+    for s in [
+        "--youngs",
+        "(Pa)",
+        "--max-force",
+        "(N)",
+        "--resume",
+        "--shard",
+        "--gripper",
+        "Examples:",
+    ] {
         assert!(out.contains(s), "help lacks {s}:\n{out}");
     }
 }
@@ -132,11 +193,20 @@ fn help_lists_flags_with_units_and_examples() {
 fn squeezes_grasps_and_flags_misses() {
     let w = Workdir::new();
     setup(&w);
-    let r = w.run("femsim", &args(&["--youngs", "5e5,5e4", "-o", "sims.parquet"])).ok();
+    let r = w
+        .run(
+            "femsim",
+            &args(&["--youngs", "5e5,5e4", "-o", "sims.parquet"]),
+        )
+        .ok();
     assert!(r.stderr().contains("4 ramps simulated"), "{}", r.stderr());
     let rows = read_sims(&w, "sims.parquet");
     assert_eq!(rows.len(), 2 * 2 * 5);
-    assert!(!w.files().iter().any(|f| f.contains(".parts")), "parts directory left behind: {:?}", w.files());
+    assert!(
+        !w.files().iter().any(|f| f.contains(".parts")),
+        "parts directory left behind: {:?}",
+        w.files()
+    );
     for r in &rows {
         assert_eq!(r.stress.len(), 64);
         if r.grasp_id == 0 {
@@ -148,7 +218,12 @@ fn squeezes_grasps_and_flags_misses() {
         }
     }
     // softer material deforms more at the same force
-    let last = |e: f64| rows.iter().find(|r| r.grasp_id == 0 && r.youngs_modulus == e && r.substep == 5).unwrap().finger_disp[0];
+    let last = |e: f64| {
+        rows.iter()
+            .find(|r| r.grasp_id == 0 && r.youngs_modulus == e && r.substep == 5)
+            .unwrap()
+            .finger_disp[0]
+    };
     assert!(last(5e4) > 5.0 * last(5e5));
 }
 
@@ -165,14 +240,28 @@ fn thread_count_does_not_change_the_output() {
 fn resume_skips_finished_ramps() {
     let w = Workdir::new();
     setup(&w);
-    w.run("femsim", &args(&["--youngs", "5e5", "-o", "sims.parquet"])).ok();
-    let r = w.run("femsim", &args(&["--youngs", "5e5,5e4", "--resume", "-o", "sims.parquet"])).ok();
-    assert!(r.stderr().contains("2 ramps simulated (2 resumed"), "{}", r.stderr());
+    w.run("femsim", &args(&["--youngs", "5e5", "-o", "sims.parquet"]))
+        .ok();
+    let r = w
+        .run(
+            "femsim",
+            &args(&["--youngs", "5e5,5e4", "--resume", "-o", "sims.parquet"]),
+        )
+        .ok();
+    assert!(
+        r.stderr().contains("2 ramps simulated (2 resumed"),
+        "{}",
+        r.stderr()
+    );
     let rows = read_sims(&w, "sims.parquet");
     assert_eq!(rows.len(), 2 * 2 * 5);
     let full = Workdir::new();
     setup(&full);
-    full.run("femsim", &args(&["--youngs", "5e5,5e4", "-o", "sims.parquet"])).ok();
+    full.run(
+        "femsim",
+        &args(&["--youngs", "5e5,5e4", "-o", "sims.parquet"]),
+    )
+    .ok();
     let mut a = rows;
     let mut b = read_sims(&full, "sims.parquet");
     let key = |r: &SimRow| (r.grasp_id, r.youngs_modulus.to_bits(), r.substep);
@@ -185,7 +274,12 @@ fn resume_skips_finished_ramps() {
 fn writes_a_stream_to_stdout_and_plates_work() {
     let w = Workdir::new();
     setup(&w);
-    let r = w.run("femsim", &args(&["--gripper", "plates", "--friction", "0", "-o", "-"])).ok();
+    let r = w
+        .run(
+            "femsim",
+            &args(&["--gripper", "plates", "--friction", "0", "-o", "-"]),
+        )
+        .ok();
     std::fs::write(w.path("out.arrows"), &r.output.stdout).unwrap();
     let t = read_table(&Location::Path(w.path("out.arrows")), Some(&sims::spec()));
     // the IPC stream reader is chosen by content for .arrow files; fall back to naming it so
@@ -193,20 +287,33 @@ fn writes_a_stream_to_stdout_and_plates_work() {
         Ok(t) => t.rows(sims::from_batch).unwrap(),
         Err(_) => {
             std::fs::rename(w.path("out.arrows"), w.path("out.arrow")).unwrap();
-            read_table(&Location::Path(w.path("out.arrow")), Some(&sims::spec())).unwrap().rows(sims::from_batch).unwrap()
+            read_table(&Location::Path(w.path("out.arrow")), Some(&sims::spec()))
+                .unwrap()
+                .rows(sims::from_batch)
+                .unwrap()
         }
     };
     assert_eq!(rows.len(), 2 * 5);
     // infinite plates reach the object even from the side pose
-    assert!(rows.iter().all(|r| r.status == "ok"), "{:?}", rows.iter().map(|r| &r.status).collect::<Vec<_>>());
+    assert!(
+        rows.iter().all(|r| r.status == "ok"),
+        "{:?}",
+        rows.iter().map(|r| &r.status).collect::<Vec<_>>()
+    );
 }
 
 #[test]
 fn unknown_object_is_bad_input() {
     let w = Workdir::new();
     setup(&w);
-    write_table(&Location::Path(w.path("grasps.parquet")), &grasps::to_batch(&[grasp("nope", 0, [0.0; 3], "ok")])).unwrap();
-    w.run("femsim", &args(&["-o", "sims.parquet"])).status(2).stderr_has("'nope'");
+    write_table(
+        &Location::Path(w.path("grasps.parquet")),
+        &grasps::to_batch(&[grasp("nope", 0, [0.0; 3], "ok")]),
+    )
+    .unwrap();
+    w.run("femsim", &args(&["-o", "sims.parquet"]))
+        .status(2)
+        .stderr_has("'nope'");
     assert!(!w.path("sims.parquet").exists());
 }
 
@@ -214,16 +321,37 @@ fn unknown_object_is_bad_input() {
 fn shard_takes_its_slice_of_the_grasps() {
     let w = Workdir::new();
     setup(&w);
-    w.run("femsim", &args(&["--shard", "1/2", "-o", "s1.parquet"])).ok();
+    w.run("femsim", &args(&["--shard", "1/2", "-o", "s1.parquet"]))
+        .ok();
     let rows = read_sims(&w, "s1.parquet");
-    assert!(!rows.is_empty() && rows.iter().all(|r| r.grasp_id == 1), "{:?}", rows.iter().map(|r| r.grasp_id).collect::<Vec<_>>());
+    assert!(
+        !rows.is_empty() && rows.iter().all(|r| r.grasp_id == 1),
+        "{:?}",
+        rows.iter().map(|r| r.grasp_id).collect::<Vec<_>>()
+    );
 }
 
 #[test]
 fn wrong_table_is_bad_input_naming_the_column() {
     let w = Workdir::new();
     setup(&w);
-    let r = w.run("femsim", &["--objects", "grasps.parquet", "--grasps", "grasps.parquet", "-o", "sims.parquet"]).status(2);
-    assert!(r.stderr().contains("grasps.parquet") && r.stderr().contains("column"), "{}", r.stderr());
+    let r = w
+        .run(
+            "femsim",
+            &[
+                "--objects",
+                "grasps.parquet",
+                "--grasps",
+                "grasps.parquet",
+                "-o",
+                "sims.parquet",
+            ],
+        )
+        .status(2);
+    assert!(
+        r.stderr().contains("grasps.parquet") && r.stderr().contains("column"),
+        "{}",
+        r.stderr()
+    );
     assert!(!w.path("sims.parquet").exists());
 }

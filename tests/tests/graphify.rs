@@ -14,12 +14,20 @@ fn bin() -> PathBuf {
     let exe = std::env::current_exe().unwrap();
     let dir = exe.parent().unwrap().parent().unwrap();
     let p = dir.join("graphify");
-    assert!(p.exists(), "{} not built: run `cargo build --release -p graphify`", p.display());
+    assert!(
+        p.exists(),
+        "{} not built: run `cargo build --release -p graphify`",
+        p.display()
+    );
     p
 }
 
 fn run(dir: &Path, args: &[&str]) -> Output {
-    let out = Command::new(bin()).current_dir(dir).args(args).output().unwrap();
+    let out = Command::new(bin())
+        .current_dir(dir)
+        .args(args)
+        .output()
+        .unwrap();
     eprintln!(
         "argv: graphify {}\nstatus: {}\nstderr:\n{}",
         args.join(" "),
@@ -51,7 +59,14 @@ fn cube(id: &str, category: &str, n: usize, h: f64) -> ObjectRow {
     for i in 0..n - 1 {
         for j in 0..n - 1 {
             for k in 0..n - 1 {
-                for p in [[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]] {
+                for p in [
+                    [0, 1, 2],
+                    [0, 2, 1],
+                    [1, 0, 2],
+                    [1, 2, 0],
+                    [2, 0, 1],
+                    [2, 1, 0],
+                ] {
                     let mut at = [i, j, k];
                     let mut t = [idx(i, j, k); 4];
                     for (s, &axis) in p.iter().enumerate() {
@@ -85,10 +100,16 @@ fn cube(id: &str, category: &str, n: usize, h: f64) -> ObjectRow {
 /// pads 0.5 mm inside the faces; `turn` rotates the hand about the approach axis by 90°.
 fn grasp(id: &str, grasp_id: u32, half: f64, turn: bool, status: &str) -> GraspRow {
     // columns: hand x, y, z in the object frame
-    let (x, y) = if turn { ([0.0, 1.0, 0.0], [1.0, 0.0, 0.0]) } else { ([1.0, 0.0, 0.0], [0.0, -1.0, 0.0]) };
+    let (x, y) = if turn {
+        ([0.0, 1.0, 0.0], [1.0, 0.0, 0.0])
+    } else {
+        ([1.0, 0.0, 0.0], [0.0, -1.0, 0.0])
+    };
     let z = [0.0, 0.0, -1.0];
     let t = [0.0, 0.0, 0.0854];
-    let pose = [x[0], y[0], z[0], t[0], x[1], y[1], z[1], t[1], x[2], y[2], z[2], t[2], 0.0, 0.0, 0.0, 1.0];
+    let pose = [
+        x[0], y[0], z[0], t[0], x[1], y[1], z[1], t[1], x[2], y[2], z[2], t[2], 0.0, 0.0, 0.0, 1.0,
+    ];
     let q = 0.044442 - half + 0.0005;
     GraspRow {
         object_id: id.into(),
@@ -101,7 +122,14 @@ fn grasp(id: &str, grasp_id: u32, half: f64, turn: bool, status: &str) -> GraspR
     }
 }
 
-fn ramp(id: &str, grasp_id: u32, e: f64, n_vertices: usize, n_substeps: u16, status: &str) -> Vec<SimRow> {
+fn ramp(
+    id: &str,
+    grasp_id: u32,
+    e: f64,
+    n_vertices: usize,
+    n_substeps: u16,
+    status: &str,
+) -> Vec<SimRow> {
     (1..=n_substeps)
         .map(|s| SimRow {
             object_id: id.into(),
@@ -110,13 +138,21 @@ fn ramp(id: &str, grasp_id: u32, e: f64, n_vertices: usize, n_substeps: u16, sta
             poisson_ratio: 0.3,
             substep: s,
             force: 15.0 * s as f64 / n_substeps as f64,
-            stress: (0..n_vertices).map(|v| 1000.0 * s as f32 + v as f32).collect(),
-            displacement: (0..n_vertices).map(|v| [s as f32 * 1e-6, v as f32 * 1e-6, grasp_id as f32]).collect(),
+            stress: (0..n_vertices)
+                .map(|v| 1000.0 * s as f32 + v as f32)
+                .collect(),
+            displacement: (0..n_vertices)
+                .map(|v| [s as f32 * 1e-6, v as f32 * 1e-6, grasp_id as f32])
+                .collect(),
             finger_disp: [0.0; 2],
             finger_force: [0.0; 2],
             strain_energy: 0.0,
             newton_iters: 1,
-            status: if s == n_substeps { status.into() } else { "ok".into() },
+            status: if s == n_substeps {
+                status.into()
+            } else {
+                "ok".into()
+            },
         })
         .collect()
 }
@@ -124,7 +160,11 @@ fn ramp(id: &str, grasp_id: u32, e: f64, n_vertices: usize, n_substeps: u16, sta
 /// objects.parquet, grasps.parquet and sims/ (two shards): 3 cubes in 2 categories, 4 grasps
 /// each, 2 moduli, 5 substeps; grasp 3 of `c0` slips at its last substep under E = 5e6.
 fn fixture(dir: &Path) {
-    let objs = vec![cube("c0", "cuboid", 7, 0.005), cube("c1", "cuboid", 5, 0.0075), cube("s0", "sphere", 6, 0.006)];
+    let objs = vec![
+        cube("c0", "cuboid", 7, 0.005),
+        cube("c1", "cuboid", 5, 0.0075),
+        cube("s0", "sphere", 6, 0.006),
+    ];
     let mut gr = vec![];
     let mut sm = vec![];
     for o in &objs {
@@ -132,34 +172,76 @@ fn fixture(dir: &Path) {
         for g in 0..4 {
             gr.push(grasp(&o.object_id, g, half, g % 2 == 1, "ok"));
             for e in [5e5, 5e6] {
-                let status = if o.object_id == "c0" && g == 3 && e == 5e6 { "slip" } else { "ok" };
+                let status = if o.object_id == "c0" && g == 3 && e == 5e6 {
+                    "slip"
+                } else {
+                    "ok"
+                };
                 sm.extend(ramp(&o.object_id, g, e, o.vertices.len(), 5, status));
             }
         }
     }
-    write_table(&Location::Path(dir.join("objects.parquet")), &objects::to_batch(&objs)).unwrap();
-    write_table(&Location::Path(dir.join("grasps.parquet")), &grasps::to_batch(&gr)).unwrap();
+    write_table(
+        &Location::Path(dir.join("objects.parquet")),
+        &objects::to_batch(&objs),
+    )
+    .unwrap();
+    write_table(
+        &Location::Path(dir.join("grasps.parquet")),
+        &grasps::to_batch(&gr),
+    )
+    .unwrap();
     std::fs::create_dir(dir.join("sims")).unwrap();
     let half = sm.len() / 2;
-    write_table(&Location::Path(dir.join("sims/part-000.parquet")), &sims::to_batch(&sm[..half])).unwrap();
-    write_table(&Location::Path(dir.join("sims/part-001.parquet")), &sims::to_batch(&sm[half..])).unwrap();
+    write_table(
+        &Location::Path(dir.join("sims/part-000.parquet")),
+        &sims::to_batch(&sm[..half]),
+    )
+    .unwrap();
+    write_table(
+        &Location::Path(dir.join("sims/part-001.parquet")),
+        &sims::to_batch(&sm[half..]),
+    )
+    .unwrap();
 }
 
-const INPUTS: [&str; 6] = ["--objects", "objects.parquet", "--grasps", "grasps.parquet", "--sims", "sims"];
+const INPUTS: [&str; 6] = [
+    "--objects",
+    "objects.parquet",
+    "--grasps",
+    "grasps.parquet",
+    "--sims",
+    "sims",
+];
 
 fn args<'a>(extra: &[&'a str]) -> Vec<&'a str> {
-    INPUTS.iter().copied().chain(extra.iter().copied()).collect()
+    INPUTS
+        .iter()
+        .copied()
+        .chain(extra.iter().copied())
+        .collect()
 }
 
 fn rows(path: &Path) -> Vec<GraphRow> {
-    read_table(&Location::Path(path.to_path_buf()), Some(&graphs::spec())).unwrap().rows(graphs::from_batch).unwrap()
+    read_table(&Location::Path(path.to_path_buf()), Some(&graphs::spec()))
+        .unwrap()
+        .rows(graphs::from_batch)
+        .unwrap()
 }
 
 #[test]
 fn help_names_units_and_examples() {
     let dir = tempfile::tempdir().unwrap();
     let help = String::from_utf8(run(dir.path(), &["--help"]).stdout).unwrap();
-    for s in ["--contact-radius", "metres", "--pad-spacing", "--test-objects", "--shard", "--seed", "Examples:"] {
+    for s in [
+        "--contact-radius",
+        "metres",
+        "--pad-spacing",
+        "--test-objects",
+        "--shard",
+        "--seed",
+        "Examples:",
+    ] {
         assert!(help.contains(s), "help lacks '{s}':\n{help}");
     }
 }
@@ -169,23 +251,51 @@ fn builds_graphs_excludes_unstable_rows_and_writes_metadata() {
     let dir = tempfile::tempdir().unwrap();
     fixture(dir.path());
     let err = ok(dir.path(), &args(&["-o", "graphs.parquet", "--seed", "3"]));
-    assert!(err.contains("graphify: 23 rows from 120 sims rows, 1 excluded: 1 slip"), "{err}");
+    assert!(
+        err.contains("graphify: 23 rows from 120 sims rows, 1 excluded: 1 slip"),
+        "{err}"
+    );
     assert!(err.contains("split rows train/test"), "{err}");
     let r = rows(&dir.path().join("graphs.parquet"));
     assert_eq!(r.len(), 23);
-    assert!(!r.iter().any(|r| r.object_id == "c0" && r.grasp_id == 3 && r.youngs_modulus == 5e6));
+    assert!(
+        !r.iter()
+            .any(|r| r.object_id == "c0" && r.grasp_id == 3 && r.youngs_modulus == 5e6)
+    );
     for row in &r {
         let n = row.n_object as usize;
-        assert_eq!(row.node_type.len(), n + 2 * 792, "default pad mesh: 792 vertices per pad");
-        assert!(!row.contact_edges.is_empty(), "pads 0.5 mm inside the faces touch the cube");
-        assert!(row.contact_edges.iter().all(|e| (e[0] as usize) < n && e[1] as usize >= n));
+        assert_eq!(
+            row.node_type.len(),
+            n + 2 * 792,
+            "default pad mesh: 792 vertices per pad"
+        );
+        assert!(
+            !row.contact_edges.is_empty(),
+            "pads 0.5 mm inside the faces touch the cube"
+        );
+        assert!(
+            row.contact_edges
+                .iter()
+                .all(|e| (e[0] as usize) < n && e[1] as usize >= n)
+        );
         assert_eq!(row.substep, vec![1, 2, 3, 4, 5]);
         assert_eq!(row.stress[2][n - 1], 3000.0 + (n - 1) as f32);
     }
     let t = read_table(&Location::Path(dir.path().join("graphs.parquet")), None).unwrap();
-    assert_eq!(t.metadata.get("defgrasp.stage").map(String::as_str), Some("graphify"));
-    assert_eq!(t.metadata.get("defgrasp.seed").map(String::as_str), Some("3"));
-    assert_eq!(t.metadata.get("defgrasp.graphify.contact_radius").map(String::as_str), Some("0.005"));
+    assert_eq!(
+        t.metadata.get("defgrasp.stage").map(String::as_str),
+        Some("graphify")
+    );
+    assert_eq!(
+        t.metadata.get("defgrasp.seed").map(String::as_str),
+        Some("3")
+    );
+    assert_eq!(
+        t.metadata
+            .get("defgrasp.graphify.contact_radius")
+            .map(String::as_str),
+        Some("0.005")
+    );
 }
 
 #[test]
@@ -197,11 +307,30 @@ fn same_seed_same_rows_and_stdout_streams() {
     assert!(out.status.success());
     assert!(out.stderr.is_empty(), "--quiet prints nothing");
     std::fs::write(dir.path().join("b.arrow"), &out.stdout).unwrap();
-    assert_eq!(rows(&dir.path().join("a.parquet")), rows(&dir.path().join("b.arrow")));
-    ok(dir.path(), &args(&["-o", "c.parquet", "--seed", "9", "-j", "1"]));
-    let (a, c) = (rows(&dir.path().join("a.parquet")), rows(&dir.path().join("c.parquet")));
-    let key = |r: &GraphRow| (r.split_grasp.clone(), r.split_modulus.clone(), r.split_object.clone());
-    assert_ne!(a.iter().map(key).collect::<Vec<_>>(), c.iter().map(key).collect::<Vec<_>>(), "another seed, other splits");
+    assert_eq!(
+        rows(&dir.path().join("a.parquet")),
+        rows(&dir.path().join("b.arrow"))
+    );
+    ok(
+        dir.path(),
+        &args(&["-o", "c.parquet", "--seed", "9", "-j", "1"]),
+    );
+    let (a, c) = (
+        rows(&dir.path().join("a.parquet")),
+        rows(&dir.path().join("c.parquet")),
+    );
+    let key = |r: &GraphRow| {
+        (
+            r.split_grasp.clone(),
+            r.split_modulus.clone(),
+            r.split_object.clone(),
+        )
+    };
+    assert_ne!(
+        a.iter().map(key).collect::<Vec<_>>(),
+        c.iter().map(key).collect::<Vec<_>>(),
+        "another seed, other splits"
+    );
 }
 
 #[test]
@@ -218,7 +347,16 @@ fn sims_from_stdin_give_the_same_rows() {
     let header = 6 + bytes[6..].iter().position(|&b| b != 0).unwrap();
     let mut child = Command::new(bin())
         .current_dir(dir.path())
-        .args(["--objects", "objects.parquet", "--grasps", "grasps.parquet", "--sims", "-", "-o", "stdin.parquet"])
+        .args([
+            "--objects",
+            "objects.parquet",
+            "--grasps",
+            "grasps.parquet",
+            "--sims",
+            "-",
+            "-o",
+            "stdin.parquet",
+        ])
         .stdin(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
@@ -228,7 +366,10 @@ fn sims_from_stdin_give_the_same_rows() {
     let out = child.wait_with_output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{err}");
-    assert!(err.contains("23 rows from 120 sims rows, 1 excluded"), "{err}");
+    assert!(
+        err.contains("23 rows from 120 sims rows, 1 excluded"),
+        "{err}"
+    );
     let k = |r: &GraphRow| (r.object_id.clone(), r.grasp_id, r.youngs_modulus.to_bits());
     let mut a = rows(&dir.path().join("files.parquet"));
     let mut b = rows(&dir.path().join("stdin.parquet"));
@@ -243,8 +384,14 @@ fn shards_partition_the_rows_and_agree_on_splits() {
     fixture(dir.path());
     ok(dir.path(), &args(&["-o", "all.parquet"]));
     std::fs::create_dir(dir.path().join("out")).unwrap();
-    ok(dir.path(), &args(&["-o", "out/part-0.parquet", "--shard", "0/2"]));
-    ok(dir.path(), &args(&["-o", "out/part-1.parquet", "--shard", "1/2"]));
+    ok(
+        dir.path(),
+        &args(&["-o", "out/part-0.parquet", "--shard", "0/2"]),
+    );
+    ok(
+        dir.path(),
+        &args(&["-o", "out/part-1.parquet", "--shard", "1/2"]),
+    );
     let mut all = rows(&dir.path().join("all.parquet"));
     let mut parts = rows(&dir.path().join("out"));
     let k = |r: &GraphRow| (r.object_id.clone(), r.grasp_id, r.youngs_modulus.to_bits());
@@ -257,12 +404,23 @@ fn shards_partition_the_rows_and_agree_on_splits() {
 fn test_objects_override_the_object_split() {
     let dir = tempfile::tempdir().unwrap();
     fixture(dir.path());
-    let err = ok(dir.path(), &args(&["-o", "g.parquet", "--test-objects", "s0,c1"]));
+    let err = ok(
+        dir.path(),
+        &args(&["-o", "g.parquet", "--test-objects", "s0,c1"]),
+    );
     assert!(err.contains("given, test: c1, s0"), "{err}");
     for r in rows(&dir.path().join("g.parquet")) {
-        assert_eq!(r.split_object == "test", r.object_id != "c0", "{}", r.object_id);
+        assert_eq!(
+            r.split_object == "test",
+            r.object_id != "c0",
+            "{}",
+            r.object_id
+        );
     }
-    let out = run(dir.path(), &args(&["-o", "h.parquet", "--test-objects", "nope"]));
+    let out = run(
+        dir.path(),
+        &args(&["-o", "h.parquet", "--test-objects", "nope"]),
+    );
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("test object 'nope' is not in objects"));
     assert!(!dir.path().join("h.parquet").exists());
@@ -273,15 +431,51 @@ fn bad_inputs_exit_2_naming_the_file() {
     let dir = tempfile::tempdir().unwrap();
     fixture(dir.path());
     // sims of an object the objects table lacks
-    write_table(&Location::Path(dir.path().join("one.parquet")), &objects::to_batch(&[cube("c0", "cuboid", 7, 0.005)])).unwrap();
-    let out = run(dir.path(), &["--objects", "one.parquet", "--grasps", "grasps.parquet", "--sims", "sims", "-o", "x.parquet"]);
+    write_table(
+        &Location::Path(dir.path().join("one.parquet")),
+        &objects::to_batch(&[cube("c0", "cuboid", 7, 0.005)]),
+    )
+    .unwrap();
+    let out = run(
+        dir.path(),
+        &[
+            "--objects",
+            "one.parquet",
+            "--grasps",
+            "grasps.parquet",
+            "--sims",
+            "sims",
+            "-o",
+            "x.parquet",
+        ],
+    );
     assert_eq!(out.status.code(), Some(2));
     let e = String::from_utf8_lossy(&out.stderr);
-    assert!(e.contains("reading 'sims'") && e.contains("object 'c1'") && e.contains("no row in objects"), "{e}");
+    assert!(
+        e.contains("reading 'sims'")
+            && e.contains("object 'c1'")
+            && e.contains("no row in objects"),
+        "{e}"
+    );
     // a grasps table given as sims: the first missing column is named
-    let out = run(dir.path(), &["--objects", "objects.parquet", "--grasps", "grasps.parquet", "--sims", "grasps.parquet", "-o", "x.parquet"]);
+    let out = run(
+        dir.path(),
+        &[
+            "--objects",
+            "objects.parquet",
+            "--grasps",
+            "grasps.parquet",
+            "--sims",
+            "grasps.parquet",
+            "-o",
+            "x.parquet",
+        ],
+    );
     assert_eq!(out.status.code(), Some(2));
     let e = String::from_utf8_lossy(&out.stderr);
-    assert!(e.contains("grasps.parquet") && e.contains("missing column 'youngs_modulus'"), "{e}");
+    assert!(
+        e.contains("grasps.parquet") && e.contains("missing column 'youngs_modulus'"),
+        "{e}"
+    );
     assert!(!dir.path().join("x.parquet").exists());
 }

@@ -18,7 +18,12 @@ fn tiny_object() -> ObjectRow {
         object_id: "tet".into(),
         category: "cuboid".into(),
         params: "{}".into(),
-        vertices: vec![[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.01, 0.0], [0.0, 0.0, 0.01]],
+        vertices: vec![
+            [0.0, 0.0, 0.0],
+            [0.01, 0.0, 0.0],
+            [0.0, 0.01, 0.0],
+            [0.0, 0.0, 0.01],
+        ],
         tets: vec![[0, 1, 2, 3]],
         surface_faces: vec![[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]],
         is_surface: vec![true; 4],
@@ -38,7 +43,12 @@ fn wrong_type_objects(w: &Workdir) -> String {
     b.values().append_slice(&[0, 1, 2, 3]);
     b.append(true);
     let tets: ArrayRef = Arc::new(b.finish());
-    let mut fields: Vec<Field> = good.schema().fields().iter().map(|f| f.as_ref().clone()).collect();
+    let mut fields: Vec<Field> = good
+        .schema()
+        .fields()
+        .iter()
+        .map(|f| f.as_ref().clone())
+        .collect();
     let mut cols: Vec<ArrayRef> = good.columns().to_vec();
     let i = fields.iter().position(|f| f.name() == "tets").unwrap();
     fields[i] = Field::new("tets", tets.data_type().clone(), false);
@@ -51,7 +61,11 @@ fn wrong_type_objects(w: &Workdir) -> String {
 
 fn truncated_objects(w: &Workdir) -> String {
     let p = w.path("good.parquet");
-    write_table(&Location::Path(p.clone()), &objects::to_batch(&vec![tiny_object(); 200])).unwrap();
+    write_table(
+        &Location::Path(p.clone()),
+        &objects::to_batch(&vec![tiny_object(); 200]),
+    )
+    .unwrap();
     let bytes = std::fs::read(&p).unwrap();
     std::fs::write(w.path("truncated.parquet"), &bytes[..bytes.len() * 2 / 3]).unwrap();
     std::fs::remove_file(p).unwrap();
@@ -74,20 +88,39 @@ fn check(stage: &str, args_before: &[&str], file: &str, expect: &[&str]) -> Vec<
     let run = w.run(stage, &args).status(2);
     let err = run.stderr();
     let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
-    assert_eq!(lines.len(), 1, "{stage}: expected one error line, got:\n{err}");
-    assert!(lines[0].starts_with(&format!("{stage}: error: ")), "{stage}: {err}");
-    assert!(lines[0].contains(&input), "{stage}: error does not name the file: {err}");
+    assert_eq!(
+        lines.len(),
+        1,
+        "{stage}: expected one error line, got:\n{err}"
+    );
+    assert!(
+        lines[0].starts_with(&format!("{stage}: error: ")),
+        "{stage}: {err}"
+    );
+    assert!(
+        lines[0].contains(&input),
+        "{stage}: error does not name the file: {err}"
+    );
     for e in expect {
         assert!(lines[0].contains(e), "{stage}: error lacks {e:?}: {err}");
     }
-    assert!(!w.files().iter().any(|f| f.contains("out.parquet")), "{stage} left an output file: {:?}", w.files());
+    assert!(
+        !w.files().iter().any(|f| f.contains("out.parquet")),
+        "{stage} left an output file: {:?}",
+        w.files()
+    );
     lines.iter().map(|s| s.to_string()).collect()
 }
 
 #[test]
 fn objects_readers_reject_bad_files() {
     for (stage, args) in [("antipodal", vec!["-i"])] {
-        check(stage, &args, "wrong", &["column 'tets' is List<Int64>, expected List<FixedSizeList<UInt32, 4>>"]);
+        check(
+            stage,
+            &args,
+            "wrong",
+            &["column 'tets' is List<Int64>, expected List<FixedSizeList<UInt32, 4>>"],
+        );
         check(stage, &args, "truncated", &["truncated"]);
         check(stage, &args, "empty", &["empty"]);
     }

@@ -7,7 +7,12 @@ use defgrasp_core::io::{Location, read_rows};
 use defgrasp_core::schema::objects::{self, ObjectRow};
 
 fn rows(w: &Workdir, name: &str) -> Vec<ObjectRow> {
-    read_rows(&Location::Path(w.path(name)), &objects::spec(), objects::from_batch).expect("objects table")
+    read_rows(
+        &Location::Path(w.path(name)),
+        &objects::spec(),
+        objects::from_batch,
+    )
+    .expect("objects table")
 }
 
 #[test]
@@ -17,8 +22,14 @@ fn help_lists_the_subcommands_and_units() {
     for s in ["shape", "family", "import", "export", "Examples:"] {
         assert!(out.contains(s), "help lacks {s}:\n{out}");
     }
-    let out = w.run("meshgen", &["shape", "cylinder", "--help"]).ok().stdout();
-    assert!(out.contains("(m)") && out.contains("--target-vertices") && out.contains("--edge-length"), "{out}");
+    let out = w
+        .run("meshgen", &["shape", "cylinder", "--help"])
+        .ok()
+        .stdout();
+    assert!(
+        out.contains("(m)") && out.contains("--target-vertices") && out.contains("--edge-length"),
+        "{out}"
+    );
 }
 
 #[test]
@@ -29,9 +40,25 @@ fn every_shape_subcommand_writes_one_checked_row() {
         ("cuboid", &["--size", "0.04,0.03,0.05", "--fillet", "0.005"]),
         ("cylinder", &["--radius", "0.02", "--height", "0.06"]),
         ("ellipsoid", &["--radii", "0.03,0.02,0.025"]),
-        ("annulus", &["--outer-radius", "0.03", "--inner-radius", "0.015", "--height", "0.05"]),
-        ("prism", &["--sides", "6", "--radius", "0.025", "--height", "0.05"]),
-        ("cup", &["--radius", "0.03", "--height", "0.06", "--wall", "0.012"]),
+        (
+            "annulus",
+            &[
+                "--outer-radius",
+                "0.03",
+                "--inner-radius",
+                "0.015",
+                "--height",
+                "0.05",
+            ],
+        ),
+        (
+            "prism",
+            &["--sides", "6", "--radius", "0.025", "--height", "0.05"],
+        ),
+        (
+            "cup",
+            &["--radius", "0.03", "--height", "0.06", "--wall", "0.012"],
+        ),
     ];
     for (i, (kind, args)) in cases.iter().enumerate() {
         let out = format!("s{i}.parquet");
@@ -44,12 +71,31 @@ fn every_shape_subcommand_writes_one_checked_row() {
         let r = &r[0];
         assert_eq!(&r.category, kind);
         assert!(r.object_id.starts_with(kind), "{}", r.object_id);
-        assert!(r.min_dihedral_deg >= 10.0 && r.max_dihedral_deg <= 165.0, "{}: {} {}", r.object_id, r.min_dihedral_deg, r.max_dihedral_deg);
+        assert!(
+            r.min_dihedral_deg >= 10.0 && r.max_dihedral_deg <= 165.0,
+            "{}: {} {}",
+            r.object_id,
+            r.min_dihedral_deg,
+            r.max_dihedral_deg
+        );
         assert!(r.volume_error < 0.01, "{}", r.object_id);
         assert!(r.params.contains("\"family\""), "{}", r.params);
     }
     // --edge-length overrides the target; a cube is exact.
-    w.run("meshgen", &["shape", "cuboid", "--size", "0.04,0.04,0.04", "--edge-length", "0.005", "-o", "e.parquet"]).ok();
+    w.run(
+        "meshgen",
+        &[
+            "shape",
+            "cuboid",
+            "--size",
+            "0.04,0.04,0.04",
+            "--edge-length",
+            "0.005",
+            "-o",
+            "e.parquet",
+        ],
+    )
+    .ok();
     let r = &rows(&w, "e.parquet")[0];
     assert!((r.edge_length - 0.005).abs() < 1e-12 && r.volume_error < 1e-9);
     assert_eq!(r.vertices.len(), 9 * 9 * 9 + 8 * 8 * 8 + 6 * 64);
@@ -58,13 +104,37 @@ fn every_shape_subcommand_writes_one_checked_row() {
 #[test]
 fn stdout_is_an_arrow_stream_that_export_reads_from_stdin() {
     let w = Workdir::new();
-    let run = w.run("meshgen", &["shape", "ellipsoid", "--radii", "0.025,0.025,0.025", "--target-vertices", "500"]).ok();
+    let run = w
+        .run(
+            "meshgen",
+            &[
+                "shape",
+                "ellipsoid",
+                "--radii",
+                "0.025,0.025,0.025",
+                "--target-vertices",
+                "500",
+            ],
+        )
+        .ok();
     assert!(!run.output.stdout.is_empty());
     std::fs::write(w.path("s.arrows"), &run.output.stdout).unwrap();
-    let out = w.run_with_stdin("meshgen", &["export", "-i", "-", "--format", "msh", "--dir", "m"], Some(std::path::Path::new("s.arrows"))).ok();
+    let out = w
+        .run_with_stdin(
+            "meshgen",
+            &["export", "-i", "-", "--format", "msh", "--dir", "m"],
+            Some(std::path::Path::new("s.arrows")),
+        )
+        .ok();
     assert!(out.stderr().contains("1 msh"), "{}", out.stderr());
     let msh = std::fs::read_to_string(w.path("m").join("sphere-r0.025.msh")).unwrap();
-    let nodes: usize = msh.lines().skip_while(|l| *l != "$Nodes").nth(1).unwrap().parse().unwrap();
+    let nodes: usize = msh
+        .lines()
+        .skip_while(|l| *l != "$Nodes")
+        .nth(1)
+        .unwrap()
+        .parse()
+        .unwrap();
     assert!((nodes as f64 - 500.0).abs() <= 50.0, "{nodes}");
 }
 
@@ -72,7 +142,8 @@ fn stdout_is_an_arrow_stream_that_export_reads_from_stdin() {
 fn family_default_is_sixty_objects_and_seeded() {
     let w = Workdir::new();
     w.run("meshgen", &["family", "-o", "a.parquet", "-q"]).ok();
-    w.run("meshgen", &["family", "-o", "b.parquet", "-q", "-j", "1"]).ok();
+    w.run("meshgen", &["family", "-o", "b.parquet", "-q", "-j", "1"])
+        .ok();
     let (a, b) = (rows(&w, "a.parquet"), rows(&w, "b.parquet"));
     assert_eq!(a.len(), 60);
     assert_eq!(a, b, "same seed, different thread count: identical tables");
@@ -81,32 +152,108 @@ fn family_default_is_sixty_objects_and_seeded() {
     for fam in ["cuboid", "cylinder", "ellipsoid", "annulus", "prism", "cup"] {
         assert_eq!(a.iter().filter(|r| r.category == fam).count(), 10, "{fam}");
     }
-    w.run("meshgen", &["family", "--families", "cup,prism", "--per-family", "2", "--seed", "5", "-o", "c.parquet", "-q"]).ok();
+    w.run(
+        "meshgen",
+        &[
+            "family",
+            "--families",
+            "cup,prism",
+            "--per-family",
+            "2",
+            "--seed",
+            "5",
+            "-o",
+            "c.parquet",
+            "-q",
+        ],
+    )
+    .ok();
     let c = rows(&w, "c.parquet");
     assert_eq!(c.len(), 4);
-    assert_ne!(c.iter().map(|r| &r.object_id).collect::<Vec<_>>(), a.iter().filter(|r| r.category == "cup").take(2).map(|r| &r.object_id).collect::<Vec<_>>());
-    w.run("meshgen", &["family", "--families", "teapot", "-o", "d.parquet"]).status(2).stderr_has("unknown family 'teapot'");
+    assert_ne!(
+        c.iter().map(|r| &r.object_id).collect::<Vec<_>>(),
+        a.iter()
+            .filter(|r| r.category == "cup")
+            .take(2)
+            .map(|r| &r.object_id)
+            .collect::<Vec<_>>()
+    );
+    w.run(
+        "meshgen",
+        &["family", "--families", "teapot", "-o", "d.parquet"],
+    )
+    .status(2)
+    .stderr_has("unknown family 'teapot'");
     assert!(!w.path("d.parquet").exists());
 }
 
 #[test]
 fn bad_shapes_and_inputs_exit_2_without_output() {
     let w = Workdir::new();
-    w.run("meshgen", &["shape", "annulus", "--outer-radius", "0.01", "--inner-radius", "0.02", "--height", "0.05", "-o", "x.parquet"])
-        .status(2)
-        .stderr_has("inner radius");
-    w.run("meshgen", &["shape", "cuboid", "--size", "0.04,0.04", "-o", "x.parquet"]).status(2).stderr_has("three");
-    w.run("meshgen", &["shape", "cup", "--radius", "0.03", "--height", "0.06", "--wall", "0.0005", "-o", "x.parquet"])
-        .status(2)
-        .stderr_has("--edge-length");
+    w.run(
+        "meshgen",
+        &[
+            "shape",
+            "annulus",
+            "--outer-radius",
+            "0.01",
+            "--inner-radius",
+            "0.02",
+            "--height",
+            "0.05",
+            "-o",
+            "x.parquet",
+        ],
+    )
+    .status(2)
+    .stderr_has("inner radius");
+    w.run(
+        "meshgen",
+        &["shape", "cuboid", "--size", "0.04,0.04", "-o", "x.parquet"],
+    )
+    .status(2)
+    .stderr_has("three");
+    w.run(
+        "meshgen",
+        &[
+            "shape",
+            "cup",
+            "--radius",
+            "0.03",
+            "--height",
+            "0.06",
+            "--wall",
+            "0.0005",
+            "-o",
+            "x.parquet",
+        ],
+    )
+    .status(2)
+    .stderr_has("--edge-length");
     std::fs::write(w.path("garbage.stl"), b"this is not a mesh").unwrap();
-    w.run("meshgen", &["import", "garbage.stl", "-o", "x.parquet"]).status(2).stderr_has("garbage.stl");
-    w.run("meshgen", &["import", "missing.obj", "-o", "x.parquet"]).status(2).stderr_has("missing.obj");
+    w.run("meshgen", &["import", "garbage.stl", "-o", "x.parquet"])
+        .status(2)
+        .stderr_has("garbage.stl");
+    w.run("meshgen", &["import", "missing.obj", "-o", "x.parquet"])
+        .status(2)
+        .stderr_has("missing.obj");
     // A 4 m object: millimetres read as metres.
-    std::fs::write(w.path("big.obj"), "v 0 0 0\nv 4 0 0\nv 0 4 0\nv 0 0 4\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n").unwrap();
-    w.run("meshgen", &["import", "big.obj", "-o", "x.parquet"]).status(2).stderr_has("--scale");
-    std::fs::write(w.path("sheet.obj"), "v 0 0 0\nv 0.05 0 0\nv 0 0.05 0\nf 1 2 3\n").unwrap();
-    w.run("meshgen", &["import", "sheet.obj", "-o", "x.parquet"]).status(2).stderr_has("volume");
+    std::fs::write(
+        w.path("big.obj"),
+        "v 0 0 0\nv 4 0 0\nv 0 4 0\nv 0 0 4\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n",
+    )
+    .unwrap();
+    w.run("meshgen", &["import", "big.obj", "-o", "x.parquet"])
+        .status(2)
+        .stderr_has("--scale");
+    std::fs::write(
+        w.path("sheet.obj"),
+        "v 0 0 0\nv 0.05 0 0\nv 0 0.05 0\nf 1 2 3\n",
+    )
+    .unwrap();
+    w.run("meshgen", &["import", "sheet.obj", "-o", "x.parquet"])
+        .status(2)
+        .stderr_has("volume");
     assert!(!w.path("x.parquet").exists());
 }
 
@@ -119,7 +266,12 @@ fn sphere_obj(r: f64, nu: usize, nv: usize, hole: bool) -> String {
         let th = PI * i as f64 / nv as f64;
         for j in 0..nu {
             let ph = 2.0 * PI * j as f64 / nu as f64;
-            s.push_str(&format!("v {} {} {}\n", r * th.sin() * ph.cos(), r * th.sin() * ph.sin(), r * th.cos()));
+            s.push_str(&format!(
+                "v {} {} {}\n",
+                r * th.sin() * ph.cos(),
+                r * th.sin() * ph.sin(),
+                r * th.cos()
+            ));
         }
     }
     s.push_str(&format!("v 0 0 {}\n", -r));
@@ -129,12 +281,26 @@ fn sphere_obj(r: f64, nu: usize, nv: usize, hole: bool) -> String {
         if !hole {
             s.push_str(&format!("f 1 {} {}\n", ring(1, j), ring(1, j + 1)));
         }
-        s.push_str(&format!("f {south} {} {}\n", ring(nv - 1, j + 1), ring(nv - 1, j)));
+        s.push_str(&format!(
+            "f {south} {} {}\n",
+            ring(nv - 1, j + 1),
+            ring(nv - 1, j)
+        ));
     }
     for i in 1..nv - 1 {
         for j in 0..nu {
-            s.push_str(&format!("f {} {} {}\n", ring(i, j), ring(i + 1, j), ring(i + 1, j + 1)));
-            s.push_str(&format!("f {} {} {}\n", ring(i, j), ring(i + 1, j + 1), ring(i, j + 1)));
+            s.push_str(&format!(
+                "f {} {} {}\n",
+                ring(i, j),
+                ring(i + 1, j),
+                ring(i + 1, j + 1)
+            ));
+            s.push_str(&format!(
+                "f {} {} {}\n",
+                ring(i, j),
+                ring(i + 1, j + 1),
+                ring(i, j + 1)
+            ));
         }
     }
     s
@@ -144,7 +310,20 @@ fn sphere_obj(r: f64, nu: usize, nv: usize, hole: bool) -> String {
 fn import_scales_and_tolerates_a_hole() {
     let w = Workdir::new();
     std::fs::write(w.path("ball.obj"), sphere_obj(30.0, 40, 20, true)).unwrap();
-    w.run("meshgen", &["import", "ball.obj", "--scale", "0.001", "--id", "ball", "-o", "b.parquet"]).ok();
+    w.run(
+        "meshgen",
+        &[
+            "import",
+            "ball.obj",
+            "--scale",
+            "0.001",
+            "--id",
+            "ball",
+            "-o",
+            "b.parquet",
+        ],
+    )
+    .ok();
     let r = &rows(&w, "b.parquet")[0];
     assert_eq!(r.object_id, "ball");
     assert_eq!(r.category, "scan");
@@ -156,18 +335,74 @@ fn import_scales_and_tolerates_a_hole() {
 #[test]
 fn export_writes_vtu_and_msh_per_object() {
     let w = Workdir::new();
-    w.run("meshgen", &["family", "--families", "cuboid,ellipsoid", "--per-family", "1", "--target-vertices", "300", "-o", "o.parquet", "-q"]).ok();
-    w.run("meshgen", &["export", "-i", "o.parquet", "--format", "vtu", "--dir", "vtu"]).ok();
-    w.run("meshgen", &["export", "-i", "o.parquet", "--format", "msh", "--dir", "msh"]).ok();
+    w.run(
+        "meshgen",
+        &[
+            "family",
+            "--families",
+            "cuboid,ellipsoid",
+            "--per-family",
+            "1",
+            "--target-vertices",
+            "300",
+            "-o",
+            "o.parquet",
+            "-q",
+        ],
+    )
+    .ok();
+    w.run(
+        "meshgen",
+        &[
+            "export",
+            "-i",
+            "o.parquet",
+            "--format",
+            "vtu",
+            "--dir",
+            "vtu",
+        ],
+    )
+    .ok();
+    w.run(
+        "meshgen",
+        &[
+            "export",
+            "-i",
+            "o.parquet",
+            "--format",
+            "msh",
+            "--dir",
+            "msh",
+        ],
+    )
+    .ok();
     let r = rows(&w, "o.parquet");
     for row in &r {
-        let vtu = std::fs::read_to_string(w.path("vtu").join(format!("{}.vtu", row.object_id))).unwrap();
+        let vtu =
+            std::fs::read_to_string(w.path("vtu").join(format!("{}.vtu", row.object_id))).unwrap();
         assert!(vtu.contains(&format!("NumberOfPoints=\"{}\"", row.vertices.len())));
         assert!(vtu.contains(&format!("NumberOfCells=\"{}\"", row.tets.len())));
         assert!(vtu.contains("Name=\"is_surface\""));
-        let msh = std::fs::read_to_string(w.path("msh").join(format!("{}.msh", row.object_id))).unwrap();
+        let msh =
+            std::fs::read_to_string(w.path("msh").join(format!("{}.msh", row.object_id))).unwrap();
         assert!(msh.starts_with("$MeshFormat\n2.2 0 8"));
-        assert!(msh.contains(&format!("$Elements\n{}\n", row.tets.len() + row.surface_faces.len())));
+        assert!(msh.contains(&format!(
+            "$Elements\n{}\n",
+            row.tets.len() + row.surface_faces.len()
+        )));
     }
-    w.run("meshgen", &["export", "-i", "nope.parquet", "--format", "vtu", "--dir", "v2"]).status(2);
+    w.run(
+        "meshgen",
+        &[
+            "export",
+            "-i",
+            "nope.parquet",
+            "--format",
+            "vtu",
+            "--dir",
+            "v2",
+        ],
+    )
+    .status(2);
 }

@@ -13,7 +13,9 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use clap::Parser;
-use defgrasp_cli::{InputArg, OutputArg, QuietArg, SeedArg, ShardArg, ThreadsArg, anyhow, bad_input};
+use defgrasp_cli::{
+    InputArg, OutputArg, QuietArg, SeedArg, ShardArg, ThreadsArg, anyhow, bad_input,
+};
 use defgrasp_core::Provenance;
 use defgrasp_core::io;
 use defgrasp_core::schema::{grasps, objects};
@@ -80,14 +82,20 @@ fn run(args: Args) -> anyhow::Result<()> {
         return Err(bad_input("--rotations must be at least 1"));
     }
     if !(0.0..90.0).contains(&args.friction_cone) {
-        return Err(bad_input(format!("--friction-cone must be in [0, 90) degrees, got {}", args.friction_cone)));
+        return Err(bad_input(format!(
+            "--friction-cone must be in [0, 90) degrees, got {}",
+            args.friction_cone
+        )));
     }
     if args.max_points == 0 {
         return Err(bad_input("--max-points must be at least 1"));
     }
     let [lo, hi] = defgrasp_grasp::contact::FACE_Z;
     if !(lo..=hi).contains(&args.grasp_depth) {
-        return Err(bad_input(format!("--grasp-depth must lie on the pads' flat faces, in [{lo:.4}, {hi:.4}] m, got {}", args.grasp_depth)));
+        return Err(bad_input(format!(
+            "--grasp-depth must lie on the pads' flat faces, in [{lo:.4}, {hi:.4}] m, got {}",
+            args.grasp_depth
+        )));
     }
     let quiet = args.quiet.quiet;
     let mut prov = Provenance::new("antipodal", env!("CARGO_PKG_VERSION")).seed(args.seed.seed);
@@ -105,7 +113,13 @@ fn run(args: Args) -> anyhow::Result<()> {
     }
     let objects = args.shard.shard.select(rows);
 
-    let cfg = SamplerConfig { count: args.count, rotations: args.rotations, friction_cone_deg: args.friction_cone, max_points: args.max_points, grasp_depth: args.grasp_depth };
+    let cfg = SamplerConfig {
+        count: args.count,
+        rotations: args.rotations,
+        friction_cone_deg: args.friction_cone,
+        max_points: args.max_points,
+        grasp_depth: args.grasp_depth,
+    };
     let pb = defgrasp_cli::progress(objects.len() as u64, "objects", quiet);
     let results: Vec<_> = objects
         .par_iter()
@@ -141,7 +155,12 @@ fn run(args: Args) -> anyhow::Result<()> {
     let spread = if sorted.is_empty() {
         "none".to_string()
     } else {
-        format!("min {}, median {}, max {}", sorted[0], sorted[sorted.len() / 2], sorted[sorted.len() - 1])
+        format!(
+            "min {}, median {}, max {}",
+            sorted[0],
+            sorted[sorted.len() / 2],
+            sorted[sorted.len() - 1]
+        )
     };
     defgrasp_cli::summary(
         "antipodal",

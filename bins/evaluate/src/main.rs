@@ -16,16 +16,16 @@ use std::process::ExitCode;
 use clap::Parser;
 use defgrasp_cli::anyhow::{self, Context};
 use defgrasp_cli::{OutputArg, QuietArg, SeedArg, ThreadsArg, bad_input};
+use defgrasp_core::Provenance;
 use defgrasp_core::io::{self, IoError, Location, Table};
+use defgrasp_core::schema::access::AccessError;
 use defgrasp_core::schema::objects::{self, ObjectRow};
 use defgrasp_core::schema::{metrics, preds, sims};
-use defgrasp_core::Provenance;
 use defgrasp_eval::chamfer::{self, NearestTrain};
-use defgrasp_eval::report::{self, LevelReport};
-use defgrasp_eval::table::Options;
 use defgrasp_eval::fields::FieldColumns;
+use defgrasp_eval::report::{self, LevelReport};
 use defgrasp_eval::score::{PredBatch, batch_keys};
-use defgrasp_core::schema::access::AccessError;
+use defgrasp_eval::table::Options;
 use defgrasp_eval::{DEFINITIONS, SampleScore, Scorer};
 
 const EXAMPLES: &str = "\
@@ -42,7 +42,14 @@ Examples:
            --truth sims.parquet --objects objects.parquet -o - | duckdb -c \"from read_parquet('/dev/stdin')\"";
 
 fn long_help() -> String {
-    format!("Definitions:\n{}\n\n{EXAMPLES}", DEFINITIONS.lines().map(|l| format!("  {l}")).collect::<Vec<_>>().join("\n"))
+    format!(
+        "Definitions:\n{}\n\n{EXAMPLES}",
+        DEFINITIONS
+            .lines()
+            .map(|l| format!("  {l}"))
+            .collect::<Vec<_>>()
+            .join("\n")
+    )
 }
 
 /// Kendall τ, MAE and Chamfer distance of predicted stress and deformation fields per
@@ -139,7 +146,11 @@ fn level_from_provenance(t: &Table) -> Option<String> {
     }
     let cmd = Provenance::from_metadata(&t.metadata)?.command;
     cmd.iter().enumerate().find_map(|(i, a)| {
-        if a == "--split-column" { cmd.get(i + 1).cloned() } else { a.strip_prefix("--split-column=").map(String::from) }
+        if a == "--split-column" {
+            cmd.get(i + 1).cloned()
+        } else {
+            a.strip_prefix("--split-column=").map(String::from)
+        }
     })
 }
 
@@ -156,24 +167,45 @@ struct Level {
 fn run(args: Args) -> anyhow::Result<()> {
     args.threads.init()?;
     if args.level.len() > args.preds.len() {
-        return Err(bad_input(format!("{} --level values for {} --preds tables: give at most one level per table", args.level.len(), args.preds.len())));
+        return Err(bad_input(format!(
+            "{} --level values for {} --preds tables: give at most one level per table",
+            args.level.len(),
+            args.preds.len()
+        )));
     }
     if args.stress_mask.is_nan() || args.stress_mask < 0.0 {
         return Err(bad_input("--stress-mask must be a stress ≥ 0 Pa"));
     }
     if args.output.output == Location::Stdio && std::io::stdout().is_terminal() {
-        return Err(bad_input("refusing to write binary Arrow data to a terminal: pass -o metrics.parquet, or pipe the output"));
+        return Err(bad_input(
+            "refusing to write binary Arrow data to a terminal: pass -o metrics.parquet, or pipe the output",
+        ));
     }
-    let opts = Options { min_grasps: args.min_grasps, planner_k: args.planner_k, planner_m: args.planner_top };
+    let opts = Options {
+        min_grasps: args.min_grasps,
+        planner_k: args.planner_k,
+        planner_m: args.planner_top,
+    };
     let mut prov = Provenance::new("evaluate", env!("CARGO_PKG_VERSION")).seed(args.seed.seed);
 
     let objects_table = io::read_table(&args.objects, Some(&objects::spec()))?;
     prov.input(&objects_table);
     let object_rows = objects_table.rows(objects::from_batch)?;
     drop(objects_table);
-    let objects: BTreeMap<&str, &ObjectRow> = object_rows.iter().map(|o| (o.object_id.as_str(), o)).collect();
-    if let Some(id) = args.train_objects.iter().flatten().find(|id| !objects.contains_key(id.as_str())) {
-        return Err(bad_input(format!("--train-objects: object '{id}' is not in the objects table '{}'", args.objects)));
+    let objects: BTreeMap<&str, &ObjectRow> = object_rows
+        .iter()
+        .map(|o| (o.object_id.as_str(), o))
+        .collect();
+    if let Some(id) = args
+        .train_objects
+        .iter()
+        .flatten()
+        .find(|id| !objects.contains_key(id.as_str()))
+    {
+        return Err(bad_input(format!(
+            "--train-objects: object '{id}' is not in the objects table '{}'",
+            args.objects
+        )));
     }
 
     let mut levels: Vec<Level> = Vec::new();
@@ -181,39 +213,58 @@ fn run(args: Args) -> anyhow::Result<()> {
         let mut scorer = Scorer::empty(args.stress_mask);
         let mut train_rows_objects = BTreeSet::new();
         let mut splits_seen = BTreeSet::new();
-        let read_err = |e: AccessError| IoError::Read { path: loc.display(), cause: e.to_string() };
-        let table = io::stream_batches(loc, Some(&preds::spec()), None, |b| -> anyhow::Result<()> {
-            let batch = PredBatch::from_batch(&b).map_err(read_err)?;
-            let mut keep = vec![false; batch.len()];
-            for (row, (key, split)) in batch.keys.iter().zip(&batch.splits).enumerate() {
-                if !splits_seen.contains(split) {
-                    splits_seen.insert(split.clone());
+        let read_err = |e: AccessError| IoError::Read {
+            path: loc.display(),
+            cause: e.to_string(),
+        };
+        let table = io::stream_batches(
+            loc,
+            Some(&preds::spec()),
+            None,
+            |b| -> anyhow::Result<()> {
+                let batch = PredBatch::from_batch(&b).map_err(read_err)?;
+                let mut keep = vec![false; batch.len()];
+                for (row, (key, split)) in batch.keys.iter().zip(&batch.splits).enumerate() {
+                    if !splits_seen.contains(split) {
+                        splits_seen.insert(split.clone());
+                    }
+                    if split == "train" && !train_rows_objects.contains(&key.object_id) {
+                        train_rows_objects.insert(key.object_id.clone());
+                    }
+                    if args.split != "all" && *split != args.split {
+                        continue;
+                    }
+                    let Some(o) = objects.get(key.object_id.as_str()) else {
+                        return Err(bad_input(format!(
+                            "'{loc}': {key}: the object is not in the objects table '{}'",
+                            args.objects
+                        )));
+                    };
+                    let f = batch.fields.get(row);
+                    if f.stress.len() != o.vertices.len() || f.n_displacements() != o.vertices.len()
+                    {
+                        return Err(bad_input(format!(
+                            "'{loc}': {key}: vertex counts differ: {} stresses and {} displacements for an object of {} vertices",
+                            f.stress.len(),
+                            f.n_displacements(),
+                            o.vertices.len()
+                        )));
+                    }
+                    keep[row] = true;
                 }
-                if split == "train" && !train_rows_objects.contains(&key.object_id) {
-                    train_rows_objects.insert(key.object_id.clone());
-                }
-                if args.split != "all" && *split != args.split {
-                    continue;
-                }
-                let Some(o) = objects.get(key.object_id.as_str()) else {
-                    return Err(bad_input(format!("'{loc}': {key}: the object is not in the objects table '{}'", args.objects)));
-                };
-                let f = batch.fields.get(row);
-                if f.stress.len() != o.vertices.len() || f.n_displacements() != o.vertices.len() {
-                    return Err(bad_input(format!(
-                        "'{loc}': {key}: vertex counts differ: {} stresses and {} displacements for an object of {} vertices",
-                        f.stress.len(),
-                        f.n_displacements(),
-                        o.vertices.len()
-                    )));
-                }
-                keep[row] = true;
-            }
-            scorer.add_preds(batch, |row| keep[row]).map_err(|e| bad_input(format!("'{loc}': {e}")))
-        })?;
+                scorer
+                    .add_preds(batch, |row| keep[row])
+                    .map_err(|e| bad_input(format!("'{loc}': {e}")))
+            },
+        )?;
         prov.input(&table);
         let name = report::canonical_level(
-            &args.level.get(i).cloned().or_else(|| level_from_provenance(&table)).unwrap_or_else(|| "split_grasp".into()),
+            &args
+                .level
+                .get(i)
+                .cloned()
+                .or_else(|| level_from_provenance(&table))
+                .unwrap_or_else(|| "split_grasp".into()),
         );
         if let Some(other) = levels.iter().find(|l| l.name == name) {
             return Err(bad_input(format!(
@@ -223,38 +274,87 @@ fn run(args: Args) -> anyhow::Result<()> {
         }
         if scorer.pending() == 0 {
             let seen: Vec<_> = splits_seen.into_iter().collect();
-            let seen = if seen.is_empty() { "none, it is empty".into() } else { seen.join(", ") };
-            return Err(bad_input(format!("'{loc}': no preds rows with split '{}' (the table's split values: {seen})", args.split)));
+            let seen = if seen.is_empty() {
+                "none, it is empty".into()
+            } else {
+                seen.join(", ")
+            };
+            return Err(bad_input(format!(
+                "'{loc}': no preds rows with split '{}' (the table's split values: {seen})",
+                args.split
+            )));
         }
-        levels.push(Level { name, source: loc.clone(), scorer: Some(scorer), train_rows_objects, scores: Vec::new() });
+        levels.push(Level {
+            name,
+            source: loc.clone(),
+            scorer: Some(scorer),
+            train_rows_objects,
+            scores: Vec::new(),
+        });
     }
 
     // Stream the truth against every level, reading only the columns scoring needs.
-    let total: usize = levels.iter().map(|l| l.scorer.as_ref().map_or(0, Scorer::pending)).sum();
+    let total: usize = levels
+        .iter()
+        .map(|l| l.scorer.as_ref().map_or(0, Scorer::pending))
+        .sum();
     let pb = defgrasp_cli::progress(total as u64, "scoring", args.quiet.quiet);
     let mut truth_objects = BTreeSet::new();
-    let columns = ["object_id", "grasp_id", "youngs_modulus", "substep", "stress", "displacement"];
-    let truth_err = |e: AccessError| IoError::Read { path: args.truth.display(), cause: e.to_string() };
-    let truth = io::stream_batches(&args.truth, Some(&sims::spec()), Some(&columns), |b| -> anyhow::Result<()> {
-        let keys = batch_keys(&b).map_err(truth_err)?;
-        let fields = FieldColumns::from_batch(&b).map_err(truth_err)?;
-        for k in &keys {
-            if !truth_objects.contains(&k.object_id) {
-                truth_objects.insert(k.object_id.clone());
+    let columns = [
+        "object_id",
+        "grasp_id",
+        "youngs_modulus",
+        "substep",
+        "stress",
+        "displacement",
+    ];
+    let truth_err = |e: AccessError| IoError::Read {
+        path: args.truth.display(),
+        cause: e.to_string(),
+    };
+    let truth = io::stream_batches(
+        &args.truth,
+        Some(&sims::spec()),
+        Some(&columns),
+        |b| -> anyhow::Result<()> {
+            let keys = batch_keys(&b).map_err(truth_err)?;
+            let fields = FieldColumns::from_batch(&b).map_err(truth_err)?;
+            for k in &keys {
+                if !truth_objects.contains(&k.object_id) {
+                    truth_objects.insert(k.object_id.clone());
+                }
             }
-        }
-        for l in &mut levels {
-            let scorer = l.scorer.as_mut().expect("scorer until finished");
-            scorer.add_truth_fields(&keys, &fields).map_err(|e| bad_input(format!("scoring '{}' against '{}': {e}", l.source, args.truth)))?;
-        }
-        let pending: usize = levels.iter().map(|l| l.scorer.as_ref().map_or(0, Scorer::pending)).sum();
-        pb.set_position((total - pending) as u64);
-        Ok(())
-    })?;
+            for l in &mut levels {
+                let scorer = l.scorer.as_mut().expect("scorer until finished");
+                scorer.add_truth_fields(&keys, &fields).map_err(|e| {
+                    bad_input(format!(
+                        "scoring '{}' against '{}': {e}",
+                        l.source, args.truth
+                    ))
+                })?;
+            }
+            let pending: usize = levels
+                .iter()
+                .map(|l| l.scorer.as_ref().map_or(0, Scorer::pending))
+                .sum();
+            pb.set_position((total - pending) as u64);
+            Ok(())
+        },
+    )?;
     prov.input(&truth);
     pb.finish_and_clear();
     for l in &mut levels {
-        l.scores = l.scorer.take().expect("scorer until finished").finish().map_err(|e| bad_input(format!("scoring '{}' against '{}': {e}", l.source, args.truth)))?;
+        l.scores = l
+            .scorer
+            .take()
+            .expect("scorer until finished")
+            .finish()
+            .map_err(|e| {
+                bad_input(format!(
+                    "scoring '{}' against '{}': {e}",
+                    l.source, args.truth
+                ))
+            })?;
     }
 
     let mut reports = Vec::new();
@@ -262,18 +362,37 @@ fn run(args: Args) -> anyhow::Result<()> {
         let test_ids: BTreeSet<&str> = l.scores.iter().map(|s| s.key.object_id.as_str()).collect();
         let train_ids: Vec<String> = match &args.train_objects {
             Some(ids) => ids.clone(),
-            None if !l.train_rows_objects.is_empty() => l.train_rows_objects.iter().cloned().collect(),
-            None if l.name == "split_grasp" || l.name == "split_modulus" => truth_objects.iter().cloned().collect(),
-            None => truth_objects.iter().filter(|id| !test_ids.contains(id.as_str())).cloned().collect(),
+            None if !l.train_rows_objects.is_empty() => {
+                l.train_rows_objects.iter().cloned().collect()
+            }
+            None if l.name == "split_grasp" || l.name == "split_modulus" => {
+                truth_objects.iter().cloned().collect()
+            }
+            None => truth_objects
+                .iter()
+                .filter(|id| !test_ids.contains(id.as_str()))
+                .cloned()
+                .collect(),
         };
-        let train: Vec<&ObjectRow> = train_ids.iter().filter_map(|id| objects.get(id.as_str()).copied()).collect();
-        let test: Vec<&ObjectRow> = test_ids.iter().filter_map(|id| objects.get(id).copied()).collect();
-        let near: BTreeMap<String, NearestTrain> = if args.chamfer_samples > 0 && !train.is_empty() {
+        let train: Vec<&ObjectRow> = train_ids
+            .iter()
+            .filter_map(|id| objects.get(id.as_str()).copied())
+            .collect();
+        let test: Vec<&ObjectRow> = test_ids
+            .iter()
+            .filter_map(|id| objects.get(id).copied())
+            .collect();
+        let near: BTreeMap<String, NearestTrain> = if args.chamfer_samples > 0 && !train.is_empty()
+        {
             chamfer::nearest_train(&test, &train, args.chamfer_samples, args.seed.seed)
         } else {
             BTreeMap::new()
         };
-        let samples = if near.is_empty() { 0 } else { args.chamfer_samples };
+        let samples = if near.is_empty() {
+            0
+        } else {
+            args.chamfer_samples
+        };
         let mut r = LevelReport::new(&l.name, &l.scores, &opts, &near, samples);
         r.train_objects = train_ids;
         reports.push(r);
@@ -285,14 +404,20 @@ fn run(args: Args) -> anyhow::Result<()> {
         }
     }
     if let Some(path) = &args.markdown {
-        write_atomically(path, &report::markdown(&reports, &opts)).with_context(|| format!("writing '{}'", path.display()))?;
+        write_atomically(path, &report::markdown(&reports, &opts))
+            .with_context(|| format!("writing '{}'", path.display()))?;
     }
     let rows: Vec<_> = reports.iter().flat_map(|r| r.metric_rows()).collect();
-    io::write_table(&args.output.output, &io::with_metadata(metrics::to_batch(&rows), prov.to_metadata()))?;
+    io::write_table(
+        &args.output.output,
+        &io::with_metadata(metrics::to_batch(&rows), prov.to_metadata()),
+    )?;
 
     for r in &reports {
         let s = &r.all;
-        let paper = report::paper_taus(&r.level).map_or(String::new(), |(ps, pd)| format!(" (paper {ps:.2} / {pd:.2})"));
+        let paper = report::paper_taus(&r.level).map_or(String::new(), |(ps, pd)| {
+            format!(" (paper {ps:.2} / {pd:.2})")
+        });
         defgrasp_cli::summary(
             "evaluate",
             args.quiet.quiet,
@@ -317,8 +442,14 @@ fn run(args: Args) -> anyhow::Result<()> {
 }
 
 fn write_atomically(path: &std::path::Path, text: &str) -> std::io::Result<()> {
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(std::path::Path::new("."));
-    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("tables.md");
+    let dir = path
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(std::path::Path::new("."));
+    let name = path
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("tables.md");
     let tmp = dir.join(format!(".{name}.partial"));
     std::fs::write(&tmp, text)?;
     std::fs::rename(&tmp, path)

@@ -45,7 +45,12 @@ struct Args {
     #[arg(long, value_name = "PATH")]
     grasps: Location,
     /// Young's moduli E (Pa), comma-separated: one ramp per grasp and modulus.
-    #[arg(long, value_name = "PA[,PA...]", value_delimiter = ',', default_value = "5e5")]
+    #[arg(
+        long,
+        value_name = "PA[,PA...]",
+        value_delimiter = ',',
+        default_value = "5e5"
+    )]
     youngs: Vec<f64>,
     /// Poisson ratio ν (−).
     #[arg(long, value_name = "NU", default_value_t = 0.3)]
@@ -130,34 +135,53 @@ fn run(args: Args) -> Result<()> {
     args.threads.init()?;
     faer::set_global_parallelism(faer::Par::Seq);
     if args.youngs.is_empty() || args.youngs.iter().any(|&e| !(e > 0.0 && e.is_finite())) {
-        return Err(bad_input("--youngs: every modulus must be a positive number of pascals"));
+        return Err(bad_input(
+            "--youngs: every modulus must be a positive number of pascals",
+        ));
     }
     if !(args.poisson > -1.0 && args.poisson < 0.5) {
         return Err(bad_input("--poisson must lie in (−1, 0.5)"));
     }
     if !(args.friction >= 0.0) || !(args.max_force > 0.0) || args.substeps == 0 {
-        return Err(bad_input("--friction must be ≥ 0, --max-force > 0 and --substeps ≥ 1"));
+        return Err(bad_input(
+            "--friction must be ≥ 0, --max-force > 0 and --substeps ≥ 1",
+        ));
     }
-    let gripper = if args.gripper == "plates" { Gripper::Plates } else { Gripper::Franka };
+    let gripper = if args.gripper == "plates" {
+        Gripper::Plates
+    } else {
+        Gripper::Franka
+    };
     let start = Instant::now();
     let otable = read_table(&args.objects, Some(&objects::spec()))?;
     let gtable = read_table(&args.grasps, Some(&grasps::spec()))?;
     let objs = otable.rows(objects::from_batch)?;
     let grs = gtable.rows(grasps::from_batch)?;
-    let by_id: HashMap<&str, usize> = objs.iter().enumerate().map(|(i, o)| (o.object_id.as_str(), i)).collect();
+    let by_id: HashMap<&str, usize> = objs
+        .iter()
+        .enumerate()
+        .map(|(i, o)| (o.object_id.as_str(), i))
+        .collect();
     let mut items = Vec::new();
     let mut skipped = 0usize;
     for g in args.shard.shard.rows(grs.len()) {
         let gr = &grs[g];
         let Some(&o) = by_id.get(gr.object_id.as_str()) else {
-            return Err(bad_input(format!("{}: row {g}: column 'object_id': '{}' is not in {}", args.grasps, gr.object_id, args.objects)));
+            return Err(bad_input(format!(
+                "{}: row {g}: column 'object_id': '{}' is not in {}",
+                args.grasps, gr.object_id, args.objects
+            )));
         };
         if gr.status != "ok" {
             skipped += 1;
             continue;
         }
         for y in 0..args.youngs.len() {
-            items.push(Item { grasp: g, object: o, youngs: y });
+            items.push(Item {
+                grasp: g,
+                object: o,
+                youngs: y,
+            });
         }
     }
     let params_for = |y: usize| SimParams {
@@ -181,9 +205,11 @@ fn run(args: Args) -> Result<()> {
     let mut done: HashSet<String> = HashSet::new();
     if let Some(dir) = &parts {
         if dir.is_dir() && !args.resume {
-            std::fs::remove_dir_all(dir).with_context(|| format!("removing stale parts directory '{}'", dir.display()))?;
+            std::fs::remove_dir_all(dir)
+                .with_context(|| format!("removing stale parts directory '{}'", dir.display()))?;
         }
-        std::fs::create_dir_all(dir).with_context(|| format!("creating parts directory '{}'", dir.display()))?;
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("creating parts directory '{}'", dir.display()))?;
         if args.resume {
             for e in std::fs::read_dir(dir)? {
                 let name = e?.file_name().to_string_lossy().to_string();
@@ -212,7 +238,11 @@ fn run(args: Args) -> Result<()> {
         .copied()
         .enumerate()
         .filter(|(_, it)| {
-            let n = part_name(&grs[it.grasp].object_id, grs[it.grasp].grasp_id, args.youngs[it.youngs]);
+            let n = part_name(
+                &grs[it.grasp].object_id,
+                grs[it.grasp].grasp_id,
+                args.youngs[it.youngs],
+            );
             !done.contains(&n) && !done.contains(&format!("old:{n}"))
         })
         .collect();
@@ -226,7 +256,13 @@ fn run(args: Args) -> Result<()> {
     let mut prov = Provenance::new("femsim", env!("CARGO_PKG_VERSION"));
     prov.input(&otable);
     prov.input(&gtable);
-    let schema = Arc::new(sims::spec().schema().as_ref().clone().with_metadata(prov.to_metadata()));
+    let schema = Arc::new(
+        sims::spec()
+            .schema()
+            .as_ref()
+            .clone()
+            .with_metadata(prov.to_metadata()),
+    );
     let mut stream = match &parts {
         None => Some(TableWriter::create(&args.output, schema.clone())?),
         Some(_) => None,
@@ -241,18 +277,21 @@ fn run(args: Args) -> Result<()> {
             todo.par_iter().for_each_with(tx, |tx, &(k, it)| {
                 let params = params_for(it.youngs);
                 let entry = meshes[it.object].get_or_init(|| {
-                    FemMesh::new(&objs[it.object]).map(|m| {
-                        let sys = LinearSystem::new(&m, &[]);
-                        Arc::new((m, sys))
-                    })
-                    .map_err(|e| e.to_string())
+                    FemMesh::new(&objs[it.object])
+                        .map(|m| {
+                            let sys = LinearSystem::new(&m, &[]);
+                            Arc::new((m, sys))
+                        })
+                        .map_err(|e| e.to_string())
                 });
                 let g = &grs[it.grasp];
                 let nv = objs[it.object].vertices.len();
                 let steps = match entry {
                     // a panic inside one ramp is that ramp's failure, not the run's
-                    Ok(ms) => std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| simulate_grasp(&ms.0, &ms.1, &Pose::from_row_major(&g.pose), &params)))
-                        .unwrap_or_else(|_| failed_ramp(nv, &params, Status::SolverFailure)),
+                    Ok(ms) => std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                        simulate_grasp(&ms.0, &ms.1, &Pose::from_row_major(&g.pose), &params)
+                    }))
+                    .unwrap_or_else(|_| failed_ramp(nv, &params, Status::SolverFailure)),
                     Err(_) => failed_ramp(nv, &params, Status::BadMesh),
                 };
                 let status = steps.last().map_or(Status::Ok, |s| s.status);
@@ -273,13 +312,22 @@ fn run(args: Args) -> Result<()> {
                 match &parts {
                     Some(dir) => {
                         let it = items[k];
-                        let name = part_name(&grs[it.grasp].object_id, grs[it.grasp].grasp_id, args.youngs[it.youngs]);
-                        defgrasp_core::io::write_table(&Location::Path(dir.join(name)), &sims::to_batch(&rows))?;
+                        let name = part_name(
+                            &grs[it.grasp].object_id,
+                            grs[it.grasp].grasp_id,
+                            args.youngs[it.youngs],
+                        );
+                        defgrasp_core::io::write_table(
+                            &Location::Path(dir.join(name)),
+                            &sims::to_batch(&rows),
+                        )?;
                     }
                     None => {
                         pending.insert(k, rows);
                         while next < order.len() {
-                            let Some(r) = pending.remove(&order[next]) else { break };
+                            let Some(r) = pending.remove(&order[next]) else {
+                                break;
+                            };
                             stream.as_mut().unwrap().write(&sims::to_batch(&r))?;
                             next += 1;
                         }
@@ -308,7 +356,11 @@ fn run(args: Args) -> Result<()> {
                 }
             }
             for it in &items {
-                let name = part_name(&grs[it.grasp].object_id, grs[it.grasp].grasp_id, args.youngs[it.youngs]);
+                let name = part_name(
+                    &grs[it.grasp].object_id,
+                    grs[it.grasp].grasp_id,
+                    args.youngs[it.youngs],
+                );
                 let path = dir.join(&name);
                 // a part whose rows are already in the existing output is not copied twice
                 if path.is_file() && !done.contains(&format!("old:{name}")) {
@@ -339,7 +391,11 @@ fn run(args: Args) -> Result<()> {
             resumed,
             skipped,
             args.output,
-            if by_status.is_empty() { "-".into() } else { by_status.join(", ") }
+            if by_status.is_empty() {
+                "-".into()
+            } else {
+                by_status.join(", ")
+            }
         ),
     );
     Ok(())

@@ -20,12 +20,12 @@ use std::time::Instant;
 
 use clap::Parser;
 use defgrasp_cli::{QuietArg, SeedArg, ShardArg, ThreadsArg, anyhow, bad_input};
+use defgrasp_core::Provenance;
 use defgrasp_core::io::{self, Location, TableWriter};
 use defgrasp_core::schema::{access, graphs, grasps, objects, sims};
-use defgrasp_core::Provenance;
 use defgrasp_graph::{
-    Assembler, Config, GraphError, Graphify, META_CONTACT_RADIUS, META_PAD_SPACING, SIM_KEY_COLUMNS, SimGroup, SimKey, SplitCounts,
-    group_sims, summarize,
+    Assembler, Config, GraphError, Graphify, META_CONTACT_RADIUS, META_PAD_SPACING,
+    SIM_KEY_COLUMNS, SimGroup, SimKey, SplitCounts, group_sims, summarize,
 };
 use rayon::prelude::*;
 
@@ -81,7 +81,10 @@ const CHUNK: usize = 32;
 const CHUNK_BYTES: usize = 64 << 20;
 
 fn target_bytes(g: &SimGroup) -> usize {
-    g.sims.iter().map(|s| s.stress.len() * 4 + s.displacement.len() * 12).sum()
+    g.sims
+        .iter()
+        .map(|s| s.stress.len() * 4 + s.displacement.len() * 12)
+        .sum()
 }
 
 fn main() -> ExitCode {
@@ -91,11 +94,21 @@ fn main() -> ExitCode {
 fn run(args: Args) -> anyhow::Result<()> {
     let start = Instant::now();
     args.threads.init()?;
-    let stdin_inputs = [&args.objects, &args.grasps, &args.sims].iter().filter(|l| ***l == Location::Stdio).count();
+    let stdin_inputs = [&args.objects, &args.grasps, &args.sims]
+        .iter()
+        .filter(|l| ***l == Location::Stdio)
+        .count();
     if stdin_inputs > 1 {
-        return Err(bad_input("only one of --objects, --grasps, --sims can be - (stdin)"));
+        return Err(bad_input(
+            "only one of --objects, --grasps, --sims can be - (stdin)",
+        ));
     }
-    if args.test_objects.iter().flatten().any(|s| s.trim().is_empty()) {
+    if args
+        .test_objects
+        .iter()
+        .flatten()
+        .any(|s| s.trim().is_empty())
+    {
         return Err(bad_input("--test-objects: empty object id in the list"));
     }
     let quiet = args.quiet.quiet;
@@ -110,7 +123,10 @@ fn run(args: Args) -> anyhow::Result<()> {
 
     let input_error = |e: GraphError| {
         let path = match &e {
-            GraphError::Mesh { .. } | GraphError::Duplicate { table: "objects", .. } => Some(&args.objects),
+            GraphError::Mesh { .. }
+            | GraphError::Duplicate {
+                table: "objects", ..
+            } => Some(&args.objects),
             GraphError::Duplicate { .. } => Some(&args.grasps),
             GraphError::UnknownTestObject { .. } | GraphError::Config(_) => None,
             _ => Some(&args.sims),
@@ -121,7 +137,10 @@ fn run(args: Args) -> anyhow::Result<()> {
         }
     };
     let sims_error = |e: defgrasp_core::schema::access::AccessError| {
-        anyhow::Error::from(io::IoError::Read { path: args.sims.display(), cause: e.to_string() })
+        anyhow::Error::from(io::IoError::Read {
+            path: args.sims.display(),
+            cause: e.to_string(),
+        })
     };
 
     // Plan from the key columns (first pass), so that the targets are only decoded once, in the
@@ -137,21 +156,36 @@ fn run(args: Args) -> anyhow::Result<()> {
         prov.input(&t);
         n_sim_rows = rows.len();
         let groups = group_sims(rows).map_err(input_error)?;
-        (groups.iter().map(SimGroup::info).collect::<Vec<_>>(), Some(groups))
+        (
+            groups.iter().map(SimGroup::info).collect::<Vec<_>>(),
+            Some(groups),
+        )
     } else {
         let mut keys = Vec::new();
-        let t = io::stream_batches(&args.sims, Some(&sims::spec()), Some(&SIM_KEY_COLUMNS), |b| {
-            let ids = access::strings(&b, "object_id").map_err(sims_error)?;
-            let gid = access::u32s(&b, "grasp_id").map_err(sims_error)?;
-            let e = access::f64s(&b, "youngs_modulus").map_err(sims_error)?;
-            let nu = access::f64s(&b, "poisson_ratio").map_err(sims_error)?;
-            let sub = access::u16s(&b, "substep").map_err(sims_error)?;
-            let st = access::strings(&b, "status").map_err(sims_error)?;
-            for (i, (object_id, status)) in ids.into_iter().zip(st).enumerate() {
-                keys.push(SimKey { object_id, grasp_id: gid[i], youngs_modulus: e[i], poisson_ratio: nu[i], substep: sub[i], status });
-            }
-            anyhow::Ok(())
-        })?;
+        let t = io::stream_batches(
+            &args.sims,
+            Some(&sims::spec()),
+            Some(&SIM_KEY_COLUMNS),
+            |b| {
+                let ids = access::strings(&b, "object_id").map_err(sims_error)?;
+                let gid = access::u32s(&b, "grasp_id").map_err(sims_error)?;
+                let e = access::f64s(&b, "youngs_modulus").map_err(sims_error)?;
+                let nu = access::f64s(&b, "poisson_ratio").map_err(sims_error)?;
+                let sub = access::u16s(&b, "substep").map_err(sims_error)?;
+                let st = access::strings(&b, "status").map_err(sims_error)?;
+                for (i, (object_id, status)) in ids.into_iter().zip(st).enumerate() {
+                    keys.push(SimKey {
+                        object_id,
+                        grasp_id: gid[i],
+                        youngs_modulus: e[i],
+                        poisson_ratio: nu[i],
+                        substep: sub[i],
+                        status,
+                    });
+                }
+                anyhow::Ok(())
+            },
+        )?;
         prov.input(&t);
         n_sim_rows = keys.len();
         (summarize(keys).map_err(input_error)?, None)
@@ -186,7 +220,11 @@ fn run(args: Args) -> anyhow::Result<()> {
         }
         let chunk = std::mem::take(ready);
         let n = chunk.len() as u64;
-        let rows: Vec<graphs::GraphRow> = chunk.into_par_iter().map(|g| gf.row(g)).collect::<Result<_, _>>().map_err(input_error)?;
+        let rows: Vec<graphs::GraphRow> = chunk
+            .into_par_iter()
+            .map(|g| gf.row(g))
+            .collect::<Result<_, _>>()
+            .map_err(input_error)?;
         for r in &rows {
             stats.add(r, &gf);
         }
@@ -198,10 +236,24 @@ fn run(args: Args) -> anyhow::Result<()> {
     let mut ready_bytes = 0usize;
     match in_memory.take() {
         Some(groups) => {
-            let keep: std::collections::HashSet<_> =
-                wanted.iter().map(|g| (g.object_id.clone(), g.grasp_id, g.youngs_modulus.to_bits(), g.poisson_ratio.to_bits())).collect();
+            let keep: std::collections::HashSet<_> = wanted
+                .iter()
+                .map(|g| {
+                    (
+                        g.object_id.clone(),
+                        g.grasp_id,
+                        g.youngs_modulus.to_bits(),
+                        g.poisson_ratio.to_bits(),
+                    )
+                })
+                .collect();
             for g in groups {
-                if keep.contains(&(g.object_id.clone(), g.grasp_id, g.youngs_modulus.to_bits(), g.poisson_ratio.to_bits())) {
+                if keep.contains(&(
+                    g.object_id.clone(),
+                    g.grasp_id,
+                    g.youngs_modulus.to_bits(),
+                    g.poisson_ratio.to_bits(),
+                )) {
                     ready_bytes += target_bytes(&g);
                     ready.push(g);
                     if ready.len() >= CHUNK || ready_bytes >= CHUNK_BYTES {
@@ -243,13 +295,28 @@ fn run(args: Args) -> anyhow::Result<()> {
     let reasons = if excluded.is_empty() {
         String::new()
     } else {
-        format!(": {}", excluded.iter().map(|(r, n)| format!("{n} {r}")).collect::<Vec<_>>().join(", "))
+        format!(
+            ": {}",
+            excluded
+                .iter()
+                .map(|(r, n)| format!("{n} {r}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        )
     };
     let size = match &args.output {
-        Location::Path(p) => std::fs::metadata(p).map(|m| format!(", {:.1} MB", m.len() as f64 / 1e6)).unwrap_or_default(),
+        Location::Path(p) => std::fs::metadata(p)
+            .map(|m| format!(", {:.1} MB", m.len() as f64 / 1e6))
+            .unwrap_or_default(),
         Location::Stdio => String::new(),
     };
-    let per = |x: usize| if stats.rows == 0 { 0.0 } else { x as f64 / stats.rows as f64 };
+    let per = |x: usize| {
+        if stats.rows == 0 {
+            0.0
+        } else {
+            x as f64 / stats.rows as f64
+        }
+    };
     defgrasp_cli::summary(
         "graphify",
         quiet,
@@ -286,6 +353,7 @@ impl Stats {
         self.mesh_edges += r.mesh_edges.len();
         self.contact_edges += r.contact_edges.len();
         self.no_contact += r.contact_edges.is_empty() as usize;
-        self.splits.add(&gf.splits.of(&r.object_id, r.grasp_id, r.youngs_modulus));
+        self.splits
+            .add(&gf.splits.of(&r.object_id, r.grasp_id, r.youngs_modulus));
     }
 }

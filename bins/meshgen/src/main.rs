@@ -9,7 +9,9 @@ use std::process::ExitCode;
 
 use clap::{Args as ClapArgs, Parser, Subcommand, ValueEnum};
 use defgrasp_cli::anyhow::{self, Context};
-use defgrasp_cli::{InputArg, OutputArg, QuietArg, SeedArg, ThreadsArg, bad_input, progress, summary};
+use defgrasp_cli::{
+    InputArg, OutputArg, QuietArg, SeedArg, ThreadsArg, bad_input, progress, summary,
+};
 use defgrasp_core::schema::objects::{self, ObjectRow};
 use defgrasp_core::{Provenance, io};
 use defgrasp_geom::family::{DEFAULT_PER_FAMILY, FAMILIES, family};
@@ -45,7 +47,11 @@ enum Cmd {
     /// Mesh a reproducible set of primitives per family (default: 60 objects, 10 per family).
     Family {
         /// Families to generate (comma-separated): cuboid, cylinder, ellipsoid, annulus, prism, cup.
-        #[arg(long, value_delimiter = ',', default_value = "cuboid,cylinder,ellipsoid,annulus,prism,cup")]
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "cuboid,cylinder,ellipsoid,annulus,prism,cup"
+        )]
         families: Vec<String>,
         /// Objects per family.
         #[arg(long, value_name = "N", default_value_t = DEFAULT_PER_FAMILY)]
@@ -193,7 +199,10 @@ struct Common {
 
 impl Common {
     fn options(&self) -> MeshOptions {
-        MeshOptions { target_vertices: self.target_vertices, edge_length: self.edge_length }
+        MeshOptions {
+            target_vertices: self.target_vertices,
+            edge_length: self.edge_length,
+        }
     }
 }
 
@@ -213,7 +222,14 @@ fn write(common: &Common, rows: &[ObjectRow], prov: Provenance) -> anyhow::Resul
     let batch = io::with_metadata(objects::to_batch(rows), prov.to_metadata());
     io::write_table(&common.output.output, &batch)?;
     let worst = |f: fn(&ObjectRow) -> f64, max: bool| {
-        rows.iter().map(f).fold(if max { f64::NEG_INFINITY } else { f64::INFINITY }, |a, b| if max { a.max(b) } else { a.min(b) })
+        rows.iter().map(f).fold(
+            if max {
+                f64::NEG_INFINITY
+            } else {
+                f64::INFINITY
+            },
+            |a, b| if max { a.max(b) } else { a.min(b) },
+        )
     };
     let line = format!(
         "{} object(s), {} vertices, {} tets; dihedral {:.1}°..{:.1}°, volume error ≤ {:.2e}, Hausdorff ≤ {:.3} h → {}",
@@ -233,25 +249,93 @@ fn write(common: &Common, rows: &[ObjectRow], prov: Provenance) -> anyhow::Resul
 fn three(v: &[f64], flag: &str) -> anyhow::Result<[f64; 3]> {
     match v {
         [a, b, c] => Ok([*a, *b, *c]),
-        _ => Err(bad_input(format!("{flag} needs three comma-separated values, got {}", v.len()))),
+        _ => Err(bad_input(format!(
+            "{flag} needs three comma-separated values, got {}",
+            v.len()
+        ))),
     }
 }
 
 fn shape_of(cmd: &ShapeCmd) -> anyhow::Result<(Shape, &Common)> {
     Ok(match cmd {
-        ShapeCmd::Cuboid { size, fillet, common } => {
+        ShapeCmd::Cuboid {
+            size,
+            fillet,
+            common,
+        } => {
             let size = three(size, "--size")?;
-            (if *fillet > 0.0 { Shape::RoundedCuboid { size, fillet: *fillet } } else { Shape::Cuboid { size } }, common)
+            (
+                if *fillet > 0.0 {
+                    Shape::RoundedCuboid {
+                        size,
+                        fillet: *fillet,
+                    }
+                } else {
+                    Shape::Cuboid { size }
+                },
+                common,
+            )
         }
-        ShapeCmd::Cylinder { radius, height, fillet, common } => (Shape::Cylinder { radius: *radius, height: *height, fillet: *fillet }, common),
-        ShapeCmd::Ellipsoid { radii, common } => (Shape::Ellipsoid { radii: three(radii, "--radii")? }, common),
-        ShapeCmd::Annulus { outer_radius, inner_radius, height, common } => {
-            (Shape::Annulus { outer: *outer_radius, inner: *inner_radius, height: *height }, common)
-        }
-        ShapeCmd::Prism { sides, radius, height, fillet, common } => {
-            (Shape::Prism { sides: *sides, radius: *radius, height: *height, fillet: *fillet }, common)
-        }
-        ShapeCmd::Cup { radius, height, wall, common } => (Shape::Cup { radius: *radius, height: *height, wall: *wall }, common),
+        ShapeCmd::Cylinder {
+            radius,
+            height,
+            fillet,
+            common,
+        } => (
+            Shape::Cylinder {
+                radius: *radius,
+                height: *height,
+                fillet: *fillet,
+            },
+            common,
+        ),
+        ShapeCmd::Ellipsoid { radii, common } => (
+            Shape::Ellipsoid {
+                radii: three(radii, "--radii")?,
+            },
+            common,
+        ),
+        ShapeCmd::Annulus {
+            outer_radius,
+            inner_radius,
+            height,
+            common,
+        } => (
+            Shape::Annulus {
+                outer: *outer_radius,
+                inner: *inner_radius,
+                height: *height,
+            },
+            common,
+        ),
+        ShapeCmd::Prism {
+            sides,
+            radius,
+            height,
+            fillet,
+            common,
+        } => (
+            Shape::Prism {
+                sides: *sides,
+                radius: *radius,
+                height: *height,
+                fillet: *fillet,
+            },
+            common,
+        ),
+        ShapeCmd::Cup {
+            radius,
+            height,
+            wall,
+            common,
+        } => (
+            Shape::Cup {
+                radius: *radius,
+                height: *height,
+                wall: *wall,
+            },
+            common,
+        ),
     })
 }
 
@@ -263,13 +347,23 @@ fn run(args: Args) -> anyhow::Result<()> {
             let row = mesh_shape(&s, &common.options()).map_err(|e| mesh_err(&s.id(), e))?;
             write(common, &[row], prov)
         }
-        Cmd::Family { families, per_family, seed, threads, common } => {
+        Cmd::Family {
+            families,
+            per_family,
+            seed,
+            threads,
+            common,
+        } => {
             threads.init()?;
             let mut shapes = Vec::new();
             for name in &families {
                 let name = name.trim();
-                let list = family(name, per_family, seed.seed)
-                    .ok_or_else(|| bad_input(format!("unknown family '{name}' (known: {})", FAMILIES.join(", "))))?;
+                let list = family(name, per_family, seed.seed).ok_or_else(|| {
+                    bad_input(format!(
+                        "unknown family '{name}' (known: {})",
+                        FAMILIES.join(", ")
+                    ))
+                })?;
                 shapes.extend(list);
             }
             let pb = progress(shapes.len() as u64, "meshgen", common.quiet.quiet);
@@ -286,13 +380,25 @@ fn run(args: Args) -> anyhow::Result<()> {
             let rows = rows.into_iter().collect::<Result<Vec<_>, _>>()?;
             write(&common, &rows, prov.seed(seed.seed))
         }
-        Cmd::Import { file, scale, id, common } => {
-            let row = mesh_file(&file, scale, id.as_deref(), &common.options()).map_err(|e| mesh_err("import", e))?;
+        Cmd::Import {
+            file,
+            scale,
+            id,
+            common,
+        } => {
+            let row = mesh_file(&file, scale, id.as_deref(), &common.options())
+                .map_err(|e| mesh_err("import", e))?;
             write(&common, &[row], prov)
         }
-        Cmd::Export { input, format, dir, quiet } => {
+        Cmd::Export {
+            input,
+            format,
+            dir,
+            quiet,
+        } => {
             let rows = io::read_rows(&input.input, &objects::spec(), objects::from_batch)?;
-            std::fs::create_dir_all(&dir).with_context(|| format!("creating '{}'", dir.display()))?;
+            std::fs::create_dir_all(&dir)
+                .with_context(|| format!("creating '{}'", dir.display()))?;
             let ext = match format {
                 Format::Vtu => "vtu",
                 Format::Msh => "msh",
@@ -305,7 +411,11 @@ fn run(args: Args) -> anyhow::Result<()> {
                 }
                 .with_context(|| format!("writing '{}'", path.display()))?;
             }
-            summary("meshgen", quiet.quiet, format!("{} {ext} file(s) → {}", rows.len(), dir.display()));
+            summary(
+                "meshgen",
+                quiet.quiet,
+                format!("{} {ext} file(s) → {}", rows.len(), dir.display()),
+            );
             Ok(())
         }
     }

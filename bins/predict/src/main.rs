@@ -1,8 +1,161 @@
-//! `predict`: see `predict --help`.
+//! `predict`: a trained model + graphs → preds.
+//!
+//! Reads a model directory written by `train` and `graphs` (a file, a directory of shards, or -
+//! for stdin); writes `preds`: one row per (graph row, substep) with the keys of `sims`
+//! (object_id, grasp_id, youngs_modulus, substep), the row's `split` under --split-column, and
+//! the predicted von Mises stress (Pa, ≥ 0) and displacement (m) of every object vertex.
+//! Batching and the forward pass live in `defgrasp_nn::predict`.
+//!
+//! Cost grows with rows × substeps × graph size × latent² × blocks (one forward pass per
+//! sample, about 1/3 of a training step); several samples share a pass (--batch-size).
 
+use std::path::PathBuf;
 use std::process::ExitCode;
+use std::time::Instant;
+
+use clap::Parser;
+use defgrasp_cli::{InputArg, OutputArg, QuietArg, ShardArg, ThreadsArg, anyhow, bad_input};
+use defgrasp_core::Provenance;
+use defgrasp_core::io;
+use defgrasp_core::schema::{graphs, preds};
+use defgrasp_nn::device::DeviceChoice;
+use defgrasp_nn::net::GraspNet;
+use defgrasp_nn::predict::{PredictOptions, predict_rows};
+
+const EXAMPLES: &str = "Examples:
+  predict --model-dir model/ -i graphs.parquet -o preds.parquet
+  predict --model-dir model/ -i graphs.parquet --split test -o preds-test.parquet
+  predict --model-dir model/ -i graphs.parquet --split-column split_object --split test -o preds.parquet
+  predict --model-dir model/ -i graphs.parquet --bf16 --batch-size 10 -o preds.parquet   # fast CPU inference
+  predict --model-dir model/ -i graphs/ --shard 2/8 -o preds/part-002.parquet";
+
+/// Predict per-vertex von Mises stress and displacement for every substep of every graph row
+/// with a model trained by `train`.
+#[derive(Debug, Parser)]
+#[command(name = "predict", version, after_help = EXAMPLES)]
+struct Args {
+    /// Model directory written by `train`.
+    #[arg(long = "model-dir", value_name = "DIR")]
+    model_dir: PathBuf,
+    #[command(flatten)]
+    input: InputArg,
+    /// Split column whose value is copied into each prediction's `split` (and filtered by --split).
+    #[arg(long = "split-column", value_name = "NAME", default_value = "split_grasp", value_parser = ["split_grasp", "split_modulus", "split_object"])]
+    split_column: String,
+    /// Only rows whose split column has this value (`train` or `test`); default: every row.
+    #[arg(long, value_name = "VALUE")]
+    split: Option<String>,
+    /// Samples (row, substep) per forward pass, joined into one graph.
+    #[arg(long = "batch-size", value_name = "N", default_value_t = 8)]
+    batch_size: usize,
+    /// Device: auto (CUDA when present), cpu or cuda.
+    #[arg(long, value_name = "DEV", default_value = "auto")]
+    device: DeviceChoice,
+    /// Run the network in bfloat16 (features, normalisers and outputs stay float32): several
+    /// times faster on CPUs with AMX/AVX-512, at an accuracy cost the benchmark reports.
+    #[arg(long)]
+    bf16: bool,
+    /// Keep gripper nodes that cannot reach the object within the network's blocks (they never
+    /// change the outputs; dropping them only saves time).
+    #[arg(long = "no-prune")]
+    no_prune: bool,
+    #[command(flatten)]
+    shard: ShardArg,
+    #[command(flatten)]
+    threads: ThreadsArg,
+    #[command(flatten)]
+    quiet: QuietArg,
+    #[command(flatten)]
+    output: OutputArg,
+}
 
 fn main() -> ExitCode {
     defgrasp_cli::ensure_omp_passive();
-    defgrasp_cli::run_main("predict", || Err(defgrasp_cli::anyhow::anyhow!("this stage is not built yet")))
+    enable_huge_pages();
+    defgrasp_cli::run_main("predict", || run(Args::parse()))
+}
+
+/// libtorch's CPU allocator backs large tensors with transparent huge pages when
+/// `THP_MEM_ALLOC_ENABLE` is set (read at its first allocation); that halves the page-fault
+/// time of the many short-lived activation tensors of a forward pass.
+#[allow(unsafe_code)]
+fn enable_huge_pages() {
+    if std::env::var_os("THP_MEM_ALLOC_ENABLE").is_none() {
+        // SAFETY: called first thing in main, before any other thread exists.
+        unsafe { std::env::set_var("THP_MEM_ALLOC_ENABLE", "1") };
+    }
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    let start = Instant::now();
+    args.threads.init()?;
+    if let Some(n) = args.threads.threads {
+        tch::set_num_threads(n as i32);
+    }
+    if args.batch_size == 0 {
+        return Err(bad_input("--batch-size must be at least 1"));
+    }
+    if let Some(s) = &args.split
+        && s != "train"
+        && s != "test"
+    {
+        return Err(bad_input(format!(
+            "--split must be train or test, got '{s}'"
+        )));
+    }
+    let device = args.device.resolve().map_err(bad_input)?;
+    let quiet = args.quiet.quiet;
+    let mut model = GraspNet::load(&args.model_dir, device)
+        .map_err(|e| bad_input(format!("loading the model: {e}")))?;
+    if args.bf16 {
+        model.set_kind(tch::Kind::BFloat16);
+    }
+
+    let mut prov = Provenance::new("predict", env!("CARGO_PKG_VERSION"));
+    let table = io::read_table(&args.input.input, Some(&graphs::spec()))?;
+    prov.input(&table);
+    let rows = table.rows(graphs::from_batch)?;
+    let rows: Vec<_> = rows
+        .into_iter()
+        .filter(|r| {
+            args.split
+                .as_deref()
+                .is_none_or(|s| r.split(&args.split_column) == Some(s))
+        })
+        .collect();
+    let rows = args.shard.shard.select(rows);
+
+    let n_samples: usize = rows.iter().map(|r| r.force.len()).sum();
+    let pb = defgrasp_cli::progress(n_samples as u64, "samples", quiet);
+    let opts = PredictOptions {
+        batch_size: args.batch_size,
+        split_column: args.split_column.clone(),
+        prune: !args.no_prune,
+    };
+    let out =
+        predict_rows(&model, &rows, &opts, &mut |n| pb.inc(n as u64)).map_err(|e| match e {
+            defgrasp_nn::net::NnError::Graph(g) => {
+                bad_input(format!("reading '{}': {g}", args.input.input))
+            }
+            other => anyhow::Error::from(other),
+        })?;
+    pb.finish_and_clear();
+
+    let batch = io::with_metadata(preds::to_batch(&out), prov.to_metadata());
+    io::write_table(&args.output.output, &batch)?;
+    let secs = start.elapsed().as_secs_f64();
+    defgrasp_cli::summary(
+        "predict",
+        quiet,
+        format!(
+            "{} rows → {} predictions ({}{}, batch {}) in {secs:.2} s → {}",
+            rows.len(),
+            out.len(),
+            format!("{device:?}").to_lowercase(),
+            if args.bf16 { ", bf16" } else { "" },
+            args.batch_size,
+            args.output.output
+        ),
+    );
+    Ok(())
 }

@@ -1,8 +1,378 @@
-//! `refine`: see `refine --help`.
+//! `refine`: grasp planning through a trained model, by sample-and-rank and gradient
+//! refinement of the full 6D hand pose (DefGraspNets §V, §VII).
+//!
+//! Reads a model directory (`train`), `objects` and `grasps` (candidates, e.g. from
+//! `antipodal`); writes `refined` (`schemas/refined.md`): for every selected candidate two
+//! rows, `stage` = `before` (the candidate unchanged) and `after` (its refined pose, new
+//! first-contact `finger_q`, `width` and `contacts`, `grasp_id` = 1000000 + the source id), with
+//! every `grasps` column first so `femsim` reads the file as a `grasps` table. Extra columns:
+//! `source_grasp_id`, `group` (low / high / random), `stage`, `direction` (min / max),
+//! `objective`, `force` (N), `youngs_modulus` (Pa), `q_pred_before`, `q_pred_after` (the
+//! objective's unit: m or Pa), `q_history` (List<Float64>: Q of the current pose at the start
+//! and after each step), `accepted` (List<Bool> per step), `refine_status` (`refined`,
+//! `unchanged`, `invalid_start: <reason>`).
+//!
+//! Groups: `low` are the candidates with the lowest predicted Q and are refined downwards,
+//! `high` the highest and are refined upwards (the paper's planner), `random` are drawn from the
+//! rest (seeded) and refined downwards, or upwards with `--maximize`. The algorithm (twist
+//! steps about the grasp centre, Armijo backtracking, simulated annealing, validity of every
+//! accepted pose) is documented in `defgrasp_nn::refine`.
+//!
+//! Cost grows with candidates × one forward pass (ranking, batched) plus selected × steps ×
+//! (one forward and backward pass + a forward pass per line-search trial; about twice that with
+//! annealing); each pass costs about 2·latent²·(3L + 1)·(3E + N) flops for a graph of N nodes
+//! and E directed edges.
 
+use std::collections::BTreeMap;
 use std::process::ExitCode;
+use std::time::Instant;
+
+use clap::Parser;
+use defgrasp_cli::{QuietArg, anyhow, bad_input};
+use defgrasp_core::Provenance;
+use defgrasp_core::io::{self, Location};
+use defgrasp_core::rng;
+use defgrasp_core::schema::grasps::{self, GraspRow};
+use defgrasp_core::schema::objects;
+use defgrasp_core::schema::refined::{self, REFINED_ID_OFFSET, RefinedRow};
+use defgrasp_grasp::contact::contact_width;
+use defgrasp_grasp::gripper::Pose;
+use defgrasp_nn::device::DeviceChoice;
+use defgrasp_nn::net::GraspNet;
+use defgrasp_nn::refine::{
+    Anneal, Group, ObjectContext, Objective, Planner, RefineConfig, RefineStatus, parse_select,
+    select,
+};
+
+const EXAMPLES: &str = "Examples:
+  refine --model-dir model/ --objects objects.parquet --grasps grasps.parquet \\
+         --objective max-stress -o refined.parquet
+  refine --model-dir model/ --objects o.parquet --grasps g.parquet --objective mean-deformation \\
+         --select low:10,high:10,random:10 --steps 12 --seed 1 --device cuda -o refined.parquet
+  refine ... --select random:20 --maximize --no-anneal -o up.parquet   # pure ascent of 20 random grasps
+  femsim --objects o.parquet --grasps refined.parquet -o sims-refined/  # ground truth of before and after";
+
+/// Plan grasps with a trained DefGraspNets model: rank every candidate by predicted Q
+/// (forward passes), select the lowest, highest and random others, and refine each selected
+/// grasp's 6D pose by gradient steps through the network with backtracking line search and
+/// simulated annealing. Every accepted pose is a valid grasp (no collision of the open
+/// gripper, the object between the pads, width ≤ 0.08 m, contact on both pads).
+#[derive(Debug, Parser)]
+#[command(name = "refine", version, after_help = EXAMPLES)]
+struct Args {
+    /// Model directory written by `train` (config.json, weights, normalisers).
+    #[arg(long, value_name = "DIR")]
+    model_dir: std::path::PathBuf,
+    /// `objects` table (tet meshes): .parquet, .arrow, a shard directory, or - for stdin.
+    #[arg(long, value_name = "PATH")]
+    objects: Location,
+    /// `grasps` table of candidates (rows whose status is not `ok` are skipped).
+    #[arg(long, value_name = "PATH")]
+    grasps: Location,
+    /// Q: mean-deformation (mean displacement norm over object vertices, m), mean-stress (mean
+    /// von Mises stress, Pa) or max-stress (smooth maximum: the p-norm of the stress, Pa).
+    #[arg(long, value_name = "Q")]
+    objective: Objective,
+    /// Refine the `random` group upwards (low is always refined down, high up).
+    #[arg(long)]
+    maximize: bool,
+    /// Total grasp force F_g at which Q is predicted, in newtons.
+    #[arg(long, value_name = "N", default_value_t = 15.0)]
+    force: f64,
+    /// Young's modulus of the objects, in pascals.
+    #[arg(long, value_name = "PA", default_value_t = 5e5)]
+    youngs_modulus: f64,
+    /// Groups to select per object, GROUP:COUNT separated by commas (groups: low, high, random).
+    #[arg(long, value_name = "SPEC", default_value = "low:10,high:10,random:10")]
+    select: String,
+    /// Refinement iterations per selected grasp (0 = rank and select only).
+    #[arg(long, value_name = "N", default_value_t = 12)]
+    steps: usize,
+    /// Length of the first line-search trial, in metres of pad motion (rotations count ℓ per rad).
+    #[arg(long, value_name = "M", default_value_t = 0.005)]
+    max_step: f64,
+    /// ℓ: metres of motion per radian of rotation in the step metric (rotations are about the
+    /// point between the pads).
+    #[arg(long, value_name = "M", default_value_t = 0.02)]
+    rotation_length: f64,
+    /// Line-search trials per step (each halves the step).
+    #[arg(long, value_name = "N", default_value_t = 8)]
+    max_backtracks: usize,
+    /// Annealing temperatures of the first and last step, as fractions of |Q| at the start
+    /// (geometric schedule in between).
+    #[arg(long, value_name = "T0,T1", default_value = "0.05,0.001")]
+    anneal_temperature: String,
+    /// Standard deviation of the annealing perturbation at the first step, in metres (shrinks
+    /// with the temperature).
+    #[arg(long, value_name = "M", default_value_t = 0.003)]
+    perturbation: f64,
+    /// No simulated annealing: pure descent (Q never gets worse).
+    #[arg(long)]
+    no_anneal: bool,
+    /// Temperature of the soft minimum of the first-contact gaps, in metres (0 = exact minimum).
+    #[arg(long, value_name = "M", default_value_t = 1e-4)]
+    gap_temperature: f64,
+    /// p of the smooth maximum of the stress (max-stress): (Σ σ^p)^(1/p).
+    #[arg(long, value_name = "P", default_value_t = 20.0)]
+    smooth_max_p: f64,
+    /// Contact radius ε in metres (as the training graphs were built).
+    #[arg(long, value_name = "M", default_value_t = defgrasp_graph::DEFAULT_CONTACT_RADIUS)]
+    contact_radius: f64,
+    /// Pad surface-mesh vertex spacing in metres (as the training graphs were built).
+    #[arg(long, value_name = "M", default_value_t = defgrasp_grasp::gripper::PAD_MESH_SPACING)]
+    pad_spacing: f64,
+    /// Candidates per forward pass when ranking.
+    #[arg(long, value_name = "N", default_value_t = 8)]
+    batch_size: usize,
+    /// Seed of the random group and the annealing; the same inputs and seed give the same output.
+    #[arg(long, value_name = "S", default_value_t = 0)]
+    seed: u64,
+    /// cpu, cuda, or auto (CUDA when available).
+    #[arg(long, value_name = "DEVICE", default_value = "auto")]
+    device: DeviceChoice,
+    /// libtorch intra-op threads (default: libtorch's choice, all cores).
+    #[arg(short = 'j', long = "threads", value_name = "N")]
+    threads: Option<i32>,
+    #[command(flatten)]
+    quiet: QuietArg,
+    /// Output `refined` table: .parquet or .arrow (written atomically), or - for an Arrow IPC stream on stdout.
+    #[arg(short = 'o', long = "output", value_name = "PATH")]
+    output: Location,
+}
 
 fn main() -> ExitCode {
     defgrasp_cli::ensure_omp_passive();
-    defgrasp_cli::run_main("refine", || Err(defgrasp_cli::anyhow::anyhow!("this stage is not built yet")))
+    defgrasp_cli::run_main("refine", || run(Args::parse()))
+}
+
+fn parse_pair(s: &str, flag: &str) -> anyhow::Result<(f64, f64)> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| bad_input(format!("{flag}: '{s}' is not two numbers T0,T1")))?;
+    match v[..] {
+        [a, b] if a > 0.0 && b > 0.0 && a.is_finite() && b.is_finite() => Ok((a, b)),
+        _ => Err(bad_input(format!(
+            "{flag}: '{s}' must be two positive numbers T0,T1"
+        ))),
+    }
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    let start = Instant::now();
+    if [&args.objects, &args.grasps]
+        .iter()
+        .filter(|l| ***l == Location::Stdio)
+        .count()
+        > 1
+    {
+        return Err(bad_input(
+            "only one of --objects, --grasps can be - (stdin)",
+        ));
+    }
+    if let Some(n) = args.threads {
+        if n < 1 {
+            return Err(bad_input("-j/--threads must be at least 1"));
+        }
+        tch::set_num_threads(n);
+    }
+    let spec = parse_select(&args.select).map_err(|e| bad_input(format!("--select: {e}")))?;
+    let (t0, t1) = parse_pair(&args.anneal_temperature, "--anneal-temperature")?;
+    let device = args.device.resolve().map_err(bad_input)?;
+    let quiet = args.quiet.quiet;
+    let model = GraspNet::load(&args.model_dir, device)
+        .map_err(|e| bad_input(format!("--model-dir: {e}")))?;
+    let cfg = RefineConfig {
+        objective: args.objective,
+        force: args.force,
+        youngs_modulus: args.youngs_modulus,
+        smooth_max_p: args.smooth_max_p,
+        gap_temperature: args.gap_temperature,
+        contact_radius: args.contact_radius,
+        pad_spacing: args.pad_spacing,
+        steps: args.steps,
+        max_step: args.max_step,
+        rotation_length: args.rotation_length,
+        max_backtracks: args.max_backtracks,
+        anneal: (!args.no_anneal).then_some(Anneal {
+            t_start: t0,
+            t_end: t1,
+            perturbation: args.perturbation,
+        }),
+        batch_size: args.batch_size.max(1),
+        ..RefineConfig::default()
+    };
+    if !(args.contact_radius > 0.0 && args.pad_spacing > 0.0 && args.perturbation >= 0.0) {
+        return Err(bad_input(
+            "--contact-radius and --pad-spacing must be > 0 m, --perturbation ≥ 0 m",
+        ));
+    }
+    let planner = Planner::new(&model, cfg.clone()).map_err(|e| bad_input(e.to_string()))?;
+
+    let mut prov = Provenance::new("refine", env!("CARGO_PKG_VERSION")).seed(args.seed);
+    let t = io::read_table(&args.objects, Some(&objects::spec()))?;
+    prov.input(&t);
+    let object_rows = t.rows(objects::from_batch)?;
+    let t = io::read_table(&args.grasps, Some(&grasps::spec()))?;
+    prov.input(&t);
+    let grasp_rows = t.rows(grasps::from_batch)?;
+
+    let index: BTreeMap<&str, usize> = object_rows
+        .iter()
+        .enumerate()
+        .map(|(i, o)| (o.object_id.as_str(), i))
+        .collect();
+    // candidates per object, in input order of first appearance
+    let mut per_object: Vec<(usize, Vec<&GraspRow>)> = Vec::new();
+    let mut slot: BTreeMap<usize, usize> = BTreeMap::new();
+    for (r, g) in grasp_rows.iter().enumerate() {
+        if g.status != "ok" {
+            continue;
+        }
+        let Some(&o) = index.get(g.object_id.as_str()) else {
+            return Err(bad_input(format!(
+                "reading '{}': row {r}: object '{}' is not in '{}'",
+                args.grasps, g.object_id, args.objects
+            )));
+        };
+        if g.grasp_id >= REFINED_ID_OFFSET {
+            return Err(bad_input(format!(
+                "reading '{}': row {r}: grasp_id {} ≥ {REFINED_ID_OFFSET} (ids from 1000000 up name refined grasps)",
+                args.grasps, g.grasp_id
+            )));
+        }
+        if !g.pose.iter().all(|x| x.is_finite()) {
+            return Err(bad_input(format!(
+                "reading '{}': row {r}: column 'pose' is not finite",
+                args.grasps
+            )));
+        }
+        let k = *slot.entry(o).or_insert_with(|| {
+            per_object.push((o, Vec::new()));
+            per_object.len() - 1
+        });
+        per_object[k].1.push(g);
+    }
+
+    // rank and select, object by object
+    let mut bad_objects = Vec::new();
+    let mut plans: Vec<(usize, ObjectContext, Vec<(&GraspRow, f64, Group)>)> = Vec::new();
+    let mut ranked = 0usize;
+    for (o, cands) in &per_object {
+        let obj = &object_rows[*o];
+        let ctx = match ObjectContext::new(obj, &cfg, device) {
+            Ok(c) => c,
+            Err(e) => {
+                bad_objects.push(e.to_string());
+                continue;
+            }
+        };
+        let poses: Vec<Pose> = cands
+            .iter()
+            .map(|g| Pose::from_row_major(&g.pose))
+            .collect();
+        let q: Vec<f64> = planner
+            .evaluate(&ctx, &poses)
+            .into_iter()
+            .map(|r| r.unwrap_or(f64::NAN))
+            .collect();
+        ranked += q.iter().filter(|x| x.is_finite()).count();
+        let mut srng = rng::stream_of(args.seed, &[&"select", &obj.object_id]);
+        let chosen = select(&q, &spec, &mut srng);
+        plans.push((
+            *o,
+            ctx,
+            chosen
+                .into_iter()
+                .map(|(i, g)| (cands[i], q[i], g))
+                .collect(),
+        ));
+    }
+
+    let total: usize = plans.iter().map(|p| p.2.len()).sum();
+    let pb = defgrasp_cli::progress(total as u64, "refine", quiet);
+    let mut rows = Vec::with_capacity(2 * total);
+    let (mut n_refined, mut n_unchanged, mut n_invalid, mut passes) =
+        (0usize, 0usize, 0usize, 0usize);
+    let mut gains = Vec::new();
+    for (o, ctx, chosen) in &plans {
+        let obj = &object_rows[*o];
+        for &(g, q_rank, group) in chosen {
+            let dir = group.direction(args.maximize);
+            let mut rrng = rng::stream_of(args.seed, &[&"refine", &obj.object_id, &g.grasp_id]);
+            let r = planner.refine(ctx, &Pose::from_row_major(&g.pose), dir, &mut rrng);
+            passes += r.forward_passes;
+            match r.status {
+                RefineStatus::Refined => n_refined += 1,
+                RefineStatus::Unchanged => n_unchanged += 1,
+                RefineStatus::InvalidStart(_) => n_invalid += 1,
+            }
+            let q_after = if matches!(r.status, RefineStatus::InvalidStart(_)) {
+                q_rank
+            } else {
+                r.q_after
+            };
+            if q_rank.is_finite() && q_after.is_finite() && q_rank != 0.0 {
+                // improvement in the refinement's own direction
+                let s = if dir == defgrasp_nn::refine::Direction::Maximize {
+                    1.0
+                } else {
+                    -1.0
+                };
+                gains.push(s * (q_after - q_rank) / q_rank.abs());
+            }
+            let mut after = g.clone();
+            after.grasp_id = REFINED_ID_OFFSET + g.grasp_id;
+            if !matches!(r.status, RefineStatus::InvalidStart(_)) {
+                after.pose = r.pose.to_row_major();
+                after.finger_q = r.finger_q;
+                after.width = contact_width(&r.finger_q);
+                after.contacts = r.contacts;
+            }
+            for (stage, grasp) in [("before", g.clone()), ("after", after)] {
+                rows.push(RefinedRow {
+                    grasp,
+                    source_grasp_id: g.grasp_id,
+                    group: group.name().into(),
+                    stage: stage.into(),
+                    direction: dir.name().into(),
+                    objective: args.objective.name().into(),
+                    force: args.force,
+                    youngs_modulus: args.youngs_modulus,
+                    q_pred_before: q_rank,
+                    q_pred_after: q_after,
+                    q_history: r.q_history.clone(),
+                    accepted: r.accepted.clone(),
+                    refine_status: r.status.describe(),
+                });
+            }
+            pb.inc(1);
+        }
+    }
+    pb.finish_and_clear();
+
+    let batch = io::with_metadata(refined::to_batch(&rows), prov.to_metadata());
+    io::write_table(&args.output, &batch)?;
+    let mean_gain = if gains.is_empty() {
+        f64::NAN
+    } else {
+        100.0 * gains.iter().sum::<f64>() / gains.len() as f64
+    };
+    let mut line = format!(
+        "{} objects, {ranked} candidates ranked by predicted {} at {} N, {total} selected: {n_refined} refined, {n_unchanged} unchanged, {n_invalid} invalid starts; mean improvement of Q {mean_gain:+.1} %; {passes} forward passes in {:.1} s",
+        plans.len(),
+        args.objective.name(),
+        args.force,
+        start.elapsed().as_secs_f64()
+    );
+    if !bad_objects.is_empty() {
+        line.push_str(&format!(
+            "; {} objects skipped (first: {})",
+            bad_objects.len(),
+            bad_objects[0]
+        ));
+    }
+    defgrasp_cli::summary("refine", quiet, line);
+    Ok(())
 }

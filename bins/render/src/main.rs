@@ -22,9 +22,12 @@ use defgrasp_render::{Panel, View, render_panels};
 /// on the deformed surface (displacements scaled by --deform-scale); the error panel is drawn on
 /// the rest shape. The VTU holds the tet mesh at rest with every field as point data, for ParaView.
 #[derive(Debug, Parser)]
-#[command(version, after_help = "Examples:
+#[command(
+    version,
+    after_help = "Examples:
   render --objects objects.parquet --truth sims.parquet --preds preds.parquet --out-dir fields
-  render --objects objects.parquet --truth sims.parquet --object cylinder-03 --grasp 7 --substep 50 --out-dir fields")]
+  render --objects objects.parquet --truth sims.parquet --object cylinder-03 --grasp 7 --substep 50 --out-dir fields"
+)]
 struct Args {
     /// `objects` table.
     #[arg(long, value_name = "PATH")]
@@ -78,7 +81,9 @@ fn run(args: Args) -> anyhow::Result<()> {
     let key = if preds.is_empty() {
         truth
             .iter()
-            .filter(|r| r.status == "ok" && matches(&r.object_id, r.grasp_id, r.youngs_modulus, r.substep))
+            .filter(|r| {
+                r.status == "ok" && matches(&r.object_id, r.grasp_id, r.youngs_modulus, r.substep)
+            })
             .map(|r| (r.object_id.clone(), r.grasp_id, r.youngs_modulus, r.substep))
             .fold(None, pick)
     } else {
@@ -88,15 +93,24 @@ fn run(args: Args) -> anyhow::Result<()> {
             .map(|r| (r.object_id.clone(), r.grasp_id, r.youngs_modulus, r.substep))
             .fold(None, pick)
     };
-    let (oid, gid, e, sub) = key.ok_or_else(|| bad_input("no simulated (or predicted) sample matches --object/--grasp/--youngs/--substep"))?;
+    let (oid, gid, e, sub) = key.ok_or_else(|| {
+        bad_input("no simulated (or predicted) sample matches --object/--grasp/--youngs/--substep")
+    })?;
     let obj = objects
         .iter()
         .find(|o| o.object_id == oid)
         .ok_or_else(|| bad_input(format!("reading '{}': no object '{oid}'", args.objects)))?;
     let t = truth
         .iter()
-        .find(|r| r.object_id == oid && r.grasp_id == gid && r.youngs_modulus == e && r.substep == sub)
-        .ok_or_else(|| bad_input(format!("reading '{}': no simulation of object '{oid}' grasp {gid} E {e} substep {sub}", args.truth)))?;
+        .find(|r| {
+            r.object_id == oid && r.grasp_id == gid && r.youngs_modulus == e && r.substep == sub
+        })
+        .ok_or_else(|| {
+            bad_input(format!(
+                "reading '{}': no simulation of object '{oid}' grasp {gid} E {e} substep {sub}",
+                args.truth
+            ))
+        })?;
     let n = obj.vertices.len();
     if t.stress.len() != n {
         return Err(bad_input(format!(
@@ -105,29 +119,55 @@ fn run(args: Args) -> anyhow::Result<()> {
             t.stress.len()
         )));
     }
-    let p = preds.iter().find(|r| r.object_id == oid && r.grasp_id == gid && r.youngs_modulus == e && r.substep == sub);
+    let p = preds.iter().find(|r| {
+        r.object_id == oid && r.grasp_id == gid && r.youngs_modulus == e && r.substep == sub
+    });
     if let Some(p) = p {
         if p.stress.len() != n || p.displacement.len() != n {
-            return Err(bad_input(format!("reading preds: object '{oid}' grasp {gid}: {} values for {n} vertices", p.stress.len())));
+            return Err(bad_input(format!(
+                "reading preds: object '{oid}' grasp {gid}: {} values for {n} vertices",
+                p.stress.len()
+            )));
         }
     }
-    std::fs::create_dir_all(&args.out_dir).with_context(|| format!("creating '{}'", args.out_dir.display()))?;
-    let stem = format!("{}-g{gid}-E{e:.0e}-s{sub}", defgrasp_geom::export::file_stem(&oid));
+    std::fs::create_dir_all(&args.out_dir)
+        .with_context(|| format!("creating '{}'", args.out_dir.display()))?;
+    let stem = format!(
+        "{}-g{gid}-E{e:.0e}-s{sub}",
+        defgrasp_geom::export::file_stem(&oid)
+    );
     let deformed = |u: &[[f32; 3]]| -> Vec<[f64; 3]> {
-        obj.vertices.iter().zip(u).map(|(x, d)| std::array::from_fn(|k| x[k] + args.deform_scale * d[k] as f64)).collect()
+        obj.vertices
+            .iter()
+            .zip(u)
+            .map(|(x, d)| std::array::from_fn(|k| x[k] + args.deform_scale * d[k] as f64))
+            .collect()
     };
-    let norm_mm = |u: &[[f32; 3]]| -> Vec<f64> { u.iter().map(|d| 1e3 * d.iter().map(|&c| (c as f64).powi(2)).sum::<f64>().sqrt()).collect() };
+    let norm_mm = |u: &[[f32; 3]]| -> Vec<f64> {
+        u.iter()
+            .map(|d| 1e3 * d.iter().map(|&c| (c as f64).powi(2)).sum::<f64>().sqrt())
+            .collect()
+    };
     let kpa = |s: &[f32]| -> Vec<f64> { s.iter().map(|&v| v as f64 / 1e3).collect() };
     let faces = &obj.surface_faces;
     let view = View::default();
-    let title = format!("{oid}, grasp {gid}, E = {e:.1e} Pa, substep {sub}, F = {:.2} N", t.force);
+    let title = format!(
+        "{oid}, grasp {gid}, E = {e:.1e} Pa, substep {sub}, F = {:.2} N",
+        t.force
+    );
     for (field, unit, tv, pv, err) in [
         (
             "stress",
             "kPa",
             kpa(&t.stress),
             p.map(|p| kpa(&p.stress)),
-            p.map(|p| p.stress.iter().zip(&t.stress).map(|(a, b)| (a - b).abs() as f64 / 1e3).collect::<Vec<_>>()),
+            p.map(|p| {
+                p.stress
+                    .iter()
+                    .zip(&t.stress)
+                    .map(|(a, b)| (a - b).abs() as f64 / 1e3)
+                    .collect::<Vec<_>>()
+            }),
         ),
         (
             "deformation",
@@ -138,49 +178,124 @@ fn run(args: Args) -> anyhow::Result<()> {
                 p.displacement
                     .iter()
                     .zip(&t.displacement)
-                    .map(|(a, b)| 1e3 * (0..3).map(|k| ((a[k] - b[k]) as f64).powi(2)).sum::<f64>().sqrt())
+                    .map(|(a, b)| {
+                        1e3 * (0..3)
+                            .map(|k| ((a[k] - b[k]) as f64).powi(2))
+                            .sum::<f64>()
+                            .sqrt()
+                    })
                     .collect::<Vec<_>>()
             }),
         ),
     ] {
         // true and predicted share one colour range so they compare
-        let hi = tv.iter().chain(pv.iter().flatten()).copied().fold(0.0f64, f64::max);
-        let mut panels = vec![Panel::new(&format!("true {field} ({unit})"), &deformed(&t.displacement), faces, tv).with_range(0.0, hi)];
+        let hi = tv
+            .iter()
+            .chain(pv.iter().flatten())
+            .copied()
+            .fold(0.0f64, f64::max);
+        let mut panels = vec![
+            Panel::new(
+                &format!("true {field} ({unit})"),
+                &deformed(&t.displacement),
+                faces,
+                tv,
+            )
+            .with_range(0.0, hi),
+        ];
         if let (Some(p), Some(pv), Some(err)) = (p, pv, err) {
-            panels.push(Panel::new(&format!("predicted {field} ({unit})"), &deformed(&p.displacement), faces, pv).with_range(0.0, hi));
-            panels.push(Panel::new(&format!("|error| ({unit})"), &obj.vertices, faces, err));
+            panels.push(
+                Panel::new(
+                    &format!("predicted {field} ({unit})"),
+                    &deformed(&p.displacement),
+                    faces,
+                    pv,
+                )
+                .with_range(0.0, hi),
+            );
+            panels.push(Panel::new(
+                &format!("|error| ({unit})"),
+                &obj.vertices,
+                faces,
+                err,
+            ));
         }
         let png = args.out_dir.join(format!("{stem}-{field}.png"));
         render_panels(&png, &title, &panels, &view)?;
     }
-    let to64 = |u: &[[f32; 3]]| u.iter().map(|d| d.map(|c| c as f64)).collect::<Vec<[f64; 3]>>();
+    let to64 = |u: &[[f32; 3]]| {
+        u.iter()
+            .map(|d| d.map(|c| c as f64))
+            .collect::<Vec<[f64; 3]>>()
+    };
     let mut fields = vec![
-        ("stress_true", PointField::Scalar(t.stress.iter().map(|&v| v as f64).collect())),
-        ("displacement_true", PointField::Vector(to64(&t.displacement))),
+        (
+            "stress_true",
+            PointField::Scalar(t.stress.iter().map(|&v| v as f64).collect()),
+        ),
+        (
+            "displacement_true",
+            PointField::Vector(to64(&t.displacement)),
+        ),
     ];
     if let Some(p) = p {
-        fields.push(("stress_pred", PointField::Scalar(p.stress.iter().map(|&v| v as f64).collect())));
-        fields.push(("displacement_pred", PointField::Vector(to64(&p.displacement))));
-        fields.push(("stress_error", PointField::Scalar(p.stress.iter().zip(&t.stress).map(|(a, b)| (a - b) as f64).collect())));
+        fields.push((
+            "stress_pred",
+            PointField::Scalar(p.stress.iter().map(|&v| v as f64).collect()),
+        ));
+        fields.push((
+            "displacement_pred",
+            PointField::Vector(to64(&p.displacement)),
+        ));
+        fields.push((
+            "stress_error",
+            PointField::Scalar(
+                p.stress
+                    .iter()
+                    .zip(&t.stress)
+                    .map(|(a, b)| (a - b) as f64)
+                    .collect(),
+            ),
+        ));
         fields.push((
             "displacement_error",
-            PointField::Vector(p.displacement.iter().zip(&t.displacement).map(|(a, b)| std::array::from_fn(|k| (a[k] - b[k]) as f64)).collect()),
+            PointField::Vector(
+                p.displacement
+                    .iter()
+                    .zip(&t.displacement)
+                    .map(|(a, b)| std::array::from_fn(|k| (a[k] - b[k]) as f64))
+                    .collect(),
+            ),
         ));
     }
     let vtu = args.out_dir.join(format!("{stem}.vtu"));
     write_vtu(&vtu, obj, &fields).with_context(|| format!("writing '{}'", vtu.display()))?;
-    defgrasp_cli::summary("render", args.quiet.quiet, format!("{oid} grasp {gid} substep {sub} → {}/{stem}-*.png, .vtu", args.out_dir.display()));
+    defgrasp_cli::summary(
+        "render",
+        args.quiet.quiet,
+        format!(
+            "{oid} grasp {gid} substep {sub} → {}/{stem}-*.png, .vtu",
+            args.out_dir.display()
+        ),
+    );
     Ok(())
 }
 
 /// Keeps the first (object, grasp, E) in order and, within it, the largest substep.
-fn pick(best: Option<(String, u32, f64, u16)>, k: (String, u32, f64, u16)) -> Option<(String, u32, f64, u16)> {
+fn pick(
+    best: Option<(String, u32, f64, u16)>,
+    k: (String, u32, f64, u16),
+) -> Option<(String, u32, f64, u16)> {
     match best {
         None => Some(k),
         Some(b) => {
             let same = b.0 == k.0 && b.1 == k.1 && b.2 == k.2;
             let earlier = (k.0.as_str(), k.1, k.2) < (b.0.as_str(), b.1, b.2);
-            if (same && k.3 > b.3) || (!same && earlier) { Some(k) } else { Some(b) }
+            if (same && k.3 > b.3) || (!same && earlier) {
+                Some(k)
+            } else {
+                Some(b)
+            }
         }
     }
 }

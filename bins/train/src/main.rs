@@ -1,8 +1,273 @@
-//! `train`: see `train --help`.
+//! `train`: graphs → a trained DefGraspNets model directory.
+//!
+//! Reads `graphs` (a file, a directory of shards, or - for stdin). A sample is one (row,
+//! substep); rows whose split column says `train` are trained on, `test` rows give the
+//! validation loss after every epoch. Writes into `--model-dir`: `config.json`,
+//! `weights.safetensors`, `normalizers.safetensors` (after every epoch), `state.json`,
+//! `history.parquet` (one row per epoch), `loss.png` and `provenance.json`. The network and
+//! the loop live in `defgrasp_nn::{net, train}`.
+//!
+//! Cost grows with epochs × training samples × graph size (nodes + directed edges) × latent² ×
+//! blocks: with the paper preset about 100 GFLOP per sample of a 1000-vertex object.
 
+use std::path::PathBuf;
 use std::process::ExitCode;
+use std::time::Instant;
+
+use clap::Parser;
+use defgrasp_cli::{InputArg, QuietArg, SeedArg, ThreadsArg, anyhow, bad_input};
+use defgrasp_core::Provenance;
+use defgrasp_core::io;
+use defgrasp_core::schema::graphs;
+use defgrasp_nn::config::{ModelConfig, Preset, with_overrides};
+use defgrasp_nn::device::DeviceChoice;
+use defgrasp_nn::net::GraspNet;
+use defgrasp_nn::train::{self, Dataset, Event, TrainOptions, TrainState};
+
+const EXAMPLES: &str = "Examples:
+  train -i graphs.parquet --model-dir model/
+  train -i graphs.parquet --model-dir model/ --preset small --epochs 5 --max-samples 2000
+  train -i graphs.parquet --model-dir model/ --split-column split_modulus --device cuda
+  train -i graphs.parquet --model-dir model/ --config ablation.json   # e.g. {\"shared_blocks\": true}
+  train -i graphs.parquet --model-dir model/ --epochs 40 --resume     # continue to epoch 40";
+
+/// Train the DefGraspNets Encode-Process-Decode GNN to predict per-vertex von Mises stress and
+/// displacement from the first-contact graph and the grasp force, with Adam and a learning rate
+/// decaying exponentially from --lr-start to --lr-end over the run.
+#[derive(Debug, Parser)]
+#[command(name = "train", version, after_help = EXAMPLES)]
+struct Args {
+    #[command(flatten)]
+    input: InputArg,
+    /// Directory to write the model, its checkpoints and history into.
+    #[arg(long = "model-dir", value_name = "DIR")]
+    model_dir: PathBuf,
+    /// Split column: rows marked `train` are trained on, rows marked `test` validate.
+    #[arg(long = "split-column", value_name = "NAME", default_value = "split_grasp", value_parser = ["split_grasp", "split_modulus", "split_object"])]
+    split_column: String,
+    /// Model size: `paper` (latent 128, 15 blocks) or `small` (latent 64, 5 blocks; for CPUs).
+    #[arg(long, value_name = "NAME", default_value = "paper")]
+    preset: Preset,
+    /// JSON file of config fields replacing the preset's (ablations), e.g.
+    /// {"shared_blocks": true, "layer_norm": true, "heads": "stress_only",
+    /// "features": {"force_placement": "all_nodes", "force_per_contact_edge": false}}.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Epochs (passes over the training samples) in total, counting those already done with --resume.
+    #[arg(long, value_name = "N", default_value_t = 25)]
+    epochs: usize,
+    /// Learning rate of the first step.
+    #[arg(long = "lr-start", value_name = "LR", default_value_t = 5e-5)]
+    lr_start: f64,
+    /// Learning rate of the last step.
+    #[arg(long = "lr-end", value_name = "LR", default_value_t = 1e-6)]
+    lr_end: f64,
+    /// Samples per optimiser step (joined into one graph).
+    #[arg(long = "batch-size", value_name = "N", default_value_t = 1)]
+    batch_size: usize,
+    /// Train on at most N samples (a seeded random subset of the training split).
+    #[arg(long = "max-samples", value_name = "N")]
+    max_samples: Option<usize>,
+    /// Validate on at most N samples (a seeded random subset of the test split).
+    #[arg(long = "max-val-samples", value_name = "N", default_value_t = 1000)]
+    max_val_samples: usize,
+    /// Device: auto (CUDA when present), cpu or cuda.
+    #[arg(long, value_name = "DEV", default_value = "auto")]
+    device: DeviceChoice,
+    /// Continue the run in --model-dir from its last checkpoint (Adam's moments restart at 0).
+    #[arg(long)]
+    resume: bool,
+    #[command(flatten)]
+    seed: SeedArg,
+    #[command(flatten)]
+    threads: ThreadsArg,
+    #[command(flatten)]
+    quiet: QuietArg,
+}
 
 fn main() -> ExitCode {
     defgrasp_cli::ensure_omp_passive();
-    defgrasp_cli::run_main("train", || Err(defgrasp_cli::anyhow::anyhow!("this stage is not built yet")))
+    enable_huge_pages();
+    defgrasp_cli::run_main("train", || run(Args::parse()))
+}
+
+/// libtorch's CPU allocator backs large tensors with transparent huge pages when
+/// `THP_MEM_ALLOC_ENABLE` is set (read at its first allocation); that halves the page-fault
+/// time of the many short-lived activation tensors of a forward pass.
+#[allow(unsafe_code)]
+fn enable_huge_pages() {
+    if std::env::var_os("THP_MEM_ALLOC_ENABLE").is_none() {
+        // SAFETY: called first thing in main, before any other thread exists.
+        unsafe { std::env::set_var("THP_MEM_ALLOC_ENABLE", "1") };
+    }
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    let start = Instant::now();
+    args.threads.init()?;
+    if let Some(n) = args.threads.threads {
+        tch::set_num_threads(n as i32);
+    }
+    if args.epochs == 0 || args.batch_size == 0 || args.max_samples == Some(0) {
+        return Err(bad_input(
+            "--epochs, --batch-size and --max-samples must be at least 1",
+        ));
+    }
+    for (name, lr) in [("--lr-start", args.lr_start), ("--lr-end", args.lr_end)] {
+        if !(lr > 0.0 && lr.is_finite()) {
+            return Err(bad_input(format!(
+                "{name} must be a positive number, got {lr}"
+            )));
+        }
+    }
+    let device = args.device.resolve().map_err(bad_input)?;
+    let quiet = args.quiet.quiet;
+    let dir = &args.model_dir;
+
+    let mut prov = Provenance::new("train", env!("CARGO_PKG_VERSION")).seed(args.seed.seed);
+    let table = io::read_table(&args.input.input, Some(&graphs::spec()))?;
+    prov.input(&table);
+    let rows = table.rows(graphs::from_batch)?;
+    let opts = TrainOptions {
+        epochs: args.epochs,
+        lr_start: args.lr_start,
+        lr_end: args.lr_end,
+        batch_size: args.batch_size,
+        max_samples: args.max_samples,
+        max_val_samples: args.max_val_samples,
+        seed: args.seed.seed,
+    };
+    let all_train = train::samples_of(&rows, &args.split_column, "train");
+    if all_train.is_empty() {
+        return Err(bad_input(format!(
+            "reading '{}': no row has {} = 'train' (with at least one substep)",
+            args.input.input, args.split_column
+        )));
+    }
+    let train_samples = train::subset(
+        &all_train,
+        opts.max_samples.unwrap_or(usize::MAX),
+        opts.seed,
+        "train-subset",
+    );
+    let val_samples = train::subset(
+        &train::samples_of(&rows, &args.split_column, "test"),
+        opts.max_val_samples,
+        opts.seed,
+        "val-subset",
+    );
+    let data = Dataset::new(&rows, device)
+        .map_err(|e| bad_input(format!("reading '{}': {e}", args.input.input)))?;
+
+    tch::manual_seed(args.seed.seed as i64);
+    let (mut model, state, history) = if args.resume {
+        let model = GraspNet::load(dir, device)?;
+        let state = TrainState::load(dir)?;
+        if state.epochs_done >= opts.epochs {
+            return Err(bad_input(format!(
+                "'{}' has {} epochs done already; ask for more with --epochs",
+                dir.display(),
+                state.epochs_done
+            )));
+        }
+        (model, state, train::load_history(dir)?)
+    } else {
+        if dir.join(train::STATE_FILE).exists() {
+            return Err(bad_input(format!(
+                "'{}' already holds a trained model: pass --resume to continue it, or another --model-dir",
+                dir.display()
+            )));
+        }
+        let cfg = match &args.config {
+            None => ModelConfig::preset(args.preset),
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .map_err(|e| bad_input(format!("reading '{}': {e}", p.display())))?;
+                let v: serde_json::Value = serde_json::from_str(&text)
+                    .map_err(|e| bad_input(format!("reading '{}': {e}", p.display())))?;
+                with_overrides(args.preset, &v)
+                    .map_err(|e| bad_input(format!("reading '{}': {e}", p.display())))?
+            }
+        };
+        let mut model = GraspNet::new(cfg, device)?;
+        train::fit_normalizers(&mut model, &data, &train_samples);
+        (model, TrainState::default(), vec![])
+    };
+    std::fs::create_dir_all(dir)
+        .map_err(|e| anyhow::anyhow!("creating '{}': {e}", dir.display()))?;
+    let prov_json = serde_json::to_string_pretty(&prov.to_metadata())?;
+    std::fs::write(dir.join("provenance.json"), prov_json)
+        .map_err(|e| anyhow::anyhow!("writing '{}': {e}", dir.join("provenance.json").display()))?;
+
+    let remaining = (opts.epochs - state.epochs_done) as u64 * train_samples.len() as u64;
+    let pb = defgrasp_cli::progress(remaining, "samples", quiet);
+    let first_epoch = state.epochs_done + 1;
+    // off a terminal the bar is hidden: a line a minute instead, for logs of batch jobs
+    let mut last_line = Instant::now();
+    let (mut done, mut epoch_now) = (0u64, first_epoch);
+    let history = train::train(
+        &mut model,
+        &data,
+        &train_samples,
+        &val_samples,
+        &opts,
+        dir,
+        state,
+        history,
+        &mut |ev| match ev {
+            Event::EpochStart { epoch, .. } => {
+                epoch_now = epoch;
+                pb.set_prefix(format!("epoch {epoch}/{}", opts.epochs));
+            }
+            Event::Step {
+                samples, mean_loss, ..
+            } => {
+                pb.inc(samples as u64);
+                done += samples as u64;
+                pb.set_message(format!("loss {mean_loss:.4}"));
+                if pb.is_hidden() && last_line.elapsed().as_secs() >= 60 {
+                    last_line = Instant::now();
+                    let rate = done as f64 / start.elapsed().as_secs_f64();
+                    let eta = (remaining - done) as f64 / rate.max(1e-9);
+                    defgrasp_cli::summary(
+                        "train",
+                        quiet,
+                        format!(
+                            "epoch {epoch_now}: {done}/{remaining} samples, loss {mean_loss:.4}, {rate:.2} samples/s, ETA {eta:.0} s"
+                        ),
+                    );
+                }
+            }
+            Event::EpochEnd(r) => {
+                let line = format!(
+                    "epoch {:>3}: train loss {:.5}  validation loss {:.5}  ({:.1} s)",
+                    r.epoch, r.train_loss, r.val_loss, r.seconds
+                );
+                if pb.is_hidden() {
+                    defgrasp_cli::summary("train", quiet, line);
+                } else {
+                    pb.println(line);
+                }
+            }
+        },
+    )?;
+    pb.finish_and_clear();
+    let last = history.last().expect("at least one epoch ran");
+    defgrasp_cli::summary(
+        "train",
+        quiet,
+        format!(
+            "epochs {first_epoch}..{} on {} samples ({} validation), {} ({}): train loss {:.5}, validation loss {:.5}; wrote '{}' in {:.1} s",
+            last.epoch,
+            train_samples.len(),
+            val_samples.len(),
+            args.split_column,
+            format!("{device:?}").to_lowercase(),
+            last.train_loss,
+            last.val_loss,
+            dir.display(),
+            start.elapsed().as_secs_f64()
+        ),
+    );
+    Ok(())
 }

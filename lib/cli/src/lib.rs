@@ -60,7 +60,10 @@ impl ThreadsArg {
             if n == 0 {
                 return Err(UsageError("-j/--threads must be at least 1".into()).into());
             }
-            rayon::ThreadPoolBuilder::new().num_threads(n).build_global().map_err(|e| anyhow::anyhow!(e))?;
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .build_global()
+                .map_err(|e| anyhow::anyhow!(e))?;
         }
         Ok(())
     }
@@ -85,7 +88,6 @@ pub struct ShardArg {
 /// A usage or input error raised by a binary's own checks: exit status 2.
 #[derive(Debug)]
 pub struct UsageError(pub String);
-
 
 impl std::error::Error for UsageError {}
 
@@ -143,9 +145,11 @@ pub fn progress(len: u64, what: &str, quiet: bool) -> ProgressBar {
         pb.set_draw_target(ProgressDrawTarget::hidden());
     }
     pb.set_style(
-        ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} {msg} ({per_sec}, ETA {eta})")
-            .expect("valid template")
-            .progress_chars("=> "),
+        ProgressStyle::with_template(
+            "{prefix:>10} [{bar:30}] {pos}/{len} {msg} ({per_sec}, ETA {eta})",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
     );
     pb.set_prefix(what.to_string());
     pb
@@ -185,12 +189,19 @@ mod tests {
 
     #[test]
     fn exit_statuses() {
-        let bad = anyhow::Error::from(IoError::Read { path: "x.parquet".into(), cause: "empty".into() });
+        let bad = anyhow::Error::from(IoError::Read {
+            path: "x.parquet".into(),
+            cause: "empty".into(),
+        });
         assert_eq!(classify(&bad), Some(2));
         assert_eq!(classify(&bad_input("nope")), Some(2));
         assert_eq!(classify(&anyhow::anyhow!("solver exploded")), Some(1));
         assert_eq!(classify(&anyhow::Error::from(IoError::BrokenPipe)), None);
-        let ctx = anyhow::Error::from(IoError::Read { path: "a".into(), cause: "b".into() }).context("loading objects");
+        let ctx = anyhow::Error::from(IoError::Read {
+            path: "a".into(),
+            cause: "b".into(),
+        })
+        .context("loading objects");
         assert_eq!(classify(&ctx), Some(2));
     }
 }

@@ -35,7 +35,11 @@ pub enum Location {
 
 impl Location {
     pub fn parse(s: &str) -> Self {
-        if s == "-" { Location::Stdio } else { Location::Path(PathBuf::from(s)) }
+        if s == "-" {
+            Location::Stdio
+        } else {
+            Location::Path(PathBuf::from(s))
+        }
     }
     /// How the location is named in messages.
     pub fn display(&self) -> String {
@@ -73,10 +77,16 @@ pub enum IoError {
 
 impl IoError {
     fn read(path: &str, cause: impl std::fmt::Display) -> Self {
-        IoError::Read { path: path.to_string(), cause: cause.to_string() }
+        IoError::Read {
+            path: path.to_string(),
+            cause: cause.to_string(),
+        }
     }
     fn write(path: &str, cause: impl std::fmt::Display) -> Self {
-        IoError::Write { path: path.to_string(), cause: cause.to_string() }
+        IoError::Write {
+            path: path.to_string(),
+            cause: cause.to_string(),
+        }
     }
     /// Whether this is a bad-input error (exit status 2) rather than an internal failure.
     pub fn is_bad_input(&self) -> bool {
@@ -100,11 +110,15 @@ impl Table {
 
     /// All rows as one batch.
     pub fn concat(&self) -> RecordBatch {
-        arrow_select::concat::concat_batches(&self.schema, &self.batches).expect("batches share the table schema")
+        arrow_select::concat::concat_batches(&self.schema, &self.batches)
+            .expect("batches share the table schema")
     }
 
     /// Converts the rows with a table module's `from_batch`, naming the file in any error.
-    pub fn rows<T>(&self, from_batch: impl Fn(&RecordBatch) -> Result<Vec<T>, AccessError>) -> Result<Vec<T>, IoError> {
+    pub fn rows<T>(
+        &self,
+        from_batch: impl Fn(&RecordBatch) -> Result<Vec<T>, AccessError>,
+    ) -> Result<Vec<T>, IoError> {
         from_batch(&self.concat()).map_err(|e| IoError::read(&self.source.display(), e))
     }
 }
@@ -116,7 +130,10 @@ pub fn read_table(location: &Location, spec: Option<&TableSpec>) -> Result<Table
         Location::Stdio => {
             let stdin = std::io::stdin();
             if stdin.is_terminal() {
-                return Err(IoError::read("-", "standard input is a terminal; pipe an Arrow IPC stream into it or pass a file"));
+                return Err(IoError::read(
+                    "-",
+                    "standard input is a terminal; pipe an Arrow IPC stream into it or pass a file",
+                ));
             }
             let reader = StreamReader::try_new(BufReader::new(stdin.lock()), None)
                 .map_err(|e| IoError::read("-", format!("not an Arrow IPC stream ({e})")))?;
@@ -129,7 +146,12 @@ pub fn read_table(location: &Location, spec: Option<&TableSpec>) -> Result<Table
         spec.check(&schema).map_err(|e| IoError::read(&name, e))?;
     }
     let metadata = schema.metadata().clone();
-    Ok(Table { source: location.clone(), schema, batches, metadata: metadata.into() })
+    Ok(Table {
+        source: location.clone(),
+        schema,
+        batches,
+        metadata: metadata.into(),
+    })
 }
 
 /// Reads a table and converts it to typed rows.
@@ -141,7 +163,11 @@ pub fn read_rows<T>(
     read_table(location, Some(spec))?.rows(from_batch)
 }
 
-fn collect<I>(name: &str, schema: SchemaRef, reader: I) -> Result<(SchemaRef, Vec<RecordBatch>), IoError>
+fn collect<I>(
+    name: &str,
+    schema: SchemaRef,
+    reader: I,
+) -> Result<(SchemaRef, Vec<RecordBatch>), IoError>
 where
     I: Iterator<Item = Result<RecordBatch, arrow_schema::ArrowError>>,
 {
@@ -160,14 +186,21 @@ fn read_file(p: &Path, spec: Option<&TableSpec>) -> Result<(SchemaRef, Vec<Recor
     }
     match Format::of(p) {
         Some(Format::Parquet) => {
-            let builder = ParquetRecordBatchReaderBuilder::try_new(file)
-                .map_err(|e| IoError::read(&name, format!("not a valid Parquet file: truncated or corrupt ({e})")))?;
+            let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| {
+                IoError::read(
+                    &name,
+                    format!("not a valid Parquet file: truncated or corrupt ({e})"),
+                )
+            })?;
             let schema = builder.schema().clone();
             // Check before decoding, so a wrong file fails fast with the column named.
             if let Some(spec) = spec {
                 spec.check(&schema).map_err(|e| IoError::read(&name, e))?;
             }
-            let reader = builder.with_batch_size(8192).build().map_err(|e| IoError::read(&name, e))?;
+            let reader = builder
+                .with_batch_size(8192)
+                .build()
+                .map_err(|e| IoError::read(&name, e))?;
             collect(&name, schema, reader)
         }
         Some(Format::Ipc) => match FileReader::try_new(BufReader::new(file), None) {
@@ -177,13 +210,20 @@ fn read_file(p: &Path, spec: Option<&TableSpec>) -> Result<(SchemaRef, Vec<Recor
             }
             Err(_) => {
                 let file = File::open(p).map_err(|e| IoError::read(&name, e))?;
-                let reader = StreamReader::try_new(BufReader::new(file), None)
-                    .map_err(|e| IoError::read(&name, format!("not a valid Arrow IPC file: truncated or corrupt ({e})")))?;
+                let reader = StreamReader::try_new(BufReader::new(file), None).map_err(|e| {
+                    IoError::read(
+                        &name,
+                        format!("not a valid Arrow IPC file: truncated or corrupt ({e})"),
+                    )
+                })?;
                 let schema = reader.schema();
                 collect(&name, schema, reader)
             }
         },
-        None => Err(IoError::read(&name, "unknown table format: use a .parquet or .arrow file, a directory of .parquet shards, or - for stdin")),
+        None => Err(IoError::read(
+            &name,
+            "unknown table format: use a .parquet or .arrow file, a directory of .parquet shards, or - for stdin",
+        )),
     }
 }
 
@@ -194,7 +234,10 @@ pub fn shard_files(dir: &Path) -> Result<Vec<PathBuf>, IoError> {
         .map_err(|e| IoError::read(&name, e))?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
-            let hidden = p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with('.'));
+            let hidden = p
+                .file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with('.'));
             !hidden && p.is_file() && Format::of(p).is_some()
         })
         .collect();
@@ -202,11 +245,17 @@ pub fn shard_files(dir: &Path) -> Result<Vec<PathBuf>, IoError> {
     Ok(files)
 }
 
-fn read_dir(dir: &Path, spec: Option<&TableSpec>) -> Result<(SchemaRef, Vec<RecordBatch>), IoError> {
+fn read_dir(
+    dir: &Path,
+    spec: Option<&TableSpec>,
+) -> Result<(SchemaRef, Vec<RecordBatch>), IoError> {
     let name = dir.display().to_string();
     let files = shard_files(dir)?;
     if files.is_empty() {
-        return Err(IoError::read(&name, "directory holds no .parquet or .arrow shards"));
+        return Err(IoError::read(
+            &name,
+            "directory holds no .parquet or .arrow shards",
+        ));
     }
     let mut schema: Option<SchemaRef> = None;
     let mut batches = Vec::new();
@@ -216,7 +265,10 @@ fn read_dir(dir: &Path, spec: Option<&TableSpec>) -> Result<(SchemaRef, Vec<Reco
             None => schema = Some(s),
             Some(first) => {
                 if first.fields() != s.fields() {
-                    return Err(IoError::read(&f.display().to_string(), format!("shard's columns differ from the first shard of '{name}'")));
+                    return Err(IoError::read(
+                        &f.display().to_string(),
+                        format!("shard's columns differ from the first shard of '{name}'"),
+                    ));
                 }
             }
         }
@@ -224,7 +276,10 @@ fn read_dir(dir: &Path, spec: Option<&TableSpec>) -> Result<(SchemaRef, Vec<Reco
     }
     let schema = schema.expect("at least one shard");
     // Batches must carry the common schema (metadata may differ between shards).
-    let batches = batches.into_iter().map(|b| b.with_schema(schema.clone()).expect("same fields")).collect();
+    let batches = batches
+        .into_iter()
+        .map(|b| b.with_schema(schema.clone()).expect("same fields"))
+        .collect();
     Ok((schema, batches))
 }
 
@@ -236,7 +291,12 @@ enum Format {
 
 impl Format {
     fn of(p: &Path) -> Option<Self> {
-        match p.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()).as_deref() {
+        match p
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(|e| e.to_ascii_lowercase())
+            .as_deref()
+        {
             Some("parquet" | "pq") => Some(Format::Parquet),
             Some("arrow" | "ipc" | "feather") => Some(Format::Ipc),
             _ => None,
@@ -280,22 +340,37 @@ impl TableWriter {
                         "refusing to write binary Arrow data to a terminal; pipe it into the next stage or pass -o FILE.parquet",
                     ));
                 }
-                let w = StreamWriter::try_new(BufWriter::new(stdout), &schema).map_err(|e| write_err(target, e))?;
-                Ok(TableWriter { sink: Some(Sink::Stream(w)), schema, target: target.clone(), tmp: None })
+                let w = StreamWriter::try_new(BufWriter::new(stdout), &schema)
+                    .map_err(|e| write_err(target, e))?;
+                Ok(TableWriter {
+                    sink: Some(Sink::Stream(w)),
+                    schema,
+                    target: target.clone(),
+                    tmp: None,
+                })
             }
             Location::Path(p) => {
                 let format = Format::of(p).ok_or_else(|| {
-                    IoError::write(&name, "unknown table format: name the output .parquet or .arrow, or - for stdout")
+                    IoError::write(
+                        &name,
+                        "unknown table format: name the output .parquet or .arrow, or - for stdout",
+                    )
                 })?;
                 if p.is_dir() {
-                    return Err(IoError::write(&name, "is a directory; name a .parquet file inside it"));
+                    return Err(IoError::write(
+                        &name,
+                        "is a directory; name a .parquet file inside it",
+                    ));
                 }
                 let dir = match p.parent() {
                     Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
                     _ => PathBuf::from("."),
                 };
                 if !dir.is_dir() {
-                    return Err(IoError::write(&name, format!("directory '{}' does not exist", dir.display())));
+                    return Err(IoError::write(
+                        &name,
+                        format!("directory '{}' does not exist", dir.display()),
+                    ));
                 }
                 let stem = p.file_name().and_then(|n| n.to_str()).unwrap_or("table");
                 let tmp = tempfile::Builder::new()
@@ -307,17 +382,30 @@ impl TableWriter {
                 let w = BufWriter::new(file);
                 let sink = match format {
                     Format::Parquet => {
-                        let kv: Vec<KeyValue> =
-                            schema.metadata().iter().map(|(k, v)| KeyValue::new(k.clone(), v.clone())).collect();
+                        let kv: Vec<KeyValue> = schema
+                            .metadata()
+                            .iter()
+                            .map(|(k, v)| KeyValue::new(k.clone(), v.clone()))
+                            .collect();
                         let props = WriterProperties::builder()
                             .set_compression(Compression::SNAPPY)
                             .set_key_value_metadata(if kv.is_empty() { None } else { Some(kv) })
                             .build();
-                        Sink::Parquet(ArrowWriter::try_new(w, schema.clone(), Some(props)).map_err(|e| write_err(target, e))?)
+                        Sink::Parquet(
+                            ArrowWriter::try_new(w, schema.clone(), Some(props))
+                                .map_err(|e| write_err(target, e))?,
+                        )
                     }
-                    Format::Ipc => Sink::Ipc(FileWriter::try_new(w, &schema).map_err(|e| write_err(target, e))?),
+                    Format::Ipc => Sink::Ipc(
+                        FileWriter::try_new(w, &schema).map_err(|e| write_err(target, e))?,
+                    ),
                 };
-                Ok(TableWriter { sink: Some(sink), schema, target: target.clone(), tmp: Some(tmp_path) })
+                Ok(TableWriter {
+                    sink: Some(sink),
+                    schema,
+                    target: target.clone(),
+                    tmp: Some(tmp_path),
+                })
             }
         }
     }
@@ -328,7 +416,10 @@ impl TableWriter {
 
     /// Appends rows. The batch must have this table's columns (its own metadata is ignored).
     pub fn write(&mut self, batch: &RecordBatch) -> Result<(), IoError> {
-        let batch = batch.clone().with_schema(self.schema.clone()).map_err(|e| write_err(&self.target, e))?;
+        let batch = batch
+            .clone()
+            .with_schema(self.schema.clone())
+            .map_err(|e| write_err(&self.target, e))?;
         let target = self.target.clone();
         match self.sink.as_mut().expect("writer not finished") {
             Sink::Parquet(w) => {
@@ -351,13 +442,19 @@ impl TableWriter {
             Sink::Parquet(w) => {
                 let mut inner = w.into_inner().map_err(|e| write_err(&target, e))?;
                 inner.flush().map_err(|e| write_err(&target, e))?;
-                inner.get_ref().sync_all().map_err(|e| write_err(&target, e))?;
+                inner
+                    .get_ref()
+                    .sync_all()
+                    .map_err(|e| write_err(&target, e))?;
             }
             Sink::Ipc(mut w) => {
                 w.finish().map_err(|e| write_err(&target, e))?;
                 let mut inner = w.into_inner().map_err(|e| write_err(&target, e))?;
                 inner.flush().map_err(|e| write_err(&target, e))?;
-                inner.get_ref().sync_all().map_err(|e| write_err(&target, e))?;
+                inner
+                    .get_ref()
+                    .sync_all()
+                    .map_err(|e| write_err(&target, e))?;
             }
             Sink::Stream(mut w) => {
                 w.finish().map_err(|e| write_err(&target, e))?;
@@ -365,6 +462,14 @@ impl TableWriter {
             }
         }
         if let (Some(tmp), Location::Path(p)) = (self.tmp.take(), &target) {
+            // Temporary files are created 0600; a finished table gets the usual 0644 (less umask
+            // is not knowable without libc, and tables are not secrets).
+            #[cfg(unix)]
+            {
+                use std::os::unix::fs::PermissionsExt;
+                std::fs::set_permissions(&tmp, std::fs::Permissions::from_mode(0o644))
+                    .map_err(|e| write_err(&target, e))?;
+            }
             tmp.persist(p).map_err(|e| write_err(&target, e.error))?;
         }
         Ok(())
@@ -403,18 +508,25 @@ pub fn stream_batches<E: From<IoError>>(
         columns
             .map(|cols| {
                 cols.iter()
-                    .map(|c| schema.index_of(c).map_err(|_| IoError::read(name, format!("missing column '{c}'"))))
+                    .map(|c| {
+                        schema
+                            .index_of(c)
+                            .map_err(|_| IoError::read(name, format!("missing column '{c}'")))
+                    })
                     .collect::<Result<Vec<_>, _>>()
             })
             .transpose()
     };
-    let project = |name: &str, b: RecordBatch, idx: &Option<Vec<usize>>| -> Result<RecordBatch, IoError> {
-        match idx {
-            Some(i) => b.project(i).map_err(|e| IoError::read(name, e)),
-            None => Ok(b),
-        }
-    };
-    let each_file = |p: &Path, f: &mut dyn FnMut(RecordBatch) -> Result<(), E>| -> Result<SchemaRef, E> {
+    let project =
+        |name: &str, b: RecordBatch, idx: &Option<Vec<usize>>| -> Result<RecordBatch, IoError> {
+            match idx {
+                Some(i) => b.project(i).map_err(|e| IoError::read(name, e)),
+                None => Ok(b),
+            }
+        };
+    let each_file = |p: &Path,
+                     f: &mut dyn FnMut(RecordBatch) -> Result<(), E>|
+     -> Result<SchemaRef, E> {
         let pname = p.display().to_string();
         let file = File::open(p).map_err(|e| IoError::read(&pname, e))?;
         if file.metadata().map_err(|e| IoError::read(&pname, e))?.len() == 0 {
@@ -477,14 +589,19 @@ pub fn stream_batches<E: From<IoError>>(
         Location::Stdio => {
             let stdin = std::io::stdin();
             if stdin.is_terminal() {
-                return Err(IoError::read("-", "standard input is a terminal; pipe an Arrow IPC stream into it or pass a file").into());
+                return Err(IoError::read(
+                    "-",
+                    "standard input is a terminal; pipe an Arrow IPC stream into it or pass a file",
+                )
+                .into());
             }
             let reader = StreamReader::try_new(BufReader::new(stdin.lock()), None)
                 .map_err(|e| IoError::read("-", format!("not an Arrow IPC stream ({e})")))?;
             let schema = reader.schema();
             let idx = check("-", &schema)?;
             for b in reader {
-                let b = b.map_err(|e| IoError::read("-", format!("truncated or corrupt data ({e})")))?;
+                let b =
+                    b.map_err(|e| IoError::read("-", format!("truncated or corrupt data ({e})")))?;
                 f(project("-", b, &idx)?)?;
             }
             schema
@@ -492,7 +609,9 @@ pub fn stream_batches<E: From<IoError>>(
         Location::Path(p) if p.is_dir() => {
             let files = shard_files(p)?;
             if files.is_empty() {
-                return Err(IoError::read(&name, "directory holds no .parquet or .arrow shards").into());
+                return Err(
+                    IoError::read(&name, "directory holds no .parquet or .arrow shards").into(),
+                );
             }
             let mut first: Option<SchemaRef> = None;
             for file in files {
@@ -514,7 +633,12 @@ pub fn stream_batches<E: From<IoError>>(
         Location::Path(p) => each_file(p, &mut f)?,
     };
     let metadata = schema.metadata().clone();
-    Ok(Table { source: location.clone(), schema, batches: Vec::new(), metadata: metadata.into() })
+    Ok(Table {
+        source: location.clone(),
+        schema,
+        batches: Vec::new(),
+        metadata: metadata.into(),
+    })
 }
 
 #[cfg(test)]
@@ -540,17 +664,35 @@ mod tests {
     fn parquet_and_ipc_round_trip_with_metadata() {
         let dir = tempfile::tempdir().unwrap();
         let rows = sample(7);
-        let meta: HashMap<String, String> = [("defgrasp.stage".to_string(), "test".to_string())].into();
+        let meta: HashMap<String, String> =
+            [("defgrasp.stage".to_string(), "test".to_string())].into();
         let batch = with_metadata(grasps::to_batch(&rows), meta);
         for name in ["g.parquet", "g.arrow"] {
             let loc = Location::Path(dir.path().join(name));
             write_table(&loc, &batch).unwrap();
+            #[cfg(unix)]
+            {
+                use std::os::unix::fs::PermissionsExt;
+                let mode = std::fs::metadata(dir.path().join(name))
+                    .unwrap()
+                    .permissions()
+                    .mode()
+                    & 0o777;
+                assert_eq!(mode, 0o644, "{name}: finished tables are world-readable");
+            }
             let t = read_table(&loc, Some(&grasps::spec())).unwrap();
-            assert_eq!(t.metadata.get("defgrasp.stage").map(String::as_str), Some("test"), "{name}");
+            assert_eq!(
+                t.metadata.get("defgrasp.stage").map(String::as_str),
+                Some("test"),
+                "{name}"
+            );
             assert_eq!(t.rows(grasps::from_batch).unwrap(), rows, "{name}");
         }
         // no temporary files are left behind
-        let left: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+        let left: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
         assert_eq!(left.len(), 2, "{left:?}");
     }
 
@@ -559,10 +701,18 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let rows = sample(9);
         for (k, chunk) in rows.chunks(4).enumerate() {
-            write_table(&Location::Path(dir.path().join(format!("part-{k:03}.parquet"))), &grasps::to_batch(chunk)).unwrap();
+            write_table(
+                &Location::Path(dir.path().join(format!("part-{k:03}.parquet"))),
+                &grasps::to_batch(chunk),
+            )
+            .unwrap();
         }
         std::fs::write(dir.path().join(".part-999.parquet.partial"), b"junk").unwrap();
-        let t = read_table(&Location::Path(dir.path().to_path_buf()), Some(&grasps::spec())).unwrap();
+        let t = read_table(
+            &Location::Path(dir.path().to_path_buf()),
+            Some(&grasps::spec()),
+        )
+        .unwrap();
         assert_eq!(t.rows(grasps::from_batch).unwrap(), rows);
     }
 
@@ -571,20 +721,34 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let empty = dir.path().join("empty.parquet");
         std::fs::write(&empty, b"").unwrap();
-        let e = read_table(&Location::Path(empty.clone()), None).unwrap_err().to_string();
+        let e = read_table(&Location::Path(empty.clone()), None)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("empty.parquet") && e.contains("empty"), "{e}");
 
         let good = dir.path().join("good.parquet");
-        write_table(&Location::Path(good.clone()), &grasps::to_batch(&sample(50))).unwrap();
+        write_table(
+            &Location::Path(good.clone()),
+            &grasps::to_batch(&sample(50)),
+        )
+        .unwrap();
         let bytes = std::fs::read(&good).unwrap();
         let cut = dir.path().join("cut.parquet");
         std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
         let e = read_table(&Location::Path(cut), None).unwrap_err();
         assert!(e.is_bad_input());
-        assert!(e.to_string().starts_with("reading '") && e.to_string().contains("cut.parquet"), "{e}");
+        assert!(
+            e.to_string().starts_with("reading '") && e.to_string().contains("cut.parquet"),
+            "{e}"
+        );
 
-        let e = read_table(&Location::Path(good), Some(&crate::schema::objects::spec())).unwrap_err().to_string();
-        assert!(e.contains("good.parquet") && e.contains("missing column 'category'"), "{e}");
+        let e = read_table(&Location::Path(good), Some(&crate::schema::objects::spec()))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("good.parquet") && e.contains("missing column 'category'"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -593,7 +757,11 @@ mod tests {
         let rows = sample(9);
         for (k, chunk) in rows.chunks(4).enumerate() {
             let ext = if k == 1 { "arrow" } else { "parquet" };
-            write_table(&Location::Path(dir.path().join(format!("part-{k:03}.{ext}"))), &grasps::to_batch(chunk)).unwrap();
+            write_table(
+                &Location::Path(dir.path().join(format!("part-{k:03}.{ext}"))),
+                &grasps::to_batch(chunk),
+            )
+            .unwrap();
         }
         let loc = Location::Path(dir.path().to_path_buf());
         let mut seen = Vec::new();
@@ -614,7 +782,9 @@ mod tests {
         })
         .unwrap();
         assert_eq!(keys, (0..9).collect::<Vec<u32>>());
-        let e = stream_batches::<IoError>(&loc, None, Some(&["nope"]), |_| Ok(())).unwrap_err().to_string();
+        let e = stream_batches::<IoError>(&loc, None, Some(&["nope"]), |_| Ok(()))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("missing column 'nope'"), "{e}");
     }
 
@@ -623,11 +793,17 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let target = dir.path().join("out.parquet");
         {
-            let mut w = TableWriter::create(&Location::Path(target.clone()), grasps::spec().schema()).unwrap();
+            let mut w =
+                TableWriter::create(&Location::Path(target.clone()), grasps::spec().schema())
+                    .unwrap();
             w.write(&grasps::to_batch(&sample(3))).unwrap();
             // dropped without finish(): as on an error path
         }
         assert!(!target.exists());
-        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0, "temporary file removed on drop");
+        assert_eq!(
+            std::fs::read_dir(dir.path()).unwrap().count(),
+            0,
+            "temporary file removed on drop"
+        );
     }
 }

@@ -23,7 +23,12 @@ pub struct Provenance {
 impl Provenance {
     /// Provenance of the running process for `stage` (argv from the environment).
     pub fn new(stage: &str, version: &str) -> Self {
-        Provenance { stage: stage.into(), version: version.into(), command: std::env::args().collect(), ..Default::default() }
+        Provenance {
+            stage: stage.into(),
+            version: version.into(),
+            command: std::env::args().collect(),
+            ..Default::default()
+        }
     }
 
     pub fn seed(mut self, seed: u64) -> Self {
@@ -33,7 +38,15 @@ impl Provenance {
 
     /// Records an input table (its location and its columns).
     pub fn input(&mut self, table: &Table) {
-        self.inputs.push((table.source.display(), table.schema.fields().iter().map(|f| f.name().clone()).collect()));
+        self.inputs.push((
+            table.source.display(),
+            table
+                .schema
+                .fields()
+                .iter()
+                .map(|f| f.name().clone())
+                .collect(),
+        ));
     }
 
     pub fn to_metadata(&self) -> HashMap<String, String> {
@@ -43,9 +56,19 @@ impl Provenance {
         if let Some(s) = self.seed {
             m.insert("defgrasp.seed".into(), s.to_string());
         }
-        m.insert("defgrasp.command".into(), serde_json::to_string(&self.command).expect("strings serialise"));
-        let inputs: Vec<_> = self.inputs.iter().map(|(p, c)| serde_json::json!({"path": p, "columns": c})).collect();
-        m.insert("defgrasp.inputs".into(), serde_json::Value::Array(inputs).to_string());
+        m.insert(
+            "defgrasp.command".into(),
+            serde_json::to_string(&self.command).expect("strings serialise"),
+        );
+        let inputs: Vec<_> = self
+            .inputs
+            .iter()
+            .map(|(p, c)| serde_json::json!({"path": p, "columns": c}))
+            .collect();
+        m.insert(
+            "defgrasp.inputs".into(),
+            serde_json::Value::Array(inputs).to_string(),
+        );
         m
     }
 
@@ -59,7 +82,12 @@ impl Provenance {
             .into_iter()
             .map(|v| {
                 let p = v["path"].as_str().unwrap_or_default().to_string();
-                let c = v["columns"].as_array().into_iter().flatten().filter_map(|x| x.as_str().map(String::from)).collect();
+                let c = v["columns"]
+                    .as_array()
+                    .into_iter()
+                    .flatten()
+                    .filter_map(|x| x.as_str().map(String::from))
+                    .collect();
                 (p, c)
             })
             .collect();
@@ -67,7 +95,10 @@ impl Provenance {
             stage,
             version: m.get("defgrasp.version").cloned().unwrap_or_default(),
             seed: m.get("defgrasp.seed").and_then(|s| s.parse().ok()),
-            command: m.get("defgrasp.command").and_then(|s| serde_json::from_str(s).ok()).unwrap_or_default(),
+            command: m
+                .get("defgrasp.command")
+                .and_then(|s| serde_json::from_str(s).ok())
+                .unwrap_or_default(),
             inputs,
         })
     }

@@ -19,7 +19,9 @@ fn splitmix64(mut z: u64) -> u64 {
 }
 
 fn fnv1a(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3))
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
+    })
 }
 
 /// The random stream for row `key` under `seed`.
@@ -36,7 +38,11 @@ pub fn stream(seed: u64, key: &str) -> StreamRng {
 
 /// The random stream for a row keyed by several parts (e.g. object id and grasp id).
 pub fn stream_of(seed: u64, parts: &[&dyn std::fmt::Display]) -> StreamRng {
-    let key = parts.iter().map(|p| p.to_string()).collect::<Vec<_>>().join("\u{1f}");
+    let key = parts
+        .iter()
+        .map(|p| p.to_string())
+        .collect::<Vec<_>>()
+        .join("\u{1f}");
     stream(seed, &key)
 }
 
@@ -54,7 +60,13 @@ mod tests {
         assert_ne!(a, c);
         assert_ne!(a, d);
         // pinned: a change here silently changes every dataset
-        assert_eq!(stream(42, "x").random::<u64>(), stream(42, "x").random::<u64>());
-        assert_eq!(stream_of(3, &[&"obj", &7u32]).random::<u32>(), stream(3, "obj\u{1f}7").random::<u32>());
+        assert_eq!(
+            stream(42, "x").random::<u64>(),
+            stream(42, "x").random::<u64>()
+        );
+        assert_eq!(
+            stream_of(3, &[&"obj", &7u32]).random::<u32>(),
+            stream(3, "obj\u{1f}7").random::<u32>()
+        );
     }
 }

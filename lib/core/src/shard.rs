@@ -27,7 +27,12 @@ impl Shard {
 
     /// Keeps the items of this shard.
     pub fn select<T>(&self, items: Vec<T>) -> Vec<T> {
-        items.into_iter().enumerate().filter(|(i, _)| self.contains(*i)).map(|(_, x)| x).collect()
+        items
+            .into_iter()
+            .enumerate()
+            .filter(|(i, _)| self.contains(*i))
+            .map(|(_, x)| x)
+            .collect()
     }
 }
 
@@ -40,9 +45,17 @@ impl Default for Shard {
 impl FromStr for Shard {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        let (k, n) = s.split_once('/').ok_or_else(|| format!("shard '{s}' is not K/N (e.g. 0/4)"))?;
-        let index: usize = k.trim().parse().map_err(|_| format!("shard index '{k}' is not a number"))?;
-        let count: usize = n.trim().parse().map_err(|_| format!("shard count '{n}' is not a number"))?;
+        let (k, n) = s
+            .split_once('/')
+            .ok_or_else(|| format!("shard '{s}' is not K/N (e.g. 0/4)"))?;
+        let index: usize = k
+            .trim()
+            .parse()
+            .map_err(|_| format!("shard index '{k}' is not a number"))?;
+        let count: usize = n
+            .trim()
+            .parse()
+            .map_err(|_| format!("shard count '{n}' is not a number"))?;
         if count == 0 || index >= count {
             return Err(format!("shard '{s}': need 0 <= K < N"));
         }

@@ -17,7 +17,12 @@ fn index(tables: &[TableSpec]) -> String {
          | table | written by | columns |\n|---|---|---|\n",
     );
     for t in tables {
-        s.push_str(&format!("| [`{0}`]({0}.md) | {1} | {2} |\n", t.name, writer(t.name), t.columns.len()));
+        s.push_str(&format!(
+            "| [`{0}`]({0}.md) | {1} | {2} |\n",
+            t.name,
+            writer(t.name),
+            t.columns.len()
+        ));
     }
     s
 }
@@ -42,7 +47,10 @@ fn schema_docs_are_up_to_date() {
     let mut files: Vec<(PathBuf, String)> = vec![(dir.join("README.md"), index(&tables))];
     for t in &tables {
         files.push((dir.join(format!("{}.md", t.name)), schema::to_markdown(t)));
-        files.push((dir.join(format!("{}.json", t.name)), serde_json::to_string_pretty(&schema::to_json(t)).unwrap() + "\n"));
+        files.push((
+            dir.join(format!("{}.json", t.name)),
+            serde_json::to_string_pretty(&schema::to_json(t)).unwrap() + "\n",
+        ));
     }
     if std::env::var_os("DEFGRASP_UPDATE_SCHEMAS").is_some() {
         std::fs::create_dir_all(&dir).unwrap();
@@ -56,5 +64,9 @@ fn schema_docs_are_up_to_date() {
         .filter(|(p, s)| std::fs::read_to_string(p).ok().as_deref() != Some(s.as_str()))
         .map(|(p, _)| p.file_name().unwrap().to_string_lossy().into_owned())
         .collect();
-    assert!(stale.is_empty(), "schemas/ is stale ({}); run `make schemas`", stale.join(", "));
+    assert!(
+        stale.is_empty(),
+        "schemas/ is stale ({}); run `make schemas`",
+        stale.join(", ")
+    );
 }

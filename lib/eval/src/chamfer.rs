@@ -39,16 +39,28 @@ impl Chamfer {
 
 /// Distance from every point of `from` to its nearest point of `to` (one query per point).
 pub fn nearest_distances(from: &[[f64; 3]], to: &KdTree) -> Vec<f64> {
-    from.par_iter().map(|&p| to.nearest(p).map_or(f64::INFINITY, |(_, d2)| d2.sqrt())).collect()
+    from.par_iter()
+        .map(|&p| to.nearest(p).map_or(f64::INFINITY, |(_, d2)| d2.sqrt()))
+        .collect()
 }
 
 /// Chamfer distance between two clouds whose k-d trees are built already.
 pub fn chamfer_trees(a: &[[f64; 3]], ta: &KdTree, b: &[[f64; 3]], tb: &KdTree) -> Chamfer {
     let ab = nearest_distances(a, tb);
     let ba = nearest_distances(b, ta);
-    let mean = |v: &[f64]| if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 };
+    let mean = |v: &[f64]| {
+        if v.is_empty() {
+            f64::NAN
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
+    };
     let hausdorff = ab.iter().chain(&ba).copied().fold(0.0, f64::max);
-    Chamfer { mean_a_to_b: mean(&ab), mean_b_to_a: mean(&ba), hausdorff }
+    Chamfer {
+        mean_a_to_b: mean(&ab),
+        mean_b_to_a: mean(&ba),
+        hausdorff,
+    }
 }
 
 /// Chamfer distance between two point clouds (NaN means if either is empty).
@@ -79,7 +91,11 @@ pub fn centroid(object: &ObjectRow) -> [f64; 3] {
             w += area;
         }
     }
-    if w > 0.0 { acc.map(|s| s / w) } else { [0.0; 3] }
+    if w > 0.0 {
+        acc.map(|s| s / w)
+    } else {
+        [0.0; 3]
+    }
 }
 
 fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
@@ -87,7 +103,11 @@ fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
 }
 
 fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 
 fn signed_volume(a: [f64; 3], b: [f64; 3], c: [f64; 3], d: [f64; 3]) -> f64 {
@@ -103,7 +123,13 @@ fn triangle_area(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> f64 {
 
 /// `n` area-uniform samples of the triangles `faces` over `vertices`, translated by `-origin`.
 /// Empty when the faces have no area.
-pub fn sample_surface(vertices: &[[f64; 3]], faces: &[[u32; 3]], n: usize, origin: [f64; 3], rng: &mut StreamRng) -> Vec<[f64; 3]> {
+pub fn sample_surface(
+    vertices: &[[f64; 3]],
+    faces: &[[u32; 3]],
+    n: usize,
+    origin: [f64; 3],
+    rng: &mut StreamRng,
+) -> Vec<[f64; 3]> {
     let mut cum = Vec::with_capacity(faces.len());
     let mut total = 0.0;
     for f in faces {
@@ -131,8 +157,17 @@ pub fn sample_surface(vertices: &[[f64; 3]], faces: &[[u32; 3]], n: usize, origi
 /// The surface cloud of one object in its centroid frame, m: `n` samples from the stream
 /// (seed, object id, `draw`). `draw` tells independent samplings of the same object apart.
 pub fn object_cloud(object: &ObjectRow, n: usize, seed: u64, draw: u32) -> Vec<[f64; 3]> {
-    let mut rng = stream(seed, &format!("chamfer\u{1f}{}\u{1f}{draw}", object.object_id));
-    sample_surface(&object.vertices, &object.surface_faces, n, centroid(object), &mut rng)
+    let mut rng = stream(
+        seed,
+        &format!("chamfer\u{1f}{}\u{1f}{draw}", object.object_id),
+    );
+    sample_surface(
+        &object.vertices,
+        &object.surface_faces,
+        n,
+        centroid(object),
+        &mut rng,
+    )
 }
 
 /// A sampled object ready for repeated Chamfer queries.
@@ -146,7 +181,11 @@ impl Cloud {
     pub fn new(object: &ObjectRow, samples: usize, seed: u64) -> Self {
         let points = object_cloud(object, samples, seed, 0);
         let tree = KdTree::new(&points);
-        Cloud { object_id: object.object_id.clone(), points, tree }
+        Cloud {
+            object_id: object.object_id.clone(),
+            points,
+            tree,
+        }
     }
 
     pub fn chamfer(&self, other: &Cloud) -> Chamfer {
@@ -160,7 +199,16 @@ pub fn nearest_object<'a>(test: &Cloud, train: &'a [Cloud]) -> Option<(&'a str, 
     train
         .iter()
         .filter(|c| !c.points.is_empty())
-        .map(|c| (c.object_id.as_str(), if c.object_id == test.object_id { 0.0 } else { test.chamfer(c).sum() }))
+        .map(|c| {
+            (
+                c.object_id.as_str(),
+                if c.object_id == test.object_id {
+                    0.0
+                } else {
+                    test.chamfer(c).sum()
+                },
+            )
+        })
         .min_by(|a, b| a.1.total_cmp(&b.1))
 }
 
@@ -176,8 +224,16 @@ pub struct NearestTrain {
 
 /// d_C of every test object against the training objects, with `samples` points per surface.
 /// Test objects without a surface, or with no training object to compare, are left out.
-pub fn nearest_train(test: &[&ObjectRow], train: &[&ObjectRow], samples: usize, seed: u64) -> BTreeMap<String, NearestTrain> {
-    let train_clouds: Vec<Cloud> = train.par_iter().map(|o| Cloud::new(o, samples, seed)).collect();
+pub fn nearest_train(
+    test: &[&ObjectRow],
+    train: &[&ObjectRow],
+    samples: usize,
+    seed: u64,
+) -> BTreeMap<String, NearestTrain> {
+    let train_clouds: Vec<Cloud> = train
+        .par_iter()
+        .map(|o| Cloud::new(o, samples, seed))
+        .collect();
     test.iter()
         .filter_map(|o| {
             let cloud = Cloud::new(o, samples, seed);
@@ -185,14 +241,25 @@ pub fn nearest_train(test: &[&ObjectRow], train: &[&ObjectRow], samples: usize, 
                 return None;
             }
             let (nearest, d_c) = nearest_object(&cloud, &train_clouds)?;
-            Some((o.object_id.clone(), NearestTrain { nearest: nearest.to_string(), d_c, floor: sampling_floor(o, samples, seed) }))
+            Some((
+                o.object_id.clone(),
+                NearestTrain {
+                    nearest: nearest.to_string(),
+                    d_c,
+                    floor: sampling_floor(o, samples, seed),
+                },
+            ))
         })
         .collect()
 }
 
 /// Chamfer distance (m) between two independent samplings of the same object: the estimator's floor.
 pub fn sampling_floor(object: &ObjectRow, samples: usize, seed: u64) -> f64 {
-    chamfer(&object_cloud(object, samples, seed, 0), &object_cloud(object, samples, seed, 1)).sum()
+    chamfer(
+        &object_cloud(object, samples, seed, 0),
+        &object_cloud(object, samples, seed, 1),
+    )
+    .sum()
 }
 
 #[cfg(test)]
@@ -204,7 +271,12 @@ mod tests {
             .unwrap()
             .iter()
             .map(|p| {
-                let c: Vec<f64> = p.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+                let c: Vec<f64> = p
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_f64().unwrap())
+                    .collect();
                 // 2-D cases lie in the z = 0 plane
                 [c[0], c[1], c.get(2).copied().unwrap_or(0.0)]
             })
@@ -213,8 +285,12 @@ mod tests {
 
     #[test]
     fn matches_numpy_reference_vectors() {
-        let path = crate::fixtures_dir().expect("fixtures directory").join("chamfer_vectors.json");
-        let fx: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).expect("chamfer_vectors.json")).unwrap();
+        let path = crate::fixtures_dir()
+            .expect("fixtures directory")
+            .join("chamfer_vectors.json");
+        let fx: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).expect("chamfer_vectors.json"))
+                .unwrap();
         let cases = fx["cases"].as_array().unwrap();
         assert!(!cases.is_empty());
         for case in cases {
@@ -223,11 +299,21 @@ mod tests {
             let f = |k: &str| case[k].as_f64().unwrap();
             let tol = 1e-12 * (1.0 + f("cd_l2_sum").abs());
             let c = chamfer(&a, &b);
-            assert!((c.sum() - f("cd_l2_sum")).abs() <= tol, "{name}: {} vs {}", c.sum(), f("cd_l2_sum"));
+            assert!(
+                (c.sum() - f("cd_l2_sum")).abs() <= tol,
+                "{name}: {} vs {}",
+                c.sum(),
+                f("cd_l2_sum")
+            );
             assert!((c.mean_a_to_b - f("mean_A_to_B")).abs() <= tol, "{name}");
             assert!((c.mean_b_to_a - f("mean_B_to_A")).abs() <= tol, "{name}");
             assert!((c.hausdorff - f("hausdorff")).abs() <= tol, "{name}");
-            let want: Vec<f64> = case["nn_dist_A_to_B"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+            let want: Vec<f64> = case["nn_dist_A_to_B"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect();
             let got = nearest_distances(&a, &KdTree::new(&b));
             for (g, w) in got.iter().zip(&want) {
                 assert!((g - w).abs() <= tol, "{name}: nn {g} vs {w}");
@@ -239,13 +325,31 @@ mod tests {
     fn cube(id: &str, size: f64, shift: [f64; 3]) -> ObjectRow {
         let mut vertices = Vec::new();
         for i in 0..8u32 {
-            vertices.push([(i & 1) as f64 * size + shift[0], ((i >> 1) & 1) as f64 * size + shift[1], ((i >> 2) & 1) as f64 * size + shift[2]]);
+            vertices.push([
+                (i & 1) as f64 * size + shift[0],
+                ((i >> 1) & 1) as f64 * size + shift[1],
+                ((i >> 2) & 1) as f64 * size + shift[2],
+            ]);
         }
         let q = |a: u32, b: u32, c: u32, d: u32| [[a, b, c], [a, c, d]];
-        let surface_faces: Vec<[u32; 3]> =
-            [q(0, 2, 3, 1), q(4, 5, 7, 6), q(0, 1, 5, 4), q(2, 6, 7, 3), q(0, 4, 6, 2), q(1, 3, 7, 5)].concat();
+        let surface_faces: Vec<[u32; 3]> = [
+            q(0, 2, 3, 1),
+            q(4, 5, 7, 6),
+            q(0, 1, 5, 4),
+            q(2, 6, 7, 3),
+            q(0, 4, 6, 2),
+            q(1, 3, 7, 5),
+        ]
+        .concat();
         // six tets around the diagonal 0–7 fill the cube
-        let tets = vec![[0, 1, 3, 7], [0, 3, 2, 7], [0, 2, 6, 7], [0, 6, 4, 7], [0, 4, 5, 7], [0, 5, 1, 7]];
+        let tets = vec![
+            [0, 1, 3, 7],
+            [0, 3, 2, 7],
+            [0, 2, 6, 7],
+            [0, 6, 4, 7],
+            [0, 4, 5, 7],
+            [0, 5, 1, 7],
+        ];
         ObjectRow {
             object_id: id.into(),
             category: "cuboid".into(),
@@ -266,15 +370,30 @@ mod tests {
     #[test]
     fn samples_are_area_uniform_on_the_surface() {
         let c = cube("c", 1.0, [0.0; 3]);
-        assert!(centroid(&c).iter().all(|v| (v - 0.5).abs() < 1e-14), "{:?}", centroid(&c));
+        assert!(
+            centroid(&c).iter().all(|v| (v - 0.5).abs() < 1e-14),
+            "{:?}",
+            centroid(&c)
+        );
         let cloud = object_cloud(&c, 60_000, 3, 0);
         // every sample on a face of the centred cube
-        assert!(cloud.iter().all(|p| p.iter().any(|v| (v.abs() - 0.5).abs() < 1e-12) && p.iter().all(|v| v.abs() <= 0.5 + 1e-12)));
+        assert!(
+            cloud
+                .iter()
+                .all(|p| p.iter().any(|v| (v.abs() - 0.5).abs() < 1e-12)
+                    && p.iter().all(|v| v.abs() <= 0.5 + 1e-12))
+        );
         // each of the six faces gets a sixth of the samples (± 4σ)
         for axis in 0..3 {
             for side in [-0.5, 0.5] {
-                let k = cloud.iter().filter(|p| (p[axis] - side).abs() < 1e-12).count() as f64;
-                let (mu, sd) = (60_000.0 / 6.0, (60_000.0f64 * (1.0 / 6.0) * (5.0 / 6.0)).sqrt());
+                let k = cloud
+                    .iter()
+                    .filter(|p| (p[axis] - side).abs() < 1e-12)
+                    .count() as f64;
+                let (mu, sd) = (
+                    60_000.0 / 6.0,
+                    (60_000.0f64 * (1.0 / 6.0) * (5.0 / 6.0)).sqrt(),
+                );
                 assert!((k - mu).abs() < 4.0 * sd, "face {axis} {side}: {k}");
             }
         }
@@ -291,7 +410,10 @@ mod tests {
         assert!(d < 3.0 * floor && d < 0.004, "{d} vs floor {floor}");
         // floor ≈ 2 × ½ √(area / n) for a Poisson sampling (area 0.015 m²)
         let expect = (0.015f64 / 4000.0).sqrt();
-        assert!(floor > 0.5 * expect && floor < 1.5 * expect, "{floor} vs {expect}");
+        assert!(
+            floor > 0.5 * expect && floor < 1.5 * expect,
+            "{floor} vs {expect}"
+        );
         assert!(sampling_floor(&a, 16_000, 0) < 0.6 * floor);
         // a bigger cube is further away; its own id gives 0
         let big = Cloud::new(&cube("big", 0.08, [0.0; 3]), 4000, 0);

@@ -24,10 +24,16 @@ pub struct FieldsRef<'a> {
 
 impl<'a> FieldsRef<'a> {
     pub fn of_pred(r: &'a PredRow) -> Self {
-        FieldsRef { stress: &r.stress, displacement: r.displacement.as_flattened() }
+        FieldsRef {
+            stress: &r.stress,
+            displacement: r.displacement.as_flattened(),
+        }
     }
     pub fn of_sim(r: &'a SimRow) -> Self {
-        FieldsRef { stress: &r.stress, displacement: r.displacement.as_flattened() }
+        FieldsRef {
+            stress: &r.stress,
+            displacement: r.displacement.as_flattened(),
+        }
     }
     /// Displacement vectors (n_vertices, possibly ≠ stress.len() in bad input).
     pub fn n_displacements(&self) -> usize {
@@ -46,36 +52,65 @@ pub struct FieldColumns {
 }
 
 fn err(column: &str, what: String) -> AccessError {
-    AccessError { column: column.into(), row: None, what }
+    AccessError {
+        column: column.into(),
+        row: None,
+        what,
+    }
 }
 
 fn no_nulls(column: &str, a: &dyn Array) -> Result<(), AccessError> {
     if a.null_count() > 0 {
         let row = (0..a.len()).find(|&i| a.is_null(i));
-        return Err(AccessError { column: column.into(), row, what: "is null".into() });
+        return Err(AccessError {
+            column: column.into(),
+            row,
+            what: "is null".into(),
+        });
     }
     Ok(())
 }
 
 /// Row ranges and child array of a List / LargeList column.
-fn list_parts<'a>(column: &str, a: &'a dyn Array) -> Result<(Vec<Range<usize>>, &'a ArrayRef), AccessError> {
+fn list_parts<'a>(
+    column: &str,
+    a: &'a dyn Array,
+) -> Result<(Vec<Range<usize>>, &'a ArrayRef), AccessError> {
     no_nulls(column, a)?;
     if let Some(l) = a.as_list_opt::<i32>() {
         let o = l.value_offsets();
-        return Ok(((0..l.len()).map(|i| o[i] as usize..o[i + 1] as usize).collect(), l.values()));
+        return Ok((
+            (0..l.len())
+                .map(|i| o[i] as usize..o[i + 1] as usize)
+                .collect(),
+            l.values(),
+        ));
     }
     if let Some(l) = a.as_list_opt::<i64>() {
         let o = l.value_offsets();
-        return Ok(((0..l.len()).map(|i| o[i] as usize..o[i + 1] as usize).collect(), l.values()));
+        return Ok((
+            (0..l.len())
+                .map(|i| o[i] as usize..o[i + 1] as usize)
+                .collect(),
+            l.values(),
+        ));
     }
-    Err(err(column, format!("is {:?}, expected a List", a.data_type())))
+    Err(err(
+        column,
+        format!("is {:?}, expected a List", a.data_type()),
+    ))
 }
 
 fn f32_values(column: &str, a: &dyn Array) -> Result<ScalarBuffer<f32>, AccessError> {
     no_nulls(column, a)?;
     a.as_primitive_opt::<Float32Type>()
         .map(|p| p.values().clone())
-        .ok_or_else(|| err(column, format!("holds {:?}, expected Float32", a.data_type())))
+        .ok_or_else(|| {
+            err(
+                column,
+                format!("holds {:?}, expected Float32", a.data_type()),
+            )
+        })
 }
 
 impl FieldColumns {
@@ -83,16 +118,35 @@ impl FieldColumns {
     pub fn from_batch(batch: &RecordBatch) -> Result<Self, AccessError> {
         let (stress_rows, child) = list_parts("stress", access::column(batch, "stress")?.as_ref())?;
         let stress = f32_values("stress", child.as_ref())?;
-        let (vec_rows, child) = list_parts("displacement", access::column(batch, "displacement")?.as_ref())?;
+        let (vec_rows, child) = list_parts(
+            "displacement",
+            access::column(batch, "displacement")?.as_ref(),
+        )?;
         no_nulls("displacement", child.as_ref())?;
         let fsl = child
             .as_fixed_size_list_opt()
             .filter(|f| f.value_length() == 3)
-            .ok_or_else(|| err("displacement", format!("holds {:?}, expected FixedSizeList<Float32, 3>", child.data_type())))?;
+            .ok_or_else(|| {
+                err(
+                    "displacement",
+                    format!(
+                        "holds {:?}, expected FixedSizeList<Float32, 3>",
+                        child.data_type()
+                    ),
+                )
+            })?;
         // a FixedSizeList's values are already sliced to it: vector j is floats 3j..3j+3
         let displacement = f32_values("displacement", fsl.values().as_ref())?;
-        let displacement_rows = vec_rows.into_iter().map(|r| 3 * r.start..3 * r.end).collect();
-        Ok(FieldColumns { stress, stress_rows, displacement, displacement_rows })
+        let displacement_rows = vec_rows
+            .into_iter()
+            .map(|r| 3 * r.start..3 * r.end)
+            .collect();
+        Ok(FieldColumns {
+            stress,
+            stress_rows,
+            displacement,
+            displacement_rows,
+        })
     }
 
     /// Copies rows' fields into one pair of buffers.
@@ -105,7 +159,12 @@ impl FieldColumns {
             dr.push(d.len()..d.len() + f.displacement.len());
             d.extend_from_slice(f.displacement);
         }
-        FieldColumns { stress: s.into(), stress_rows: sr, displacement: d.into(), displacement_rows: dr }
+        FieldColumns {
+            stress: s.into(),
+            stress_rows: sr,
+            displacement: d.into(),
+            displacement_rows: dr,
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -117,7 +176,10 @@ impl FieldColumns {
     }
 
     pub fn get(&self, row: usize) -> FieldsRef<'_> {
-        FieldsRef { stress: &self.stress[self.stress_rows[row].clone()], displacement: &self.displacement[self.displacement_rows[row].clone()] }
+        FieldsRef {
+            stress: &self.stress[self.stress_rows[row].clone()],
+            displacement: &self.displacement[self.displacement_rows[row].clone()],
+        }
     }
 }
 

@@ -22,7 +22,11 @@ impl KdTree {
         let mut items: Vec<(usize, [f64; 3])> = points.iter().copied().enumerate().collect();
         let mut axis = vec![0u8; points.len()];
         build(&mut items, &mut axis, 0);
-        KdTree { index: items.iter().map(|p| p.0).collect(), points: items.into_iter().map(|p| p.1).collect(), axis }
+        KdTree {
+            index: items.iter().map(|p| p.0).collect(),
+            points: items.into_iter().map(|p| p.1).collect(),
+            axis,
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -62,7 +66,11 @@ impl KdTree {
             *best = (mid, d);
         }
         let delta = q[a] - p[a];
-        let (near, far) = if delta < 0.0 { ((lo, mid), (mid + 1, hi)) } else { ((mid + 1, hi), (lo, mid)) };
+        let (near, far) = if delta < 0.0 {
+            ((lo, mid), (mid + 1, hi))
+        } else {
+            ((mid + 1, hi), (lo, mid))
+        };
         self.search(near.0, near.1, q, best);
         if delta * delta < best.1 {
             self.search(far.0, far.1, q, best);
@@ -88,7 +96,9 @@ fn build(items: &mut [(usize, [f64; 3])], axis: &mut [u8], offset: usize) {
             hi[k] = hi[k].max(p[k]);
         }
     }
-    let a = (0..3).max_by(|&i, &j| (hi[i] - lo[i]).total_cmp(&(hi[j] - lo[j]))).unwrap_or(0);
+    let a = (0..3)
+        .max_by(|&i, &j| (hi[i] - lo[i]).total_cmp(&(hi[j] - lo[j])))
+        .unwrap_or(0);
     let mid = n / 2;
     items.select_nth_unstable_by(mid, |p, q| p.1[a].total_cmp(&q.1[a]));
     axis[offset + mid] = a as u8;
@@ -109,14 +119,25 @@ mod tests {
             let pts: Vec<[f64; 3]> = (0..n)
                 .map(|i| {
                     // clustered and duplicated points as well as uniform ones
-                    if i % 5 == 0 { [0.5, 0.5, (i % 3) as f64] } else { [rng.random(), rng.random::<f64>() * 0.1, rng.random()] }
+                    if i % 5 == 0 {
+                        [0.5, 0.5, (i % 3) as f64]
+                    } else {
+                        [rng.random(), rng.random::<f64>() * 0.1, rng.random()]
+                    }
                 })
                 .collect();
             let tree = KdTree::new(&pts);
             for _ in 0..300 {
-                let q = [rng.random::<f64>() * 1.4 - 0.2, rng.random::<f64>(), rng.random::<f64>() * 1.4 - 0.2];
+                let q = [
+                    rng.random::<f64>() * 1.4 - 0.2,
+                    rng.random::<f64>(),
+                    rng.random::<f64>() * 1.4 - 0.2,
+                ];
                 let (i, d) = tree.nearest(q).unwrap();
-                let brute = pts.iter().map(|&p| dist2(p, q)).fold(f64::INFINITY, f64::min);
+                let brute = pts
+                    .iter()
+                    .map(|&p| dist2(p, q))
+                    .fold(f64::INFINITY, f64::min);
                 assert_eq!(d, brute, "n {n}");
                 assert_eq!(dist2(pts[i], q), d);
             }

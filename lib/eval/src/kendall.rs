@@ -128,7 +128,11 @@ fn merge_sort_exchanges(v: &mut [f64]) -> u64 {
     let mut in_v = true;
     while width < n {
         {
-            let (src, dst): (&[f64], &mut [f64]) = if in_v { (&*v, &mut buf[..]) } else { (&buf[..], &mut *v) };
+            let (src, dst): (&[f64], &mut [f64]) = if in_v {
+                (&*v, &mut buf[..])
+            } else {
+                (&buf[..], &mut *v)
+            };
             let mut lo = 0;
             while lo < n {
                 let mid = (lo + width).min(n);
@@ -173,7 +177,14 @@ pub fn kendall_counts_naive(x: &[f64], y: &[f64]) -> Option<KendallCounts> {
         return None;
     }
     let n = x.len();
-    let mut c = KendallCounts { n: n as u64, concordant: 0, discordant: 0, ties_x_only: 0, ties_y_only: 0, ties_both: 0 };
+    let mut c = KendallCounts {
+        n: n as u64,
+        concordant: 0,
+        discordant: 0,
+        ties_x_only: 0,
+        ties_y_only: 0,
+        ties_both: 0,
+    };
     for i in 0..n {
         for j in i + 1..n {
             let sx = cmp(x[i], x[j]);
@@ -203,25 +214,49 @@ mod tests {
     #[test]
     fn matches_scipy_reference_vectors() {
         let Some(fx) = fixtures() else {
-            panic!("kendall_vectors.json not found: set DEFGRASP_FIXTURES or place shared/ beside the repository");
+            panic!(
+                "kendall_vectors.json not found: set DEFGRASP_FIXTURES or place shared/ beside the repository"
+            );
         };
         let cases = fx["cases"].as_array().unwrap();
         assert!(cases.len() >= 10);
         for case in cases {
             let name = case["name"].as_str().unwrap();
-            let v = |k: &str| case[k].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect::<Vec<_>>();
+            let v = |k: &str| {
+                case[k]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|v| v.as_f64().unwrap())
+                    .collect::<Vec<_>>()
+            };
             let (x, y) = (v("x"), v("y"));
             let c = kendall_counts(&x, &y).unwrap();
             let u = |k: &str| case[k].as_u64().unwrap();
             assert_eq!(
-                (c.concordant, c.discordant, c.ties_x_only, c.ties_y_only, c.ties_both),
-                (u("concordant"), u("discordant"), u("ties_x_only"), u("ties_y_only"), u("ties_both")),
+                (
+                    c.concordant,
+                    c.discordant,
+                    c.ties_x_only,
+                    c.ties_y_only,
+                    c.ties_both
+                ),
+                (
+                    u("concordant"),
+                    u("discordant"),
+                    u("ties_x_only"),
+                    u("ties_y_only"),
+                    u("ties_both")
+                ),
                 "{name}: counts"
             );
             let tau = kendall_tau_b(&x, &y);
             match case["tau_b"].as_f64() {
                 None => assert!(tau.is_nan(), "{name}: expected NaN, got {tau}"),
-                Some(want) => assert!((tau - want).abs() <= 1e-15, "{name}: τ-b {tau} vs scipy {want}"),
+                Some(want) => assert!(
+                    (tau - want).abs() <= 1e-15,
+                    "{name}: τ-b {tau} vs scipy {want}"
+                ),
             }
         }
     }
@@ -234,8 +269,18 @@ mod tests {
             // few distinct levels → many ties in x, y and both
             let lx = rng.random_range(1..12u32);
             let ly = rng.random_range(1..12u32);
-            let x: Vec<f64> = (0..n).map(|_| rng.random_range(0..lx) as f64 * 0.5).collect();
-            let y: Vec<f64> = (0..n).map(|i| if i % 3 == 0 { x[i] } else { -(rng.random_range(0..ly) as f64) }).collect();
+            let x: Vec<f64> = (0..n)
+                .map(|_| rng.random_range(0..lx) as f64 * 0.5)
+                .collect();
+            let y: Vec<f64> = (0..n)
+                .map(|i| {
+                    if i % 3 == 0 {
+                        x[i]
+                    } else {
+                        -(rng.random_range(0..ly) as f64)
+                    }
+                })
+                .collect();
             let fast = kendall_counts(&x, &y).unwrap();
             let slow = kendall_counts_naive(&x, &y).unwrap();
             assert_eq!(fast, slow, "trial {trial}: n {n}");

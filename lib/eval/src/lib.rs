@@ -46,14 +46,22 @@ Column n of each metrics row: samples (samples, MAE), groups averaged (per-group
 /// Errors in the inputs being scored; each names the sample it is about.
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
-    #[error("{key}: the preds row has no matching row in the truth table (same object_id, grasp_id, youngs_modulus, substep)")]
+    #[error(
+        "{key}: the preds row has no matching row in the truth table (same object_id, grasp_id, youngs_modulus, substep)"
+    )]
     MissingTruth { key: SampleKey },
     #[error("{key}: appears twice in the {table} table")]
     Duplicate { table: &'static str, key: SampleKey },
     #[error("{key}: vertex counts differ: {detail}")]
     VertexCount { key: SampleKey, detail: String },
     #[error("{key}: {table} {column} at vertex {vertex} is {value}")]
-    NotFinite { key: SampleKey, table: &'static str, column: &'static str, vertex: usize, value: f32 },
+    NotFinite {
+        key: SampleKey,
+        table: &'static str,
+        column: &'static str,
+        vertex: usize,
+        value: f32,
+    },
     #[error(transparent)]
     Column(#[from] defgrasp_core::schema::access::AccessError),
 }

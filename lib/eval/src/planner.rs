@@ -20,7 +20,11 @@ pub struct PlannerHits {
 impl PlannerHits {
     /// (low + high) / 2k; NaN when nothing was checked.
     pub fn fraction(&self) -> f64 {
-        if self.k == 0 { f64::NAN } else { (self.low + self.high) as f64 / (2 * self.k) as f64 }
+        if self.k == 0 {
+            f64::NAN
+        } else {
+            (self.low + self.high) as f64 / (2 * self.k) as f64
+        }
     }
 
     /// Sums hits over groups (each group's own k and m are added up).
@@ -41,7 +45,11 @@ fn ascending(q: &[f64]) -> Vec<usize> {
 /// Planner hits for one set of candidate grasps, `pred[i]` and `truth[i]` being grasp i's
 /// predicted and true Q. `k` and `m` are clamped to the number of grasps.
 pub fn planner_hits(pred: &[f64], truth: &[f64], k: usize, m: usize) -> PlannerHits {
-    assert_eq!(pred.len(), truth.len(), "one predicted and one true Q per grasp");
+    assert_eq!(
+        pred.len(),
+        truth.len(),
+        "one predicted and one true Q per grasp"
+    );
     let n = pred.len();
     let (k, m) = (k.min(n), m.min(n));
     let (p, t) = (ascending(pred), ascending(truth));

@@ -32,7 +32,10 @@ pub struct PlotError {
 type DrawResult = Result<(), Box<dyn Error>>;
 
 fn run(path: &Path, draw: impl FnOnce(&Path) -> DrawResult) -> Result<(), PlotError> {
-    let err = |cause: String| PlotError { path: path.display().to_string(), cause };
+    let err = |cause: String| PlotError {
+        path: path.display().to_string(),
+        cause,
+    };
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| err(e.to_string()))?;
     }
@@ -42,27 +45,53 @@ fn run(path: &Path, draw: impl FnOnce(&Path) -> DrawResult) -> Result<(), PlotEr
 /// Finite (min, max) of the values, padded by 5 % (a unit span around a single value);
 /// (0, 1) when there is no finite value.
 fn padded_range(values: impl Iterator<Item = f64>) -> (f64, f64) {
-    let (lo, hi) = values.filter(|v| v.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
+    let (lo, hi) = values
+        .filter(|v| v.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+            (a.min(v), b.max(v))
+        });
     if lo > hi {
         return (0.0, 1.0);
     }
-    let pad = if hi > lo { 0.05 * (hi - lo) } else { 0.5 * lo.abs().max(1e-12) };
+    let pad = if hi > lo {
+        0.05 * (hi - lo)
+    } else {
+        0.5 * lo.abs().max(1e-12)
+    };
     (lo - pad, hi + pad)
 }
 
 fn color(i: usize) -> RGBColor {
     // Tableau-like, distinguishable in print
-    const C: [(u8, u8, u8); 8] =
-        [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75), (227, 119, 194), (127, 127, 127)];
+    const C: [(u8, u8, u8); 8] = [
+        (31, 119, 180),
+        (255, 127, 14),
+        (44, 160, 44),
+        (214, 39, 40),
+        (148, 103, 189),
+        (140, 86, 75),
+        (227, 119, 194),
+        (127, 127, 127),
+    ];
     let (r, g, b) = C[i % C.len()];
     RGBColor(r, g, b)
 }
 
 fn finite(points: &[(f64, f64)]) -> impl Iterator<Item = (f64, f64)> + '_ {
-    points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite())
+    points
+        .iter()
+        .copied()
+        .filter(|(x, y)| x.is_finite() && y.is_finite())
 }
 
-fn lines_on<Y>(path: &Path, title: &str, x_label: &str, y_label: &str, series: &[(&str, Vec<(f64, f64)>)], y: Y) -> DrawResult
+fn lines_on<Y>(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[(&str, Vec<(f64, f64)>)],
+    y: Y,
+) -> DrawResult
 where
     Y: AsRangedCoord<Value = f64>,
     Y::CoordDescType: ValueFormatter<f64>,
@@ -76,7 +105,11 @@ where
         .x_label_area_size(48)
         .y_label_area_size(80)
         .build_cartesian_2d(x0..x1, y)?;
-    chart.configure_mesh().x_desc(x_label).y_desc(y_label).draw()?;
+    chart
+        .configure_mesh()
+        .x_desc(x_label)
+        .y_desc(y_label)
+        .draw()?;
     for (i, (name, pts)) in series.iter().enumerate() {
         let c = color(i);
         chart
@@ -85,14 +118,24 @@ where
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
     }
     if series.len() > 1 || series.iter().any(|s| !s.0.is_empty()) {
-        chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .draw()?;
     }
     root.present()?;
     Ok(())
 }
 
 /// Line chart of one or more named series of (x, y) points.
-pub fn line_plot(path: impl AsRef<Path>, title: &str, x_label: &str, y_label: &str, series: &[(&str, Vec<(f64, f64)>)]) -> Result<(), PlotError> {
+pub fn line_plot(
+    path: impl AsRef<Path>,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[(&str, Vec<(f64, f64)>)],
+) -> Result<(), PlotError> {
     run(path.as_ref(), |p| {
         let (y0, y1) = padded_range(series.iter().flat_map(|s| s.1.iter().map(|p| p.1)));
         lines_on(p, title, x_label, y_label, series, y0..y1)
@@ -100,13 +143,30 @@ pub fn line_plot(path: impl AsRef<Path>, title: &str, x_label: &str, y_label: &s
 }
 
 /// Line chart with a log₁₀ y axis (loss curves); points with y ≤ 0 are left out.
-pub fn line_plot_log_y(path: impl AsRef<Path>, title: &str, x_label: &str, y_label: &str, series: &[(&str, Vec<(f64, f64)>)]) -> Result<(), PlotError> {
-    let positive: Vec<(&str, Vec<(f64, f64)>)> =
-        series.iter().map(|(n, pts)| (*n, pts.iter().copied().filter(|p| p.1 > 0.0).collect())).collect();
+pub fn line_plot_log_y(
+    path: impl AsRef<Path>,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[(&str, Vec<(f64, f64)>)],
+) -> Result<(), PlotError> {
+    let positive: Vec<(&str, Vec<(f64, f64)>)> = series
+        .iter()
+        .map(|(n, pts)| (*n, pts.iter().copied().filter(|p| p.1 > 0.0).collect()))
+        .collect();
     run(path.as_ref(), |p| {
-        let ys = positive.iter().flat_map(|s| s.1.iter().map(|p| p.1)).filter(|v| v.is_finite());
-        let (lo, hi) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
-        let (lo, hi) = if lo <= hi { (lo / 1.5, hi * 1.5) } else { (0.1, 1.0) };
+        let ys = positive
+            .iter()
+            .flat_map(|s| s.1.iter().map(|p| p.1))
+            .filter(|v| v.is_finite());
+        let (lo, hi) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+            (a.min(v), b.max(v))
+        });
+        let (lo, hi) = if lo <= hi {
+            (lo / 1.5, hi * 1.5)
+        } else {
+            (0.1, 1.0)
+        };
         lines_on(p, title, x_label, y_label, &positive, (lo..hi).log_scale())
     })
 }
@@ -123,8 +183,12 @@ pub fn scatter_plot(
     run(path.as_ref(), |p| {
         let root = BitMapBackend::new(p, SIZE).into_drawing_area();
         root.fill(&WHITE)?;
-        let xs = series.iter().flat_map(|s| finite(&s.1).map(|p| p.0).collect::<Vec<_>>());
-        let ys = series.iter().flat_map(|s| finite(&s.1).map(|p| p.1).collect::<Vec<_>>());
+        let xs = series
+            .iter()
+            .flat_map(|s| finite(&s.1).map(|p| p.0).collect::<Vec<_>>());
+        let ys = series
+            .iter()
+            .flat_map(|s| finite(&s.1).map(|p| p.1).collect::<Vec<_>>());
         let ((mut x0, mut x1), (mut y0, mut y1)) = (padded_range(xs), padded_range(ys));
         if diagonal {
             // one square range, so the y = x line is the diagonal of the chart
@@ -137,9 +201,16 @@ pub fn scatter_plot(
             .x_label_area_size(48)
             .y_label_area_size(80)
             .build_cartesian_2d(x0..x1, y0..y1)?;
-        chart.configure_mesh().x_desc(x_label).y_desc(y_label).draw()?;
+        chart
+            .configure_mesh()
+            .x_desc(x_label)
+            .y_desc(y_label)
+            .draw()?;
         if diagonal {
-            chart.draw_series(LineSeries::new([(x0, x0), (x1, x1)], BLACK.mix(0.5).stroke_width(1)))?;
+            chart.draw_series(LineSeries::new(
+                [(x0, x0), (x1, x1)],
+                BLACK.mix(0.5).stroke_width(1),
+            ))?;
         }
         for (i, (name, pts)) in series.iter().enumerate() {
             let c = color(i);
@@ -149,7 +220,12 @@ pub fn scatter_plot(
                 .legend(move |(x, y)| Circle::new((x + 10, y), 4, c.filled()));
         }
         if !series.is_empty() {
-            chart.configure_series_labels().position(SeriesLabelPosition::UpperLeft).background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperLeft)
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .draw()?;
         }
         root.present()?;
         Ok(())
@@ -160,7 +236,11 @@ pub fn scatter_plot(
 /// median (percentiles interpolated linearly, as numpy's default), whiskers to the most extreme
 /// values within 1.5 IQR of the box, and the values beyond drawn as points (matplotlib's
 /// convention). Empty groups draw nothing.
-pub fn box_plot(path: impl AsRef<Path>, title: &str, groups: &[(&str, Vec<f64>)]) -> Result<(), PlotError> {
+pub fn box_plot(
+    path: impl AsRef<Path>,
+    title: &str,
+    groups: &[(&str, Vec<f64>)],
+) -> Result<(), PlotError> {
     box_plot_labeled(path, title, "", groups)
 }
 
@@ -178,15 +258,32 @@ fn box_stats(values: &[f64]) -> Option<([f64; 5], Vec<f64>)> {
         return None;
     }
     v.sort_by(f64::total_cmp);
-    let (q1, med, q3) = (percentile(&v, 0.25), percentile(&v, 0.5), percentile(&v, 0.75));
+    let (q1, med, q3) = (
+        percentile(&v, 0.25),
+        percentile(&v, 0.5),
+        percentile(&v, 0.75),
+    );
     let (lo_fence, hi_fence) = (q1 - 1.5 * (q3 - q1), q3 + 1.5 * (q3 - q1));
     let lo = v.iter().copied().find(|&x| x >= lo_fence).unwrap_or(q1);
-    let hi = v.iter().rev().copied().find(|&x| x <= hi_fence).unwrap_or(q3);
-    let outliers = v.iter().copied().filter(|&x| x < lo_fence || x > hi_fence).collect();
+    let hi = v
+        .iter()
+        .rev()
+        .copied()
+        .find(|&x| x <= hi_fence)
+        .unwrap_or(q3);
+    let outliers = v
+        .iter()
+        .copied()
+        .filter(|&x| x < lo_fence || x > hi_fence)
+        .collect();
     Some(([lo, q1, med, q3, hi], outliers))
 }
 
-type CategoryChart<'a, 'b> = ChartContext<'a, BitMapBackend<'b>, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>;
+type CategoryChart<'a, 'b> = ChartContext<
+    'a,
+    BitMapBackend<'b>,
+    Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+>;
 
 /// A chart whose x axis is `categories` at x = 0, 1, …, named under the axis (rotated when long).
 fn category_chart<'a, 'b>(
@@ -197,16 +294,29 @@ fn category_chart<'a, 'b>(
     (y0, y1): (f64, f64),
 ) -> Result<CategoryChart<'a, 'b>, Box<dyn Error>> {
     let n = categories.len().max(1);
-    let longest = categories.iter().map(|c| c.chars().count()).max().unwrap_or(1) as u32;
+    let longest = categories
+        .iter()
+        .map(|c| c.chars().count())
+        .max()
+        .unwrap_or(1) as u32;
     let rotate = n > 6 || longest > 14;
-    let label_area = if rotate { (longest * 7 + 20).min(260) } else { 48 };
+    let label_area = if rotate {
+        (longest * 7 + 20).min(260)
+    } else {
+        48
+    };
     let mut chart = ChartBuilder::on(root)
         .caption(title, ("sans-serif", 24))
         .margin(16)
         .x_label_area_size(label_area)
         .y_label_area_size(80)
         .build_cartesian_2d(-0.5..n as f64 - 0.5, y0..y1)?;
-    chart.configure_mesh().disable_x_mesh().x_labels(0).y_desc(y_label).draw()?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(0)
+        .y_desc(y_label)
+        .draw()?;
     // names drawn by hand: plotters puts f64 ticks at round numbers only
     let size = if rotate { 13 } else { 14 };
     for (i, name) in categories.iter().enumerate() {
@@ -217,14 +327,23 @@ fn category_chart<'a, 'b>(
             root.draw(&Text::new(name.to_string(), (px + size / 2, py + 6), style))?;
         } else {
             let w = (name.chars().count() as i32 * size) / 2;
-            root.draw(&Text::new(name.to_string(), (px - w / 2, py + 8), TextStyle::from(font).color(&BLACK)))?;
+            root.draw(&Text::new(
+                name.to_string(),
+                (px - w / 2, py + 8),
+                TextStyle::from(font).color(&BLACK),
+            ))?;
         }
     }
     Ok(chart)
 }
 
 /// [`box_plot`] with a y-axis description.
-pub fn box_plot_labeled(path: impl AsRef<Path>, title: &str, y_label: &str, groups: &[(&str, Vec<f64>)]) -> Result<(), PlotError> {
+pub fn box_plot_labeled(
+    path: impl AsRef<Path>,
+    title: &str,
+    y_label: &str,
+    groups: &[(&str, Vec<f64>)],
+) -> Result<(), PlotError> {
     run(path.as_ref(), |p| {
         let root = BitMapBackend::new(p, SIZE).into_drawing_area();
         root.fill(&WHITE)?;
@@ -232,12 +351,20 @@ pub fn box_plot_labeled(path: impl AsRef<Path>, title: &str, y_label: &str, grou
         let range = padded_range(groups.iter().flat_map(|g| g.1.iter().copied()));
         let mut chart = category_chart(&root, title, y_label, &names, range)?;
         for (i, (_, values)) in groups.iter().enumerate() {
-            let Some(([lo, q1, med, q3, hi], outliers)) = box_stats(values) else { continue };
+            let Some(([lo, q1, med, q3, hi], outliers)) = box_stats(values) else {
+                continue;
+            };
             let (c, x) = (color(i), i as f64);
             let (w, cap) = (0.3, 0.12);
             let line = |pts: Vec<(f64, f64)>| PathElement::new(pts, c.stroke_width(2));
-            chart.draw_series([Rectangle::new([(x - w, q1), (x + w, q3)], c.mix(0.25).filled())])?;
-            chart.draw_series([Rectangle::new([(x - w, q1), (x + w, q3)], c.stroke_width(2))])?;
+            chart.draw_series([Rectangle::new(
+                [(x - w, q1), (x + w, q3)],
+                c.mix(0.25).filled(),
+            )])?;
+            chart.draw_series([Rectangle::new(
+                [(x - w, q1), (x + w, q3)],
+                c.stroke_width(2),
+            )])?;
             chart.draw_series([
                 line(vec![(x - w, med), (x + w, med)]),
                 line(vec![(x, q3), (x, hi)]),
@@ -245,7 +372,11 @@ pub fn box_plot_labeled(path: impl AsRef<Path>, title: &str, y_label: &str, grou
                 line(vec![(x - cap, hi), (x + cap, hi)]),
                 line(vec![(x - cap, lo), (x + cap, lo)]),
             ])?;
-            chart.draw_series(outliers.into_iter().map(|y| Circle::new((x, y), 3, c.stroke_width(1))))?;
+            chart.draw_series(
+                outliers
+                    .into_iter()
+                    .map(|y| Circle::new((x, y), 3, c.stroke_width(1))),
+            )?;
         }
         root.present()?;
         Ok(())
@@ -272,18 +403,31 @@ pub fn bar_plot(
         let width = 0.8 / series.len().max(1) as f64;
         for (s, (name, values)) in series.iter().enumerate() {
             let c = color(s);
-            let bars = values.iter().enumerate().take(n).filter(|(_, v)| v.is_finite()).map(|(i, &v)| {
-                let x = i as f64 - 0.4 + s as f64 * width;
-                Rectangle::new([(x, 0.0), (x + width * 0.95, v)], c.filled())
-            });
+            let bars = values
+                .iter()
+                .enumerate()
+                .take(n)
+                .filter(|(_, v)| v.is_finite())
+                .map(|(i, &v)| {
+                    let x = i as f64 - 0.4 + s as f64 * width;
+                    Rectangle::new([(x, 0.0), (x + width * 0.95, v)], c.filled())
+                });
             chart
                 .draw_series(bars)?
                 .label(*name)
                 .legend(move |(x, y)| Rectangle::new([(x, y - 6), (x + 12, y + 6)], c.filled()));
         }
-        chart.draw_series(LineSeries::new([(-0.5, 0.0), (n as f64 - 0.5, 0.0)], BLACK.stroke_width(1)))?;
+        chart.draw_series(LineSeries::new(
+            [(-0.5, 0.0), (n as f64 - 0.5, 0.0)],
+            BLACK.stroke_width(1),
+        ))?;
         if !series.is_empty() {
-            chart.configure_series_labels().position(SeriesLabelPosition::UpperRight).background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .draw()?;
         }
         root.present()?;
         Ok(())
@@ -295,7 +439,9 @@ mod tests {
     use super::*;
 
     fn is_png(p: &Path) -> bool {
-        std::fs::read(p).map(|b| b.len() > 1000 && b.starts_with(b"\x89PNG")).unwrap_or(false)
+        std::fs::read(p)
+            .map(|b| b.len() > 1000 && b.starts_with(b"\x89PNG"))
+            .unwrap_or(false)
     }
 
     #[test]
@@ -303,12 +449,55 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let d = dir.path().join("nested");
         let curve: Vec<(f64, f64)> = (1..50).map(|i| (i as f64, 1.0 / i as f64)).collect();
-        line_plot(d.join("line.png"), "loss", "epoch", "MSE", &[("train", curve.clone()), ("val", vec![(1.0, f64::NAN), (2.0, 0.4)])]).unwrap();
-        line_plot_log_y(d.join("log.png"), "loss", "epoch", "MSE", &[("train", curve)]).unwrap();
-        let pts: Vec<(f64, f64)> = (0..500).map(|i| (i as f64, i as f64 * 1.1 + (i % 7) as f64)).collect();
-        scatter_plot(d.join("scatter.png"), "Q", "true", "predicted", &[("level", pts)], true).unwrap();
-        box_plot(d.join("box.png"), "Q", &[("all", vec![1.0, 2.0, 3.0, 4.0, 10.0]), ("low", vec![0.5, 0.7]), ("empty", vec![])]).unwrap();
-        bar_plot(d.join("bar.png"), "τ per object", "τ", &["cylinder-r0.020-h0.080", "b"], &[("τ_s", vec![0.5, -0.2]), ("τ_d", vec![0.3, f64::NAN])]).unwrap();
+        line_plot(
+            d.join("line.png"),
+            "loss",
+            "epoch",
+            "MSE",
+            &[
+                ("train", curve.clone()),
+                ("val", vec![(1.0, f64::NAN), (2.0, 0.4)]),
+            ],
+        )
+        .unwrap();
+        line_plot_log_y(
+            d.join("log.png"),
+            "loss",
+            "epoch",
+            "MSE",
+            &[("train", curve)],
+        )
+        .unwrap();
+        let pts: Vec<(f64, f64)> = (0..500)
+            .map(|i| (i as f64, i as f64 * 1.1 + (i % 7) as f64))
+            .collect();
+        scatter_plot(
+            d.join("scatter.png"),
+            "Q",
+            "true",
+            "predicted",
+            &[("level", pts)],
+            true,
+        )
+        .unwrap();
+        box_plot(
+            d.join("box.png"),
+            "Q",
+            &[
+                ("all", vec![1.0, 2.0, 3.0, 4.0, 10.0]),
+                ("low", vec![0.5, 0.7]),
+                ("empty", vec![]),
+            ],
+        )
+        .unwrap();
+        bar_plot(
+            d.join("bar.png"),
+            "τ per object",
+            "τ",
+            &["cylinder-r0.020-h0.080", "b"],
+            &[("τ_s", vec![0.5, -0.2]), ("τ_d", vec![0.3, f64::NAN])],
+        )
+        .unwrap();
         for f in ["line", "log", "scatter", "box", "bar"] {
             assert!(is_png(&d.join(format!("{f}.png"))), "{f}.png");
         }

@@ -8,8 +8,8 @@ use defgrasp_core::schema::metrics::MetricRow;
 
 use crate::DEFINITIONS;
 use crate::chamfer::NearestTrain;
-use crate::plot::{self, PlotError};
 use crate::planner::PlannerHits;
+use crate::plot::{self, PlotError};
 use crate::score::SampleScore;
 use crate::table::{self, Counted, Options, Summary};
 
@@ -44,12 +44,21 @@ pub fn level_label(level: &str) -> String {
         .iter()
         .find(|p| p.0 == level)
         .map(|p| p.1.to_string())
-        .unwrap_or_else(|| if level.contains("real") || level.contains("scan") { "unseen real objects".into() } else { level.to_string() })
+        .unwrap_or_else(|| {
+            if level.contains("real") || level.contains("scan") {
+                "unseen real objects".into()
+            } else {
+                level.to_string()
+            }
+        })
 }
 
 /// The paper's (τ_s, τ_d) for a level, where Table I has them.
 pub fn paper_taus(level: &str) -> Option<(f64, f64)> {
-    PAPER_TABLE_I.iter().find(|p| p.0 == level).map(|p| (p.2, p.3))
+    PAPER_TABLE_I
+        .iter()
+        .find(|p| p.0 == level)
+        .map(|p| (p.2, p.3))
 }
 
 /// The paper's Table II row for a test object whose id names one of its objects.
@@ -80,41 +89,103 @@ pub struct LevelReport {
 
 impl LevelReport {
     /// Summaries of a level's scores; `chamfer` maps test object ids to their nearest training object.
-    pub fn new(level: &str, scores: &[SampleScore], opts: &Options, chamfer: &BTreeMap<String, NearestTrain>, chamfer_samples: usize) -> Self {
+    pub fn new(
+        level: &str,
+        scores: &[SampleScore],
+        opts: &Options,
+        chamfer: &BTreeMap<String, NearestTrain>,
+        chamfer_samples: usize,
+    ) -> Self {
         let refs: Vec<&SampleScore> = scores.iter().collect();
         let objects = table::by_object(scores)
             .into_iter()
-            .map(|(id, v)| ObjectReport { object_id: id.to_string(), summary: table::summarize(&v, opts), chamfer: chamfer.get(id).cloned() })
+            .map(|(id, v)| ObjectReport {
+                object_id: id.to_string(),
+                summary: table::summarize(&v, opts),
+                chamfer: chamfer.get(id).cloned(),
+            })
             .collect();
-        LevelReport { level: level.to_string(), all: table::summarize(&refs, opts), objects, chamfer_samples, train_objects: Vec::new() }
+        LevelReport {
+            level: level.to_string(),
+            all: table::summarize(&refs, opts),
+            objects,
+            chamfer_samples,
+            train_objects: Vec::new(),
+        }
     }
 
     fn chamfer_mean(&self, f: fn(&NearestTrain) -> f64) -> Counted {
-        Counted::mean_of(self.objects.iter().filter_map(|o| o.chamfer.as_ref().map(|c| f(c) * 1e3)))
+        Counted::mean_of(
+            self.objects
+                .iter()
+                .filter_map(|o| o.chamfer.as_ref().map(|c| f(c) * 1e3)),
+        )
     }
 
     /// The `metrics` rows: group `all`, then one group per test object.
     pub fn metric_rows(&self) -> Vec<MetricRow> {
         let mut rows = Vec::new();
         let mut push = |group: &str, metric: &str, value: f64, n: usize| {
-            rows.push(MetricRow { split: self.level.clone(), group: group.into(), metric: metric.into(), value, n: n.min(u32::MAX as usize) as u32 });
+            rows.push(MetricRow {
+                split: self.level.clone(),
+                group: group.into(),
+                metric: metric.into(),
+                value,
+                n: n.min(u32::MAX as usize) as u32,
+            });
         };
-        let summary_rows = |group: &str, s: &Summary, push: &mut dyn FnMut(&str, &str, f64, usize)| {
-            push(group, "samples", s.samples as f64, s.samples);
-            push(group, "kendall_tau_stress", s.tau_stress.value, s.tau_stress.n);
-            push(group, "kendall_tau_deformation", s.tau_deformation.value, s.tau_deformation.n);
-            push(group, "kendall_groups", s.groups_ranked as f64, s.groups);
-            push(group, "kendall_groups_skipped", (s.groups - s.groups_ranked) as f64, s.groups);
-            push(group, "kendall_tau_stress_pooled", s.tau_stress_pooled.value, s.tau_stress_pooled.n);
-            push(group, "kendall_tau_deformation_pooled", s.tau_deformation_pooled.value, s.tau_deformation_pooled.n);
-            push(group, "mae_deformation_mm", s.mae_deformation_mm.value, s.mae_deformation_mm.n);
-            push(group, "mae_stress_kpa", s.mae_stress_kpa.value, s.mae_stress_kpa.n);
-            let hit = |h: &PlannerHits| (h.fraction(), 2 * h.k);
-            let (v, n) = hit(&s.planner_stress);
-            push(group, "planner_hit_rate_stress", v, n);
-            let (v, n) = hit(&s.planner_deformation);
-            push(group, "planner_hit_rate_deformation", v, n);
-        };
+        let summary_rows =
+            |group: &str, s: &Summary, push: &mut dyn FnMut(&str, &str, f64, usize)| {
+                push(group, "samples", s.samples as f64, s.samples);
+                push(
+                    group,
+                    "kendall_tau_stress",
+                    s.tau_stress.value,
+                    s.tau_stress.n,
+                );
+                push(
+                    group,
+                    "kendall_tau_deformation",
+                    s.tau_deformation.value,
+                    s.tau_deformation.n,
+                );
+                push(group, "kendall_groups", s.groups_ranked as f64, s.groups);
+                push(
+                    group,
+                    "kendall_groups_skipped",
+                    (s.groups - s.groups_ranked) as f64,
+                    s.groups,
+                );
+                push(
+                    group,
+                    "kendall_tau_stress_pooled",
+                    s.tau_stress_pooled.value,
+                    s.tau_stress_pooled.n,
+                );
+                push(
+                    group,
+                    "kendall_tau_deformation_pooled",
+                    s.tau_deformation_pooled.value,
+                    s.tau_deformation_pooled.n,
+                );
+                push(
+                    group,
+                    "mae_deformation_mm",
+                    s.mae_deformation_mm.value,
+                    s.mae_deformation_mm.n,
+                );
+                push(
+                    group,
+                    "mae_stress_kpa",
+                    s.mae_stress_kpa.value,
+                    s.mae_stress_kpa.n,
+                );
+                let hit = |h: &PlannerHits| (h.fraction(), 2 * h.k);
+                let (v, n) = hit(&s.planner_stress);
+                push(group, "planner_hit_rate_stress", v, n);
+                let (v, n) = hit(&s.planner_deformation);
+                push(group, "planner_hit_rate_deformation", v, n);
+            };
         summary_rows("all", &self.all, &mut push);
         if self.chamfer_samples > 0 {
             let (d, f) = (self.chamfer_mean(|c| c.d_c), self.chamfer_mean(|c| c.floor));
@@ -124,8 +195,18 @@ impl LevelReport {
         for o in &self.objects {
             summary_rows(&o.object_id, &o.summary, &mut push);
             if let Some(c) = &o.chamfer {
-                push(&o.object_id, "chamfer_mm", c.d_c * 1e3, self.chamfer_samples);
-                push(&o.object_id, "chamfer_floor_mm", c.floor * 1e3, self.chamfer_samples);
+                push(
+                    &o.object_id,
+                    "chamfer_mm",
+                    c.d_c * 1e3,
+                    self.chamfer_samples,
+                );
+                push(
+                    &o.object_id,
+                    "chamfer_floor_mm",
+                    c.floor * 1e3,
+                    self.chamfer_samples,
+                );
             }
         }
         rows
@@ -133,7 +214,11 @@ impl LevelReport {
 }
 
 fn f2(v: f64) -> String {
-    if v.is_finite() { format!("{v:.2}") } else { "–".into() }
+    if v.is_finite() {
+        format!("{v:.2}")
+    } else {
+        "–".into()
+    }
 }
 
 fn opt2(v: Option<f64>) -> String {
@@ -141,7 +226,11 @@ fn opt2(v: Option<f64>) -> String {
 }
 
 fn pct(h: &PlannerHits) -> String {
-    if h.k == 0 { "–".into() } else { format!("{:.0} %", 100.0 * h.fraction()) }
+    if h.k == 0 {
+        "–".into()
+    } else {
+        format!("{:.0} %", 100.0 * h.fraction())
+    }
 }
 
 /// Tables I and II for the levels given, with the paper's values beside ours and the definitions
@@ -183,17 +272,31 @@ pub fn markdown(levels: &[LevelReport], opts: &Options) -> String {
     md.push_str(&definitions_block());
 
     for l in levels {
-        md.push_str(&format!("\n## Table II: per test object, {} (`{}`)\n\n", level_label(&l.level), l.level));
+        md.push_str(&format!(
+            "\n## Table II: per test object, {} (`{}`)\n\n",
+            level_label(&l.level),
+            l.level
+        ));
         md.push_str("| test object | nearest training object | d_C (mm) | d_C floor (mm) | deformation MAE (mm) | τ_d | stress MAE (kPa) | τ_s | samples | paper (All 15): d_C, MAE_u, τ_d, MAE_σ, τ_s |\n");
         md.push_str("|---|---|---|---|---|---|---|---|---|---|\n");
         for o in &l.objects {
             let s = &o.summary;
             let (near, dc, floor) = match &o.chamfer {
-                Some(c) => (format!("`{}`", c.nearest), f2(c.d_c * 1e3), f2(c.floor * 1e3)),
+                Some(c) => (
+                    format!("`{}`", c.nearest),
+                    f2(c.d_c * 1e3),
+                    f2(c.floor * 1e3),
+                ),
                 None => ("–".into(), "–".into(), "–".into()),
             };
             let paper = paper_object(&o.object_id).map_or("–".into(), |(name, v)| {
-                format!("{name}: {}", v.iter().map(|x| format!("{x:.2}")).collect::<Vec<_>>().join(", "))
+                format!(
+                    "{name}: {}",
+                    v.iter()
+                        .map(|x| format!("{x:.2}"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )
             });
             md.push_str(&format!(
                 "| `{}` | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
@@ -238,12 +341,25 @@ fn definitions_block() -> String {
 
 /// File-name-safe form of a level or object id.
 fn file_stem(s: &str) -> String {
-    s.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.' { c } else { '_' }).collect()
+    s.chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
 }
 
 /// The charts of one level: predicted vs true Q scatter (stress, deformation; at most
 /// `max_points` samples, evenly strided) and per-object τ bars. Returns the files written.
-pub fn write_plots(dir: &Path, report: &LevelReport, scores: &[SampleScore], max_points: usize) -> Result<Vec<PathBuf>, PlotError> {
+pub fn write_plots(
+    dir: &Path,
+    report: &LevelReport,
+    scores: &[SampleScore],
+    max_points: usize,
+) -> Result<Vec<PathBuf>, PlotError> {
     let stem = file_stem(&report.level);
     let stride = scores.len().div_ceil(max_points.max(1)).max(1);
     let label = level_label(&report.level);
@@ -252,7 +368,13 @@ pub fn write_plots(dir: &Path, report: &LevelReport, scores: &[SampleScore], max
     let series = |f: fn(&SampleScore) -> (f64, f64)| -> Vec<(&str, Vec<(f64, f64)>)> {
         let mut m: BTreeMap<&str, Vec<(f64, f64)>> = BTreeMap::new();
         for s in scores.iter().step_by(stride) {
-            m.entry(if by_object { s.key.object_id.as_str() } else { report.level.as_str() }).or_default().push(f(s));
+            m.entry(if by_object {
+                s.key.object_id.as_str()
+            } else {
+                report.level.as_str()
+            })
+            .or_default()
+            .push(f(s));
         }
         m.into_iter().collect()
     };
@@ -261,7 +383,10 @@ pub fn write_plots(dir: &Path, report: &LevelReport, scores: &[SampleScore], max
     let p = dir.join(format!("{stem}_q_stress.png"));
     plot::scatter_plot(
         &p,
-        &format!("Q_stress, {label}: τ_s = {}", f2(report.all.tau_stress.value)),
+        &format!(
+            "Q_stress, {label}: τ_s = {}",
+            f2(report.all.tau_stress.value)
+        ),
         "true mean von Mises stress (kPa)",
         "predicted (kPa)",
         &series(|s| (s.true_stress_mean * 1e-3, s.pred_stress_mean * 1e-3)),
@@ -272,7 +397,10 @@ pub fn write_plots(dir: &Path, report: &LevelReport, scores: &[SampleScore], max
     let p = dir.join(format!("{stem}_q_deformation.png"));
     plot::scatter_plot(
         &p,
-        &format!("Q_def, {label}: τ_d = {}", f2(report.all.tau_deformation.value)),
+        &format!(
+            "Q_def, {label}: τ_d = {}",
+            f2(report.all.tau_deformation.value)
+        ),
         "true mean displacement norm (mm)",
         "predicted (mm)",
         &series(|s| (s.true_def_mean * 1e3, s.pred_def_mean * 1e3)),
@@ -281,15 +409,33 @@ pub fn write_plots(dir: &Path, report: &LevelReport, scores: &[SampleScore], max
     files.push(p);
 
     let p = dir.join(format!("{stem}_tau_per_object.png"));
-    let names: Vec<&str> = report.objects.iter().map(|o| o.object_id.as_str()).collect();
+    let names: Vec<&str> = report
+        .objects
+        .iter()
+        .map(|o| o.object_id.as_str())
+        .collect();
     plot::bar_plot(
         &p,
         &format!("Kendall τ per test object, {label}"),
         "mean τ-b over (modulus, substep) groups",
         &names,
         &[
-            ("τ_s", report.objects.iter().map(|o| o.summary.tau_stress.value).collect()),
-            ("τ_d", report.objects.iter().map(|o| o.summary.tau_deformation.value).collect()),
+            (
+                "τ_s",
+                report
+                    .objects
+                    .iter()
+                    .map(|o| o.summary.tau_stress.value)
+                    .collect(),
+            ),
+            (
+                "τ_d",
+                report
+                    .objects
+                    .iter()
+                    .map(|o| o.summary.tau_deformation.value)
+                    .collect(),
+            ),
         ],
     )?;
     files.push(p);
@@ -317,7 +463,10 @@ mod tests {
     fn empty_level_gives_nan_rows_not_a_panic() {
         let r = LevelReport::new("split_grasp", &[], &Options::default(), &BTreeMap::new(), 0);
         let rows = r.metric_rows();
-        let tau = rows.iter().find(|r| r.metric == "kendall_tau_stress").unwrap();
+        let tau = rows
+            .iter()
+            .find(|r| r.metric == "kendall_tau_stress")
+            .unwrap();
         assert!(tau.value.is_nan() && tau.n == 0);
         assert!(markdown(&[r], &Options::default()).contains("| – | 0.78 |"));
     }

@@ -40,7 +40,12 @@ pub struct SampleKey {
 
 impl SampleKey {
     pub fn new(object_id: &str, grasp_id: u32, youngs_modulus: f64, substep: u16) -> Self {
-        SampleKey { object_id: object_id.to_string(), grasp_id, modulus_bits: youngs_modulus.to_bits(), substep }
+        SampleKey {
+            object_id: object_id.to_string(),
+            grasp_id,
+            modulus_bits: youngs_modulus.to_bits(),
+            substep,
+        }
     }
     pub fn of_pred(r: &PredRow) -> Self {
         Self::new(&r.object_id, r.grasp_id, r.youngs_modulus, r.substep)
@@ -56,7 +61,14 @@ impl SampleKey {
 
 impl fmt::Display for SampleKey {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "object '{}' grasp {} (E = {:e} Pa, substep {})", self.object_id, self.grasp_id, self.youngs_modulus(), self.substep)
+        write!(
+            f,
+            "object '{}' grasp {} (E = {:e} Pa, substep {})",
+            self.object_id,
+            self.grasp_id,
+            self.youngs_modulus(),
+            self.substep
+        )
     }
 }
 
@@ -84,23 +96,56 @@ fn first_non_finite(values: impl Iterator<Item = f32>) -> Option<(usize, f32)> {
     values.enumerate().find(|(_, v)| !v.is_finite())
 }
 
-fn check_finite(key: &SampleKey, table: &'static str, stress: &[f32], disp: &[f32]) -> Result<(), EvalError> {
+fn check_finite(
+    key: &SampleKey,
+    table: &'static str,
+    stress: &[f32],
+    disp: &[f32],
+) -> Result<(), EvalError> {
     if let Some((vertex, value)) = first_non_finite(stress.iter().copied()) {
-        return Err(EvalError::NotFinite { key: key.clone(), table, column: "stress", vertex, value });
+        return Err(EvalError::NotFinite {
+            key: key.clone(),
+            table,
+            column: "stress",
+            vertex,
+            value,
+        });
     }
     if let Some((i, value)) = first_non_finite(disp.iter().copied()) {
-        return Err(EvalError::NotFinite { key: key.clone(), table, column: "displacement", vertex: i / 3, value });
+        return Err(EvalError::NotFinite {
+            key: key.clone(),
+            table,
+            column: "displacement",
+            vertex: i / 3,
+            value,
+        });
     }
     Ok(())
 }
 
 /// Scores one prediction against its ground truth (same key assumed).
-pub fn score_sample(pred: &PredRow, truth: &SimRow, stress_mask_pa: f64) -> Result<SampleScore, EvalError> {
-    score_fields(SampleKey::of_pred(pred), &pred.split, FieldsRef::of_pred(pred), FieldsRef::of_sim(truth), stress_mask_pa)
+pub fn score_sample(
+    pred: &PredRow,
+    truth: &SimRow,
+    stress_mask_pa: f64,
+) -> Result<SampleScore, EvalError> {
+    score_fields(
+        SampleKey::of_pred(pred),
+        &pred.split,
+        FieldsRef::of_pred(pred),
+        FieldsRef::of_sim(truth),
+        stress_mask_pa,
+    )
 }
 
 /// Scores one sample's predicted fields against the true ones.
-pub fn score_fields(key: SampleKey, split: &str, pred: FieldsRef<'_>, truth: FieldsRef<'_>, stress_mask_pa: f64) -> Result<SampleScore, EvalError> {
+pub fn score_fields(
+    key: SampleKey,
+    split: &str,
+    pred: FieldsRef<'_>,
+    truth: FieldsRef<'_>,
+    stress_mask_pa: f64,
+) -> Result<SampleScore, EvalError> {
     let n = truth.stress.len();
     // displacement slices hold whole vectors (3 floats each) by construction
     let counts = [
@@ -109,10 +154,16 @@ pub fn score_fields(key: SampleKey, split: &str, pred: FieldsRef<'_>, truth: Fie
         ("truth", "displacement", truth.n_displacements()),
     ];
     if let Some((table, column, m)) = counts.into_iter().find(|c| c.2 != n) {
-        return Err(EvalError::VertexCount { key, detail: format!("{table} '{column}' has {m} vertices, the truth's 'stress' has {n}") });
+        return Err(EvalError::VertexCount {
+            key,
+            detail: format!("{table} '{column}' has {m} vertices, the truth's 'stress' has {n}"),
+        });
     }
     if n == 0 {
-        return Err(EvalError::VertexCount { key, detail: "no vertices".into() });
+        return Err(EvalError::VertexCount {
+            key,
+            detail: "no vertices".into(),
+        });
     }
     check_finite(&key, "preds", pred.stress, pred.displacement)?;
     check_finite(&key, "truth", truth.stress, truth.displacement)?;
@@ -133,7 +184,11 @@ pub fn score_fields(key: SampleKey, split: &str, pred: FieldsRef<'_>, truth: Fie
         pd += norm(up);
         td += norm(ut);
         es += (sp - st).abs();
-        let (dx, dy, dz) = (up[0] as f64 - ut[0] as f64, up[1] as f64 - ut[1] as f64, up[2] as f64 - ut[2] as f64);
+        let (dx, dy, dz) = (
+            up[0] as f64 - ut[0] as f64,
+            up[1] as f64 - ut[1] as f64,
+            up[2] as f64 - ut[2] as f64,
+        );
         ed += (dx * dx + dy * dy + dz * dz).sqrt();
         if st > stress_mask_pa {
             pm += sp;
@@ -167,7 +222,12 @@ pub fn batch_keys(batch: &RecordBatch) -> Result<Vec<SampleKey>, AccessError> {
     Ok(ids
         .into_iter()
         .enumerate()
-        .map(|(i, object_id)| SampleKey { object_id, grasp_id: g[i], modulus_bits: e[i].to_bits(), substep: s[i] })
+        .map(|(i, object_id)| SampleKey {
+            object_id,
+            grasp_id: g[i],
+            modulus_bits: e[i].to_bits(),
+            substep: s[i],
+        })
         .collect())
 }
 
@@ -181,7 +241,11 @@ pub struct PredBatch {
 impl PredBatch {
     /// Reads a `preds` record batch without copying its fields.
     pub fn from_batch(batch: &RecordBatch) -> Result<Self, AccessError> {
-        Ok(PredBatch { keys: batch_keys(batch)?, splits: access::strings(batch, "split")?, fields: FieldColumns::from_batch(batch)? })
+        Ok(PredBatch {
+            keys: batch_keys(batch)?,
+            splits: access::strings(batch, "split")?,
+            fields: FieldColumns::from_batch(batch)?,
+        })
     }
 
     pub fn from_rows(rows: &[PredRow]) -> Self {
@@ -214,11 +278,20 @@ pub struct Scorer {
 impl Scorer {
     /// A scorer without predictions yet ([`Scorer::add_preds`]).
     pub fn empty(stress_mask_pa: f64) -> Self {
-        Scorer { preds: Vec::new(), pending: BTreeMap::new(), done: BTreeSet::new(), scores: Vec::new(), stress_mask_pa }
+        Scorer {
+            preds: Vec::new(),
+            pending: BTreeMap::new(),
+            done: BTreeSet::new(),
+            scores: Vec::new(),
+            stress_mask_pa,
+        }
     }
 
     /// Indexes the predictions; a key given twice is an error.
-    pub fn new(preds: impl IntoIterator<Item = PredRow>, stress_mask_pa: f64) -> Result<Self, EvalError> {
+    pub fn new(
+        preds: impl IntoIterator<Item = PredRow>,
+        stress_mask_pa: f64,
+    ) -> Result<Self, EvalError> {
         let rows: Vec<PredRow> = preds.into_iter().collect();
         let mut s = Self::empty(stress_mask_pa);
         s.add_preds(PredBatch::from_rows(&rows), |_| true)?;
@@ -227,7 +300,11 @@ impl Scorer {
 
     /// Adds the rows `keep` selects (by row index) of a batch of predictions; a batch with none
     /// selected is not kept.
-    pub fn add_preds(&mut self, batch: PredBatch, keep: impl Fn(usize) -> bool) -> Result<(), EvalError> {
+    pub fn add_preds(
+        &mut self,
+        batch: PredBatch,
+        keep: impl Fn(usize) -> bool,
+    ) -> Result<(), EvalError> {
         let b = self.preds.len() as u32;
         let mut any = false;
         for (i, key) in batch.keys.into_iter().enumerate() {
@@ -235,7 +312,10 @@ impl Scorer {
                 continue;
             }
             if self.pending.contains_key(&key) || self.done.contains(&key) {
-                return Err(EvalError::Duplicate { table: "preds", key });
+                return Err(EvalError::Duplicate {
+                    table: "preds",
+                    key,
+                });
             }
             self.pending.insert(key, (b, i as u32));
             any = true;
@@ -254,7 +334,10 @@ impl Scorer {
     /// Scores the predictions these truth rows match (in parallel); other truth rows are ignored.
     pub fn add_truth(&mut self, truth: &[SimRow]) -> Result<(), EvalError> {
         let keys: Vec<SampleKey> = truth.iter().map(SampleKey::of_sim).collect();
-        self.add_truth_fields(&keys, &FieldColumns::from_fields(truth.iter().map(FieldsRef::of_sim)))
+        self.add_truth_fields(
+            &keys,
+            &FieldColumns::from_fields(truth.iter().map(FieldsRef::of_sim)),
+        )
     }
 
     /// [`Scorer::add_truth`] for a `sims` record batch, read in place.
@@ -264,7 +347,11 @@ impl Scorer {
     }
 
     /// Truth rows given as keys and fields (row i of `fields` is `keys[i]`).
-    pub fn add_truth_fields(&mut self, keys: &[SampleKey], fields: &FieldColumns) -> Result<(), EvalError> {
+    pub fn add_truth_fields(
+        &mut self,
+        keys: &[SampleKey],
+        fields: &FieldColumns,
+    ) -> Result<(), EvalError> {
         let mut matched = Vec::new();
         for (row, key) in keys.iter().enumerate() {
             match self.pending.remove(key) {
@@ -272,7 +359,12 @@ impl Scorer {
                     self.done.insert(key.clone());
                     matched.push((key, at, row));
                 }
-                None if self.done.contains(key) => return Err(EvalError::Duplicate { table: "truth", key: key.clone() }),
+                None if self.done.contains(key) => {
+                    return Err(EvalError::Duplicate {
+                        table: "truth",
+                        key: key.clone(),
+                    });
+                }
                 None => {}
             }
         }
@@ -281,7 +373,13 @@ impl Scorer {
             .par_iter()
             .map(|&(key, (b, i), row)| {
                 let (splits, cols) = &preds[b as usize];
-                score_fields(key.clone(), &splits[i as usize], cols.get(i as usize), fields.get(row), mask)
+                score_fields(
+                    key.clone(),
+                    &splits[i as usize],
+                    cols.get(i as usize),
+                    fields.get(row),
+                    mask,
+                )
             })
             .collect::<Result<_, _>>()?;
         self.scores.extend(scored);
@@ -300,7 +398,11 @@ impl Scorer {
 }
 
 /// Joins and scores in one call (both tables in memory).
-pub fn score_all(preds: Vec<PredRow>, truth: &[SimRow], stress_mask_pa: f64) -> Result<Vec<SampleScore>, EvalError> {
+pub fn score_all(
+    preds: Vec<PredRow>,
+    truth: &[SimRow],
+    stress_mask_pa: f64,
+) -> Result<Vec<SampleScore>, EvalError> {
     let mut s = Scorer::new(preds, stress_mask_pa)?;
     s.add_truth(truth)?;
     s.finish()
@@ -310,7 +412,14 @@ pub fn score_all(preds: Vec<PredRow>, truth: &[SimRow], stress_mask_pa: f64) -> 
 mod tests {
     use super::*;
 
-    pub(crate) fn sim(obj: &str, g: u32, e: f64, s: u16, stress: Vec<f32>, disp: Vec<[f32; 3]>) -> SimRow {
+    pub(crate) fn sim(
+        obj: &str,
+        g: u32,
+        e: f64,
+        s: u16,
+        stress: Vec<f32>,
+        disp: Vec<[f32; 3]>,
+    ) -> SimRow {
         SimRow {
             object_id: obj.into(),
             grasp_id: g,
@@ -328,14 +437,43 @@ mod tests {
         }
     }
 
-    pub(crate) fn pred(obj: &str, g: u32, e: f64, s: u16, stress: Vec<f32>, disp: Vec<[f32; 3]>) -> PredRow {
-        PredRow { object_id: obj.into(), grasp_id: g, youngs_modulus: e, substep: s, split: "test".into(), stress, displacement: disp }
+    pub(crate) fn pred(
+        obj: &str,
+        g: u32,
+        e: f64,
+        s: u16,
+        stress: Vec<f32>,
+        disp: Vec<[f32; 3]>,
+    ) -> PredRow {
+        PredRow {
+            object_id: obj.into(),
+            grasp_id: g,
+            youngs_modulus: e,
+            substep: s,
+            split: "test".into(),
+            stress,
+            displacement: disp,
+        }
     }
 
     #[test]
     fn reduces_fields_by_hand() {
-        let t = sim("a", 1, 1e5, 2, vec![100.0, 1000.0, 2000.0], vec![[0.001, 0.0, 0.0], [0.0, 0.002, 0.0], [0.0, 0.0, 0.0]]);
-        let p = pred("a", 1, 1e5, 2, vec![200.0, 900.0, 2600.0], vec![[0.001, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.003, 0.004]]);
+        let t = sim(
+            "a",
+            1,
+            1e5,
+            2,
+            vec![100.0, 1000.0, 2000.0],
+            vec![[0.001, 0.0, 0.0], [0.0, 0.002, 0.0], [0.0, 0.0, 0.0]],
+        );
+        let p = pred(
+            "a",
+            1,
+            1e5,
+            2,
+            vec![200.0, 900.0, 2600.0],
+            vec![[0.001, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.003, 0.004]],
+        );
         let s = score_sample(&p, &t, STRESS_MASK_PA).unwrap();
         // inputs are f32: compare at f32 precision
         let close = |a: f64, b: f64| (a - b).abs() <= 1e-6 * b.abs().max(1e-9);
@@ -344,30 +482,91 @@ mod tests {
         assert!(close(s.mae_stress, (100.0 + 100.0 + 600.0) / 3.0));
         assert!(close(s.mae_def, (0.0 + 0.002 + 0.005) / 3.0));
         // vertices 1 and 2 exceed 500 Pa in the truth
-        assert!(close(s.true_stress_masked.unwrap(), 1500.0) && close(s.pred_stress_masked.unwrap(), 1750.0));
+        assert!(
+            close(s.true_stress_masked.unwrap(), 1500.0)
+                && close(s.pred_stress_masked.unwrap(), 1750.0)
+        );
         let quiet = sim("a", 1, 1e5, 2, vec![1.0; 3], vec![[0.0; 3]; 3]);
-        assert_eq!(score_sample(&p, &quiet, STRESS_MASK_PA).unwrap().pred_stress_masked, None);
+        assert_eq!(
+            score_sample(&p, &quiet, STRESS_MASK_PA)
+                .unwrap()
+                .pred_stress_masked,
+            None
+        );
     }
 
     #[test]
     fn join_errors_name_the_sample() {
         let t = vec![sim("a", 1, 1e5, 1, vec![1.0; 2], vec![[0.0; 3]; 2])];
-        let missing = score_all(vec![pred("a", 2, 1e5, 1, vec![1.0; 2], vec![[0.0; 3]; 2])], &t, 500.0).unwrap_err();
-        assert!(missing.to_string().contains("object 'a' grasp 2"), "{missing}");
-        let count = score_all(vec![pred("a", 1, 1e5, 1, vec![1.0; 3], vec![[0.0; 3]; 3])], &t, 500.0).unwrap_err();
-        assert!(matches!(count, EvalError::VertexCount { .. }) && count.to_string().contains("grasp 1"), "{count}");
-        let nan = score_all(vec![pred("a", 1, 1e5, 1, vec![1.0, f32::NAN], vec![[0.0; 3]; 2])], &t, 500.0).unwrap_err();
-        assert!(nan.to_string().contains("object 'a' grasp 1") && nan.to_string().contains("NaN"), "{nan}");
-        let inf = score_all(vec![pred("a", 1, 1e5, 1, vec![1.0; 2], vec![[0.0, f32::INFINITY, 0.0]; 2])], &t, 500.0).unwrap_err();
-        assert!(inf.to_string().contains("displacement at vertex 0"), "{inf}");
+        let missing = score_all(
+            vec![pred("a", 2, 1e5, 1, vec![1.0; 2], vec![[0.0; 3]; 2])],
+            &t,
+            500.0,
+        )
+        .unwrap_err();
+        assert!(
+            missing.to_string().contains("object 'a' grasp 2"),
+            "{missing}"
+        );
+        let count = score_all(
+            vec![pred("a", 1, 1e5, 1, vec![1.0; 3], vec![[0.0; 3]; 3])],
+            &t,
+            500.0,
+        )
+        .unwrap_err();
+        assert!(
+            matches!(count, EvalError::VertexCount { .. }) && count.to_string().contains("grasp 1"),
+            "{count}"
+        );
+        let nan = score_all(
+            vec![pred("a", 1, 1e5, 1, vec![1.0, f32::NAN], vec![[0.0; 3]; 2])],
+            &t,
+            500.0,
+        )
+        .unwrap_err();
+        assert!(
+            nan.to_string().contains("object 'a' grasp 1") && nan.to_string().contains("NaN"),
+            "{nan}"
+        );
+        let inf = score_all(
+            vec![pred(
+                "a",
+                1,
+                1e5,
+                1,
+                vec![1.0; 2],
+                vec![[0.0, f32::INFINITY, 0.0]; 2],
+            )],
+            &t,
+            500.0,
+        )
+        .unwrap_err();
+        assert!(
+            inf.to_string().contains("displacement at vertex 0"),
+            "{inf}"
+        );
         let p = pred("a", 1, 1e5, 1, vec![1.0; 2], vec![[0.0; 3]; 2]);
-        let dup = Scorer::new(vec![p.clone(), p.clone()], 500.0).err().unwrap();
+        let dup = Scorer::new(vec![p.clone(), p.clone()], 500.0)
+            .err()
+            .unwrap();
         assert!(dup.to_string().contains("twice"), "{dup}");
         let mut s = Scorer::new(vec![p], 500.0).unwrap();
         s.add_truth(&t).unwrap();
-        assert!(s.add_truth(&t).is_err(), "a truth row given twice is an error");
+        assert!(
+            s.add_truth(&t).is_err(),
+            "a truth row given twice is an error"
+        );
         // truth rows without a prediction are fine
         let extra = [t[0].clone(), sim("b", 9, 1e5, 1, vec![1.0], vec![[0.0; 3]])];
-        assert_eq!(score_all(vec![pred("a", 1, 1e5, 1, vec![1.0; 2], vec![[0.0; 3]; 2])], &extra, 500.0).unwrap().len(), 1);
+        assert_eq!(
+            score_all(
+                vec![pred("a", 1, 1e5, 1, vec![1.0; 2], vec![[0.0; 3]; 2])],
+                &extra,
+                500.0
+            )
+            .unwrap()
+            .len(),
+            1
+        );
     }
 }

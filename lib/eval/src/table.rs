@@ -37,7 +37,11 @@ pub struct Options {
 
 impl Default for Options {
     fn default() -> Self {
-        Options { min_grasps: 3, planner_k: 10, planner_m: 30 }
+        Options {
+            min_grasps: 3,
+            planner_k: 10,
+            planner_m: 30,
+        }
     }
 }
 
@@ -56,7 +60,10 @@ impl Counted {
             s += v;
             n += 1;
         }
-        Counted { value: if n > 0 { s / n as f64 } else { f64::NAN }, n }
+        Counted {
+            value: if n > 0 { s / n as f64 } else { f64::NAN },
+            n,
+        }
     }
 }
 
@@ -116,10 +123,14 @@ pub fn by_object(scores: &[SampleScore]) -> BTreeMap<&str, Vec<&SampleScore>> {
 }
 
 /// Scores grouped by (object, modulus, substep), each group's grasps in grasp-id order.
-pub fn by_object_modulus_substep<'a>(scores: &[&'a SampleScore]) -> BTreeMap<(&'a str, u64, u16), Vec<&'a SampleScore>> {
+pub fn by_object_modulus_substep<'a>(
+    scores: &[&'a SampleScore],
+) -> BTreeMap<(&'a str, u64, u16), Vec<&'a SampleScore>> {
     let mut m: BTreeMap<(&str, u64, u16), Vec<&SampleScore>> = BTreeMap::new();
     for s in scores {
-        m.entry((s.key.object_id.as_str(), s.key.modulus_bits, s.key.substep)).or_default().push(s);
+        m.entry((s.key.object_id.as_str(), s.key.modulus_bits, s.key.substep))
+            .or_default()
+            .push(s);
     }
     for v in m.values_mut() {
         v.sort_by_key(|s| s.key.grasp_id);
@@ -141,8 +152,14 @@ pub fn group_taus(scores: &[&SampleScore], min_grasps: usize) -> (Vec<GroupTau>,
                 youngs_modulus: f64::from_bits(e),
                 substep: sub,
                 grasps: g.len(),
-                tau_stress: kendall_tau_b(&col(|s| s.pred_stress_mean), &col(|s| s.true_stress_mean)),
-                tau_deformation: kendall_tau_b(&col(|s| s.pred_def_mean), &col(|s| s.true_def_mean)),
+                tau_stress: kendall_tau_b(
+                    &col(|s| s.pred_stress_mean),
+                    &col(|s| s.true_stress_mean),
+                ),
+                tau_deformation: kendall_tau_b(
+                    &col(|s| s.pred_def_mean),
+                    &col(|s| s.true_def_mean),
+                ),
             }
         })
         .collect();
@@ -153,12 +170,16 @@ pub fn group_taus(scores: &[&SampleScore], min_grasps: usize) -> (Vec<GroupTau>,
 pub fn trajectories(scores: &[&SampleScore]) -> Vec<Trajectory> {
     let mut m: BTreeMap<(&str, u32, u64), Vec<&SampleScore>> = BTreeMap::new();
     for s in scores {
-        m.entry((s.key.object_id.as_str(), s.key.grasp_id, s.key.modulus_bits)).or_default().push(s);
+        m.entry((s.key.object_id.as_str(), s.key.grasp_id, s.key.modulus_bits))
+            .or_default()
+            .push(s);
     }
     m.into_iter()
         .map(|((obj, g, e), steps)| {
-            let masked: Vec<(f64, f64)> =
-                steps.iter().filter_map(|s| Some((s.pred_stress_masked?, s.true_stress_masked?))).collect();
+            let masked: Vec<(f64, f64)> = steps
+                .iter()
+                .filter_map(|s| Some((s.pred_stress_masked?, s.true_stress_masked?)))
+                .collect();
             let k = masked.len() as f64;
             let n = steps.len() as f64;
             Trajectory {
@@ -166,8 +187,10 @@ pub fn trajectories(scores: &[&SampleScore]) -> Vec<Trajectory> {
                 grasp_id: g,
                 youngs_modulus: f64::from_bits(e),
                 substeps: steps.len(),
-                pred_stress: (!masked.is_empty()).then(|| masked.iter().map(|p| p.0).sum::<f64>() / k),
-                true_stress: (!masked.is_empty()).then(|| masked.iter().map(|p| p.1).sum::<f64>() / k),
+                pred_stress: (!masked.is_empty())
+                    .then(|| masked.iter().map(|p| p.0).sum::<f64>() / k),
+                true_stress: (!masked.is_empty())
+                    .then(|| masked.iter().map(|p| p.1).sum::<f64>() / k),
                 pred_deformation: steps.iter().map(|s| s.pred_def_mean).sum::<f64>() / n,
                 true_deformation: steps.iter().map(|s| s.true_def_mean).sum::<f64>() / n,
             }
@@ -180,7 +203,9 @@ pub fn trajectories(scores: &[&SampleScore]) -> Vec<Trajectory> {
 pub fn planner(scores: &[&SampleScore], opts: &Options) -> (PlannerHits, PlannerHits) {
     let mut last: BTreeMap<(&str, u64), (u16, Vec<&SampleScore>)> = BTreeMap::new();
     for s in scores {
-        let e = last.entry((s.key.object_id.as_str(), s.key.modulus_bits)).or_insert((s.key.substep, Vec::new()));
+        let e = last
+            .entry((s.key.object_id.as_str(), s.key.modulus_bits))
+            .or_insert((s.key.substep, Vec::new()));
         if s.key.substep > e.0 {
             *e = (s.key.substep, Vec::new());
         }
@@ -196,8 +221,18 @@ pub fn planner(scores: &[&SampleScore], opts: &Options) -> (PlannerHits, Planner
         g.sort_by_key(|s| s.key.grasp_id);
         let (k, m) = scaled_counts(opts.planner_k, opts.planner_m, g.len());
         let col = |f: fn(&SampleScore) -> f64| g.iter().map(|s| f(s)).collect::<Vec<f64>>();
-        hs.add(planner_hits(&col(|s| s.pred_stress_mean), &col(|s| s.true_stress_mean), k, m));
-        hd.add(planner_hits(&col(|s| s.pred_def_mean), &col(|s| s.true_def_mean), k, m));
+        hs.add(planner_hits(
+            &col(|s| s.pred_stress_mean),
+            &col(|s| s.true_stress_mean),
+            k,
+            m,
+        ));
+        hd.add(planner_hits(
+            &col(|s| s.pred_def_mean),
+            &col(|s| s.true_def_mean),
+            k,
+            m,
+        ));
     }
     (hs, hd)
 }
@@ -206,11 +241,20 @@ pub fn planner(scores: &[&SampleScore], opts: &Options) -> (PlannerHits, Planner
 pub fn summarize(scores: &[&SampleScore], opts: &Options) -> Summary {
     let (taus, groups) = group_taus(scores, opts.min_grasps);
     let traj = trajectories(scores);
-    let stress_pairs: Vec<(f64, f64)> = traj.iter().filter_map(|t| Some((t.pred_stress?, t.true_stress?))).collect();
-    let def_pairs: Vec<(f64, f64)> = traj.iter().map(|t| (t.pred_deformation, t.true_deformation)).collect();
+    let stress_pairs: Vec<(f64, f64)> = traj
+        .iter()
+        .filter_map(|t| Some((t.pred_stress?, t.true_stress?)))
+        .collect();
+    let def_pairs: Vec<(f64, f64)> = traj
+        .iter()
+        .map(|t| (t.pred_deformation, t.true_deformation))
+        .collect();
     let pooled = |pairs: &[(f64, f64)]| {
         let (p, t): (Vec<f64>, Vec<f64>) = pairs.iter().copied().unzip();
-        Counted { value: kendall_tau_b(&p, &t), n: pairs.len() }
+        Counted {
+            value: kendall_tau_b(&p, &t),
+            n: pairs.len(),
+        }
     };
     let (planner_stress, planner_deformation) = planner(scores, opts);
     Summary {
@@ -256,11 +300,29 @@ mod tests {
         let mut v = Vec::new();
         // object a, E 1e5, substep 1: 4 grasps, stress ranked perfectly, deformation reversed
         for g in 0..4u32 {
-            v.push(s("a", g, 1e5, 1, 1000.0 + g as f64, 900.0 + 10.0 * g as f64, 1.0 - g as f64 * 0.1, g as f64));
+            v.push(s(
+                "a",
+                g,
+                1e5,
+                1,
+                1000.0 + g as f64,
+                900.0 + 10.0 * g as f64,
+                1.0 - g as f64 * 0.1,
+                g as f64,
+            ));
         }
         // substep 2: 3 grasps, stress one swap (τ = 1/3), deformation perfect
         for (g, ps) in [(0u32, 1.0), (1, 3.0), (2, 2.0)] {
-            v.push(s("a", g, 1e5, 2, ps * 1000.0, (g + 1) as f64 * 1000.0, g as f64, g as f64));
+            v.push(s(
+                "a",
+                g,
+                1e5,
+                2,
+                ps * 1000.0,
+                (g + 1) as f64 * 1000.0,
+                g as f64,
+                g as f64,
+            ));
         }
         // object b: only 2 grasps → skipped
         for g in 0..2u32 {
@@ -275,7 +337,11 @@ mod tests {
         assert_eq!(sum.samples, 12);
         assert_eq!((sum.groups, sum.groups_ranked), (4, 3));
         assert_eq!(sum.tau_stress.n, 2);
-        assert!((sum.tau_stress.value - (1.0 + 1.0 / 3.0) / 2.0).abs() < 1e-12, "{:?}", sum.tau_stress);
+        assert!(
+            (sum.tau_stress.value - (1.0 + 1.0 / 3.0) / 2.0).abs() < 1e-12,
+            "{:?}",
+            sum.tau_stress
+        );
         assert_eq!(sum.tau_deformation.n, 3);
         assert!((sum.tau_deformation.value - (-1.0 + 1.0 + 1.0) / 3.0).abs() < 1e-12);
         let (mae, _) = (sum.mae_stress_kpa, ());
@@ -288,8 +354,26 @@ mod tests {
         // three trajectories of object a; trajectory 2 never exceeds 500 Pa → out of the stress τ
         for sub in 1..=3u16 {
             let f = sub as f64;
-            v.push(s("a", 0, 1e5, sub, 1000.0 * f, 1000.0 * f, 0.1 * f, 0.1 * f));
-            v.push(s("a", 1, 1e5, sub, 3000.0 * f, 2000.0 * f, 0.3 * f, 0.2 * f));
+            v.push(s(
+                "a",
+                0,
+                1e5,
+                sub,
+                1000.0 * f,
+                1000.0 * f,
+                0.1 * f,
+                0.1 * f,
+            ));
+            v.push(s(
+                "a",
+                1,
+                1e5,
+                sub,
+                3000.0 * f,
+                2000.0 * f,
+                0.3 * f,
+                0.2 * f,
+            ));
             v.push(s("a", 2, 1e5, sub, 100.0, 100.0, 0.01, 0.3 * f));
         }
         let refs: Vec<&SampleScore> = v.iter().collect();
@@ -310,7 +394,16 @@ mod tests {
         let mut v = Vec::new();
         for g in 0..10u32 {
             // at substep 1 the prediction is reversed, at substep 5 (the last) it is right
-            v.push(s("a", g, 1e5, 1, -(g as f64), g as f64, -(g as f64), g as f64));
+            v.push(s(
+                "a",
+                g,
+                1e5,
+                1,
+                -(g as f64),
+                g as f64,
+                -(g as f64),
+                g as f64,
+            ));
             v.push(s("a", g, 1e5, 5, g as f64, g as f64, g as f64, g as f64));
         }
         let refs: Vec<&SampleScore> = v.iter().collect();

@@ -16,14 +16,27 @@ use nalgebra::{Rotation3, Vector3};
 use rayon::prelude::*;
 
 fn env_list(name: &str, default: &str) -> Vec<String> {
-    std::env::var(name).unwrap_or_else(|_| default.into()).split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect()
+    std::env::var(name)
+        .unwrap_or_else(|_| default.into())
+        .split(',')
+        .map(|s| s.trim().to_string())
+        .filter(|s| !s.is_empty())
+        .collect()
 }
 
 fn shape(family: &str) -> Shape {
     match family {
-        "cuboid" => Shape::Cuboid { size: [0.05, 0.04, 0.06] },
-        "ellipsoid" => Shape::Ellipsoid { radii: [0.025, 0.02, 0.03] },
-        "cylinder" => Shape::Cylinder { radius: 0.02, height: 0.07, fillet: 0.0 },
+        "cuboid" => Shape::Cuboid {
+            size: [0.05, 0.04, 0.06],
+        },
+        "ellipsoid" => Shape::Ellipsoid {
+            radii: [0.025, 0.02, 0.03],
+        },
+        "cylinder" => Shape::Cylinder {
+            radius: 0.02,
+            height: 0.07,
+            fillet: 0.0,
+        },
         other => panic!("unknown family {other}"),
     }
 }
@@ -34,24 +47,50 @@ fn poses(n: usize) -> Vec<Pose> {
     (0..n)
         .map(|k| {
             let r = Rotation3::from_axis_angle(&Vector3::z_axis(), 0.35 * k as f64);
-            Pose { rotation: r.into_inner(), translation: r * Vector3::new(0.0, 0.0, -0.085) }
+            Pose {
+                rotation: r.into_inner(),
+                translation: r * Vector3::new(0.0, 0.0, -0.085),
+            }
         })
         .collect()
 }
 
 fn main() {
     faer::set_global_parallelism(faer::Par::Seq);
-    let sizes: Vec<usize> = env_list("FEMSIM_BENCH_SIZES", "1000,3000").iter().map(|s| s.parse().unwrap()).collect();
+    let sizes: Vec<usize> = env_list("FEMSIM_BENCH_SIZES", "1000,3000")
+        .iter()
+        .map(|s| s.parse().unwrap())
+        .collect();
     let families = env_list("FEMSIM_BENCH_FAMILIES", "cuboid,ellipsoid");
-    let substeps: usize = std::env::var("FEMSIM_BENCH_SUBSTEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(50);
-    let ngrasps: usize = std::env::var("FEMSIM_BENCH_GRASPS").ok().and_then(|s| s.parse().ok()).unwrap_or(1);
-    let single = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
-    println!("femsim benchmark: one thread, Franka pads, friction 0.7, 15 N, {substeps} substeps, {ngrasps} pose(s) per row");
-    println!("{:<10} {:>6} {:>6} {:>8} {:>12} {:>14} {:>10}  status", "family", "verts", "tets", "E (Pa)", "s/grasp", "Newton/substep", "max/subst");
+    let substeps: usize = std::env::var("FEMSIM_BENCH_SUBSTEPS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(50);
+    let ngrasps: usize = std::env::var("FEMSIM_BENCH_GRASPS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1);
+    let single = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    println!(
+        "femsim benchmark: one thread, Franka pads, friction 0.7, 15 N, {substeps} substeps, {ngrasps} pose(s) per row"
+    );
+    println!(
+        "{:<10} {:>6} {:>6} {:>8} {:>12} {:>14} {:>10}  status",
+        "family", "verts", "tets", "E (Pa)", "s/grasp", "Newton/substep", "max/subst"
+    );
     let mut first_mesh = None;
     for family in &families {
         for &n in &sizes {
-            let obj = match mesh_shape(&shape(family), &MeshOptions { target_vertices: n, edge_length: None }) {
+            let obj = match mesh_shape(
+                &shape(family),
+                &MeshOptions {
+                    target_vertices: n,
+                    edge_length: None,
+                },
+            ) {
                 Ok(o) => o,
                 Err(e) => {
                     println!("{family:<10} {n:>6}  meshing failed: {e}");
@@ -84,7 +123,11 @@ fn main() {
                     statuses.join(",")
                 );
             }
-            println!("{:<10} {:>6}  (pattern + symbolic Cholesky once per mesh: {setup:.3} s)", "", mesh.n_vertices());
+            println!(
+                "{:<10} {:>6}  (pattern + symbolic Cholesky once per mesh: {setup:.3} s)",
+                "",
+                mesh.n_vertices()
+            );
             if first_mesh.is_none() {
                 first_mesh = Some((family.clone(), mesh, system));
             }
@@ -97,11 +140,16 @@ fn main() {
         params.substeps = substeps;
         let batch = poses(2 * threads);
         let time = |nt: usize| {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(nt).build().unwrap();
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(nt)
+                .build()
+                .unwrap();
             let t = Instant::now();
-            pool.install(|| batch.par_iter().for_each(|p| {
-                let _ = simulate_grasp(&mesh, &system, p, &params);
-            }));
+            pool.install(|| {
+                batch.par_iter().for_each(|p| {
+                    let _ = simulate_grasp(&mesh, &system, p, &params);
+                })
+            });
             t.elapsed().as_secs_f64()
         };
         let (t1, tn) = (time(1), time(threads));

@@ -16,7 +16,10 @@ use crate::mesh::FemMesh;
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum PadShape {
     /// Infinite flat plate through `point` with unit outward normal `normal`.
-    Plane { point: Point3<f64>, normal: Vector3<f64> },
+    Plane {
+        point: Point3<f64>,
+        normal: Vector3<f64>,
+    },
     /// Filleted box (Franka pad).
     Rounded(RoundedBox),
 }
@@ -43,7 +46,11 @@ impl PadShape {
     /// Signed distance of `p` with gradient and Hessian.
     pub fn sdf(&self, p: &Point3<f64>) -> Gap {
         match self {
-            PadShape::Plane { point, normal } => Gap { d: normal.dot(&(p - point)), n: *normal, hess: None },
+            PadShape::Plane { point, normal } => Gap {
+                d: normal.dot(&(p - point)),
+                n: *normal,
+                hess: None,
+            },
             PadShape::Rounded(b) => {
                 let q = b.axes.transpose() * (p - b.center);
                 let o = Vector3::from_fn(|k, _| {
@@ -55,12 +62,18 @@ impl PadShape {
                     let nl = o / rho;
                     let outside = (0..3).filter(|&k| o[k] != 0.0).count();
                     let hess = if outside >= 2 {
-                        let dmat = Matrix3::from_diagonal(&Vector3::from_fn(|k, _| if o[k] != 0.0 { 1.0 } else { 0.0 }));
+                        let dmat = Matrix3::from_diagonal(&Vector3::from_fn(|k, _| {
+                            if o[k] != 0.0 { 1.0 } else { 0.0 }
+                        }));
                         Some(b.axes * ((dmat - nl * nl.transpose()) / rho) * b.axes.transpose())
                     } else {
                         None
                     };
-                    Gap { d: rho - b.radius, n: b.axes * nl, hess }
+                    Gap {
+                        d: rho - b.radius,
+                        n: b.axes * nl,
+                        hess,
+                    }
                 } else {
                     let (d, n) = b.sdf(p);
                     Gap { d, n, hess: None }
@@ -95,7 +108,11 @@ pub fn barrier(d: f64, dhat: f64) -> (f64, f64, f64) {
     }
     let l = (d / dhat).ln();
     let r = dhat / d;
-    (-(d - dhat).powi(2) * l, (dhat - d) * (2.0 * l - r + 1.0), (r + 2.0) * r - 2.0 * l - 3.0)
+    (
+        -(d - dhat).powi(2) * l,
+        (dhat - d) * (2.0 * l - r + 1.0),
+        (r + 2.0) * r - 2.0 * l - 3.0,
+    )
 }
 
 /// Contact parameters.
@@ -223,7 +240,9 @@ impl Barrier<'_> {
 impl Energy for Barrier<'_> {
     fn value(&self, x: &[f64]) -> f64 {
         let mut e = 0.0;
-        self.for_active(x, |k, f, g| e += self.kappa * self.weights[f][k] * barrier(g.d, self.dhat).0 / self.dhat);
+        self.for_active(x, |k, f, g| {
+            e += self.kappa * self.weights[f][k] * barrier(g.d, self.dhat).0 / self.dhat
+        });
         e
     }
 
@@ -252,14 +271,20 @@ impl Energy for Barrier<'_> {
                 let mut full = Matrix4::zeros();
                 full.fixed_view_mut::<3, 3>(0, 0).copy_from(&hp);
                 full.fixed_view_mut::<3, 1>(0, 3).copy_from(&(-hd));
-                full.fixed_view_mut::<1, 3>(3, 0).copy_from(&(-hd).transpose());
+                full.fixed_view_mut::<1, 3>(3, 0)
+                    .copy_from(&(-hd).transpose());
                 full[(3, 3)] = dir.dot(&hd);
                 h += full * (w * b1);
                 if project {
                     h = project_psd4(&h);
                 }
             }
-            sink.add_vertex_s(i, &h.fixed_view::<3, 3>(0, 0).into_owned(), &h.fixed_view::<3, 1>(0, 3).into_owned(), h[(3, 3)]);
+            sink.add_vertex_s(
+                i,
+                &h.fixed_view::<3, 3>(0, 0).into_owned(),
+                &h.fixed_view::<3, 1>(0, 3).into_owned(),
+                h[(3, 3)],
+            );
         });
     }
 }
@@ -279,7 +304,13 @@ pub struct FrictionContact {
 
 /// An orthonormal tangent basis of the plane ⊥ `n`.
 pub fn tangent_basis(n: &Vector3<f64>) -> Matrix3x2<f64> {
-    let helper = if n.x.abs() < 0.6 { Vector3::x() } else if n.y.abs() < 0.6 { Vector3::y() } else { Vector3::z() };
+    let helper = if n.x.abs() < 0.6 {
+        Vector3::x()
+    } else if n.y.abs() < 0.6 {
+        Vector3::y()
+    } else {
+        Vector3::z()
+    };
     let t1 = n.cross(&helper).normalize();
     let t2 = n.cross(&t1);
     Matrix3x2::from_columns(&[t1, t2])
@@ -289,7 +320,11 @@ pub fn tangent_basis(n: &Vector3<f64>) -> Matrix3x2<f64> {
 #[inline]
 fn mollifier(y: f64, eps: f64) -> (f64, f64, f64) {
     if y < eps {
-        (-y * y * y / (3.0 * eps * eps) + y * y / eps + eps / 3.0, 2.0 / eps - y / (eps * eps), -1.0 / (y.max(1e-300) * eps * eps))
+        (
+            -y * y * y / (3.0 * eps * eps) + y * y / eps + eps / 3.0,
+            2.0 / eps - y / (eps * eps),
+            -1.0 / (y.max(1e-300) * eps * eps),
+        )
     } else {
         (y, 1.0 / y, -1.0 / (y * y * y))
     }
@@ -317,7 +352,10 @@ impl Friction<'_> {
 
 impl Energy for Friction<'_> {
     fn value(&self, x: &[f64]) -> f64 {
-        self.contacts.iter().map(|c| self.mu * c.lambda * mollifier(self.slip(x, c).0.norm(), self.eps_u).0).sum()
+        self.contacts
+            .iter()
+            .map(|c| self.mu * c.lambda * mollifier(self.slip(x, c).0.norm(), self.eps_u).0)
+            .sum()
     }
 
     fn gradient(&self, x: &[f64], g: &mut [f64]) {
@@ -339,7 +377,11 @@ impl Energy for Friction<'_> {
             let y = ub.norm();
             let (_, f1y, cy) = mollifier(y, self.eps_u);
             // PSD for λ ≥ 0 (eigenvalues f1/y and f1/y + c y² ≥ 0), no projection needed.
-            let inner = if y > 0.0 { nalgebra::Matrix2::identity() * f1y + ub * ub.transpose() * cy } else { nalgebra::Matrix2::identity() * f1y };
+            let inner = if y > 0.0 {
+                nalgebra::Matrix2::identity() * f1y + ub * ub.transpose() * cy
+            } else {
+                nalgebra::Matrix2::identity() * f1y
+            };
             let hxx = c.tangent * inner * c.tangent.transpose() * (self.mu * c.lambda);
             let hxs = -(hxx * dir);
             sink.add_vertex_s(c.vertex, &hxx, &hxs, dir.dot(&(hxx * dir)));
@@ -384,7 +426,9 @@ pub struct Work<'a> {
 impl Energy for Work<'_> {
     fn value(&self, x: &[f64]) -> f64 {
         let n = x.len() - 1;
-        let ext: f64 = self.external.map_or(0.0, |f| f.iter().zip(x).map(|(a, b)| a * b).sum());
+        let ext: f64 = self
+            .external
+            .map_or(0.0, |f| f.iter().zip(x).map(|(a, b)| a * b).sum());
         -self.force * x[n] - ext
     }
     fn gradient(&self, x: &[f64], g: &mut [f64]) {

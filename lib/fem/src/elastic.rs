@@ -35,7 +35,8 @@ pub fn element_hessian(a: &Matrix9, c: &[Vector3<f64>; 4], vol: f64) -> Matrix12
     for b in 0..4 {
         for k in 0..3 {
             for r in 0..9 {
-                ag[(r, 3 * b + k)] = a[(r, k)] * c[b][0] + a[(r, k + 3)] * c[b][1] + a[(r, k + 6)] * c[b][2];
+                ag[(r, 3 * b + k)] =
+                    a[(r, k)] * c[b][0] + a[(r, k + 3)] * c[b][1] + a[(r, k + 6)] * c[b][2];
             }
         }
     }
@@ -43,7 +44,10 @@ pub fn element_hessian(a: &Matrix9, c: &[Vector3<f64>; 4], vol: f64) -> Matrix12
     for col in 0..12 {
         for a_ in 0..4 {
             for i in 0..3 {
-                h[(3 * a_ + i, col)] = vol * (c[a_][0] * ag[(i, col)] + c[a_][1] * ag[(i + 3, col)] + c[a_][2] * ag[(i + 6, col)]);
+                h[(3 * a_ + i, col)] = vol
+                    * (c[a_][0] * ag[(i, col)]
+                        + c[a_][1] * ag[(i + 3, col)]
+                        + c[a_][2] * ag[(i + 6, col)]);
             }
         }
     }
@@ -57,7 +61,11 @@ impl Elastic<'_> {
 
     /// Per-element energies (J), in element order.
     pub fn element_values(&self, u: &[f64]) -> Vec<f64> {
-        (0..self.mesh.tets.len()).into_par_iter().with_min_len(CHUNK).map(|e| self.element_value(u, e)).collect()
+        (0..self.mesh.tets.len())
+            .into_par_iter()
+            .with_min_len(CHUNK)
+            .map(|e| self.element_value(u, e))
+            .collect()
     }
 
     /// Per-element 12×12 Hessians (projected or not), in element order.
@@ -88,8 +96,13 @@ impl Energy for Elastic<'_> {
             .with_min_len(CHUNK)
             .map(|e| {
                 let f = self.mesh.deformation_gradient(x, e);
-                let pb = self.material.pk1(&f) * self.mesh.dm_inv[e].transpose() * self.mesh.volume[e];
-                let (g1, g2, g3) = (pb.column(0).into_owned(), pb.column(1).into_owned(), pb.column(2).into_owned());
+                let pb =
+                    self.material.pk1(&f) * self.mesh.dm_inv[e].transpose() * self.mesh.volume[e];
+                let (g1, g2, g3) = (
+                    pb.column(0).into_owned(),
+                    pb.column(1).into_owned(),
+                    pb.column(2).into_owned(),
+                );
                 [-(g1 + g2 + g3), g1, g2, g3]
             })
             .collect();

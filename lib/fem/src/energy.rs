@@ -101,5 +101,9 @@ pub fn finite_difference_check(energy: &dyn Energy, x: &[f64], h: f64) -> FdRepo
     }
     let g = DVector::from_vec(g);
     let gn = g.norm().max(1e-300);
-    FdReport { gradient: (&g - &g_fd).norm() / gn, hessian: (&hess - &h_fd).norm() / hess.norm().max(1e-300), gradient_norm: g.norm() }
+    FdReport {
+        gradient: (&g - &g_fd).norm() / gn,
+        hessian: (&hess - &h_fd).norm() / hess.norm().max(1e-300),
+        gradient_norm: g.norm(),
+    }
 }

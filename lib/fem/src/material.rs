@@ -26,7 +26,10 @@ impl Snh {
     pub fn from_youngs(e: f64, nu: f64) -> Self {
         let mu_l = e / (2.0 * (1.0 + nu));
         let lambda_l = e * nu / ((1.0 + nu) * (1.0 - 2.0 * nu));
-        Snh { mu: mu_l, lambda: lambda_l + mu_l }
+        Snh {
+            mu: mu_l,
+            lambda: lambda_l + mu_l,
+        }
     }
 
     /// Energy density Ψ(F) (J/m³).
@@ -49,10 +52,20 @@ impl Snh {
         let g = vec9(&cofactor(f));
         let mut h = Matrix9::identity() * self.mu + g * g.transpose() * self.lambda;
         let c = self.lambda * (j - 1.0) - self.mu;
-        let cols = [f.column(0).into_owned(), f.column(1).into_owned(), f.column(2).into_owned()];
+        let cols = [
+            f.column(0).into_owned(),
+            f.column(1).into_owned(),
+            f.column(2).into_owned(),
+        ];
         // H_J blocks (k, l) = ∂cof_k/∂f_l: cof_0 = f1×f2, cof_1 = f2×f0, cof_2 = f0×f1.
-        let blocks: [(usize, usize, usize, f64); 6] =
-            [(0, 1, 2, -1.0), (0, 2, 1, 1.0), (1, 0, 2, 1.0), (1, 2, 0, -1.0), (2, 0, 1, -1.0), (2, 1, 0, 1.0)];
+        let blocks: [(usize, usize, usize, f64); 6] = [
+            (0, 1, 2, -1.0),
+            (0, 2, 1, 1.0),
+            (1, 0, 2, 1.0),
+            (1, 2, 0, -1.0),
+            (2, 0, 1, -1.0),
+            (2, 1, 0, 1.0),
+        ];
         for (k, l, m, sign) in blocks {
             let x = skew(&cols[m]) * (sign * c);
             for a in 0..3 {
@@ -67,7 +80,8 @@ impl Snh {
     /// Cauchy stress σ = P Fᵀ / J = (μ/J) F Fᵀ + (λ'(J−1) − μ) I (Pa).
     pub fn cauchy(&self, f: &Matrix3<f64>) -> Matrix3<f64> {
         let j = f.determinant();
-        f * f.transpose() * (self.mu / j) + Matrix3::identity() * (self.lambda * (j - 1.0) - self.mu)
+        f * f.transpose() * (self.mu / j)
+            + Matrix3::identity() * (self.lambda * (j - 1.0) - self.mu)
     }
 }
 
@@ -91,7 +105,9 @@ pub fn vec9(m: &Matrix3<f64>) -> Vector9 {
 pub fn von_mises(s: &Matrix3<f64>) -> f64 {
     let (a, b, c) = (s[(0, 0)], s[(1, 1)], s[(2, 2)]);
     let sh = s[(0, 1)] * s[(0, 1)] + s[(1, 2)] * s[(1, 2)] + s[(2, 0)] * s[(2, 0)];
-    (0.5 * ((a - b).powi(2) + (b - c).powi(2) + (c - a).powi(2)) + 3.0 * sh).max(0.0).sqrt()
+    (0.5 * ((a - b).powi(2) + (b - c).powi(2) + (c - a).powi(2)) + 3.0 * sh)
+        .max(0.0)
+        .sqrt()
 }
 
 macro_rules! psd_projection {
@@ -125,7 +141,10 @@ mod tests {
     #[test]
     fn pk1_and_dpdf_match_finite_differences() {
         let m = Snh::from_youngs(1e5, 0.3);
-        for f in [sample_f(), Matrix3::new(0.5, 0.3, 0.0, -0.2, -0.4, 0.1, 0.0, 0.2, 0.7)] {
+        for f in [
+            sample_f(),
+            Matrix3::new(0.5, 0.3, 0.0, -0.2, -0.4, 0.1, 0.0, 0.2, 0.7),
+        ] {
             let p = m.pk1(&f);
             let h = m.dpdf(&f);
             let eps = 1e-6;
@@ -135,7 +154,10 @@ mod tests {
                 fp.as_mut_slice()[k] += eps;
                 fm.as_mut_slice()[k] -= eps;
                 let dpsi = (m.psi(&fp) - m.psi(&fm)) / (2.0 * eps);
-                assert!((dpsi - p.as_slice()[k]).abs() <= 1e-6 * p.norm().max(m.mu), "P[{k}]");
+                assert!(
+                    (dpsi - p.as_slice()[k]).abs() <= 1e-6 * p.norm().max(m.mu),
+                    "P[{k}]"
+                );
                 let dp = (vec9(&m.pk1(&fp)) - vec9(&m.pk1(&fm))) / (2.0 * eps);
                 assert!((dp - h.column(k)).norm() <= 1e-6 * h.norm(), "H col {k}");
             }
@@ -164,7 +186,12 @@ mod tests {
         let f = Matrix3::new(0.3, 0.1, 0.0, 0.0, -0.2, 0.1, 0.1, 0.0, 0.4);
         let h = m.dpdf(&f);
         let p = project_psd9(&h);
-        assert!(SymmetricEigen::new(p).eigenvalues.iter().all(|&l| l > -1e-9 * h.norm()));
+        assert!(
+            SymmetricEigen::new(p)
+                .eigenvalues
+                .iter()
+                .all(|&l| l > -1e-9 * h.norm())
+        );
         let spd = m.dpdf(&Matrix3::identity());
         assert_eq!(project_psd9(&spd), spd);
     }

@@ -54,7 +54,11 @@ impl FemMesh {
         if obj.tets.is_empty() {
             return Err(MeshError::Empty);
         }
-        let rest: Vec<Point3<f64>> = obj.vertices.iter().map(|v| Point3::new(v[0], v[1], v[2])).collect();
+        let rest: Vec<Point3<f64>> = obj
+            .vertices
+            .iter()
+            .map(|v| Point3::new(v[0], v[1], v[2]))
+            .collect();
         let mut tets = Vec::with_capacity(obj.tets.len());
         let mut dm_inv = Vec::with_capacity(obj.tets.len());
         let mut volume = Vec::with_capacity(obj.tets.len());
@@ -62,15 +66,30 @@ impl FemMesh {
         for (t, tet) in obj.tets.iter().enumerate() {
             for &v in tet {
                 if v as usize >= n {
-                    return Err(MeshError::BadIndex { tet: t, vertex: v, n });
+                    return Err(MeshError::BadIndex {
+                        tet: t,
+                        vertex: v,
+                        n,
+                    });
                 }
             }
             let v = tet.map(|v| v as usize);
-            let dm = Matrix3::from_columns(&[rest[v[1]] - rest[v[0]], rest[v[2]] - rest[v[0]], rest[v[3]] - rest[v[0]]]);
+            let dm = Matrix3::from_columns(&[
+                rest[v[1]] - rest[v[0]],
+                rest[v[2]] - rest[v[0]],
+                rest[v[3]] - rest[v[0]],
+            ]);
             let vol = dm.determinant() / 6.0;
-            let scale = dm.column(0).norm().max(dm.column(1).norm()).max(dm.column(2).norm());
+            let scale = dm
+                .column(0)
+                .norm()
+                .max(dm.column(1).norm())
+                .max(dm.column(2).norm());
             if !(vol > 1e-14 * scale.powi(3)) {
-                return Err(MeshError::Inverted { tet: t, volume: vol });
+                return Err(MeshError::Inverted {
+                    tet: t,
+                    volume: vol,
+                });
             }
             for a in 0..4 {
                 for b in a + 1..4 {
@@ -89,7 +108,11 @@ impl FemMesh {
         for (k, f) in obj.surface_faces.iter().enumerate() {
             for &v in f {
                 if v as usize >= n {
-                    return Err(MeshError::BadFace { face: k, vertex: v, n });
+                    return Err(MeshError::BadFace {
+                        face: k,
+                        vertex: v,
+                        n,
+                    });
                 }
             }
             let p = f.map(|v| rest[v as usize]);
@@ -105,7 +128,11 @@ impl FemMesh {
         for (k, &i) in surface.iter().enumerate() {
             surface_index[i] = k as u32;
         }
-        let faces = obj.surface_faces.iter().map(|f| f.map(|v| v as usize)).collect();
+        let faces = obj
+            .surface_faces
+            .iter()
+            .map(|f| f.map(|v| v as usize))
+            .collect();
         let components = count_components(n, &tets);
         if components != 1 {
             return Err(MeshError::Disconnected { components });
@@ -145,7 +172,11 @@ impl FemMesh {
     pub fn deformation_gradient(&self, u: &[f64], e: usize) -> Matrix3<f64> {
         let v = self.tets[e];
         let x0 = self.position(u, v[0]);
-        let ds = Matrix3::from_columns(&[self.position(u, v[1]) - x0, self.position(u, v[2]) - x0, self.position(u, v[3]) - x0]);
+        let ds = Matrix3::from_columns(&[
+            self.position(u, v[1]) - x0,
+            self.position(u, v[2]) - x0,
+            self.position(u, v[3]) - x0,
+        ]);
         ds * self.dm_inv[e]
     }
 
@@ -193,7 +224,9 @@ fn count_components(n: usize, tets: &[[usize; 4]]) -> usize {
             }
         }
     }
-    (0..n).filter(|&i| used[i] && find(&mut parent, i) == i).count()
+    (0..n)
+        .filter(|&i| used[i] && find(&mut parent, i) == i)
+        .count()
 }
 
 /// Boundary triangles of a tet mesh (faces used by exactly one tet), oriented outward.
@@ -201,10 +234,18 @@ pub fn boundary_faces(vertices: &[[f64; 3]], tets: &[[u32; 4]]) -> Vec<[u32; 3]>
     use std::collections::HashMap;
     let mut count: HashMap<[u32; 3], ([u32; 3], u32)> = HashMap::new();
     for t in tets {
-        for (f, opp) in [([t[1], t[2], t[3]], t[0]), ([t[0], t[2], t[3]], t[1]), ([t[0], t[1], t[3]], t[2]), ([t[0], t[1], t[2]], t[3])] {
+        for (f, opp) in [
+            ([t[1], t[2], t[3]], t[0]),
+            ([t[0], t[2], t[3]], t[1]),
+            ([t[0], t[1], t[3]], t[2]),
+            ([t[0], t[1], t[2]], t[3]),
+        ] {
             let mut key = f;
             key.sort_unstable();
-            count.entry(key).and_modify(|e| e.1 = u32::MAX).or_insert((f, opp));
+            count
+                .entry(key)
+                .and_modify(|e| e.1 = u32::MAX)
+                .or_insert((f, opp));
         }
     }
     let p = |i: u32| Vector3::from(vertices[i as usize]);
@@ -213,7 +254,11 @@ pub fn boundary_faces(vertices: &[[f64; 3]], tets: &[[u32; 4]]) -> Vec<[u32; 3]>
         .filter(|(_, opp)| *opp != u32::MAX)
         .map(|(f, opp)| {
             let n = (p(f[1]) - p(f[0])).cross(&(p(f[2]) - p(f[0])));
-            if n.dot(&(p(opp) - p(f[0]))) > 0.0 { [f[0], f[2], f[1]] } else { f }
+            if n.dot(&(p(opp) - p(f[0]))) > 0.0 {
+                [f[0], f[2], f[1]]
+            } else {
+                f
+            }
         })
         .collect();
     out.sort_unstable();
@@ -222,11 +267,19 @@ pub fn boundary_faces(vertices: &[[f64; 3]], tets: &[[u32; 4]]) -> Vec<[u32; 3]>
 
 /// An `objects` row from vertices and tets (tets re-oriented to positive volume, boundary
 /// extracted).
-pub fn object_from_tets(id: &str, category: &str, vertices: Vec<[f64; 3]>, mut tets: Vec<[u32; 4]>) -> ObjectRow {
+pub fn object_from_tets(
+    id: &str,
+    category: &str,
+    vertices: Vec<[f64; 3]>,
+    mut tets: Vec<[u32; 4]>,
+) -> ObjectRow {
     let p = |i: u32| Vector3::from(vertices[i as usize]);
     let mut volume = 0.0;
     for t in tets.iter_mut() {
-        let v = (p(t[1]) - p(t[0])).cross(&(p(t[2]) - p(t[0]))).dot(&(p(t[3]) - p(t[0]))) / 6.0;
+        let v = (p(t[1]) - p(t[0]))
+            .cross(&(p(t[2]) - p(t[0])))
+            .dot(&(p(t[3]) - p(t[0])))
+            / 6.0;
         if v < 0.0 {
             t.swap(2, 3);
         }
@@ -295,7 +348,12 @@ pub fn box_mesh(l: [f64; 3], n: [usize; 3]) -> ObjectRow {
             }
         }
     }
-    let mut obj = object_from_tets(&format!("box-{}x{}x{}", n[0], n[1], n[2]), "cuboid", v, grid_tets(n[0], n[1], n[2]));
+    let mut obj = object_from_tets(
+        &format!("box-{}x{}x{}", n[0], n[1], n[2]),
+        "cuboid",
+        v,
+        grid_tets(n[0], n[1], n[2]),
+    );
     obj.params = format!("{{\"size\":[{},{},{}]}}", l[0], l[1], l[2]);
     obj
 }
@@ -345,7 +403,11 @@ mod tests {
         assert_eq!(m.surface.len(), 5 * 4 * 3 - 3 * 2);
         // outward faces: divergence theorem gives the volume
         let p = |i: u32| Vector3::from(obj.vertices[i as usize]);
-        let vol: f64 = obj.surface_faces.iter().map(|f| p(f[0]).dot(&p(f[1]).cross(&p(f[2]))) / 6.0).sum();
+        let vol: f64 = obj
+            .surface_faces
+            .iter()
+            .map(|f| p(f[0]).dot(&p(f[1]).cross(&p(f[2]))) / 6.0)
+            .sum();
         assert!((vol - m.total_volume()).abs() < 1e-15);
     }
 
@@ -364,13 +426,23 @@ mod tests {
     fn rejects_bad_meshes() {
         let mut obj = box_mesh([0.01; 3], [2, 2, 2]);
         obj.tets[0].swap(0, 1);
-        assert!(matches!(FemMesh::new(&obj), Err(MeshError::Inverted { tet: 0, .. })));
+        assert!(matches!(
+            FemMesh::new(&obj),
+            Err(MeshError::Inverted { tet: 0, .. })
+        ));
         let mut two = box_mesh([0.01; 3], [2, 2, 2]);
         let n = two.vertices.len() as u32;
-        let extra: Vec<[f64; 3]> = two.vertices.iter().map(|v| [v[0] + 1.0, v[1], v[2]]).collect();
+        let extra: Vec<[f64; 3]> = two
+            .vertices
+            .iter()
+            .map(|v| [v[0] + 1.0, v[1], v[2]])
+            .collect();
         two.vertices.extend(extra);
         let more: Vec<[u32; 4]> = two.tets.iter().map(|t| t.map(|v| v + n)).collect();
         two.tets.extend(more);
-        assert!(matches!(FemMesh::new(&two), Err(MeshError::Disconnected { components: 2 })));
+        assert!(matches!(
+            FemMesh::new(&two),
+            Err(MeshError::Disconnected { components: 2 })
+        ));
     }
 }

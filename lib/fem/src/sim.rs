@@ -62,7 +62,10 @@ impl Status {
 
     /// Whether the ramp stops at this flag.
     pub fn is_terminal(&self) -> bool {
-        !matches!(self, Status::Ok | Status::Inverted | Status::ExtremeCompression)
+        !matches!(
+            self,
+            Status::Ok | Status::Inverted | Status::ExtremeCompression
+        )
     }
 }
 
@@ -90,11 +93,22 @@ pub struct SimParams {
 
 impl SimParams {
     pub fn new(youngs: f64) -> Self {
-        SimParams { youngs, poisson: 0.3, friction: 0.7, max_force: 15.0, substeps: 50, gripper: Gripper::Franka, kappa: None, dhat: None, eps_u: 1e-6 }
+        SimParams {
+            youngs,
+            poisson: 0.3,
+            friction: 0.7,
+            max_force: 15.0,
+            substeps: 50,
+            gripper: Gripper::Franka,
+            kappa: None,
+            dhat: None,
+            eps_u: 1e-6,
+        }
     }
 
     pub fn dhat_for(&self, mesh: &FemMesh) -> f64 {
-        self.dhat.unwrap_or((1e-3 * mesh.bbox_diag).min(0.1 * mesh.h_surf))
+        self.dhat
+            .unwrap_or((1e-3 * mesh.bbox_diag).min(0.1 * mesh.h_surf))
     }
 }
 
@@ -129,19 +143,36 @@ pub fn open_pads(pose: &Pose, gripper: Gripper) -> Vec<Pad> {
                 Gripper::Franka => PadShape::Rounded(pad_box(pose, f, 0.0)),
                 Gripper::Plates => {
                     let face = pose.apply(&Point3::new(0.0, 0.0, 0.0)) - dir * PAD_INNER_OPEN;
-                    PadShape::Plane { point: face, normal: dir }
+                    PadShape::Plane {
+                        point: face,
+                        normal: dir,
+                    }
                 }
             };
-            Pad { shape, dir, q0: 0.0 }
+            Pad {
+                shape,
+                dir,
+                q0: 0.0,
+            }
         })
         .collect()
 }
 
 /// Closure of each pad at which its closest surface vertex sits at gap `target`
 /// (conservative advancement with the 1-Lipschitz pad SDF).
-pub fn first_contact(mesh: &FemMesh, pads: &mut [Pad], target: f64, gripper: Gripper) -> Result<(), Status> {
+pub fn first_contact(
+    mesh: &FemMesh,
+    pads: &mut [Pad],
+    target: f64,
+    gripper: Gripper,
+) -> Result<(), Status> {
     for pad in pads.iter_mut() {
-        let min_gap = |q: f64| mesh.surface.iter().map(|&i| pad.shape.sdf(&(mesh.rest[i] - pad.dir * q)).d).fold(f64::INFINITY, f64::min);
+        let min_gap = |q: f64| {
+            mesh.surface
+                .iter()
+                .map(|&i| pad.shape.sdf(&(mesh.rest[i] - pad.dir * q)).d)
+                .fold(f64::INFINITY, f64::min)
+        };
         let mut q = 0.0;
         match pad.shape {
             PadShape::Plane { .. } => q = min_gap(0.0) - target,
@@ -190,7 +221,15 @@ pub fn stress_field(mesh: &FemMesh, material: &Snh, u: &[f64]) -> (Vec<f64>, f64
             wsum[v] += w;
         }
     }
-    let vm = (0..n).map(|v| if wsum[v] > 0.0 { von_mises(&(acc[v] / wsum[v])) } else { 0.0 }).collect();
+    let vm = (0..n)
+        .map(|v| {
+            if wsum[v] > 0.0 {
+                von_mises(&(acc[v] / wsum[v]))
+            } else {
+                0.0
+            }
+        })
+        .collect();
     (vm, energy, jr)
 }
 
@@ -246,7 +285,11 @@ pub fn run_ramp(scene: &Scene, state: &mut State, loads: &[(f64, f64)]) -> Vec<S
             let monitor = |x: &[f64]| slipped(scene, x, kap, 10.0);
             let before = state.iterations;
             if let Err((e, _)) = scene.advance(state, prev, load, &monitor) {
-                status = if e == SolveError::Slip { Status::Slip } else { Status::SolverFailure };
+                status = if e == SolveError::Slip {
+                    Status::Slip
+                } else {
+                    Status::SolverFailure
+                };
             }
             // every iteration spent on this substep, failed attempts included
             iters = state.iterations - before;
@@ -256,7 +299,9 @@ pub fn run_ramp(scene: &Scene, state: &mut State, loads: &[(f64, f64)]) -> Vec<S
                 let share = load.0 / scene.pads.len() as f64;
                 if forces.iter().any(|&f| f <= 0.0 || f < 0.5 * share) {
                     status = Status::LostContact;
-                } else if scene.s_max.is_finite() && state.x[3 * n] >= scene.s_max - scene.contact.dhat {
+                } else if scene.s_max.is_finite()
+                    && state.x[3 * n] >= scene.s_max - scene.contact.dhat
+                {
                     status = Status::ForceNotReached;
                 } else if slipped(scene, &state.x, state.kappa, 1.0) {
                     status = Status::Slip;
@@ -281,11 +326,17 @@ pub fn run_ramp(scene: &Scene, state: &mut State, loads: &[(f64, f64)]) -> Vec<S
             }
         }
         let s = state.x[3 * n];
-        let forces = if scene.pads.is_empty() { vec![0.0, 0.0] } else { scene.barrier(state.kappa).pad_forces(&state.x) };
+        let forces = if scene.pads.is_empty() {
+            vec![0.0, 0.0]
+        } else {
+            scene.barrier(state.kappa).pad_forces(&state.x)
+        };
         out.push(StepOutput {
             substep: k + 1,
             force: load.0,
-            displacement: (0..n).map(|i| [u[3 * i], u[3 * i + 1], u[3 * i + 2]]).collect(),
+            displacement: (0..n)
+                .map(|i| [u[3 * i], u[3 * i + 1], u[3 * i + 2]])
+                .collect(),
             stress,
             finger_disp: [s, s],
             finger_force: [forces[0], *forces.get(1).unwrap_or(&0.0)],
@@ -317,7 +368,12 @@ pub fn failed_ramp(n: usize, params: &SimParams, status: Status) -> Vec<StepOutp
 }
 
 /// The scene of a grasp (pads placed at first contact), or why it cannot start.
-pub fn grasp_scene<'a>(mesh: &'a FemMesh, system: &'a LinearSystem, pose: &Pose, params: &SimParams) -> Result<Scene<'a>, Status> {
+pub fn grasp_scene<'a>(
+    mesh: &'a FemMesh,
+    system: &'a LinearSystem,
+    pose: &Pose,
+    params: &SimParams,
+) -> Result<Scene<'a>, Status> {
     let dhat = params.dhat_for(mesh);
     let mut pads = open_pads(pose, params.gripper);
     first_contact(mesh, &mut pads, 0.9 * dhat, params.gripper)?;
@@ -331,20 +387,35 @@ pub fn grasp_scene<'a>(mesh: &'a FemMesh, system: &'a LinearSystem, pose: &Pose,
         material: Snh::from_youngs(params.youngs, params.poisson),
         weights: pad_weights(mesh, &pads),
         pads,
-        contact: ContactParams { kappa: params.kappa.unwrap_or(params.youngs), dhat, mu: params.friction, eps_u: params.eps_u },
+        contact: ContactParams {
+            kappa: params.kappa.unwrap_or(params.youngs),
+            dhat,
+            mu: params.friction,
+            eps_u: params.eps_u,
+        },
         s_max,
         external: None,
-        settings: Settings { max_total_newton: 40 * params.substeps.max(1), ..Settings::new(params.max_force, mesh.h_mean) },
+        settings: Settings {
+            max_total_newton: 40 * params.substeps.max(1),
+            ..Settings::new(params.max_force, mesh.h_mean)
+        },
     })
 }
 
 /// The force ramp of one grasp: `substeps` rows.
-pub fn simulate_grasp(mesh: &FemMesh, system: &LinearSystem, pose: &Pose, params: &SimParams) -> Vec<StepOutput> {
+pub fn simulate_grasp(
+    mesh: &FemMesh,
+    system: &LinearSystem,
+    pose: &Pose,
+    params: &SimParams,
+) -> Vec<StepOutput> {
     match grasp_scene(mesh, system, pose, params) {
         Err(st) => failed_ramp(mesh.n_vertices(), params, st),
         Ok(scene) => {
             let mut state = State::new(mesh, scene.contact.kappa);
-            let loads: Vec<(f64, f64)> = (1..=params.substeps).map(|k| (params.max_force * k as f64 / params.substeps as f64, 0.0)).collect();
+            let loads: Vec<(f64, f64)> = (1..=params.substeps)
+                .map(|k| (params.max_force * k as f64 / params.substeps as f64, 0.0))
+                .collect();
             run_ramp(&scene, &mut state, &loads)
         }
     }

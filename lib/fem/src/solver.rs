@@ -5,7 +5,9 @@
 
 use nalgebra::Point3;
 
-use crate::contact::{Barrier, ClosureLimit, ContactParams, Friction, FrictionContact, Pad, Work, tangent_basis};
+use crate::contact::{
+    Barrier, ClosureLimit, ContactParams, Friction, FrictionContact, Pad, Work, tangent_basis,
+};
 use crate::elastic::Elastic;
 use crate::energy::Energy;
 use crate::material::Snh;
@@ -36,7 +38,15 @@ pub struct Settings {
 
 impl Settings {
     pub fn new(max_force: f64, h_mean: f64) -> Self {
-        Settings { tol_force: 1e-6 * max_force.max(1e-3), tol_disp: 1e-6 * h_mean, max_newton: 100, max_lag_passes: 3, lag_tol: 1e-2, max_bisections: 5, max_total_newton: 2000 }
+        Settings {
+            tol_force: 1e-6 * max_force.max(1e-3),
+            tol_disp: 1e-6 * h_mean,
+            max_newton: 100,
+            max_lag_passes: 3,
+            lag_tol: 1e-2,
+            max_bisections: 5,
+            max_total_newton: 2000,
+        }
     }
 }
 
@@ -87,7 +97,14 @@ pub struct State {
 
 impl State {
     pub fn new(mesh: &FemMesh, kappa: f64) -> Self {
-        State { x: vec![0.0; 3 * mesh.n_vertices() + 1], kappa, first: true, load: (0.0, 0.0), prev: None, iterations: 0 }
+        State {
+            x: vec![0.0; 3 * mesh.n_vertices() + 1],
+            kappa,
+            first: true,
+            load: (0.0, 0.0),
+            prev: None,
+            iterations: 0,
+        }
     }
 }
 
@@ -110,18 +127,31 @@ pub fn pad_weights(mesh: &FemMesh, pads: &[Pad]) -> Vec<Vec<f64>> {
 
 impl Scene<'_> {
     pub fn elastic(&self) -> Elastic<'_> {
-        Elastic { mesh: self.mesh, material: self.material }
+        Elastic {
+            mesh: self.mesh,
+            material: self.material,
+        }
     }
 
     pub fn barrier(&self, kappa: f64) -> Barrier<'_> {
-        Barrier { mesh: self.mesh, pads: &self.pads, weights: &self.weights, kappa, dhat: self.contact.dhat }
+        Barrier {
+            mesh: self.mesh,
+            pads: &self.pads,
+            weights: &self.weights,
+            kappa,
+            dhat: self.contact.dhat,
+        }
     }
 
     fn closure_limit(&self) -> Option<ClosureLimit> {
         if self.s_max.is_finite() && !self.pads.is_empty() {
             // stiff enough to hold 10× the largest load at 10 % of its activation distance
             let dh = (0.1 * self.s_max.abs()).max(self.contact.dhat);
-            Some(ClosureLimit { s_max: self.s_max, kappa: 1e7 * self.settings.tol_force / dh, dhat: dh })
+            Some(ClosureLimit {
+                s_max: self.s_max,
+                kappa: 1e7 * self.settings.tol_force / dh,
+                dhat: dh,
+            })
         } else {
             None
         }
@@ -130,7 +160,13 @@ impl Scene<'_> {
     /// Friction contacts lagged at `lag` (normal forces and tangents), anchored at `anchor`.
     /// With `estimate = Some(total force)`, λ is the force shared by lumped area among the
     /// active vertices of each pad instead of the barrier force.
-    pub fn lag_friction(&self, lag: &[f64], anchor: &[f64], kappa: f64, estimate: Option<f64>) -> Vec<FrictionContact> {
+    pub fn lag_friction(
+        &self,
+        lag: &[f64],
+        anchor: &[f64],
+        kappa: f64,
+        estimate: Option<f64>,
+    ) -> Vec<FrictionContact> {
         if self.contact.mu == 0.0 || self.pads.is_empty() {
             return Vec::new();
         }
@@ -144,10 +180,21 @@ impl Scene<'_> {
             for (f, pad) in self.pads.iter().enumerate() {
                 let g = pad.gap(&p, s);
                 if g.d < self.contact.dhat && self.weights[f][k] > 0.0 {
-                    let lambda = if estimate.is_some() { self.weights[f][k] } else { b.normal_force(k, f, g.d) };
+                    let lambda = if estimate.is_some() {
+                        self.weights[f][k]
+                    } else {
+                        b.normal_force(k, f, g.d)
+                    };
                     area[f] += self.weights[f][k];
                     let anchor_p: Point3<f64> = self.mesh.position(anchor, i);
-                    out.push(FrictionContact { vertex: i, pad: f, lambda, tangent: tangent_basis(&g.n), anchor: anchor_p, anchor_s: s0 });
+                    out.push(FrictionContact {
+                        vertex: i,
+                        pad: f,
+                        lambda,
+                        tangent: tangent_basis(&g.n),
+                        anchor: anchor_p,
+                        anchor_s: s0,
+                    });
                 }
             }
         }
@@ -160,26 +207,60 @@ impl Scene<'_> {
         out
     }
 
-    fn terms<'s>(&'s self, kappa: f64, contacts: &'s [FrictionContact], work: Work<'s>, limit: &'s Option<ClosureLimit>) -> Vec<Box<dyn Energy + 's>> {
+    fn terms<'s>(
+        &'s self,
+        kappa: f64,
+        contacts: &'s [FrictionContact],
+        work: Work<'s>,
+        limit: &'s Option<ClosureLimit>,
+    ) -> Vec<Box<dyn Energy + 's>> {
         let mut t: Vec<Box<dyn Energy + 's>> = vec![Box::new(self.elastic()), Box::new(work)];
         if !self.pads.is_empty() {
             t.push(Box::new(self.barrier(kappa)));
         }
         if !contacts.is_empty() {
-            t.push(Box::new(Friction { mesh: self.mesh, pads: &self.pads, contacts, mu: self.contact.mu, eps_u: self.contact.eps_u }));
+            t.push(Box::new(Friction {
+                mesh: self.mesh,
+                pads: &self.pads,
+                contacts,
+                mu: self.contact.mu,
+                eps_u: self.contact.eps_u,
+            }));
         }
         if let Some(l) = limit {
-            t.push(Box::new(ClosureLimit { s_max: l.s_max, kappa: l.kappa, dhat: l.dhat }));
+            t.push(Box::new(ClosureLimit {
+                s_max: l.s_max,
+                kappa: l.kappa,
+                dhat: l.dhat,
+            }));
         }
         t
     }
 
     /// Gradient of the total potential at `x` for total force `force` (reactions at fixed
     /// DOFs are its entries there), with the given friction contacts.
-    pub fn gradient(&self, x: &[f64], kappa: f64, force: f64, ext_scale: f64, contacts: &[FrictionContact]) -> Vec<f64> {
-        let ext: Option<Vec<f64>> = self.external.as_ref().map(|f| f.iter().map(|v| v * ext_scale).collect());
+    pub fn gradient(
+        &self,
+        x: &[f64],
+        kappa: f64,
+        force: f64,
+        ext_scale: f64,
+        contacts: &[FrictionContact],
+    ) -> Vec<f64> {
+        let ext: Option<Vec<f64>> = self
+            .external
+            .as_ref()
+            .map(|f| f.iter().map(|v| v * ext_scale).collect());
         let limit = self.closure_limit();
-        let terms = self.terms(kappa, contacts, Work { force, external: ext.as_deref() }, &limit);
+        let terms = self.terms(
+            kappa,
+            contacts,
+            Work {
+                force,
+                external: ext.as_deref(),
+            },
+            &limit,
+        );
         let mut g = vec![0.0; x.len()];
         for t in &terms {
             t.gradient(x, &mut g);
@@ -188,13 +269,31 @@ impl Scene<'_> {
     }
 
     /// One Newton solve with fixed friction contacts. Returns the iterations used.
-    pub fn newton(&self, state: &mut State, force: f64, ext_scale: f64, contacts: &[FrictionContact], monitor: Monitor) -> Result<usize, SolveError> {
+    pub fn newton(
+        &self,
+        state: &mut State,
+        force: f64,
+        ext_scale: f64,
+        contacts: &[FrictionContact],
+        monitor: Monitor,
+    ) -> Result<usize, SolveError> {
         let set = &self.settings;
         let n = self.system.n;
         let has_pads = !self.pads.is_empty();
-        let ext: Option<Vec<f64>> = self.external.as_ref().map(|f| f.iter().map(|v| v * ext_scale).collect());
+        let ext: Option<Vec<f64>> = self
+            .external
+            .as_ref()
+            .map(|f| f.iter().map(|v| v * ext_scale).collect());
         let limit = self.closure_limit();
-        let terms = self.terms(state.kappa, contacts, Work { force, external: ext.as_deref() }, &limit);
+        let terms = self.terms(
+            state.kappa,
+            contacts,
+            Work {
+                force,
+                external: ext.as_deref(),
+            },
+            &limit,
+        );
         let barrier = self.barrier(state.kappa);
         let mut project = false;
         let mut g = vec![0.0; n + 1];
@@ -252,7 +351,10 @@ impl Scene<'_> {
                     None => return Err(SolveError::Factor),
                 }
             };
-            let mut rhs = vec![g[..n].iter().map(|v| -v).collect::<Vec<f64>>(), asm.k_us.clone()];
+            let mut rhs = vec![
+                g[..n].iter().map(|v| -v).collect::<Vec<f64>>(),
+                asm.k_us.clone(),
+            ];
             factor.solve(&mut rhs);
             let (y, z) = (&rhs[0], &rhs[1]);
             let mut ds = 0.0;
@@ -280,7 +382,9 @@ impl Scene<'_> {
                 return Err(SolveError::LineSearch { residual: ginf });
             }
             let pinf = inf_norm(&p);
-            if ginf <= set.tol_force && (pinf <= set.tol_disp || -gp <= set.tol_force * set.tol_disp) {
+            if ginf <= set.tol_force
+                && (pinf <= set.tol_disp || -gp <= set.tol_force * set.tol_disp)
+            {
                 return Ok(iters);
             }
             // CCD and stroke bound
@@ -325,14 +429,28 @@ impl Scene<'_> {
                 return Err(SolveError::Slip);
             }
         }
-        Err(SolveError::NotConverged { iters, residual: ginf })
+        Err(SolveError::NotConverged {
+            iters,
+            residual: ginf,
+        })
     }
 
     /// One load step at total force `force` (and external load scale `ext_scale`), with the
     /// friction lagging loop. Returns the Newton iterations used.
-    pub fn step(&self, state: &mut State, force: f64, ext_scale: f64, monitor: Monitor) -> Result<usize, SolveError> {
+    pub fn step(
+        &self,
+        state: &mut State,
+        force: f64,
+        ext_scale: f64,
+        monitor: Monitor,
+    ) -> Result<usize, SolveError> {
         let anchor = state.x.clone();
-        let mut contacts = self.lag_friction(&state.x, &anchor, state.kappa, if state.first { Some(force) } else { None });
+        let mut contacts = self.lag_friction(
+            &state.x,
+            &anchor,
+            state.kappa,
+            if state.first { Some(force) } else { None },
+        );
         // lagged normal forces scaled to the new load (a predictor for the lagging loop)
         if !state.first && state.load.0 > 0.0 && ext_scale == state.load.1 {
             let r = force / state.load.0;
@@ -386,31 +504,58 @@ impl Scene<'_> {
         if !(r > 0.0 && r <= 2.0) {
             return;
         }
-        let cand: Vec<f64> = state.x.iter().zip(px).map(|(x, p)| x + r * (x - p)).collect();
+        let cand: Vec<f64> = state
+            .x
+            .iter()
+            .zip(px)
+            .map(|(x, p)| x + r * (x - p))
+            .collect();
         let b = self.barrier(state.kappa);
-        if b.min_gap(&cand) >= 0.5 * b.min_gap(&state.x) && (!self.s_max.is_finite() || cand[cand.len() - 1] < self.s_max - self.contact.dhat) {
+        if b.min_gap(&cand) >= 0.5 * b.min_gap(&state.x)
+            && (!self.s_max.is_finite() || cand[cand.len() - 1] < self.s_max - self.contact.dhat)
+        {
             state.x = cand;
         }
     }
 
     /// Advances from load (f0, e0) to (f1, e1), halving the increment on failure.
-    pub fn advance(&self, state: &mut State, from: (f64, f64), to: (f64, f64), monitor: Monitor) -> Result<usize, (SolveError, usize)> {
+    pub fn advance(
+        &self,
+        state: &mut State,
+        from: (f64, f64),
+        to: (f64, f64),
+        monitor: Monitor,
+    ) -> Result<usize, (SolveError, usize)> {
         self.advance_rec(state, from, to, 0, monitor)
     }
 
-    fn advance_rec(&self, state: &mut State, from: (f64, f64), to: (f64, f64), depth: usize, monitor: Monitor) -> Result<usize, (SolveError, usize)> {
+    fn advance_rec(
+        &self,
+        state: &mut State,
+        from: (f64, f64),
+        to: (f64, f64),
+        depth: usize,
+        monitor: Monitor,
+    ) -> Result<usize, (SolveError, usize)> {
         let saved = state.clone();
         match self.step(state, to.0, to.1, monitor) {
             Ok(it) => Ok(it),
             Err(SolveError::Slip) => Err((SolveError::Slip, 0)),
-            Err(e) if depth >= self.settings.max_bisections || state.iterations >= self.settings.max_total_newton => Err((e, 0)),
+            Err(e)
+                if depth >= self.settings.max_bisections
+                    || state.iterations >= self.settings.max_total_newton =>
+            {
+                Err((e, 0))
+            }
             Err(_) => {
                 let spent = state.iterations;
                 *state = saved;
                 state.iterations = spent;
                 let mid = ((from.0 + to.0) / 2.0, (from.1 + to.1) / 2.0);
                 let a = self.advance_rec(state, from, mid, depth + 1, monitor)?;
-                let b = self.advance_rec(state, mid, to, depth + 1, monitor).map_err(|(e, i)| (e, i + a))?;
+                let b = self
+                    .advance_rec(state, mid, to, depth + 1, monitor)
+                    .map_err(|(e, i)| (e, i + a))?;
                 Ok(a + b)
             }
         }

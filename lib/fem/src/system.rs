@@ -41,7 +41,11 @@ impl LinearSystem {
     pub fn new(mesh: &FemMesh, fixed: &[bool]) -> Self {
         let nv = mesh.n_vertices();
         let n = 3 * nv;
-        let fixed = if fixed.is_empty() { vec![false; n] } else { fixed.to_vec() };
+        let fixed = if fixed.is_empty() {
+            vec![false; n]
+        } else {
+            fixed.to_vec()
+        };
         assert_eq!(fixed.len(), n);
         let mut nbrs: Vec<Vec<usize>> = vec![Vec::new(); nv];
         for t in &mesh.tets {
@@ -119,7 +123,16 @@ impl LinearSystem {
             .collect();
         let sym = SymbolicSparseColMatRef::new_checked(n, n, &col_ptr, None, &row_idx);
         let symbolic = SymbolicLlt::try_new(sym, Side::Upper).expect("symbolic Cholesky");
-        LinearSystem { n, col_ptr, row_idx, tet_slots, vertex_slots, diag, fixed, symbolic }
+        LinearSystem {
+            n,
+            col_ptr,
+            row_idx,
+            tet_slots,
+            vertex_slots,
+            diag,
+            fixed,
+            symbolic,
+        }
     }
 
     /// Number of stored (upper-triangle) entries.
@@ -129,7 +142,12 @@ impl LinearSystem {
 
     /// A zeroed assembly target.
     pub fn new_assembly(&self) -> Assembly<'_> {
-        Assembly { sys: self, values: vec![0.0; self.nnz()], k_us: vec![0.0; self.n], k_ss: 0.0 }
+        Assembly {
+            sys: self,
+            values: vec![0.0; self.nnz()],
+            k_us: vec![0.0; self.n],
+            k_ss: 0.0,
+        }
     }
 
     /// Mean of the diagonal over free DOFs.
@@ -154,9 +172,17 @@ impl LinearSystem {
                 v[slot as usize] += shift;
             }
         }
-        let sym = SymbolicSparseColMatRef::new_checked(self.n, self.n, &self.col_ptr, None, &self.row_idx);
+        let sym = SymbolicSparseColMatRef::new_checked(
+            self.n,
+            self.n,
+            &self.col_ptr,
+            None,
+            &self.row_idx,
+        );
         let m = SparseColMatRef::new(sym, &v);
-        Llt::try_new_with_symbolic(self.symbolic.clone(), m, Side::Upper).map(Factor).map_err(|e| FactorError(format!("{e:?}")))
+        Llt::try_new_with_symbolic(self.symbolic.clone(), m, Side::Upper)
+            .map(Factor)
+            .map_err(|e| FactorError(format!("{e:?}")))
     }
 }
 

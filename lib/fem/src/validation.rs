@@ -6,12 +6,18 @@ use defgrasp_core::rng::{RngExt, stream};
 use defgrasp_grasp::gripper::Pose;
 use nalgebra::{Matrix3, Point3, Rotation3, Vector3};
 
-use crate::contact::{Barrier, ClosureLimit, ContactParams, Friction, FrictionContact, Pad, PadShape, Work, tangent_basis};
+use crate::contact::{
+    Barrier, ClosureLimit, ContactParams, Friction, FrictionContact, Pad, PadShape, Work,
+    tangent_basis,
+};
 use crate::elastic::Elastic;
 use crate::energy::{Energy, finite_difference_check};
 use crate::material::Snh;
 use crate::mesh::{FemMesh, ball_mesh, box_mesh};
-use crate::sim::{Gripper, SimParams, Status, simulate_grasp, StepOutput, first_contact, open_pads, run_ramp, stress_field};
+use crate::sim::{
+    Gripper, SimParams, Status, StepOutput, first_contact, open_pads, run_ramp, simulate_grasp,
+    stress_field,
+};
 use crate::solver::{Scene, Settings, State, pad_weights};
 use crate::system::LinearSystem;
 
@@ -21,22 +27,38 @@ fn seq() {
 
 fn random_x(mesh: &FemMesh, scale: f64, s: f64, seed: u64) -> Vec<f64> {
     let mut rng = stream(seed, "fd");
-    let mut x: Vec<f64> = (0..3 * mesh.n_vertices()).map(|_| scale * (rng.random::<f64>() - 0.5)).collect();
+    let mut x: Vec<f64> = (0..3 * mesh.n_vertices())
+        .map(|_| scale * (rng.random::<f64>() - 0.5))
+        .collect();
     x.push(s);
     x
 }
 
 fn assert_fd(e: &dyn Energy, x: &[f64], h: f64, what: &str) {
     let r = finite_difference_check(e, x, h);
-    assert!(r.gradient_norm > 0.0, "{what}: zero gradient, test is vacuous");
-    assert!(r.gradient <= 1e-6, "{what}: gradient rel. error {:e}", r.gradient);
-    assert!(r.hessian <= 1e-4, "{what}: Hessian rel. error {:e}", r.hessian);
+    assert!(
+        r.gradient_norm > 0.0,
+        "{what}: zero gradient, test is vacuous"
+    );
+    assert!(
+        r.gradient <= 1e-6,
+        "{what}: gradient rel. error {:e}",
+        r.gradient
+    );
+    assert!(
+        r.hessian <= 1e-4,
+        "{what}: Hessian rel. error {:e}",
+        r.hessian
+    );
 }
 
 #[test]
 fn fd_elastic() {
     let mesh = FemMesh::new(&box_mesh([0.02, 0.03, 0.025], [3, 2, 2])).unwrap();
-    let el = Elastic { mesh: &mesh, material: Snh::from_youngs(1e5, 0.3) };
+    let el = Elastic {
+        mesh: &mesh,
+        material: Snh::from_youngs(1e5, 0.3),
+    };
     // moderate and large (partly inverted) deformations
     for (scale, seed) in [(2e-3, 1), (2e-2, 2)] {
         let x = random_x(&mesh, scale, 0.0, seed);
@@ -46,16 +68,34 @@ fn fd_elastic() {
 
 fn contact_setup(mesh: &FemMesh) -> Vec<Pad> {
     // a plate under the bottom face and a rounded box touching the top face by an edge fillet
-    let plane = Pad { shape: PadShape::Plane { point: Point3::new(0.0, -0.0105, 0.0), normal: Vector3::y() }, dir: Vector3::y(), q0: 0.0 };
+    let plane = Pad {
+        shape: PadShape::Plane {
+            point: Point3::new(0.0, -0.0105, 0.0),
+            normal: Vector3::y(),
+        },
+        dir: Vector3::y(),
+        q0: 0.0,
+    };
     let rb = defgrasp_grasp::gripper::RoundedBox {
         // lowest fillet edge 0.3 mm beside the surface vertex at x = 1/3 cm, 0.5 mm above it
-        center: Point3::new(0.00333 + 0.0003 + 0.001979, 0.01 + 0.003753 + 0.002 + 0.0003 + 0.0005, 0.0),
+        center: Point3::new(
+            0.00333 + 0.0003 + 0.001979,
+            0.01 + 0.003753 + 0.002 + 0.0003 + 0.0005,
+            0.0,
+        ),
         axes: Rotation3::from_euler_angles(0.0, 0.0, 0.3).into_inner(),
         half: Vector3::new(0.003, 0.003, 0.02),
         radius: 0.002,
     };
     let _ = mesh;
-    vec![plane, Pad { shape: PadShape::Rounded(rb), dir: -Vector3::y(), q0: 0.0001 }]
+    vec![
+        plane,
+        Pad {
+            shape: PadShape::Rounded(rb),
+            dir: -Vector3::y(),
+            q0: 0.0001,
+        },
+    ]
 }
 
 #[test]
@@ -64,7 +104,13 @@ fn fd_barrier_flat_and_fillet() {
     let pads = contact_setup(&mesh);
     let dhat = 1e-3;
     let w: Vec<Vec<f64>> = pads.iter().map(|_| mesh.surface_area.clone()).collect();
-    let b = Barrier { mesh: &mesh, pads: &pads, weights: &w, kappa: 1e5, dhat };
+    let b = Barrier {
+        mesh: &mesh,
+        pads: &pads,
+        weights: &w,
+        kappa: 1e5,
+        dhat,
+    };
     let x = random_x(&mesh, 2e-4, 0.0002, 3);
     let mut active_fillet = 0;
     for &i in &mesh.surface {
@@ -82,7 +128,14 @@ fn fd_barrier_flat_and_fillet() {
 #[test]
 fn fd_friction_static_and_sliding() {
     let mesh = FemMesh::new(&box_mesh([0.02, 0.02, 0.02], [3, 3, 3])).unwrap();
-    let pads = vec![Pad { shape: PadShape::Plane { point: Point3::new(0.0, -0.0105, 0.0), normal: Vector3::y() }, dir: Vector3::y(), q0: 0.0 }];
+    let pads = vec![Pad {
+        shape: PadShape::Plane {
+            point: Point3::new(0.0, -0.0105, 0.0),
+            normal: Vector3::y(),
+        },
+        dir: Vector3::y(),
+        q0: 0.0,
+    }];
     let eps = 1e-6;
     let mut rng = stream(4, "fric");
     let contacts: Vec<FrictionContact> = mesh
@@ -98,19 +151,47 @@ fn fd_friction_static_and_sliding() {
             anchor_s: 0.0,
         })
         .collect();
-    let fr = Friction { mesh: &mesh, pads: &pads, contacts: &contacts, mu: 0.5, eps_u: eps };
+    let fr = Friction {
+        mesh: &mesh,
+        pads: &pads,
+        contacts: &contacts,
+        mu: 0.5,
+        eps_u: eps,
+    };
     // static zone (slips ≪ ε_u) and sliding zone (slips ≫ ε_u)
-    assert_fd(&fr, &random_x(&mesh, 1e-6, 2e-7, 5), 1e-10, "friction static");
-    assert_fd(&fr, &random_x(&mesh, 1e-4, 3e-5, 6), 1e-9, "friction sliding");
+    assert_fd(
+        &fr,
+        &random_x(&mesh, 1e-6, 2e-7, 5),
+        1e-10,
+        "friction static",
+    );
+    assert_fd(
+        &fr,
+        &random_x(&mesh, 1e-4, 3e-5, 6),
+        1e-9,
+        "friction sliding",
+    );
 }
 
 #[test]
 fn fd_closure_limit_and_work() {
     let mesh = FemMesh::new(&box_mesh([0.01; 3], [2, 2, 2])).unwrap();
-    let lim = ClosureLimit { s_max: 0.01, kappa: 1e4, dhat: 1e-3 };
-    assert_fd(&lim, &random_x(&mesh, 0.0, 0.0095, 7), 1e-8, "closure limit");
+    let lim = ClosureLimit {
+        s_max: 0.01,
+        kappa: 1e4,
+        dhat: 1e-3,
+    };
+    assert_fd(
+        &lim,
+        &random_x(&mesh, 0.0, 0.0095, 7),
+        1e-8,
+        "closure limit",
+    );
     let ext: Vec<f64> = (0..3 * mesh.n_vertices()).map(|k| k as f64 * 0.1).collect();
-    let w = Work { force: 3.0, external: Some(&ext) };
+    let w = Work {
+        force: 3.0,
+        external: Some(&ext),
+    };
     let r = finite_difference_check(&w, &random_x(&mesh, 1e-3, 0.001, 8), 1e-6);
     assert!(r.gradient <= 1e-9 && r.hessian == 0.0 || r.hessian.is_nan() || r.hessian <= 1e-9);
 }
@@ -121,17 +202,34 @@ fn rigid_motion_gives_zero_energy_force_and_stress() {
     let mesh = FemMesh::new(&obj).unwrap();
     let e = 1e6;
     let mat = Snh::from_youngs(e, 0.3);
-    let el = Elastic { mesh: &mesh, material: mat };
+    let el = Elastic {
+        mesh: &mesh,
+        material: mat,
+    };
     let rot = Rotation3::from_euler_angles(0.7, -1.2, 2.5);
     let t = Vector3::new(0.01, -0.03, 0.02);
-    let mut x: Vec<f64> = mesh.rest.iter().flat_map(|p| { let q = rot * p + t; (q - p).as_slice().to_vec() }).collect();
+    let mut x: Vec<f64> = mesh
+        .rest
+        .iter()
+        .flat_map(|p| {
+            let q = rot * p + t;
+            (q - p).as_slice().to_vec()
+        })
+        .collect();
     x.push(0.0);
     let scale = e * mesh.total_volume();
-    assert!(el.value(&x).abs() <= 1e-10 * scale, "energy {}", el.value(&x));
+    assert!(
+        el.value(&x).abs() <= 1e-10 * scale,
+        "energy {}",
+        el.value(&x)
+    );
     let mut g = vec![0.0; x.len()];
     el.gradient(&x, &mut g);
     let gmax = g.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-    assert!(gmax <= 1e-10 * e * mesh.h_mean * mesh.h_mean, "force {gmax}");
+    assert!(
+        gmax <= 1e-10 * e * mesh.h_mean * mesh.h_mean,
+        "force {gmax}"
+    );
     let (vm, energy, _) = stress_field(&mesh, &mat, &x[..x.len() - 1]);
     assert!(vm.iter().all(|&s| s <= 1e-10 * e) && energy.abs() <= 1e-10 * scale);
 }
@@ -169,21 +267,36 @@ fn patch_test_affine_field_is_reproduced() {
             material: Snh::from_youngs(1e5, nu),
             pads: vec![],
             weights: vec![],
-            contact: ContactParams { kappa: 0.0, dhat: 1e-3, mu: 0.0, eps_u: 1e-6 },
+            contact: ContactParams {
+                kappa: 0.0,
+                dhat: 1e-3,
+                mu: 0.0,
+                eps_u: 1e-6,
+            },
             s_max: f64::INFINITY,
             external: None,
-            settings: Settings { tol_force: 1e-12, tol_disp: 1e-14, ..Settings::new(1.0, mesh.h_mean) },
+            settings: Settings {
+                tol_force: 1e-12,
+                tol_disp: 1e-14,
+                ..Settings::new(1.0, mesh.h_mean)
+            },
         };
         scene.newton(&mut state, 0.0, 0.0, &[], &|_| false).unwrap();
         let l = 0.03;
         for i in 0..mesh.n_vertices() {
             let u = (fbar - Matrix3::identity()) * mesh.rest[i].coords;
             let got = Vector3::new(state.x[3 * i], state.x[3 * i + 1], state.x[3 * i + 2]);
-            assert!((got - u).norm() <= 1e-9 * l, "node {i}: {:e}", (got - u).norm());
+            assert!(
+                (got - u).norm() <= 1e-9 * l,
+                "node {i}: {:e}",
+                (got - u).norm()
+            );
         }
         let sigma0 = scene.material.cauchy(&fbar);
         for e in 0..mesh.tets.len() {
-            let s = scene.material.cauchy(&mesh.deformation_gradient(&state.x, e));
+            let s = scene
+                .material
+                .cauchy(&mesh.deformation_gradient(&state.x, e));
             assert!((s - sigma0).norm() <= 1e-8 * sigma0.norm());
         }
     }
@@ -192,7 +305,16 @@ fn patch_test_affine_field_is_reproduced() {
 /// The 3-2-1 supports of §A4 for a grasp along y: A (nearest the centroid): x, z;
 /// B (on the axis, ≥ 0.3 extent from A): x, z; C (off-axis at A's level along x): z.
 fn supports_321(mesh: &FemMesh) -> (Vec<bool>, [usize; 3]) {
-    let near = |p: Point3<f64>| (0..mesh.n_vertices()).min_by(|&a, &b| (mesh.rest[a] - p).norm().partial_cmp(&(mesh.rest[b] - p).norm()).unwrap()).unwrap();
+    let near = |p: Point3<f64>| {
+        (0..mesh.n_vertices())
+            .min_by(|&a, &b| {
+                (mesh.rest[a] - p)
+                    .norm()
+                    .partial_cmp(&(mesh.rest[b] - p).norm())
+                    .unwrap()
+            })
+            .unwrap()
+    };
     let ext = mesh.bbox_diag / 3f64.sqrt();
     let a = near(Point3::origin());
     let b = near(Point3::new(0.0, 0.35 * ext, 0.0));
@@ -225,27 +347,65 @@ fn plates(mesh: &FemMesh, e: f64, nu: f64, max_force: f64, n: usize, dhat: f64) 
         material: Snh::from_youngs(e, nu),
         weights: pad_weights(mesh, &pads),
         pads,
-        contact: ContactParams { kappa: e, dhat, mu: 0.0, eps_u: 1e-6 },
+        contact: ContactParams {
+            kappa: e,
+            dhat,
+            mu: 0.0,
+            eps_u: 1e-6,
+        },
         s_max: f64::INFINITY,
         external: None,
         // tight enough that the support reactions measure the load balance, not the tolerance
-        settings: Settings { tol_force: 1e-9 * max_force, ..Settings::new(max_force, mesh.h_mean) },
+        settings: Settings {
+            tol_force: 1e-9 * max_force,
+            ..Settings::new(max_force, mesh.h_mean)
+        },
     };
     let mut state = State::new(mesh, e);
-    let loads: Vec<(f64, f64)> = (1..=n).map(|k| (max_force * k as f64 / n as f64, 0.0)).collect();
+    let loads: Vec<(f64, f64)> = (1..=n)
+        .map(|k| (max_force * k as f64 / n as f64, 0.0))
+        .collect();
     let steps = run_ramp(&scene, &mut state, &loads);
     let g = scene.gradient(&state.x, state.kappa, max_force, 0.0, &[]);
-    let max_reaction = fixed.iter().zip(&g).filter(|(f, _)| **f).fold(0.0f64, |m, (_, v)| m.max(v.abs()));
+    let max_reaction = fixed
+        .iter()
+        .zip(&g)
+        .filter(|(f, _)| **f)
+        .fold(0.0f64, |m, (_, v)| m.max(v.abs()));
     if std::env::var("FEM_DEBUG").is_ok() {
-        let r: Vec<(usize, f64)> = fixed.iter().enumerate().filter(|(_, f)| **f).map(|(k, _)| (k, g[k])).collect();
-        let free = g.iter().zip(&fixed).filter(|(_, f)| !**f).fold(0.0f64, |m, (v, _)| m.max(v.abs()));
-        eprintln!("reactions {r:?} max free residual {free:e} iters {:?}", steps.iter().map(|s| s.newton_iters).collect::<Vec<_>>());
+        let r: Vec<(usize, f64)> = fixed
+            .iter()
+            .enumerate()
+            .filter(|(_, f)| **f)
+            .map(|(k, _)| (k, g[k]))
+            .collect();
+        let free = g
+            .iter()
+            .zip(&fixed)
+            .filter(|(_, f)| !**f)
+            .fold(0.0f64, |m, (v, _)| m.max(v.abs()));
+        eprintln!(
+            "reactions {r:?} max free residual {free:e} iters {:?}",
+            steps.iter().map(|s| s.newton_iters).collect::<Vec<_>>()
+        );
     }
-    PlateRun { steps, max_reaction, pads: scene.pads.clone() }
+    PlateRun {
+        steps,
+        max_reaction,
+        pads: scene.pads.clone(),
+    }
 }
 
-fn face_mean(mesh: &FemMesh, u: &[[f64; 3]], pick: impl Fn(&Point3<f64>) -> bool, comp: usize) -> f64 {
-    let v: Vec<f64> = (0..mesh.n_vertices()).filter(|&i| pick(&mesh.rest[i])).map(|i| u[i][comp]).collect();
+fn face_mean(
+    mesh: &FemMesh,
+    u: &[[f64; 3]],
+    pick: impl Fn(&Point3<f64>) -> bool,
+    comp: usize,
+) -> f64 {
+    let v: Vec<f64> = (0..mesh.n_vertices())
+        .filter(|&i| pick(&mesh.rest[i]))
+        .map(|i| u[i][comp])
+        .collect();
     v.iter().sum::<f64>() / v.len() as f64
 }
 
@@ -261,19 +421,37 @@ fn uniaxial_compression_small_strain() {
     for f in last.finger_force {
         assert!((f - f_pad).abs() <= 1e-5 * f_pad, "pad force {f}");
     }
-    assert!(run.max_reaction <= 1e-6 * f_pad, "support reaction {:e}", run.max_reaction);
+    assert!(
+        run.max_reaction <= 1e-6 * f_pad,
+        "support reaction {:e}",
+        run.max_reaction
+    );
     let top = face_mean(&mesh, &last.displacement, |p| p.y > l / 2.0 - 1e-9, 1);
     let bot = face_mean(&mesh, &last.displacement, |p| p.y < -l / 2.0 + 1e-9, 1);
     let eps = (top - bot) / l;
     let area = l * l;
-    assert!(((-eps) * e * area - f_pad).abs() <= 0.01 * f_pad, "F = E A ε: {} vs {f_pad}", -eps * e * area);
-    let lat = (face_mean(&mesh, &last.displacement, |p| p.x > l / 2.0 - 1e-9, 0) - face_mean(&mesh, &last.displacement, |p| p.x < -l / 2.0 + 1e-9, 0)) / l;
-    assert!((lat + nu * eps).abs() <= 0.01 * nu * eps.abs(), "lateral strain {lat} vs {}", -nu * eps);
+    assert!(
+        ((-eps) * e * area - f_pad).abs() <= 0.01 * f_pad,
+        "F = E A ε: {} vs {f_pad}",
+        -eps * e * area
+    );
+    let lat = (face_mean(&mesh, &last.displacement, |p| p.x > l / 2.0 - 1e-9, 0)
+        - face_mean(&mesh, &last.displacement, |p| p.x < -l / 2.0 + 1e-9, 0))
+        / l;
+    assert!(
+        (lat + nu * eps).abs() <= 0.01 * nu * eps.abs(),
+        "lateral strain {lat} vs {}",
+        -nu * eps
+    );
     // von Mises = F/A at interior vertices
     for i in 0..mesh.n_vertices() {
         let p = mesh.rest[i];
         if p.coords.abs().max() < l / 2.0 - 1e-9 {
-            assert!((last.stress[i] - f_pad / area).abs() <= 0.01 * f_pad / area, "vm {} at {i}", last.stress[i]);
+            assert!(
+                (last.stress[i] - f_pad / area).abs() <= 0.01 * f_pad / area,
+                "vm {} at {i}",
+                last.stress[i]
+            );
         }
     }
     assert!(run.pads[0].q0 > 0.0);
@@ -296,11 +474,18 @@ fn uniaxial_compression_finite_strain_matches_exact_snh() {
     let p33 = m.mu * a - m.mu * l2 + m.lambda * (l2 * a - 1.0) * l2;
     let f_exact = -p33 * l * l;
     let f = last.finger_force[0];
-    assert!((f - f_exact).abs() <= 0.005 * f_exact, "F {f} vs exact {f_exact}");
+    assert!(
+        (f - f_exact).abs() <= 0.005 * f_exact,
+        "F {f} vs exact {f_exact}"
+    );
     let vm_exact = p33.abs() / l2;
     for i in 0..mesh.n_vertices() {
         if mesh.rest[i].coords.abs().max() < l / 2.0 - 1e-9 {
-            assert!((last.stress[i] - vm_exact).abs() <= 0.005 * vm_exact, "vm {} vs {vm_exact}", last.stress[i]);
+            assert!(
+                (last.stress[i] - vm_exact).abs() <= 0.005 * vm_exact,
+                "vm {} vs {vm_exact}",
+                last.stress[i]
+            );
         }
     }
 }
@@ -314,7 +499,9 @@ fn hertz_errors(n: usize, grading: f64) -> Vec<(f64, f64)> {
     let dhat = 5e-6;
     let fmax = 120.0;
     let run = plates(&mesh, e, nu, fmax, 12, dhat);
-    let pole = (0..mesh.n_vertices()).max_by(|&a, &b| mesh.rest[a].y.partial_cmp(&mesh.rest[b].y).unwrap()).unwrap();
+    let pole = (0..mesh.n_vertices())
+        .max_by(|&a, &b| mesh.rest[a].y.partial_cmp(&mesh.rest[b].y).unwrap())
+        .unwrap();
     let estar = e / (1.0 - nu * nu);
     let mut out = Vec::new();
     for st in &run.steps {
@@ -325,7 +512,15 @@ fn hertz_errors(n: usize, grading: f64) -> Vec<(f64, f64)> {
         let delta = s - 0.9 * dhat + d_pole;
         let f_h = 4.0 / 3.0 * estar * r.sqrt() * delta.powf(1.5);
         if std::env::var("FEM_DEBUG").is_ok() {
-            eprintln!("n {n} step {} δ/R {:.4} F {:.3} F_h {:.3} err {:.4} iters {}", st.substep, delta / r, st.finger_force[0], f_h, (st.finger_force[0] - f_h) / f_h, st.newton_iters);
+            eprintln!(
+                "n {n} step {} δ/R {:.4} F {:.3} F_h {:.3} err {:.4} iters {}",
+                st.substep,
+                delta / r,
+                st.finger_force[0],
+                f_h,
+                (st.finger_force[0] - f_h) / f_h,
+                st.newton_iters
+            );
         }
         if delta / r <= 0.05 && st.force >= 0.3 * fmax {
             out.push((delta / r, (st.finger_force[0] - f_h) / f_h));
@@ -373,14 +568,27 @@ fn stick_slip(ratio: f64) -> (Vec<StepOutput>, FemMesh) {
     }
     let total: f64 = mass.iter().sum();
     let w = ratio * mu * fg;
-    let ext: Vec<f64> = (0..3 * mesh.n_vertices()).map(|k| if k % 3 == 0 { w * mass[k / 3] / total } else { 0.0 }).collect();
+    let ext: Vec<f64> = (0..3 * mesh.n_vertices())
+        .map(|k| {
+            if k % 3 == 0 {
+                w * mass[k / 3] / total
+            } else {
+                0.0
+            }
+        })
+        .collect();
     let scene = Scene {
         mesh: &mesh,
         system: &system,
         material: Snh::from_youngs(e, 0.3),
         weights: pad_weights(&mesh, &pads),
         pads,
-        contact: ContactParams { kappa: e, dhat, mu, eps_u: 1e-6 },
+        contact: ContactParams {
+            kappa: e,
+            dhat,
+            mu,
+            eps_u: 1e-6,
+        },
         s_max: f64::INFINITY,
         external: Some(ext),
         settings: Settings::new(fg, mesh.h_mean),
@@ -395,13 +603,20 @@ fn stick_slip(ratio: f64) -> (Vec<StepOutput>, FemMesh) {
 #[test]
 fn friction_sticks_below_the_limit() {
     let (steps, mesh) = stick_slip(0.8);
-    assert!(steps.iter().all(|s| s.status == Status::Ok), "{:?}", steps.iter().map(|s| s.status).collect::<Vec<_>>());
+    assert!(
+        steps.iter().all(|s| s.status == Status::Ok),
+        "{:?}",
+        steps.iter().map(|s| s.status).collect::<Vec<_>>()
+    );
     // tangential motion of the contact faces after the load is fully on (steps 8..=11)
     let face = |st: &StepOutput| face_mean(&mesh, &st.displacement, |p| p.y.abs() > 0.01 - 1e-9, 0);
     let creep = (face(&steps[10]) - face(&steps[7])).abs();
     assert!(creep <= 4.0 * 1e-6, "creep {creep:e} m over 3 held steps");
     let slip_total = face(&steps[10]).abs();
-    assert!(slip_total <= 11.0 * 1e-6 * 10.0, "contact drift {slip_total:e} m");
+    assert!(
+        slip_total <= 11.0 * 1e-6 * 10.0,
+        "contact drift {slip_total:e} m"
+    );
 }
 
 #[test]
@@ -421,14 +636,21 @@ fn franka_box_run(threads: usize) -> Vec<StepOutput> {
     pose.translation = Vector3::new(0.002, 0.0, -0.085);
     let mut params = SimParams::new(5e5);
     params.substeps = 10;
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap();
     pool.install(|| simulate_grasp(&mesh, &system, &pose, &params))
 }
 
 #[test]
 fn franka_squeeze_of_a_box_is_stable_and_thread_count_independent() {
     let one = franka_box_run(1);
-    assert!(one.iter().all(|s| s.status == Status::Ok), "{:?}", one.iter().map(|s| s.status).collect::<Vec<_>>());
+    assert!(
+        one.iter().all(|s| s.status == Status::Ok),
+        "{:?}",
+        one.iter().map(|s| s.status).collect::<Vec<_>>()
+    );
     let last = one.last().unwrap();
     for f in last.finger_force {
         // normal force magnitude: fillet contacts make it differ slightly from the axial share
@@ -439,7 +661,6 @@ fn franka_squeeze_of_a_box_is_stable_and_thread_count_independent() {
     assert_eq!(one, many);
 }
 
-
 /// Hertz errors for other meshes (slow; `cargo test --release -p defgrasp-fem -- --ignored
 /// hertz_grading_study --nocapture`). Measured: n = 17 with grading 0.3: +15 … +19 %, grading 0:
 /// +17 … +23 %; n = 21 (9261 vertices) with grading 0.5: +12 … +14 %.
@@ -448,6 +669,11 @@ fn franka_squeeze_of_a_box_is_stable_and_thread_count_independent() {
 fn hertz_grading_study() {
     for (n, g) in [(17, 0.3), (17, 0.0), (21, 0.5)] {
         let e = hertz_errors(n, g);
-        eprintln!("n {n} grading {g}: errors {:?}", e.iter().map(|(d, e)| format!("{d:.4}:{e:.3}")).collect::<Vec<_>>());
+        eprintln!(
+            "n {n} grading {g}: errors {:?}",
+            e.iter()
+                .map(|(d, e)| format!("{d:.4}:{e:.3}"))
+                .collect::<Vec<_>>()
+        );
     }
 }

@@ -11,7 +11,10 @@ use defgrasp_geom::family::{DEFAULT_PER_FAMILY, FAMILIES, family};
 use defgrasp_geom::{MeshOptions, mesh_shape};
 
 fn main() {
-    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
     println!(
         "{:<10} {:>6} {:>9} {:>9} {:>7} {:>7} {:>8} {:>8} {:>9} {:>7}",
         "family", "target", "ms(med)", "ms(max)", "verts", "tets", "min°", "max°", "vol.err", "H/h"
@@ -19,13 +22,18 @@ fn main() {
     for target in [1000usize, 3000] {
         for name in FAMILIES {
             let shapes = family(name, DEFAULT_PER_FAMILY, 0).unwrap();
-            let opts = MeshOptions { target_vertices: target, edge_length: None };
+            let opts = MeshOptions {
+                target_vertices: target,
+                edge_length: None,
+            };
             let mut times = Vec::new();
             let (mut nv, mut nt) = (0usize, 0usize);
             let (mut lo, mut hi, mut ve, mut hh) = (180.0f64, 0.0f64, 0.0f64, 0.0f64);
             for s in &shapes {
                 let t0 = Instant::now();
-                let row = one.install(|| mesh_shape(s, &opts)).unwrap_or_else(|e| panic!("{}: {e}", s.id()));
+                let row = one
+                    .install(|| mesh_shape(s, &opts))
+                    .unwrap_or_else(|e| panic!("{}: {e}", s.id()));
                 times.push(t0.elapsed().as_secs_f64() * 1e3);
                 nv += row.vertices.len();
                 nt += row.tets.len();
@@ -51,14 +59,20 @@ fn main() {
             );
         }
     }
-    let all: Vec<_> = FAMILIES.iter().flat_map(|f| family(f, DEFAULT_PER_FAMILY, 0).unwrap()).collect();
+    let all: Vec<_> = FAMILIES
+        .iter()
+        .flat_map(|f| family(f, DEFAULT_PER_FAMILY, 0).unwrap())
+        .collect();
     let opts = MeshOptions::default();
     let t0 = Instant::now();
     one.install(|| all.iter().for_each(|s| drop(mesh_shape(s, &opts).unwrap())));
     let serial = t0.elapsed().as_secs_f64();
     use rayon::prelude::*;
     let t0 = Instant::now();
-    let _rows: Vec<_> = all.par_iter().map(|s| mesh_shape(s, &opts).unwrap()).collect();
+    let _rows: Vec<_> = all
+        .par_iter()
+        .map(|s| mesh_shape(s, &opts).unwrap())
+        .collect();
     let par = t0.elapsed().as_secs_f64();
     println!(
         "default family ({} objects, 1000 vertices): {:.2} s on 1 core, {:.2} s on {} threads",

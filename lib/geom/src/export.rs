@@ -28,7 +28,10 @@ impl PointField {
 }
 
 fn write_atomic(path: &Path, text: &str) -> std::io::Result<()> {
-    let tmp = path.with_extension(format!("{}.tmp", path.extension().and_then(|e| e.to_str()).unwrap_or("out")));
+    let tmp = path.with_extension(format!(
+        "{}.tmp",
+        path.extension().and_then(|e| e.to_str()).unwrap_or("out")
+    ));
     let mut f = std::fs::File::create(&tmp)?;
     f.write_all(text.as_bytes())?;
     f.sync_all()?;
@@ -40,13 +43,22 @@ pub fn vtu_string(row: &ObjectRow, fields: &[(&str, PointField)]) -> Result<Stri
     let nv = row.vertices.len();
     for (name, f) in fields {
         if f.len() != nv {
-            return Err(format!("field '{name}' has {} values for {nv} vertices", f.len()));
+            return Err(format!(
+                "field '{name}' has {} values for {nv} vertices",
+                f.len()
+            ));
         }
     }
     let mut s = String::with_capacity(64 * (nv + row.tets.len()));
     s.push_str("<?xml version=\"1.0\"?>\n<VTKFile type=\"UnstructuredGrid\" version=\"0.1\" byte_order=\"LittleEndian\">\n<UnstructuredGrid>\n");
-    let _ = writeln!(s, "<Piece NumberOfPoints=\"{nv}\" NumberOfCells=\"{}\">", row.tets.len());
-    s.push_str("<Points>\n<DataArray type=\"Float64\" NumberOfComponents=\"3\" format=\"ascii\">\n");
+    let _ = writeln!(
+        s,
+        "<Piece NumberOfPoints=\"{nv}\" NumberOfCells=\"{}\">",
+        row.tets.len()
+    );
+    s.push_str(
+        "<Points>\n<DataArray type=\"Float64\" NumberOfComponents=\"3\" format=\"ascii\">\n",
+    );
     for p in &row.vertices {
         let _ = writeln!(s, "{:e} {:e} {:e}", p[0], p[1], p[2]);
     }
@@ -70,13 +82,19 @@ pub fn vtu_string(row: &ObjectRow, fields: &[(&str, PointField)]) -> Result<Stri
     for (name, f) in fields {
         match f {
             PointField::Scalar(v) => {
-                let _ = writeln!(s, "<DataArray type=\"Float64\" Name=\"{name}\" format=\"ascii\">");
+                let _ = writeln!(
+                    s,
+                    "<DataArray type=\"Float64\" Name=\"{name}\" format=\"ascii\">"
+                );
                 for x in v {
                     let _ = writeln!(s, "{x:e}");
                 }
             }
             PointField::Vector(v) => {
-                let _ = writeln!(s, "<DataArray type=\"Float64\" Name=\"{name}\" NumberOfComponents=\"3\" format=\"ascii\">");
+                let _ = writeln!(
+                    s,
+                    "<DataArray type=\"Float64\" Name=\"{name}\" NumberOfComponents=\"3\" format=\"ascii\">"
+                );
                 for x in v {
                     let _ = writeln!(s, "{:e} {:e} {:e}", x[0], x[1], x[2]);
                 }
@@ -89,7 +107,11 @@ pub fn vtu_string(row: &ObjectRow, fields: &[(&str, PointField)]) -> Result<Stri
 }
 
 /// Writes one object as VTU with extra named point fields (atomically).
-pub fn write_vtu(path: &Path, row: &ObjectRow, fields: &[(&str, PointField)]) -> std::io::Result<()> {
+pub fn write_vtu(
+    path: &Path,
+    row: &ObjectRow,
+    fields: &[(&str, PointField)],
+) -> std::io::Result<()> {
     let s = vtu_string(row, fields).map_err(std::io::Error::other)?;
     write_atomic(path, &s)
 }
@@ -106,7 +128,14 @@ pub fn msh_string(row: &ObjectRow) -> String {
     let _ = writeln!(s, "{}", row.tets.len() + row.surface_faces.len());
     let mut id = 1;
     for t in &row.tets {
-        let _ = writeln!(s, "{id} 4 2 1 1 {} {} {} {}", t[0] + 1, t[1] + 1, t[2] + 1, t[3] + 1);
+        let _ = writeln!(
+            s,
+            "{id} 4 2 1 1 {} {} {} {}",
+            t[0] + 1,
+            t[1] + 1,
+            t[2] + 1,
+            t[3] + 1
+        );
         id += 1;
     }
     for f in &row.surface_faces {
@@ -124,7 +153,16 @@ pub fn write_msh(path: &Path, row: &ObjectRow) -> std::io::Result<()> {
 
 /// A file name for an object id (characters outside `[A-Za-z0-9._-]` become `_`).
 pub fn file_stem(object_id: &str) -> String {
-    object_id.chars().map(|c| if c.is_ascii_alphanumeric() || "._-".contains(c) { c } else { '_' }).collect()
+    object_id
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || "._-".contains(c) {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
 }
 
 #[cfg(test)]
@@ -134,13 +172,23 @@ mod tests {
 
     #[test]
     fn vtu_carries_the_mesh_and_fields() {
-        let row = mesh_shape(&Shape::sphere(0.02), &MeshOptions { target_vertices: 200, edge_length: None }).unwrap();
+        let row = mesh_shape(
+            &Shape::sphere(0.02),
+            &MeshOptions {
+                target_vertices: 200,
+                edge_length: None,
+            },
+        )
+        .unwrap();
         let n = row.vertices.len();
         let stress = PointField::Scalar((0..n).map(|i| i as f64).collect());
         let disp = PointField::Vector(row.vertices.clone());
         let s = vtu_string(&row, &[("stress", stress.clone()), ("displacement", disp)]).unwrap();
         assert!(s.contains(&format!("NumberOfPoints=\"{n}\"")));
-        assert!(s.contains("Name=\"stress\"") && s.contains("Name=\"displacement\" NumberOfComponents=\"3\""));
+        assert!(
+            s.contains("Name=\"stress\"")
+                && s.contains("Name=\"displacement\" NumberOfComponents=\"3\"")
+        );
         assert_eq!(s.matches("<DataArray").count(), 1 + 3 + 1 + 2);
         assert_eq!(s.lines().filter(|l| *l == "10").count(), row.tets.len());
         assert!(vtu_string(&row, &[("short", PointField::Scalar(vec![1.0]))]).is_err());

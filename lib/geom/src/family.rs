@@ -46,33 +46,60 @@ fn instance(name: &str, i: usize, seed: u64) -> Shape {
         }
         "cylinder" => {
             let (radius, height) = (mm(15, 39), mm(30, 120));
-            let fillet = if i % 3 == 2 { mm(3, 6).min(0.3 * radius) } else { 0.0 };
-            Shape::Cylinder { radius, height, fillet: (fillet * 1e3).round() * 1e-3 }
+            let fillet = if i % 3 == 2 {
+                mm(3, 6).min(0.3 * radius)
+            } else {
+                0.0
+            };
+            Shape::Cylinder {
+                radius,
+                height,
+                fillet: (fillet * 1e3).round() * 1e-3,
+            }
         }
         "ellipsoid" => {
             if i == 0 {
                 Shape::sphere(mm(15, 39))
             } else {
-                Shape::Ellipsoid { radii: [mm(15, 60), mm(15, 50), mm(15, 39)] }
+                Shape::Ellipsoid {
+                    radii: [mm(15, 60), mm(15, 50), mm(15, 39)],
+                }
             }
         }
         "annulus" => {
             let (outer, height) = (mm(20, 39), mm(30, 100));
             let frac = 0.4 + 0.2 * mm(0, 1000);
-            let wall = resolvable_wall(outer * frac, outer * 0.7, |t| PI * (outer * outer - (outer - t).powi(2)) * height);
-            Shape::Annulus { outer, inner: outer - wall, height }
+            let wall = resolvable_wall(outer * frac, outer * 0.7, |t| {
+                PI * (outer * outer - (outer - t).powi(2)) * height
+            });
+            Shape::Annulus {
+                outer,
+                inner: outer - wall,
+                height,
+            }
         }
         "prism" => {
             let sides = 3 + (i as u32 % 6);
             let (radius, height) = (mm(18, 39), mm(30, 120));
             let fillet = if i % 4 == 3 { mm(3, 5) } else { 0.0 };
-            Shape::Prism { sides, radius, height, fillet }
+            Shape::Prism {
+                sides,
+                radius,
+                height,
+                fillet,
+            }
         }
         "cup" => {
             let (radius, height) = (mm(25, 39), mm(40, 110));
             let frac = 0.3 + 0.1 * mm(0, 1000);
-            let wall = resolvable_wall(radius * frac, radius * 0.6, |t| PI * radius * radius * height - PI * (radius - t).powi(2) * (height - t));
-            Shape::Cup { radius, height, wall }
+            let wall = resolvable_wall(radius * frac, radius * 0.6, |t| {
+                PI * radius * radius * height - PI * (radius - t).powi(2) * (height - t)
+            });
+            Shape::Cup {
+                radius,
+                height,
+                wall,
+            }
         }
         _ => unreachable!("checked by family()"),
     }
@@ -92,8 +119,14 @@ mod tests {
             for s in &a {
                 s.validate().unwrap();
                 let e = s.half_extents().map(|x| 2.0 * x);
-                let (lo, hi) = (e.iter().copied().fold(1.0, f64::min), e.iter().copied().fold(0.0, f64::max));
-                assert!(lo < 0.08 && hi <= 0.12 + 1e-12 && lo >= 0.03 - 1e-12, "{s:?}");
+                let (lo, hi) = (
+                    e.iter().copied().fold(1.0, f64::min),
+                    e.iter().copied().fold(0.0, f64::max),
+                );
+                assert!(
+                    lo < 0.08 && hi <= 0.12 + 1e-12 && lo >= 0.03 - 1e-12,
+                    "{s:?}"
+                );
                 assert!(ids.insert(s.id()), "duplicate id {}", s.id());
             }
         }
@@ -108,10 +141,21 @@ mod determinism_tests {
 
     #[test]
     fn same_seed_same_meshes() {
-        let opts = MeshOptions { target_vertices: 400, edge_length: None };
+        let opts = MeshOptions {
+            target_vertices: 400,
+            edge_length: None,
+        };
         for name in FAMILIES {
-            let a: Vec<_> = family(name, 2, 11).unwrap().iter().map(|s| mesh_shape(s, &opts).unwrap()).collect();
-            let b: Vec<_> = family(name, 2, 11).unwrap().iter().map(|s| mesh_shape(s, &opts).unwrap()).collect();
+            let a: Vec<_> = family(name, 2, 11)
+                .unwrap()
+                .iter()
+                .map(|s| mesh_shape(s, &opts).unwrap())
+                .collect();
+            let b: Vec<_> = family(name, 2, 11)
+                .unwrap()
+                .iter()
+                .map(|s| mesh_shape(s, &opts).unwrap())
+                .collect();
             assert_eq!(a, b, "{name}");
         }
     }

@@ -47,12 +47,18 @@ fn bad(path: &Path, what: impl std::fmt::Display) -> MeshError {
 /// fanned into triangles.
 pub fn read_surface(path: &Path) -> Result<Surface, MeshError> {
     let bytes = std::fs::read(path).map_err(|e| bad(path, format!("cannot read: {e}")))?;
-    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
     let s = match ext.as_str() {
         "obj" => read_obj(&bytes),
         "stl" => read_stl(&bytes),
         "ply" => read_ply(&bytes),
-        _ => Err(format!("unknown mesh format '.{ext}' (expected .obj, .stl or .ply)")),
+        _ => Err(format!(
+            "unknown mesh format '.{ext}' (expected .obj, .stl or .ply)"
+        )),
     }
     .map_err(|e| bad(path, e))?;
     if s.faces.is_empty() {
@@ -81,7 +87,11 @@ fn read_obj(bytes: &[u8]) -> Result<Surface, String> {
         let mut it = line.split_whitespace();
         match it.next() {
             Some("v") => {
-                let c: Vec<f64> = it.take(3).map(|t| t.parse::<f64>()).collect::<Result<_, _>>().map_err(|e| format!("line {}: {e}", ln + 1))?;
+                let c: Vec<f64> = it
+                    .take(3)
+                    .map(|t| t.parse::<f64>())
+                    .collect::<Result<_, _>>()
+                    .map_err(|e| format!("line {}: {e}", ln + 1))?;
                 if c.len() != 3 {
                     return Err(format!("line {}: a vertex needs 3 coordinates", ln + 1));
                 }
@@ -91,7 +101,12 @@ fn read_obj(bytes: &[u8]) -> Result<Surface, String> {
                 let n = s.vertices.len() as i64;
                 let mut poly = Vec::new();
                 for t in it {
-                    let i: i64 = t.split('/').next().unwrap_or("").parse().map_err(|_| format!("line {}: bad face index '{t}'", ln + 1))?;
+                    let i: i64 = t
+                        .split('/')
+                        .next()
+                        .unwrap_or("")
+                        .parse()
+                        .map_err(|_| format!("line {}: bad face index '{t}'", ln + 1))?;
                     let i = if i < 0 { n + i } else { i - 1 };
                     if i < 0 {
                         return Err(format!("line {}: face index {t} out of range", ln + 1));
@@ -118,7 +133,8 @@ fn read_stl(bytes: &[u8]) -> Result<Surface, String> {
                 for (j, fj) in f.iter_mut().enumerate() {
                     let p: [f64; 3] = [0, 1, 2].map(|d| {
                         let o = base + 12 * j + 4 * d;
-                        f32::from_le_bytes([bytes[o], bytes[o + 1], bytes[o + 2], bytes[o + 3]]) as f64
+                        f32::from_le_bytes([bytes[o], bytes[o + 1], bytes[o + 2], bytes[o + 3]])
+                            as f64
                     });
                     *fj = s.vertices.len() as u32;
                     s.vertices.push(p);
@@ -130,14 +146,20 @@ fn read_stl(bytes: &[u8]) -> Result<Surface, String> {
     }
     let text = String::from_utf8_lossy(bytes);
     if !text.trim_start().starts_with("solid") {
-        return Err("neither a binary STL (size does not match its triangle count) nor an ASCII STL".into());
+        return Err(
+            "neither a binary STL (size does not match its triangle count) nor an ASCII STL".into(),
+        );
     }
     let mut poly = Vec::new();
     for line in text.lines() {
         let mut it = line.split_whitespace();
         match it.next() {
             Some("vertex") => {
-                let c: Vec<f64> = it.take(3).map(|t| t.parse::<f64>()).collect::<Result<_, _>>().map_err(|e| e.to_string())?;
+                let c: Vec<f64> = it
+                    .take(3)
+                    .map(|t| t.parse::<f64>())
+                    .collect::<Result<_, _>>()
+                    .map_err(|e| e.to_string())?;
                 if c.len() != 3 {
                     return Err("a vertex needs 3 coordinates".into());
                 }
@@ -158,7 +180,10 @@ fn read_stl(bytes: &[u8]) -> Result<Surface, String> {
 type PlyElement = (String, usize, Vec<(String, String, Option<String>)>);
 
 fn read_ply(bytes: &[u8]) -> Result<Surface, String> {
-    let end = bytes.windows(10).position(|w| w == b"end_header").ok_or("no end_header in PLY header")?;
+    let end = bytes
+        .windows(10)
+        .position(|w| w == b"end_header")
+        .ok_or("no end_header in PLY header")?;
     let header = String::from_utf8_lossy(&bytes[..end]).to_string();
     let mut body = end + 10;
     while body < bytes.len() && (bytes[body] == b'\r' || bytes[body] == b'\n') {
@@ -173,8 +198,20 @@ fn read_ply(bytes: &[u8]) -> Result<Surface, String> {
     for line in header.lines() {
         let t: Vec<&str> = line.split_whitespace().collect();
         match t.first() {
-            Some(&"format") => format = if line.contains("ascii") { "ascii" } else if line.contains("binary_little_endian") { "le" } else { "other" },
-            Some(&"element") if t.len() >= 3 => elems.push((t[1].to_string(), t[2].parse().map_err(|_| "bad element count")?, Vec::new())),
+            Some(&"format") => {
+                format = if line.contains("ascii") {
+                    "ascii"
+                } else if line.contains("binary_little_endian") {
+                    "le"
+                } else {
+                    "other"
+                }
+            }
+            Some(&"element") if t.len() >= 3 => elems.push((
+                t[1].to_string(),
+                t[2].parse().map_err(|_| "bad element count")?,
+                Vec::new(),
+            )),
             Some(&"property") if t.len() >= 3 => {
                 let e = elems.last_mut().ok_or("property before element")?;
                 if t[1] == "list" && t.len() >= 5 {
@@ -221,7 +258,11 @@ fn read_ply(bytes: &[u8]) -> Result<Surface, String> {
             for (ty, pname, list) in props {
                 if let Some(cty) = list {
                     let n = if format == "ascii" {
-                        tokens.next().ok_or("PLY body ends early")?.parse::<f64>().map_err(|e| e.to_string())? as usize
+                        tokens
+                            .next()
+                            .ok_or("PLY body ends early")?
+                            .parse::<f64>()
+                            .map_err(|e| e.to_string())? as usize
                     } else {
                         let k = size(cty)?;
                         let b = bytes.get(pos..pos + k).ok_or("PLY body ends early")?;
@@ -230,7 +271,11 @@ fn read_ply(bytes: &[u8]) -> Result<Surface, String> {
                     };
                     for _ in 0..n {
                         let v = if format == "ascii" {
-                            tokens.next().ok_or("PLY body ends early")?.parse::<f64>().map_err(|e| e.to_string())?
+                            tokens
+                                .next()
+                                .ok_or("PLY body ends early")?
+                                .parse::<f64>()
+                                .map_err(|e| e.to_string())?
                         } else {
                             let k = size(ty)?;
                             let b = bytes.get(pos..pos + k).ok_or("PLY body ends early")?;
@@ -241,7 +286,11 @@ fn read_ply(bytes: &[u8]) -> Result<Surface, String> {
                     }
                 } else {
                     let v = if format == "ascii" {
-                        tokens.next().ok_or("PLY body ends early")?.parse::<f64>().map_err(|e| e.to_string())?
+                        tokens
+                            .next()
+                            .ok_or("PLY body ends early")?
+                            .parse::<f64>()
+                            .map_err(|e| e.to_string())?
                     } else {
                         let k = size(ty)?;
                         let b = bytes.get(pos..pos + k).ok_or("PLY body ends early")?;
@@ -310,7 +359,11 @@ pub fn clean_surface(s: &Surface, tol: f64) -> (Surface, CleanReport) {
     let mut faces = Vec::new();
     for f in &s.faces {
         let f = f.map(|v| map[v as usize]);
-        let area = 0.5 * norm(cross(sub(verts[f[1] as usize], verts[f[0] as usize]), sub(verts[f[2] as usize], verts[f[0] as usize])));
+        let area = 0.5
+            * norm(cross(
+                sub(verts[f[1] as usize], verts[f[0] as usize]),
+                sub(verts[f[2] as usize], verts[f[0] as usize]),
+            ));
         if f[0] == f[1] || f[1] == f[2] || f[0] == f[2] || area <= tol * tol {
             rep.degenerate_faces += 1;
             continue;
@@ -329,7 +382,10 @@ pub fn clean_surface(s: &Surface, tol: f64) -> (Surface, CleanReport) {
     for (i, f) in faces.iter().enumerate() {
         for k in 0..3 {
             let (a, b) = (f[k], f[(k + 1) % 3]);
-            edge_faces.entry((a.min(b), a.max(b))).or_default().push(i as u32);
+            edge_faces
+                .entry((a.min(b), a.max(b)))
+                .or_default()
+                .push(i as u32);
         }
     }
     let mut comp = vec![usize::MAX; faces.len()];
@@ -348,7 +404,11 @@ pub fn clean_surface(s: &Surface, tol: f64) -> (Surface, CleanReport) {
                 if list.len() != 2 {
                     continue;
                 }
-                let j = if list[0] as usize == i { list[1] } else { list[0] } as usize;
+                let j = if list[0] as usize == i {
+                    list[1]
+                } else {
+                    list[0]
+                } as usize;
                 if comp[j] != usize::MAX {
                     continue;
                 }
@@ -377,7 +437,13 @@ pub fn clean_surface(s: &Surface, tol: f64) -> (Surface, CleanReport) {
             rep.flipped_faces += 1;
         }
     }
-    (Surface { vertices: verts, faces }, rep)
+    (
+        Surface {
+            vertices: verts,
+            faces,
+        },
+        rep,
+    )
 }
 
 fn centroid(v: &[[f64; 3]]) -> [f64; 3] {
@@ -409,7 +475,12 @@ pub struct Winding {
 impl Winding {
     /// Builds the BVH (median split along the longest axis, leaves of ≤ 8 faces).
     pub fn new(s: &Surface) -> Winding {
-        let mut w = Winding { verts: s.vertices.clone(), faces: s.faces.clone(), nodes: Vec::new(), beta: 3.0 };
+        let mut w = Winding {
+            verts: s.vertices.clone(),
+            faces: s.faces.clone(),
+            nodes: Vec::new(),
+            beta: 3.0,
+        };
         if !w.faces.is_empty() {
             let n = w.faces.len();
             w.build(0, n);
@@ -441,7 +512,11 @@ impl Winding {
             }
             area += a;
         }
-        let c = if area > 0.0 { c.map(|x| x / area) } else { [0, 1, 2].map(|d| 0.5 * (lo[d] + hi[d])) };
+        let c = if area > 0.0 {
+            c.map(|x| x / area)
+        } else {
+            [0, 1, 2].map(|d| 0.5 * (lo[d] + hi[d]))
+        };
         let mut r: f64 = 0.0;
         for i in start..end {
             for p in self.tri(i) {
@@ -449,13 +524,27 @@ impl Winding {
             }
         }
         let id = self.nodes.len();
-        self.nodes.push(Node { lo, hi, c, n: nsum, r, kids: None, start, end });
+        self.nodes.push(Node {
+            lo,
+            hi,
+            c,
+            n: nsum,
+            r,
+            kids: None,
+            start,
+            end,
+        });
         if end - start > 8 {
-            let axis = (0..3).max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b]))).unwrap();
-            let key = |f: &[u32; 3], v: &[[f64; 3]]| f.iter().map(|&k| v[k as usize][axis]).sum::<f64>();
+            let axis = (0..3)
+                .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])))
+                .unwrap();
+            let key =
+                |f: &[u32; 3], v: &[[f64; 3]]| f.iter().map(|&k| v[k as usize][axis]).sum::<f64>();
             let mid = (start + end) / 2;
             let verts = std::mem::take(&mut self.verts);
-            self.faces[start..end].select_nth_unstable_by(mid - start, |a, b| key(a, &verts).total_cmp(&key(b, &verts)));
+            self.faces[start..end].select_nth_unstable_by(mid - start, |a, b| {
+                key(a, &verts).total_cmp(&key(b, &verts))
+            });
             self.verts = verts;
             let a = self.build(start, mid);
             let b = self.build(mid, end);
@@ -517,7 +606,12 @@ impl Implicit for WindingSolid<'_> {
 }
 
 /// Meshes an imported surface (already scaled to metres).
-pub fn mesh_surface(surface: &Surface, opts: &MeshOptions, object_id: String, params: String) -> Result<ObjectRow, MeshError> {
+pub fn mesh_surface(
+    surface: &Surface,
+    opts: &MeshOptions,
+    object_id: String,
+    params: String,
+) -> Result<ObjectRow, MeshError> {
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
     for p in &surface.vertices {
@@ -540,14 +634,25 @@ pub fn mesh_surface(surface: &Surface, opts: &MeshOptions, object_id: String, pa
     let shifted: Vec<[f64; 3]> = clean.vertices.iter().map(|p| sub(*p, center)).collect();
     let volume = enclosed_volume(&shifted, &clean.faces);
     if volume.is_nan() || volume <= 1e-6 * size.powi(3) {
-        return Err(MeshError::Input("the surface encloses no volume (an open sheet or a flat object?)".into()));
+        return Err(MeshError::Input(
+            "the surface encloses no volume (an open sheet or a flat object?)".into(),
+        ));
     }
     let wind = Winding::new(&clean);
     let solid = WindingSolid(&wind);
-    let mesh = TriMesh::new(clean.vertices.iter().map(|p| Vector::new(p[0], p[1], p[2])).collect(), clean.faces.clone())
-        .map_err(|e| MeshError::Input(format!("cannot index the surface: {e:?}")))?;
+    let mesh = TriMesh::new(
+        clean
+            .vertices
+            .iter()
+            .map(|p| Vector::new(p[0], p[1], p[2]))
+            .collect(),
+        clean.faces.clone(),
+    )
+    .map_err(|e| MeshError::Input(format!("cannot index the surface: {e:?}")))?;
     let project = |p: [f64; 3]| {
-        let q = mesh.project_local_point(Vector::new(p[0], p[1], p[2]), false).point;
+        let q = mesh
+            .project_local_point(Vector::new(p[0], p[1], p[2]), false)
+            .point;
         [q.x, q.y, q.z]
     };
     let distance = |p: [f64; 3]| mesh.distance_to_local_point(Vector::new(p[0], p[1], p[2]), false);
@@ -566,24 +671,36 @@ pub fn mesh_surface(surface: &Surface, opts: &MeshOptions, object_id: String, pa
         match_volume: false,
     };
     let b = mesh_domain(&dom, opts).map_err(|e| match e {
-        MeshError::Topology(m) if m.contains("no tetrahedra") => MeshError::Input("no enclosed volume at this resolution".into()),
+        MeshError::Topology(m) if m.contains("no tetrahedra") => {
+            MeshError::Input("no enclosed volume at this resolution".into())
+        }
         e => e,
     })?;
     Ok(into_row(b, object_id, "scan".into(), params))
 }
 
 /// Reads, scales (file units × `scale` = metres) and meshes a surface file.
-pub fn mesh_file(path: &Path, scale: f64, id: Option<&str>, opts: &MeshOptions) -> Result<ObjectRow, MeshError> {
+pub fn mesh_file(
+    path: &Path,
+    scale: f64,
+    id: Option<&str>,
+    opts: &MeshOptions,
+) -> Result<ObjectRow, MeshError> {
     if !(scale.is_finite() && scale > 0.0) {
-        return Err(MeshError::InvalidOptions(format!("scale must be positive, got {scale}")));
+        return Err(MeshError::InvalidOptions(format!(
+            "scale must be positive, got {scale}"
+        )));
     }
     let mut s = read_surface(path)?;
     for p in &mut s.vertices {
         *p = p.map(|x| x * scale);
     }
     let stem = path.file_stem().and_then(|x| x.to_str()).unwrap_or("scan");
-    let object_id = id.map(str::to_string).unwrap_or_else(|| format!("scan-{stem}"));
-    let params = serde_json::json!({ "source": path.display().to_string(), "scale": scale }).to_string();
+    let object_id = id
+        .map(str::to_string)
+        .unwrap_or_else(|| format!("scan-{stem}"));
+    let params =
+        serde_json::json!({ "source": path.display().to_string(), "scale": scale }).to_string();
     mesh_surface(&s, opts, object_id, params).map_err(|e| match e {
         MeshError::Input(m) => bad(path, m),
         e => e,
@@ -602,7 +719,11 @@ pub(crate) mod tests {
             let th = PI * i as f64 / nv as f64;
             for j in 0..nu {
                 let ph = 2.0 * PI * j as f64 / nu as f64;
-                s.vertices.push([r * th.sin() * ph.cos(), r * th.sin() * ph.sin(), r * th.cos()]);
+                s.vertices.push([
+                    r * th.sin() * ph.cos(),
+                    r * th.sin() * ph.sin(),
+                    r * th.cos(),
+                ]);
             }
         }
         s.vertices.push([0.0, 0.0, -r]);
@@ -614,8 +735,10 @@ pub(crate) mod tests {
         }
         for i in 1..nv - 1 {
             for j in 0..nu {
-                s.faces.push([ring(i, j), ring(i + 1, j), ring(i + 1, j + 1)]);
-                s.faces.push([ring(i, j), ring(i + 1, j + 1), ring(i, j + 1)]);
+                s.faces
+                    .push([ring(i, j), ring(i + 1, j), ring(i + 1, j + 1)]);
+                s.faces
+                    .push([ring(i, j), ring(i + 1, j + 1), ring(i, j + 1)]);
             }
         }
         s
@@ -626,8 +749,19 @@ pub(crate) mod tests {
         let s = uv_sphere(0.03, 32, 16);
         assert!(enclosed_volume(&s.vertices, &s.faces) > 0.0);
         let w = Winding::new(&s);
-        let exact = |p: [f64; 3]| (0..s.faces.len()).map(|i| solid_angle(s.faces[i].map(|v| s.vertices[v as usize]), p)).sum::<f64>() / (4.0 * PI);
-        for p in [[0.0, 0.0, 0.0], [0.01, 0.02, -0.01], [0.05, 0.0, 0.0], [0.0, 0.1, 0.2], [0.029, 0.0, 0.0]] {
+        let exact = |p: [f64; 3]| {
+            (0..s.faces.len())
+                .map(|i| solid_angle(s.faces[i].map(|v| s.vertices[v as usize]), p))
+                .sum::<f64>()
+                / (4.0 * PI)
+        };
+        for p in [
+            [0.0, 0.0, 0.0],
+            [0.01, 0.02, -0.01],
+            [0.05, 0.0, 0.0],
+            [0.0, 0.1, 0.2],
+            [0.029, 0.0, 0.0],
+        ] {
             let (f, e) = (w.at(p), exact(p));
             assert!((f - e).abs() < 0.03, "{p:?}: fast {f} exact {e}");
         }
@@ -659,16 +793,40 @@ pub(crate) mod tests {
     }
 
     fn mesh_ok(s: &Surface, what: &str) -> ObjectRow {
-        let row = mesh_surface(s, &MeshOptions::default(), format!("scan-{what}"), "{}".into()).unwrap_or_else(|e| panic!("{what}: {e}"));
+        let row = mesh_surface(
+            s,
+            &MeshOptions::default(),
+            format!("scan-{what}"),
+            "{}".into(),
+        )
+        .unwrap_or_else(|e| panic!("{what}: {e}"));
         let sphere = 4.0 / 3.0 * PI * 0.03f64.powi(3);
         let verr = (row.volume - sphere).abs() / sphere;
-        assert!(verr < 0.03, "{what}: volume {} vs sphere {sphere} ({verr})", row.volume);
-        assert!(row.min_dihedral_deg >= 10.0 && row.max_dihedral_deg <= 165.0, "{what}: {} {}", row.min_dihedral_deg, row.max_dihedral_deg);
+        assert!(
+            verr < 0.03,
+            "{what}: volume {} vs sphere {sphere} ({verr})",
+            row.volume
+        );
+        assert!(
+            row.min_dihedral_deg >= 10.0 && row.max_dihedral_deg <= 165.0,
+            "{what}: {} {}",
+            row.min_dihedral_deg,
+            row.max_dihedral_deg
+        );
         assert_eq!(crate::quality::tet_components(&row.tets).1, 1, "{what}");
         let c = crate::quality::check_surface(&row.surface_faces);
         assert!(c.is_closed_manifold() && c.euler == 2, "{what}: {c:?}");
-        assert!((row.vertices.len() as f64 - 1000.0).abs() <= 100.0, "{what}: {} vertices", row.vertices.len());
-        assert!(row.hausdorff <= 0.25 * row.edge_length, "{what}: hausdorff {} h {}", row.hausdorff, row.edge_length);
+        assert!(
+            (row.vertices.len() as f64 - 1000.0).abs() <= 100.0,
+            "{what}: {} vertices",
+            row.vertices.len()
+        );
+        assert!(
+            row.hausdorff <= 0.25 * row.edge_length,
+            "{what}: hausdorff {} h {}",
+            row.hausdorff,
+            row.edge_length
+        );
         row
     }
 
@@ -679,7 +837,9 @@ pub(crate) mod tests {
         // A hole: drop the faces around the north pole (about 2 % of the area).
         let mut holed = clean.clone();
         let north = holed.vertices.clone();
-        holed.faces.retain(|f| f.iter().all(|&v| north[v as usize][2] < 0.0299));
+        holed
+            .faces
+            .retain(|f| f.iter().all(|&v| north[v as usize][2] < 0.0299));
         let dropped = clean.faces.len() - holed.faces.len();
         assert!(dropped > 0);
         mesh_ok(&holed, "hole");
@@ -697,7 +857,9 @@ pub(crate) mod tests {
         let mut doubled = clean.clone();
         let n = doubled.vertices.len() as u32;
         doubled.vertices.extend(clean.vertices.clone());
-        doubled.faces.extend(clean.faces.iter().map(|f| f.map(|v| v + n)));
+        doubled
+            .faces
+            .extend(clean.faces.iter().map(|f| f.map(|v| v + n)));
         doubled.faces.push([0, 0, 1]);
         mesh_ok(&doubled, "doubled-shell");
         // Flipped faces: every fifth face reversed, and the whole surface inside out.
@@ -719,11 +881,19 @@ pub(crate) mod tests {
         let e = mesh_surface(&big, &MeshOptions::default(), "x".into(), "{}".into()).unwrap_err();
         assert!(e.to_string().contains("larger than 1 m"), "{e}");
         let sheet = Surface {
-            vertices: vec![[0.0, 0.0, 0.0], [0.05, 0.0, 0.0], [0.0, 0.05, 0.0], [0.05, 0.05, 0.0]],
+            vertices: vec![
+                [0.0, 0.0, 0.0],
+                [0.05, 0.0, 0.0],
+                [0.0, 0.05, 0.0],
+                [0.05, 0.05, 0.0],
+            ],
             faces: vec![[0, 1, 2], [1, 3, 2]],
         };
         let e = mesh_surface(&sheet, &MeshOptions::default(), "x".into(), "{}".into()).unwrap_err();
-        assert!(e.to_string().contains("no volume") || e.to_string().contains("no extent"), "{e}");
+        assert!(
+            e.to_string().contains("no volume") || e.to_string().contains("no extent"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -778,7 +948,12 @@ pub(crate) mod tests {
         }
         std::fs::write(dir.join("bad.obj"), "v 1 2\nf 1 2 3\n").unwrap();
         assert!(read_surface(&dir.join("bad.obj")).is_err());
-        assert!(read_surface(&dir.join("missing.stl")).unwrap_err().to_string().contains("missing.stl"));
+        assert!(
+            read_surface(&dir.join("missing.stl"))
+                .unwrap_err()
+                .to_string()
+                .contains("missing.stl")
+        );
         std::fs::remove_dir_all(&dir).ok();
     }
 }

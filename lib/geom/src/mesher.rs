@@ -7,7 +7,10 @@ use parry3d_f64::math::Vector;
 use parry3d_f64::query::PointQuery;
 use parry3d_f64::shape::TriMesh;
 
-use crate::quality::{self, boundary_faces, check_surface, dihedral_range, mesh_volume, tet_components, tet_dihedral_range};
+use crate::quality::{
+    self, boundary_faces, check_surface, dihedral_range, mesh_volume, tet_components,
+    tet_dihedral_range,
+};
 use crate::shape::{Crease, Shape};
 use crate::stuffing::{Implicit, Lattice, stuff};
 
@@ -22,7 +25,10 @@ pub struct MeshOptions {
 
 impl Default for MeshOptions {
     fn default() -> Self {
-        MeshOptions { target_vertices: 1000, edge_length: None }
+        MeshOptions {
+            target_vertices: 1000,
+            edge_length: None,
+        }
     }
 }
 
@@ -33,9 +39,13 @@ pub enum MeshError {
     InvalidShape(String),
     #[error("invalid options: {0}")]
     InvalidOptions(String),
-    #[error("walls {wall:.4} m thick are not resolved at edge length {h:.4} m; use --edge-length {needed:.4} or smaller")]
+    #[error(
+        "walls {wall:.4} m thick are not resolved at edge length {h:.4} m; use --edge-length {needed:.4} or smaller"
+    )]
     WallsNotResolved { wall: f64, h: f64, needed: f64 },
-    #[error("the mesh would have about {estimate} vertices (more than {limit}); use a coarser --edge-length")]
+    #[error(
+        "the mesh would have about {estimate} vertices (more than {limit}); use a coarser --edge-length"
+    )]
     TooLarge { estimate: usize, limit: usize },
     #[error("the meshed solid is broken: {0}")]
     Topology(String),
@@ -108,7 +118,12 @@ pub fn mesh_shape(shape: &Shape, opts: &MeshOptions) -> Result<ObjectRow, MeshEr
         match_volume: true,
     };
     let b = mesh_domain(&dom, opts)?;
-    Ok(into_row(b, shape.id(), shape.category().into(), shape.params_json()))
+    Ok(into_row(
+        b,
+        shape.id(),
+        shape.category().into(),
+        shape.params_json(),
+    ))
 }
 
 /// Centres a built mesh on its volume centroid and packs it into an `objects` row.
@@ -124,7 +139,11 @@ pub(crate) fn into_row(b: Built, object_id: String, category: String, params: St
         vol += v;
     }
     let c = c.map(|x| x / vol);
-    let vertices = b.vertices.iter().map(|p| [p[0] - c[0], p[1] - c[1], p[2] - c[2]]).collect();
+    let vertices = b
+        .vertices
+        .iter()
+        .map(|p| [p[0] - c[0], p[1] - c[1], p[2] - c[2]])
+        .collect();
     ObjectRow {
         object_id,
         category,
@@ -162,12 +181,23 @@ fn lattice_shifted(dom: &Domain, h: [f64; 3], shift: f64) -> Lattice {
     let mut n = [0usize; 3];
     for d in 0..3 {
         let len = 2.0 * dom.half[d];
-        let cells = if dom.aligned[d] { (len / h[d]).round().max(1.0) as usize } else { (len / h[d]).ceil() as usize };
-        hh[d] = if dom.aligned[d] { len / cells as f64 } else { h[d] };
+        let cells = if dom.aligned[d] {
+            (len / h[d]).round().max(1.0) as usize
+        } else {
+            (len / h[d]).ceil() as usize
+        };
+        hh[d] = if dom.aligned[d] {
+            len / cells as f64
+        } else {
+            h[d]
+        };
         // Unaligned axes: centre the lattice on the box so symmetric shapes mesh symmetrically.
         let slack = cells as f64 * hh[d] - len;
         let extra = if dom.aligned[d] || shift == 0.0 { 0 } else { 1 };
-        origin[d] = dom.center[d] - dom.half[d] - 0.5 * slack - (MARGIN as f64 + if extra > 0 { shift } else { 0.0 }) * hh[d];
+        origin[d] = dom.center[d]
+            - dom.half[d]
+            - 0.5 * slack
+            - (MARGIN as f64 + if extra > 0 { shift } else { 0.0 }) * hh[d];
         n[d] = cells + 2 * MARGIN + extra;
     }
     Lattice { origin, h: hh, n }
@@ -186,13 +216,17 @@ fn count_vertices(dom: &Domain, lat: &Lattice) -> usize {
 fn choose_lattice(dom: &Domain, opts: &MeshOptions) -> Result<Lattice, MeshError> {
     if let Some(h) = opts.edge_length {
         if !(h.is_finite() && h > 0.0) {
-            return Err(MeshError::InvalidOptions(format!("edge length must be positive, got {h}")));
+            return Err(MeshError::InvalidOptions(format!(
+                "edge length must be positive, got {h}"
+            )));
         }
         return Ok(lattice_for(dom, [h; 3]));
     }
     let target = opts.target_vertices;
     if target < 20 {
-        return Err(MeshError::InvalidOptions(format!("target of {target} vertices is too small (at least 20)")));
+        return Err(MeshError::InvalidOptions(format!(
+            "target of {target} vertices is too small (at least 20)"
+        )));
     }
     let t = target as f64;
     let h = (2.0 * dom.volume / t).cbrt();
@@ -209,9 +243,14 @@ fn choose_lattice(dom: &Domain, opts: &MeshOptions) -> Result<Lattice, MeshError
             let hs = h * (0.7 + 0.01 * s as f64);
             let base = len.map(|l| (l / hs).round().max(1.0) as usize);
             for dx in 0..27 {
-                let n = [0, 1, 2].map(|d| (base[d] as i64 + [(dx % 3) as i64, ((dx / 3) % 3) as i64, (dx / 9) as i64][d] - 1).max(1) as usize);
+                let n = [0, 1, 2].map(|d| {
+                    (base[d] as i64 + [(dx % 3) as i64, ((dx / 3) % 3) as i64, (dx / 9) as i64][d]
+                        - 1)
+                    .max(1) as usize
+                });
                 let hk = [0, 1, 2].map(|d| len[d] / n[d] as f64);
-                let aniso = hk.iter().copied().fold(0.0, f64::max) / hk.iter().copied().fold(f64::INFINITY, f64::min);
+                let aniso = hk.iter().copied().fold(0.0, f64::max)
+                    / hk.iter().copied().fold(f64::INFINITY, f64::min);
                 let err = (count(n) as f64 - t).abs() / t;
                 let score = if err <= 0.04 { aniso } else { 10.0 + err };
                 if best.is_none_or(|(b, _)| score < b) {
@@ -230,7 +269,10 @@ fn choose_lattice(dom: &Domain, opts: &MeshOptions) -> Result<Lattice, MeshError
     for shift in [0i64, -1, 1] {
         let cells = len.map(|l| ((l / h0).round() as i64 + shift).max(1) as f64);
         let fixed_h = |d: usize| len[d] / cells[d];
-        let haligned = (0..3).filter(|&d| dom.aligned[d]).map(fixed_h).fold(f64::NAN, f64::max);
+        let haligned = (0..3)
+            .filter(|&d| dom.aligned[d])
+            .map(fixed_h)
+            .fold(f64::NAN, f64::max);
         let mut h = if haligned.is_nan() { h0 } else { haligned };
         let mut prev: Option<(f64, f64)> = None;
         let (mut lo_h, mut hi_h) = (0.0f64, f64::INFINITY);
@@ -238,7 +280,10 @@ fn choose_lattice(dom: &Domain, opts: &MeshOptions) -> Result<Lattice, MeshError
             if !haligned.is_nan() {
                 h = h.clamp(0.75 * haligned, 1.33 * haligned);
             }
-            let lat = lattice_for(dom, [0, 1, 2].map(|d| if dom.aligned[d] { fixed_h(d) } else { h }));
+            let lat = lattice_for(
+                dom,
+                [0, 1, 2].map(|d| if dom.aligned[d] { fixed_h(d) } else { h }),
+            );
             let n = count_vertices(dom, &lat) as f64;
             let err = (n - t).abs() / t;
             if best.as_ref().is_none_or(|(e, _)| err < *e) {
@@ -280,7 +325,13 @@ fn choose_lattice(dom: &Domain, opts: &MeshOptions) -> Result<Lattice, MeshError
         let base = best.as_ref().unwrap().1;
         for shift in [0.25, 0.5, 0.125, 0.375] {
             for f in [1.0, 0.98, 1.02, 0.96, 1.04] {
-                let hs = [0, 1, 2].map(|d| if dom.aligned[d] { base.h[d] } else { base.h[d] * f });
+                let hs = [0, 1, 2].map(|d| {
+                    if dom.aligned[d] {
+                        base.h[d]
+                    } else {
+                        base.h[d] * f
+                    }
+                });
                 let lat = lattice_shifted(dom, hs, shift);
                 let err = (count_vertices(dom, &lat) as f64 - t).abs() / t;
                 if err < best.as_ref().unwrap().0 {
@@ -306,16 +357,28 @@ pub(crate) fn mesh_domain(dom: &Domain, opts: &MeshOptions) -> Result<Built, Mes
             // Refine automatically, unless that multiplies the requested size beyond reason.
             let estimate = 2.6 * dom.volume / need.powi(3);
             if opts.edge_length.is_none() && estimate > 8.0 * opts.target_vertices as f64 {
-                return Err(MeshError::WallsNotResolved { wall: t, h: hmax, needed: need });
+                return Err(MeshError::WallsNotResolved {
+                    wall: t,
+                    h: hmax,
+                    needed: need,
+                });
             }
             lat = lattice_for(dom, [need; 3]);
         }
     }
     let mut attempts = 0;
     loop {
-        let estimate = lat.n.iter().map(|&k| k.saturating_sub(2 * MARGIN) as f64).product::<f64>() * 2.0;
+        let estimate = lat
+            .n
+            .iter()
+            .map(|&k| k.saturating_sub(2 * MARGIN) as f64)
+            .product::<f64>()
+            * 2.0;
         if estimate as usize > MAX_VERTICES {
-            return Err(MeshError::TooLarge { estimate: estimate as usize, limit: MAX_VERTICES });
+            return Err(MeshError::TooLarge {
+                estimate: estimate as usize,
+                limit: MAX_VERTICES,
+            });
         }
         match build(dom, &lat) {
             Ok(b) => return Ok(b),
@@ -328,7 +391,11 @@ pub(crate) fn mesh_domain(dom: &Domain, opts: &MeshOptions) -> Result<Built, Mes
             Err(e) => {
                 if let (Some(wall), MeshError::Topology(_)) = (dom.min_wall, &e) {
                     let h = lat.h.iter().copied().fold(0.0, f64::max);
-                    return Err(MeshError::WallsNotResolved { wall, h, needed: 0.5 * h });
+                    return Err(MeshError::WallsNotResolved {
+                        wall,
+                        h,
+                        needed: 0.5 * h,
+                    });
                 }
                 return Err(e);
             }
@@ -342,7 +409,9 @@ fn build(dom: &Domain, lat: &Lattice) -> Result<Built, MeshError> {
     let l = scale(dom);
     let s = stuff(dom.f, lat, 1e-12 * l);
     if s.tets.is_empty() {
-        return Err(MeshError::Topology("no tetrahedra inside the surface (object smaller than the lattice cell?)".into()));
+        return Err(MeshError::Topology(
+            "no tetrahedra inside the surface (object smaller than the lattice cell?)".into(),
+        ));
     }
     // Largest face-connected component, compacted.
     let (label, ncomp) = tet_components(&s.tets);
@@ -350,7 +419,9 @@ fn build(dom: &Domain, lat: &Lattice) -> Result<Built, MeshError> {
     for &c in &label {
         size[c] += 1;
     }
-    let keep = (0..ncomp).max_by_key(|&c| (size[c], usize::MAX - c)).unwrap();
+    let keep = (0..ncomp)
+        .max_by_key(|&c| (size[c], usize::MAX - c))
+        .unwrap();
     let mut remap = vec![u32::MAX; s.vertices.len()];
     let mut vertices = Vec::new();
     let mut on_surface = Vec::new();
@@ -380,7 +451,17 @@ fn build(dom: &Domain, lat: &Lattice) -> Result<Built, MeshError> {
     smooth(dom, &mut vertices, &tets, &faces, &adj, &is_surface, &fixed);
     let before_snap = vertices.clone();
     let on_crease = fixed.clone();
-    snap_creases(dom, &mut vertices, &tets, &adj, &faces, &is_surface, &mut fixed, h, l);
+    snap_creases(
+        dom,
+        &mut vertices,
+        &tets,
+        &adj,
+        &faces,
+        &is_surface,
+        &mut fixed,
+        h,
+        l,
+    );
     smooth(dom, &mut vertices, &tets, &faces, &adj, &is_surface, &fixed);
     // Where a snap left a tet outside the angle targets, undo the snaps of its vertices.
     let mut undone = false;
@@ -412,27 +493,55 @@ fn build(dom: &Domain, lat: &Lattice) -> Result<Built, MeshError> {
     }
 
     // Checks: positive tets, one component, closed outward manifold of the expected genus.
-    let vol_min = tets.iter().map(|t| quality::tet_volume_of(&vertices, t)).fold(f64::INFINITY, f64::min);
+    let vol_min = tets
+        .iter()
+        .map(|t| quality::tet_volume_of(&vertices, t))
+        .fold(f64::INFINITY, f64::min);
     if vol_min <= 1e-12 * h.powi(3) {
-        return Err(MeshError::Topology(format!("a tet has non-positive volume {vol_min:e} m³")));
+        return Err(MeshError::Topology(format!(
+            "a tet has non-positive volume {vol_min:e} m³"
+        )));
     }
-    if ncomp > 1 && size.iter().enumerate().any(|(c, &n)| c != keep && n * 20 > size[keep]) {
-        return Err(MeshError::Topology(format!("the solid falls apart into {ncomp} pieces at this resolution")));
+    if ncomp > 1
+        && size
+            .iter()
+            .enumerate()
+            .any(|(c, &n)| c != keep && n * 20 > size[keep])
+    {
+        return Err(MeshError::Topology(format!(
+            "the solid falls apart into {ncomp} pieces at this resolution"
+        )));
     }
     let check = check_surface(&faces);
     if !check.is_closed_manifold() {
-        return Err(MeshError::Topology(format!("boundary is not a closed 2-manifold: {check:?}")));
+        return Err(MeshError::Topology(format!(
+            "boundary is not a closed 2-manifold: {check:?}"
+        )));
     }
     if let Some(e) = dom.euler
         && check.euler != e
     {
-        return Err(MeshError::Topology(format!("boundary has Euler characteristic {} instead of {e} (perforated wall?)", check.euler)));
+        return Err(MeshError::Topology(format!(
+            "boundary has Euler characteristic {} instead of {e} (perforated wall?)",
+            check.euler
+        )));
     }
     let volume = mesh_volume(&vertices, &tets);
     let (min_dihedral, max_dihedral) = dihedral_range(&vertices, &tets);
     let volume_error = (volume - dom.volume).abs() / dom.volume;
     let hausdorff = hausdorff(dom, &vertices, &faces, h);
-    Ok(Built { vertices, tets, faces, is_surface, h, volume, min_dihedral, max_dihedral, volume_error, hausdorff })
+    Ok(Built {
+        vertices,
+        tets,
+        faces,
+        is_surface,
+        h,
+        volume,
+        min_dihedral,
+        max_dihedral,
+        volume_error,
+        hausdorff,
+    })
 }
 
 pub(crate) fn vertex_tets(nv: usize, tets: &[[u32; 4]]) -> Vec<Vec<u32>> {
@@ -446,13 +555,22 @@ pub(crate) fn vertex_tets(nv: usize, tets: &[[u32; 4]]) -> Vec<Vec<u32>> {
 }
 
 /// Worst local quality around a vertex: (min dihedral, max dihedral, min volume).
-fn star_quality(v: usize, pos: &[[f64; 3]], tets: &[[u32; 4]], adj: &[Vec<u32>]) -> (f64, f64, f64) {
+fn star_quality(
+    v: usize,
+    pos: &[[f64; 3]],
+    tets: &[[u32; 4]],
+    adj: &[Vec<u32>],
+) -> (f64, f64, f64) {
     let mut r = (180.0f64, 0.0f64, f64::INFINITY);
     for &ti in &adj[v] {
         let t = tets[ti as usize];
         let p = t.map(|w| pos[w as usize]);
         let vol = quality::tet_volume(p[0], p[1], p[2], p[3]);
-        let (a, b) = if vol > 0.0 { tet_dihedral_range(p) } else { (0.0, 180.0) };
+        let (a, b) = if vol > 0.0 {
+            tet_dihedral_range(p)
+        } else {
+            (0.0, 180.0)
+        };
         r = (r.0.min(a), r.1.max(b), r.2.min(vol));
     }
     r
@@ -460,7 +578,11 @@ fn star_quality(v: usize, pos: &[[f64; 3]], tets: &[[u32; 4]], adj: &[Vec<u32>])
 
 fn badness(q: (f64, f64, f64)) -> f64 {
     // Worst angle margin in degrees (higher is better); inverted is worst of all.
-    if q.2 <= 0.0 { f64::NEG_INFINITY } else { (180.0 - q.1).min(q.0) }
+    if q.2 <= 0.0 {
+        f64::NEG_INFINITY
+    } else {
+        (180.0 - q.1).min(q.0)
+    }
 }
 
 /// Moves boundary vertices near a sharp crease onto it, keeping every tet's quality acceptable.
@@ -485,7 +607,10 @@ fn snap_creases(
     for c in &dom.creases {
         if let Crease::Segment { a, b } = *c {
             for p in [a, b] {
-                if !corners.iter().any(|q| quality::norm(quality::sub(*q, p)) < 1e-12 * l) {
+                if !corners
+                    .iter()
+                    .any(|q| quality::norm(quality::sub(*q, p)) < 1e-12 * l)
+                {
                     corners.push(p);
                 }
             }
@@ -539,9 +664,17 @@ fn snap_creases(
         }
     }
     cand.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    let mut snapped: Vec<[f64; 3]> = pos.iter().enumerate().filter(|(v, _)| fixed[*v]).map(|(_, p)| *p).collect();
+    let mut snapped: Vec<[f64; 3]> = pos
+        .iter()
+        .enumerate()
+        .filter(|(v, _)| fixed[*v])
+        .map(|(_, p)| *p)
+        .collect();
     for (_, v, cp) in cand {
-        if snapped.iter().any(|s| quality::norm(quality::sub(*s, cp)) < SNAP_SPACING * h) {
+        if snapped
+            .iter()
+            .any(|s| quality::norm(quality::sub(*s, cp)) < SNAP_SPACING * h)
+        {
             continue;
         }
         let old = pos[v];
@@ -560,7 +693,10 @@ fn snap_creases(
     let seg_dist = |p: [f64; 3], a: [f64; 3], b: [f64; 3]| {
         let d = quality::sub(b, a);
         let t = (quality::dot(quality::sub(p, a), d) / quality::dot(d, d)).clamp(0.0, 1.0);
-        quality::norm(quality::sub(p, [a[0] + t * d[0], a[1] + t * d[1], a[2] + t * d[2]]))
+        quality::norm(quality::sub(
+            p,
+            [a[0] + t * d[0], a[1] + t * d[1], a[2] + t * d[2]],
+        ))
     };
     for c in &dom.creases {
         let fine = c.samples(0.1 * h);
@@ -581,7 +717,11 @@ fn snap_creases(
                 .collect();
             near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
             // Any crease point within 0.3 h of the gap will do; take the best-shaped move.
-            let targets: Vec<[f64; 3]> = fine.iter().copied().filter(|q| quality::norm(quality::sub(*q, sp)) < 0.3 * h).collect();
+            let targets: Vec<[f64; 3]> = fine
+                .iter()
+                .copied()
+                .filter(|q| quality::norm(quality::sub(*q, sp)) < 0.3 * h)
+                .collect();
             let mut done = false;
             for (_, v) in near.into_iter().take(8) {
                 let old = pos[v];
@@ -590,7 +730,11 @@ fn snap_creases(
                 for &tp in &targets {
                     pos[v] = tp;
                     let q1 = star_quality(v, pos, tets, adj);
-                    if q1.2 > 1e-9 * h.powi(3) && q1.0 >= q0.0.min(5.0) && q1.1 <= q0.1.max(172.0) && best.is_none_or(|(b, _)| badness(q1) > b) {
+                    if q1.2 > 1e-9 * h.powi(3)
+                        && q1.0 >= q0.0.min(5.0)
+                        && q1.1 <= q0.1.max(172.0)
+                        && best.is_none_or(|(b, _)| badness(q1) > b)
+                    {
                         best = Some((badness(q1), tp));
                     }
                 }
@@ -679,8 +823,14 @@ fn smooth(
             let c = c.map(|x| x / list.len() as f64);
             let old = pos[v];
             let mut best = (badness(q0), old);
-            let reach = list.iter().map(|&w| quality::norm(quality::sub(pos[w as usize], old))).fold(0.0, f64::max);
-            let mut trials: Vec<[f64; 3]> = [1.0, 0.5, 0.25].iter().map(|&t| [0, 1, 2].map(|d| old[d] + t * (c[d] - old[d]))).collect();
+            let reach = list
+                .iter()
+                .map(|&w| quality::norm(quality::sub(pos[w as usize], old)))
+                .fold(0.0, f64::max);
+            let mut trials: Vec<[f64; 3]> = [1.0, 0.5, 0.25]
+                .iter()
+                .map(|&t| [0, 1, 2].map(|d| old[d] + t * (c[d] - old[d])))
+                .collect();
             for step in [0.1] {
                 for d in 0..3 {
                     for sgn in [-1.0, 1.0] {
@@ -715,7 +865,14 @@ fn smooth(
 /// c × (the smallest depth below the surface of its incident triangles' centroids), c chosen so
 /// the volume matches; planar patches (depth 0) do not move. The vertices end up about half a
 /// chord sagitta outside the surface, which also halves the Hausdorff distance.
-fn match_volume(dom: &Domain, pos: &mut [[f64; 3]], tets: &[[u32; 4]], faces: &[[u32; 3]], adj: &[Vec<u32>], fixed: &[bool]) {
+fn match_volume(
+    dom: &Domain,
+    pos: &mut [[f64; 3]],
+    tets: &[[u32; 4]],
+    faces: &[[u32; 3]],
+    adj: &[Vec<u32>],
+    fixed: &[bool],
+) {
     let nv = pos.len();
     let l = scale(dom);
     for _round in 0..2 {
@@ -728,9 +885,15 @@ fn match_volume(dom: &Domain, pos: &mut [[f64; 3]], tets: &[[u32; 4]], faces: &[
                 (dom.f.value(a) - dom.f.value(b)) / (2.0 * eps)
             });
             let n = quality::norm(g);
-            if n > 1e-12 { g.map(|x| x / n) } else { [0.0; 3] }
+            if n > 1e-12 {
+                g.map(|x| x / n)
+            } else {
+                [0.0; 3]
+            }
         };
-        let normals: Vec<[f64; 3]> = (0..nv).map(|v| if fixed[v] { [0.0; 3] } else { grad(pos[v]) }).collect();
+        let normals: Vec<[f64; 3]> = (0..nv)
+            .map(|v| if fixed[v] { [0.0; 3] } else { grad(pos[v]) })
+            .collect();
         // Depth per vertex: mean centroid depth of the incident faces that face the same way as
         // the surface at the vertex (faces across a crease or chamfer do not count).
         let mut dsum = vec![0.0; nv];
@@ -754,11 +917,18 @@ fn match_volume(dom: &Domain, pos: &mut [[f64; 3]], tets: &[[u32; 4]], faces: &[
         }
         for v in 0..nv {
             if area[v] > 0.0 {
-                depth[v] = if dcnt[v] > 0 { dsum[v] / dcnt[v] as f64 } else { 0.0 };
+                depth[v] = if dcnt[v] > 0 {
+                    dsum[v] / dcnt[v] as f64
+                } else {
+                    0.0
+                };
             }
         }
         let deficit = dom.volume - mesh_volume(pos, tets);
-        let rate: f64 = (0..nv).filter(|&v| depth[v].is_finite() && !fixed[v]).map(|v| depth[v] * area[v]).sum();
+        let rate: f64 = (0..nv)
+            .filter(|&v| depth[v].is_finite() && !fixed[v])
+            .map(|v| depth[v] * area[v])
+            .sum();
         if rate <= 0.0 || deficit.abs() < 1e-6 * dom.volume {
             return;
         }
@@ -792,12 +962,18 @@ fn hausdorff(dom: &Domain, pos: &[[f64; 3]], faces: &[[u32; 3]], h: f64) -> f64 
         samples.push([0, 1, 2].map(|d| (p[0][d] + p[1][d] + p[2][d]) / 3.0));
     }
     use rayon::prelude::*;
-    let a = samples.par_iter().map(|&p| (dom.distance)(p)).reduce(|| 0.0, f64::max);
+    let a = samples
+        .par_iter()
+        .map(|&p| (dom.distance)(p))
+        .reduce(|| 0.0, f64::max);
     let mut truth: Vec<[f64; 3]> = samples.par_iter().map(|&p| (dom.project)(p)).collect();
     for c in &dom.creases {
         truth.extend(c.samples(0.25 * h));
     }
-    let mesh = match TriMesh::new(pos.iter().map(|p| Vector::new(p[0], p[1], p[2])).collect(), faces.to_vec()) {
+    let mesh = match TriMesh::new(
+        pos.iter().map(|p| Vector::new(p[0], p[1], p[2])).collect(),
+        faces.to_vec(),
+    ) {
         Ok(m) => m,
         Err(_) => return f64::NAN,
     };
@@ -814,7 +990,9 @@ mod tests {
 
     #[test]
     fn cuboid_count_formula_matches_the_stuffing() {
-        let shape = Shape::Cuboid { size: [0.05, 0.04, 0.03] };
+        let shape = Shape::Cuboid {
+            size: [0.05, 0.04, 0.03],
+        };
         let project = |p: [f64; 3]| shape.project(p);
         let distance = |p: [f64; 3]| shape.sdf(p).abs();
         let dom = Domain {
@@ -832,6 +1010,9 @@ mod tests {
         };
         let lat = lattice_for(&dom, [0.05 / 7.0, 0.04 / 6.0, 0.03 / 5.0]);
         let (a, b, c) = (7, 6, 5);
-        assert_eq!(count_vertices(&dom, &lat), (a + 1) * (b + 1) * (c + 1) + a * b * c + 2 * (a * b + b * c + c * a));
+        assert_eq!(
+            count_vertices(&dom, &lat),
+            (a + 1) * (b + 1) * (c + 1) + a * b * c + 2 * (a * b + b * c + c * a)
+        );
     }
 }

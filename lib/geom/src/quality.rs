@@ -36,7 +36,11 @@ pub(crate) fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }
 pub(crate) fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 pub(crate) fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
@@ -55,7 +59,10 @@ pub fn tet_dihedral_range(p: [[f64; 3]; 4]) -> (f64, f64) {
     // Outward-ish face normals opposite each vertex; dihedral at edge (i, j) is π minus the angle
     // between the normals of the two faces sharing it (faces opposite k and l).
     let faces = [[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]];
-    let n: Vec<[f64; 3]> = faces.iter().map(|f| cross(sub(p[f[1]], p[f[0]]), sub(p[f[2]], p[f[0]]))).collect();
+    let n: Vec<[f64; 3]> = faces
+        .iter()
+        .map(|f| cross(sub(p[f[1]], p[f[0]]), sub(p[f[2]], p[f[0]])))
+        .collect();
     // The dihedral angle π − acos(c) grows with c, so two acos calls suffice.
     let (mut clo, mut chi) = (f64::INFINITY, f64::NEG_INFINITY);
     for k in 0..4 {
@@ -83,12 +90,22 @@ pub fn mesh_volume(vertices: &[[f64; 3]], tets: &[[u32; 4]]) -> f64 {
 }
 
 pub(crate) fn tet_volume_of(v: &[[f64; 3]], t: &[u32; 4]) -> f64 {
-    tet_volume(v[t[0] as usize], v[t[1] as usize], v[t[2] as usize], v[t[3] as usize])
+    tet_volume(
+        v[t[0] as usize],
+        v[t[1] as usize],
+        v[t[2] as usize],
+        v[t[3] as usize],
+    )
 }
 
 /// Faces of a positively oriented tet, each counter-clockwise seen from outside.
 pub(crate) fn tet_faces(t: &[u32; 4]) -> [[u32; 3]; 4] {
-    [[t[0], t[2], t[1]], [t[0], t[1], t[3]], [t[0], t[3], t[2]], [t[1], t[2], t[3]]]
+    [
+        [t[0], t[2], t[1]],
+        [t[0], t[1], t[3]],
+        [t[0], t[3], t[2]],
+        [t[1], t[2], t[3]],
+    ]
 }
 
 fn face_key(f: [u32; 3]) -> [u32; 3] {
@@ -99,13 +116,21 @@ fn face_key(f: [u32; 3]) -> [u32; 3] {
 
 /// Boundary triangles (faces in exactly one tet), outward for positively oriented tets.
 pub fn boundary_faces(tets: &[[u32; 4]]) -> Vec<[u32; 3]> {
-    let mut count: HashMap<[u32; 3], (u32, [u32; 3])> = HashMap::with_capacity_and_hasher(tets.len() * 3, Default::default());
+    let mut count: HashMap<[u32; 3], (u32, [u32; 3])> =
+        HashMap::with_capacity_and_hasher(tets.len() * 3, Default::default());
     for t in tets {
         for f in tet_faces(t) {
-            count.entry(face_key(f)).and_modify(|e| e.0 += 1).or_insert((1, f));
+            count
+                .entry(face_key(f))
+                .and_modify(|e| e.0 += 1)
+                .or_insert((1, f));
         }
     }
-    let mut out: Vec<[u32; 3]> = count.into_values().filter(|e| e.0 == 1).map(|e| e.1).collect();
+    let mut out: Vec<[u32; 3]> = count
+        .into_values()
+        .filter(|e| e.0 == 1)
+        .map(|e| e.1)
+        .collect();
     out.sort_unstable();
     out
 }
@@ -120,7 +145,8 @@ pub fn tet_components(tets: &[[u32; 4]]) -> (Vec<usize>, usize) {
         }
         x
     }
-    let mut first: HashMap<[u32; 3], usize> = HashMap::with_capacity_and_hasher(tets.len() * 3, Default::default());
+    let mut first: HashMap<[u32; 3], usize> =
+        HashMap::with_capacity_and_hasher(tets.len() * 3, Default::default());
     for (i, t) in tets.iter().enumerate() {
         for f in tet_faces(t) {
             if let Some(&j) = first.get(&face_key(f)) {
@@ -174,7 +200,10 @@ pub fn check_surface(faces: &[[u32; 3]]) -> SurfaceCheck {
             *und.entry((a.min(b), a.max(b))).or_default() += 1;
             *dir.entry((a, b)).or_default() += 1;
             // Link edge of vertex f[e]: the opposite edge (next, prev).
-            verts.entry(f[e]).or_default().push((f[(e + 1) % 3], f[(e + 2) % 3]));
+            verts
+                .entry(f[e])
+                .or_default()
+                .push((f[(e + 1) % 3], f[(e + 2) % 3]));
         }
     }
     let non_manifold_edges = und.values().filter(|&&c| c != 2).count();
@@ -198,14 +227,24 @@ pub fn check_surface(faces: &[[u32; 3]]) -> SurfaceCheck {
         }
     }
     let euler = verts.len() as i64 - und.len() as i64 + faces.len() as i64;
-    SurfaceCheck { non_manifold_edges, misoriented_edges, pinched_vertices, euler }
+    SurfaceCheck {
+        non_manifold_edges,
+        misoriented_edges,
+        pinched_vertices,
+        euler,
+    }
 }
 
 /// Volume enclosed by a closed triangle surface (divergence theorem; m³, positive when outward).
 pub fn enclosed_volume(vertices: &[[f64; 3]], faces: &[[u32; 3]]) -> f64 {
     faces
         .iter()
-        .map(|f| dot(vertices[f[0] as usize], cross(vertices[f[1] as usize], vertices[f[2] as usize])) / 6.0)
+        .map(|f| {
+            dot(
+                vertices[f[0] as usize],
+                cross(vertices[f[1] as usize], vertices[f[2] as usize]),
+            ) / 6.0
+        })
         .sum()
 }
 
@@ -215,12 +254,21 @@ mod tests {
 
     #[test]
     fn regular_tet_angles_and_faces() {
-        let p = [[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]];
+        let p = [
+            [1.0, 1.0, 1.0],
+            [1.0, -1.0, -1.0],
+            [-1.0, 1.0, -1.0],
+            [-1.0, -1.0, 1.0],
+        ];
         let (lo, hi) = tet_dihedral_range(p);
         let expect = (1.0f64 / 3.0).acos().to_degrees();
         assert!((lo - expect).abs() < 1e-9 && (hi - expect).abs() < 1e-9);
         let v: Vec<[f64; 3]> = p.to_vec();
-        let t = if tet_volume(p[0], p[1], p[2], p[3]) > 0.0 { [0, 1, 2, 3] } else { [1, 0, 2, 3] };
+        let t = if tet_volume(p[0], p[1], p[2], p[3]) > 0.0 {
+            [0, 1, 2, 3]
+        } else {
+            [1, 0, 2, 3]
+        };
         let faces = boundary_faces(&[t]);
         assert_eq!(faces.len(), 4);
         let c = check_surface(&faces);

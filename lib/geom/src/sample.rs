@@ -42,14 +42,30 @@ mod tests {
 
     #[test]
     fn samples_lie_on_the_boundary_uniformly_and_reproducibly() {
-        let row = mesh_shape(&Shape::Cuboid { size: [0.04, 0.02, 0.01] }, &MeshOptions { target_vertices: 300, edge_length: None }).unwrap();
+        let row = mesh_shape(
+            &Shape::Cuboid {
+                size: [0.04, 0.02, 0.01],
+            },
+            &MeshOptions {
+                target_vertices: 300,
+                edge_length: None,
+            },
+        )
+        .unwrap();
         let pts = sample_surface(&row, 20_000, &mut stream(1, "s"));
         assert_eq!(pts, sample_surface(&row, 20_000, &mut stream(1, "s")));
         let b = [0.02, 0.01, 0.005];
         // On the box surface, and the share on the two 4×2 cm faces is their area share (8/14).
-        let on = |p: &[f64; 3]| (0..3).any(|d| (p[d].abs() - b[d]).abs() < 1e-12) && (0..3).all(|d| p[d].abs() <= b[d] + 1e-12);
+        let on = |p: &[f64; 3]| {
+            (0..3).any(|d| (p[d].abs() - b[d]).abs() < 1e-12)
+                && (0..3).all(|d| p[d].abs() <= b[d] + 1e-12)
+        };
         assert!(pts.iter().all(on));
-        let z = pts.iter().filter(|p| (p[2].abs() - b[2]).abs() < 1e-12).count() as f64 / pts.len() as f64;
+        let z = pts
+            .iter()
+            .filter(|p| (p[2].abs() - b[2]).abs() < 1e-12)
+            .count() as f64
+            / pts.len() as f64;
         assert!((z - 8.0 / 14.0).abs() < 0.02, "{z}");
     }
 }

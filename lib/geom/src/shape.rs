@@ -19,14 +19,23 @@ pub enum Shape {
     /// Box with edge lengths `size` whose edges and corners are rounded with radius `fillet`.
     RoundedCuboid { size: [f64; 3], fillet: f64 },
     /// Solid cylinder along z; `fillet` > 0 rounds both rims.
-    Cylinder { radius: f64, height: f64, fillet: f64 },
+    Cylinder {
+        radius: f64,
+        height: f64,
+        fillet: f64,
+    },
     /// Ellipsoid with semi-axes `radii` (a sphere when all three are equal).
     Ellipsoid { radii: [f64; 3] },
     /// Tube along z between radii `inner` and `outer`.
     Annulus { outer: f64, inner: f64, height: f64 },
     /// Right prism along z over a regular polygon with `sides` sides and circumradius `radius`;
     /// `fillet` > 0 rounds every edge.
-    Prism { sides: u32, radius: f64, height: f64, fillet: f64 },
+    Prism {
+        sides: u32,
+        radius: f64,
+        height: f64,
+        fillet: f64,
+    },
     /// Cylindrical cup along z of outer radius `radius`: open top, closed bottom, side wall and
     /// bottom both `wall` thick.
     Cup { radius: f64, height: f64, wall: f64 },
@@ -56,7 +65,8 @@ impl Crease {
             Crease::Segment { a, b } => {
                 let d = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
                 let l2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
-                let t = (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1] + (p[2] - a[2]) * d[2]) / l2).clamp(0.0, 1.0);
+                let t = (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1] + (p[2] - a[2]) * d[2]) / l2)
+                    .clamp(0.0, 1.0);
                 [a[0] + t * d[0], a[1] + t * d[1], a[2] + t * d[2]]
             }
         }
@@ -67,20 +77,23 @@ impl Crease {
         match *self {
             Crease::Circle { z, r } => {
                 let n = ((2.0 * PI * r / spacing).ceil() as usize).max(8);
-                (0..n).map(|i| {
-                    let t = 2.0 * PI * i as f64 / n as f64;
-                    [r * t.cos(), r * t.sin(), z]
-                })
-                .collect()
+                (0..n)
+                    .map(|i| {
+                        let t = 2.0 * PI * i as f64 / n as f64;
+                        [r * t.cos(), r * t.sin(), z]
+                    })
+                    .collect()
             }
             Crease::Segment { a, b } => {
-                let l = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2) + (b[2] - a[2]).powi(2)).sqrt();
+                let l =
+                    ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2) + (b[2] - a[2]).powi(2)).sqrt();
                 let n = ((l / spacing).ceil() as usize).max(1);
-                (0..=n).map(|i| {
-                    let t = i as f64 / n as f64;
-                    [0, 1, 2].map(|d| a[d] + t * (b[d] - a[d]))
-                })
-                .collect()
+                (0..=n)
+                    .map(|i| {
+                        let t = i as f64 / n as f64;
+                        [0, 1, 2].map(|d| a[d] + t * (b[d] - a[d]))
+                    })
+                    .collect()
             }
         }
     }
@@ -95,11 +108,12 @@ fn box_sdf(q: &[f64]) -> f64 {
 
 /// Vertices of the regular polygon with `n` sides and circumradius `r` (one vertex on +x).
 fn polygon(n: u32, r: f64) -> Vec<[f64; 2]> {
-    (0..n).map(|k| {
-        let t = 2.0 * PI * k as f64 / n as f64;
-        [r * t.cos(), r * t.sin()]
-    })
-    .collect()
+    (0..n)
+        .map(|k| {
+            let t = 2.0 * PI * k as f64 / n as f64;
+            [r * t.cos(), r * t.sin()]
+        })
+        .collect()
 }
 
 /// Exact signed distance to a convex polygon (counter-clockwise vertices); the reference for
@@ -133,7 +147,11 @@ fn regular_polygon_sdf(n: u32, a: f64, p: [f64; 2]) -> f64 {
     let (s, c) = (-(k + 0.5) * sector).sin_cos();
     let (x, y) = (c * p[0] - s * p[1], (s * p[0] + c * p[1]).abs());
     let half = a * (PI / n as f64).tan();
-    if y <= half { x - a } else { ((x - a).powi(2) + (y - half).powi(2)).sqrt() }
+    if y <= half {
+        x - a
+    } else {
+        ((x - a).powi(2) + (y - half).powi(2)).sqrt()
+    }
 }
 
 fn fmt(x: f64) -> String {
@@ -160,11 +178,29 @@ impl Shape {
 
     /// An id that says what the object is, e.g. `cylinder-r0.020-h0.080`.
     pub fn id(&self) -> String {
-        let fil = |f: f64| if f > 0.0 { format!("-f{}", fmt(f)) } else { String::new() };
+        let fil = |f: f64| {
+            if f > 0.0 {
+                format!("-f{}", fmt(f))
+            } else {
+                String::new()
+            }
+        };
         match *self {
-            Shape::Cuboid { size: s } => format!("cuboid-{}x{}x{}", fmt(s[0]), fmt(s[1]), fmt(s[2])),
-            Shape::RoundedCuboid { size: s, fillet } => format!("cuboid-{}x{}x{}{}", fmt(s[0]), fmt(s[1]), fmt(s[2]), fil(fillet)),
-            Shape::Cylinder { radius, height, fillet } => format!("cylinder-r{}-h{}{}", fmt(radius), fmt(height), fil(fillet)),
+            Shape::Cuboid { size: s } => {
+                format!("cuboid-{}x{}x{}", fmt(s[0]), fmt(s[1]), fmt(s[2]))
+            }
+            Shape::RoundedCuboid { size: s, fillet } => format!(
+                "cuboid-{}x{}x{}{}",
+                fmt(s[0]),
+                fmt(s[1]),
+                fmt(s[2]),
+                fil(fillet)
+            ),
+            Shape::Cylinder {
+                radius,
+                height,
+                fillet,
+            } => format!("cylinder-r{}-h{}{}", fmt(radius), fmt(height), fil(fillet)),
             Shape::Ellipsoid { radii: a } => {
                 if a[0] == a[1] && a[1] == a[2] {
                     format!("sphere-r{}", fmt(a[0]))
@@ -172,9 +208,27 @@ impl Shape {
                     format!("ellipsoid-{}x{}x{}", fmt(a[0]), fmt(a[1]), fmt(a[2]))
                 }
             }
-            Shape::Annulus { outer, inner, height } => format!("annulus-ro{}-ri{}-h{}", fmt(outer), fmt(inner), fmt(height)),
-            Shape::Prism { sides, radius, height, fillet } => format!("prism{sides}-r{}-h{}{}", fmt(radius), fmt(height), fil(fillet)),
-            Shape::Cup { radius, height, wall } => format!("cup-r{}-h{}-w{}", fmt(radius), fmt(height), fmt(wall)),
+            Shape::Annulus {
+                outer,
+                inner,
+                height,
+            } => format!("annulus-ro{}-ri{}-h{}", fmt(outer), fmt(inner), fmt(height)),
+            Shape::Prism {
+                sides,
+                radius,
+                height,
+                fillet,
+            } => format!(
+                "prism{sides}-r{}-h{}{}",
+                fmt(radius),
+                fmt(height),
+                fil(fillet)
+            ),
+            Shape::Cup {
+                radius,
+                height,
+                wall,
+            } => format!("cup-r{}-h{}-w{}", fmt(radius), fmt(height), fmt(wall)),
         }
     }
 
@@ -185,12 +239,20 @@ impl Shape {
 
     /// Checks the parameters describe a solid; the message says which one is wrong.
     pub fn validate(&self) -> Result<(), String> {
-        let pos = |name: &str, x: f64| if x.is_finite() && x > 0.0 { Ok(()) } else { Err(format!("{name} must be positive, got {x}")) };
+        let pos = |name: &str, x: f64| {
+            if x.is_finite() && x > 0.0 {
+                Ok(())
+            } else {
+                Err(format!("{name} must be positive, got {x}"))
+            }
+        };
         let fil = |f: f64, limit: f64| {
             if !(f.is_finite() && f >= 0.0) {
                 Err(format!("fillet must be non-negative, got {f}"))
             } else if f >= limit {
-                Err(format!("fillet {f} m must be smaller than {limit} m (half the smallest dimension)"))
+                Err(format!(
+                    "fillet {f} m must be smaller than {limit} m (half the smallest dimension)"
+                ))
             } else {
                 Ok(())
             }
@@ -199,37 +261,64 @@ impl Shape {
             Shape::Cuboid { size } => size.iter().try_for_each(|&x| pos("size", x)),
             Shape::RoundedCuboid { size, fillet } => {
                 size.iter().try_for_each(|&x| pos("size", x))?;
-                fil(fillet, 0.5 * size.iter().copied().fold(f64::INFINITY, f64::min))
+                fil(
+                    fillet,
+                    0.5 * size.iter().copied().fold(f64::INFINITY, f64::min),
+                )
             }
-            Shape::Cylinder { radius, height, fillet } => {
+            Shape::Cylinder {
+                radius,
+                height,
+                fillet,
+            } => {
                 pos("radius", radius)?;
                 pos("height", height)?;
                 fil(fillet, radius.min(0.5 * height))
             }
             Shape::Ellipsoid { radii } => radii.iter().try_for_each(|&x| pos("radius", x)),
-            Shape::Annulus { outer, inner, height } => {
+            Shape::Annulus {
+                outer,
+                inner,
+                height,
+            } => {
                 pos("outer radius", outer)?;
                 pos("inner radius", inner)?;
                 pos("height", height)?;
                 if inner >= outer {
-                    return Err(format!("inner radius {inner} m must be smaller than the outer radius {outer} m"));
+                    return Err(format!(
+                        "inner radius {inner} m must be smaller than the outer radius {outer} m"
+                    ));
                 }
                 Ok(())
             }
-            Shape::Prism { sides, radius, height, fillet } => {
+            Shape::Prism {
+                sides,
+                radius,
+                height,
+                fillet,
+            } => {
                 if sides < 3 {
                     return Err(format!("a prism needs at least 3 sides, got {sides}"));
                 }
                 pos("radius", radius)?;
                 pos("height", height)?;
-                fil(fillet, (radius * (PI / sides as f64).cos()).min(0.5 * height))
+                fil(
+                    fillet,
+                    (radius * (PI / sides as f64).cos()).min(0.5 * height),
+                )
             }
-            Shape::Cup { radius, height, wall } => {
+            Shape::Cup {
+                radius,
+                height,
+                wall,
+            } => {
                 pos("radius", radius)?;
                 pos("height", height)?;
                 pos("wall", wall)?;
                 if wall >= radius || wall >= height {
-                    return Err(format!("wall {wall} m must be thinner than the radius {radius} m and the height {height} m"));
+                    return Err(format!(
+                        "wall {wall} m must be thinner than the radius {radius} m and the height {height} m"
+                    ));
                 }
                 Ok(())
             }
@@ -240,7 +329,9 @@ impl Shape {
     pub fn half_extents(&self) -> [f64; 3] {
         match *self {
             Shape::Cuboid { size } | Shape::RoundedCuboid { size, .. } => size.map(|x| 0.5 * x),
-            Shape::Cylinder { radius, height, .. } | Shape::Cup { radius, height, .. } => [radius, radius, 0.5 * height],
+            Shape::Cylinder { radius, height, .. } | Shape::Cup { radius, height, .. } => {
+                [radius, radius, 0.5 * height]
+            }
             Shape::Annulus { outer, height, .. } => [outer, outer, 0.5 * height],
             Shape::Prism { radius, height, .. } => [radius, radius, 0.5 * height],
             Shape::Ellipsoid { radii } => radii,
@@ -254,24 +345,50 @@ impl Shape {
             Shape::Cuboid { size } => size[0] * size[1] * size[2],
             Shape::RoundedCuboid { size, fillet: f } => {
                 let [a, b, c] = size.map(|x| x - 2.0 * f);
-                a * b * c + 2.0 * (a * b + b * c + c * a) * f + PI * (a + b + c) * f * f + 4.0 / 3.0 * PI * f.powi(3)
+                a * b * c
+                    + 2.0 * (a * b + b * c + c * a) * f
+                    + PI * (a + b + c) * f * f
+                    + 4.0 / 3.0 * PI * f.powi(3)
             }
-            Shape::Cylinder { radius, height, fillet: f } => {
+            Shape::Cylinder {
+                radius,
+                height,
+                fillet: f,
+            } => {
                 let (r, h) = (radius - f, height - 2.0 * f);
                 let (area, perim) = (PI * r * r, 2.0 * PI * r);
-                area * h + (2.0 * area + perim * h) * f + (PI * h + PI * perim / 2.0) * f * f + 4.0 / 3.0 * PI * f.powi(3)
+                area * h
+                    + (2.0 * area + perim * h) * f
+                    + (PI * h + PI * perim / 2.0) * f * f
+                    + 4.0 / 3.0 * PI * f.powi(3)
             }
             Shape::Ellipsoid { radii: a } => 4.0 / 3.0 * PI * a[0] * a[1] * a[2],
-            Shape::Annulus { outer, inner, height } => PI * (outer * outer - inner * inner) * height,
-            Shape::Prism { sides, radius, height, fillet: f } => {
+            Shape::Annulus {
+                outer,
+                inner,
+                height,
+            } => PI * (outer * outer - inner * inner) * height,
+            Shape::Prism {
+                sides,
+                radius,
+                height,
+                fillet: f,
+            } => {
                 let n = sides as f64;
                 let apothem = radius * (PI / n).cos() - f;
                 let side = 2.0 * apothem * (PI / n).tan();
                 let (area, perim) = (0.5 * n * side * apothem, n * side);
                 let h = height - 2.0 * f;
-                area * h + (2.0 * area + perim * h) * f + (PI * h + PI * perim / 2.0) * f * f + 4.0 / 3.0 * PI * f.powi(3)
+                area * h
+                    + (2.0 * area + perim * h) * f
+                    + (PI * h + PI * perim / 2.0) * f * f
+                    + 4.0 / 3.0 * PI * f.powi(3)
             }
-            Shape::Cup { radius, height, wall } => PI * radius * radius * height - PI * (radius - wall).powi(2) * (height - wall),
+            Shape::Cup {
+                radius,
+                height,
+                wall,
+            } => PI * radius * radius * height - PI * (radius - wall).powi(2) * (height - wall),
         }
     }
 
@@ -279,24 +396,56 @@ impl Shape {
     pub fn sdf(&self, p: [f64; 3]) -> f64 {
         let rho = (p[0] * p[0] + p[1] * p[1]).sqrt();
         match *self {
-            Shape::Cuboid { size } => box_sdf(&[p[0].abs() - 0.5 * size[0], p[1].abs() - 0.5 * size[1], p[2].abs() - 0.5 * size[2]]),
+            Shape::Cuboid { size } => box_sdf(&[
+                p[0].abs() - 0.5 * size[0],
+                p[1].abs() - 0.5 * size[1],
+                p[2].abs() - 0.5 * size[2],
+            ]),
             Shape::RoundedCuboid { size, fillet: f } => {
                 box_sdf(&[0, 1, 2].map(|d| p[d].abs() - (0.5 * size[d] - f))) - f
             }
-            Shape::Cylinder { radius, height, fillet: f } => box_sdf(&[rho - (radius - f), p[2].abs() - (0.5 * height - f)]) - f,
+            Shape::Cylinder {
+                radius,
+                height,
+                fillet: f,
+            } => box_sdf(&[rho - (radius - f), p[2].abs() - (0.5 * height - f)]) - f,
             Shape::Ellipsoid { radii: a } => {
                 let k0 = (0..3).map(|d| (p[d] / a[d]).powi(2)).sum::<f64>().sqrt();
-                let k1 = (0..3).map(|d| (p[d] / (a[d] * a[d])).powi(2)).sum::<f64>().sqrt();
-                if k1 < 1e-300 { -a.iter().copied().fold(f64::INFINITY, f64::min) } else { k0 * (k0 - 1.0) / k1 }
+                let k1 = (0..3)
+                    .map(|d| (p[d] / (a[d] * a[d])).powi(2))
+                    .sum::<f64>()
+                    .sqrt();
+                if k1 < 1e-300 {
+                    -a.iter().copied().fold(f64::INFINITY, f64::min)
+                } else {
+                    k0 * (k0 - 1.0) / k1
+                }
             }
-            Shape::Annulus { outer, inner, height } => {
-                box_sdf(&[(rho - 0.5 * (outer + inner)).abs() - 0.5 * (outer - inner), p[2].abs() - 0.5 * height])
-            }
-            Shape::Prism { sides, radius, height, fillet: f } => {
+            Shape::Annulus {
+                outer,
+                inner,
+                height,
+            } => box_sdf(&[
+                (rho - 0.5 * (outer + inner)).abs() - 0.5 * (outer - inner),
+                p[2].abs() - 0.5 * height,
+            ]),
+            Shape::Prism {
+                sides,
+                radius,
+                height,
+                fillet: f,
+            } => {
                 let apothem = radius * (PI / sides as f64).cos() - f;
-                box_sdf(&[regular_polygon_sdf(sides, apothem, [p[0], p[1]]), p[2].abs() - (0.5 * height - f)]) - f
+                box_sdf(&[
+                    regular_polygon_sdf(sides, apothem, [p[0], p[1]]),
+                    p[2].abs() - (0.5 * height - f),
+                ]) - f
             }
-            Shape::Cup { radius, height, wall } => {
+            Shape::Cup {
+                radius,
+                height,
+                wall,
+            } => {
                 let outer = box_sdf(&[rho - radius, p[2].abs() - 0.5 * height]);
                 let cavity = box_sdf(&[rho - (radius - wall), (-0.5 * height + wall) - p[2]]);
                 outer.max(-cavity)
@@ -309,8 +458,13 @@ impl Shape {
     pub fn aligned_axes(&self) -> [bool; 3] {
         match self {
             Shape::Cuboid { .. } => [true; 3],
-            Shape::Cylinder { fillet, .. } | Shape::Prism { fillet, .. } if *fillet > 0.0 => [false; 3],
-            Shape::Cylinder { .. } | Shape::Annulus { .. } | Shape::Prism { .. } | Shape::Cup { .. } => [false, false, true],
+            Shape::Cylinder { fillet, .. } | Shape::Prism { fillet, .. } if *fillet > 0.0 => {
+                [false; 3]
+            }
+            Shape::Cylinder { .. }
+            | Shape::Annulus { .. }
+            | Shape::Prism { .. }
+            | Shape::Cup { .. } => [false, false, true],
             Shape::RoundedCuboid { .. } | Shape::Ellipsoid { .. } => [false; 3],
         }
     }
@@ -337,31 +491,83 @@ impl Shape {
                 }
                 v
             }
-            Shape::Cylinder { radius, height, fillet: 0.0 } => {
-                vec![Crease::Circle { z: 0.5 * height, r: radius }, Crease::Circle { z: -0.5 * height, r: radius }]
+            Shape::Cylinder {
+                radius,
+                height,
+                fillet: 0.0,
+            } => {
+                vec![
+                    Crease::Circle {
+                        z: 0.5 * height,
+                        r: radius,
+                    },
+                    Crease::Circle {
+                        z: -0.5 * height,
+                        r: radius,
+                    },
+                ]
             }
-            Shape::Annulus { outer, inner, height } => [outer, inner]
+            Shape::Annulus {
+                outer,
+                inner,
+                height,
+            } => [outer, inner]
                 .iter()
-                .flat_map(|&r| [Crease::Circle { z: 0.5 * height, r }, Crease::Circle { z: -0.5 * height, r }])
+                .flat_map(|&r| {
+                    [
+                        Crease::Circle { z: 0.5 * height, r },
+                        Crease::Circle {
+                            z: -0.5 * height,
+                            r,
+                        },
+                    ]
+                })
                 .collect(),
-            Shape::Prism { sides, radius, height, fillet: 0.0 } => {
+            Shape::Prism {
+                sides,
+                radius,
+                height,
+                fillet: 0.0,
+            } => {
                 let poly = polygon(sides, radius);
                 let hz = 0.5 * height;
                 let mut v = Vec::new();
                 for k in 0..poly.len() {
                     let (a, b) = (poly[k], poly[(k + 1) % poly.len()]);
-                    v.push(Crease::Segment { a: [a[0], a[1], -hz], b: [a[0], a[1], hz] });
+                    v.push(Crease::Segment {
+                        a: [a[0], a[1], -hz],
+                        b: [a[0], a[1], hz],
+                    });
                     for z in [-hz, hz] {
-                        v.push(Crease::Segment { a: [a[0], a[1], z], b: [b[0], b[1], z] });
+                        v.push(Crease::Segment {
+                            a: [a[0], a[1], z],
+                            b: [b[0], b[1], z],
+                        });
                     }
                 }
                 v
             }
-            Shape::Cup { radius, height, wall } => vec![
-                Crease::Circle { z: 0.5 * height, r: radius },
-                Crease::Circle { z: -0.5 * height, r: radius },
-                Crease::Circle { z: 0.5 * height, r: radius - wall },
-                Crease::Circle { z: -0.5 * height + wall, r: radius - wall },
+            Shape::Cup {
+                radius,
+                height,
+                wall,
+            } => vec![
+                Crease::Circle {
+                    z: 0.5 * height,
+                    r: radius,
+                },
+                Crease::Circle {
+                    z: -0.5 * height,
+                    r: radius,
+                },
+                Crease::Circle {
+                    z: 0.5 * height,
+                    r: radius - wall,
+                },
+                Crease::Circle {
+                    z: -0.5 * height + wall,
+                    r: radius - wall,
+                },
             ],
             _ => Vec::new(),
         }
@@ -378,7 +584,11 @@ impl Shape {
 
     /// Euler characteristic of the boundary surface: 0 for the tube, 2 otherwise.
     pub fn euler_characteristic(&self) -> i64 {
-        if matches!(self, Shape::Annulus { .. }) { 0 } else { 2 }
+        if matches!(self, Shape::Annulus { .. }) {
+            0
+        } else {
+            2
+        }
     }
 
     /// Projects `p` onto the surface (Newton steps along the gradient of the signed distance).
@@ -440,19 +650,55 @@ mod tests {
     #[test]
     fn analytic_volumes_match_the_implicits() {
         let shapes = [
-            Shape::Cuboid { size: [0.05, 0.04, 0.03] },
-            Shape::RoundedCuboid { size: [0.05, 0.04, 0.03], fillet: 0.006 },
-            Shape::Cylinder { radius: 0.02, height: 0.06, fillet: 0.0 },
-            Shape::Cylinder { radius: 0.02, height: 0.06, fillet: 0.005 },
-            Shape::Ellipsoid { radii: [0.03, 0.02, 0.025] },
-            Shape::Annulus { outer: 0.03, inner: 0.015, height: 0.05 },
-            Shape::Prism { sides: 6, radius: 0.025, height: 0.05, fillet: 0.0 },
-            Shape::Prism { sides: 5, radius: 0.025, height: 0.05, fillet: 0.004 },
-            Shape::Cup { radius: 0.03, height: 0.06, wall: 0.008 },
+            Shape::Cuboid {
+                size: [0.05, 0.04, 0.03],
+            },
+            Shape::RoundedCuboid {
+                size: [0.05, 0.04, 0.03],
+                fillet: 0.006,
+            },
+            Shape::Cylinder {
+                radius: 0.02,
+                height: 0.06,
+                fillet: 0.0,
+            },
+            Shape::Cylinder {
+                radius: 0.02,
+                height: 0.06,
+                fillet: 0.005,
+            },
+            Shape::Ellipsoid {
+                radii: [0.03, 0.02, 0.025],
+            },
+            Shape::Annulus {
+                outer: 0.03,
+                inner: 0.015,
+                height: 0.05,
+            },
+            Shape::Prism {
+                sides: 6,
+                radius: 0.025,
+                height: 0.05,
+                fillet: 0.0,
+            },
+            Shape::Prism {
+                sides: 5,
+                radius: 0.025,
+                height: 0.05,
+                fillet: 0.004,
+            },
+            Shape::Cup {
+                radius: 0.03,
+                height: 0.06,
+                wall: 0.008,
+            },
         ];
         for s in shapes {
             let (a, m) = (s.volume(), mc_volume(&s));
-            assert!((a - m).abs() / a < 0.01, "{s:?}: analytic {a} vs sampled {m}");
+            assert!(
+                (a - m).abs() / a < 0.01,
+                "{s:?}: analytic {a} vs sampled {m}"
+            );
         }
     }
 
@@ -465,7 +711,10 @@ mod tests {
                 let t = i as f64 * 0.7;
                 let r = 0.001 + 0.04 * ((i * 37 % 101) as f64 / 101.0);
                 let p = [r * t.cos(), r * t.sin()];
-                assert!((regular_polygon_sdf(n, a, p) - polygon_sdf(&poly, p)).abs() < 1e-12, "{n} {p:?}");
+                assert!(
+                    (regular_polygon_sdf(n, a, p) - polygon_sdf(&poly, p)).abs() < 1e-12,
+                    "{n} {p:?}"
+                );
             }
         }
     }
@@ -473,11 +722,30 @@ mod tests {
     #[test]
     fn creases_lie_on_the_surface() {
         let shapes = [
-            Shape::Cuboid { size: [0.05, 0.04, 0.03] },
-            Shape::Cylinder { radius: 0.02, height: 0.06, fillet: 0.0 },
-            Shape::Annulus { outer: 0.03, inner: 0.015, height: 0.05 },
-            Shape::Prism { sides: 6, radius: 0.025, height: 0.05, fillet: 0.0 },
-            Shape::Cup { radius: 0.03, height: 0.06, wall: 0.008 },
+            Shape::Cuboid {
+                size: [0.05, 0.04, 0.03],
+            },
+            Shape::Cylinder {
+                radius: 0.02,
+                height: 0.06,
+                fillet: 0.0,
+            },
+            Shape::Annulus {
+                outer: 0.03,
+                inner: 0.015,
+                height: 0.05,
+            },
+            Shape::Prism {
+                sides: 6,
+                radius: 0.025,
+                height: 0.05,
+                fillet: 0.0,
+            },
+            Shape::Cup {
+                radius: 0.03,
+                height: 0.06,
+                wall: 0.008,
+            },
         ];
         for s in shapes {
             for c in s.creases() {

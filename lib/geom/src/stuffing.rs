@@ -76,7 +76,14 @@ impl Lattice {
 
 /// Finds the crossing of `f` on the segment a→b (fa < 0 < fb or the reverse); `precise` false
 /// settles for a few refinement steps (enough to decide warping when only counting vertices).
-fn crossing(f: &dyn Implicit, a: [f64; 3], b: [f64; 3], fa: f64, fb: f64, precise: bool) -> [f64; 3] {
+fn crossing(
+    f: &dyn Implicit,
+    a: [f64; 3],
+    b: [f64; 3],
+    fa: f64,
+    fb: f64,
+    precise: bool,
+) -> [f64; 3] {
     let lerp = |t: f64| [0, 1, 2].map(|d| a[d] + t * (b[d] - a[d]));
     let iters = if precise { (22, 60) } else { (6, 2) };
     let (mut t0, mut t1, mut f0, mut f1) = (0.0, 1.0, fa, fb);
@@ -148,7 +155,13 @@ pub fn stuff_with(f: &dyn Implicit, lat: &Lattice, snap: f64, precise: bool) -> 
     stuff_impl(f, lat, snap, precise, false)
 }
 
-fn stuff_impl(f: &dyn Implicit, lat: &Lattice, snap: f64, precise: bool, count_only: bool) -> Stuffed {
+fn stuff_impl(
+    f: &dyn Implicit,
+    lat: &Lattice,
+    snap: f64,
+    precise: bool,
+    count_only: bool,
+) -> Stuffed {
     let nc = lat.n_corners();
     let nlat = nc + lat.n_centres();
     let mut pos: Vec<[f64; 3]> = (0..nlat as u32).map(|i| lat.position(i)).collect();
@@ -206,7 +219,12 @@ fn stuff_impl(f: &dyn Implicit, lat: &Lattice, snap: f64, precise: bool, count_o
                     push(c, lat.centre(i, j, k + 1), true, &mut edges);
                 }
                 for d in 0..8 {
-                    push(c, lat.corner(i + (d & 1), j + ((d >> 1) & 1), k + (d >> 2)), false, &mut edges);
+                    push(
+                        c,
+                        lat.corner(i + (d & 1), j + ((d >> 1) & 1), k + (d >> 2)),
+                        false,
+                        &mut edges,
+                    );
                 }
             }
         }
@@ -214,8 +232,21 @@ fn stuff_impl(f: &dyn Implicit, lat: &Lattice, snap: f64, precise: bool, count_o
     let mut cuts: Vec<Cut> = edges
         .par_iter()
         .map(|&(u, v, black)| {
-            let p = crossing(f, pos[u as usize], pos[v as usize], val[u as usize], val[v as usize], precise);
-            Cut { u, v, pos: p, black, active: true }
+            let p = crossing(
+                f,
+                pos[u as usize],
+                pos[v as usize],
+                val[u as usize],
+                val[v as usize],
+                precise,
+            );
+            Cut {
+                u,
+                v,
+                pos: p,
+                black,
+                active: true,
+            }
         })
         .collect();
 
@@ -261,24 +292,40 @@ fn stuff_impl(f: &dyn Implicit, lat: &Lattice, snap: f64, precise: bool, count_o
     }
 
     if count_only {
-        let n = val.iter().filter(|&&x| x <= 0.0).count() + cuts.iter().filter(|c| c.active).count();
-        return Stuffed { vertices: vec![[0.0; 3]; n], ..Default::default() };
+        let n =
+            val.iter().filter(|&&x| x <= 0.0).count() + cuts.iter().filter(|c| c.active).count();
+        return Stuffed {
+            vertices: vec![[0.0; 3]; n],
+            ..Default::default()
+        };
     }
-    let mut cut_id: HashMap<(u32, u32), u32> = HashMap::with_capacity_and_hasher(cuts.len(), Default::default());
+    let mut cut_id: HashMap<(u32, u32), u32> =
+        HashMap::with_capacity_and_hasher(cuts.len(), Default::default());
     for c in cuts.iter().filter(|c| c.active) {
         cut_id.insert((c.u, c.v), pos.len() as u32);
         pos.push(c.pos);
         on_surface.push(true);
     }
     let nref = nlat;
-    let ref_pos = |id: u32| -> [f64; 3] { if (id as usize) < nref { lat.position(id) } else { pos[id as usize] } };
+    let ref_pos = |id: u32| -> [f64; 3] {
+        if (id as usize) < nref {
+            lat.position(id)
+        } else {
+            pos[id as usize]
+        }
+    };
 
     // Background tets, stencils.
     let mut out = Stuffed::default();
     let emit = |t: [u32; 4], pos: &Vec<[f64; 3]>, out: &mut Stuffed| {
         let r = tet_volume(ref_pos(t[0]), ref_pos(t[1]), ref_pos(t[2]), ref_pos(t[3]));
         let t = if r < 0.0 { [t[1], t[0], t[2], t[3]] } else { t };
-        let v = tet_volume(pos[t[0] as usize], pos[t[1] as usize], pos[t[2] as usize], pos[t[3] as usize]);
+        let v = tet_volume(
+            pos[t[0] as usize],
+            pos[t[1] as usize],
+            pos[t[2] as usize],
+            pos[t[3] as usize],
+        );
         if v > 0.0 {
             out.tets.push(t);
         } else {
@@ -321,7 +368,11 @@ fn stuff_impl(f: &dyn Implicit, lat: &Lattice, snap: f64, precise: bool, count_o
                             (_, _, 0) => emit(t, &pos, &mut out),
                             (1, 0, 3) => {
                                 let a = neg[0];
-                                emit([a, cut(a, pst[0]), cut(a, pst[1]), cut(a, pst[2])], &pos, &mut out)
+                                emit(
+                                    [a, cut(a, pst[0]), cut(a, pst[1]), cut(a, pst[2])],
+                                    &pos,
+                                    &mut out,
+                                )
                             }
                             (1, 1, 2) => {
                                 let a = neg[0];
@@ -334,7 +385,8 @@ fn stuff_impl(f: &dyn Implicit, lat: &Lattice, snap: f64, precise: bool, count_o
                             (2, 0, 2) => {
                                 let (a, b) = (neg[0], neg[1]);
                                 let (c, d) = (pst[0], pst[1]);
-                                for t in prism([a, cut(a, c), cut(a, d)], [b, cut(b, c), cut(b, d)]) {
+                                for t in prism([a, cut(a, c), cut(a, d)], [b, cut(b, c), cut(b, d)])
+                                {
                                     emit(t, &pos, &mut out);
                                 }
                             }
@@ -377,11 +429,26 @@ fn prism(bot: [u32; 3], top: [u32; 3]) -> [[u32; 4]; 3] {
     let m = (0..6).min_by_key(|&i| all[i]).unwrap();
     let (b, t) = if m >= 3 { (top, bot) } else { (bot, top) };
     let r = m % 3;
-    let v = [b[r], b[(r + 1) % 3], b[(r + 2) % 3], t[r], t[(r + 1) % 3], t[(r + 2) % 3]];
+    let v = [
+        b[r],
+        b[(r + 1) % 3],
+        b[(r + 2) % 3],
+        t[r],
+        t[(r + 1) % 3],
+        t[(r + 2) % 3],
+    ];
     if v[1].min(v[5]) < v[2].min(v[4]) {
-        [[v[0], v[1], v[2], v[5]], [v[0], v[1], v[5], v[4]], [v[0], v[4], v[5], v[3]]]
+        [
+            [v[0], v[1], v[2], v[5]],
+            [v[0], v[1], v[5], v[4]],
+            [v[0], v[4], v[5], v[3]],
+        ]
     } else {
-        [[v[0], v[1], v[2], v[4]], [v[0], v[4], v[2], v[5]], [v[0], v[4], v[5], v[3]]]
+        [
+            [v[0], v[1], v[2], v[4]],
+            [v[0], v[4], v[2], v[5]],
+            [v[0], v[4], v[5], v[3]],
+        ]
     }
 }
 
@@ -407,25 +474,50 @@ mod tests {
 
     #[test]
     fn prism_split_covers_the_prism_volume() {
-        let p = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0]];
-        for perm in [[0u32, 1, 2, 3, 4, 5], [5, 3, 4, 0, 1, 2], [2, 4, 0, 5, 1, 3]] {
+        let p = [
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0],
+            [0.0, 0.0, 1.0],
+            [1.0, 0.0, 1.0],
+            [0.0, 1.0, 1.0],
+        ];
+        for perm in [
+            [0u32, 1, 2, 3, 4, 5],
+            [5, 3, 4, 0, 1, 2],
+            [2, 4, 0, 5, 1, 3],
+        ] {
             let ids: Vec<u32> = perm.to_vec();
             let pos = |id: u32| p[ids.iter().position(|&x| x == id).unwrap()];
             let tets = prism([ids[0], ids[1], ids[2]], [ids[3], ids[4], ids[5]]);
-            let v: f64 = tets.iter().map(|t| tet_volume(pos(t[0]), pos(t[1]), pos(t[2]), pos(t[3])).abs()).sum();
+            let v: f64 = tets
+                .iter()
+                .map(|t| tet_volume(pos(t[0]), pos(t[1]), pos(t[2]), pos(t[3])).abs())
+                .sum();
             assert!((v - 0.5).abs() < 1e-12, "{v}");
         }
     }
 
     #[test]
     fn ball_stuffing_is_positive_and_close_in_volume() {
-        let lat = Lattice { origin: [-0.03; 3], h: [0.005; 3], n: [12; 3] };
+        let lat = Lattice {
+            origin: [-0.03; 3],
+            h: [0.005; 3],
+            n: [12; 3],
+        };
         let s = stuff(&Ball(0.02), &lat, 1e-15);
         assert_eq!(s.inverted, 0);
         let v: f64 = s
             .tets
             .iter()
-            .map(|t| tet_volume(s.vertices[t[0] as usize], s.vertices[t[1] as usize], s.vertices[t[2] as usize], s.vertices[t[3] as usize]))
+            .map(|t| {
+                tet_volume(
+                    s.vertices[t[0] as usize],
+                    s.vertices[t[1] as usize],
+                    s.vertices[t[2] as usize],
+                    s.vertices[t[3] as usize],
+                )
+            })
             .sum();
         let exact = 4.0 / 3.0 * std::f64::consts::PI * 0.02f64.powi(3);
         assert!((v - exact).abs() / exact < 0.03, "{v} vs {exact}");

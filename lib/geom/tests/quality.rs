@@ -1,7 +1,9 @@
 //! Every quality target of the mesher on every instance of every default family.
 
 use defgrasp_geom::family::{DEFAULT_PER_FAMILY, FAMILIES, family};
-use defgrasp_geom::quality::{boundary_faces, check_surface, enclosed_volume, mesh_volume, tet_components, tet_volume};
+use defgrasp_geom::quality::{
+    boundary_faces, check_surface, enclosed_volume, mesh_volume, tet_components, tet_volume,
+};
 use defgrasp_geom::{MeshOptions, Shape, mesh_shape};
 
 fn check(s: &Shape, opts: &MeshOptions, report: &mut Vec<String>) -> Vec<String> {
@@ -30,7 +32,11 @@ fn check(s: &Shape, opts: &MeshOptions, report: &mut Vec<String>) -> Vec<String>
     // Sharp creases (cylinder, annulus, prism, cup): snapping recovers most crease points, but a
     // vertex the quality guard will not move leaves a stretch chamfered; the design brief's bound
     // for snapped creases is 0.5 h (hard limit 1 h). Smooth shapes and the cuboid: 0.25 h.
-    let hmax = if s.creases().is_empty() || matches!(s, Shape::Cuboid { .. }) { 0.25 } else { 0.35 };
+    let hmax = if s.creases().is_empty() || matches!(s, Shape::Cuboid { .. }) {
+        0.25
+    } else {
+        0.35
+    };
     if r.hausdorff > hmax * h + 1e-12 {
         bad.push(format!("hausdorff: {line}"));
     }
@@ -44,7 +50,12 @@ fn check(s: &Shape, opts: &MeshOptions, report: &mut Vec<String>) -> Vec<String>
         }
     }
     // Structural checks, recomputed from the row itself.
-    assert!(r.tets.iter().all(|t| tet_volume(r.vertices[t[0] as usize], r.vertices[t[1] as usize], r.vertices[t[2] as usize], r.vertices[t[3] as usize]) > 0.0));
+    assert!(r.tets.iter().all(|t| tet_volume(
+        r.vertices[t[0] as usize],
+        r.vertices[t[1] as usize],
+        r.vertices[t[2] as usize],
+        r.vertices[t[3] as usize]
+    ) > 0.0));
     assert_eq!(tet_components(&r.tets).1, 1, "{}", r.object_id);
     let mut faces = boundary_faces(&r.tets);
     let mut stored = r.surface_faces.clone();
@@ -52,9 +63,16 @@ fn check(s: &Shape, opts: &MeshOptions, report: &mut Vec<String>) -> Vec<String>
     stored.sort();
     assert_eq!(faces, stored, "{}", r.object_id);
     let c = check_surface(&r.surface_faces);
-    assert!(c.is_closed_manifold() && c.euler == s.euler_characteristic(), "{}: {c:?}", r.object_id);
+    assert!(
+        c.is_closed_manifold() && c.euler == s.euler_characteristic(),
+        "{}: {c:?}",
+        r.object_id
+    );
     let ev = enclosed_volume(&r.vertices, &r.surface_faces);
-    assert!((ev - mesh_volume(&r.vertices, &r.tets)).abs() < 1e-9 * ev && ev > 0.0, "outward boundary");
+    assert!(
+        (ev - mesh_volume(&r.vertices, &r.tets)).abs() < 1e-9 * ev && ev > 0.0,
+        "outward boundary"
+    );
     let cen = [0, 1, 2].map(|d| {
         r.tets
             .iter()
@@ -65,7 +83,11 @@ fn check(s: &Shape, opts: &MeshOptions, report: &mut Vec<String>) -> Vec<String>
             .sum::<f64>()
             / r.volume
     });
-    assert!(cen.iter().all(|c| c.abs() < 1e-9), "{} centroid {cen:?}", r.object_id);
+    assert!(
+        cen.iter().all(|c| c.abs() < 1e-9),
+        "{} centroid {cen:?}",
+        r.object_id
+    );
     for (v, &f) in r.is_surface.iter().enumerate() {
         assert_eq!(f, r.surface_faces.iter().any(|t| t.contains(&(v as u32))));
     }
@@ -76,7 +98,10 @@ fn run_family(name: &str) {
     let mut bad = Vec::new();
     let mut report = Vec::new();
     for target in [1000usize] {
-        let opts = MeshOptions { target_vertices: target, edge_length: None };
+        let opts = MeshOptions {
+            target_vertices: target,
+            edge_length: None,
+        };
         for s in family(name, DEFAULT_PER_FAMILY, 0).unwrap() {
             bad.extend(check(&s, &opts, &mut report));
         }
@@ -112,12 +137,18 @@ fn cup_family_meets_targets() {
 
 #[test]
 fn every_family_has_a_test() {
-    assert_eq!(FAMILIES, ["cuboid", "cylinder", "ellipsoid", "annulus", "prism", "cup"]);
+    assert_eq!(
+        FAMILIES,
+        ["cuboid", "cylinder", "ellipsoid", "annulus", "prism", "cup"]
+    );
 }
 
 #[test]
 fn three_thousand_vertices_meet_the_targets_on_one_of_each() {
-    let opts = MeshOptions { target_vertices: 3000, edge_length: None };
+    let opts = MeshOptions {
+        target_vertices: 3000,
+        edge_length: None,
+    };
     let mut bad = Vec::new();
     let mut report = Vec::new();
     for name in FAMILIES {

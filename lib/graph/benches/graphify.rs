@@ -21,8 +21,12 @@ use defgrasp_core::schema::graphs;
 use defgrasp_core::schema::grasps::GraspRow;
 use defgrasp_graph::splits::{RowSplits, Split};
 use defgrasp_graph::synthetic::{lattice_object, ramp_sims};
-use defgrasp_graph::{DEFAULT_CONTACT_RADIUS, ObjectGraph, contact_edges, graph_row, group_sims, place_pads};
-use defgrasp_grasp::gripper::{FIRST_CONTACT_SQUEEZE, PAD_INNER_OPEN, PAD_MESH_SPACING, Pose, pad_surface_mesh};
+use defgrasp_graph::{
+    DEFAULT_CONTACT_RADIUS, ObjectGraph, contact_edges, graph_row, group_sims, place_pads,
+};
+use defgrasp_grasp::gripper::{
+    FIRST_CONTACT_SQUEEZE, PAD_INNER_OPEN, PAD_MESH_SPACING, Pose, pad_surface_mesh,
+};
 use nalgebra::{Matrix3, Rotation3, Vector3};
 
 const SUBSTEPS: u16 = 50;
@@ -32,7 +36,10 @@ const SUBSTEPS: u16 = 50;
 fn grasp(half: f64, angle: f64, id: u32) -> GraspRow {
     let flip = Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0));
     let rotation = Rotation3::from_axis_angle(&Vector3::z_axis(), angle).into_inner() * flip;
-    let pose = Pose { rotation, translation: Vector3::new(0.0, 0.0, 0.0854) };
+    let pose = Pose {
+        rotation,
+        translation: Vector3::new(0.0, 0.0, 0.0854),
+    };
     let y = pose.closing_axis();
     let support = half * (y.x.abs() + y.y.abs());
     let q = PAD_INNER_OPEN - support + FIRST_CONTACT_SQUEEZE;
@@ -58,26 +65,39 @@ fn time<T>(reps: usize, mut f: impl FnMut() -> T) -> (f64, T) {
 
 fn main() {
     synthetic_cube();
-    if let (Ok(o), Ok(g)) = (std::env::var("GRAPHIFY_BENCH_OBJECTS"), std::env::var("GRAPHIFY_BENCH_GRASPS")) {
+    if let (Ok(o), Ok(g)) = (
+        std::env::var("GRAPHIFY_BENCH_OBJECTS"),
+        std::env::var("GRAPHIFY_BENCH_GRASPS"),
+    ) {
         tables(&o, &g);
     }
 }
 
 /// 50 substeps of noise targets (full-entropy mantissas, as simulated fields have) for `n` vertices.
 fn noise_group(object_id: &str, grasp_id: u32, n: usize) -> defgrasp_graph::SimGroup {
-    let mut group = group_sims(ramp_sims(object_id, grasp_id, 5e5, n, SUBSTEPS)).unwrap().remove(0);
+    let mut group = group_sims(ramp_sims(object_id, grasp_id, 5e5, n, SUBSTEPS))
+        .unwrap()
+        .remove(0);
     let mut rng = stream(grasp_id as u64, object_id);
     for s in &mut group.sims {
-        s.stress.iter_mut().for_each(|x| *x = rng.random_range(0.0..2e4));
-        s.displacement.iter_mut().for_each(|d| *d = [0; 3].map(|_| rng.random_range(-1e-3..1e-3)));
+        s.stress
+            .iter_mut()
+            .for_each(|x| *x = rng.random_range(0.0..2e4));
+        s.displacement
+            .iter_mut()
+            .for_each(|d| *d = [0; 3].map(|_| rng.random_range(-1e-3..1e-3)));
     }
     group
 }
 
 fn tables(objects_path: &str, grasps_path: &str) {
     use defgrasp_core::schema::{grasps as gs, objects as os};
-    let objs = defgrasp_core::io::read_rows(&Location::parse(objects_path), &os::spec(), os::from_batch).unwrap();
-    let grs = defgrasp_core::io::read_rows(&Location::parse(grasps_path), &gs::spec(), gs::from_batch).unwrap();
+    let objs =
+        defgrasp_core::io::read_rows(&Location::parse(objects_path), &os::spec(), os::from_batch)
+            .unwrap();
+    let grs =
+        defgrasp_core::io::read_rows(&Location::parse(grasps_path), &gs::spec(), gs::from_batch)
+            .unwrap();
     let pad = pad_surface_mesh(PAD_MESH_SPACING);
     let eps = DEFAULT_CONTACT_RADIUS;
     let t0 = Instant::now();
@@ -87,24 +107,54 @@ fn tables(objects_path: &str, grasps_path: &str) {
     for o in &objs {
         let og = ObjectGraph::new(o, eps).unwrap();
         let mut first = true;
-        for g in grs.iter().filter(|g| g.object_id == o.object_id && g.status == "ok") {
-            let graph = og.with_pads(&place_pads(&pad, &Pose::from_row_major(&g.pose), g.finger_q), eps);
-            sizes.push((graph.n_nodes(), graph.mesh_edges.len(), graph.contact_edges.len()));
+        for g in grs
+            .iter()
+            .filter(|g| g.object_id == o.object_id && g.status == "ok")
+        {
+            let graph = og.with_pads(
+                &place_pads(&pad, &Pose::from_row_major(&g.pose), g.finger_q),
+                eps,
+            );
+            sizes.push((
+                graph.n_nodes(),
+                graph.mesh_edges.len(),
+                graph.contact_edges.len(),
+            ));
             verts += o.vertices.len();
             if std::mem::take(&mut first) {
-                let splits = RowSplits { grasp: Split::Train, modulus: Split::Train, object: Split::Train };
-                sample_rows.push(graph_row(o, g, noise_group(&o.object_id, 0, o.vertices.len()), &graph, splits).unwrap());
+                let splits = RowSplits {
+                    grasp: Split::Train,
+                    modulus: Split::Train,
+                    object: Split::Train,
+                };
+                sample_rows.push(
+                    graph_row(
+                        o,
+                        g,
+                        noise_group(&o.object_id, 0, o.vertices.len()),
+                        &graph,
+                        splits,
+                    )
+                    .unwrap(),
+                );
             }
         }
     }
     let t_graphs = t0.elapsed().as_secs_f64();
     if let Ok(dir) = std::env::var("GRAPHIFY_BENCH_SIMS_OUT") {
-        let per: usize = std::env::var("GRAPHIFY_BENCH_SIMS_GRASPS").ok().and_then(|s| s.parse().ok()).unwrap_or(5);
+        let per: usize = std::env::var("GRAPHIFY_BENCH_SIMS_GRASPS")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(5);
         std::fs::create_dir_all(&dir).unwrap();
         let mut n = 0;
         for o in &objs {
             let mut rows = Vec::new();
-            for g in grs.iter().filter(|g| g.object_id == o.object_id && g.status == "ok").take(per) {
+            for g in grs
+                .iter()
+                .filter(|g| g.object_id == o.object_id && g.status == "ok")
+                .take(per)
+            {
                 let mut sims = noise_group(&o.object_id, g.grasp_id, o.vertices.len()).sims;
                 if g.grasp_id % 7 == 3 {
                     sims.last_mut().unwrap().status = "slip".into();
@@ -113,7 +163,11 @@ fn tables(objects_path: &str, grasps_path: &str) {
             }
             n += rows.len();
             let path = std::path::Path::new(&dir).join(format!("{}.parquet", o.object_id));
-            write_table(&Location::Path(path), &defgrasp_core::schema::sims::to_batch(&rows)).unwrap();
+            write_table(
+                &Location::Path(path),
+                &defgrasp_core::schema::sims::to_batch(&rows),
+            )
+            .unwrap();
         }
         println!("wrote {n} noise sims rows to {dir}");
     }
@@ -139,9 +193,16 @@ fn tables(objects_path: &str, grasps_path: &str) {
         t_graphs
     );
     if !sample_rows.is_empty() {
-        let path = std::env::temp_dir().join(format!("defgrasp-graph-bench-t-{}.parquet", std::process::id()));
+        let path = std::env::temp_dir().join(format!(
+            "defgrasp-graph-bench-t-{}.parquet",
+            std::process::id()
+        ));
         let t = Instant::now();
-        write_table(&Location::Path(path.clone()), &graphs::to_batch(&sample_rows)).unwrap();
+        write_table(
+            &Location::Path(path.clone()),
+            &graphs::to_batch(&sample_rows),
+        )
+        .unwrap();
         let t_write = t.elapsed().as_secs_f64() / sample_rows.len() as f64;
         let bytes = std::fs::metadata(&path).unwrap().len() as f64 / sample_rows.len() as f64;
         let _ = std::fs::remove_file(&path);
@@ -162,7 +223,9 @@ fn synthetic_cube() {
     let half = 4.5 * h;
     let pad = pad_surface_mesh(PAD_MESH_SPACING);
     let eps = DEFAULT_CONTACT_RADIUS;
-    let grasps: Vec<GraspRow> = (0..8).map(|i| grasp(half, i as f64 * std::f64::consts::PI / 16.0, i)).collect();
+    let grasps: Vec<GraspRow> = (0..8)
+        .map(|i| grasp(half, i as f64 * std::f64::consts::PI / 16.0, i))
+        .collect();
     println!(
         "object: {} vertices, {} tets ({} surface); pad mesh {} vertices, {} triangles per pad; {SUBSTEPS} substeps; ε = {eps} m",
         obj.vertices.len(),
@@ -174,24 +237,41 @@ fn synthetic_cube() {
 
     let (t_object, og) = time(50, || ObjectGraph::new(&obj, eps).unwrap());
     println!("\n| step | time | per |\n|---|---|---|");
-    println!("| object part (node types, tet edges, surface grid) | {:.3} ms | object |", t_object * 1e3);
+    println!(
+        "| object part (node types, tet edges, surface grid) | {:.3} ms | object |",
+        t_object * 1e3
+    );
 
     let mut graphs_built = Vec::new();
     let mut t_pads = 0.0;
     for g in &grasps {
         let pose = Pose::from_row_major(&g.pose);
-        let (t, graph) = time(50, || og.with_pads(&place_pads(&pad, &pose, g.finger_q), eps));
+        let (t, graph) = time(50, || {
+            og.with_pads(&place_pads(&pad, &pose, g.finger_q), eps)
+        });
         t_pads += t / grasps.len() as f64;
         graphs_built.push(graph);
     }
-    println!("| pads placed + pad edges + contact query | {:.3} ms | grasp |", t_pads * 1e3);
+    println!(
+        "| pads placed + pad edges + contact query | {:.3} ms | grasp |",
+        t_pads * 1e3
+    );
 
     // row assembly: the targets are moved from the sims rows (each repetition needs a clone,
     // which is included)
     let group = noise_group("cube", 0, obj.vertices.len());
-    let splits = RowSplits { grasp: Split::Train, modulus: Split::Train, object: Split::Test };
-    let (t_row, row) = time(20, || graph_row(&obj, &grasps[0], group.clone(), &graphs_built[0], splits).unwrap());
-    println!("| row assembly (structure copied, targets moved) + a clone of the 50 target frames | {:.3} ms | row |", t_row * 1e3);
+    let splits = RowSplits {
+        grasp: Split::Train,
+        modulus: Split::Train,
+        object: Split::Test,
+    };
+    let (t_row, row) = time(20, || {
+        graph_row(&obj, &grasps[0], group.clone(), &graphs_built[0], splits).unwrap()
+    });
+    println!(
+        "| row assembly (structure copied, targets moved) + a clone of the 50 target frames | {:.3} ms | row |",
+        t_row * 1e3
+    );
 
     // Arrow + Parquet
     let rows: Vec<graphs::GraphRow> = graphs_built
@@ -200,19 +280,37 @@ fn synthetic_cube() {
         .map(|(g, gr)| graph_row(&obj, gr, group.clone(), g, splits).unwrap())
         .collect();
     let (t_batch, batch) = time(5, || graphs::to_batch(&rows));
-    println!("| Arrow batch | {:.3} ms | row |", t_batch * 1e3 / rows.len() as f64);
-    let path = std::env::temp_dir().join(format!("defgrasp-graph-bench-{}.parquet", std::process::id()));
+    println!(
+        "| Arrow batch | {:.3} ms | row |",
+        t_batch * 1e3 / rows.len() as f64
+    );
+    let path = std::env::temp_dir().join(format!(
+        "defgrasp-graph-bench-{}.parquet",
+        std::process::id()
+    ));
     let loc = Location::Path(path.clone());
     let (t_write, _) = time(3, || write_table(&loc, &batch).unwrap());
     let bytes = std::fs::metadata(&path).unwrap().len();
     let _ = std::fs::remove_file(&path);
-    println!("| Parquet write (snappy) | {:.3} ms | row |", t_write * 1e3 / rows.len() as f64);
+    println!(
+        "| Parquet write (snappy) | {:.3} ms | row |",
+        t_write * 1e3 / rows.len() as f64
+    );
 
     println!("\n| grasp | nodes | mesh edges | contact edges |\n|---|---|---|---|");
     for (g, gr) in graphs_built.iter().zip(&grasps) {
-        println!("| {} (width {:.1} mm) | {} | {} | {} |", gr.grasp_id, gr.width * 1e3, g.n_nodes(), g.mesh_edges.len(), g.contact_edges.len());
+        println!(
+            "| {} (width {:.1} mm) | {} | {} | {} |",
+            gr.grasp_id,
+            gr.width * 1e3,
+            g.n_nodes(),
+            g.mesh_edges.len(),
+            g.contact_edges.len()
+        );
     }
-    let mean = |f: fn(&defgrasp_graph::GraspGraph) -> usize| graphs_built.iter().map(f).sum::<usize>() as f64 / graphs_built.len() as f64;
+    let mean = |f: fn(&defgrasp_graph::GraspGraph) -> usize| {
+        graphs_built.iter().map(f).sum::<usize>() as f64 / graphs_built.len() as f64
+    };
     println!(
         "mean: {:.0} nodes, {:.0} mesh edges, {:.1} contact edges",
         mean(|g| g.n_nodes()),
@@ -221,7 +319,11 @@ fn synthetic_cube() {
     );
 
     // the contact query against all pairs, same inputs
-    let surf: Vec<_> = og.surface_nodes().iter().map(|&i| og.positions[i as usize]).collect();
+    let surf: Vec<_> = og
+        .surface_nodes()
+        .iter()
+        .map(|&i| og.positions[i as usize])
+        .collect();
     let grip = graphs_built[0].positions[obj.vertices.len()..].to_vec();
     let (t_grid, a) = time(50, || contact_edges(&surf, &grip, eps));
     let (t_brute, b) = time(10, || {

@@ -33,10 +33,17 @@ impl PointGrid {
     /// it is enlarged when the bounding box would need more than 4M cells).
     /// Non-finite points are left out (they are never within any radius).
     pub fn new(points: &[Point3<f64>], cell: f64) -> Self {
-        assert!(cell > 0.0 && cell.is_finite(), "grid cell size must be positive, got {cell}");
-        let finite: Vec<u32> =
-            (0..points.len() as u32).filter(|&i| points[i as usize].coords.iter().all(|c| c.is_finite())).collect();
-        let (mut lo, mut hi) = (Vector3::repeat(f64::INFINITY), Vector3::repeat(f64::NEG_INFINITY));
+        assert!(
+            cell > 0.0 && cell.is_finite(),
+            "grid cell size must be positive, got {cell}"
+        );
+        let finite: Vec<u32> = (0..points.len() as u32)
+            .filter(|&i| points[i as usize].coords.iter().all(|c| c.is_finite()))
+            .collect();
+        let (mut lo, mut hi) = (
+            Vector3::repeat(f64::INFINITY),
+            Vector3::repeat(f64::NEG_INFINITY),
+        );
         for &i in &finite {
             lo = lo.inf(&points[i as usize].coords);
             hi = hi.sup(&points[i as usize].coords);
@@ -52,8 +59,18 @@ impl PointGrid {
         }
         let n = count(cell);
         let dims = [n.x, n.y, n.z];
-        let mut grid = PointGrid { cell, origin: lo, dims, points: points.to_vec(), order: Vec::new(), start: Vec::new() };
-        let cells: Vec<usize> = finite.iter().map(|&i| grid.cell_of(&points[i as usize])).collect();
+        let mut grid = PointGrid {
+            cell,
+            origin: lo,
+            dims,
+            points: points.to_vec(),
+            order: Vec::new(),
+            start: Vec::new(),
+        };
+        let cells: Vec<usize> = finite
+            .iter()
+            .map(|&i| grid.cell_of(&points[i as usize]))
+            .collect();
         // counting sort by cell
         let mut start = vec![0u32; dims.iter().product::<usize>() + 1];
         for &c in &cells {
@@ -78,7 +95,8 @@ impl PointGrid {
     }
 
     fn cell_of(&self, p: &Point3<f64>) -> usize {
-        let c: [usize; 3] = std::array::from_fn(|k| (self.coord(p[k], k).max(0) as usize).min(self.dims[k] - 1));
+        let c: [usize; 3] =
+            std::array::from_fn(|k| (self.coord(p[k], k).max(0) as usize).min(self.dims[k] - 1));
         (c[0] * self.dims[1] + c[1]) * self.dims[2] + c[2]
     }
 
@@ -98,7 +116,11 @@ impl PointGrid {
     /// Calls `f(index, squared distance)` for every point strictly closer than `radius` to `q`,
     /// in no particular order. Any radius works; the cost is lowest when it is about the cell size.
     pub fn for_each_within(&self, q: &Point3<f64>, radius: f64, mut f: impl FnMut(usize, f64)) {
-        if self.order.is_empty() || radius.is_nan() || radius <= 0.0 || !q.coords.iter().all(|c| c.is_finite()) {
+        if self.order.is_empty()
+            || radius.is_nan()
+            || radius <= 0.0
+            || !q.coords.iter().all(|c| c.is_finite())
+        {
             return;
         }
         let r2 = radius * radius;
@@ -115,7 +137,8 @@ impl PointGrid {
         for x in lo[0]..=hi[0] {
             for y in lo[1]..=hi[1] {
                 let column = (x * self.dims[1] + y) * self.dims[2];
-                let run = self.start[column + lo[2]] as usize..self.start[column + hi[2] + 1] as usize;
+                let run =
+                    self.start[column + lo[2]] as usize..self.start[column + hi[2] + 1] as usize;
                 for &i in &self.order[run] {
                     let d2 = (self.points[i as usize] - q).norm_squared();
                     if d2 < r2 {
@@ -175,7 +198,13 @@ mod tests {
     fn cloud(seed: u64, n: usize, half: f64) -> Vec<Point3<f64>> {
         let mut rng = stream(seed, "cloud");
         (0..n)
-            .map(|_| Point3::new(rng.random_range(-half..half), rng.random_range(-half..half), rng.random_range(-half..half)))
+            .map(|_| {
+                Point3::new(
+                    rng.random_range(-half..half),
+                    rng.random_range(-half..half),
+                    rng.random_range(-half..half),
+                )
+            })
             .collect()
     }
 
@@ -187,7 +216,11 @@ mod tests {
             let got = contact_edges(&a, &b, r);
             assert_eq!(got, brute(&a, &b, r), "radius {r}");
             // a grid with a cell size unrelated to the radius gives the same pairs
-            assert_eq!(pairs_within(&PointGrid::new(&a, 0.0037), &b, r), got, "radius {r}, other cells");
+            assert_eq!(
+                pairs_within(&PointGrid::new(&a, 0.0037), &b, r),
+                got,
+                "radius {r}, other cells"
+            );
         }
         assert!(!contact_edges(&a, &b, 0.005).is_empty());
     }
@@ -195,8 +228,14 @@ mod tests {
     #[test]
     fn the_boundary_is_exclusive_and_negative_coordinates_bucket_correctly() {
         // exactly at the radius: not a contact; just inside: a contact (also across cell borders at 0)
-        let a = [Point3::new(0.0, 0.0, 0.0), Point3::new(-0.001, -0.001, -0.001)];
-        let b = [Point3::new(0.005, 0.0, 0.0), Point3::new(0.0, 0.0, -0.004999)];
+        let a = [
+            Point3::new(0.0, 0.0, 0.0),
+            Point3::new(-0.001, -0.001, -0.001),
+        ];
+        let b = [
+            Point3::new(0.005, 0.0, 0.0),
+            Point3::new(0.0, 0.0, -0.004999),
+        ];
         assert_eq!(contact_edges(&a, &b, 0.005), brute(&a, &b, 0.005));
         assert_eq!(contact_edges(&a, &b, 0.005), vec![[0, 1], [1, 1]]);
     }

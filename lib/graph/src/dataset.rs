@@ -31,7 +31,12 @@ pub struct Config {
 
 impl Default for Config {
     fn default() -> Self {
-        Config { contact_radius: DEFAULT_CONTACT_RADIUS, pad_spacing: PAD_MESH_SPACING, seed: 0, test_objects: None }
+        Config {
+            contact_radius: DEFAULT_CONTACT_RADIUS,
+            pad_spacing: PAD_MESH_SPACING,
+            seed: 0,
+            test_objects: None,
+        }
     }
 }
 
@@ -51,7 +56,10 @@ impl SimGroup {
     /// The status of the first substep that is not `ok`, if any: such a grasp is unstable and
     /// its row is excluded.
     pub fn unstable_status(&self) -> Option<&str> {
-        self.sims.iter().map(|s| s.status.as_str()).find(|s| *s != STATUS_OK)
+        self.sims
+            .iter()
+            .map(|s| s.status.as_str())
+            .find(|s| *s != STATUS_OK)
     }
 }
 
@@ -82,7 +90,14 @@ pub struct SimKey {
 }
 
 /// The `sims` columns a [`SimKey`] is read from.
-pub const SIM_KEY_COLUMNS: [&str; 6] = ["object_id", "grasp_id", "youngs_modulus", "poisson_ratio", "substep", "status"];
+pub const SIM_KEY_COLUMNS: [&str; 6] = [
+    "object_id",
+    "grasp_id",
+    "youngs_modulus",
+    "poisson_ratio",
+    "substep",
+    "status",
+];
 
 /// One (object, grasp, modulus, ratio) of `sims` without its targets.
 #[derive(Debug, Clone, PartialEq)]
@@ -105,12 +120,20 @@ fn group_key(object_id: &str, grasp_id: u32, e: f64, nu: f64) -> GroupKey {
 
 impl GroupInfo {
     fn key(&self) -> GroupKey {
-        group_key(&self.object_id, self.grasp_id, self.youngs_modulus, self.poisson_ratio)
+        group_key(
+            &self.object_id,
+            self.grasp_id,
+            self.youngs_modulus,
+            self.poisson_ratio,
+        )
     }
 }
 
 fn group_order(a: (&str, u32, f64, f64), b: (&str, u32, f64, f64)) -> std::cmp::Ordering {
-    (a.0, a.1).cmp(&(b.0, b.1)).then(a.2.total_cmp(&b.2)).then(a.3.total_cmp(&b.3))
+    (a.0, a.1)
+        .cmp(&(b.0, b.1))
+        .then(a.2.total_cmp(&b.2))
+        .then(a.3.total_cmp(&b.3))
 }
 
 /// Groups key rows like [`group_sims`] groups full rows (same order, same checks).
@@ -118,20 +141,27 @@ pub fn summarize(keys: impl IntoIterator<Item = SimKey>) -> Result<Vec<GroupInfo
     let mut index: HashMap<GroupKey, usize> = HashMap::new();
     let mut groups: Vec<(GroupInfo, Vec<(u16, String)>)> = Vec::new();
     for k in keys {
-        let at = *index.entry(group_key(&k.object_id, k.grasp_id, k.youngs_modulus, k.poisson_ratio)).or_insert_with(|| {
-            groups.push((
-                GroupInfo {
-                    object_id: k.object_id.clone(),
-                    grasp_id: k.grasp_id,
-                    youngs_modulus: k.youngs_modulus,
-                    poisson_ratio: k.poisson_ratio,
-                    substeps: Vec::new(),
-                    unstable: None,
-                },
-                Vec::new(),
-            ));
-            groups.len() - 1
-        });
+        let at = *index
+            .entry(group_key(
+                &k.object_id,
+                k.grasp_id,
+                k.youngs_modulus,
+                k.poisson_ratio,
+            ))
+            .or_insert_with(|| {
+                groups.push((
+                    GroupInfo {
+                        object_id: k.object_id.clone(),
+                        grasp_id: k.grasp_id,
+                        youngs_modulus: k.youngs_modulus,
+                        poisson_ratio: k.poisson_ratio,
+                        substeps: Vec::new(),
+                        unstable: None,
+                    },
+                    Vec::new(),
+                ));
+                groups.len() - 1
+            });
         groups[at].1.push((k.substep, k.status));
     }
     let mut out = Vec::with_capacity(groups.len());
@@ -145,12 +175,19 @@ pub fn summarize(keys: impl IntoIterator<Item = SimKey>) -> Result<Vec<GroupInfo
                 substep: w[0].0,
             });
         }
-        info.unstable = steps.iter().map(|s| &s.1).find(|s| *s != STATUS_OK).cloned();
+        info.unstable = steps
+            .iter()
+            .map(|s| &s.1)
+            .find(|s| *s != STATUS_OK)
+            .cloned();
         info.substeps = steps.into_iter().map(|s| s.0).collect();
         out.push(info);
     }
     out.sort_by(|a, b| {
-        group_order((&a.object_id, a.grasp_id, a.youngs_modulus, a.poisson_ratio), (&b.object_id, b.grasp_id, b.youngs_modulus, b.poisson_ratio))
+        group_order(
+            (&a.object_id, a.grasp_id, a.youngs_modulus, a.poisson_ratio),
+            (&b.object_id, b.grasp_id, b.youngs_modulus, b.poisson_ratio),
+        )
     });
     Ok(out)
 }
@@ -166,12 +203,20 @@ pub struct Assembler {
 
 impl Assembler {
     pub fn new(wanted: &[GroupInfo]) -> Self {
-        Assembler { expected: wanted.iter().map(|g| (g.key(), g.substeps.len())).collect(), pending: HashMap::new() }
+        Assembler {
+            expected: wanted.iter().map(|g| (g.key(), g.substeps.len())).collect(),
+            pending: HashMap::new(),
+        }
     }
 
     /// Adds one row; returns its group when this row completes it.
     pub fn push(&mut self, row: SimRow) -> Option<SimGroup> {
-        let key = group_key(&row.object_id, row.grasp_id, row.youngs_modulus, row.poisson_ratio);
+        let key = group_key(
+            &row.object_id,
+            row.grasp_id,
+            row.youngs_modulus,
+            row.poisson_ratio,
+        );
         let &n = self.expected.get(&key)?;
         let rows = self.pending.entry(key.clone()).or_default();
         rows.push(row);
@@ -204,7 +249,12 @@ pub fn group_sims(sims: impl IntoIterator<Item = SimRow>) -> Result<Vec<SimGroup
     let mut index: HashMap<(String, u32, u64, u64), usize> = HashMap::new();
     let mut groups: Vec<SimGroup> = Vec::new();
     for s in sims {
-        let key = (s.object_id.clone(), s.grasp_id, s.youngs_modulus.to_bits(), s.poisson_ratio.to_bits());
+        let key = (
+            s.object_id.clone(),
+            s.grasp_id,
+            s.youngs_modulus.to_bits(),
+            s.poisson_ratio.to_bits(),
+        );
         let at = *index.entry(key).or_insert_with(|| {
             groups.push(SimGroup {
                 object_id: s.object_id.clone(),
@@ -229,7 +279,10 @@ pub fn group_sims(sims: impl IntoIterator<Item = SimRow>) -> Result<Vec<SimGroup
         }
     }
     groups.sort_by(|a, b| {
-        group_order((&a.object_id, a.grasp_id, a.youngs_modulus, a.poisson_ratio), (&b.object_id, b.grasp_id, b.youngs_modulus, b.poisson_ratio))
+        group_order(
+            (&a.object_id, a.grasp_id, a.youngs_modulus, a.poisson_ratio),
+            (&b.object_id, b.grasp_id, b.youngs_modulus, b.poisson_ratio),
+        )
     });
     Ok(groups)
 }
@@ -237,7 +290,10 @@ pub fn group_sims(sims: impl IntoIterator<Item = SimRow>) -> Result<Vec<SimGroup
 /// Checks that every substep of `group` has one stress and one displacement per object vertex.
 pub fn check_targets(group: &SimGroup, n_object: usize) -> Result<(), GraphError> {
     for s in &group.sims {
-        for (column, found) in [("stress", s.stress.len()), ("displacement", s.displacement.len())] {
+        for (column, found) in [
+            ("stress", s.stress.len()),
+            ("displacement", s.displacement.len()),
+        ] {
             if found != n_object {
                 return Err(GraphError::Targets {
                     object_id: group.object_id.clone(),
@@ -255,9 +311,16 @@ pub fn check_targets(group: &SimGroup, n_object: usize) -> Result<(), GraphError
 
 /// One `graphs` row: the graph's structure, the grasp's pose and closures, and the group's
 /// forces and targets (moved, in substep order).
-pub fn graph_row(object: &ObjectRow, grasp: &GraspRow, group: SimGroup, graph: &GraspGraph, splits: RowSplits) -> Result<GraphRow, GraphError> {
+pub fn graph_row(
+    object: &ObjectRow,
+    grasp: &GraspRow,
+    group: SimGroup,
+    graph: &GraspGraph,
+    splits: RowSplits,
+) -> Result<GraphRow, GraphError> {
     check_targets(&group, graph.n_object)?;
-    let (mut substep, mut force, mut stress, mut displacement) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut substep, mut force, mut stress, mut displacement) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for s in group.sims {
         substep.push(s.substep);
         force.push(s.force);
@@ -275,7 +338,11 @@ pub fn graph_row(object: &ObjectRow, grasp: &GraspRow, group: SimGroup, graph: &
         n_object: graph.n_object as u32,
         node_type: graph.node_type.clone(),
         position: graph.positions.iter().map(|p| [p.x, p.y, p.z]).collect(),
-        direction: graph.direction.iter().map(|d| [d.x as f32, d.y as f32, d.z as f32]).collect(),
+        direction: graph
+            .direction
+            .iter()
+            .map(|d| [d.x as f32, d.y as f32, d.z as f32])
+            .collect(),
         mesh_edges: graph.mesh_edges.clone(),
         contact_edges: graph.contact_edges.clone(),
         substep,
@@ -306,17 +373,31 @@ impl Graphify {
     /// group of the input, also when building only a shard, so that every shard agrees).
     /// Fails on duplicate keys, sims of unknown objects or grasps and unknown `test_objects`
     /// (target lengths are checked by [`Graphify::row`]).
-    pub fn new(objects: Vec<ObjectRow>, grasps: Vec<GraspRow>, groups: &[GroupInfo], config: Config) -> Result<Self, GraphError> {
+    pub fn new(
+        objects: Vec<ObjectRow>,
+        grasps: Vec<GraspRow>,
+        groups: &[GroupInfo],
+        config: Config,
+    ) -> Result<Self, GraphError> {
         if !(config.contact_radius > 0.0 && config.contact_radius.is_finite()) {
-            return Err(GraphError::Config(format!("contact radius must be positive, got {} m", config.contact_radius)));
+            return Err(GraphError::Config(format!(
+                "contact radius must be positive, got {} m",
+                config.contact_radius
+            )));
         }
         if !(config.pad_spacing > 0.0 && config.pad_spacing.is_finite()) {
-            return Err(GraphError::Config(format!("pad spacing must be positive, got {} m", config.pad_spacing)));
+            return Err(GraphError::Config(format!(
+                "pad spacing must be positive, got {} m",
+                config.pad_spacing
+            )));
         }
         let mut by_id = HashMap::with_capacity(objects.len());
         for o in objects {
             if by_id.contains_key(&o.object_id) {
-                return Err(GraphError::Duplicate { table: "objects", key: format!("object '{}'", o.object_id) });
+                return Err(GraphError::Duplicate {
+                    table: "objects",
+                    key: format!("object '{}'", o.object_id),
+                });
             }
             let g = ObjectGraph::new(&o, config.contact_radius)?;
             by_id.insert(o.object_id.clone(), (o, g));
@@ -325,17 +406,26 @@ impl Graphify {
         for g in grasps {
             let key = (g.object_id.clone(), g.grasp_id);
             if grasp_map.contains_key(&key) {
-                return Err(GraphError::Duplicate { table: "grasps", key: format!("object '{}' grasp {}", key.0, key.1) });
+                return Err(GraphError::Duplicate {
+                    table: "grasps",
+                    key: format!("object '{}' grasp {}", key.0, key.1),
+                });
             }
             grasp_map.insert(key, g);
         }
         let mut items = Vec::new();
         for grp in groups {
             let Some((obj, _)) = by_id.get(&grp.object_id) else {
-                return Err(GraphError::UnknownObject { object_id: grp.object_id.clone(), grasp_id: grp.grasp_id });
+                return Err(GraphError::UnknownObject {
+                    object_id: grp.object_id.clone(),
+                    grasp_id: grp.grasp_id,
+                });
             };
             let Some(grasp) = grasp_map.get(&(grp.object_id.clone(), grp.grasp_id)) else {
-                return Err(GraphError::UnknownGrasp { object_id: grp.object_id.clone(), grasp_id: grp.grasp_id });
+                return Err(GraphError::UnknownGrasp {
+                    object_id: grp.object_id.clone(),
+                    grasp_id: grp.grasp_id,
+                });
             };
             if exclusion(grasp, grp).is_none() {
                 items.push(SplitItem {
@@ -346,12 +436,25 @@ impl Graphify {
                 });
             }
         }
-        if let Some(unknown) = config.test_objects.iter().flatten().find(|id| !by_id.contains_key(*id)) {
-            return Err(GraphError::UnknownTestObject { object_id: unknown.clone() });
+        if let Some(unknown) = config
+            .test_objects
+            .iter()
+            .flatten()
+            .find(|id| !by_id.contains_key(*id))
+        {
+            return Err(GraphError::UnknownTestObject {
+                object_id: unknown.clone(),
+            });
         }
         let splits = Splits::draw(&items, config.seed, config.test_objects.as_deref());
         let pad = pad_surface_mesh(config.pad_spacing);
-        Ok(Graphify { config, objects: by_id, grasps: grasp_map, pad, splits })
+        Ok(Graphify {
+            config,
+            objects: by_id,
+            grasps: grasp_map,
+            pad,
+            splits,
+        })
     }
 
     pub fn config(&self) -> &Config {
@@ -366,7 +469,9 @@ impl Graphify {
     /// Why `group`'s row is excluded (its grasp is not `ok`, or a substep is unstable), if it is.
     /// Reasons are the status values, grasp statuses prefixed with `grasp:`.
     pub fn exclusion(&self, group: &GroupInfo) -> Option<String> {
-        let grasp = self.grasps.get(&(group.object_id.clone(), group.grasp_id))?;
+        let grasp = self
+            .grasps
+            .get(&(group.object_id.clone(), group.grasp_id))?;
         exclusion(grasp, group)
     }
 
@@ -374,23 +479,37 @@ impl Graphify {
     pub fn graph(&self, object_id: &str, grasp_id: u32) -> Option<GraspGraph> {
         let (_, og) = self.objects.get(object_id)?;
         let grasp = self.grasps.get(&(object_id.to_string(), grasp_id))?;
-        let pads = place_pads(&self.pad, &Pose::from_row_major(&grasp.pose), grasp.finger_q);
+        let pads = place_pads(
+            &self.pad,
+            &Pose::from_row_major(&grasp.pose),
+            grasp.finger_q,
+        );
         Some(og.with_pads(&pads, self.config.contact_radius))
     }
 
     /// The `graphs` row of a stable group (see [`Graphify::exclusion`]); fails when a substep's
     /// targets do not have one value per object vertex.
     pub fn row(&self, group: SimGroup) -> Result<GraphRow, GraphError> {
-        let (object, _) = self
-            .objects
-            .get(&group.object_id)
-            .ok_or_else(|| GraphError::UnknownObject { object_id: group.object_id.clone(), grasp_id: group.grasp_id })?;
+        let (object, _) =
+            self.objects
+                .get(&group.object_id)
+                .ok_or_else(|| GraphError::UnknownObject {
+                    object_id: group.object_id.clone(),
+                    grasp_id: group.grasp_id,
+                })?;
         let grasp = self
             .grasps
             .get(&(group.object_id.clone(), group.grasp_id))
-            .ok_or_else(|| GraphError::UnknownGrasp { object_id: group.object_id.clone(), grasp_id: group.grasp_id })?;
-        let graph = self.graph(&group.object_id, group.grasp_id).expect("object and grasp checked above");
-        let splits = self.splits.of(&group.object_id, group.grasp_id, group.youngs_modulus);
+            .ok_or_else(|| GraphError::UnknownGrasp {
+                object_id: group.object_id.clone(),
+                grasp_id: group.grasp_id,
+            })?;
+        let graph = self
+            .graph(&group.object_id, group.grasp_id)
+            .expect("object and grasp checked above");
+        let splits = self
+            .splits
+            .of(&group.object_id, group.grasp_id, group.youngs_modulus);
         graph_row(object, grasp, group, &graph, splits)
     }
 }

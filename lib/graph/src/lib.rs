@@ -88,10 +88,13 @@ mod two_tet_tests;
 
 pub use contact::{PointGrid, contact_edges};
 pub use dataset::{
-    Assembler, Config, GroupInfo, Graphify, SIM_KEY_COLUMNS, STATUS_OK, SimGroup, SimKey, check_targets, graph_row, group_sims, summarize,
+    Assembler, Config, Graphify, GroupInfo, SIM_KEY_COLUMNS, STATUS_OK, SimGroup, SimKey,
+    check_targets, graph_row, group_sims, summarize,
 };
 pub use edges::{tet_edges, triangle_edges};
-pub use multigraph::{DEFAULT_CONTACT_RADIUS, GraspGraph, ObjectGraph, PlacedPad, build_graph, place_pads};
+pub use multigraph::{
+    DEFAULT_CONTACT_RADIUS, GraspGraph, ObjectGraph, PlacedPad, build_graph, place_pads,
+};
 pub use splits::{RowSplits, Split, SplitCounts, Splits};
 
 /// Metadata keys `graphify` writes beside the provenance.
@@ -109,10 +112,26 @@ pub enum GraphError {
     UnknownObject { object_id: String, grasp_id: u32 },
     #[error("sims: object '{object_id}' grasp {grasp_id} has no row in grasps")]
     UnknownGrasp { object_id: String, grasp_id: u32 },
-    #[error("sims: object '{object_id}' grasp {grasp_id} E {youngs_modulus} Pa: substep {substep} appears twice")]
-    DuplicateSubstep { object_id: String, grasp_id: u32, youngs_modulus: f64, substep: u16 },
-    #[error("sims: object '{object_id}' grasp {grasp_id} substep {substep}: column '{column}' has {found} values, the object has {expected} vertices")]
-    Targets { object_id: String, grasp_id: u32, substep: u16, column: &'static str, found: usize, expected: usize },
+    #[error(
+        "sims: object '{object_id}' grasp {grasp_id} E {youngs_modulus} Pa: substep {substep} appears twice"
+    )]
+    DuplicateSubstep {
+        object_id: String,
+        grasp_id: u32,
+        youngs_modulus: f64,
+        substep: u16,
+    },
+    #[error(
+        "sims: object '{object_id}' grasp {grasp_id} substep {substep}: column '{column}' has {found} values, the object has {expected} vertices"
+    )]
+    Targets {
+        object_id: String,
+        grasp_id: u32,
+        substep: u16,
+        column: &'static str,
+        found: usize,
+        expected: usize,
+    },
     #[error("test object '{object_id}' is not in objects")]
     UnknownTestObject { object_id: String },
     #[error("{0}")]

@@ -36,8 +36,15 @@ impl ObjectGraph {
     /// From an `objects` row. `cell` (m) is the grid cell for contact queries: use the contact
     /// radius (any radius still gives exact answers).
     pub fn new(object: &ObjectRow, cell: f64) -> Result<Self, GraphError> {
-        let positions: Vec<Point3<f64>> = object.vertices.iter().map(|&v| Point3::from(v)).collect();
-        Self::from_mesh(&object.object_id, positions, &object.tets, &object.is_surface, cell)
+        let positions: Vec<Point3<f64>> =
+            object.vertices.iter().map(|&v| Point3::from(v)).collect();
+        Self::from_mesh(
+            &object.object_id,
+            positions,
+            &object.tets,
+            &object.is_surface,
+            cell,
+        )
     }
 
     /// From a tet mesh: rest positions, tets (n_tets, 4) and per-vertex surface flags.
@@ -50,19 +57,38 @@ impl ObjectGraph {
     ) -> Result<Self, GraphError> {
         let n = positions.len();
         if is_surface.len() != n {
-            return Err(GraphError::Mesh { object_id: object_id.into(), what: format!("{} surface flags for {n} vertices", is_surface.len()) });
+            return Err(GraphError::Mesh {
+                object_id: object_id.into(),
+                what: format!("{} surface flags for {n} vertices", is_surface.len()),
+            });
         }
         if let Some(t) = tets.iter().find(|t| t.iter().any(|&v| v as usize >= n)) {
-            return Err(GraphError::Mesh { object_id: object_id.into(), what: format!("tet {t:?} indexes past the {n} vertices") });
+            return Err(GraphError::Mesh {
+                object_id: object_id.into(),
+                what: format!("tet {t:?} indexes past the {n} vertices"),
+            });
         }
         if n >= u32::MAX as usize / 2 {
-            return Err(GraphError::Mesh { object_id: object_id.into(), what: format!("{n} vertices do not fit u32 node indices") });
+            return Err(GraphError::Mesh {
+                object_id: object_id.into(),
+                what: format!("{n} vertices do not fit u32 node indices"),
+            });
         }
-        let node_type = is_surface.iter().map(|&s| if s { NODE_SURFACE } else { NODE_INTERIOR }).collect();
+        let node_type = is_surface
+            .iter()
+            .map(|&s| if s { NODE_SURFACE } else { NODE_INTERIOR })
+            .collect();
         let surface: Vec<u32> = (0..n as u32).filter(|&i| is_surface[i as usize]).collect();
-        let surface_positions: Vec<Point3<f64>> = surface.iter().map(|&i| positions[i as usize]).collect();
+        let surface_positions: Vec<Point3<f64>> =
+            surface.iter().map(|&i| positions[i as usize]).collect();
         let grid = PointGrid::new(&surface_positions, cell);
-        Ok(ObjectGraph { mesh_edges: tet_edges(tets), positions, node_type, surface, grid })
+        Ok(ObjectGraph {
+            mesh_edges: tet_edges(tets),
+            positions,
+            node_type,
+            surface,
+            grid,
+        })
     }
 
     pub fn n_object(&self) -> usize {
@@ -106,7 +132,14 @@ impl ObjectGraph {
         for e in &mut contact_edges {
             e[1] += n_object as u32;
         }
-        GraspGraph { positions, node_type, direction, mesh_edges, contact_edges, n_object }
+        GraspGraph {
+            positions,
+            node_type,
+            direction,
+            mesh_edges,
+            contact_edges,
+            n_object,
+        }
     }
 }
 
@@ -159,7 +192,13 @@ impl GraspGraph {
 
 /// The graph of a Franka grasp: [`ObjectGraph::new`] then both pads of `pad` placed at `pose`
 /// with `finger_q`, contact edges within `radius` (m).
-pub fn build_graph(object: &ObjectRow, pose: &Pose, finger_q: [f64; 2], pad: &PadMesh, radius: f64) -> Result<GraspGraph, GraphError> {
+pub fn build_graph(
+    object: &ObjectRow,
+    pose: &Pose,
+    finger_q: [f64; 2],
+    pad: &PadMesh,
+    radius: f64,
+) -> Result<GraspGraph, GraphError> {
     let og = ObjectGraph::new(object, radius)?;
     Ok(og.with_pads(&place_pads(pad, pose, finger_q), radius))
 }
@@ -179,17 +218,36 @@ mod tests {
         let obj = lattice(9, 0.005); // 4 cm cube
         let pad = pad_surface_mesh(PAD_MESH_SPACING);
         // hand approaching along −z of the object with the pads' centres at the cube's centre
-        let pose = Pose { rotation: nalgebra::Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0)), translation: Vector3::new(0.0, 0.0, 0.0853) };
+        let pose = Pose {
+            rotation: nalgebra::Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0)),
+            translation: Vector3::new(0.0, 0.0, 0.0853),
+        };
         let q = defgrasp_grasp::gripper::PAD_INNER_OPEN - 0.02 + 0.0005; // both inner faces 0.5 mm inside the cube faces
         let g = build_graph(&obj, &pose, [q, q], &pad, DEFAULT_CONTACT_RADIUS).unwrap();
         let n_pad = pad.vertices.len();
         assert_eq!(g.n_nodes(), 729 + 2 * n_pad);
-        assert_eq!(g.node_type.iter().filter(|&&t| t == NODE_GRIPPER).count(), 2 * n_pad);
-        assert_eq!(g.node_type.iter().filter(|&&t| t == NODE_INTERIOR).count(), 7 * 7 * 7);
+        assert_eq!(
+            g.node_type.iter().filter(|&&t| t == NODE_GRIPPER).count(),
+            2 * n_pad
+        );
+        assert_eq!(
+            g.node_type.iter().filter(|&&t| t == NODE_INTERIOR).count(),
+            7 * 7 * 7
+        );
         // every directed pair once, sorted, no edge between object and gripper
-        assert!(g.mesh_edges.windows(2).all(|w| w[0] < w[1]) && g.mesh_edges.iter().all(|e| e[0] < e[1]));
-        assert!(g.mesh_edges.iter().any(|e| e[0] as usize >= 729), "pad triangle edges are mesh edges");
-        assert!(g.mesh_edges.iter().all(|e| (e[0] as usize >= 729) == (e[1] as usize >= 729)));
+        assert!(
+            g.mesh_edges.windows(2).all(|w| w[0] < w[1])
+                && g.mesh_edges.iter().all(|e| e[0] < e[1])
+        );
+        assert!(
+            g.mesh_edges.iter().any(|e| e[0] as usize >= 729),
+            "pad triangle edges are mesh edges"
+        );
+        assert!(
+            g.mesh_edges
+                .iter()
+                .all(|e| (e[0] as usize >= 729) == (e[1] as usize >= 729))
+        );
         // closing directions: finger 0 (object −y side since hand y = −object y) closes towards +y
         let d0 = g.direction[729];
         let d1 = g.direction[729 + n_pad];
@@ -201,9 +259,18 @@ mod tests {
         for e in &g.contact_edges {
             assert_eq!(g.node_type[e[0] as usize], NODE_SURFACE);
             assert_eq!(g.node_type[e[1] as usize], NODE_GRIPPER);
-            assert!((g.positions[e[0] as usize] - g.positions[e[1] as usize]).norm() < DEFAULT_CONTACT_RADIUS);
+            assert!(
+                (g.positions[e[0] as usize] - g.positions[e[1] as usize]).norm()
+                    < DEFAULT_CONTACT_RADIUS
+            );
         }
-        let touched: Vec<bool> = [0, 1].map(|f| g.contact_edges.iter().any(|e| ((e[1] as usize - 729) / n_pad) == f)).to_vec();
+        let touched: Vec<bool> = [0, 1]
+            .map(|f| {
+                g.contact_edges
+                    .iter()
+                    .any(|e| ((e[1] as usize - 729) / n_pad) == f)
+            })
+            .to_vec();
         assert_eq!(touched, vec![true, true]);
     }
 

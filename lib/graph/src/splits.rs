@@ -53,17 +53,33 @@ impl Split {
 
 /// How many of `n` items are held out at `fraction` (see the module docs).
 pub fn n_held_out(n: usize, fraction: f64) -> usize {
-    if n < 2 { 0 } else { ((n as f64 * fraction).round() as usize).clamp(1, n - 1) }
+    if n < 2 {
+        0
+    } else {
+        ((n as f64 * fraction).round() as usize).clamp(1, n - 1)
+    }
 }
 
 /// The items of one group to hold out: `n_held_out(n, fraction)` of its n distinct items, those with
 /// the smallest keys drawn from `stream_of(seed, [level, group, item])`. Returns them sorted.
-pub fn held_out(items: &[String], fraction: f64, seed: u64, level: &str, group: &str) -> Vec<String> {
+pub fn held_out(
+    items: &[String],
+    fraction: f64,
+    seed: u64,
+    level: &str,
+    group: &str,
+) -> Vec<String> {
     let unique: BTreeSet<&String> = items.iter().collect();
-    let mut keyed: Vec<(u64, &String)> =
-        unique.iter().map(|&it| (stream_of(seed, &[&level, &group, it]).random::<u64>(), it)).collect();
+    let mut keyed: Vec<(u64, &String)> = unique
+        .iter()
+        .map(|&it| (stream_of(seed, &[&level, &group, it]).random::<u64>(), it))
+        .collect();
     keyed.sort();
-    let mut out: Vec<String> = keyed.into_iter().take(n_held_out(unique.len(), fraction)).map(|(_, s)| s.clone()).collect();
+    let mut out: Vec<String> = keyed
+        .into_iter()
+        .take(n_held_out(unique.len(), fraction))
+        .map(|(_, s)| s.clone())
+        .collect();
     out.sort();
     out
 }
@@ -117,7 +133,10 @@ impl Splits {
         for it in items {
             grasps.entry(&it.object_id).or_default().insert(it.grasp_id);
             moduli.insert(modulus_key(it.youngs_modulus));
-            categories.entry(&it.category).or_default().insert(&it.object_id);
+            categories
+                .entry(&it.category)
+                .or_default()
+                .insert(&it.object_id);
         }
         let mut s = Splits::default();
         let mut n_grasps = 0;
@@ -125,7 +144,10 @@ impl Splits {
             let keys: Vec<String> = ids.iter().map(|g| g.to_string()).collect();
             n_grasps += keys.len();
             let test: BTreeSet<u32> =
-                held_out(&keys, GRASP_TEST_FRACTION, seed, "split_grasp", obj).iter().map(|k| k.parse().expect("u32 key")).collect();
+                held_out(&keys, GRASP_TEST_FRACTION, seed, "split_grasp", obj)
+                    .iter()
+                    .map(|k| k.parse().expect("u32 key"))
+                    .collect();
             if !test.is_empty() {
                 s.test_grasps.insert(obj.to_string(), test);
             }
@@ -134,7 +156,9 @@ impl Splits {
         s.grasps_count = (n_grasps - n_test_grasps, n_test_grasps);
 
         let moduli: Vec<String> = moduli.into_iter().collect();
-        s.test_moduli = held_out(&moduli, MODULUS_TEST_FRACTION, seed, "split_modulus", "").into_iter().collect();
+        s.test_moduli = held_out(&moduli, MODULUS_TEST_FRACTION, seed, "split_modulus", "")
+            .into_iter()
+            .collect();
         s.moduli_count = (moduli.len() - s.test_moduli.len(), s.test_moduli.len());
 
         let n_objects: usize = categories.values().map(|o| o.len()).sum();
@@ -142,13 +166,23 @@ impl Splits {
             Some(list) => {
                 s.objects_given = true;
                 s.test_objects = list.iter().cloned().collect();
-                let present = categories.values().flatten().filter(|o| s.test_objects.contains(**o)).count();
+                let present = categories
+                    .values()
+                    .flatten()
+                    .filter(|o| s.test_objects.contains(**o))
+                    .count();
                 s.objects_count = (n_objects - present, present);
             }
             None => {
                 for (cat, objs) in &categories {
                     let objs: Vec<String> = objs.iter().map(|o| o.to_string()).collect();
-                    s.test_objects.extend(held_out(&objs, OBJECT_TEST_FRACTION, seed, "split_object", cat));
+                    s.test_objects.extend(held_out(
+                        &objs,
+                        OBJECT_TEST_FRACTION,
+                        seed,
+                        "split_object",
+                        cat,
+                    ));
                 }
                 s.objects_count = (n_objects - s.test_objects.len(), s.test_objects.len());
             }
@@ -159,7 +193,11 @@ impl Splits {
     /// The split columns of the row of (object, grasp, modulus).
     pub fn of(&self, object_id: &str, grasp_id: u32, youngs_modulus: f64) -> RowSplits {
         RowSplits {
-            grasp: Split::test_if(self.test_grasps.get(object_id).is_some_and(|t| t.contains(&grasp_id))),
+            grasp: Split::test_if(
+                self.test_grasps
+                    .get(object_id)
+                    .is_some_and(|t| t.contains(&grasp_id)),
+            ),
             modulus: Split::test_if(self.test_moduli.contains(&modulus_key(youngs_modulus))),
             object: Split::test_if(self.test_objects.contains(object_id)),
         }
@@ -169,7 +207,8 @@ impl Splits {
 impl fmt::Display for Splits {
     /// `grasps 80/20, moduli 2/1 (test E 5e6), objects 5/1 (test: a)` (train/test items).
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let list = |s: &BTreeSet<String>| s.iter().map(String::as_str).collect::<Vec<_>>().join(", ");
+        let list =
+            |s: &BTreeSet<String>| s.iter().map(String::as_str).collect::<Vec<_>>().join(", ");
         write!(
             f,
             "grasps {}/{}, moduli {}/{} (test E: {}), objects {}/{} ({}test: {})",
@@ -177,11 +216,19 @@ impl fmt::Display for Splits {
             self.grasps_count.1,
             self.moduli_count.0,
             self.moduli_count.1,
-            if self.test_moduli.is_empty() { "none".into() } else { list(&self.test_moduli) },
+            if self.test_moduli.is_empty() {
+                "none".into()
+            } else {
+                list(&self.test_moduli)
+            },
             self.objects_count.0,
             self.objects_count.1,
             if self.objects_given { "given, " } else { "" },
-            if self.test_objects.is_empty() { "none".into() } else { list(&self.test_objects) },
+            if self.test_objects.is_empty() {
+                "none".into()
+            } else {
+                list(&self.test_objects)
+            },
         )
     }
 }
@@ -208,7 +255,12 @@ impl fmt::Display for SplitCounts {
         write!(
             f,
             "grasp {}/{}, modulus {}/{}, object {}/{}",
-            self.grasp[0], self.grasp[1], self.modulus[0], self.modulus[1], self.object[0], self.object[1]
+            self.grasp[0],
+            self.grasp[1],
+            self.modulus[0],
+            self.modulus[1],
+            self.object[0],
+            self.object[1]
         )
     }
 }
@@ -223,7 +275,12 @@ mod tests {
             for o in 0..n_obj {
                 for g in 0..10u32 {
                     for e in [5e4, 5e5, 5e6] {
-                        v.push(SplitItem { object_id: format!("{cat}-{o}"), category: cat.into(), grasp_id: g, youngs_modulus: e });
+                        v.push(SplitItem {
+                            object_id: format!("{cat}-{o}"),
+                            category: cat.into(),
+                            grasp_id: g,
+                            youngs_modulus: e,
+                        });
                     }
                 }
             }
@@ -233,9 +290,18 @@ mod tests {
 
     #[test]
     fn held_out_sizes_follow_the_rule() {
-        assert_eq!([0, 1, 2, 3, 5, 10, 100].map(|n| n_held_out(n, 0.2)), [0, 0, 1, 1, 1, 2, 20]);
-        assert_eq!([1, 2, 3, 7, 10].map(|n| n_held_out(n, 0.3)), [0, 1, 1, 2, 3]);
-        assert_eq!([1, 2, 3, 6, 12, 13].map(|n| n_held_out(n, 1.0 / 6.0)), [0, 1, 1, 1, 2, 2]);
+        assert_eq!(
+            [0, 1, 2, 3, 5, 10, 100].map(|n| n_held_out(n, 0.2)),
+            [0, 0, 1, 1, 1, 2, 20]
+        );
+        assert_eq!(
+            [1, 2, 3, 7, 10].map(|n| n_held_out(n, 0.3)),
+            [0, 1, 1, 2, 3]
+        );
+        assert_eq!(
+            [1, 2, 3, 6, 12, 13].map(|n| n_held_out(n, 1.0 / 6.0)),
+            [0, 1, 1, 1, 2, 2]
+        );
     }
 
     #[test]
@@ -244,7 +310,11 @@ mod tests {
         let a = Splits::draw(&it, 7, None);
         let mut rev = it.clone();
         rev.reverse();
-        assert_eq!(Splits::draw(&rev, 7, None), a, "input order does not matter");
+        assert_eq!(
+            Splits::draw(&rev, 7, None),
+            a,
+            "input order does not matter"
+        );
         assert_ne!(Splits::draw(&it, 8, None), a, "the seed matters");
         // sizes: 2 of 10 grasps per object, 1 of 3 moduli, 1 + 2 + 1 + 0 objects
         assert!(a.test_grasps.values().all(|t| t.len() == 2));
@@ -252,10 +322,23 @@ mod tests {
         assert_eq!(a.test_moduli.len(), 1);
         assert_eq!(a.objects_count, (22 - 4, 4));
         for cat in ["cuboid", "annulus"] {
-            assert_eq!(a.test_objects.iter().filter(|o| o.starts_with(cat)).count(), 1, "{cat}");
+            assert_eq!(
+                a.test_objects.iter().filter(|o| o.starts_with(cat)).count(),
+                1,
+                "{cat}"
+            );
         }
-        assert_eq!(a.test_objects.iter().filter(|o| o.starts_with("cylinder")).count(), 2);
-        assert!(!a.test_objects.contains("scan-0"), "a lone object stays in training");
+        assert_eq!(
+            a.test_objects
+                .iter()
+                .filter(|o| o.starts_with("cylinder"))
+                .count(),
+            2
+        );
+        assert!(
+            !a.test_objects.contains("scan-0"),
+            "a lone object stays in training"
+        );
     }
 
     #[test]
@@ -267,8 +350,14 @@ mod tests {
             let r = s.of(&i.object_id, i.grasp_id, i.youngs_modulus);
             counts.add(&r);
             // each level's test membership is a function of that level's key only
-            assert_eq!(r.modulus == Split::Test, s.test_moduli.contains(&modulus_key(i.youngs_modulus)));
-            assert_eq!(r.object == Split::Test, s.test_objects.contains(&i.object_id));
+            assert_eq!(
+                r.modulus == Split::Test,
+                s.test_moduli.contains(&modulus_key(i.youngs_modulus))
+            );
+            assert_eq!(
+                r.object == Split::Test,
+                s.test_objects.contains(&i.object_id)
+            );
         }
         assert_eq!(counts.grasp, [it.len() * 8 / 10, it.len() * 2 / 10]);
         assert_eq!(counts.modulus, [it.len() * 2 / 3, it.len() / 3]);
@@ -288,8 +377,14 @@ mod tests {
         assert_eq!(s.of("cuboid-0", 0, 5e5).object, Split::Train);
         // the other levels are unchanged by the override
         let d = Splits::draw(&it, 1, None);
-        assert_eq!((s.test_grasps.clone(), s.test_moduli.clone()), (d.test_grasps, d.test_moduli));
-        assert!(s.to_string().contains("given, test: cuboid-3, scan-0"), "{s}");
+        assert_eq!(
+            (s.test_grasps.clone(), s.test_moduli.clone()),
+            (d.test_grasps, d.test_moduli)
+        );
+        assert!(
+            s.to_string().contains("given, test: cuboid-3, scan-0"),
+            "{s}"
+        );
     }
 
     #[test]

@@ -21,7 +21,14 @@ pub fn lattice_object(object_id: &str, n: usize, h: f64) -> ObjectRow {
             }
         }
     }
-    const PERMS: [[usize; 3]; 6] = [[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]];
+    const PERMS: [[usize; 3]; 6] = [
+        [0, 1, 2],
+        [0, 2, 1],
+        [1, 0, 2],
+        [1, 2, 0],
+        [2, 0, 1],
+        [2, 1, 0],
+    ];
     let mut tets = Vec::with_capacity(6 * (n - 1).pow(3));
     for i in 0..n - 1 {
         for j in 0..n - 1 {
@@ -68,7 +75,13 @@ fn signed_volume(v: &[[f64; 3]], t: &[u32; 4]) -> f64 {
 /// over `n_vertices` vertices. Targets encode where they came from, so a test can check that
 /// they were copied in order: stress = `1000 · substep + vertex` Pa, displacement =
 /// `(substep, vertex, grasp_id) · 1e-6` m.
-pub fn ramp_sims(object_id: &str, grasp_id: u32, youngs_modulus: f64, n_vertices: usize, n_substeps: u16) -> Vec<SimRow> {
+pub fn ramp_sims(
+    object_id: &str,
+    grasp_id: u32,
+    youngs_modulus: f64,
+    n_vertices: usize,
+    n_substeps: u16,
+) -> Vec<SimRow> {
     (1..=n_substeps)
         .map(|s| SimRow {
             object_id: object_id.into(),
@@ -77,8 +90,12 @@ pub fn ramp_sims(object_id: &str, grasp_id: u32, youngs_modulus: f64, n_vertices
             poisson_ratio: 0.3,
             substep: s,
             force: 15.0 * s as f64 / n_substeps as f64,
-            stress: (0..n_vertices).map(|v| 1000.0 * s as f32 + v as f32).collect(),
-            displacement: (0..n_vertices).map(|v| [s as f32 * 1e-6, v as f32 * 1e-6, grasp_id as f32 * 1e-6]).collect(),
+            stress: (0..n_vertices)
+                .map(|v| 1000.0 * s as f32 + v as f32)
+                .collect(),
+            displacement: (0..n_vertices)
+                .map(|v| [s as f32 * 1e-6, v as f32 * 1e-6, grasp_id as f32 * 1e-6])
+                .collect(),
             finger_disp: [1e-4 * s as f64, 1e-4 * s as f64],
             finger_force: [7.5 * s as f64 / n_substeps as f64; 2],
             strain_energy: 1e-4 * s as f64,

@@ -7,7 +7,9 @@ use defgrasp_core::schema::objects::ObjectRow;
 use defgrasp_geom::family::{DEFAULT_PER_FAMILY, FAMILIES, family};
 use defgrasp_geom::{MeshOptions, Shape, mesh_shape};
 use defgrasp_grasp::fixtures::{box_object, ellipsoid_object};
-use defgrasp_grasp::gripper::{PAD_INNER_OPEN, PAD_MESH_SPACING, Pose, pad_box, pad_surface_mesh, signed_volume};
+use defgrasp_grasp::gripper::{
+    PAD_INNER_OPEN, PAD_MESH_SPACING, Pose, pad_box, pad_surface_mesh, signed_volume,
+};
 use defgrasp_grasp::{Rejection, SamplerConfig, sample_grasps, sample_objects};
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -32,9 +34,18 @@ fn main() {
     let pad = pad_box(&Pose::identity(), 0, 0.0);
     for spacing in [0.005, PAD_MESH_SPACING, 0.001] {
         let m = pad_surface_mesh(spacing);
-        let flat = m.vertices.iter().filter(|v| (v.y - PAD_INNER_OPEN).abs() < 1e-12).count();
+        let flat = m
+            .vertices
+            .iter()
+            .filter(|v| (v.y - PAD_INNER_OPEN).abs() < 1e-12)
+            .count();
         let err = (pad.volume() - signed_volume(&m.vertices, &m.triangles)) / pad.volume() * 100.0;
-        println!("| {} | {} | {} | {flat} | {err:.2} |", spacing * 1e3, m.vertices.len(), m.triangles.len());
+        println!(
+            "| {} | {} | {} | {flat} | {err:.2} |",
+            spacing * 1e3,
+            m.vertices.len(),
+            m.triangles.len()
+        );
     }
     println!();
     let cfg = SamplerConfig::default();
@@ -45,13 +56,34 @@ fn main() {
         ellipsoid_object("ellipsoid-fixture-r30x25x20", [0.03, 0.025, 0.02], 13),
         box_object("box-fixture-50x40x30", [0.025, 0.02, 0.015], 0.003),
     ];
-    for shape in [Shape::Ellipsoid { radii: [0.03, 0.025, 0.02] }, Shape::Cuboid { size: [0.05, 0.04, 0.03] }, Shape::Cylinder { radius: 0.02, height: 0.06, fillet: 0.0 }] {
-        match mesh_shape(&shape, &MeshOptions { target_vertices: 1000, edge_length: None }) {
+    for shape in [
+        Shape::Ellipsoid {
+            radii: [0.03, 0.025, 0.02],
+        },
+        Shape::Cuboid {
+            size: [0.05, 0.04, 0.03],
+        },
+        Shape::Cylinder {
+            radius: 0.02,
+            height: 0.06,
+            fillet: 0.0,
+        },
+    ] {
+        match mesh_shape(
+            &shape,
+            &MeshOptions {
+                target_vertices: 1000,
+                edge_length: None,
+            },
+        ) {
             Ok(row) => objects.push(row),
             Err(e) => println!("(meshing {} failed: {e})", shape.id()),
         }
     }
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
     for o in &objects {
         let mut times = Vec::new();
         let mut last = None;
@@ -62,15 +94,32 @@ fn main() {
             last = Some(r);
         }
         let r = last.unwrap();
-        println!("| {} | {} | {} | {} | {} | {:.1} |", o.object_id, o.vertices.len(), surface_vertices(o), r.found, r.points, median(times));
+        println!(
+            "| {} | {} | {} | {} | {} | {:.1} |",
+            o.object_id,
+            o.vertices.len(),
+            surface_vertices(o),
+            r.found,
+            r.points,
+            median(times)
+        );
     }
 
-    println!("\n## Default family ({} families × {DEFAULT_PER_FAMILY}, seed 0, meshed at 1000 target vertices)\n", FAMILIES.len());
+    println!(
+        "\n## Default family ({} families × {DEFAULT_PER_FAMILY}, seed 0, meshed at 1000 target vertices)\n",
+        FAMILIES.len()
+    );
     let t = Instant::now();
-    let shapes: Vec<Shape> = FAMILIES.iter().flat_map(|f| family(f, DEFAULT_PER_FAMILY, 0).unwrap()).collect();
+    let shapes: Vec<Shape> = FAMILIES
+        .iter()
+        .flat_map(|f| family(f, DEFAULT_PER_FAMILY, 0).unwrap())
+        .collect();
     let meshed: Vec<_> = {
         use rayon::prelude::*;
-        shapes.par_iter().map(|s| (s.id(), mesh_shape(s, &MeshOptions::default()))).collect()
+        shapes
+            .par_iter()
+            .map(|s| (s.id(), mesh_shape(s, &MeshOptions::default())))
+            .collect()
     };
     let mut rows = Vec::new();
     for (id, m) in meshed {
@@ -79,21 +128,41 @@ fn main() {
             Err(e) => println!("(meshing {id} failed: {e})"),
         }
     }
-    println!("meshed {} objects in {:.1} s\n", rows.len(), t.elapsed().as_secs_f64());
+    println!(
+        "meshed {} objects in {:.1} s\n",
+        rows.len(),
+        t.elapsed().as_secs_f64()
+    );
     for depth in [defgrasp_grasp::contact::FACE_CENTER_Z, 0.1] {
-        let cfg = SamplerConfig { grasp_depth: depth, ..cfg.clone() };
+        let cfg = SamplerConfig {
+            grasp_depth: depth,
+            ..cfg.clone()
+        };
         println!("\n### grasp depth {depth} m (hand-frame z of the contacts' midpoint)\n");
         let t = Instant::now();
         let results = sample_objects(&rows, &cfg, 0);
         let wall = t.elapsed().as_secs_f64();
         let names: Vec<&str> = Rejection::ALL.iter().map(|r| r.name()).collect();
-        println!("| object | vertices | grasps | points | {} |", names.join(" | "));
+        println!(
+            "| object | vertices | grasps | points | {} |",
+            names.join(" | ")
+        );
         println!("|---|---|---|---|{}", "---|".repeat(names.len()));
         let mut total = defgrasp_grasp::Rejections::default();
         for (o, r) in rows.iter().zip(&results) {
             total.merge(&r.rejections);
-            let counts: Vec<String> = Rejection::ALL.iter().map(|&x| r.rejections.get(x).to_string()).collect();
-            println!("| {} | {} | {} | {} | {} |", o.object_id, o.vertices.len(), r.found, r.points, counts.join(" | "));
+            let counts: Vec<String> = Rejection::ALL
+                .iter()
+                .map(|&x| r.rejections.get(x).to_string())
+                .collect();
+            println!(
+                "| {} | {} | {} | {} | {} |",
+                o.object_id,
+                o.vertices.len(),
+                r.found,
+                r.points,
+                counts.join(" | ")
+            );
         }
         let found: usize = results.iter().map(|r| r.found).sum();
         let full = results.iter().filter(|r| r.found == cfg.count).count();

@@ -13,12 +13,18 @@
 
 use nalgebra::Point3;
 
-use crate::gripper::{FINGER_TRAVEL, FIRST_CONTACT_SQUEEZE, PAD_BASE_Z, PAD_FILLET, PAD_INNER_OPEN, PAD_LENGTH, PAD_THICKNESS, PAD_WIDTH, Pose, finger_sign};
+use crate::gripper::{
+    FINGER_TRAVEL, FIRST_CONTACT_SQUEEZE, PAD_BASE_Z, PAD_FILLET, PAD_INNER_OPEN, PAD_LENGTH,
+    PAD_THICKNESS, PAD_WIDTH, Pose, finger_sign,
+};
 
 /// Half width of the flat contact face along the hand's x axis (m): the pad's core box.
 pub const FACE_HALF_X: f64 = PAD_WIDTH / 2.0 - PAD_FILLET;
 /// Extent of the flat contact face along the approach axis (m, hand frame).
-pub const FACE_Z: [f64; 2] = [PAD_BASE_Z + PAD_FILLET, PAD_BASE_Z + PAD_LENGTH - PAD_FILLET];
+pub const FACE_Z: [f64; 2] = [
+    PAD_BASE_Z + PAD_FILLET,
+    PAD_BASE_Z + PAD_LENGTH - PAD_FILLET,
+];
 /// The centre of the flat contact faces along the approach axis (m, hand frame).
 pub const FACE_CENTER_Z: f64 = PAD_BASE_Z + PAD_LENGTH / 2.0;
 
@@ -28,7 +34,11 @@ pub enum ContactError {
     #[error("no object surface vertex lies under the contact face of finger {finger}")]
     NothingUnderPad { finger: usize },
     #[error("finger {finger} would travel {travel:.4} m to touch the object (at most {max} m)")]
-    TravelExceeded { finger: usize, travel: f64, max: f64 },
+    TravelExceeded {
+        finger: usize,
+        travel: f64,
+        max: f64,
+    },
     #[error("the open pad of finger {finger} already penetrates the object by {depth:.4} m")]
     OpenPadPenetrates { finger: usize, depth: f64 },
 }
@@ -66,17 +76,27 @@ pub fn open_gaps(surface_vertices: &[Point3<f64>], pose: &Pose) -> [Option<f64>;
 /// `surface_vertices` are the object's surface vertices in the object frame; `pose` is the hand
 /// frame in the object frame. Fails when no vertex lies under a pad's contact face, when a finger
 /// would have to travel more than [`FINGER_TRAVEL`], or when the open pad already penetrates.
-pub fn first_contact(surface_vertices: &[Point3<f64>], pose: &Pose) -> Result<[f64; 2], ContactError> {
+pub fn first_contact(
+    surface_vertices: &[Point3<f64>],
+    pose: &Pose,
+) -> Result<[f64; 2], ContactError> {
     let gaps = open_gaps(surface_vertices, pose);
     let mut q = [0.0; 2];
     for f in 0..2 {
         let d = gaps[f].ok_or(ContactError::NothingUnderPad { finger: f })?;
         if d < 0.0 {
-            return Err(ContactError::OpenPadPenetrates { finger: f, depth: -d });
+            return Err(ContactError::OpenPadPenetrates {
+                finger: f,
+                depth: -d,
+            });
         }
         q[f] = d + FIRST_CONTACT_SQUEEZE;
         if q[f] > FINGER_TRAVEL {
-            return Err(ContactError::TravelExceeded { finger: f, travel: q[f], max: FINGER_TRAVEL });
+            return Err(ContactError::TravelExceeded {
+                finger: f,
+                travel: q[f],
+                max: FINGER_TRAVEL,
+            });
         }
     }
     Ok(q)
@@ -113,7 +133,10 @@ mod tests {
 
     #[test]
     fn first_contact_leaves_exactly_the_squeeze_of_overlap() {
-        let pose = Pose { rotation: Rotation3::from_euler_angles(0.4, 1.1, -0.3).into_inner(), translation: Vector3::new(0.1, 0.02, -0.05) };
+        let pose = Pose {
+            rotation: Rotation3::from_euler_angles(0.4, 1.1, -0.3).into_inner(),
+            translation: Vector3::new(0.1, 0.02, -0.05),
+        };
         let verts: Vec<_> = slab_vertices().iter().map(|p| pose.apply(p)).collect();
         let q = first_contact(&verts, &pose).unwrap();
         assert!((q[0] - (PAD_INNER_OPEN - 0.018 + FIRST_CONTACT_SQUEEZE)).abs() < 1e-12);
@@ -126,11 +149,20 @@ mod tests {
                 .filter(under_contact_face)
                 .map(|p| finger_sign(f) * p.y - inner_face_y(q[f]))
                 .fold(f64::NEG_INFINITY, f64::max);
-            assert!((overlap - FIRST_CONTACT_SQUEEZE).abs() < 1e-12, "finger {f}: overlap {overlap}");
+            assert!(
+                (overlap - FIRST_CONTACT_SQUEEZE).abs() < 1e-12,
+                "finger {f}: overlap {overlap}"
+            );
             // and the pad's exact shape agrees: that vertex is 0.5 mm inside the closed pad
             let pad = pad_box(&pose, f, q[f]);
-            let depth = verts.iter().map(|v| pad.sdf(v).0).fold(f64::INFINITY, f64::min);
-            assert!((depth + FIRST_CONTACT_SQUEEZE).abs() < 1e-12, "finger {f}: depth {depth}");
+            let depth = verts
+                .iter()
+                .map(|v| pad.sdf(v).0)
+                .fold(f64::INFINITY, f64::min);
+            assert!(
+                (depth + FIRST_CONTACT_SQUEEZE).abs() < 1e-12,
+                "finger {f}: depth {depth}"
+            );
         }
         assert!((contact_width(&q) - 0.039).abs() < 1e-12);
     }
@@ -140,18 +172,36 @@ mod tests {
         let pose = Pose::identity();
         // nothing under the faces
         let off = [Point3::new(0.02, 0.0, FACE_CENTER_Z)];
-        assert_eq!(first_contact(&off, &pose), Err(ContactError::NothingUnderPad { finger: 0 }));
+        assert_eq!(
+            first_contact(&off, &pose),
+            Err(ContactError::NothingUnderPad { finger: 0 })
+        );
         // a thin object: both fingers travel more than 40 mm
-        let thin = [Point3::new(0.0, 0.001, FACE_CENTER_Z), Point3::new(0.0, -0.001, FACE_CENTER_Z)];
-        assert!(matches!(first_contact(&thin, &pose), Err(ContactError::TravelExceeded { finger: 0, .. })));
+        let thin = [
+            Point3::new(0.0, 0.001, FACE_CENTER_Z),
+            Point3::new(0.0, -0.001, FACE_CENTER_Z),
+        ];
+        assert!(matches!(
+            first_contact(&thin, &pose),
+            Err(ContactError::TravelExceeded { finger: 0, .. })
+        ));
         // an object reaching into the open pad of finger 1
-        let into = [Point3::new(0.0, 0.02, FACE_CENTER_Z), Point3::new(0.0, -0.046, FACE_CENTER_Z)];
+        let into = [
+            Point3::new(0.0, 0.02, FACE_CENTER_Z),
+            Point3::new(0.0, -0.046, FACE_CENTER_Z),
+        ];
         match first_contact(&into, &pose) {
-            Err(ContactError::OpenPadPenetrates { finger: 1, depth }) => assert!((depth - (0.046 - PAD_INNER_OPEN)).abs() < 1e-12),
+            Err(ContactError::OpenPadPenetrates { finger: 1, depth }) => {
+                assert!((depth - (0.046 - PAD_INNER_OPEN)).abs() < 1e-12)
+            }
             other => panic!("{other:?}"),
         }
         // a vertex behind the pad's back face is ignored
-        let behind = [Point3::new(0.0, 0.02, FACE_CENTER_Z), Point3::new(0.0, -0.02, FACE_CENTER_Z), Point3::new(0.0, 0.06, FACE_CENTER_Z)];
+        let behind = [
+            Point3::new(0.0, 0.02, FACE_CENTER_Z),
+            Point3::new(0.0, -0.02, FACE_CENTER_Z),
+            Point3::new(0.0, 0.06, FACE_CENTER_Z),
+        ];
         assert!(first_contact(&behind, &pose).is_ok());
     }
 }

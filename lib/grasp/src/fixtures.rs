@@ -10,10 +10,18 @@ use nalgebra::{Point3, Vector3};
 use crate::gripper::{lattice_surface, signed_volume};
 
 fn even(lo: f64, hi: f64, n: usize) -> Vec<f64> {
-    (0..=n).map(|i| lo + (hi - lo) * i as f64 / n as f64).collect()
+    (0..=n)
+        .map(|i| lo + (hi - lo) * i as f64 / n as f64)
+        .collect()
 }
 
-fn row(object_id: &str, category: &str, params: String, vertices: Vec<Point3<f64>>, faces: Vec<[u32; 3]>) -> ObjectRow {
+fn row(
+    object_id: &str,
+    category: &str,
+    params: String,
+    vertices: Vec<Point3<f64>>,
+    faces: Vec<[u32; 3]>,
+) -> ObjectRow {
     let volume = signed_volume(&vertices, &faces);
     ObjectRow {
         object_id: object_id.to_string(),
@@ -37,7 +45,13 @@ fn row(object_id: &str, category: &str, params: String, vertices: Vec<Point3<f64
 pub fn box_object(object_id: &str, half: [f64; 3], spacing: f64) -> ObjectRow {
     let grids = half.map(|h| even(-h, h, ((2.0 * h / spacing).ceil() as usize).max(1)));
     let (v, f) = lattice_surface(&grids, |q| Point3::from(*q));
-    row(object_id, "cuboid", format!("{{\"half\":[{},{},{}]}}", half[0], half[1], half[2]), v, f)
+    row(
+        object_id,
+        "cuboid",
+        format!("{{\"half\":[{},{},{}]}}", half[0], half[1], half[2]),
+        v,
+        f,
+    )
 }
 
 /// An ellipsoid of semi-axes `radii` (m) centred at the origin: a cube lattice of `n` segments
@@ -48,7 +62,13 @@ pub fn ellipsoid_object(object_id: &str, radii: [f64; 3], n: usize) -> ObjectRow
         let u = q.normalize();
         Point3::from(Vector3::new(u.x * radii[0], u.y * radii[1], u.z * radii[2]))
     });
-    row(object_id, "ellipsoid", format!("{{\"radii\":[{},{},{}]}}", radii[0], radii[1], radii[2]), v, f)
+    row(
+        object_id,
+        "ellipsoid",
+        format!("{{\"radii\":[{},{},{}]}}", radii[0], radii[1], radii[2]),
+        v,
+        f,
+    )
 }
 
 #[cfg(test)]

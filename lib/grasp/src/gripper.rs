@@ -53,7 +53,10 @@ pub struct Pose {
 
 impl Pose {
     pub fn identity() -> Self {
-        Pose { rotation: Matrix3::identity(), translation: Vector3::zeros() }
+        Pose {
+            rotation: Matrix3::identity(),
+            translation: Vector3::zeros(),
+        }
     }
 
     /// From the `grasps.pose` column (row-major 4×4).
@@ -69,8 +72,22 @@ impl Pose {
         let r = &self.rotation;
         let t = &self.translation;
         [
-            r[(0, 0)], r[(0, 1)], r[(0, 2)], t.x, r[(1, 0)], r[(1, 1)], r[(1, 2)], t.y, r[(2, 0)], r[(2, 1)], r[(2, 2)], t.z, 0.0,
-            0.0, 0.0, 1.0,
+            r[(0, 0)],
+            r[(0, 1)],
+            r[(0, 2)],
+            t.x,
+            r[(1, 0)],
+            r[(1, 1)],
+            r[(1, 2)],
+            t.y,
+            r[(2, 0)],
+            r[(2, 1)],
+            r[(2, 2)],
+            t.z,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
         ]
     }
 
@@ -120,11 +137,21 @@ impl RoundedBox {
         let outside = d.map(|x| x.max(0.0));
         let out_len = outside.norm();
         if out_len > 0.0 {
-            let local = Vector3::new(outside.x * q.x.signum(), outside.y * q.y.signum(), outside.z * q.z.signum()) / out_len;
+            let local = Vector3::new(
+                outside.x * q.x.signum(),
+                outside.y * q.y.signum(),
+                outside.z * q.z.signum(),
+            ) / out_len;
             (out_len - self.radius, self.axes * local)
         } else {
             // inside the core box: nearest face
-            let k = if d.x >= d.y && d.x >= d.z { 0 } else if d.y >= d.z { 1 } else { 2 };
+            let k = if d.x >= d.y && d.x >= d.z {
+                0
+            } else if d.y >= d.z {
+                1
+            } else {
+                2
+            };
             let mut local = Vector3::zeros();
             local[k] = q[k].signum();
             (d[k] - self.radius, self.axes * local)
@@ -145,7 +172,11 @@ pub fn inner_face_y(q: f64) -> f64 {
 /// The pad of `finger` closed by `q` (m from fully open), in the object frame.
 pub fn pad_box(pose: &Pose, finger: usize, q: f64) -> RoundedBox {
     let s = finger_sign(finger);
-    let center_hand = Point3::new(0.0, s * (inner_face_y(q) + PAD_THICKNESS / 2.0), PAD_BASE_Z + PAD_LENGTH / 2.0);
+    let center_hand = Point3::new(
+        0.0,
+        s * (inner_face_y(q) + PAD_THICKNESS / 2.0),
+        PAD_BASE_Z + PAD_LENGTH / 2.0,
+    );
     let outer_half = Vector3::new(PAD_WIDTH / 2.0, PAD_THICKNESS / 2.0, PAD_LENGTH / 2.0);
     RoundedBox {
         center: pose.apply(&center_hand),
@@ -190,8 +221,9 @@ pub struct PadMesh {
 fn axis_grid(core: f64, radius: f64, spacing: f64) -> Vec<f64> {
     let n_flat = ((2.0 * core / spacing).ceil() as usize).max(1);
     let n_fillet = ((radius * std::f64::consts::FRAC_PI_4 / spacing).ceil() as usize).max(1);
-    let fillet: Vec<f64> =
-        (1..=n_fillet).map(|j| radius * (std::f64::consts::FRAC_PI_4 * j as f64 / n_fillet as f64).tan()).collect();
+    let fillet: Vec<f64> = (1..=n_fillet)
+        .map(|j| radius * (std::f64::consts::FRAC_PI_4 * j as f64 / n_fillet as f64).tan())
+        .collect();
     let mut u: Vec<f64> = fillet.iter().rev().map(|s| -core - s).collect();
     u.extend((0..=n_flat).map(|i| -core + 2.0 * core * i as f64 / n_flat as f64));
     u.extend(fillet.iter().map(|s| core + s));
@@ -207,24 +239,44 @@ fn axis_grid(core: f64, radius: f64, spacing: f64) -> Vec<f64> {
 /// rounded box (nearest core-box point + radius × unit offset): lattice points shared by two
 /// faces are one vertex, so the surface is closed by construction.
 pub fn pad_surface_mesh(spacing: f64) -> PadMesh {
-    assert!(spacing > 0.0 && spacing.is_finite(), "pad mesh spacing must be positive, got {spacing}");
+    assert!(
+        spacing > 0.0 && spacing.is_finite(),
+        "pad mesh spacing must be positive, got {spacing}"
+    );
     let pad = pad_box(&Pose::identity(), 0, 0.0);
     let (h, r) = (pad.half, pad.radius);
-    let grids = [axis_grid(h.x, r, spacing), axis_grid(h.y, r, spacing), axis_grid(h.z, r, spacing)];
+    let grids = [
+        axis_grid(h.x, r, spacing),
+        axis_grid(h.y, r, spacing),
+        axis_grid(h.z, r, spacing),
+    ];
     let (vertices, triangles) = lattice_surface(&grids, |q| {
-        let core = Vector3::new(q.x.clamp(-h.x, h.x), q.y.clamp(-h.y, h.y), q.z.clamp(-h.z, h.z));
+        let core = Vector3::new(
+            q.x.clamp(-h.x, h.x),
+            q.y.clamp(-h.y, h.y),
+            q.z.clamp(-h.z, h.z),
+        );
         let off = q - core;
         pad.center + core + off * (r / off.norm())
     });
-    PadMesh { vertices, triangles }
+    PadMesh {
+        vertices,
+        triangles,
+    }
 }
 
 /// The closed surface of the box lattice `grids[0] × grids[1] × grids[2]` (each axis's sorted
 /// coordinates), its points moved by `map`, with outward triangles (for a `map` that keeps the
 /// box's orientation). Lattice points shared by faces are one vertex, so the surface is closed.
-pub(crate) fn lattice_surface(grids: &[Vec<f64>; 3], map: impl Fn(&Vector3<f64>) -> Point3<f64>) -> (Vec<Point3<f64>>, Vec<[u32; 3]>) {
+pub(crate) fn lattice_surface(
+    grids: &[Vec<f64>; 3],
+    map: impl Fn(&Vector3<f64>) -> Point3<f64>,
+) -> (Vec<Point3<f64>>, Vec<[u32; 3]>) {
     let n = [grids[0].len(), grids[1].len(), grids[2].len()];
-    assert!(n.iter().all(|&k| k >= 2), "a box lattice needs at least two coordinates per axis");
+    assert!(
+        n.iter().all(|&k| k >= 2),
+        "a box lattice needs at least two coordinates per axis"
+    );
     let on_boundary = |i: [usize; 3]| (0..3).any(|k| i[k] == 0 || i[k] == n[k] - 1);
     // lattice index -> vertex index, for boundary lattice points only
     let mut index = vec![u32::MAX; n[0] * n[1] * n[2]];
@@ -258,7 +310,8 @@ pub(crate) fn lattice_surface(grids: &[Vec<f64>; 3], map: impl Fn(&Vector3<f64>)
             };
             for u in 0..n[ua] - 1 {
                 for v in 0..n[va] - 1 {
-                    let (p00, p10, p11, p01) = (at(u, v), at(u + 1, v), at(u + 1, v + 1), at(u, v + 1));
+                    let (p00, p10, p11, p01) =
+                        (at(u, v), at(u + 1, v), at(u + 1, v + 1), at(u, v + 1));
                     if side == 1 {
                         triangles.push([p00, p10, p11]);
                         triangles.push([p00, p11, p01]);
@@ -283,13 +336,20 @@ pub fn pad_vertex_in_hand(v: &Point3<f64>, finger: usize, q: f64) -> Point3<f64>
 /// Object-frame vertex positions of `finger`'s pad closed by `q` (m from fully open) at `pose`.
 /// Vertex order is the mesh's; use [`pad_triangles`] for the matching outward triangles.
 pub fn place_pad(mesh: &PadMesh, pose: &Pose, finger: usize, q: f64) -> Vec<Point3<f64>> {
-    mesh.vertices.iter().map(|v| pose.apply(&pad_vertex_in_hand(v, finger, q))).collect()
+    mesh.vertices
+        .iter()
+        .map(|v| pose.apply(&pad_vertex_in_hand(v, finger, q)))
+        .collect()
 }
 
 /// The outward triangles of `finger`'s pad: the mesh's for finger 0; reversed for finger 1, whose
 /// vertices are mirrored.
 pub fn pad_triangles(mesh: &PadMesh, finger: usize) -> Vec<[u32; 3]> {
-    if finger == 0 { mesh.triangles.clone() } else { mesh.triangles.iter().map(|t| [t[0], t[2], t[1]]).collect() }
+    if finger == 0 {
+        mesh.triangles.clone()
+    } else {
+        mesh.triangles.iter().map(|t| [t[0], t[2], t[1]]).collect()
+    }
 }
 
 /// Enclosed volume of a closed triangle surface (m³; positive when the triangles face outward).
@@ -309,7 +369,10 @@ impl RoundedBox {
         let [a, b, c] = [2.0 * self.half.x, 2.0 * self.half.y, 2.0 * self.half.z];
         let r = self.radius;
         let pi = std::f64::consts::PI;
-        a * b * c + 2.0 * r * (a * b + b * c + c * a) + pi * r * r * (a + b + c) + 4.0 / 3.0 * pi * r.powi(3)
+        a * b * c
+            + 2.0 * r * (a * b + b * c + c * a)
+            + pi * r * r * (a + b + c)
+            + 4.0 / 3.0 * pi * r.powi(3)
     }
 }
 
@@ -327,7 +390,11 @@ mod tests {
         }
         for (&(a, b), &k) in &edges {
             assert_eq!(k, 1, "directed edge ({a}, {b}) used {k} times");
-            assert_eq!(edges.get(&(b, a)), Some(&1), "edge ({a}, {b}) has no opposite half-edge");
+            assert_eq!(
+                edges.get(&(b, a)),
+                Some(&1),
+                "edge ({a}, {b}) has no opposite half-edge"
+            );
         }
         // Euler characteristic of a sphere
         let v = verts.len() as i64;
@@ -345,14 +412,22 @@ mod tests {
             let mesh = pad_surface_mesh(spacing);
             let pad = pad_box(&Pose::identity(), 0, 0.0);
             for v in &mesh.vertices {
-                assert!(pad.sdf(v).0.abs() < 1e-12, "vertex {v:?} off the pad surface by {}", pad.sdf(v).0);
+                assert!(
+                    pad.sdf(v).0.abs() < 1e-12,
+                    "vertex {v:?} off the pad surface by {}",
+                    pad.sdf(v).0
+                );
             }
             assert_closed_outward(&mesh.vertices, &mesh.triangles);
             let vol = signed_volume(&mesh.vertices, &mesh.triangles);
             // inscribed polygonal fillets lose a little volume, less at finer spacing
             assert!(vol > 0.0 && vol < pad.volume());
             let error = (pad.volume() - vol) / pad.volume();
-            assert!(error < last_error && error < 0.05, "spacing {spacing}: {vol} vs {}", pad.volume());
+            assert!(
+                error < last_error && error < 0.05,
+                "spacing {spacing}: {vol} vs {}",
+                pad.volume()
+            );
             if spacing == PAD_MESH_SPACING {
                 assert!(error < 0.01, "volume error {error} at the default spacing");
             }
@@ -360,7 +435,8 @@ mod tests {
             // every edge is at most about the spacing
             for t in &mesh.triangles {
                 for e in 0..3 {
-                    let d = (mesh.vertices[t[e] as usize] - mesh.vertices[t[(e + 1) % 3] as usize]).norm();
+                    let d = (mesh.vertices[t[e] as usize] - mesh.vertices[t[(e + 1) % 3] as usize])
+                        .norm();
                     assert!(d <= 1.5 * spacing, "edge {d} at spacing {spacing}");
                 }
             }
@@ -368,7 +444,11 @@ mod tests {
         let mesh = pad_surface_mesh(PAD_MESH_SPACING);
         assert_eq!((mesh.vertices.len(), mesh.triangles.len()), (792, 1580));
         // the inner contact face is a flat grid at y = PAD_INNER_OPEN
-        let flat = mesh.vertices.iter().filter(|v| (v.y - PAD_INNER_OPEN).abs() < 1e-12).count();
+        let flat = mesh
+            .vertices
+            .iter()
+            .filter(|v| (v.y - PAD_INNER_OPEN).abs() < 1e-12)
+            .count();
         assert_eq!(flat, 7 * 20);
     }
 
@@ -376,7 +456,10 @@ mod tests {
     fn placed_pads_follow_pad_box_and_stay_outward() {
         let mesh = pad_surface_mesh(PAD_MESH_SPACING);
         let r = nalgebra::Rotation3::from_euler_angles(0.7, -0.4, 2.0).into_inner();
-        let pose = Pose { rotation: r, translation: Vector3::new(0.02, -0.01, 0.05) };
+        let pose = Pose {
+            rotation: r,
+            translation: Vector3::new(0.02, -0.01, 0.05),
+        };
         for finger in 0..2 {
             for q in [0.0, 0.013, FINGER_TRAVEL] {
                 let placed = place_pad(&mesh, &pose, finger, q);
@@ -416,7 +499,10 @@ mod tests {
     #[test]
     fn pose_round_trips_row_major() {
         let r = nalgebra::Rotation3::from_euler_angles(0.3, -0.2, 1.1).into_inner();
-        let p = Pose { rotation: r, translation: Vector3::new(0.01, -0.02, 0.1) };
+        let p = Pose {
+            rotation: r,
+            translation: Vector3::new(0.01, -0.02, 0.1),
+        };
         assert_eq!(Pose::from_row_major(&p.to_row_major()), p);
         let x = Point3::new(0.1, 0.2, 0.3);
         assert!((p.inverse_apply(&p.apply(&x)) - x).norm() < 1e-15);
@@ -424,7 +510,12 @@ mod tests {
 
     #[test]
     fn rounded_box_distance_is_exact_at_corners() {
-        let b = RoundedBox { center: Point3::origin(), axes: Matrix3::identity(), half: Vector3::new(1.0, 1.0, 1.0), radius: 0.5 };
+        let b = RoundedBox {
+            center: Point3::origin(),
+            axes: Matrix3::identity(),
+            half: Vector3::new(1.0, 1.0, 1.0),
+            radius: 0.5,
+        };
         let (d, n) = b.sdf(&Point3::new(2.0, 2.0, 1.0));
         assert!((d - (2f64.sqrt() - 0.5)).abs() < 1e-12);
         assert!((n - Vector3::new(1.0, 1.0, 0.0).normalize()).norm() < 1e-12);

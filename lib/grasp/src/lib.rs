@@ -27,4 +27,6 @@ pub mod surface;
 
 pub use contact::{ContactError, contact_width, first_contact};
 pub use gripper::{PadMesh, Pose, pad_surface_mesh, pad_triangles, place_pad};
-pub use sampler::{Rejection, Rejections, SampleResult, SamplerConfig, sample_grasps, sample_objects};
+pub use sampler::{
+    Rejection, Rejections, SampleResult, SamplerConfig, sample_grasps, sample_objects,
+};

@@ -32,7 +32,10 @@ use nalgebra::{Matrix3, Point3, Rotation3, Unit, Vector3};
 use rayon::prelude::*;
 
 use crate::contact::{ContactError, FACE_CENTER_Z, contact_width, first_contact};
-use crate::gripper::{CLOSING_REGION_CENTER, CLOSING_REGION_HALF, DEFAULT_GRASP_DEPTH, MAX_GRASP_WIDTH, Pose, RoundedBox, pad_box, palm_box};
+use crate::gripper::{
+    CLOSING_REGION_CENTER, CLOSING_REGION_HALF, DEFAULT_GRASP_DEPTH, MAX_GRASP_WIDTH, Pose,
+    RoundedBox, pad_box, palm_box,
+};
 use crate::surface::ObjectSurface;
 
 /// Sampler settings (the `antipodal` flags).
@@ -53,7 +56,13 @@ pub struct SamplerConfig {
 
 impl Default for SamplerConfig {
     fn default() -> Self {
-        SamplerConfig { count: 100, rotations: 4, friction_cone_deg: 0.0, max_points: 5000, grasp_depth: DEFAULT_GRASP_DEPTH }
+        SamplerConfig {
+            count: 100,
+            rotations: 4,
+            friction_cone_deg: 0.0,
+            max_points: 5000,
+            grasp_depth: DEFAULT_GRASP_DEPTH,
+        }
     }
 }
 
@@ -138,12 +147,19 @@ impl Rejections {
 
     /// The non-zero counts, largest first: `too_wide 120, finger_collision 8`.
     pub fn describe(&self) -> String {
-        let mut v: Vec<(Rejection, u64)> = Rejection::ALL.iter().map(|&r| (r, self.get(r))).filter(|&(_, n)| n > 0).collect();
+        let mut v: Vec<(Rejection, u64)> = Rejection::ALL
+            .iter()
+            .map(|&r| (r, self.get(r)))
+            .filter(|&(_, n)| n > 0)
+            .collect();
         v.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
         if v.is_empty() {
             return "none".into();
         }
-        v.iter().map(|(r, n)| format!("{} {n}", r.name())).collect::<Vec<_>>().join(", ")
+        v.iter()
+            .map(|(r, n)| format!("{} {n}", r.name()))
+            .collect::<Vec<_>>()
+            .join(", ")
     }
 }
 
@@ -179,14 +195,20 @@ pub fn grasp_pose(axis: &Vector3<f64>, centre: &Point3<f64>, angle: f64) -> Pose
 
 /// [`grasp_pose`] with the hand point (0, 0, `depth`) at `centre` instead of the faces' centre.
 pub fn grasp_pose_at(axis: &Vector3<f64>, centre: &Point3<f64>, angle: f64, depth: f64) -> Pose {
-    let rotation = align_closing_axis(axis) * Rotation3::from_axis_angle(&Vector3::y_axis(), angle).into_inner();
+    let rotation = align_closing_axis(axis)
+        * Rotation3::from_axis_angle(&Vector3::y_axis(), angle).into_inner();
     let translation = centre.coords - rotation * Vector3::new(0.0, 0.0, depth);
-    Pose { rotation, translation }
+    Pose {
+        rotation,
+        translation,
+    }
 }
 
 /// The rotation angles about the grasp axis: −π + 2πk/n, k = 0 … n−1.
 pub fn rotation_angles(n: usize) -> Vec<f64> {
-    (0..n).map(|k| -PI + 2.0 * PI * k as f64 / n as f64).collect()
+    (0..n)
+        .map(|k| -PI + 2.0 * PI * k as f64 / n as f64)
+        .collect()
 }
 
 /// A unit direction drawn uniformly from the spherical cap of half-angle `half_angle` (rad)
@@ -198,7 +220,11 @@ fn sample_cone(centre: &Vector3<f64>, half_angle: f64, rng: &mut StreamRng) -> V
     let cos_t = 1.0 - rng.random::<f64>() * (1.0 - half_angle.cos());
     let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
     let phi = 2.0 * PI * rng.random::<f64>();
-    let helper = if centre.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+    let helper = if centre.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
     let u = Unit::new_normalize(centre.cross(&helper));
     let v = centre.cross(&u);
     (centre * cos_t + u.into_inner() * (sin_t * phi.cos()) + v * (sin_t * phi.sin())).normalize()
@@ -254,8 +280,19 @@ pub fn sample_grasps(object: &ObjectRow, cfg: &SamplerConfig, seed: u64) -> Samp
 }
 
 /// [`sample_grasps`] on an already built surface.
-pub fn sample_surface(surface: &ObjectSurface, object_id: &str, cfg: &SamplerConfig, seed: u64) -> SampleResult {
-    let mut result = SampleResult { rows: Vec::new(), found: 0, rejections: Rejections::default(), points: 0, rounds: 0 };
+pub fn sample_surface(
+    surface: &ObjectSurface,
+    object_id: &str,
+    cfg: &SamplerConfig,
+    seed: u64,
+) -> SampleResult {
+    let mut result = SampleResult {
+        rows: Vec::new(),
+        found: 0,
+        rejections: Rejections::default(),
+        points: 0,
+        rounds: 0,
+    };
     let rotations = cfg.rotations.max(1);
     let angles = rotation_angles(rotations);
     let per_round = (cfg.count / rotations).max(1);
@@ -328,7 +365,10 @@ pub fn sample_surface(surface: &ObjectSurface, object_id: &str, cfg: &SamplerCon
 /// [`sample_grasps`] for every object, in parallel; the results are in input order and do not
 /// depend on the thread count.
 pub fn sample_objects(objects: &[ObjectRow], cfg: &SamplerConfig, seed: u64) -> Vec<SampleResult> {
-    objects.par_iter().map(|o| sample_grasps(o, cfg, seed)).collect()
+    objects
+        .par_iter()
+        .map(|o| sample_grasps(o, cfg, seed))
+        .collect()
 }
 
 #[cfg(test)]
@@ -340,7 +380,16 @@ mod tests {
         assert_eq!(rotation_angles(4), vec![-PI, -PI / 2.0, 0.0, PI / 2.0]);
         let mut rng = rng::stream(3, "axes");
         let centre = Point3::new(0.01, -0.02, 0.03);
-        let mut axes: Vec<Vector3<f64>> = (0..50).map(|_| Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5).normalize()).collect();
+        let mut axes: Vec<Vector3<f64>> = (0..50)
+            .map(|_| {
+                Vector3::new(
+                    rng.random::<f64>() - 0.5,
+                    rng.random::<f64>() - 0.5,
+                    rng.random::<f64>() - 0.5,
+                )
+                .normalize()
+            })
+            .collect();
         axes.extend([Vector3::y(), -Vector3::y(), Vector3::x()]);
         for a in &axes {
             for angle in rotation_angles(4) {
@@ -353,7 +402,10 @@ mod tests {
             }
         }
         // the four rotations give four different approach directions, a quarter turn apart
-        let app: Vec<_> = rotation_angles(4).iter().map(|&t| grasp_pose(&axes[0], &centre, t).approach_axis()).collect();
+        let app: Vec<_> = rotation_angles(4)
+            .iter()
+            .map(|&t| grasp_pose(&axes[0], &centre, t).approach_axis())
+            .collect();
         for k in 0..4 {
             assert!(app[k].dot(&app[(k + 1) % 4]).abs() < 1e-12);
         }

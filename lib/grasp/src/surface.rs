@@ -16,7 +16,11 @@ pub enum SurfaceError {
     #[error("no surface faces")]
     NoFaces,
     #[error("surface face {face} refers to vertex {vertex}, but there are {n_vertices} vertices")]
-    BadIndex { face: usize, vertex: u32, n_vertices: usize },
+    BadIndex {
+        face: usize,
+        vertex: u32,
+        n_vertices: usize,
+    },
     #[error("vertex {vertex} is not finite")]
     NotFinite { vertex: usize },
     #[error("the surface has zero area")]
@@ -67,7 +71,11 @@ impl ObjectSurface {
             let mut t = [0u32; 3];
             for (k, &v) in f.iter().enumerate() {
                 let Some(p) = vertices.get(v as usize) else {
-                    return Err(SurfaceError::BadIndex { face: fi, vertex: v, n_vertices: vertices.len() });
+                    return Err(SurfaceError::BadIndex {
+                        face: fi,
+                        vertex: v,
+                        n_vertices: vertices.len(),
+                    });
                 };
                 if !p.iter().all(|x| x.is_finite()) {
                     return Err(SurfaceError::NotFinite { vertex: v as usize });
@@ -89,21 +97,44 @@ impl ObjectSurface {
             let twice = n.norm();
             area += twice / 2.0;
             cumulative_area.push(area);
-            normals.push(if twice > 0.0 { n / twice } else { Vector3::zeros() });
+            normals.push(if twice > 0.0 {
+                n / twice
+            } else {
+                Vector3::zeros()
+            });
         }
         if area.is_nan() || area <= 0.0 {
             return Err(SurfaceError::ZeroArea);
         }
-        let (lo, hi) = verts.iter().fold((verts[0].coords, verts[0].coords), |(lo, hi), p| (lo.inf(&p.coords), hi.sup(&p.coords)));
-        let mesh = TriMesh::with_flags(verts.iter().map(pv).collect(), tris.clone(), TriMeshFlags::ORIENTED | TriMeshFlags::MERGE_DUPLICATE_VERTICES)
-            .map_err(|e| SurfaceError::Mesh(e.to_string()))?;
-        Ok(ObjectSurface { vertices: verts, faces: tris, normals, area, diameter: (hi - lo).norm(), cumulative_area, mesh })
+        let (lo, hi) = verts
+            .iter()
+            .fold((verts[0].coords, verts[0].coords), |(lo, hi), p| {
+                (lo.inf(&p.coords), hi.sup(&p.coords))
+            });
+        let mesh = TriMesh::with_flags(
+            verts.iter().map(pv).collect(),
+            tris.clone(),
+            TriMeshFlags::ORIENTED | TriMeshFlags::MERGE_DUPLICATE_VERTICES,
+        )
+        .map_err(|e| SurfaceError::Mesh(e.to_string()))?;
+        Ok(ObjectSurface {
+            vertices: verts,
+            faces: tris,
+            normals,
+            area,
+            diameter: (hi - lo).norm(),
+            cumulative_area,
+            mesh,
+        })
     }
 
     /// An area-uniform random point on the surface and its face's outward normal.
     pub fn sample_point(&self, rng: &mut StreamRng) -> (Point3<f64>, Vector3<f64>) {
         let u: f64 = rng.random::<f64>() * self.area;
-        let f = self.cumulative_area.partition_point(|&c| c < u).min(self.faces.len() - 1);
+        let f = self
+            .cumulative_area
+            .partition_point(|&c| c < u)
+            .min(self.faces.len() - 1);
         let (r1, r2): (f64, f64) = (rng.random(), rng.random());
         let s = r1.sqrt();
         let [a, b, c] = self.faces[f].map(|i| self.vertices[i as usize].coords);
@@ -138,18 +169,26 @@ impl ObjectSurface {
         let local: Vec<Vector3<f64>> = self.vertices.iter().map(|v| rt * (v - b.center)).collect();
         let reach = b.half.add_scalar(b.radius);
         let cuboid = Cuboid::new(vv(&b.half));
-        let round = RoundShape { inner_shape: cuboid, border_radius: b.radius };
+        let round = RoundShape {
+            inner_shape: cuboid,
+            border_radius: b.radius,
+        };
         let shape: &dyn Shape = if b.radius > 0.0 { &round } else { &cuboid };
         let identity = PPose::identity();
         for t in &self.faces {
             let [p, q, r] = t.map(|i| &local[i as usize]);
-            let separated = (0..3).any(|k| p[k].min(q[k]).min(r[k]) > reach[k] || p[k].max(q[k]).max(r[k]) < -reach[k]);
+            let separated = (0..3).any(|k| {
+                p[k].min(q[k]).min(r[k]) > reach[k] || p[k].max(q[k]).max(r[k]) < -reach[k]
+            });
             if separated {
                 continue;
             }
             let tri = Triangle::new(vv(p), vv(q), vv(r));
             // an unsupported pair cannot happen for these shapes; count it as a collision
-            if query::intersection_test(&identity, &tri, &identity, shape).map(|i| i.intersecting).unwrap_or(true) {
+            if query::intersection_test(&identity, &tri, &identity, shape)
+                .map(|i| i.intersecting)
+                .unwrap_or(true)
+            {
                 return true;
             }
         }
@@ -164,8 +203,29 @@ mod tests {
 
     /// A cube of side `2a` centred at the origin, 12 outward triangles.
     pub(crate) fn cube(a: f64) -> (Vec<[f64; 3]>, Vec<[u32; 3]>) {
-        let v: Vec<[f64; 3]> = (0..8).map(|i| [if i & 1 == 0 { -a } else { a }, if i & 2 == 0 { -a } else { a }, if i & 4 == 0 { -a } else { a }]).collect();
-        let f = vec![[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4], [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]];
+        let v: Vec<[f64; 3]> = (0..8)
+            .map(|i| {
+                [
+                    if i & 1 == 0 { -a } else { a },
+                    if i & 2 == 0 { -a } else { a },
+                    if i & 4 == 0 { -a } else { a },
+                ]
+            })
+            .collect();
+        let f = vec![
+            [0, 2, 1],
+            [1, 2, 3],
+            [4, 5, 6],
+            [5, 7, 6],
+            [0, 1, 4],
+            [1, 5, 4],
+            [2, 6, 3],
+            [3, 6, 7],
+            [0, 4, 2],
+            [2, 4, 6],
+            [1, 3, 5],
+            [3, 7, 5],
+        ];
         (v, f)
     }
 
@@ -179,14 +239,25 @@ mod tests {
         }
         // outward normals: centroid-to-face direction
         for (t, n) in s.faces.iter().zip(&s.normals) {
-            let c = t.iter().map(|&i| s.vertices[i as usize].coords).sum::<Vector3<f64>>() / 3.0;
+            let c = t
+                .iter()
+                .map(|&i| s.vertices[i as usize].coords)
+                .sum::<Vector3<f64>>()
+                / 3.0;
             assert!(c.dot(n) > 0.0);
         }
-        let hit = s.last_hit(&Point3::new(0.0, 0.0, 0.02), &Vector3::new(0.0, 0.0, -1.0)).unwrap();
+        let hit = s
+            .last_hit(&Point3::new(0.0, 0.0, 0.02), &Vector3::new(0.0, 0.0, -1.0))
+            .unwrap();
         assert!((hit - Point3::new(0.0, 0.0, -0.02)).norm() < 1e-12);
         assert!(s.contains(&Point3::new(0.01, 0.01, 0.0)));
         assert!(!s.contains(&Point3::new(0.03, 0.0, 0.0)));
-        let bx = |c: [f64; 3], h: f64, r: f64| RoundedBox { center: Point3::from(c), axes: Matrix3::identity(), half: Vector3::repeat(h), radius: r };
+        let bx = |c: [f64; 3], h: f64, r: f64| RoundedBox {
+            center: Point3::from(c),
+            axes: Matrix3::identity(),
+            half: Vector3::repeat(h),
+            radius: r,
+        };
         assert!(s.intersects(&bx([0.03, 0.0, 0.0], 0.005, 0.006))); // crosses a face
         assert!(!s.intersects(&bx([0.03, 0.0, 0.0], 0.005, 0.004))); // 1 mm clear
         assert!(s.intersects(&bx([0.0, 0.0, 0.0], 0.001, 0.0))); // inside the object
@@ -202,7 +273,17 @@ mod tests {
     #[test]
     fn bad_surfaces_are_named() {
         let (v, f) = cube(0.01);
-        assert_eq!(ObjectSurface::new(&v, &[]).err(), Some(SurfaceError::NoFaces));
-        assert_eq!(ObjectSurface::new(&v[..4], &f).err(), Some(SurfaceError::BadIndex { face: 2, vertex: 4, n_vertices: 4 }));
+        assert_eq!(
+            ObjectSurface::new(&v, &[]).err(),
+            Some(SurfaceError::NoFaces)
+        );
+        assert_eq!(
+            ObjectSurface::new(&v[..4], &f).err(),
+            Some(SurfaceError::BadIndex {
+                face: 2,
+                vertex: 4,
+                n_vertices: 4
+            })
+        );
     }
 }

@@ -1,1 +1,411 @@
-fn main() {}
+//! `cargo bench -p defgrasp-nn --bench nn` (`make bench-nn`): speed of the paper-sized network.
+//!
+//! 1. For box graphs of about 300, 1000 and 3000 object vertices squeezed by the two Franka pads
+//!    (`defgrasp_nn::synthetic`, 1584 pad nodes at 2.5 mm): forward and train-step (forward +
+//!    backward + Adam) times of this crate and of the PyTorch reference
+//!    (`reference/gnn_reference.py bench`, spawned on the same normalised features), same threads.
+//! 2. 100 grasps of a 1000-vertex object (one force each): inference time in float32 and
+//!    bfloat16, one grasp per pass (or several joined, with `--full`), keeping the gripper nodes within the network's
+//!    15-hop reach (exact) or only those within 4 or 2 hops (approximate), and what each variant
+//!    costs in accuracy against float32 (relative mean error of the fields, Kendall τ of the
+//!    grasps ranked by mean stress and by mean displacement). Graph building is timed too.
+//!
+//! Arguments (after `--`): `--threads N` (default 2), `--device cpu|cuda`, `--quick` (fewer
+//! repetitions and grasps), `--full` (also float32 with 5 grasps per pass and bfloat16 with 5
+//! and 10; on this CPU joining graphs was 2–2.5× slower than one per pass, so the default run
+//! leaves them out), `--inference-only` (part 2 only). The weights are random (PyTorch's default init) unless
+//! `DEFGRASP_BENCH_MODEL=DIR` names a trained model directory.
+
+use std::path::Path;
+use std::process::Command;
+use std::time::Instant;
+
+use defgrasp_core::schema::graphs::GraphRow;
+use defgrasp_nn::config::{ModelConfig, Preset};
+use defgrasp_nn::graph::{GraphInput, prune_unreachable};
+use defgrasp_nn::net::GraspNet;
+use defgrasp_nn::synthetic::{BoxSpec, box_graph};
+use defgrasp_nn::train::{Dataset, fit_normalizers};
+use tch::nn::OptimizerConfig;
+use tch::{Device, Kind, Tensor, nn};
+
+/// libtorch's OpenMP reads OMP_WAIT_POLICY when it loads; spinning threads stall on virtual
+/// machines, so re-run this process with the passive policy when it is unset.
+fn ensure_omp_passive() {
+    if std::env::var_os("OMP_WAIT_POLICY").is_some() {
+        return;
+    }
+    use std::os::unix::process::CommandExt;
+    let exe = std::env::current_exe().expect("own path");
+    let err = Command::new(exe)
+        .args(std::env::args_os().skip(1))
+        .env("OMP_WAIT_POLICY", "PASSIVE")
+        .exec();
+    eprintln!("warning: could not re-execute with OMP_WAIT_POLICY=PASSIVE: {err}");
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+fn sync(device: Device) {
+    if let Device::Cuda(i) = device {
+        tch::Cuda::synchronize(i as i64);
+    }
+}
+
+fn time_ms(reps: usize, device: Device, mut f: impl FnMut()) -> f64 {
+    f();
+    sync(device);
+    median(
+        (0..reps)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                sync(device);
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .collect(),
+    )
+}
+
+fn bench_config() -> ModelConfig {
+    // PyTorch's default init, as the reference uses (timing does not depend on it)
+    ModelConfig {
+        zero_init_residual: false,
+        ..ModelConfig::preset(Preset::Paper)
+    }
+}
+
+/// The paper-sized model with random weights and normalisers fitted to `rows`.
+fn model_for(rows: &[GraphRow], device: Device) -> GraspNet {
+    tch::manual_seed(0);
+    let mut m = GraspNet::new(bench_config(), device).unwrap();
+    let data = Dataset::new(rows, device).unwrap();
+    let samples: Vec<_> = (0..rows.len()).map(|r| (r, 0)).collect();
+    fit_normalizers(&mut m, &data, &samples);
+    m
+}
+
+fn python() -> String {
+    std::env::var("VIRTUAL_ENV")
+        .map(|v| format!("{v}/bin/python"))
+        .unwrap_or_else(|_| "python3".into())
+}
+
+/// Times the PyTorch reference on `file`; None when Python or torch is unavailable.
+fn reference(file: &Path, threads: usize, reps: usize) -> Option<(f64, f64)> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("reference/gnn_reference.py");
+    let out = Command::new(python())
+        .arg(&script)
+        .arg("bench")
+        .arg(file)
+        .arg(threads.to_string())
+        .arg(reps.to_string())
+        .env("OMP_WAIT_POLICY", "PASSIVE")
+        .env("THP_MEM_ALLOC_ENABLE", "1")
+        .output()
+        .ok()?;
+    if !out.status.success() {
+        eprintln!("reference failed: {}", String::from_utf8_lossy(&out.stderr));
+        return None;
+    }
+    let v: serde_json::Value = serde_json::from_slice(
+        out.stdout
+            .split(|&b| b == b'\n')
+            .find(|l| l.starts_with(b"{"))?,
+    )
+    .ok()?;
+    Some((v["forward_ms"].as_f64()?, v["train_step_ms"].as_f64()?))
+}
+
+fn section_speed(device: Device, threads: usize, quick: bool) {
+    println!(
+        "## forward and train step, paper preset (latent 128, 15 blocks), {threads} threads, {device:?}"
+    );
+    println!();
+    println!(
+        "| object vertices | nodes | directed edges | GFLOP fwd | forward ms | ref forward ms | train step ms | ref train step ms | step ratio ref/ours |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|");
+    let dir = tempfile::tempdir().unwrap();
+    for n in [300usize, 1000, 3000] {
+        let mut spec = BoxSpec::with_vertices(n);
+        spec.substeps = 1;
+        let row = box_graph(&spec, 1);
+        let mut m = model_for(std::slice::from_ref(&row), device);
+        let g = GraphInput::from_row(&row, device).unwrap();
+        let pos = GraphInput::positions(&row, device);
+        let force = Tensor::from_slice(&[15.0f32]).to_device(device);
+        let t = defgrasp_nn::graph::targets(&row, 0).to_device(device);
+        let reps = if quick || n >= 3000 { 2 } else { 3 };
+        let fwd = time_ms(reps, device, || {
+            let _ = tch::no_grad(|| m.forward_normalized(&g, &pos, &force));
+        });
+        let mut opt = nn::Adam::default().build(&m.vs, 1e-5).unwrap();
+        let step = time_ms(reps, device, || {
+            let loss = m.loss(&g, &pos, &force, &t);
+            opt.backward_step(&loss);
+        });
+        // the reference runs on exactly these normalised inputs
+        let f = m.features(&g, &pos, &force);
+        let file = dir.path().join(format!("graph-{n}.safetensors"));
+        let nt = m.normalized_targets(&t);
+        let named: Vec<(&str, Tensor)> = vec![
+            (
+                "node",
+                m.norms.node.normalize(&f.node).to_device(Device::Cpu),
+            ),
+            (
+                "mesh_edge",
+                m.norms
+                    .mesh_edge
+                    .normalize(&f.mesh_edge)
+                    .to_device(Device::Cpu),
+            ),
+            (
+                "contact_edge",
+                m.norms
+                    .contact_edge
+                    .normalize(&f.contact_edge)
+                    .to_device(Device::Cpu),
+            ),
+            ("mesh_senders", g.mesh_senders.to_device(Device::Cpu)),
+            ("mesh_receivers", g.mesh_receivers.to_device(Device::Cpu)),
+            ("contact_senders", g.contact_senders.to_device(Device::Cpu)),
+            (
+                "contact_receivers",
+                g.contact_receivers.to_device(Device::Cpu),
+            ),
+            ("object_index", g.object_index.to_device(Device::Cpu)),
+            ("target", nt.to_device(Device::Cpu)),
+        ];
+        Tensor::write_safetensors(&named, &file).unwrap();
+        let r = if device == Device::Cpu {
+            reference(&file, threads, reps)
+        } else {
+            None
+        };
+        let (em, ec) = (g.mesh_senders.size()[0], g.contact_senders.size()[0]);
+        let gflop = m.net.forward_flops(g.n_nodes(), em, ec) / 1e9;
+        let (rf, rs) = r.map_or(("–".to_string(), "–".to_string()), |(a, b)| {
+            (format!("{a:.0}"), format!("{b:.0}"))
+        });
+        let ratio = r.map_or("–".to_string(), |(_, b)| format!("{:.2}", b / step));
+        println!(
+            "| {} | {} | {} | {gflop:.1} | {fwd:.0} | {rf} | {step:.0} | {rs} | {ratio} |",
+            row.n_object,
+            g.n_nodes(),
+            em + ec
+        );
+        m.vs.freeze();
+    }
+    println!();
+}
+
+fn kendall_tau(a: &[f64], b: &[f64]) -> f64 {
+    // τ-b without ties handling beyond skipping tied pairs (the values are continuous)
+    let (mut c, mut d) = (0.0f64, 0.0f64);
+    for i in 0..a.len() {
+        for j in i + 1..a.len() {
+            let s = (a[i] - a[j]) * (b[i] - b[j]);
+            if s > 0.0 {
+                c += 1.0;
+            } else if s < 0.0 {
+                d += 1.0;
+            }
+        }
+    }
+    (c - d) / (c + d).max(1.0)
+}
+
+struct Fields {
+    stress: Vec<Tensor>,
+    disp: Vec<Tensor>,
+}
+
+fn infer(
+    m: &GraspNet,
+    rows: &[GraphRow],
+    batch: usize,
+    hops: usize,
+    device: Device,
+) -> (f64, Fields) {
+    let t0 = Instant::now();
+    let mut out = Fields {
+        stress: vec![],
+        disp: vec![],
+    };
+    for chunk in rows.chunks(batch) {
+        // graph building is part of the cost of scoring a new grasp
+        let inputs: Vec<(GraphInput, Tensor)> = chunk
+            .iter()
+            .map(|r| {
+                let r = prune_unreachable(r, hops);
+                (
+                    GraphInput::from_row(&r, device).unwrap(),
+                    GraphInput::positions(&r, device),
+                )
+            })
+            .collect();
+        let g = GraphInput::union(&inputs.iter().map(|x| &x.0).collect::<Vec<_>>());
+        let pos = Tensor::cat(&inputs.iter().map(|x| &x.1).collect::<Vec<_>>(), 0);
+        let f: Vec<f32> = chunk.iter().map(|r| r.force[0] as f32).collect();
+        let p = tch::no_grad(|| m.predict(&g, &pos, &Tensor::from_slice(&f).to_device(device)));
+        let p_s = p.stress.to_device(Device::Cpu);
+        let p_d = p.displacement.to_device(Device::Cpu);
+        let mut off = 0;
+        for &no in &g.object_counts {
+            out.stress.push(p_s.narrow(0, off, no));
+            out.disp.push(p_d.narrow(0, off, no));
+            off += no;
+        }
+    }
+    sync(device);
+    (t0.elapsed().as_secs_f64(), out)
+}
+
+fn mean_rel(a: &[Tensor], b: &[Tensor]) -> f64 {
+    let num: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs().sum(Kind::Double).double_value(&[]))
+        .sum();
+    let den: f64 = b
+        .iter()
+        .map(|y| y.abs().sum(Kind::Double).double_value(&[]))
+        .sum();
+    num / den.max(1e-30)
+}
+
+fn per_grasp(f: &[Tensor], norm: bool) -> Vec<f64> {
+    f.iter()
+        .map(|t| {
+            let v = if norm {
+                t.square()
+                    .sum_dim_intlist([1i64].as_slice(), false, Kind::Double)
+                    .sqrt()
+            } else {
+                t.to_kind(Kind::Double)
+            };
+            v.mean(Kind::Double).double_value(&[])
+        })
+        .collect()
+}
+
+fn section_inference(device: Device, threads: usize, quick: bool, full: bool) {
+    let n_grasps = if quick { 20 } else { 100 };
+    let mut spec = BoxSpec::with_vertices(1000);
+    spec.substeps = 1;
+    let rows: Vec<GraphRow> = (0..n_grasps as u32).map(|k| box_graph(&spec, k)).collect();
+    let trained = std::env::var("DEFGRASP_BENCH_MODEL").ok();
+    let load = || match &trained {
+        Some(dir) => GraspNet::load(Path::new(dir), device)
+            .expect("DEFGRASP_BENCH_MODEL names a model directory"),
+        None => model_for(&rows[..10], device),
+    };
+    let m = load();
+    let mut m16 = load();
+    m16.set_kind(Kind::BFloat16);
+    let full_nodes: f64 =
+        rows.iter().map(|r| r.node_type.len() as f64).sum::<f64>() / rows.len() as f64;
+    let pruned_nodes: f64 = rows
+        .iter()
+        .map(|r| {
+            prune_unreachable(r, m.config.blocks as usize)
+                .node_type
+                .len() as f64
+        })
+        .sum::<f64>()
+        / rows.len() as f64;
+    println!(
+        "## {n_grasps}-grasp inference, {}-vertex object, {}, {threads} threads, {device:?} (paper: 7.3 s on a GPU, batches of 5)",
+        rows[0].n_object,
+        match &trained {
+            Some(d) => format!(
+                "trained model {d} (latent {}, {} blocks)",
+                m.config.latent, m.config.blocks
+            ),
+            None => "paper preset".to_string(),
+        }
+    );
+    println!();
+    let hops = |k: usize| {
+        rows.iter()
+            .map(|r| prune_unreachable(r, k).node_type.len() as f64)
+            .sum::<f64>()
+            / rows.len() as f64
+    };
+    let l = m.config.blocks as usize;
+    println!(
+        "nodes per graph: {full_nodes:.0}; within {l} hops of the object (kept, exact): {pruned_nodes:.0}; within 4 hops: {:.0}; within 2 hops: {:.0}",
+        hops(4),
+        hops(2)
+    );
+    println!();
+    println!(
+        "| precision | grasps per pass | gripper nodes kept | seconds for {n_grasps} grasps | stress rel. error | displacement rel. error | τ mean stress | τ mean displacement |"
+    );
+    println!("|---|---|---|---|---|---|---|---|");
+    // float32, one grasp per pass: the reference the others are compared with
+    let (t_ref, reference) = infer(&m, &rows, 1, l, device);
+    let s_ref = per_grasp(&reference.stress, false);
+    let d_ref = per_grasp(&reference.disp, true);
+    println!("| float32 | 1 | within {l} hops | {t_ref:.1} | – | – | – | – |");
+    let mut variants: Vec<(&str, usize, usize)> =
+        vec![("bfloat16", 1, l), ("bfloat16", 1, 4), ("bfloat16", 1, 2)];
+    if full {
+        variants.splice(0..0, [("float32", 5, l)]);
+        variants.extend([("bfloat16", 5, l), ("bfloat16", 10, l)]);
+    }
+    for &(kind, batch, k) in &variants {
+        let model = if kind == "float32" { &m } else { &m16 };
+        let (t, f) = infer(model, &rows, batch, k, device);
+        println!(
+            "| {kind} | {batch} | within {k} hops{} | {t:.1} | {:.2e} | {:.2e} | {:.3} | {:.3} |",
+            if k < l { " (approximate)" } else { "" },
+            mean_rel(&f.stress, &reference.stress),
+            mean_rel(&f.disp, &reference.disp),
+            kendall_tau(&per_grasp(&f.stress, false), &s_ref),
+            kendall_tau(&per_grasp(&f.disp, true), &d_ref),
+        );
+    }
+    println!();
+    if std::env::var("DEFGRASP_BENCH_MODEL").is_err() {
+        println!(
+            "(random weights: the errors measure how far reduced precision moves this network's outputs;"
+        );
+        println!(" set DEFGRASP_BENCH_MODEL=DIR to measure them on a trained model)");
+    }
+}
+
+#[allow(unsafe_code)]
+fn main() {
+    ensure_omp_passive();
+    if std::env::var_os("THP_MEM_ALLOC_ENABLE").is_none() {
+        // SAFETY: no other thread exists yet. libtorch's CPU allocator then backs large tensors
+        // with transparent huge pages (fewer page faults for short-lived activations).
+        unsafe { std::env::set_var("THP_MEM_ALLOC_ENABLE", "1") };
+    }
+    let args: Vec<String> = std::env::args().collect();
+    let arg = |name: &str| {
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1))
+            .cloned()
+    };
+    let threads: usize = arg("--threads").map_or(2, |s| s.parse().expect("--threads N"));
+    let quick = args.iter().any(|a| a == "--quick");
+    let device = match arg("--device").as_deref() {
+        Some("cuda") => Device::Cuda(0),
+        _ => Device::Cpu,
+    };
+    tch::set_num_threads(threads as i32);
+    let t0 = Instant::now();
+    if !args.iter().any(|a| a == "--inference-only") {
+        section_speed(device, threads, quick);
+    }
+    section_inference(device, threads, quick, args.iter().any(|a| a == "--full"));
+    println!("bench time {:.0} s", t0.elapsed().as_secs_f64());
+}

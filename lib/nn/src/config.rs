@@ -70,6 +70,12 @@ pub struct ModelConfig {
     pub shared_edge_mlp: bool,
     /// LayerNorm after every encoder and processor MLP (MeshGraphNets; off in the authors' code).
     pub layer_norm: bool,
+    /// Start the last layer of every processor MLP at zero, so each block starts as the
+    /// identity (Fixup/SkipInit). Without LayerNorm, sums over receivers compound through the
+    /// blocks: with PyTorch's default init the paper model's first outputs reach about 1e20 on
+    /// a 1000-vertex graph, which float32 training does not survive.
+    #[serde(default)]
+    pub zero_init_residual: bool,
     pub heads: Heads,
     /// Stress targets as log10(1 + σ / Pa) instead of σ in Pa.
     pub log_stress: bool,
@@ -110,6 +116,7 @@ impl ModelConfig {
                 shared_blocks: false,
                 shared_edge_mlp: false,
                 layer_norm: false,
+                zero_init_residual: true,
                 heads: Heads::Both,
                 log_stress: false,
                 noise_std: 3e-6,
@@ -119,7 +126,11 @@ impl ModelConfig {
                     log_modulus: false,
                 },
             },
-            Preset::Small => ModelConfig { latent: 64, blocks: 5, ..ModelConfig::preset(Preset::Paper) },
+            Preset::Small => ModelConfig {
+                latent: 64,
+                blocks: 5,
+                ..ModelConfig::preset(Preset::Paper)
+            },
         }
     }
 
@@ -149,10 +160,16 @@ impl ModelConfig {
             return Err(format!("blocks must be at least 0, got {}", self.blocks));
         }
         if self.mlp_hidden_layers < 0 {
-            return Err(format!("mlp_hidden_layers must be at least 0, got {}", self.mlp_hidden_layers));
+            return Err(format!(
+                "mlp_hidden_layers must be at least 0, got {}",
+                self.mlp_hidden_layers
+            ));
         }
         if !(self.noise_std >= 0.0 && self.noise_std.is_finite()) {
-            return Err(format!("noise_std must be a finite value ≥ 0 m, got {}", self.noise_std));
+            return Err(format!(
+                "noise_std must be a finite value ≥ 0 m, got {}",
+                self.noise_std
+            ));
         }
         Ok(())
     }
@@ -171,7 +188,74 @@ mod tests {
             c.validate().unwrap();
         }
         let paper = ModelConfig::preset(Preset::Paper);
-        assert_eq!((paper.latent, paper.blocks, paper.mlp_hidden_layers), (128, 15, 2));
-        assert_eq!((paper.node_features(), paper.mesh_edge_features(), paper.contact_edge_features()), (9, 5, 5));
+        assert_eq!(
+            (paper.latent, paper.blocks, paper.mlp_hidden_layers),
+            (128, 15, 2)
+        );
+        assert_eq!(
+            (
+                paper.node_features(),
+                paper.mesh_edge_features(),
+                paper.contact_edge_features()
+            ),
+            (9, 5, 5)
+        );
+    }
+}
+
+/// A preset with some fields replaced by those of a JSON object (a partial [`ModelConfig`],
+/// e.g. `{"shared_blocks": true, "features": {"log_modulus": true}}`); unknown keys are errors.
+pub fn with_overrides(
+    preset: Preset,
+    overrides: &serde_json::Value,
+) -> Result<ModelConfig, String> {
+    fn merge(
+        base: &mut serde_json::Value,
+        over: &serde_json::Value,
+        path: &str,
+    ) -> Result<(), String> {
+        let (Some(b), Some(o)) = (base.as_object_mut(), over.as_object()) else {
+            return Err(format!(
+                "{}: expected a JSON object",
+                if path.is_empty() { "config" } else { path }
+            ));
+        };
+        for (k, v) in o {
+            let key = if path.is_empty() {
+                k.clone()
+            } else {
+                format!("{path}.{k}")
+            };
+            match b.get_mut(k) {
+                None => return Err(format!("unknown config key '{key}'")),
+                Some(slot) if slot.is_object() => merge(slot, v, &key)?,
+                Some(slot) => *slot = v.clone(),
+            }
+        }
+        Ok(())
+    }
+    let mut base = serde_json::to_value(ModelConfig::preset(preset)).expect("configs serialise");
+    merge(&mut base, overrides, "")?;
+    let cfg: ModelConfig = serde_json::from_value(base).map_err(|e| e.to_string())?;
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+#[cfg(test)]
+mod override_tests {
+    use super::*;
+
+    #[test]
+    fn overrides_replace_fields_and_reject_unknown_keys() {
+        let v = serde_json::json!({"shared_blocks": true, "heads": "stress_only", "features": {"log_modulus": true}});
+        let c = with_overrides(Preset::Small, &v).unwrap();
+        assert!(c.shared_blocks && c.features.log_modulus && c.heads == Heads::StressOnly);
+        assert_eq!(c.latent, 64);
+        assert!(
+            with_overrides(Preset::Paper, &serde_json::json!({"latnet": 3}))
+                .unwrap_err()
+                .contains("latnet")
+        );
+        assert!(with_overrides(Preset::Paper, &serde_json::json!({"heads": "neither"})).is_err());
     }
 }

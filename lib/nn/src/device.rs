@@ -29,7 +29,9 @@ impl DeviceChoice {
         match self {
             DeviceChoice::Cpu => Ok(tch::Device::Cpu),
             DeviceChoice::Cuda if tch::Cuda::is_available() => Ok(tch::Device::Cuda(0)),
-            DeviceChoice::Cuda => Err("--device cuda: no CUDA device is available (libtorch sees none)".into()),
+            DeviceChoice::Cuda => {
+                Err("--device cuda: no CUDA device is available (libtorch sees none)".into())
+            }
             DeviceChoice::Auto => Ok(tch::Device::cuda_if_available()),
         }
     }

@@ -8,7 +8,7 @@
 //!   log10 Pa; 0 on gripper edges);
 //! - contact edge (Ec, 5 or 4): x_s − x_r (3, m), its length (m) [, F_g / |E^C| (N)].
 
-use tch::{Kind, Tensor};
+use tch::Tensor;
 
 use crate::config::{FeatureConfig, ForcePlacement};
 use crate::graph::GraphInput;
@@ -28,36 +28,74 @@ pub struct Features {
 /// gradient stays finite for coincident nodes (it differs from |d| by at most 1e-10 m).
 fn edge_geometry(positions: &Tensor, senders: &Tensor, receivers: &Tensor) -> Tensor {
     let d = positions.index_select(0, senders) - positions.index_select(0, receivers);
-    let len = (d.square().sum_dim_intlist([1i64].as_slice(), true, Kind::Float) + 1e-20).sqrt();
+    let len = (d
+        .square()
+        .sum_dim_intlist([1i64].as_slice(), true, d.kind())
+        + 1e-20)
+        .sqrt();
     Tensor::cat(&[d, len], 1)
 }
 
 /// The force value per graph, (G,) N: F_g / |E^C| or F_g.
 fn force_value(g: &GraphInput, force: &Tensor, cfg: &FeatureConfig) -> Tensor {
-    if cfg.force_per_contact_edge { force / &g.contact_count } else { force.shallow_clone() }
+    if cfg.force_per_contact_edge {
+        force / g.contact_count.to_kind(force.kind())
+    } else {
+        force.shallow_clone()
+    }
 }
 
 /// Features of `g` with node positions `positions` ((N, 3), m) under total grasp forces
-/// `force` ((G,) N, one per graph of the union).
-pub fn features(g: &GraphInput, positions: &Tensor, force: &Tensor, cfg: &FeatureConfig) -> Features {
-    let force = force.to_kind(Kind::Float);
-    let one_hot = g.node_type.one_hot(3).to_kind(Kind::Float);
-    let mut node = vec![one_hot, positions.shallow_clone(), g.direction.shallow_clone()];
+/// `force` ((G,) N, one per graph of the union). The features have the kind of `positions`
+/// (float32 normally; float64 for derivative checks).
+pub fn features(
+    g: &GraphInput,
+    positions: &Tensor,
+    force: &Tensor,
+    cfg: &FeatureConfig,
+) -> Features {
+    let kind = positions.kind();
+    let force = force.to_kind(kind);
+    let one_hot = g.node_type.one_hot(3).to_kind(kind);
+    let mut node = vec![
+        one_hot,
+        positions.shallow_clone(),
+        g.direction.to_kind(kind),
+    ];
     let f = force_value(g, &force, cfg);
     if cfg.force_placement == ForcePlacement::AllNodes {
         node.push(f.index_select(0, &g.node_graph).unsqueeze(1));
     }
     let node = Tensor::cat(&node, 1);
 
-    let modulus = if cfg.log_modulus { g.modulus.log10() } else { g.modulus.shallow_clone() };
+    let modulus = g.modulus.to_kind(kind);
+    let modulus = if cfg.log_modulus {
+        modulus.log10()
+    } else {
+        modulus
+    };
     let mesh_graph = g.node_graph.index_select(0, &g.mesh_receivers);
-    let e = modulus.index_select(0, &mesh_graph) * g.mesh_is_object.to_kind(Kind::Float);
-    let mesh_edge = Tensor::cat(&[edge_geometry(positions, &g.mesh_senders, &g.mesh_receivers), e.unsqueeze(1)], 1);
+    let e = modulus.index_select(0, &mesh_graph) * g.mesh_is_object.to_kind(kind);
+    let mesh_edge = Tensor::cat(
+        &[
+            edge_geometry(positions, &g.mesh_senders, &g.mesh_receivers),
+            e.unsqueeze(1),
+        ],
+        1,
+    );
 
-    let mut contact = vec![edge_geometry(positions, &g.contact_senders, &g.contact_receivers)];
+    let mut contact = vec![edge_geometry(
+        positions,
+        &g.contact_senders,
+        &g.contact_receivers,
+    )];
     if cfg.force_placement == ForcePlacement::ContactEdges {
         let contact_graph = g.node_graph.index_select(0, &g.contact_receivers);
         contact.push(f.index_select(0, &contact_graph).unsqueeze(1));
     }
-    Features { node, mesh_edge, contact_edge: Tensor::cat(&contact, 1) }
+    Features {
+        node,
+        mesh_edge,
+        contact_edge: Tensor::cat(&contact, 1),
+    }
 }

@@ -46,7 +46,11 @@ pub struct GraphInput {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum GraphError {
     #[error("object '{object_id}' grasp {grasp_id}: {what}")]
-    Invalid { object_id: String, grasp_id: u32, what: String },
+    Invalid {
+        object_id: String,
+        grasp_id: u32,
+        what: String,
+    },
 }
 
 fn long(v: &[i64], device: Device) -> Tensor {
@@ -66,14 +70,22 @@ fn directed(pairs: &[[u32; 2]]) -> (Vec<i64>, Vec<i64>) {
 impl GraphInput {
     /// The graph of one `graphs` row, checked: object nodes first, known node types.
     pub fn from_row(row: &GraphRow, device: Device) -> Result<Self, GraphError> {
-        let bad = |what: String| GraphError::Invalid { object_id: row.object_id.clone(), grasp_id: row.grasp_id, what };
+        let bad = |what: String| GraphError::Invalid {
+            object_id: row.object_id.clone(),
+            grasp_id: row.grasp_id,
+            what,
+        };
         let n = row.node_type.len();
         let no = row.n_object as usize;
         if no > n || no == 0 {
             return Err(bad(format!("n_object = {no} but the graph has {n} nodes")));
         }
         if row.position.len() != n || row.direction.len() != n {
-            return Err(bad(format!("{} positions and {} directions for {n} nodes", row.position.len(), row.direction.len())));
+            return Err(bad(format!(
+                "{} positions and {} directions for {n} nodes",
+                row.position.len(),
+                row.direction.len()
+            )));
         }
         for (i, &t) in row.node_type.iter().enumerate() {
             let ok = match t {
@@ -82,32 +94,49 @@ impl GraphInput {
                 _ => false,
             };
             if !ok {
-                return Err(bad(format!("node {i} has node_type {t}: object nodes (1, 2) must come first, then gripper nodes (0)")));
+                return Err(bad(format!(
+                    "node {i} has node_type {t}: object nodes (1, 2) must come first, then gripper nodes (0)"
+                )));
             }
         }
-        if let Some(e) = row.mesh_edges.iter().chain(&row.contact_edges).find(|e| e[0] as usize >= n || e[1] as usize >= n) {
+        if let Some(e) = row
+            .mesh_edges
+            .iter()
+            .chain(&row.contact_edges)
+            .find(|e| e[0] as usize >= n || e[1] as usize >= n)
+        {
             return Err(bad(format!("edge {e:?} indexes past the {n} nodes")));
         }
         if !(row.youngs_modulus > 0.0 && row.youngs_modulus.is_finite()) {
-            return Err(bad(format!("youngs_modulus {} is not a positive number", row.youngs_modulus)));
+            return Err(bad(format!(
+                "youngs_modulus {} is not a positive number",
+                row.youngs_modulus
+            )));
         }
         let (ms, mr) = directed(&row.mesh_edges);
         let (cs, cr) = directed(&row.contact_edges);
-        let is_obj: Vec<bool> = ms.iter().zip(&mr).map(|(&a, &b)| (a as usize) < no && (b as usize) < no).collect();
+        let is_obj: Vec<bool> = ms
+            .iter()
+            .zip(&mr)
+            .map(|(&a, &b)| (a as usize) < no && (b as usize) < no)
+            .collect();
         let types: Vec<i64> = row.node_type.iter().map(|&t| t as i64).collect();
         let dir: Vec<f32> = row.direction.iter().flatten().copied().collect();
         Ok(GraphInput {
             node_type: long(&types, device),
             node_graph: Tensor::zeros([n as i64], (Kind::Int64, device)),
             object_index: Tensor::arange(no as i64, (Kind::Int64, device)),
-            direction: Tensor::from_slice(&dir).reshape([n as i64, 3]).to_device(device),
+            direction: Tensor::from_slice(&dir)
+                .reshape([n as i64, 3])
+                .to_device(device),
             mesh_senders: long(&ms, device),
             mesh_receivers: long(&mr, device),
             mesh_is_object: Tensor::from_slice(&is_obj).to_device(device),
             contact_senders: long(&cs, device),
             contact_receivers: long(&cr, device),
             modulus: Tensor::from_slice(&[row.youngs_modulus as f32]).to_device(device),
-            contact_count: Tensor::from_slice(&[row.contact_edges.len().max(1) as f32]).to_device(device),
+            contact_count: Tensor::from_slice(&[row.contact_edges.len().max(1) as f32])
+                .to_device(device),
             object_counts: vec![no as i64],
             node_counts: vec![n as i64],
         })
@@ -116,7 +145,9 @@ impl GraphInput {
     /// First-contact node positions of a row: (N, 3) float32, m.
     pub fn positions(row: &GraphRow, device: Device) -> Tensor {
         let p: Vec<f32> = row.position.iter().flatten().map(|&x| x as f32).collect();
-        Tensor::from_slice(&p).reshape([row.position.len() as i64, 3]).to_device(device)
+        Tensor::from_slice(&p)
+            .reshape([row.position.len() as i64, 3])
+            .to_device(device)
     }
 
     pub fn n_nodes(&self) -> i64 {
@@ -141,7 +172,8 @@ impl GraphInput {
         }
         let mut node_off = 0i64;
         let mut graph_off = 0i64;
-        let (mut ng, mut oi, mut ms, mut mr, mut cs, mut cr) = (vec![], vec![], vec![], vec![], vec![], vec![]);
+        let (mut ng, mut oi, mut ms, mut mr, mut cs, mut cr) =
+            (vec![], vec![], vec![], vec![], vec![], vec![]);
         for p in parts {
             ng.push(&p.node_graph + graph_off);
             oi.push(&p.object_index + node_off);
@@ -152,7 +184,9 @@ impl GraphInput {
             node_off += p.n_nodes();
             graph_off += p.n_graphs();
         }
-        let cat = |f: &dyn Fn(&GraphInput) -> &Tensor| Tensor::cat(&parts.iter().map(|p| f(p)).collect::<Vec<_>>(), 0);
+        let cat = |f: &dyn Fn(&GraphInput) -> &Tensor| {
+            Tensor::cat(&parts.iter().map(|p| f(p)).collect::<Vec<_>>(), 0)
+        };
         GraphInput {
             node_type: cat(&|p| &p.node_type),
             node_graph: Tensor::cat(&ng, 0),
@@ -165,8 +199,14 @@ impl GraphInput {
             contact_receivers: Tensor::cat(&cr, 0),
             modulus: cat(&|p| &p.modulus),
             contact_count: cat(&|p| &p.contact_count),
-            object_counts: parts.iter().flat_map(|p| p.object_counts.iter().copied()).collect(),
-            node_counts: parts.iter().flat_map(|p| p.node_counts.iter().copied()).collect(),
+            object_counts: parts
+                .iter()
+                .flat_map(|p| p.object_counts.iter().copied())
+                .collect(),
+            node_counts: parts
+                .iter()
+                .flat_map(|p| p.node_counts.iter().copied())
+                .collect(),
         }
     }
 

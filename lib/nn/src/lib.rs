@@ -34,6 +34,7 @@ pub mod model;
 pub mod net;
 pub mod normalize;
 pub mod predict;
+pub mod refine;
 pub mod synthetic;
 pub mod train;
 
@@ -46,20 +47,25 @@ mod tests {
     fn tch_forward_backward_smoke() {
         tch::manual_seed(0);
         let vs = nn::VarStore::new(Device::Cpu);
-        let net = nn::seq().add(nn::linear(vs.root() / "l1", 3, 8, Default::default())).add_fn(|x| x.relu()).add(nn::linear(
-            vs.root() / "l2",
-            8,
-            1,
-            Default::default(),
-        ));
+        let net = nn::seq()
+            .add(nn::linear(vs.root() / "l1", 3, 8, Default::default()))
+            .add_fn(|x| x.relu())
+            .add(nn::linear(vs.root() / "l2", 8, 1, Default::default()));
         let x = Tensor::randn([16, 3], (Kind::Float, Device::Cpu));
         let y = x.sum_dim_intlist([1i64].as_slice(), true, Kind::Float);
         let mut opt = nn::Adam::default().build(&vs, 1e-2).unwrap();
         let loss0 = (net.forward(&x) - &y).square().mean(Kind::Float);
         opt.backward_step(&loss0);
-        let grads: f64 = vs.trainable_variables().iter().map(|v| v.grad().abs().sum(Kind::Double).double_value(&[])).sum();
+        let grads: f64 = vs
+            .trainable_variables()
+            .iter()
+            .map(|v| v.grad().abs().sum(Kind::Double).double_value(&[]))
+            .sum();
         assert!(grads > 0.0, "gradients flowed");
-        let loss1 = (net.forward(&x) - &y).square().mean(Kind::Float).double_value(&[]);
+        let loss1 = (net.forward(&x) - &y)
+            .square()
+            .mean(Kind::Float)
+            .double_value(&[]);
         assert!(loss1.is_finite());
     }
 }

@@ -34,7 +34,10 @@ pub enum NnError {
 }
 
 fn file_err(path: &Path, cause: impl std::fmt::Display) -> NnError {
-    NnError::File { path: path.display().to_string(), cause: cause.to_string() }
+    NnError::File {
+        path: path.display().to_string(),
+        cause: cause.to_string(),
+    }
 }
 
 /// Predicted fields of the object nodes, in SI units; differentiable with respect to the
@@ -62,10 +65,19 @@ impl GraspNet {
     pub fn new(config: ModelConfig, device: Device) -> Result<Self, NnError> {
         config.validate().map_err(NnError::Config)?;
         let vs = nn::VarStore::new(device);
-        let (dn, dm, dc) = (config.node_features(), config.mesh_edge_features(), config.contact_edge_features());
+        let (dn, dm, dc) = (
+            config.node_features(),
+            config.mesh_edge_features(),
+            config.contact_edge_features(),
+        );
         let net = encode_process_decode(vs.root(), &config, dn, dm, dc);
         let norms = Normalizers::new(device, dn, dm, dc);
-        Ok(GraspNet { config, vs, net, norms })
+        Ok(GraspNet {
+            config,
+            vs,
+            net,
+            norms,
+        })
     }
 
     pub fn device(&self) -> Device {
@@ -84,19 +96,26 @@ impl GraspNet {
         self.forward_features(g, &f)
     }
 
-    /// As [`GraspNet::forward_normalized`] from raw features already computed.
+    /// As [`GraspNet::forward_normalized`] from raw features already computed. The output has
+    /// the features' kind whatever the network's (bfloat16 inference returns float32).
     pub fn forward_features(&self, g: &GraphInput, f: &Features) -> Tensor {
         let k = weight_kind(&self.net);
         let node = self.norms.node.normalize(&f.node).to_kind(k);
         let mesh = self.norms.mesh_edge.normalize(&f.mesh_edge).to_kind(k);
-        let contact = self.norms.contact_edge.normalize(&f.contact_edge).to_kind(k);
+        let contact = self
+            .norms
+            .contact_edge
+            .normalize(&f.contact_edge)
+            .to_kind(k);
         let idx = EdgeIndex {
             mesh_senders: &g.mesh_senders,
             mesh_receivers: &g.mesh_receivers,
             contact_senders: &g.contact_senders,
             contact_receivers: &g.contact_receivers,
         };
-        self.net.forward(&node, &mesh, &contact, &idx, Some(&g.object_index)).to_kind(Kind::Float)
+        self.net
+            .forward(&node, &mesh, &contact, &idx, Some(&g.object_index))
+            .to_kind(f.node.kind())
     }
 
     /// `[stress, dx, dy, dz]` targets (Pa, m; (No, 4)) as the network sees them: stress
@@ -125,14 +144,21 @@ impl GraspNet {
         let mean = self.norms.output.mean.index_select(0, &cols);
         let std = self.norms.output.std.index_select(0, &cols);
         let y = out * std + mean;
-        let nan = |shape: &[i64]| Tensor::full(shape, f64::NAN, (Kind::Float, out.device()));
+        let nan = |shape: &[i64]| Tensor::full(shape, f64::NAN, (out.kind(), out.device()));
         let (stress, displacement) = match self.config.heads {
             Heads::Both => (y.narrow(1, 0, 1).squeeze_dim(1), y.narrow(1, 1, 3)),
             Heads::StressOnly => (y.squeeze_dim(1), nan(&[no, 3])),
             Heads::DisplacementOnly => (nan(&[no]), y),
         };
-        let stress = if self.config.log_stress { (Tensor::from(10.0f32).to_device(out.device()).pow(&stress) - 1.0).relu() } else { stress.relu() };
-        Prediction { stress, displacement }
+        let stress = if self.config.log_stress {
+            ((stress * std::f64::consts::LN_10).exp() - 1.0).relu()
+        } else {
+            stress.relu()
+        };
+        Prediction {
+            stress,
+            displacement,
+        }
     }
 
     /// Predicted fields of the object nodes of `g` at node positions `positions` ((N, 3), m) and
@@ -143,7 +169,13 @@ impl GraspNet {
 
     /// The training loss: mean over object nodes of the squared error of the normalised stress
     /// plus the squared norm of the normalised displacement error (equal weights).
-    pub fn loss(&self, g: &GraphInput, positions: &Tensor, force: &Tensor, targets: &Tensor) -> Tensor {
+    pub fn loss(
+        &self,
+        g: &GraphInput,
+        positions: &Tensor,
+        force: &Tensor,
+        targets: &Tensor,
+    ) -> Tensor {
         let out = self.forward_normalized(g, positions, force);
         loss_of(&out, &self.normalized_targets(targets))
     }
@@ -151,15 +183,28 @@ impl GraspNet {
     /// The loss with the configured Gaussian noise on interior-node positions (m); the
     /// displacement targets are reduced by the same noise, so the network learns to undo it
     /// (the authors' `noise_on_adjacent_step`).
-    pub fn noisy_loss(&self, g: &GraphInput, positions: &Tensor, force: &Tensor, targets: &Tensor) -> Tensor {
+    pub fn noisy_loss(
+        &self,
+        g: &GraphInput,
+        positions: &Tensor,
+        force: &Tensor,
+        targets: &Tensor,
+    ) -> Tensor {
         if self.config.noise_std == 0.0 {
             return self.loss(g, positions, force, targets);
         }
-        let interior = g.node_type.eq(defgrasp_core::schema::graphs::NODE_INTERIOR as i64).to_kind(Kind::Float).unsqueeze(1);
+        let interior = g
+            .node_type
+            .eq(defgrasp_core::schema::graphs::NODE_INTERIOR as i64)
+            .to_kind(positions.kind())
+            .unsqueeze(1);
         let noise = positions.randn_like() * self.config.noise_std * interior;
         let noisy = positions + &noise;
         let obj_noise = noise.index_select(0, &g.object_index);
-        let targets = Tensor::cat(&[targets.narrow(1, 0, 1), targets.narrow(1, 1, 3) - obj_noise], 1);
+        let targets = Tensor::cat(
+            &[targets.narrow(1, 0, 1), targets.narrow(1, 1, 3) - obj_noise],
+            1,
+        );
         self.loss(g, &noisy, force, &targets)
     }
 
@@ -174,10 +219,18 @@ impl GraspNet {
         std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
         let cfg = serde_json::json!({"format": MODEL_FORMAT, "model": self.config});
         write_atomic(&dir.join(CONFIG_FILE), |p| {
-            std::fs::write(p, serde_json::to_string_pretty(&cfg).expect("config serialises")).map_err(|e| file_err(p, e))
+            std::fs::write(
+                p,
+                serde_json::to_string_pretty(&cfg).expect("config serialises"),
+            )
+            .map_err(|e| file_err(p, e))
         })?;
-        write_atomic(&dir.join(WEIGHTS_FILE), |p| self.vs.save(p).map_err(|e| file_err(p, e)))?;
-        write_atomic(&dir.join(NORMALIZERS_FILE), |p| self.norms.vs.save(p).map_err(|e| file_err(p, e)))?;
+        write_atomic(&dir.join(WEIGHTS_FILE), |p| {
+            self.vs.save(p).map_err(|e| file_err(p, e))
+        })?;
+        write_atomic(&dir.join(NORMALIZERS_FILE), |p| {
+            self.norms.vs.save(p).map_err(|e| file_err(p, e))
+        })?;
         Ok(())
     }
 
@@ -193,29 +246,53 @@ impl GraspNet {
     }
 }
 
+#[cfg(test)]
+#[path = "net_tests.rs"]
+mod tests;
+
 /// Reads and checks `DIR/config.json`.
 pub fn read_config(dir: &Path) -> Result<ModelConfig, NnError> {
     let p = dir.join(CONFIG_FILE);
-    let text = std::fs::read_to_string(&p).map_err(|e| file_err(&p, format!("{e} (is this a model directory written by `train`?)")))?;
+    let text = std::fs::read_to_string(&p).map_err(|e| {
+        file_err(
+            &p,
+            format!("{e} (is this a model directory written by `train`?)"),
+        )
+    })?;
     let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| file_err(&p, e))?;
     match v.get("format").and_then(|f| f.as_str()) {
         Some(MODEL_FORMAT) => {}
-        other => return Err(file_err(&p, format!("format is {other:?}, expected \"{MODEL_FORMAT}\""))),
+        other => {
+            return Err(file_err(
+                &p,
+                format!("format is {other:?}, expected \"{MODEL_FORMAT}\""),
+            ));
+        }
     }
-    let cfg: ModelConfig = serde_json::from_value(v["model"].clone()).map_err(|e| file_err(&p, format!("'model': {e}")))?;
+    let cfg: ModelConfig = serde_json::from_value(v["model"].clone())
+        .map_err(|e| file_err(&p, format!("'model': {e}")))?;
     cfg.validate().map_err(|e| file_err(&p, e))?;
     Ok(cfg)
 }
 
 /// Loss of normalised outputs against normalised targets, both (No, k).
 pub fn loss_of(out: &Tensor, targets: &Tensor) -> Tensor {
-    (out - targets).square().sum_dim_intlist([1i64].as_slice(), false, Kind::Float).mean(Kind::Float)
+    (out - targets)
+        .square()
+        .sum_dim_intlist([1i64].as_slice(), false, out.kind())
+        .mean(out.kind())
 }
 
 /// Writes through `write` to a hidden temporary name beside `target` (same extension), then
 /// renames it over `target`.
-pub fn write_atomic(target: &Path, write: impl FnOnce(&Path) -> Result<(), NnError>) -> Result<(), NnError> {
-    let name = target.file_name().and_then(|n| n.to_str()).unwrap_or("file");
+pub fn write_atomic(
+    target: &Path,
+    write: impl FnOnce(&Path) -> Result<(), NnError>,
+) -> Result<(), NnError> {
+    let name = target
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("file");
     let tmp: PathBuf = target.with_file_name(format!(".tmp-{}-{name}", std::process::id()));
     let r = write(&tmp);
     if r.is_err() {

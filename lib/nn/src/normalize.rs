@@ -17,7 +17,11 @@ pub struct Accumulator {
 
 impl Accumulator {
     pub fn new(dim: i64) -> Self {
-        Accumulator { sum: vec![0.0; dim as usize], sum_sq: vec![0.0; dim as usize], count: 0.0 }
+        Accumulator {
+            sum: vec![0.0; dim as usize],
+            sum_sq: vec![0.0; dim as usize],
+            count: 0.0,
+        }
     }
 
     /// Adds the rows of `x` ((n, dim)), each with weight `weight` (a row seen `weight` times).
@@ -27,8 +31,14 @@ impl Accumulator {
             return;
         }
         let x = x.detach().to_device(Device::Cpu).to_kind(Kind::Double);
-        let s: Vec<f64> = Vec::try_from(x.sum_dim_intlist([0i64].as_slice(), false, Kind::Double)).expect("f64 sums");
-        let q: Vec<f64> = Vec::try_from(x.square().sum_dim_intlist([0i64].as_slice(), false, Kind::Double)).expect("f64 sums");
+        let s: Vec<f64> = Vec::try_from(x.sum_dim_intlist([0i64].as_slice(), false, Kind::Double))
+            .expect("f64 sums");
+        let q: Vec<f64> = Vec::try_from(x.square().sum_dim_intlist(
+            [0i64].as_slice(),
+            false,
+            Kind::Double,
+        ))
+        .expect("f64 sums");
         for (a, b) in self.sum.iter_mut().zip(s) {
             *a += weight * b;
         }
@@ -44,7 +54,12 @@ impl Accumulator {
             return (vec![0.0; self.sum.len()], vec![1.0; self.sum.len()]);
         }
         let mean: Vec<f64> = self.sum.iter().map(|s| s / self.count).collect();
-        let std = self.sum_sq.iter().zip(&mean).map(|(q, m)| (q / self.count - m * m).max(0.0).sqrt().max(STD_FLOOR)).collect();
+        let std = self
+            .sum_sq
+            .iter()
+            .zip(&mean)
+            .map(|(q, m)| (q / self.count - m * m).max(0.0).sqrt().max(STD_FLOOR))
+            .collect();
         (mean, std)
     }
 }
@@ -60,7 +75,10 @@ pub struct Normalizer {
 
 impl Normalizer {
     fn new(p: nn::Path, dim: i64) -> Self {
-        Normalizer { mean: p.zeros_no_train("mean", &[dim]), std: p.ones_no_train("std", &[dim]) }
+        Normalizer {
+            mean: p.zeros_no_train("mean", &[dim]),
+            std: p.ones_no_train("std", &[dim]),
+        }
     }
     pub fn normalize(&self, x: &Tensor) -> Tensor {
         (x - &self.mean) / &self.std
@@ -74,8 +92,10 @@ impl Normalizer {
         let m: Vec<f32> = m.iter().map(|&v| v as f32).collect();
         let s: Vec<f32> = s.iter().map(|&v| v as f32).collect();
         tch::no_grad(|| {
-            self.mean.copy_(&Tensor::from_slice(&m).to_device(self.mean.device()));
-            self.std.copy_(&Tensor::from_slice(&s).to_device(self.std.device()));
+            self.mean
+                .copy_(&Tensor::from_slice(&m).to_device(self.mean.device()));
+            self.std
+                .copy_(&Tensor::from_slice(&s).to_device(self.std.device()));
         });
     }
 }
@@ -132,7 +152,8 @@ mod tests {
 
     #[test]
     fn accumulator_matches_direct_statistics() {
-        let x = Tensor::from_slice(&[1.0f32, 10.0, 2.0, 10.0, 3.0, 10.0, 6.0, 10.0]).reshape([4, 2]);
+        let x =
+            Tensor::from_slice(&[1.0f32, 10.0, 2.0, 10.0, 3.0, 10.0, 6.0, 10.0]).reshape([4, 2]);
         let mut a = Accumulator::new(2);
         a.add(&x.narrow(0, 0, 2), 1.0);
         a.add(&x.narrow(0, 2, 2), 1.0);

@@ -23,13 +23,22 @@ pub struct PredictOptions {
 
 impl Default for PredictOptions {
     fn default() -> Self {
-        PredictOptions { batch_size: 8, split_column: "split_grasp".into(), prune: true }
+        PredictOptions {
+            batch_size: 8,
+            split_column: "split_grasp".into(),
+            prune: true,
+        }
     }
 }
 
 /// Predictions for every substep of every row, in row then substep order. `on_samples` is
 /// called with the number of samples done after each pass.
-pub fn predict_rows(model: &GraspNet, rows: &[GraphRow], opts: &PredictOptions, on_samples: &mut dyn FnMut(usize)) -> Result<Vec<PredRow>, NnError> {
+pub fn predict_rows(
+    model: &GraspNet,
+    rows: &[GraphRow],
+    opts: &PredictOptions,
+    on_samples: &mut dyn FnMut(usize),
+) -> Result<Vec<PredRow>, NnError> {
     let device = model.device();
     let b = opts.batch_size.max(1);
     let mut out = Vec::new();
@@ -37,18 +46,42 @@ pub fn predict_rows(model: &GraspNet, rows: &[GraphRow], opts: &PredictOptions, 
     for group in rows.chunks(b) {
         let mut inputs = Vec::with_capacity(group.len());
         for r in group {
-            let r = if opts.prune { prune_unreachable(r, model.config.blocks as usize) } else { r.clone() };
-            inputs.push((GraphInput::from_row(&r, device)?, GraphInput::positions(&r, device)));
+            let r = if opts.prune {
+                prune_unreachable(r, model.config.blocks as usize)
+            } else {
+                r.clone()
+            };
+            inputs.push((
+                GraphInput::from_row(&r, device)?,
+                GraphInput::positions(&r, device),
+            ));
         }
-        let samples: Vec<(usize, usize)> = group.iter().enumerate().flat_map(|(i, r)| (0..r.force.len()).map(move |s| (i, s))).collect();
+        let samples: Vec<(usize, usize)> = group
+            .iter()
+            .enumerate()
+            .flat_map(|(i, r)| (0..r.force.len()).map(move |s| (i, s)))
+            .collect();
         for chunk in samples.chunks(b) {
             let parts: Vec<&GraphInput> = chunk.iter().map(|&(i, _)| &inputs[i].0).collect();
             let g = GraphInput::union(&parts);
-            let pos = Tensor::cat(&chunk.iter().map(|&(i, _)| &inputs[i].1).collect::<Vec<_>>(), 0);
-            let f: Vec<f32> = chunk.iter().map(|&(i, s)| group[i].force[s] as f32).collect();
-            let p = tch::no_grad(|| model.predict(&g, &pos, &Tensor::from_slice(&f).to_device(device)));
-            let stress: Vec<f32> = Vec::try_from(p.stress.to_device(tch::Device::Cpu).contiguous())?;
-            let disp: Vec<f32> = Vec::try_from(p.displacement.to_device(tch::Device::Cpu).contiguous().view(-1))?;
+            let pos = Tensor::cat(
+                &chunk.iter().map(|&(i, _)| &inputs[i].1).collect::<Vec<_>>(),
+                0,
+            );
+            let f: Vec<f32> = chunk
+                .iter()
+                .map(|&(i, s)| group[i].force[s] as f32)
+                .collect();
+            let p =
+                tch::no_grad(|| model.predict(&g, &pos, &Tensor::from_slice(&f).to_device(device)));
+            let stress: Vec<f32> =
+                Vec::try_from(p.stress.to_device(tch::Device::Cpu).contiguous())?;
+            let disp: Vec<f32> = Vec::try_from(
+                p.displacement
+                    .to_device(tch::Device::Cpu)
+                    .contiguous()
+                    .view(-1),
+            )?;
             let mut off = 0usize;
             for (&(i, s), &no) in chunk.iter().zip(&g.object_counts) {
                 let r = &group[i];
@@ -60,7 +93,9 @@ pub fn predict_rows(model: &GraspNet, rows: &[GraphRow], opts: &PredictOptions, 
                     substep: r.substep[s],
                     split: r.split(&opts.split_column).unwrap_or("").to_string(),
                     stress: stress[off..off + no].to_vec(),
-                    displacement: (off..off + no).map(|k| [disp[3 * k], disp[3 * k + 1], disp[3 * k + 2]]).collect(),
+                    displacement: (off..off + no)
+                        .map(|k| [disp[3 * k], disp[3 * k + 1], disp[3 * k + 2]])
+                        .collect(),
                 });
                 off += no;
             }

@@ -43,8 +43,19 @@ impl BoxSpec {
     /// A box of about `vertices` grid vertices, 6 × 4 × 6 cm, with the default pad mesh (2.5 mm).
     pub fn with_vertices(vertices: usize) -> Self {
         let s = (vertices as f64 / (1.0 * 0.666 * 1.0)).cbrt();
-        let n = [s.round() as usize, (0.666 * s).round() as usize, s.round() as usize].map(|v| v.max(2));
-        BoxSpec { n, size: [0.06, 0.04, 0.06], pad_spacing: gripper::PAD_MESH_SPACING, substeps: 50, ..BoxSpec::default() }
+        let n = [
+            s.round() as usize,
+            (0.666 * s).round() as usize,
+            s.round() as usize,
+        ]
+        .map(|v| v.max(2));
+        BoxSpec {
+            n,
+            size: [0.06, 0.04, 0.06],
+            pad_spacing: gripper::PAD_MESH_SPACING,
+            substeps: 50,
+            ..BoxSpec::default()
+        }
     }
     pub fn n_vertices(&self) -> usize {
         self.n.iter().product()
@@ -60,14 +71,25 @@ fn box_mesh(spec: &BoxSpec) -> (Vec<[f64; 3]>, Vec<u8>, Vec<[u32; 2]>) {
         for j in 0..ny {
             for k in 0..nz {
                 let c = |t: usize, n: usize, l: f64| l * (t as f64 / (n - 1) as f64 - 0.5);
-                pos.push([c(i, nx, spec.size[0]), c(j, ny, spec.size[1]), c(k, nz, spec.size[2])]);
+                pos.push([
+                    c(i, nx, spec.size[0]),
+                    c(j, ny, spec.size[1]),
+                    c(k, nz, spec.size[2]),
+                ]);
                 let surf = i == 0 || j == 0 || k == 0 || i == nx - 1 || j == ny - 1 || k == nz - 1;
                 ty.push(if surf { NODE_SURFACE } else { NODE_INTERIOR });
             }
         }
     }
     let mut edges = std::collections::BTreeSet::new();
-    let perms = [[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]];
+    let perms = [
+        [0, 1, 2],
+        [0, 2, 1],
+        [1, 0, 2],
+        [1, 2, 0],
+        [2, 0, 1],
+        [2, 1, 0],
+    ];
     for i in 0..nx - 1 {
         for j in 0..ny - 1 {
             for k in 0..nz - 1 {
@@ -96,15 +118,30 @@ fn box_mesh(spec: &BoxSpec) -> (Vec<[f64; 3]>, Vec<u8>, Vec<[u32; 2]>) {
 fn grasp_pose(spec: &BoxSpec, k: u32) -> [f64; 16] {
     use defgrasp_core::rng::RngExt;
     let mut rng = defgrasp_core::rng::stream(k as u64, "synthetic-grasp");
-    let th: f64 = if k == 0 { 0.0 } else { rng.random_range(-std::f64::consts::PI..std::f64::consts::PI) };
-    let dx: f64 = if k == 0 { 0.0 } else { rng.random_range(-0.3..0.3) * spec.size[0] };
-    let dz: f64 = if k == 0 { 0.0 } else { rng.random_range(-0.3..0.3) * spec.size[2] };
+    let th: f64 = if k == 0 {
+        0.0
+    } else {
+        rng.random_range(-std::f64::consts::PI..std::f64::consts::PI)
+    };
+    let dx: f64 = if k == 0 {
+        0.0
+    } else {
+        rng.random_range(-0.3..0.3) * spec.size[0]
+    };
+    let dz: f64 = if k == 0 {
+        0.0
+    } else {
+        rng.random_range(-0.3..0.3) * spec.size[2]
+    };
     let zc = gripper::PAD_BASE_Z + gripper::PAD_LENGTH / 2.0;
     let (c, s) = (th.cos(), th.sin());
     // R = rotation about y; pad centre (0, 0, zc) in the hand frame lands on (dx, 0, dz)
     let r = [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]];
     let o = [dx - r[0][2] * zc, 0.0, dz - r[2][2] * zc];
-    [r[0][0], r[0][1], r[0][2], o[0], r[1][0], r[1][1], r[1][2], o[1], r[2][0], r[2][1], r[2][2], o[2], 0.0, 0.0, 0.0, 1.0]
+    [
+        r[0][0], r[0][1], r[0][2], o[0], r[1][0], r[1][1], r[1][2], o[1], r[2][0], r[2][1],
+        r[2][2], o[2], 0.0, 0.0, 0.0, 1.0,
+    ]
 }
 
 /// Row `grasp_id` of the synthetic data set for `spec`.
@@ -143,7 +180,10 @@ pub fn box_graph(spec: &BoxSpec, grasp_id: u32) -> GraphRow {
         }
     }
     // analytic targets: stress decays with the distance to the contacts, displacement squeezes y
-    let contacts: Vec<[f64; 3]> = contact_edges.iter().map(|e| position[e[1] as usize]).collect();
+    let contacts: Vec<[f64; 3]> = contact_edges
+        .iter()
+        .map(|e| position[e[1] as usize])
+        .collect();
     let half_y = spec.size[1] / 2.0;
     let (mut stress, mut displacement, mut force, mut substep) = (vec![], vec![], vec![], vec![]);
     for s in 1..=spec.substeps {
@@ -151,10 +191,18 @@ pub fn box_graph(spec: &BoxSpec, grasp_id: u32) -> GraphRow {
         let mut st = Vec::with_capacity(no);
         let mut di = Vec::with_capacity(no);
         for p in &position[..no] {
-            let d = contacts.iter().map(|c| dist2(p, c)).fold(f64::INFINITY, f64::min).sqrt();
+            let d = contacts
+                .iter()
+                .map(|c| dist2(p, c))
+                .fold(f64::INFINITY, f64::min)
+                .sqrt();
             st.push((f * 2000.0 * (-d / 0.01).exp()) as f32);
             let dy = -p[1] / half_y * f / spec.modulus * 50.0;
-            di.push([(0.2 * dy * p[0] / spec.size[0]) as f32, dy as f32, (0.1 * dy) as f32]);
+            di.push([
+                (0.2 * dy * p[0] / spec.size[0]) as f32,
+                dy as f32,
+                (0.1 * dy) as f32,
+            ]);
         }
         stress.push(st);
         displacement.push(di);
@@ -197,8 +245,13 @@ mod tests {
             let g = box_graph(&spec, k);
             assert_eq!(g.n_object as usize, spec.n_vertices());
             assert!(!g.contact_edges.is_empty(), "grasp {k} touches the box");
-            assert!(g.contact_edges.iter().all(|e| (e[0] as usize) < spec.n_vertices() && e[1] as usize >= spec.n_vertices()));
-            let b = defgrasp_core::schema::graphs::to_batch(&[g.clone()]);
+            assert!(
+                g.contact_edges
+                    .iter()
+                    .all(|e| (e[0] as usize) < spec.n_vertices()
+                        && e[1] as usize >= spec.n_vertices())
+            );
+            let b = defgrasp_core::schema::graphs::to_batch(std::slice::from_ref(&g));
             assert_eq!(defgrasp_core::schema::graphs::from_batch(&b).unwrap()[0], g);
         }
         assert!((BoxSpec::with_vertices(1000).n_vertices() as f64 - 1000.0).abs() < 150.0);

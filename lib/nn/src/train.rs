@@ -13,9 +13,9 @@ use std::time::Instant;
 use arrow_array::RecordBatch;
 use arrow_schema::DataType;
 use defgrasp_core::rng;
-use rand::seq::SliceRandom;
 use defgrasp_core::schema::graphs::GraphRow;
 use defgrasp_core::schema::{ColumnSpec, TableSpec, access, build};
+use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 use tch::nn::OptimizerConfig;
 use tch::{Device, Kind, Tensor, nn};
@@ -45,7 +45,15 @@ pub struct TrainOptions {
 
 impl Default for TrainOptions {
     fn default() -> Self {
-        TrainOptions { epochs: 25, lr_start: 5e-5, lr_end: 1e-6, batch_size: 1, max_samples: None, max_val_samples: 1000, seed: 0 }
+        TrainOptions {
+            epochs: 25,
+            lr_start: 5e-5,
+            lr_end: 1e-6,
+            batch_size: 1,
+            max_samples: None,
+            max_val_samples: 1000,
+            seed: 0,
+        }
     }
 }
 
@@ -66,13 +74,22 @@ pub struct Dataset {
 
 impl Dataset {
     pub fn new(rows: &[GraphRow], device: Device) -> Result<Self, NnError> {
-        let mut d = Dataset { graphs: vec![], positions: vec![], forces: vec![], targets: vec![] };
+        let mut d = Dataset {
+            graphs: vec![],
+            positions: vec![],
+            forces: vec![],
+            targets: vec![],
+        };
         for r in rows {
             d.graphs.push(GraphInput::from_row(r, device)?);
             d.positions.push(GraphInput::positions(r, device));
             d.forces.push(r.force.iter().map(|&f| f as f32).collect());
             let t: Vec<Tensor> = (0..r.force.len()).map(|s| targets(r, s)).collect();
-            let t = if t.is_empty() { Tensor::zeros([0, r.n_object as i64, 4], (Kind::Float, Device::Cpu)) } else { Tensor::stack(&t, 0) };
+            let t = if t.is_empty() {
+                Tensor::zeros([0, r.n_object as i64, 4], (Kind::Float, Device::Cpu))
+            } else {
+                Tensor::stack(&t, 0)
+            };
             d.targets.push(t.to_device(device));
         }
         Ok(d)
@@ -82,10 +99,22 @@ impl Dataset {
     pub fn batch(&self, samples: &[Sample]) -> (GraphInput, Tensor, Tensor, Tensor) {
         let parts: Vec<&GraphInput> = samples.iter().map(|&(r, _)| &self.graphs[r]).collect();
         let g = GraphInput::union(&parts);
-        let pos = Tensor::cat(&samples.iter().map(|&(r, _)| &self.positions[r]).collect::<Vec<_>>(), 0);
+        let pos = Tensor::cat(
+            &samples
+                .iter()
+                .map(|&(r, _)| &self.positions[r])
+                .collect::<Vec<_>>(),
+            0,
+        );
         let f: Vec<f32> = samples.iter().map(|&(r, s)| self.forces[r][s]).collect();
         let force = Tensor::from_slice(&f).to_device(g.device());
-        let t = Tensor::cat(&samples.iter().map(|&(r, s)| self.targets[r].get(s as i64)).collect::<Vec<_>>(), 0);
+        let t = Tensor::cat(
+            &samples
+                .iter()
+                .map(|&(r, s)| self.targets[r].get(s as i64))
+                .collect::<Vec<_>>(),
+            0,
+        );
         (g, pos, force, t)
     }
 }
@@ -115,7 +144,11 @@ pub fn subset(samples: &[Sample], n: usize, seed: u64, key: &str) -> Vec<Sample>
 /// object nodes only, as the loss sees them).
 pub fn fit_normalizers(model: &mut GraspNet, data: &Dataset, samples: &[Sample]) {
     let c = &model.config;
-    let mut acc = Accumulators::new(c.node_features(), c.mesh_edge_features(), c.contact_edge_features());
+    let mut acc = Accumulators::new(
+        c.node_features(),
+        c.mesh_edge_features(),
+        c.contact_edge_features(),
+    );
     tch::no_grad(|| {
         for &(r, s) in samples {
             let g = &data.graphs[r];
@@ -126,7 +159,13 @@ pub fn fit_normalizers(model: &mut GraspNet, data: &Dataset, samples: &[Sample])
             acc.contact_edge.add(&f.contact_edge, 1.0);
             let t = data.targets[r].get(s as i64);
             let t = if model.config.log_stress {
-                Tensor::cat(&[(t.narrow(1, 0, 1).clamp_min(0.0) + 1.0).log10(), t.narrow(1, 1, 3)], 1)
+                Tensor::cat(
+                    &[
+                        (t.narrow(1, 0, 1).clamp_min(0.0) + 1.0).log10(),
+                        t.narrow(1, 1, 3),
+                    ],
+                    1,
+                )
             } else {
                 t
             };
@@ -150,14 +189,26 @@ pub struct TrainState {
 impl TrainState {
     pub fn load(dir: &Path) -> Result<Self, NnError> {
         let p = dir.join(STATE_FILE);
-        let text = std::fs::read_to_string(&p).map_err(|e| NnError::File { path: p.display().to_string(), cause: format!("{e} (nothing to resume)") })?;
-        serde_json::from_str(&text).map_err(|e| NnError::File { path: p.display().to_string(), cause: e.to_string() })
+        let text = std::fs::read_to_string(&p).map_err(|e| NnError::File {
+            path: p.display().to_string(),
+            cause: format!("{e} (nothing to resume)"),
+        })?;
+        serde_json::from_str(&text).map_err(|e| NnError::File {
+            path: p.display().to_string(),
+            cause: e.to_string(),
+        })
     }
     pub fn save(&self, dir: &Path) -> Result<(), NnError> {
         let p = dir.join(STATE_FILE);
         write_atomic(&p, |t| {
-            std::fs::write(t, serde_json::to_string_pretty(self).expect("state serialises"))
-                .map_err(|e| NnError::File { path: t.display().to_string(), cause: e.to_string() })
+            std::fs::write(
+                t,
+                serde_json::to_string_pretty(self).expect("state serialises"),
+            )
+            .map_err(|e| NnError::File {
+                path: t.display().to_string(),
+                cause: e.to_string(),
+            })
         })
     }
 }
@@ -183,19 +234,55 @@ pub struct EpochRecord {
 
 /// The `history` table: one row per epoch.
 pub fn history_spec() -> TableSpec {
-    let c = |name, data_type, unit, doc| ColumnSpec { name, data_type, nullable: false, unit, doc };
+    let c = |name, data_type, unit, doc| ColumnSpec {
+        name,
+        data_type,
+        nullable: false,
+        unit,
+        doc,
+    };
     TableSpec {
         name: "history",
         doc: "Training history of a model directory: one row per epoch. Written by `train`.",
         columns: vec![
             c("epoch", DataType::UInt32, "-", "epoch number, from 1"),
-            c("steps", DataType::UInt32, "-", "optimiser steps done at the end of the epoch"),
-            c("lr", DataType::Float64, "-", "learning rate of the epoch's last step"),
-            c("train_loss", DataType::Float64, "-", "mean training loss (normalised MSE, with input noise)"),
-            c("val_loss", DataType::Float64, "-", "mean loss on the held-out split (NaN without one)"),
-            c("train_samples", DataType::UInt32, "-", "training samples (row, substep) per epoch"),
+            c(
+                "steps",
+                DataType::UInt32,
+                "-",
+                "optimiser steps done at the end of the epoch",
+            ),
+            c(
+                "lr",
+                DataType::Float64,
+                "-",
+                "learning rate of the epoch's last step",
+            ),
+            c(
+                "train_loss",
+                DataType::Float64,
+                "-",
+                "mean training loss (normalised MSE, with input noise)",
+            ),
+            c(
+                "val_loss",
+                DataType::Float64,
+                "-",
+                "mean loss on the held-out split (NaN without one)",
+            ),
+            c(
+                "train_samples",
+                DataType::UInt32,
+                "-",
+                "training samples (row, substep) per epoch",
+            ),
             c("val_samples", DataType::UInt32, "-", "validation samples"),
-            c("seconds", DataType::Float64, "s", "wall time of the epoch, validation included"),
+            c(
+                "seconds",
+                DataType::Float64,
+                "s",
+                "wall time of the epoch, validation included",
+            ),
         ],
     }
 }
@@ -223,9 +310,17 @@ pub fn history_to_batch(h: &[EpochRecord]) -> RecordBatch {
 }
 
 pub fn history_from_batch(b: &RecordBatch) -> Result<Vec<EpochRecord>, access::AccessError> {
-    let (epoch, steps, lr) = (access::u32s(b, "epoch")?, access::u32s(b, "steps")?, access::f64s(b, "lr")?);
+    let (epoch, steps, lr) = (
+        access::u32s(b, "epoch")?,
+        access::u32s(b, "steps")?,
+        access::f64s(b, "lr")?,
+    );
     let (tl, vl) = (access::f64s(b, "train_loss")?, access::f64s(b, "val_loss")?);
-    let (ts, vs, sec) = (access::u32s(b, "train_samples")?, access::u32s(b, "val_samples")?, access::f64s(b, "seconds")?);
+    let (ts, vs, sec) = (
+        access::u32s(b, "train_samples")?,
+        access::u32s(b, "val_samples")?,
+        access::f64s(b, "seconds")?,
+    );
     Ok((0..epoch.len())
         .map(|i| EpochRecord {
             epoch: epoch[i],
@@ -247,8 +342,12 @@ pub fn load_history(dir: &Path) -> Result<Vec<EpochRecord>, NnError> {
         return Ok(vec![]);
     }
     let loc = defgrasp_core::Location::Path(p.clone());
-    defgrasp_core::io::read_rows(&loc, &history_spec(), history_from_batch)
-        .map_err(|e| NnError::File { path: p.display().to_string(), cause: e.to_string() })
+    defgrasp_core::io::read_rows(&loc, &history_spec(), history_from_batch).map_err(|e| {
+        NnError::File {
+            path: p.display().to_string(),
+            cause: e.to_string(),
+        }
+    })
 }
 
 /// The learning rate at `step` of `total` steps: exponential from `start` to `end`.
@@ -265,7 +364,11 @@ pub enum Event<'a> {
     /// An epoch starts: its number (1-based) and how many optimiser steps it has.
     EpochStart { epoch: usize, steps: usize },
     /// An optimiser step finished: samples in it, its loss, the running mean over the epoch.
-    Step { samples: usize, loss: f64, mean_loss: f64 },
+    Step {
+        samples: usize,
+        loss: f64,
+        mean_loss: f64,
+    },
     /// An epoch finished and was checkpointed.
     EpochEnd(&'a EpochRecord),
 }
@@ -311,7 +414,10 @@ pub fn train(
         let t0 = Instant::now();
         let mut order = train_samples.to_vec();
         order.shuffle(&mut rng::stream(opts.seed, &format!("epoch-{epoch}")));
-        on_event(Event::EpochStart { epoch, steps: steps_per_epoch as usize });
+        on_event(Event::EpochStart {
+            epoch,
+            steps: steps_per_epoch as usize,
+        });
         let (mut sum, mut nodes) = (0.0, 0.0);
         let mut lr = opts.lr_start;
         for chunk in order.chunks(b) {
@@ -325,7 +431,11 @@ pub fn train(
             sum += l * n;
             nodes += n;
             state.steps_done += 1;
-            on_event(Event::Step { samples: chunk.len(), loss: l, mean_loss: sum / nodes });
+            on_event(Event::Step {
+                samples: chunk.len(),
+                loss: l,
+                mean_loss: sum / nodes,
+            });
         }
         let val_loss = evaluate_loss(model, data, val_samples, 4 * b);
         state.epochs_done = epoch;
@@ -348,11 +458,20 @@ pub fn train(
 }
 
 /// Writes the model, `state.json`, `history.parquet` and `loss.png` into `dir`.
-pub fn checkpoint(model: &GraspNet, dir: &Path, state: &TrainState, history: &[EpochRecord]) -> Result<(), NnError> {
+pub fn checkpoint(
+    model: &GraspNet,
+    dir: &Path,
+    state: &TrainState,
+    history: &[EpochRecord],
+) -> Result<(), NnError> {
     model.save(dir)?;
     let loc = defgrasp_core::Location::Path(dir.join(HISTORY_FILE));
-    defgrasp_core::io::write_table(&loc, &history_to_batch(history))
-        .map_err(|e| NnError::File { path: loc.display(), cause: e.to_string() })?;
+    defgrasp_core::io::write_table(&loc, &history_to_batch(history)).map_err(|e| {
+        NnError::File {
+            path: loc.display(),
+            cause: e.to_string(),
+        }
+    })?;
     let png = dir.join(PLOT_FILE);
     write_atomic(&png, |p| plot_history(history, p))?;
     state.save(dir)
@@ -361,15 +480,30 @@ pub fn checkpoint(model: &GraspNet, dir: &Path, state: &TrainState, history: &[E
 /// Draws the training and validation loss per epoch (log scale) as a PNG.
 pub fn plot_history(history: &[EpochRecord], path: &Path) -> Result<(), NnError> {
     use plotters::prelude::*;
-    let err = |e: &dyn std::fmt::Display| NnError::File { path: path.display().to_string(), cause: format!("plotting: {e}") };
+    let err = |e: &dyn std::fmt::Display| NnError::File {
+        path: path.display().to_string(),
+        cause: format!("plotting: {e}"),
+    };
     let series = |f: fn(&EpochRecord) -> f64| -> Vec<(f64, f64)> {
-        history.iter().map(|r| (r.epoch as f64, f(r))).filter(|(_, v)| v.is_finite() && *v > 0.0).collect()
+        history
+            .iter()
+            .map(|r| (r.epoch as f64, f(r)))
+            .filter(|(_, v)| v.is_finite() && *v > 0.0)
+            .collect()
     };
     let train = series(|r| r.train_loss);
     let val = series(|r| r.val_loss);
     let all: Vec<f64> = train.iter().chain(&val).map(|p| p.1).collect();
-    let (lo, hi) = all.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
-    let (lo, hi) = if lo.is_finite() { (lo / 1.5, hi * 1.5) } else { (1e-3, 1.0) };
+    let (lo, hi) = all
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
+            (a.min(v), b.max(v))
+        });
+    let (lo, hi) = if lo.is_finite() {
+        (lo / 1.5, hi * 1.5)
+    } else {
+        (1e-3, 1.0)
+    };
     let x_max = history.last().map_or(1.0, |r| r.epoch as f64).max(1.0);
     // ".png" is what the bitmap backend keys the encoder on; the temporary name keeps it
     let root = BitMapBackend::new(path, (800, 500)).into_drawing_area();
@@ -381,22 +515,87 @@ pub fn plot_history(history: &[EpochRecord], path: &Path) -> Result<(), NnError>
         .y_label_area_size(70)
         .build_cartesian_2d(0.0..x_max + 0.5, (lo..hi).log_scale())
         .map_err(|e| err(&e))?;
-    chart.configure_mesh().x_desc("epoch").y_desc("loss (normalised MSE)").y_label_formatter(&|v| format!("{v:.1e}")).draw().map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc("epoch")
+        .y_desc("loss (normalised MSE)")
+        .y_label_formatter(&|v| format!("{v:.1e}"))
+        .draw()
+        .map_err(|e| err(&e))?;
     chart
         .draw_series(LineSeries::new(train.clone(), BLUE.stroke_width(2)))
         .map_err(|e| err(&e))?
         .label("train")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
-    chart.draw_series(train.iter().map(|&p| Circle::new(p, 3, BLUE.filled()))).map_err(|e| err(&e))?;
+    chart
+        .draw_series(train.iter().map(|&p| Circle::new(p, 3, BLUE.filled())))
+        .map_err(|e| err(&e))?;
     if !val.is_empty() {
         chart
             .draw_series(LineSeries::new(val.clone(), RED.stroke_width(2)))
             .map_err(|e| err(&e))?
             .label("validation")
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
-        chart.draw_series(val.iter().map(|&p| Circle::new(p, 3, RED.filled()))).map_err(|e| err(&e))?;
+        chart
+            .draw_series(val.iter().map(|&p| Circle::new(p, 3, RED.filled())))
+            .map_err(|e| err(&e))?;
     }
-    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(|e| err(&e))?;
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(|e| err(&e))?;
     root.present().map_err(|e| err(&e))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn learning_rate_decays_exponentially_from_start_to_end() {
+        assert_eq!(learning_rate(5e-5, 1e-6, 0, 100), 5e-5);
+        assert!((learning_rate(5e-5, 1e-6, 99, 100) - 1e-6).abs() < 1e-18);
+        let mid = learning_rate(5e-5, 1e-6, 50, 101);
+        assert!(
+            (mid - (5e-5f64 * 1e-6).sqrt()).abs() < 1e-15,
+            "geometric mean halfway"
+        );
+    }
+
+    #[test]
+    fn history_round_trips_and_plots() {
+        let h: Vec<EpochRecord> = (1..=3)
+            .map(|e| EpochRecord {
+                epoch: e,
+                steps: 10 * e,
+                lr: 1e-4,
+                train_loss: 1.0 / e as f64,
+                val_loss: if e == 2 { f64::NAN } else { 2.0 / e as f64 },
+                train_samples: 10,
+                val_samples: 5,
+                seconds: 0.5,
+            })
+            .collect();
+        let back = history_from_batch(&history_to_batch(&h)).unwrap();
+        assert_eq!(back.len(), 3);
+        assert_eq!(back[2].steps, 30);
+        assert!(back[1].val_loss.is_nan());
+        let dir = tempfile::tempdir().unwrap();
+        let png = dir.path().join("loss.png");
+        plot_history(&h, &png).unwrap();
+        assert!(std::fs::metadata(&png).unwrap().len() > 1000);
+    }
+
+    #[test]
+    fn subsets_are_seeded_and_bounded() {
+        let s: Vec<Sample> = (0..50).map(|i| (i, 0)).collect();
+        assert_eq!(subset(&s, 100, 0, "k"), s);
+        let a = subset(&s, 10, 3, "k");
+        assert_eq!(a.len(), 10);
+        assert_eq!(a, subset(&s, 10, 3, "k"));
+        assert_ne!(a, subset(&s, 10, 4, "k"));
+    }
 }

@@ -49,7 +49,13 @@ pub struct Panel {
 
 impl Panel {
     pub fn new(title: &str, vertices: &[[f64; 3]], faces: &[[u32; 3]], values: Vec<f64>) -> Self {
-        Panel { title: title.into(), vertices: vertices.to_vec(), faces: faces.to_vec(), values, range: None }
+        Panel {
+            title: title.into(),
+            vertices: vertices.to_vec(),
+            faces: faces.to_vec(),
+            values,
+            range: None,
+        }
     }
 
     pub fn with_range(mut self, lo: f64, hi: f64) -> Self {
@@ -64,7 +70,11 @@ impl Panel {
             let hi = finite.fold(f64::NEG_INFINITY, f64::max);
             if lo.is_finite() { (lo, hi) } else { (0.0, 1.0) }
         });
-        if hi > lo { (lo, hi) } else { (lo, lo + 1e-12_f64.max(lo.abs() * 1e-9)) }
+        if hi > lo {
+            (lo, hi)
+        } else {
+            (lo, lo + 1e-12_f64.max(lo.abs() * 1e-9))
+        }
     }
 }
 
@@ -81,7 +91,11 @@ pub struct View {
 
 impl Default for View {
     fn default() -> Self {
-        View { eye: [1.0, -1.3, 0.9], up: [0.0, 0.0, 1.0], size: (360, 360) }
+        View {
+            eye: [1.0, -1.3, 0.9],
+            up: [0.0, 0.0, 1.0],
+            size: (360, 360),
+        }
     }
 }
 
@@ -91,7 +105,11 @@ impl View {
         let w = Vector3::from(self.eye).normalize();
         let mut up = Vector3::from(self.up);
         if up.cross(&w).norm() < 1e-9 {
-            up = if w.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+            up = if w.x.abs() < 0.9 {
+                Vector3::x()
+            } else {
+                Vector3::y()
+            };
         }
         let u = up.cross(&w).normalize();
         let v = w.cross(&u);
@@ -110,10 +128,22 @@ pub struct Image {
 
 /// Rasterises one panel's surface into an image of `view.size`, framing every panel with the same
 /// `extent` (half-size in metres of the square the camera sees) so panels compare.
-pub fn rasterise(panel: &Panel, view: &View, center: Vector3<f64>, extent: f64) -> Result<Image, RenderError> {
-    let bad = |what: String| RenderError::Input { title: panel.title.clone(), what };
+pub fn rasterise(
+    panel: &Panel,
+    view: &View,
+    center: Vector3<f64>,
+    extent: f64,
+) -> Result<Image, RenderError> {
+    let bad = |what: String| RenderError::Input {
+        title: panel.title.clone(),
+        what,
+    };
     if panel.values.len() != panel.vertices.len() {
-        return Err(bad(format!("{} values for {} vertices", panel.values.len(), panel.vertices.len())));
+        return Err(bad(format!(
+            "{} values for {} vertices",
+            panel.values.len(),
+            panel.vertices.len()
+        )));
     }
     let n = panel.vertices.len() as u32;
     if let Some(f) = panel.faces.iter().find(|f| f.iter().any(|&i| i >= n)) {
@@ -128,7 +158,11 @@ pub fn rasterise(panel: &Panel, view: &View, center: Vector3<f64>, extent: f64) 
         .iter()
         .map(|p| {
             let q = basis * (Vector3::from(*p) - center);
-            Vector3::new(w as f64 / 2.0 + q.x * scale, h as f64 / 2.0 - q.y * scale, q.z)
+            Vector3::new(
+                w as f64 / 2.0 + q.x * scale,
+                h as f64 / 2.0 - q.y * scale,
+                q.z,
+            )
         })
         .collect();
     let (lo, hi) = panel.value_range();
@@ -171,19 +205,35 @@ pub fn rasterise(panel: &Panel, view: &View, center: Vector3<f64>, extent: f64) 
                 }
                 depth[k] = z;
                 let v = w0 * vals[0] + w1 * vals[1] + w2 * vals[2];
-                let t = if v.is_finite() { ((v - lo) / (hi - lo)).clamp(0.0, 1.0) } else { 0.0 };
+                let t = if v.is_finite() {
+                    ((v - lo) / (hi - lo)).clamp(0.0, 1.0)
+                } else {
+                    0.0
+                };
                 let RGBColor(r, g, bl) = ViridisRGB.get_color(t as f32);
                 let s = |ch: u8| (ch as f64 * shade).round().clamp(0.0, 255.0) as u8;
                 pixels[k] = Some([s(r), s(g), s(bl)]);
             }
         }
     }
-    Ok(Image { width: w, height: h, pixels })
+    Ok(Image {
+        width: w,
+        height: h,
+        pixels,
+    })
 }
 
 /// Renders panels side by side, each with its title and colour bar, into one PNG.
-pub fn render_panels(path: &Path, title: &str, panels: &[Panel], view: &View) -> Result<(), RenderError> {
-    let werr = |e: String| RenderError::Write { path: path.display().to_string(), cause: e };
+pub fn render_panels(
+    path: &Path,
+    title: &str,
+    panels: &[Panel],
+    view: &View,
+) -> Result<(), RenderError> {
+    let werr = |e: String| RenderError::Write {
+        path: path.display().to_string(),
+        cause: e,
+    };
     // common framing: bounding box of every panel's vertices
     let mut lo = Vector3::repeat(f64::INFINITY);
     let mut hi = Vector3::repeat(f64::NEG_INFINITY);
@@ -199,7 +249,10 @@ pub fn render_panels(path: &Path, title: &str, panels: &[Panel], view: &View) ->
     }
     let center = (lo + hi) / 2.0;
     let extent = ((hi - lo).norm() / 2.0).max(1e-6);
-    let images: Vec<Image> = panels.iter().map(|p| rasterise(p, view, center, extent)).collect::<Result<_, _>>()?;
+    let images: Vec<Image> = panels
+        .iter()
+        .map(|p| rasterise(p, view, center, extent))
+        .collect::<Result<_, _>>()?;
 
     let (pw, ph) = view.size;
     let bar_w = 70u32;
@@ -208,16 +261,26 @@ pub fn render_panels(path: &Path, title: &str, panels: &[Panel], view: &View) ->
     let total_h = header + 22 + ph + footer;
     let root = BitMapBackend::new(path, (total_w, total_h)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| werr(e.to_string()))?;
-    root.draw(&Text::new(title.to_string(), (10, 8), ("sans-serif", 20).into_font())).map_err(|e| werr(e.to_string()))?;
+    root.draw(&Text::new(
+        title.to_string(),
+        (10, 8),
+        ("sans-serif", 20).into_font(),
+    ))
+    .map_err(|e| werr(e.to_string()))?;
     for (i, (panel, img)) in panels.iter().zip(&images).enumerate() {
         let x0 = i as i32 * (pw + bar_w) as i32;
         let y0 = (header + 22) as i32;
-        root.draw(&Text::new(panel.title.clone(), (x0 + 10, header as i32), ("sans-serif", 16).into_font()))
-            .map_err(|e| werr(e.to_string()))?;
+        root.draw(&Text::new(
+            panel.title.clone(),
+            (x0 + 10, header as i32),
+            ("sans-serif", 16).into_font(),
+        ))
+        .map_err(|e| werr(e.to_string()))?;
         for y in 0..img.height {
             for x in 0..img.width {
                 if let Some([r, g, b]) = img.pixels[(y * img.width + x) as usize] {
-                    root.draw_pixel((x0 + x as i32, y0 + y as i32), &RGBColor(r, g, b)).map_err(|e| werr(e.to_string()))?;
+                    root.draw_pixel((x0 + x as i32, y0 + y as i32), &RGBColor(r, g, b))
+                        .map_err(|e| werr(e.to_string()))?;
                 }
             }
         }
@@ -228,12 +291,17 @@ pub fn render_panels(path: &Path, title: &str, panels: &[Panel], view: &View) ->
         for y in by0..=by1 {
             let t = 1.0 - (y - by0) as f64 / (by1 - by0) as f64;
             let c = ViridisRGB.get_color(t as f32);
-            root.draw(&Rectangle::new([(bx, y), (bx + 14, y + 1)], c.filled())).map_err(|e| werr(e.to_string()))?;
+            root.draw(&Rectangle::new([(bx, y), (bx + 14, y + 1)], c.filled()))
+                .map_err(|e| werr(e.to_string()))?;
         }
         for (t, y) in [(1.0, by0), (0.5, (by0 + by1) / 2), (0.0, by1)] {
             let v = vlo + t * (vhi - vlo);
-            root.draw(&Text::new(format_value(v), (bx + 18, y - 6), ("sans-serif", 12).into_font()))
-                .map_err(|e| werr(e.to_string()))?;
+            root.draw(&Text::new(
+                format_value(v),
+                (bx + 18, y - 6),
+                ("sans-serif", 12).into_font(),
+            ))
+            .map_err(|e| werr(e.to_string()))?;
         }
     }
     root.present().map_err(|e| werr(e.to_string()))?;
@@ -242,7 +310,11 @@ pub fn render_panels(path: &Path, title: &str, panels: &[Panel], view: &View) ->
 
 fn format_value(v: f64) -> String {
     let a = v.abs();
-    if a != 0.0 && !(1e-2..1e4).contains(&a) { format!("{v:.2e}") } else { format!("{v:.3}") }
+    if a != 0.0 && !(1e-2..1e4).contains(&a) {
+        format!("{v:.2e}")
+    } else {
+        format!("{v:.3}")
+    }
 }
 
 #[cfg(test)]
@@ -251,10 +323,27 @@ mod tests {
 
     /// A unit cube's surface, outward.
     fn cube() -> (Vec<[f64; 3]>, Vec<[u32; 3]>) {
-        let v: Vec<[f64; 3]> =
-            (0..8).map(|i| [(i & 1) as f64 - 0.5, ((i >> 1) & 1) as f64 - 0.5, ((i >> 2) & 1) as f64 - 0.5]).collect();
-        let quads = [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]];
-        let f = quads.iter().flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]]).collect();
+        let v: Vec<[f64; 3]> = (0..8)
+            .map(|i| {
+                [
+                    (i & 1) as f64 - 0.5,
+                    ((i >> 1) & 1) as f64 - 0.5,
+                    ((i >> 2) & 1) as f64 - 0.5,
+                ]
+            })
+            .collect();
+        let quads = [
+            [0, 2, 3, 1],
+            [4, 5, 7, 6],
+            [0, 1, 5, 4],
+            [2, 6, 7, 3],
+            [0, 4, 6, 2],
+            [1, 3, 7, 5],
+        ];
+        let f = quads
+            .iter()
+            .flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]])
+            .collect();
         (v, f)
     }
 
@@ -263,20 +352,34 @@ mod tests {
         let (v, f) = cube();
         let values: Vec<f64> = v.iter().map(|p| p[2] + 0.5).collect(); // 0 at the bottom, 1 at the top
         let panel = Panel::new("z", &v, &f, values).with_range(0.0, 1.0);
-        let view = View { size: (100, 100), ..View::default() };
+        let view = View {
+            size: (100, 100),
+            ..View::default()
+        };
         let img = rasterise(&panel, &view, Vector3::zeros(), 0.9).unwrap();
         let at = |x: u32, y: u32| img.pixels[(y * img.width + x) as usize];
         assert!(at(50, 50).is_some(), "the centre is covered");
-        assert!(at(0, 0).is_none() && at(99, 99).is_none(), "corners are background");
+        assert!(
+            at(0, 0).is_none() && at(99, 99).is_none(),
+            "corners are background"
+        );
         let covered = img.pixels.iter().filter(|p| p.is_some()).count();
         assert!(covered > 2000 && covered < 9000, "{covered}");
         // top of the picture shows the top face (high values: viridis yellow has more red+green than
         // the dark purple of the bottom)
         let col = |y: u32| (0..100).find_map(|x| at(x, y)).unwrap();
-        let top = (20..80).find_map(|y| (0..100).find_map(|x| at(x, y)).map(|_| y)).unwrap();
-        let bottom = (20..90).rev().find(|&y| (0..100).any(|x| at(x, y).is_some())).unwrap();
+        let top = (20..80)
+            .find_map(|y| (0..100).find_map(|x| at(x, y)).map(|_| y))
+            .unwrap();
+        let bottom = (20..90)
+            .rev()
+            .find(|&y| (0..100).any(|x| at(x, y).is_some()))
+            .unwrap();
         let (t, b) = (col(top + 2), col(bottom - 2));
-        assert!(t[0] as u32 + t[1] as u32 > b[0] as u32 + b[1] as u32, "{t:?} vs {b:?}");
+        assert!(
+            t[0] as u32 + t[1] as u32 > b[0] as u32 + b[1] as u32,
+            "{t:?} vs {b:?}"
+        );
     }
 
     #[test]
@@ -295,7 +398,13 @@ mod tests {
     #[test]
     fn mismatched_values_are_an_error() {
         let (v, f) = cube();
-        let e = rasterise(&Panel::new("x", &v, &f, vec![0.0; 3]), &View::default(), Vector3::zeros(), 1.0).unwrap_err();
+        let e = rasterise(
+            &Panel::new("x", &v, &f, vec![0.0; 3]),
+            &View::default(),
+            Vector3::zeros(),
+            1.0,
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("3 values for 8 vertices"), "{e}");
     }
 }

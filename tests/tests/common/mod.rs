@@ -8,13 +8,20 @@ use std::process::{Command, Output, Stdio};
 /// `target/<profile>/` of the running test executable (`target/<profile>/deps/<test>`).
 pub fn bin_dir() -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
-    exe.parent().and_then(Path::parent).expect("target/<profile>").to_path_buf()
+    exe.parent()
+        .and_then(Path::parent)
+        .expect("target/<profile>")
+        .to_path_buf()
 }
 
 /// Path of a stage binary; panics with a hint when it has not been built.
 pub fn bin(stage: &str) -> PathBuf {
     let p = bin_dir().join(stage);
-    assert!(p.exists(), "{} is not built: run `cargo build --release --bins` (make test does)", p.display());
+    assert!(
+        p.exists(),
+        "{} is not built: run `cargo build --release --bins` (make test does)",
+        p.display()
+    );
     p
 }
 
@@ -45,30 +52,49 @@ impl Run {
             self.argv,
             self.output.status,
             self.output.stdout.len(),
-            if self.output.stdout.len() > 4000 { "<binary or long>".into() } else { self.stdout() },
+            if self.output.stdout.len() > 4000 {
+                "<binary or long>".into()
+            } else {
+                self.stdout()
+            },
             self.stderr()
         )
     }
     /// Asserts exit status 0.
     pub fn ok(self) -> Self {
-        assert!(self.output.status.success(), "command failed:{}", self.dump());
+        assert!(
+            self.output.status.success(),
+            "command failed:{}",
+            self.dump()
+        );
         self
     }
     /// Asserts a specific exit status.
     pub fn status(self, code: i32) -> Self {
-        assert_eq!(self.code(), Some(code), "unexpected exit status:{}", self.dump());
+        assert_eq!(
+            self.code(),
+            Some(code),
+            "unexpected exit status:{}",
+            self.dump()
+        );
         self
     }
     /// Asserts that stderr contains `needle`.
     pub fn stderr_has(self, needle: &str) -> Self {
-        assert!(self.stderr().contains(needle), "stderr lacks {needle:?}:{}", self.dump());
+        assert!(
+            self.stderr().contains(needle),
+            "stderr lacks {needle:?}:{}",
+            self.dump()
+        );
         self
     }
 }
 
 impl Workdir {
     pub fn new() -> Self {
-        Workdir { dir: tempfile::tempdir().expect("temp dir") }
+        Workdir {
+            dir: tempfile::tempdir().expect("temp dir"),
+        }
     }
     pub fn path(&self, name: &str) -> PathBuf {
         self.dir.path().join(name)
@@ -87,11 +113,15 @@ impl Workdir {
             }
         }
         cmd.stdin(match stdin {
-            Some(p) => Stdio::from(std::fs::File::open(self.dir.path().join(p)).expect("stdin file")),
+            Some(p) => {
+                Stdio::from(std::fs::File::open(self.dir.path().join(p)).expect("stdin file"))
+            }
             None => Stdio::null(),
         });
         let argv = format!("{stage} {}", args.join(" "));
-        let output = cmd.output().unwrap_or_else(|e| panic!("running {argv}: {e}"));
+        let output = cmd
+            .output()
+            .unwrap_or_else(|e| panic!("running {argv}: {e}"));
         Run { argv, output }
     }
     /// Runs `a | b` (both with their args), returning b's result.
@@ -103,8 +133,10 @@ impl Workdir {
     }
     /// The names of the files in the work dir (sorted).
     pub fn files(&self) -> Vec<String> {
-        let mut v: Vec<String> =
-            std::fs::read_dir(self.dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        let mut v: Vec<String> = std::fs::read_dir(self.dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
         v.sort();
         v
     }

@@ -4,8 +4,8 @@
 use std::sync::Arc;
 
 use arrow_array::builder::{
-    BooleanBuilder, FixedSizeListBuilder, Float32Builder, Float64Builder, ListBuilder, PrimitiveBuilder, UInt8Builder,
-    UInt16Builder, UInt32Builder,
+    BooleanBuilder, FixedSizeListBuilder, Float32Builder, Float64Builder, ListBuilder,
+    PrimitiveBuilder, UInt8Builder, UInt16Builder, UInt32Builder,
 };
 use arrow_array::types::ArrowPrimitiveType;
 use arrow_array::{ArrayRef, Float64Array, StringArray, UInt16Array, UInt32Array};
@@ -23,8 +23,15 @@ pub fn u16s(v: &[u16]) -> ArrayRef {
     Arc::new(UInt16Array::from(v.to_vec()))
 }
 
-fn fixed_builder<T: ArrowPrimitiveType>(n: usize, cap: usize) -> FixedSizeListBuilder<PrimitiveBuilder<T>> {
-    FixedSizeListBuilder::with_capacity(PrimitiveBuilder::<T>::with_capacity(cap * n), n as i32, cap)
+fn fixed_builder<T: ArrowPrimitiveType>(
+    n: usize,
+    cap: usize,
+) -> FixedSizeListBuilder<PrimitiveBuilder<T>> {
+    FixedSizeListBuilder::with_capacity(
+        PrimitiveBuilder::<T>::with_capacity(cap * n),
+        n as i32,
+        cap,
+    )
 }
 
 /// One `[f64; N]` per row → `FixedSizeList<Float64, N>`.
@@ -103,7 +110,9 @@ pub fn list_list_f32(v: &[Vec<Vec<f32>>]) -> ArrayRef {
 
 /// Per row, per substep, per vertex `[f32; N]` → `List<List<FixedSizeList<Float32, N>>>`.
 pub fn list_list_fixed_f32<const N: usize>(v: &[Vec<Vec<[f32; N]>>]) -> ArrayRef {
-    let mut b = ListBuilder::new(ListBuilder::new(fixed_builder::<arrow_array::types::Float32Type>(N, 0)));
+    let mut b = ListBuilder::new(ListBuilder::new(fixed_builder::<
+        arrow_array::types::Float32Type,
+    >(N, 0)));
     for row in v {
         for inner in row {
             for item in inner {

@@ -22,25 +22,110 @@ pub fn spec() -> TableSpec {
         doc: "One row per (object, grasp, Young's modulus): the first-contact multigraph (object tet-mesh vertices first, then gripper pad vertices), the commanded force per substep and the simulated targets (substep × object vertex), with the generalisation split columns. Written by `graphify`.",
         columns: vec![
             col("object_id", Utf8, "-", "key into `objects`"),
-            col("category", Utf8, "-", "the object's category (used by the object split)"),
+            col(
+                "category",
+                Utf8,
+                "-",
+                "the object's category (used by the object split)",
+            ),
             col("grasp_id", UInt32, "-", "key into `grasps`"),
-            col("youngs_modulus", Float64, "Pa", "Young's modulus E of this row's simulations"),
+            col(
+                "youngs_modulus",
+                Float64,
+                "Pa",
+                "Young's modulus E of this row's simulations",
+            ),
             col("poisson_ratio", Float64, "-", "Poisson ratio ν"),
-            col("pose", fixed_of(Float64, 16), "m", "the grasp pose (hand frame in object frame, row-major 4×4)"),
-            col("finger_q", fixed_of(Float64, 2), "m", "first-contact finger closures used to place the pads"),
-            col("n_object", UInt32, "-", "number of object nodes (they come first)"),
-            col("node_type", list_of(UInt8), "-", "per node: 0 gripper, 1 object surface, 2 object interior"),
-            col("position", list_of(fixed_of(Float64, 3)), "m", "per node: first-contact position in the object frame (n_nodes, 3)"),
-            col("direction", list_of(fixed_of(Float32, 3)), "-", "per node: unit closing direction towards the object on gripper nodes, 0 on object nodes"),
-            col("mesh_edges", list_of(fixed_of(UInt32, 2)), "-", "unique undirected mesh edges (i < j) of the object tets and the pad triangles"),
-            col("contact_edges", list_of(fixed_of(UInt32, 2)), "-", "undirected contact edges (object surface node, gripper node) closer than the contact radius"),
-            col("substep", list_of(UInt16), "-", "substep numbers present (n_substeps)"),
-            col("force", list_of(Float64), "N", "commanded total grasp force F_g per substep (n_substeps)"),
-            col("stress", list_of(list_of(Float32)), "Pa", "target von Mises stress, (n_substeps, n_object)"),
-            col("displacement", list_of(list_of(fixed_of(Float32, 3))), "m", "target displacement, (n_substeps, n_object, 3)"),
-            col("split_grasp", Utf8, "-", "`train`/`test`: 80/20 over the grasps of each object"),
-            col("split_modulus", Utf8, "-", "`train`/`test`: 7/3 over the unique Young's moduli"),
-            col("split_object", Utf8, "-", "`train`/`test`: one object in six held out within each category"),
+            col(
+                "pose",
+                fixed_of(Float64, 16),
+                "m",
+                "the grasp pose (hand frame in object frame, row-major 4×4)",
+            ),
+            col(
+                "finger_q",
+                fixed_of(Float64, 2),
+                "m",
+                "first-contact finger closures used to place the pads",
+            ),
+            col(
+                "n_object",
+                UInt32,
+                "-",
+                "number of object nodes (they come first)",
+            ),
+            col(
+                "node_type",
+                list_of(UInt8),
+                "-",
+                "per node: 0 gripper, 1 object surface, 2 object interior",
+            ),
+            col(
+                "position",
+                list_of(fixed_of(Float64, 3)),
+                "m",
+                "per node: first-contact position in the object frame (n_nodes, 3)",
+            ),
+            col(
+                "direction",
+                list_of(fixed_of(Float32, 3)),
+                "-",
+                "per node: unit closing direction towards the object on gripper nodes, 0 on object nodes",
+            ),
+            col(
+                "mesh_edges",
+                list_of(fixed_of(UInt32, 2)),
+                "-",
+                "unique undirected mesh edges (i < j) of the object tets and the pad triangles",
+            ),
+            col(
+                "contact_edges",
+                list_of(fixed_of(UInt32, 2)),
+                "-",
+                "undirected contact edges (object surface node, gripper node) closer than the contact radius",
+            ),
+            col(
+                "substep",
+                list_of(UInt16),
+                "-",
+                "substep numbers present (n_substeps)",
+            ),
+            col(
+                "force",
+                list_of(Float64),
+                "N",
+                "commanded total grasp force F_g per substep (n_substeps)",
+            ),
+            col(
+                "stress",
+                list_of(list_of(Float32)),
+                "Pa",
+                "target von Mises stress, (n_substeps, n_object)",
+            ),
+            col(
+                "displacement",
+                list_of(list_of(fixed_of(Float32, 3))),
+                "m",
+                "target displacement, (n_substeps, n_object, 3)",
+            ),
+            col(
+                "split_grasp",
+                Utf8,
+                "-",
+                "`train`/`test`: 80/20 over the grasps of each object",
+            ),
+            col(
+                "split_modulus",
+                Utf8,
+                "-",
+                "`train`/`test`: 7/3 over the unique Young's moduli",
+            ),
+            col(
+                "split_object",
+                Utf8,
+                "-",
+                "`train`/`test`: one object in six held out within each category",
+            ),
         ],
     }
 }
@@ -145,18 +230,44 @@ pub fn from_batch(b: &RecordBatch) -> Result<Vec<GraphRow>, AccessError> {
             what: format!("object '{}' grasp {}: {what}", object_id[i], grasp_id[i]),
         };
         if position[i].len() != n || direction[i].len() != n {
-            return Err(bad("position", format!("{} positions / {} directions for {n} nodes", position[i].len(), direction[i].len())));
+            return Err(bad(
+                "position",
+                format!(
+                    "{} positions / {} directions for {n} nodes",
+                    position[i].len(),
+                    direction[i].len()
+                ),
+            ));
         }
-        if let Some(e) = mesh_edges[i].iter().chain(&contact_edges[i]).find(|e| e[0] as usize >= n || e[1] as usize >= n) {
-            return Err(bad("mesh_edges", format!("edge {e:?} indexes past the {n} nodes")));
+        if let Some(e) = mesh_edges[i]
+            .iter()
+            .chain(&contact_edges[i])
+            .find(|e| e[0] as usize >= n || e[1] as usize >= n)
+        {
+            return Err(bad(
+                "mesh_edges",
+                format!("edge {e:?} indexes past the {n} nodes"),
+            ));
         }
         let m = force[i].len();
         if substep[i].len() != m || stress[i].len() != m || displacement[i].len() != m {
-            return Err(bad("stress", format!("{m} forces but {} substeps, {} stress and {} displacement frames", substep[i].len(), stress[i].len(), displacement[i].len())));
+            return Err(bad(
+                "stress",
+                format!(
+                    "{m} forces but {} substeps, {} stress and {} displacement frames",
+                    substep[i].len(),
+                    stress[i].len(),
+                    displacement[i].len()
+                ),
+            ));
         }
         let no = n_object[i] as usize;
-        if stress[i].iter().any(|s| s.len() != no) || displacement[i].iter().any(|d| d.len() != no) {
-            return Err(bad("stress", format!("a target frame does not have {no} object vertices")));
+        if stress[i].iter().any(|s| s.len() != no) || displacement[i].iter().any(|d| d.len() != no)
+        {
+            return Err(bad(
+                "stress",
+                format!("a target frame does not have {no} object vertices"),
+            ));
         }
         rows.push(GraphRow {
             object_id: object_id[i].clone(),

@@ -13,10 +13,30 @@ pub fn spec() -> TableSpec {
         columns: vec![
             col("object_id", Utf8, "-", "key into `objects`"),
             col("grasp_id", UInt32, "-", "grasp number within the object"),
-            col("pose", fixed_of(Float64, 16), "m", "hand frame in the object frame, row-major 4×4 (rotation orthonormal, translation in m)"),
-            col("width", Float64, "m", "finger separation at initial contact"),
-            col("finger_q", fixed_of(Float64, 2), "m", "how far each finger closes from fully open to touch the object, plus 0.5 mm squeeze (the paper's p_g)"),
-            col("contacts", fixed_of(Float64, 6), "m", "the two antipodal surface points (x1, y1, z1, x2, y2, z2) in the object frame"),
+            col(
+                "pose",
+                fixed_of(Float64, 16),
+                "m",
+                "hand frame in the object frame, row-major 4×4 (rotation orthonormal, translation in m)",
+            ),
+            col(
+                "width",
+                Float64,
+                "m",
+                "finger separation at initial contact",
+            ),
+            col(
+                "finger_q",
+                fixed_of(Float64, 2),
+                "m",
+                "how far each finger closes from fully open to touch the object, plus 0.5 mm squeeze (the paper's p_g)",
+            ),
+            col(
+                "contacts",
+                fixed_of(Float64, 6),
+                "m",
+                "the two antipodal surface points (x1, y1, z1, x2, y2, z2) in the object frame",
+            ),
             col("status", Utf8, "-", "`ok`, or why the grasp is unusable"),
         ],
     }
@@ -37,7 +57,12 @@ pub fn to_batch(rows: &[GraspRow]) -> RecordBatch {
     RecordBatch::try_new(
         spec().schema(),
         vec![
-            build::strings(&rows.iter().map(|r| r.object_id.as_str()).collect::<Vec<_>>()),
+            build::strings(
+                &rows
+                    .iter()
+                    .map(|r| r.object_id.as_str())
+                    .collect::<Vec<_>>(),
+            ),
             build::u32s(&rows.iter().map(|r| r.grasp_id).collect::<Vec<_>>()),
             build::fixed_f64(&rows.iter().map(|r| r.pose).collect::<Vec<_>>()),
             build::f64s(&rows.iter().map(|r| r.width).collect::<Vec<_>>()),

@@ -11,11 +11,31 @@ pub fn spec() -> TableSpec {
         name: "metrics",
         doc: "One row per (split, group, metric): long format, ready for a pivot in Polars or DuckDB. Written by `evaluate`.",
         columns: vec![
-            col("split", Utf8, "-", "generalisation level / split column the predictions were scored on (e.g. `split_grasp`)"),
+            col(
+                "split",
+                Utf8,
+                "-",
+                "generalisation level / split column the predictions were scored on (e.g. `split_grasp`)",
+            ),
             col("group", Utf8, "-", "object id, or `all`"),
-            col("metric", Utf8, "-", "metric name (`kendall_tau_stress`, `mae_deformation_mm`, `chamfer_mm`, …)"),
-            col("value", Float64, "metric's own", "the score (NaN where undefined, e.g. τ of a constant ranking)"),
-            col("n", UInt32, "-", "how many samples or groups the value is computed over"),
+            col(
+                "metric",
+                Utf8,
+                "-",
+                "metric name (`kendall_tau_stress`, `mae_deformation_mm`, `chamfer_mm`, …)",
+            ),
+            col(
+                "value",
+                Float64,
+                "metric's own",
+                "the score (NaN where undefined, e.g. τ of a constant ranking)",
+            ),
+            col(
+                "n",
+                UInt32,
+                "-",
+                "how many samples or groups the value is computed over",
+            ),
         ],
     }
 }
@@ -50,6 +70,12 @@ pub fn from_batch(b: &RecordBatch) -> Result<Vec<MetricRow>, AccessError> {
     let value = access::f64s(b, "value")?;
     let n = access::u32s(b, "n")?;
     Ok((0..split.len())
-        .map(|i| MetricRow { split: split[i].clone(), group: group[i].clone(), metric: metric[i].clone(), value: value[i], n: n[i] })
+        .map(|i| MetricRow {
+            split: split[i].clone(),
+            group: group[i].clone(),
+            metric: metric[i].clone(),
+            value: value[i],
+            n: n[i],
+        })
         .collect())
 }

@@ -46,9 +46,17 @@ pub struct TableSpec {
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum SchemaError {
     #[error("missing column '{column}' (a '{table}' table needs: {expected})")]
-    Missing { table: &'static str, column: &'static str, expected: String },
+    Missing {
+        table: &'static str,
+        column: &'static str,
+        expected: String,
+    },
     #[error("column '{column}' is {found}, expected {expected}")]
-    WrongType { column: &'static str, found: String, expected: String },
+    WrongType {
+        column: &'static str,
+        found: String,
+        expected: String,
+    },
 }
 
 impl TableSpec {
@@ -75,7 +83,12 @@ impl TableSpec {
                     return Err(SchemaError::Missing {
                         table: self.name,
                         column: col.name,
-                        expected: self.columns.iter().map(|c| c.name).collect::<Vec<_>>().join(", "),
+                        expected: self
+                            .columns
+                            .iter()
+                            .map(|c| c.name)
+                            .collect::<Vec<_>>()
+                            .join(", "),
                     });
                 }
                 Ok(field) => {
@@ -98,8 +111,12 @@ impl TableSpec {
 pub fn same_shape(a: &DataType, b: &DataType) -> bool {
     use DataType::*;
     match (a, b) {
-        (List(x) | LargeList(x), List(y) | LargeList(y)) => same_shape(x.data_type(), y.data_type()),
-        (FixedSizeList(x, n), FixedSizeList(y, m)) => n == m && same_shape(x.data_type(), y.data_type()),
+        (List(x) | LargeList(x), List(y) | LargeList(y)) => {
+            same_shape(x.data_type(), y.data_type())
+        }
+        (FixedSizeList(x, n), FixedSizeList(y, m)) => {
+            n == m && same_shape(x.data_type(), y.data_type())
+        }
         (Utf8 | LargeUtf8 | Utf8View, Utf8 | LargeUtf8 | Utf8View) => true,
         _ => a == b,
     }
@@ -131,20 +148,48 @@ pub fn fixed_of(dt: DataType, n: i32) -> DataType {
 }
 
 /// Shorthand used by the table modules.
-pub(crate) fn col(name: &'static str, data_type: DataType, unit: &'static str, doc: &'static str) -> ColumnSpec {
-    ColumnSpec { name, data_type, nullable: false, unit, doc }
+pub(crate) fn col(
+    name: &'static str,
+    data_type: DataType,
+    unit: &'static str,
+    doc: &'static str,
+) -> ColumnSpec {
+    ColumnSpec {
+        name,
+        data_type,
+        nullable: false,
+        unit,
+        doc,
+    }
 }
 
 /// Every table of the pipeline, in pipeline order (used to generate `schemas/`).
 pub fn all_tables() -> Vec<TableSpec> {
-    vec![objects::spec(), grasps::spec(), sims::spec(), graphs::spec(), preds::spec(), metrics::spec(), refined::spec()]
+    vec![
+        objects::spec(),
+        grasps::spec(),
+        sims::spec(),
+        graphs::spec(),
+        preds::spec(),
+        metrics::spec(),
+        refined::spec(),
+    ]
 }
 
 /// Markdown documentation of one table, as written to `schemas/<table>.md`.
 pub fn to_markdown(spec: &TableSpec) -> String {
-    let mut s = format!("# `{}`\n\n{}\n\n| column | Arrow type | unit | meaning |\n|---|---|---|---|\n", spec.name, spec.doc);
+    let mut s = format!(
+        "# `{}`\n\n{}\n\n| column | Arrow type | unit | meaning |\n|---|---|---|---|\n",
+        spec.name, spec.doc
+    );
     for c in &spec.columns {
-        s.push_str(&format!("| `{}` | `{}` | {} | {} |\n", c.name, TypeName(&c.data_type), c.unit, c.doc));
+        s.push_str(&format!(
+            "| `{}` | `{}` | {} | {} |\n",
+            c.name,
+            TypeName(&c.data_type),
+            c.unit,
+            c.doc
+        ));
     }
     s.push_str("\nGenerated from `lib/core/src/schema/` by `make schemas`; do not edit by hand.\n");
     s
@@ -172,20 +217,36 @@ mod tests {
     #[test]
     fn wrong_type_names_column_and_both_types() {
         let spec = objects::spec();
-        let mut fields: Vec<Field> = spec.schema().fields().iter().map(|f| f.as_ref().clone()).collect();
+        let mut fields: Vec<Field> = spec
+            .schema()
+            .fields()
+            .iter()
+            .map(|f| f.as_ref().clone())
+            .collect();
         let i = fields.iter().position(|f| f.name() == "tets").unwrap();
         fields[i] = Field::new("tets", list_of(DataType::Int64), false);
         let err = spec.check(&Schema::new(fields)).unwrap_err();
-        assert_eq!(err.to_string(), "column 'tets' is List<Int64>, expected List<FixedSizeList<UInt32, 4>>");
+        assert_eq!(
+            err.to_string(),
+            "column 'tets' is List<Int64>, expected List<FixedSizeList<UInt32, 4>>"
+        );
     }
 
     #[test]
     fn missing_column_is_named() {
         let spec = grasps::spec();
-        let fields: Vec<Field> =
-            spec.schema().fields().iter().filter(|f| f.name() != "pose").map(|f| f.as_ref().clone()).collect();
+        let fields: Vec<Field> = spec
+            .schema()
+            .fields()
+            .iter()
+            .filter(|f| f.name() != "pose")
+            .map(|f| f.as_ref().clone())
+            .collect();
         let err = spec.check(&Schema::new(fields)).unwrap_err();
-        assert!(err.to_string().starts_with("missing column 'pose'"), "{err}");
+        assert!(
+            err.to_string().starts_with("missing column 'pose'"),
+            "{err}"
+        );
     }
 
     #[test]
@@ -195,8 +256,14 @@ mod tests {
             DataType::FixedSizeList(Arc::new(Field::new("element", DataType::UInt32, false)), 4),
             false,
         )));
-        assert!(same_shape(&polars_style, &list_of(fixed_of(DataType::UInt32, 4))));
-        assert!(!same_shape(&list_of(fixed_of(DataType::UInt32, 3)), &list_of(fixed_of(DataType::UInt32, 4))));
+        assert!(same_shape(
+            &polars_style,
+            &list_of(fixed_of(DataType::UInt32, 4))
+        ));
+        assert!(!same_shape(
+            &list_of(fixed_of(DataType::UInt32, 3)),
+            &list_of(fixed_of(DataType::UInt32, 4))
+        ));
     }
 
     #[test]
@@ -205,8 +272,17 @@ mod tests {
             let mut names: Vec<_> = t.columns.iter().map(|c| c.name).collect();
             names.sort();
             names.dedup();
-            assert_eq!(names.len(), t.columns.len(), "duplicate column in {}", t.name);
-            assert!(t.columns.iter().all(|c| !c.doc.is_empty()), "undocumented column in {}", t.name);
+            assert_eq!(
+                names.len(),
+                t.columns.len(),
+                "duplicate column in {}",
+                t.name
+            );
+            assert!(
+                t.columns.iter().all(|c| !c.doc.is_empty()),
+                "undocumented column in {}",
+                t.name
+            );
         }
     }
 }

@@ -15,9 +15,24 @@ pub fn spec() -> TableSpec {
             col("grasp_id", UInt32, "-", "key into `sims`"),
             col("youngs_modulus", Float64, "Pa", "key into `sims`"),
             col("substep", UInt16, "-", "key into `sims`"),
-            col("split", Utf8, "-", "`train` or `test` under the split column the predictions were made for"),
-            col("stress", list_of(Float32), "Pa", "predicted von Mises stress per object vertex (≥ 0)"),
-            col("displacement", list_of(fixed_of(Float32, 3)), "m", "predicted displacement per object vertex (n_vertices, 3)"),
+            col(
+                "split",
+                Utf8,
+                "-",
+                "`train` or `test` under the split column the predictions were made for",
+            ),
+            col(
+                "stress",
+                list_of(Float32),
+                "Pa",
+                "predicted von Mises stress per object vertex (≥ 0)",
+            ),
+            col(
+                "displacement",
+                list_of(fixed_of(Float32, 3)),
+                "m",
+                "predicted displacement per object vertex (n_vertices, 3)",
+            ),
         ],
     }
 }
@@ -37,13 +52,23 @@ pub fn to_batch(rows: &[PredRow]) -> RecordBatch {
     RecordBatch::try_new(
         spec().schema(),
         vec![
-            build::strings(&rows.iter().map(|r| r.object_id.as_str()).collect::<Vec<_>>()),
+            build::strings(
+                &rows
+                    .iter()
+                    .map(|r| r.object_id.as_str())
+                    .collect::<Vec<_>>(),
+            ),
             build::u32s(&rows.iter().map(|r| r.grasp_id).collect::<Vec<_>>()),
             build::f64s(&rows.iter().map(|r| r.youngs_modulus).collect::<Vec<_>>()),
             build::u16s(&rows.iter().map(|r| r.substep).collect::<Vec<_>>()),
             build::strings(&rows.iter().map(|r| r.split.as_str()).collect::<Vec<_>>()),
             build::list_f32(&rows.iter().map(|r| r.stress.clone()).collect::<Vec<_>>()),
-            build::list_fixed_f32(&rows.iter().map(|r| r.displacement.clone()).collect::<Vec<_>>()),
+            build::list_fixed_f32(
+                &rows
+                    .iter()
+                    .map(|r| r.displacement.clone())
+                    .collect::<Vec<_>>(),
+            ),
         ],
     )
     .expect("preds columns match the preds schema")

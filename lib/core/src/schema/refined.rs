@@ -58,7 +58,8 @@ pub struct RefinedRow {
 pub fn to_batch(rows: &[RefinedRow]) -> RecordBatch {
     let g: Vec<GraspRow> = rows.iter().map(|r| r.grasp.clone()).collect();
     let mut cols = grasps::to_batch(&g).columns().to_vec();
-    let s = |f: &dyn Fn(&RefinedRow) -> &str| build::strings(&rows.iter().map(f).collect::<Vec<_>>());
+    let s =
+        |f: &dyn Fn(&RefinedRow) -> &str| build::strings(&rows.iter().map(f).collect::<Vec<_>>());
     let f = |f: &dyn Fn(&RefinedRow) -> f64| build::f64s(&rows.iter().map(f).collect::<Vec<_>>());
     cols.extend([
         build::u32s(&rows.iter().map(|r| r.source_grasp_id).collect::<Vec<_>>()),
@@ -91,8 +92,7 @@ pub fn from_batch(b: &RecordBatch) -> Result<Vec<RefinedRow>, AccessError> {
     let hist = access::list_f64(b, "q_history")?;
     let acc = access::list_bool(b, "accepted")?;
     let status = access::strings(b, "refine_status")?;
-    Ok(g
-        .into_iter()
+    Ok(g.into_iter()
         .enumerate()
         .map(|(i, grasp)| RefinedRow {
             grasp,

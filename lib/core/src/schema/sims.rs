@@ -16,14 +16,49 @@ pub fn spec() -> TableSpec {
             col("youngs_modulus", Float64, "Pa", "Young's modulus E"),
             col("poisson_ratio", Float64, "-", "Poisson ratio ν"),
             col("substep", UInt16, "-", "load step, 1..=substeps"),
-            col("force", Float64, "N", "commanded total grasp force F_g = F_left + F_right at this substep"),
-            col("stress", list_of(Float32), "Pa", "von Mises stress per object vertex (n_vertices)"),
-            col("displacement", list_of(fixed_of(Float32, 3)), "m", "displacement of each object vertex from its pre-contact position (n_vertices, 3)"),
-            col("finger_disp", fixed_of(Float64, 2), "m", "each finger's travel since initial contact"),
-            col("finger_force", fixed_of(Float64, 2), "N", "each pad's normal contact force at equilibrium"),
+            col(
+                "force",
+                Float64,
+                "N",
+                "commanded total grasp force F_g = F_left + F_right at this substep",
+            ),
+            col(
+                "stress",
+                list_of(Float32),
+                "Pa",
+                "von Mises stress per object vertex (n_vertices)",
+            ),
+            col(
+                "displacement",
+                list_of(fixed_of(Float32, 3)),
+                "m",
+                "displacement of each object vertex from its pre-contact position (n_vertices, 3)",
+            ),
+            col(
+                "finger_disp",
+                fixed_of(Float64, 2),
+                "m",
+                "each finger's travel since initial contact",
+            ),
+            col(
+                "finger_force",
+                fixed_of(Float64, 2),
+                "N",
+                "each pad's normal contact force at equilibrium",
+            ),
             col("strain_energy", Float64, "J", "elastic strain energy"),
-            col("newton_iters", UInt32, "-", "Newton iterations spent on this substep"),
-            col("status", Utf8, "-", "`ok`, or why the grasp is unstable (`lost_contact`, `force_not_reached`, `slip`, `inverted`, `solver_failure`, …)"),
+            col(
+                "newton_iters",
+                UInt32,
+                "-",
+                "Newton iterations spent on this substep",
+            ),
+            col(
+                "status",
+                Utf8,
+                "-",
+                "`ok`, or why the grasp is unstable (`lost_contact`, `force_not_reached`, `slip`, `inverted`, `solver_failure`, …)",
+            ),
         ],
     }
 }
@@ -49,14 +84,24 @@ pub fn to_batch(rows: &[SimRow]) -> RecordBatch {
     RecordBatch::try_new(
         spec().schema(),
         vec![
-            build::strings(&rows.iter().map(|r| r.object_id.as_str()).collect::<Vec<_>>()),
+            build::strings(
+                &rows
+                    .iter()
+                    .map(|r| r.object_id.as_str())
+                    .collect::<Vec<_>>(),
+            ),
             build::u32s(&rows.iter().map(|r| r.grasp_id).collect::<Vec<_>>()),
             build::f64s(&rows.iter().map(|r| r.youngs_modulus).collect::<Vec<_>>()),
             build::f64s(&rows.iter().map(|r| r.poisson_ratio).collect::<Vec<_>>()),
             build::u16s(&rows.iter().map(|r| r.substep).collect::<Vec<_>>()),
             build::f64s(&rows.iter().map(|r| r.force).collect::<Vec<_>>()),
             build::list_f32(&rows.iter().map(|r| r.stress.clone()).collect::<Vec<_>>()),
-            build::list_fixed_f32(&rows.iter().map(|r| r.displacement.clone()).collect::<Vec<_>>()),
+            build::list_fixed_f32(
+                &rows
+                    .iter()
+                    .map(|r| r.displacement.clone())
+                    .collect::<Vec<_>>(),
+            ),
             build::fixed_f64(&rows.iter().map(|r| r.finger_disp).collect::<Vec<_>>()),
             build::fixed_f64(&rows.iter().map(|r| r.finger_force).collect::<Vec<_>>()),
             build::f64s(&rows.iter().map(|r| r.strain_energy).collect::<Vec<_>>()),
@@ -82,12 +127,21 @@ pub fn from_batch(b: &RecordBatch) -> Result<Vec<SimRow>, AccessError> {
     let it = access::u32s(b, "newton_iters")?;
     let st = access::strings(b, "status")?;
     let mut rows = Vec::with_capacity(ids.len());
-    for (i, (object_id, (stress, displacement))) in ids.into_iter().zip(stress.into_iter().zip(disp)).enumerate() {
+    for (i, (object_id, (stress, displacement))) in ids
+        .into_iter()
+        .zip(stress.into_iter().zip(disp))
+        .enumerate()
+    {
         if stress.len() != displacement.len() {
             return Err(AccessError {
                 column: "displacement".into(),
                 row: Some(i),
-                what: format!("object '{object_id}' grasp {}: {} displacements for {} stresses", gid[i], displacement.len(), stress.len()),
+                what: format!(
+                    "object '{object_id}' grasp {}: {} displacements for {} stresses",
+                    gid[i],
+                    displacement.len(),
+                    stress.len()
+                ),
             });
         }
         rows.push(SimRow {

@@ -1,0 +1,501 @@
+//! Tests of the task model: shapes, permutation equivariance, the golden PyTorch fixtures,
+//! overfitting, save/load, and derivatives with respect to gripper positions.
+
+use std::path::{Path, PathBuf};
+
+use defgrasp_core::schema::graphs::{GraphRow, NODE_GRIPPER, NODE_INTERIOR, NODE_SURFACE};
+use tch::nn::OptimizerConfig;
+use tch::{Device, Kind, Tensor, nn};
+
+use super::*;
+use crate::config::{ModelConfig, Preset};
+use crate::synthetic::{BoxSpec, box_graph};
+use crate::train::{Dataset, fit_normalizers};
+
+fn small_config() -> ModelConfig {
+    ModelConfig {
+        latent: 16,
+        blocks: 3,
+        noise_std: 0.0,
+        zero_init_residual: false,
+        ..ModelConfig::preset(Preset::Small)
+    }
+}
+
+/// 3 object nodes (two surface, one interior) and 2 gripper nodes.
+fn five_node_row() -> GraphRow {
+    GraphRow {
+        object_id: "five".into(),
+        category: "test".into(),
+        grasp_id: 0,
+        youngs_modulus: 1e5,
+        poisson_ratio: 0.3,
+        pose: [0.0; 16],
+        finger_q: [0.0; 2],
+        n_object: 3,
+        node_type: vec![
+            NODE_SURFACE,
+            NODE_SURFACE,
+            NODE_INTERIOR,
+            NODE_GRIPPER,
+            NODE_GRIPPER,
+        ],
+        position: vec![
+            [0.0, 0.01, 0.0],
+            [0.0, -0.01, 0.0],
+            [0.005, 0.0, 0.001],
+            [0.0, 0.013, 0.0],
+            [0.0, -0.013, 0.0],
+        ],
+        direction: vec![
+            [0.0; 3],
+            [0.0; 3],
+            [0.0; 3],
+            [0.0, -1.0, 0.0],
+            [0.0, 1.0, 0.0],
+        ],
+        mesh_edges: vec![[0, 1], [0, 2], [1, 2]],
+        contact_edges: vec![[0, 3], [1, 4]],
+        substep: vec![1, 2],
+        force: vec![5.0, 10.0],
+        stress: vec![vec![100.0, 200.0, 50.0], vec![200.0, 400.0, 100.0]],
+        displacement: vec![
+            vec![[0.0, -1e-4, 0.0], [0.0, 1e-4, 0.0], [0.0; 3]],
+            vec![[0.0, -2e-4, 0.0], [0.0, 2e-4, 0.0], [0.0; 3]],
+        ],
+        split_grasp: "train".into(),
+        split_modulus: "train".into(),
+        split_object: "train".into(),
+    }
+}
+
+fn max_abs(t: &Tensor) -> f64 {
+    if t.numel() == 0 {
+        0.0
+    } else {
+        t.abs().max().double_value(&[])
+    }
+}
+
+fn model_with_stats(cfg: ModelConfig, rows: &[GraphRow]) -> GraspNet {
+    tch::manual_seed(7);
+    let mut m = GraspNet::new(cfg, Device::Cpu).unwrap();
+    let data = Dataset::new(rows, Device::Cpu).unwrap();
+    let samples: Vec<_> = (0..rows.len())
+        .flat_map(|r| (0..rows[r].force.len()).map(move |s| (r, s)))
+        .collect();
+    fit_normalizers(&mut m, &data, &samples);
+    m
+}
+
+#[test]
+fn shapes_on_a_five_node_graph() {
+    let row = five_node_row();
+    for cfg in [
+        small_config(),
+        ModelConfig {
+            heads: crate::config::Heads::StressOnly,
+            ..small_config()
+        },
+    ] {
+        let m = model_with_stats(cfg.clone(), std::slice::from_ref(&row));
+        let g = GraphInput::from_row(&row, Device::Cpu).unwrap();
+        let pos = GraphInput::positions(&row, Device::Cpu);
+        let force = Tensor::from_slice(&[5.0f32]);
+        let f = m.features(&g, &pos, &force);
+        assert_eq!(f.node.size(), [5, 9]);
+        assert_eq!(f.mesh_edge.size(), [6, 5]);
+        assert_eq!(f.contact_edge.size(), [4, 5]);
+        // F_g / |E^C| on every contact edge, E on object edges only
+        assert!((f.contact_edge.get(0).double_value(&[4]) - 2.5).abs() < 1e-6);
+        assert!((f.mesh_edge.get(0).double_value(&[4]) - 1e5).abs() < 1e-3);
+        assert_eq!(
+            m.forward_normalized(&g, &pos, &force).size(),
+            [3, cfg.outputs()]
+        );
+        let p = m.predict(&g, &pos, &force);
+        assert_eq!(p.stress.size(), [3]);
+        assert_eq!(p.displacement.size(), [3, 3]);
+        if cfg.heads.has_stress() {
+            assert!(
+                p.stress.min().double_value(&[]) >= 0.0,
+                "stress is clamped at 0"
+            );
+        } else {
+            assert!(p.stress.isnan().all().int64_value(&[]) == 1);
+        }
+        // a union of two copies gives each copy's outputs
+        let u = GraphInput::union(&[&g, &g]);
+        let pu = m.predict(
+            &u,
+            &Tensor::cat(&[&pos, &pos], 0),
+            &Tensor::from_slice(&[5.0f32, 10.0]),
+        );
+        let p10 = m.predict(&g, &pos, &Tensor::from_slice(&[10.0f32]));
+        assert_eq!(pu.stress.size(), [6]);
+        if cfg.heads.has_stress() {
+            assert!(
+                max_abs(&(pu.stress.narrow(0, 0, 3) - &p.stress))
+                    <= 1e-4 * (1.0 + max_abs(&p.stress))
+            );
+            assert!(
+                max_abs(&(pu.stress.narrow(0, 3, 3) - &p10.stress))
+                    <= 1e-4 * (1.0 + max_abs(&p10.stress))
+            );
+        }
+    }
+}
+
+/// Applies a node permutation that keeps object nodes first: `perm[new] = old`.
+fn permute(row: &GraphRow, perm: &[usize]) -> GraphRow {
+    let mut inv = vec![0u32; perm.len()];
+    for (new, &old) in perm.iter().enumerate() {
+        inv[old] = new as u32;
+    }
+    let re = |e: &Vec<[u32; 2]>| {
+        e.iter()
+            .map(|p| [inv[p[0] as usize], inv[p[1] as usize]])
+            .collect::<Vec<_>>()
+    };
+    let no = row.n_object as usize;
+    GraphRow {
+        node_type: perm.iter().map(|&i| row.node_type[i]).collect(),
+        position: perm.iter().map(|&i| row.position[i]).collect(),
+        direction: perm.iter().map(|&i| row.direction[i]).collect(),
+        mesh_edges: re(&row.mesh_edges).into_iter().rev().collect(),
+        contact_edges: re(&row.contact_edges),
+        stress: row
+            .stress
+            .iter()
+            .map(|s| perm[..no].iter().map(|&i| s[i]).collect())
+            .collect(),
+        displacement: row
+            .displacement
+            .iter()
+            .map(|s| perm[..no].iter().map(|&i| s[i]).collect())
+            .collect(),
+        ..row.clone()
+    }
+}
+
+#[test]
+fn permuting_nodes_permutes_outputs() {
+    let spec = BoxSpec::default();
+    let row = box_graph(&spec, 1);
+    let m = model_with_stats(small_config(), std::slice::from_ref(&row));
+    let n = row.node_type.len();
+    let no = row.n_object as usize;
+    // reverse the object nodes, rotate the gripper nodes
+    let mut perm: Vec<usize> = (0..no).rev().collect();
+    perm.extend((no..n).map(|i| no + (i - no + 7) % (n - no)));
+    let prow = permute(&row, &perm);
+    let run = |r: &GraphRow| {
+        let g = GraphInput::from_row(r, Device::Cpu).unwrap();
+        m.predict(
+            &g,
+            &GraphInput::positions(r, Device::Cpu),
+            &Tensor::from_slice(&[12.0f32]),
+        )
+    };
+    let (a, b) = (run(&row), run(&prow));
+    let idx = Tensor::from_slice(&perm[..no].iter().map(|&i| i as i64).collect::<Vec<_>>());
+    let ds = max_abs(&(a.stress.index_select(0, &idx) - &b.stress));
+    let dd = max_abs(&(a.displacement.index_select(0, &idx) - &b.displacement));
+    assert!(
+        ds <= 1e-4 * (1.0 + max_abs(&a.stress)),
+        "stress differs by {ds}"
+    );
+    assert!(
+        dd <= 1e-4 * (1e-6 + max_abs(&a.displacement)),
+        "displacement differs by {dd}"
+    );
+}
+
+fn fixture_dir(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("reference/fixtures")
+        .join(name)
+}
+
+fn tensors(path: &Path) -> std::collections::HashMap<String, Tensor> {
+    Tensor::read_safetensors(path)
+        .unwrap()
+        .into_iter()
+        .collect()
+}
+
+/// The fixture graph as a `graphs` row (targets unused).
+fn fixture_row(t: &std::collections::HashMap<String, Tensor>) -> GraphRow {
+    let n = t["node_type"].size()[0] as usize;
+    let types: Vec<i64> = Vec::try_from(&t["node_type"]).unwrap();
+    let pos: Vec<f64> = Vec::try_from(t["position"].reshape([-1])).unwrap();
+    let dir: Vec<f32> = Vec::try_from(t["direction"].reshape([-1])).unwrap();
+    let pairs = |k: &str| -> Vec<[u32; 2]> {
+        let v: Vec<i64> = Vec::try_from(t[k].reshape([-1])).unwrap();
+        v.chunks(2).map(|c| [c[0] as u32, c[1] as u32]).collect()
+    };
+    let force: Vec<f64> = Vec::try_from(&t["force"]).unwrap();
+    let no = t["n_object"].int64_value(&[0]) as usize;
+    GraphRow {
+        object_id: "golden".into(),
+        category: "test".into(),
+        grasp_id: 0,
+        youngs_modulus: t["modulus"].double_value(&[0]),
+        poisson_ratio: 0.3,
+        pose: [0.0; 16],
+        finger_q: [0.0; 2],
+        n_object: no as u32,
+        node_type: types.iter().map(|&v| v as u8).collect(),
+        position: (0..n)
+            .map(|i| [pos[3 * i], pos[3 * i + 1], pos[3 * i + 2]])
+            .collect(),
+        direction: (0..n)
+            .map(|i| [dir[3 * i], dir[3 * i + 1], dir[3 * i + 2]])
+            .collect(),
+        mesh_edges: pairs("mesh_edges"),
+        contact_edges: pairs("contact_edges"),
+        substep: (1..=force.len() as u16).collect(),
+        stress: vec![vec![0.0; no]; force.len()],
+        displacement: vec![vec![[0.0; 3]; no]; force.len()],
+        force,
+        split_grasp: "train".into(),
+        split_modulus: "train".into(),
+        split_object: "train".into(),
+    }
+}
+
+fn assert_close(what: &str, a: &Tensor, b: &Tensor, rel: f64) {
+    assert_eq!(a.size(), b.size(), "{what}: shapes");
+    let a = a.to_kind(Kind::Double);
+    let b = b.to_kind(Kind::Double);
+    let nan_a = a.isnan();
+    assert!(
+        nan_a.eq_tensor(&b.isnan()).all().int64_value(&[]) == 1,
+        "{what}: NaN pattern"
+    );
+    let (a, b) = (a.nan_to_num(0.0, None, None), b.nan_to_num(0.0, None, None));
+    let d = max_abs(&(&a - &b));
+    let scale = max_abs(&b).max(1e-30);
+    assert!(
+        d <= rel * scale,
+        "{what}: max |Δ| {d:e} against scale {scale:e}"
+    );
+}
+
+#[test]
+fn golden_against_the_pytorch_reference() {
+    for name in [
+        "per_block_layernorm",
+        "shared_force_on_nodes",
+        "stress_only",
+    ] {
+        let dir = fixture_dir(name);
+        let m = GraspNet::load(&dir, Device::Cpu).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let g_t = tensors(&dir.join("graph.safetensors"));
+        let e = tensors(&dir.join("expected.safetensors"));
+        let row = fixture_row(&g_t);
+        let g = GraphInput::from_row(&row, Device::Cpu).unwrap();
+        let pos = GraphInput::positions(&row, Device::Cpu);
+        for (s, &force) in row.force.iter().enumerate() {
+            let f = Tensor::from_slice(&[force as f32]);
+            let feats = m.features(&g, &pos, &f);
+            assert_close(
+                &format!("{name} node features"),
+                &feats.node,
+                &e[&format!("node_features_{s}")],
+                1e-6,
+            );
+            assert_close(
+                &format!("{name} mesh features"),
+                &feats.mesh_edge,
+                &e[&format!("mesh_features_{s}")],
+                1e-6,
+            );
+            assert_close(
+                &format!("{name} contact features"),
+                &feats.contact_edge,
+                &e[&format!("contact_features_{s}")],
+                1e-6,
+            );
+            let out = tch::no_grad(|| m.forward_normalized(&g, &pos, &f));
+            assert_close(
+                &format!("{name} outputs"),
+                &out,
+                &e[&format!("out_{s}")],
+                1e-4,
+            );
+            let p = tch::no_grad(|| m.denormalize(&out));
+            assert_close(
+                &format!("{name} stress"),
+                &p.stress,
+                &e[&format!("stress_{s}")],
+                1e-4,
+            );
+            assert_close(
+                &format!("{name} displacement"),
+                &p.displacement,
+                &e[&format!("displacement_{s}")],
+                1e-4,
+            );
+            let loss = tch::no_grad(|| m.loss(&g, &pos, &f, &g_t["targets"]));
+            assert_close(
+                &format!("{name} loss"),
+                &loss.reshape([1]),
+                &e[&format!("loss_{s}")],
+                1e-4,
+            );
+        }
+    }
+}
+
+#[test]
+fn overfitting_one_graph_drops_the_loss_a_hundredfold() {
+    // every node within the 3 blocks' reach of the contacts, so the targets are learnable
+    let row = five_node_row();
+    let m = model_with_stats(
+        ModelConfig {
+            latent: 32,
+            ..small_config()
+        },
+        std::slice::from_ref(&row),
+    );
+    let data = Dataset::new(std::slice::from_ref(&row), Device::Cpu).unwrap();
+    let all: Vec<_> = (0..row.force.len()).map(|s| (0, s)).collect();
+    let (g, pos, force, t) = data.batch(&all);
+    let loss0 = tch::no_grad(|| m.loss(&g, &pos, &force, &t)).double_value(&[]);
+    // the loss of predicting the mean of every target (0 in normalised units)
+    let nt = m.normalized_targets(&t);
+    let mean_loss = loss_of(&nt.zeros_like(), &nt).double_value(&[]);
+    let mut opt = nn::Adam::default().build(&m.vs, 1e-3).unwrap();
+    let mut last = loss0;
+    for _ in 0..2000 {
+        let loss = m.loss(&g, &pos, &force, &t);
+        opt.backward_step(&loss);
+        last = loss.double_value(&[]);
+        if last < loss0.min(mean_loss) / 300.0 {
+            break;
+        }
+    }
+    let last = tch::no_grad(|| m.loss(&g, &pos, &force, &t))
+        .double_value(&[])
+        .max(last);
+    assert!(
+        last < loss0 / 100.0 && last < mean_loss / 100.0,
+        "loss {loss0:.3e} → {last:.3e} (mean predictor {mean_loss:.3e})"
+    );
+}
+
+#[test]
+fn save_then_load_gives_identical_outputs() {
+    let row = box_graph(&BoxSpec::default(), 3);
+    let mut cfg = small_config();
+    cfg.layer_norm = true;
+    cfg.log_stress = true;
+    let m = model_with_stats(cfg, std::slice::from_ref(&row));
+    let dir = tempfile::tempdir().unwrap();
+    m.save(dir.path()).unwrap();
+    let back = GraspNet::load(dir.path(), Device::Cpu).unwrap();
+    assert_eq!(back.config, m.config);
+    let g = GraphInput::from_row(&row, Device::Cpu).unwrap();
+    let pos = GraphInput::positions(&row, Device::Cpu);
+    let f = Tensor::from_slice(&[9.0f32]);
+    let (a, b) = tch::no_grad(|| {
+        (
+            m.forward_normalized(&g, &pos, &f),
+            back.forward_normalized(&g, &pos, &f),
+        )
+    });
+    assert!(a.equal(&b), "outputs after reload differ");
+    assert!(m.norms.output.std.equal(&back.norms.output.std));
+    // a directory without a config is a clear error
+    let empty = tempfile::tempdir().unwrap();
+    let err = GraspNet::load(empty.path(), Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("config.json"), "{err}");
+}
+
+#[test]
+fn gradients_wrt_gripper_positions_match_finite_differences() {
+    let row = box_graph(&BoxSpec::default(), 0);
+    let mut m = model_with_stats(small_config(), std::slice::from_ref(&row));
+    m.vs.double();
+    let g = GraphInput::from_row(&row, Device::Cpu).unwrap();
+    let no = row.n_object as i64;
+    let n = row.node_type.len() as i64;
+    let base = GraphInput::positions(&row, Device::Cpu).to_kind(Kind::Double);
+    let force = Tensor::from_slice(&[10.0f64]);
+    tch::manual_seed(3);
+    let w_s = Tensor::randn([no], (Kind::Double, Device::Cpu));
+    let w_d = Tensor::randn([no, 3], (Kind::Double, Device::Cpu));
+    // a scalar of both heads in normalised units (the stress ReLU would zero some gradients)
+    let q = |pos: &Tensor| {
+        let out = m.forward_normalized(&g, pos, &force);
+        (out.select(1, 0) * &w_s).sum(Kind::Double) + (out.narrow(1, 1, 3) * &w_d).sum(Kind::Double)
+    };
+    let grip = base.narrow(0, no, n - no).detach().set_requires_grad(true);
+    let pos = Tensor::cat(&[base.narrow(0, 0, no), grip.shallow_clone()], 0);
+    q(&pos).backward();
+    let grad = grip.grad();
+    assert!(max_abs(&grad) > 0.0, "gradient reaches the gripper nodes");
+    // the gripper nodes in contact, and every coordinate of a few of them
+    let contacts: Vec<i64> = row
+        .contact_edges
+        .iter()
+        .map(|e| e[1] as i64 - no)
+        .take(4)
+        .collect();
+    let h = 1e-7;
+    for &k in &contacts {
+        for c in 0..3 {
+            let fd = tch::no_grad(|| {
+                let plus = base.copy();
+                let _ = plus.get(no + k).get(c).g_add_scalar_(h);
+                let minus = base.copy();
+                let _ = minus.get(no + k).get(c).g_add_scalar_(-h);
+                (q(&plus).double_value(&[]) - q(&minus).double_value(&[])) / (2.0 * h)
+            });
+            let ad = grad.double_value(&[k, c]);
+            assert!(
+                (fd - ad).abs() <= 1e-4 * (ad.abs() + fd.abs()) + 1e-6 * max_abs(&grad),
+                "node {k} coord {c}: fd {fd:e} vs autograd {ad:e}"
+            );
+        }
+    }
+}
+
+#[test]
+fn paper_preset_starts_with_bounded_outputs() {
+    let mut spec = BoxSpec::with_vertices(300);
+    spec.substeps = 2;
+    let row = box_graph(&spec, 1);
+    let m = model_with_stats(
+        ModelConfig::preset(Preset::Paper),
+        std::slice::from_ref(&row),
+    );
+    let g = GraphInput::from_row(&row, Device::Cpu).unwrap();
+    let pos = GraphInput::positions(&row, Device::Cpu);
+    let out = tch::no_grad(|| m.forward_normalized(&g, &pos, &Tensor::from_slice(&[5.0f32])));
+    assert!(
+        max_abs(&out) < 1e3,
+        "initial outputs reach {:e}",
+        max_abs(&out)
+    );
+}
+
+#[test]
+fn chunked_inference_matches_the_autograd_path() {
+    // more directed mesh edges than one chunk, so chunk boundaries are crossed
+    let mut spec = BoxSpec::with_vertices(300);
+    spec.substeps = 1;
+    let row = box_graph(&spec, 4);
+    assert!(2 * row.mesh_edges.len() as i64 > 2 * crate::model::EDGE_CHUNK);
+    let m = model_with_stats(small_config(), std::slice::from_ref(&row));
+    let g = GraphInput::from_row(&row, Device::Cpu).unwrap();
+    let pos = GraphInput::positions(&row, Device::Cpu);
+    let f = Tensor::from_slice(&[15.0f32]);
+    let with_grad = m.forward_normalized(&g, &pos, &f);
+    assert!(with_grad.requires_grad());
+    let inference = tch::no_grad(|| m.forward_normalized(&g, &pos, &f));
+    assert_close("chunked inference", &inference, &with_grad.detach(), 1e-5);
+}

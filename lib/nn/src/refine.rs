@@ -1,0 +1,1526 @@
+//! Grasp planning through the network (paper §V, §VII): sample-and-rank by predicted Q, then
+//! gradient refinement of the full 6D hand pose.
+//!
+//! ## The forward model Q(T)
+//! For a hand pose T (hand frame in the object frame) the grasp graph is rebuilt as `graphify`
+//! builds it, with every gripper quantity a function of T:
+//! - first-contact closures: for finger f (sign s = +1 for finger 0 on the hand's +y side, −1
+//!   for finger 1), the gaps d_i = [`PAD_INNER_OPEN`] − s·y_i of the object surface vertices i
+//!   whose hand-frame projection falls on the flat contact face
+//!   ([`defgrasp_grasp::contact::under_contact_face`], vertices behind the pad ignored), and
+//!   q_f = softmin_τ(d) + [`FIRST_CONTACT_SQUEEZE`] with the soft minimum
+//!   softmin_τ(d) = −τ·ln Σ_i exp(−d_i/τ) (`gap_temperature` τ, default 0.1 mm; τ = 0 is the
+//!   exact minimum of [`defgrasp_grasp::first_contact`]). The soft minimum lies in
+//!   [min d − τ·ln k, min d] for k vertices under the face, so the fingers close at most about
+//!   τ·ln k less than the exact first contact (k ties at the minimum: 0.3 mm for 20 tied vertices);
+//!   which vertices lie under the face is recomputed at every pose and is not differentiated;
+//! - pad nodes: the hand-frame pad mesh ([`pad_surface_mesh`]) of each finger closed by q_f,
+//!   mapped by T; closing directions −s·R·ŷ;
+//! - contact edges: pairs closer than ε (`contact_radius`, 5 mm), recomputed at every pose (the
+//!   set is not differentiated; the edge vectors and lengths are);
+//! - Q from the predicted fields at total grasp force `force` (N), by [`Objective`].
+//!
+//! Gripper nodes more than L hops (the model's message-passing blocks) from every object node
+//! are dropped: they cannot change any object output.
+//!
+//! ## Steps
+//! A step is a twist ξ = (ω, v) ∈ se(3), ω a rotation vector (rad), v a translation (m), both in
+//! the **grasp-centre frame** C = T·Trans(0, 0, [`FACE_CENTER_Z`]) (hand axes, origin between the
+//! pads' contact-face centres), applied on the right:
+//!
+//! T ← T · C₀ · exp(ξ̂) · C₀⁻¹, C₀ = Trans(0, 0, FACE_CENTER_Z),
+//!
+//! so a pure rotation turns the hand about the point between the pads rather than about the
+//! flange. ∂Q/∂ξ at ξ = 0 comes from autograd through the node placement above, the features
+//! and the network (the autograd graph uses the first-order expansion exp(ξ̂) ≈ I + ξ̂, which has
+//! the exponential's value and derivative at ξ = 0; the pose update uses the exact exponential).
+//!
+//! Rotation and translation are made commensurate by a length ℓ (`rotation_length`, 20 mm):
+//! the step metric is ‖ξ‖²_M = ℓ²|ω|² + |v|², and the descent direction is −M⁻¹∇J for J = ±Q
+//! (− for maximising). Backtracking Armijo line search: the first trial has ‖δ‖_M = `max_step`
+//! (5 mm) at the first step, then twice the last accepted step's length (at most `max_step`),
+//! or after a failed line search the next length of its backtracking sequence (with annealing:
+//! `max_step` again, as the next step starts from a new random point); each further
+//! trial multiplies it by `backtrack` (0.5), at most `max_backtracks` trials per step. A trial
+//! is accepted when it is a valid grasp and J(T') ≤ J(T) − c·α·∇Jᵀ M⁻¹ ∇J (`armijo` c = 1e-4).
+//! Without annealing, the remaining steps are skipped (recorded as not accepted) once the next
+//! trial would be shorter than [`MIN_STEP`].
+//!
+//! Simulated annealing ([`Anneal`]): at step k the temperature is
+//! t_k = t_start·(t_end/t_start)^{k/(K−1)} times |J(T₀)| (so the temperatures are fractions of
+//! the starting objective); the step starts from a random perturbation of the current pose
+//! (Gaussian twist, translation σ_k = `perturbation`·t_k/t_start per axis and rotation σ_k/ℓ,
+//! redrawn up to 4 times until valid), takes a line-search step from there, and the result is
+//! accepted if it lowers J or otherwise with the Metropolis probability exp(−ΔJ/t_k). Without
+//! annealing a step is accepted only when the line search succeeds, so J never increases. The
+//! refined pose is the best valid pose visited.
+//!
+//! A valid grasp ([`Planner::validate`]): the open pads and the palm do not intersect the object,
+//! the sampler's closing region ([`CLOSING_REGION_HALF`] at [`CLOSING_REGION_CENTER`], between
+//! the pads) touches it, [`defgrasp_grasp::first_contact`] succeeds (a vertex under each
+//! contact face, travel within 40 mm, no open pad penetrating), the width is at most
+//! [`MAX_GRASP_WIDTH`], and both pads have contact edges.
+//!
+//! Cost: ranking is one forward pass per candidate (batched); refinement is per step about one
+//! forward and backward pass plus one forward pass per line-search trial (two with annealing,
+//! whose perturbed start needs its own gradient).
+
+use defgrasp_core::rng::{RngExt, StreamRng};
+use defgrasp_core::schema::graphs::GraphRow;
+use defgrasp_core::schema::objects::ObjectRow;
+use defgrasp_graph::{DEFAULT_CONTACT_RADIUS, GraspGraph, ObjectGraph, place_pads};
+use defgrasp_grasp::contact::{
+    ContactError, FACE_CENTER_Z, contact_width, first_contact, under_contact_face,
+};
+use defgrasp_grasp::gripper::{
+    CLOSING_REGION_CENTER, CLOSING_REGION_HALF, FIRST_CONTACT_SQUEEZE, MAX_GRASP_WIDTH,
+    PAD_INNER_OPEN, PAD_MESH_SPACING, PAD_THICKNESS, PadMesh, Pose, RoundedBox, finger_sign,
+    pad_box, pad_surface_mesh, pad_vertex_in_hand, palm_box,
+};
+use defgrasp_grasp::surface::ObjectSurface;
+use nalgebra::{Matrix3, Point3, Rotation3, Vector3};
+use tch::{Device, Kind, Tensor};
+
+use crate::graph::GraphInput;
+use crate::net::{GraspNet, NnError, Prediction};
+
+/// What the refinement optimises, from the predicted fields of the object vertices.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Objective {
+    /// Mean over object vertices of the displacement norm |u_i| (m).
+    MeanDeformation,
+    /// Mean over object vertices of the von Mises stress σ_i (Pa).
+    MeanStress,
+    /// Smooth maximum of the stress: the p-norm ‖σ‖_p = (Σ_i σ_i^p)^{1/p} (Pa), with
+    /// max σ ≤ ‖σ‖_p ≤ n^{1/p}·max σ for n vertices (p = 20 by default: within 41 % of the max
+    /// for 1000 vertices, much closer when several vertices are near the max). Scale-invariant,
+    /// so one p serves every modulus.
+    MaxStress,
+}
+
+impl std::str::FromStr for Objective {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "mean-deformation" => Ok(Objective::MeanDeformation),
+            "mean-stress" => Ok(Objective::MeanStress),
+            "max-stress" => Ok(Objective::MaxStress),
+            _ => Err(format!(
+                "objective '{s}' is not one of mean-deformation, mean-stress, max-stress"
+            )),
+        }
+    }
+}
+
+impl Objective {
+    pub fn name(self) -> &'static str {
+        match self {
+            Objective::MeanDeformation => "mean-deformation",
+            Objective::MeanStress => "mean-stress",
+            Objective::MaxStress => "max-stress",
+        }
+    }
+    pub fn unit(self) -> &'static str {
+        match self {
+            Objective::MeanDeformation => "m",
+            _ => "Pa",
+        }
+    }
+}
+
+/// Whether Q is to be lowered or raised.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Direction {
+    Minimize,
+    Maximize,
+}
+
+impl Direction {
+    fn sign(self) -> f64 {
+        if self == Direction::Minimize {
+            1.0
+        } else {
+            -1.0
+        }
+    }
+    pub fn name(self) -> &'static str {
+        if self == Direction::Minimize {
+            "min"
+        } else {
+            "max"
+        }
+    }
+}
+
+/// The simulated-annealing schedule (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Anneal {
+    /// Temperature of the first step, as a fraction of |Q| at the start.
+    pub t_start: f64,
+    /// Temperature of the last step, as a fraction of |Q| at the start (geometric in between).
+    pub t_end: f64,
+    /// Standard deviation of the random translation per axis at the first step (m); the
+    /// rotation's is this over `rotation_length` (rad). Shrinks with the temperature.
+    pub perturbation: f64,
+}
+
+impl Default for Anneal {
+    fn default() -> Self {
+        Anneal {
+            t_start: 0.05,
+            t_end: 0.001,
+            perturbation: 0.003,
+        }
+    }
+}
+
+impl Anneal {
+    /// Relative temperature of step k of `steps`.
+    pub fn temperature(&self, k: usize, steps: usize) -> f64 {
+        if steps <= 1 {
+            return self.t_start;
+        }
+        self.t_start * (self.t_end / self.t_start).powf(k as f64 / (steps - 1) as f64)
+    }
+}
+
+/// Everything the planner is configured with.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RefineConfig {
+    pub objective: Objective,
+    /// Total grasp force F_g at which Q is predicted (N).
+    pub force: f64,
+    /// Young's modulus of the object (Pa).
+    pub youngs_modulus: f64,
+    /// p of the smooth maximum ([`Objective::MaxStress`]).
+    pub smooth_max_p: f64,
+    /// Temperature τ of the soft minimum of the first-contact gaps (m); 0 = exact minimum.
+    pub gap_temperature: f64,
+    /// Contact-edge radius ε (m).
+    pub contact_radius: f64,
+    /// Pad surface-mesh vertex spacing (m); use the one the training graphs were built with.
+    pub pad_spacing: f64,
+    /// Refinement iterations per grasp.
+    pub steps: usize,
+    /// Length of the first line-search trial in the step metric (m).
+    pub max_step: f64,
+    /// ℓ: the length that converts rotation (rad) into displacement in the step metric (m).
+    pub rotation_length: f64,
+    /// Armijo sufficient-decrease constant c.
+    pub armijo: f64,
+    /// Step shrink factor per backtracking trial.
+    pub backtrack: f64,
+    /// Line-search trials per step.
+    pub max_backtracks: usize,
+    /// Simulated annealing; `None` = pure descent (Q never gets worse).
+    pub anneal: Option<Anneal>,
+    /// Candidates per forward pass when ranking.
+    pub batch_size: usize,
+    /// Drop gripper nodes beyond the model's receptive field (no effect on the outputs).
+    pub prune: bool,
+    /// Kind of the positions and features (`Float` normally, `Double` for derivative checks).
+    pub kind: Kind,
+}
+
+impl Default for RefineConfig {
+    fn default() -> Self {
+        RefineConfig {
+            objective: Objective::MeanDeformation,
+            force: 15.0,
+            youngs_modulus: 5e5,
+            smooth_max_p: 20.0,
+            gap_temperature: 1e-4,
+            contact_radius: DEFAULT_CONTACT_RADIUS,
+            pad_spacing: PAD_MESH_SPACING,
+            steps: 12,
+            max_step: 0.005,
+            rotation_length: 0.02,
+            armijo: 1e-4,
+            backtrack: 0.5,
+            max_backtracks: 8,
+            anneal: Some(Anneal::default()),
+            batch_size: 8,
+            prune: true,
+            kind: Kind::Float,
+        }
+    }
+}
+
+/// Why a pose is not a valid grasp.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Invalid {
+    #[error("the open pad of finger {finger} intersects the object")]
+    FingerCollision { finger: usize },
+    #[error("the palm intersects the object")]
+    PalmCollision,
+    #[error("the closing region between the pads misses the object")]
+    ClosingRegionEmpty,
+    #[error(transparent)]
+    Contact(#[from] ContactError),
+    #[error("width {width:.4} m exceeds the gripper's {max} m")]
+    TooWide { width: f64, max: f64 },
+    #[error("finger {finger} has no contact edge within the contact radius")]
+    NoContactEdges { finger: usize },
+}
+
+impl Invalid {
+    /// A short machine-readable name (`finger_collision`, …).
+    pub fn code(&self) -> &'static str {
+        match self {
+            Invalid::FingerCollision { .. } => "finger_collision",
+            Invalid::PalmCollision => "palm_collision",
+            Invalid::ClosingRegionEmpty => "closing_region_empty",
+            Invalid::Contact(ContactError::NothingUnderPad { .. }) => "nothing_under_pad",
+            Invalid::Contact(ContactError::TravelExceeded { .. }) => "travel_exceeded",
+            Invalid::Contact(ContactError::OpenPadPenetrates { .. }) => "open_pad_penetrates",
+            Invalid::TooWide { .. } => "too_wide",
+            Invalid::NoContactEdges { .. } => "no_contact",
+        }
+    }
+}
+
+/// Why planning cannot run at all (bad input or configuration).
+#[derive(Debug, thiserror::Error)]
+pub enum RefineError {
+    #[error("object '{object_id}': {what}")]
+    Object { object_id: String, what: String },
+    #[error("{0}")]
+    Config(String),
+    #[error(transparent)]
+    Nn(#[from] NnError),
+}
+
+/// What stays fixed while the grasps of one object are planned.
+pub struct ObjectContext {
+    pub object_id: String,
+    pub category: String,
+    graph: ObjectGraph,
+    surface: ObjectSurface,
+    pad: PadMesh,
+    /// (No, 3) f64, object rest positions.
+    object_positions: Tensor,
+    /// Per finger, (n_pad, 3) f64: the open pad's hand-frame vertices.
+    pad_hand: [Tensor; 2],
+    device: Device,
+}
+
+impl ObjectContext {
+    pub fn new(
+        object: &ObjectRow,
+        cfg: &RefineConfig,
+        device: Device,
+    ) -> Result<Self, RefineError> {
+        let bad = |what: String| RefineError::Object {
+            object_id: object.object_id.clone(),
+            what,
+        };
+        let graph = ObjectGraph::new(object, cfg.contact_radius).map_err(|e| bad(e.to_string()))?;
+        let surface = ObjectSurface::from_object(object).map_err(|e| bad(e.to_string()))?;
+        let pad = pad_surface_mesh(cfg.pad_spacing);
+        let flat: Vec<f64> = object.vertices.iter().flatten().copied().collect();
+        let object_positions = Tensor::from_slice(&flat)
+            .reshape([object.vertices.len() as i64, 3])
+            .to_device(device);
+        let pad_hand = [0, 1].map(|f| {
+            let v: Vec<f64> = pad
+                .vertices
+                .iter()
+                .flat_map(|p| {
+                    pad_vertex_in_hand(p, f, 0.0)
+                        .coords
+                        .iter()
+                        .copied()
+                        .collect::<Vec<_>>()
+                })
+                .collect();
+            Tensor::from_slice(&v)
+                .reshape([pad.vertices.len() as i64, 3])
+                .to_device(device)
+        });
+        Ok(ObjectContext {
+            object_id: object.object_id.clone(),
+            category: object.category.clone(),
+            graph,
+            surface,
+            pad,
+            object_positions,
+            pad_hand,
+            device,
+        })
+    }
+
+    pub fn n_object(&self) -> usize {
+        self.graph.n_object()
+    }
+
+    /// The object's surface (collision and first-contact queries).
+    pub fn surface(&self) -> &ObjectSurface {
+        &self.surface
+    }
+}
+
+/// The open-gripper and first-contact part of [`Planner::validate`]: the exact first-contact
+/// closures.
+pub fn check_gripper(ctx: &ObjectContext, pose: &Pose) -> Result<[f64; 2], Invalid> {
+    for finger in 0..2 {
+        if ctx.surface.intersects(&pad_box(pose, finger, 0.0)) {
+            return Err(Invalid::FingerCollision { finger });
+        }
+    }
+    if ctx.surface.intersects(&palm_box(pose)) {
+        return Err(Invalid::PalmCollision);
+    }
+    // the sampler's closing region (between the pads) must touch the object
+    let region = RoundedBox {
+        center: pose.apply(&Point3::from(Vector3::from(CLOSING_REGION_CENTER))),
+        axes: pose.rotation,
+        half: Vector3::from(CLOSING_REGION_HALF),
+        radius: 0.0,
+    };
+    if !ctx.surface.intersects(&region) {
+        return Err(Invalid::ClosingRegionEmpty);
+    }
+    let q = first_contact(&ctx.surface.vertices, pose)?;
+    let width = contact_width(&q);
+    if width > MAX_GRASP_WIDTH {
+        return Err(Invalid::TooWide {
+            width,
+            max: MAX_GRASP_WIDTH,
+        });
+    }
+    Ok(q)
+}
+
+/// Soft minimum −τ·ln Σ exp(−d/τ) (the exact minimum for τ = 0).
+fn soft_min(d: &[f64], tau: f64) -> f64 {
+    let m = d.iter().copied().fold(f64::INFINITY, f64::min);
+    if tau <= 0.0 {
+        return m;
+    }
+    m - tau * d.iter().map(|&x| (-(x - m) / tau).exp()).sum::<f64>().ln()
+}
+
+/// A pose's graph: the structure every evaluation at that pose shares.
+struct Placement {
+    /// Per finger: indices into the surface vertices under its contact face.
+    masks: [Tensor; 2],
+    /// Kept gripper nodes: (finger, pad vertex) of each, in node order after the object nodes.
+    kept_pad: [Tensor; 2],
+    /// Kept node positions (N, 3) f64, m.
+    positions: Tensor,
+    input: GraphInput,
+}
+
+/// Under-face vertex lists and gaps per finger (as [`defgrasp_grasp::contact::open_gaps`]).
+fn face_gaps(ctx: &ObjectContext, pose: &Pose) -> [(Vec<i64>, Vec<f64>); 2] {
+    let mut out: [(Vec<i64>, Vec<f64>); 2] = Default::default();
+    for (i, v) in ctx.surface.vertices.iter().enumerate() {
+        let p = pose.inverse_apply(v);
+        if !under_contact_face(&p) {
+            continue;
+        }
+        for (f, o) in out.iter_mut().enumerate() {
+            let d = PAD_INNER_OPEN - finger_sign(f) * p.y;
+            if d >= -PAD_THICKNESS {
+                o.0.push(i as i64);
+                o.1.push(d);
+            }
+        }
+    }
+    out
+}
+
+/// Nodes within `hops` of an object node over mesh and contact edges (all nodes for `None`),
+/// ascending: the object nodes, then the kept gripper nodes.
+fn reachable(g: &GraspGraph, hops: Option<usize>) -> Vec<usize> {
+    let n = g.n_nodes();
+    let Some(hops) = hops else {
+        return (0..n).collect();
+    };
+    let mut adj = vec![Vec::new(); n];
+    for e in g.mesh_edges.iter().chain(&g.contact_edges) {
+        adj[e[0] as usize].push(e[1] as usize);
+        adj[e[1] as usize].push(e[0] as usize);
+    }
+    let mut seen = vec![false; n];
+    let mut frontier: Vec<usize> = (0..g.n_object).collect();
+    for &i in &frontier {
+        seen[i] = true;
+    }
+    for _ in 0..hops {
+        if frontier.is_empty() {
+            break;
+        }
+        let mut next = Vec::new();
+        for &i in &frontier {
+            for &j in &adj[i] {
+                if !seen[j] {
+                    seen[j] = true;
+                    next.push(j);
+                }
+            }
+        }
+        frontier = next;
+    }
+    (0..n).filter(|&i| seen[i]).collect()
+}
+
+/// The `graphs`-shaped row of the kept nodes (no targets), so [`GraphInput::from_row`] checks
+/// and indexes it exactly as for training.
+fn graph_row(
+    ctx: &ObjectContext,
+    g: &GraspGraph,
+    keep: &[usize],
+    pose: &Pose,
+    q: [f64; 2],
+    youngs_modulus: f64,
+) -> GraphRow {
+    let mut index = vec![u32::MAX; g.n_nodes()];
+    for (k, &i) in keep.iter().enumerate() {
+        index[i] = k as u32;
+    }
+    let remap = |edges: &[[u32; 2]]| -> Vec<[u32; 2]> {
+        edges
+            .iter()
+            .filter_map(|e| {
+                let (a, b) = (index[e[0] as usize], index[e[1] as usize]);
+                (a != u32::MAX && b != u32::MAX).then_some([a, b])
+            })
+            .collect()
+    };
+    GraphRow {
+        object_id: ctx.object_id.clone(),
+        category: ctx.category.clone(),
+        grasp_id: 0,
+        youngs_modulus,
+        poisson_ratio: 0.3,
+        pose: pose.to_row_major(),
+        finger_q: q,
+        n_object: g.n_object as u32,
+        node_type: keep.iter().map(|&i| g.node_type[i]).collect(),
+        position: keep
+            .iter()
+            .map(|&i| [g.positions[i].x, g.positions[i].y, g.positions[i].z])
+            .collect(),
+        direction: keep
+            .iter()
+            .map(|&i| {
+                [
+                    g.direction[i].x as f32,
+                    g.direction[i].y as f32,
+                    g.direction[i].z as f32,
+                ]
+            })
+            .collect(),
+        mesh_edges: remap(&g.mesh_edges),
+        contact_edges: remap(&g.contact_edges),
+        substep: Vec::new(),
+        force: Vec::new(),
+        stress: Vec::new(),
+        displacement: Vec::new(),
+        split_grasp: String::new(),
+        split_modulus: String::new(),
+        split_object: String::new(),
+    }
+}
+
+/// The skew matrix of `w`.
+fn hat(w: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -w.z, w.y, w.z, 0.0, -w.x, -w.y, w.x, 0.0)
+}
+
+/// The SE(3) exponential of the twist (ω, v): rotation exp(ω̂) and translation V(ω)·v with
+/// V = I + (1 − cos θ)/θ² ω̂ + (θ − sin θ)/θ³ ω̂², θ = |ω|.
+pub fn se3_exp(xi: &[f64; 6]) -> Pose {
+    let w = Vector3::new(xi[0], xi[1], xi[2]);
+    let v = Vector3::new(xi[3], xi[4], xi[5]);
+    let th = w.norm();
+    let k = hat(&w);
+    let (a, b) = if th < 1e-6 {
+        (0.5 - th * th / 24.0, 1.0 / 6.0 - th * th / 120.0)
+    } else {
+        (
+            (1.0 - th.cos()) / (th * th),
+            (th - th.sin()) / (th * th * th),
+        )
+    };
+    let vm = Matrix3::identity() + k * a + k * k * b;
+    Pose {
+        rotation: Rotation3::new(w).into_inner(),
+        translation: vm * v,
+    }
+}
+
+/// `pose` moved by the twist `xi` about the grasp-centre frame: T · C₀ · exp(ξ̂) · C₀⁻¹.
+pub fn apply_twist(pose: &Pose, xi: &[f64; 6]) -> Pose {
+    let e = se3_exp(xi);
+    let c = Vector3::new(0.0, 0.0, FACE_CENTER_Z);
+    let te = c + e.translation - e.rotation * c;
+    let rotation = pose.rotation * e.rotation;
+    // re-orthonormalise against drift over many steps
+    let rotation = Rotation3::from_matrix_eps(
+        &rotation,
+        1e-15,
+        8,
+        Rotation3::from_matrix_unchecked(rotation),
+    )
+    .into_inner();
+    Pose {
+        rotation,
+        translation: pose.rotation * te + pose.translation,
+    }
+}
+
+/// Without annealing, refinement stops once the line search would start below this step (m).
+pub const MIN_STEP: f64 = 1e-7;
+
+/// Q and the objective's gradient at a pose.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Gradient {
+    /// Q (objective units).
+    pub q: f64,
+    /// ∂Q/∂ξ at ξ = 0: (∂/∂ω (per rad), ∂/∂v (per m)), in the grasp-centre frame.
+    pub dq_dxi: [f64; 6],
+}
+
+/// One evaluation kept with its autograd graph, so its gradient can be taken later.
+struct Eval {
+    q: f64,
+    q_tensor: Tensor,
+    xi: Tensor,
+}
+
+impl Eval {
+    fn gradient(&self) -> [f64; 6] {
+        if !self.q_tensor.requires_grad() {
+            return [0.0; 6];
+        }
+        let g = Tensor::run_backward(&[&self.q_tensor], &[&self.xi], false, false);
+        let v: Vec<f64> = Vec::try_from(g[0].to_device(Device::Cpu).to_kind(Kind::Double))
+            .expect("6 gradient values");
+        [v[0], v[1], v[2], v[3], v[4], v[5]]
+    }
+}
+
+/// The selection groups of sample-and-rank.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Group {
+    /// Predicted lowest Q (refined downwards).
+    Low,
+    /// Predicted highest Q (refined upwards).
+    High,
+    /// Drawn at random from the rest (refined in the `--maximize` direction).
+    Random,
+}
+
+impl Group {
+    pub fn name(self) -> &'static str {
+        match self {
+            Group::Low => "low",
+            Group::High => "high",
+            Group::Random => "random",
+        }
+    }
+    /// The refinement direction of this group; `random` follows `maximize`.
+    pub fn direction(self, maximize: bool) -> Direction {
+        match self {
+            Group::Low => Direction::Minimize,
+            Group::High => Direction::Maximize,
+            Group::Random if maximize => Direction::Maximize,
+            Group::Random => Direction::Minimize,
+        }
+    }
+}
+
+/// Parses `low:10,high:10,random:10` (each group at most once).
+pub fn parse_select(s: &str) -> Result<Vec<(Group, usize)>, String> {
+    let mut out: Vec<(Group, usize)> = Vec::new();
+    for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        let (name, n) = part
+            .split_once(':')
+            .ok_or_else(|| format!("'{part}' is not GROUP:COUNT (e.g. low:10)"))?;
+        let g = match name {
+            "low" => Group::Low,
+            "high" => Group::High,
+            "random" => Group::Random,
+            _ => return Err(format!("group '{name}' is not one of low, high, random")),
+        };
+        let n: usize = n
+            .parse()
+            .map_err(|_| format!("'{n}' in '{part}' is not a count"))?;
+        if out.iter().any(|(h, _)| *h == g) {
+            return Err(format!("group '{name}' is given twice"));
+        }
+        out.push((g, n));
+    }
+    if out.is_empty() {
+        return Err("no group selected".into());
+    }
+    Ok(out)
+}
+
+/// Sample-and-rank selection: `q[i]` is candidate i's predicted Q (NaN = not rankable). `low`
+/// takes the lowest, `high` the highest of the rest, `random` draws uniformly from what is left
+/// (in that order, whatever the order of `spec`). Returns (candidate, group), low ascending by
+/// Q, high descending, random in draw order.
+pub fn select(q: &[f64], spec: &[(Group, usize)], rng: &mut StreamRng) -> Vec<(usize, Group)> {
+    let want = |g: Group| spec.iter().find(|(h, _)| *h == g).map_or(0, |(_, n)| *n);
+    let mut order: Vec<usize> = (0..q.len()).filter(|&i| q[i].is_finite()).collect();
+    order.sort_by(|&a, &b| q[a].total_cmp(&q[b]).then(a.cmp(&b)));
+    let n_low = want(Group::Low).min(order.len());
+    let mut out: Vec<(usize, Group)> = order[..n_low].iter().map(|&i| (i, Group::Low)).collect();
+    let rest = &order[n_low..];
+    let n_high = want(Group::High).min(rest.len());
+    out.extend(
+        rest[rest.len() - n_high..]
+            .iter()
+            .rev()
+            .map(|&i| (i, Group::High)),
+    );
+    let mut pool: Vec<usize> = rest[..rest.len() - n_high].to_vec();
+    pool.sort_unstable();
+    let n_random = want(Group::Random).min(pool.len());
+    for k in 0..n_random {
+        let j = rng.random_range(k..pool.len());
+        pool.swap(k, j);
+        out.push((pool[k], Group::Random));
+    }
+    out
+}
+
+/// How a refinement ended.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RefineStatus {
+    /// At least one step was accepted and the best pose differs from the start.
+    Refined,
+    /// No step improved on the start (the start is returned).
+    Unchanged,
+    /// The start is not a valid grasp (nothing was refined).
+    InvalidStart(Invalid),
+}
+
+impl RefineStatus {
+    pub fn describe(&self) -> String {
+        match self {
+            RefineStatus::Refined => "refined".into(),
+            RefineStatus::Unchanged => "unchanged".into(),
+            RefineStatus::InvalidStart(e) => format!("invalid_start: {} ({e})", e.code()),
+        }
+    }
+}
+
+/// The result of refining one grasp.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Refinement {
+    pub direction: Direction,
+    /// Q at the start (objective units; NaN when it cannot be evaluated).
+    pub q_before: f64,
+    /// Q at the best pose.
+    pub q_after: f64,
+    /// The best valid pose visited (the start when nothing better was found).
+    pub pose: Pose,
+    /// Exact first-contact closures at `pose` (m; NaN for an invalid start).
+    pub finger_q: [f64; 2],
+    /// Nearest surface vertex under each contact face at `pose`: (finger 1's, finger 0's),
+    /// as the `grasps.contacts` column orders them.
+    pub contacts: [f64; 6],
+    /// Q of the current pose at the start and after every step (steps + 1 values).
+    pub q_history: Vec<f64>,
+    /// Whether each step's move was accepted.
+    pub accepted: Vec<bool>,
+    /// Forward passes spent (ranking excluded).
+    pub forward_passes: usize,
+    pub status: RefineStatus,
+}
+
+/// The planner: a model and its configuration.
+pub struct Planner<'a> {
+    pub model: &'a GraspNet,
+    pub cfg: RefineConfig,
+}
+
+impl<'a> Planner<'a> {
+    /// Checks that the model predicts what the objective needs.
+    pub fn new(model: &'a GraspNet, cfg: RefineConfig) -> Result<Self, RefineError> {
+        let heads = model.config.heads;
+        let ok = match cfg.objective {
+            Objective::MeanDeformation => heads.has_displacement(),
+            _ => heads.has_stress(),
+        };
+        if !ok {
+            return Err(RefineError::Config(format!(
+                "objective {} needs a head this model does not have ({heads:?})",
+                cfg.objective.name()
+            )));
+        }
+        if !(cfg.force > 0.0 && cfg.force.is_finite()) {
+            return Err(RefineError::Config(format!(
+                "force must be a positive number of N, got {}",
+                cfg.force
+            )));
+        }
+        if !(cfg.youngs_modulus > 0.0 && cfg.youngs_modulus.is_finite()) {
+            return Err(RefineError::Config(format!(
+                "Young's modulus must be a positive number of Pa, got {}",
+                cfg.youngs_modulus
+            )));
+        }
+        if !(cfg.gap_temperature >= 0.0
+            && cfg.smooth_max_p >= 1.0
+            && cfg.max_step > 0.0
+            && cfg.rotation_length > 0.0)
+        {
+            return Err(RefineError::Config("gap temperature must be ≥ 0 m, smooth-max p ≥ 1, max step and rotation length > 0 m".into()));
+        }
+        if !(cfg.backtrack > 0.0 && cfg.backtrack < 1.0) {
+            return Err(RefineError::Config(format!(
+                "backtrack factor must be in (0, 1), got {}",
+                cfg.backtrack
+            )));
+        }
+        Ok(Planner { model, cfg })
+    }
+
+    pub fn device(&self) -> Device {
+        self.model.device()
+    }
+
+    fn hops(&self) -> Option<usize> {
+        self.cfg
+            .prune
+            .then_some(self.model.config.blocks.max(0) as usize)
+    }
+
+    /// Whether `pose` is a valid grasp (module docs); on success the exact first-contact closures.
+    pub fn validate(&self, ctx: &ObjectContext, pose: &Pose) -> Result<[f64; 2], Invalid> {
+        let q = check_gripper(ctx, pose)?;
+        self.place(ctx, pose)?;
+        Ok(q)
+    }
+
+    fn place(&self, ctx: &ObjectContext, pose: &Pose) -> Result<Placement, Invalid> {
+        let gaps = face_gaps(ctx, pose);
+        let mut q = [0.0; 2];
+        for f in 0..2 {
+            if gaps[f].1.is_empty() {
+                return Err(Invalid::Contact(ContactError::NothingUnderPad {
+                    finger: f,
+                }));
+            }
+            q[f] = soft_min(&gaps[f].1, self.cfg.gap_temperature) + FIRST_CONTACT_SQUEEZE;
+        }
+        let graph = ctx
+            .graph
+            .with_pads(&place_pads(&ctx.pad, pose, q), self.cfg.contact_radius);
+        let no = graph.n_object;
+        let n_pad = ctx.pad.vertices.len();
+        for finger in 0..2 {
+            let (lo, hi) = (
+                (no + finger * n_pad) as u32,
+                (no + (finger + 1) * n_pad) as u32,
+            );
+            if !graph.contact_edges.iter().any(|e| e[1] >= lo && e[1] < hi) {
+                return Err(Invalid::NoContactEdges { finger });
+            }
+        }
+        let keep = reachable(&graph, self.hops());
+        let row = graph_row(ctx, &graph, &keep, pose, q, self.cfg.youngs_modulus);
+        let input =
+            GraphInput::from_row(&row, ctx.device).expect("a rebuilt grasp graph is well formed");
+        let dev = ctx.device;
+        let kept_pad = [0, 1].map(|f| {
+            let idx: Vec<i64> = keep
+                .iter()
+                .filter(|&&i| i >= no + f * n_pad && i < no + (f + 1) * n_pad)
+                .map(|&i| (i - no - f * n_pad) as i64)
+                .collect();
+            Tensor::from_slice(&idx).to_device(dev)
+        });
+        let flat: Vec<f64> = row.position.iter().flatten().copied().collect();
+        let positions = Tensor::from_slice(&flat)
+            .reshape([row.position.len() as i64, 3])
+            .to_device(dev);
+        // closing directions in f64 too (the row stores them as f32)
+        let dir: Vec<f64> = keep
+            .iter()
+            .flat_map(|&i| {
+                [
+                    graph.direction[i].x,
+                    graph.direction[i].y,
+                    graph.direction[i].z,
+                ]
+            })
+            .collect();
+        let mut input = input;
+        input.direction = Tensor::from_slice(&dir)
+            .reshape([keep.len() as i64, 3])
+            .to_device(dev);
+        let [(m0, _), (m1, _)] = gaps;
+        Ok(Placement {
+            masks: [
+                Tensor::from_slice(&m0).to_device(dev),
+                Tensor::from_slice(&m1).to_device(dev),
+            ],
+            kept_pad,
+            positions,
+            input,
+        })
+    }
+
+    /// The network input at `pose` exactly as the planner builds it: the graph (closing
+    /// directions in f64) and the node positions ((N, 3) f64, m).
+    pub fn graph_at(
+        &self,
+        ctx: &ObjectContext,
+        pose: &Pose,
+    ) -> Result<(GraphInput, Tensor), Invalid> {
+        let p = self.place(ctx, pose)?;
+        Ok((p.input, p.positions))
+    }
+
+    fn force(&self, n: usize) -> Tensor {
+        Tensor::full([n as i64], self.cfg.force, (Kind::Float, self.device()))
+    }
+
+    /// Q of one graph's prediction (a scalar tensor).
+    fn objective(&self, p: &Prediction) -> Tensor {
+        let k = p.stress.kind();
+        match self.cfg.objective {
+            Objective::MeanDeformation => {
+                (p.displacement
+                    .square()
+                    .sum_dim_intlist([1i64].as_slice(), false, k)
+                    + 1e-24)
+                    .sqrt()
+                    .mean(k)
+            }
+            Objective::MeanStress => p.stress.mean(k),
+            Objective::MaxStress => {
+                let m = p.stress.max().detach().clamp_min(1e-30);
+                let pw = self.cfg.smooth_max_p;
+                (&p.stress / &m)
+                    .pow_tensor_scalar(pw)
+                    .sum(k)
+                    .pow_tensor_scalar(1.0 / pw)
+                    * m
+            }
+        }
+    }
+
+    /// Q at each pose (no gradient), in batches of `batch_size` forward passes; an invalid pose
+    /// (no first contact, no contact edge) gives its reason. Collisions are not checked here.
+    pub fn evaluate(&self, ctx: &ObjectContext, poses: &[Pose]) -> Vec<Result<f64, Invalid>> {
+        let placed: Vec<Result<Placement, Invalid>> =
+            poses.iter().map(|p| self.place(ctx, p)).collect();
+        let mut out: Vec<Result<f64, Invalid>> = placed
+            .iter()
+            .map(|p| p.as_ref().map(|_| f64::NAN).map_err(Clone::clone))
+            .collect();
+        let ok: Vec<usize> = (0..poses.len()).filter(|&i| placed[i].is_ok()).collect();
+        for chunk in ok.chunks(self.cfg.batch_size.max(1)) {
+            let parts: Vec<&Placement> = chunk
+                .iter()
+                .map(|&i| placed[i].as_ref().expect("placed"))
+                .collect();
+            let g = GraphInput::union(&parts.iter().map(|p| &p.input).collect::<Vec<_>>());
+            let pos = Tensor::cat(&parts.iter().map(|p| &p.positions).collect::<Vec<_>>(), 0)
+                .to_kind(self.cfg.kind);
+            let qs = tch::no_grad(|| {
+                let pred = self.model.predict(&g, &pos, &self.force(chunk.len()));
+                let mut off = 0i64;
+                let mut qs = Vec::with_capacity(chunk.len());
+                for &no in &g.object_counts {
+                    let p = Prediction {
+                        stress: pred.stress.narrow(0, off, no),
+                        displacement: pred.displacement.narrow(0, off, no),
+                    };
+                    qs.push(self.objective(&p).double_value(&[]));
+                    off += no;
+                }
+                qs
+            });
+            for (&i, q) in chunk.iter().zip(qs) {
+                out[i] = Ok(q);
+            }
+        }
+        out
+    }
+
+    /// One evaluation at `pose` with the autograd graph from the twist ξ = 0 to Q.
+    fn eval_diff(&self, ctx: &ObjectContext, pose: &Pose) -> Result<Eval, Invalid> {
+        let pl = self.place(ctx, pose)?;
+        let dev = self.device();
+        let dd = (Kind::Double, dev);
+        let xi = Tensor::zeros([6], dd).set_requires_grad(true);
+        let r0 = Tensor::from_slice(pose.rotation.transpose().as_slice())
+            .reshape([3, 3])
+            .to_device(dev); // row-major R
+        let t0 = Tensor::from_slice(pose.translation.as_slice()).to_device(dev);
+        let w = xi.narrow(0, 0, 3);
+        let v = xi.narrow(0, 3, 3);
+        let zero = Tensor::zeros([1], dd);
+        let (wx, wy, wz) = (w.narrow(0, 0, 1), w.narrow(0, 1, 1), w.narrow(0, 2, 1));
+        let k = Tensor::cat(
+            &[
+                &zero,
+                &(-&wz),
+                &wy,
+                &wz,
+                &zero,
+                &(-&wx),
+                &(-&wy),
+                &wx,
+                &zero,
+            ],
+            0,
+        )
+        .reshape([3, 3]);
+        let c = Tensor::from_slice(&[0.0, 0.0, FACE_CENTER_Z]).to_device(dev);
+        // first-order expansion of T·C₀·exp(ξ̂)·C₀⁻¹ at ξ = 0: R = R₀(I + ω̂), t = t₀ + R₀(v − ω̂ c)
+        let r = r0.matmul(&(Tensor::eye(3, dd) + &k));
+        let t = &t0 + r0.matmul(&(&v - k.matmul(&c)));
+        // hand-frame y of the surface vertices: column 1 of (x − t) R
+        let mut node_pos = vec![ctx.object_positions.shallow_clone()];
+        let mut node_dir = vec![Tensor::zeros([ctx.n_object() as i64, 3], dd)];
+        let surface = self.surface_tensor(ctx);
+        let tau = self.cfg.gap_temperature;
+        for f in 0..2 {
+            let s = finger_sign(f);
+            let x = surface.index_select(0, &pl.masks[f]);
+            let y = (&x - &t).matmul(&r.select(1, 1));
+            let d = (y * (-s)) + PAD_INNER_OPEN;
+            let gap = if tau > 0.0 {
+                (-&d / tau).logsumexp([0i64].as_slice(), false) * (-tau)
+            } else {
+                d.min()
+            };
+            let q = gap + FIRST_CONTACT_SQUEEZE;
+            let shift = Tensor::from_slice(&[0.0, -s, 0.0]).to_device(dev);
+            let hand = ctx.pad_hand[f].index_select(0, &pl.kept_pad[f]) + shift.unsqueeze(0) * q;
+            node_pos.push(hand.matmul(&r.tr()) + &t);
+            let dir = r.select(1, 1) * (-s);
+            node_dir.push(
+                dir.unsqueeze(0)
+                    .expand([pl.kept_pad[f].size()[0], 3], false),
+            );
+        }
+        let positions = Tensor::cat(&node_pos, 0);
+        let mut g = pl.input;
+        g.direction = Tensor::cat(&node_dir, 0);
+        let pred = self
+            .model
+            .predict(&g, &positions.to_kind(self.cfg.kind), &self.force(1));
+        let q_tensor = self.objective(&pred);
+        let q = q_tensor.double_value(&[]);
+        Ok(Eval { q, q_tensor, xi })
+    }
+
+    fn surface_tensor(&self, ctx: &ObjectContext) -> Tensor {
+        let flat: Vec<f64> = ctx
+            .surface
+            .vertices
+            .iter()
+            .flat_map(|p| [p.x, p.y, p.z])
+            .collect();
+        Tensor::from_slice(&flat)
+            .reshape([ctx.surface.vertices.len() as i64, 3])
+            .to_device(self.device())
+    }
+
+    /// Q and ∂Q/∂ξ at `pose` (module docs for the twist's frame).
+    pub fn gradient(&self, ctx: &ObjectContext, pose: &Pose) -> Result<Gradient, Invalid> {
+        let e = self.eval_diff(ctx, pose)?;
+        Ok(Gradient {
+            q: e.q,
+            dq_dxi: e.gradient(),
+        })
+    }
+
+    /// Refines one grasp from `start` in `direction`; `rng` drives the annealing.
+    pub fn refine(
+        &self,
+        ctx: &ObjectContext,
+        start: &Pose,
+        direction: Direction,
+        rng: &mut StreamRng,
+    ) -> Refinement {
+        let sign = direction.sign();
+        let cfg = &self.cfg;
+        let mut passes = 0usize;
+        let invalid = |e: Invalid, q: f64| Refinement {
+            direction,
+            q_before: q,
+            q_after: q,
+            pose: *start,
+            finger_q: [f64::NAN; 2],
+            contacts: [f64::NAN; 6],
+            q_history: vec![q],
+            accepted: Vec::new(),
+            forward_passes: 1,
+            status: RefineStatus::InvalidStart(e),
+        };
+        if let Err(e) = check_gripper(ctx, start) {
+            let q = self
+                .evaluate(ctx, std::slice::from_ref(start))
+                .remove(0)
+                .unwrap_or(f64::NAN);
+            return invalid(e, q);
+        }
+        let mut cur_eval = match self.eval_diff(ctx, start) {
+            Ok(e) => e,
+            Err(e) => return invalid(e, f64::NAN),
+        };
+        passes += 1;
+        let mut cur = *start;
+        let mut cur_j = sign * cur_eval.q;
+        let mut cur_grad: Option<[f64; 6]> = None;
+        let (mut best, mut best_j) = (cur, cur_j);
+        let j0 = cur_j.abs().max(1e-30);
+        let mut history = vec![cur_eval.q];
+        let mut accepted = Vec::with_capacity(cfg.steps);
+        let l2 = cfg.rotation_length * cfg.rotation_length;
+        let mut trial_len = cfg.max_step;
+        for k in 0..cfg.steps {
+            if cfg.anneal.is_none() && trial_len < MIN_STEP {
+                // converged: no step of at least MIN_STEP decreases Q from here
+                history.push(sign * cur_j);
+                accepted.push(false);
+                continue;
+            }
+            let temp = cfg.anneal.map(|a| a.temperature(k, cfg.steps) * j0);
+            // the step's starting point: the current pose, or a random valid perturbation of it
+            let (base, base_j, base_grad) = match cfg.anneal {
+                None => {
+                    let g = *cur_grad.get_or_insert_with(|| cur_eval.gradient());
+                    (cur, cur_j, g)
+                }
+                Some(a) => {
+                    let sigma = a.perturbation * a.temperature(k, cfg.steps) / a.t_start;
+                    let mut found = None;
+                    for _ in 0..4 {
+                        let z: [f64; 6] = std::array::from_fn(|i| {
+                            gauss(rng)
+                                * if i < 3 {
+                                    sigma / cfg.rotation_length
+                                } else {
+                                    sigma
+                                }
+                        });
+                        let p = apply_twist(&cur, &z);
+                        if check_gripper(ctx, &p).is_err() {
+                            continue;
+                        }
+                        if let Ok(e) = self.eval_diff(ctx, &p) {
+                            passes += 1;
+                            found = Some((p, e));
+                            break;
+                        }
+                    }
+                    match found {
+                        Some((p, e)) => (p, sign * e.q, e.gradient()),
+                        None => {
+                            let g = *cur_grad.get_or_insert_with(|| cur_eval.gradient());
+                            (cur, cur_j, g)
+                        }
+                    }
+                }
+            };
+            // descent direction −M⁻¹∇J, M = diag(ℓ², ℓ², ℓ², 1, 1, 1)
+            let gj: [f64; 6] = base_grad.map(|x| sign * x);
+            let dir: [f64; 6] = std::array::from_fn(|i| -gj[i] / if i < 3 { l2 } else { 1.0 });
+            let slope: f64 = (0..6).map(|i| gj[i] * dir[i]).sum(); // ∇Jᵀd = −∇Jᵀ M⁻¹ ∇J
+            let dnorm = (-slope).max(0.0).sqrt(); // ‖d‖_M
+            let mut cand: Option<(Pose, Eval, f64)> = None;
+            if dnorm > 0.0 && dnorm.is_finite() {
+                let mut alpha = trial_len / dnorm;
+                for _ in 0..cfg.max_backtracks.max(1) {
+                    let step: [f64; 6] = dir.map(|x| alpha * x);
+                    let p = apply_twist(&base, &step);
+                    if check_gripper(ctx, &p).is_ok() {
+                        if let Ok(e) = self.eval_diff(ctx, &p) {
+                            passes += 1;
+                            let j = sign * e.q;
+                            if j.is_finite() && j <= base_j + cfg.armijo * alpha * slope {
+                                cand = Some((p, e, j));
+                                // the next line search starts at twice this step (at most max_step)
+                                trial_len = (2.0 * alpha * dnorm).min(cfg.max_step);
+                                break;
+                            }
+                        }
+                    }
+                    alpha *= cfg.backtrack;
+                }
+                if cand.is_none() {
+                    // descent: the next line search (same pose, same gradient) continues the
+                    // backtracking sequence; annealing: it starts afresh from a new random base
+                    trial_len = if cfg.anneal.is_none() {
+                        alpha * dnorm
+                    } else {
+                        cfg.max_step
+                    };
+                }
+            }
+            let moved = cand.is_some() || base != cur;
+            let (cand_pose, cand_j, cand_eval) = match cand {
+                Some((p, e, j)) => (p, j, Some(e)),
+                None => (base, base_j, None),
+            };
+            let dj = cand_j - cur_j;
+            let accept = moved
+                && (dj < 0.0
+                    || temp.is_some_and(|t| t > 0.0 && rng.random::<f64>() < (-dj / t).exp()));
+            if accept {
+                cur = cand_pose;
+                cur_j = cand_j;
+                cur_grad = None;
+                match cand_eval {
+                    Some(e) => cur_eval = e,
+                    None => {
+                        // the perturbed base itself: its gradient was already taken
+                        cur_grad = Some(base_grad);
+                    }
+                }
+                if cur_j < best_j {
+                    best = cur;
+                    best_j = cur_j;
+                }
+            }
+            history.push(sign * cur_j);
+            accepted.push(accept);
+        }
+        let finger_q = check_gripper(ctx, &best).expect("every accepted pose is valid");
+        let contacts = nearest_contacts(ctx, &best);
+        Refinement {
+            direction,
+            q_before: history[0],
+            q_after: sign * best_j,
+            status: if best != *start {
+                RefineStatus::Refined
+            } else {
+                RefineStatus::Unchanged
+            },
+            pose: best,
+            finger_q,
+            contacts,
+            q_history: history,
+            accepted,
+            forward_passes: passes,
+        }
+    }
+}
+
+/// A standard normal draw (Box–Muller).
+fn gauss(rng: &mut StreamRng) -> f64 {
+    let u1: f64 = 1.0 - rng.random::<f64>();
+    let u2: f64 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+}
+
+/// The surface vertex nearest to each contact face at `pose`, as `(finger 1's, finger 0's)`.
+pub fn nearest_contacts(ctx: &ObjectContext, pose: &Pose) -> [f64; 6] {
+    let gaps = face_gaps(ctx, pose);
+    let pick = |f: usize| -> Point3<f64> {
+        let (idx, d) = &gaps[f];
+        let k = (0..d.len()).min_by(|&a, &b| d[a].total_cmp(&d[b]));
+        k.map_or(Point3::new(f64::NAN, f64::NAN, f64::NAN), |k| {
+            ctx.surface.vertices[idx[k] as usize]
+        })
+    };
+    let (p1, p2) = (pick(1), pick(0));
+    [p1.x, p1.y, p1.z, p2.x, p2.y, p2.z]
+}
+
+/// Test fixtures shared with the benchmark: a lattice cube with a surface, and a grasp of it.
+pub mod fixtures {
+    use defgrasp_core::schema::objects::ObjectRow;
+    use defgrasp_grasp::contact::FACE_CENTER_Z;
+    use defgrasp_grasp::gripper::Pose;
+    use nalgebra::{Matrix3, Rotation3, Vector3};
+
+    /// A cube of `n³` lattice vertices with spacing `h` (m), 6 tets per cell, with its outward
+    /// boundary triangles (so collision queries work).
+    pub fn cube(n: usize, h: f64) -> ObjectRow {
+        let mut o = defgrasp_graph::synthetic::lattice_object(&format!("cube-{n}"), n, h);
+        o.surface_faces = defgrasp_geom::quality::boundary_faces(&o.tets);
+        o
+    }
+
+    /// A hand approaching the cube from +z with the pads' contact-face centres near the cube's
+    /// centre, closing along the object's y axis, turned by `tilt` (rad, about the hand's x
+    /// and z axes) and shifted by `shift` (m, object frame).
+    pub fn cube_grasp(tilt: [f64; 2], shift: [f64; 3]) -> Pose {
+        let base = Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0));
+        let r = base * Rotation3::from_euler_angles(tilt[0], 0.0, tilt[1]).into_inner();
+        let centre = Vector3::from(shift);
+        Pose {
+            rotation: r,
+            translation: centre - r * Vector3::new(0.0, 0.0, FACE_CENTER_Z),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::fixtures::{cube, cube_grasp};
+    use super::*;
+    use crate::config::{ModelConfig, Preset};
+
+    fn small_model(kind: Kind) -> GraspNet {
+        tch::manual_seed(7);
+        let mut cfg = ModelConfig::preset(Preset::Small);
+        cfg.latent = 16;
+        cfg.blocks = 3;
+        cfg.zero_init_residual = false; // the processor must carry contact information
+        cfg.features.log_modulus = true;
+        let mut m = GraspNet::new(cfg, Device::Cpu).unwrap();
+        m.set_kind(kind);
+        m
+    }
+
+    fn config(objective: Objective) -> RefineConfig {
+        RefineConfig {
+            objective,
+            kind: Kind::Double,
+            ..RefineConfig::default()
+        }
+    }
+
+    #[test]
+    fn twists_turn_about_the_grasp_centre_and_compose_with_the_exponential() {
+        let pose = cube_grasp([0.1, -0.2], [0.001, 0.002, -0.001]);
+        let c = Point3::new(0.0, 0.0, FACE_CENTER_Z);
+        let turned = apply_twist(&pose, &[0.2, -0.1, 0.3, 0.0, 0.0, 0.0]);
+        assert!((turned.apply(&c) - pose.apply(&c)).norm() < 1e-12);
+        assert!(
+            (turned.rotation.transpose() * turned.rotation - Matrix3::identity()).norm() < 1e-12
+        );
+        // exp(ξ) = exp(ξ/2)·exp(ξ/2)
+        let xi = [0.3, -0.2, 0.5, 0.01, -0.02, 0.03];
+        let half = xi.map(|x| x / 2.0);
+        let a = apply_twist(&apply_twist(&pose, &half), &half);
+        let b = apply_twist(&pose, &xi);
+        assert!(
+            (a.rotation - b.rotation).norm() < 1e-12
+                && (a.translation - b.translation).norm() < 1e-12
+        );
+        // a pure translation moves the centre by R·v
+        let moved = apply_twist(&pose, &[0.0, 0.0, 0.0, 0.01, 0.0, 0.0]);
+        assert!(
+            (moved.apply(&c) - pose.apply(&c) - pose.rotation * Vector3::new(0.01, 0.0, 0.0))
+                .norm()
+                < 1e-12
+        );
+    }
+
+    #[test]
+    fn soft_gap_is_below_the_minimum_within_tau_ln_k() {
+        let d = [0.003, 0.003, 0.0031, 0.01];
+        for tau in [1e-5, 1e-4, 1e-3] {
+            let s = soft_min(&d, tau);
+            assert!(
+                s <= 0.003 && s >= 0.003 - tau * (d.len() as f64).ln(),
+                "tau {tau}: {s}"
+            );
+        }
+        assert_eq!(soft_min(&d, 0.0), 0.003);
+    }
+
+    /// ∂Q/∂ξ by autograd against central differences of the forward pass (the full rebuild of
+    /// the graph at the moved pose), for every objective and both first-contact forms.
+    #[test]
+    fn twist_gradient_matches_finite_differences() {
+        let model = small_model(Kind::Double);
+        let obj = cube(7, 0.006); // 3.6 cm cube
+        let pose = cube_grasp([0.12, 0.07], [0.002, -0.001, 0.003]);
+        for (objective, tau) in [
+            (Objective::MeanDeformation, 1e-4),
+            (Objective::MaxStress, 1e-4),
+            (Objective::MeanStress, 0.0),
+        ] {
+            let cfg = RefineConfig {
+                gap_temperature: tau,
+                ..config(objective)
+            };
+            let planner = Planner::new(&model, cfg.clone()).unwrap();
+            let ctx = ObjectContext::new(&obj, &cfg, Device::Cpu).unwrap();
+            planner.validate(&ctx, &pose).unwrap();
+            let g = planner.gradient(&ctx, &pose).unwrap();
+            let q = |p: &Pose| {
+                planner
+                    .evaluate(&ctx, std::slice::from_ref(p))
+                    .remove(0)
+                    .unwrap()
+            };
+            assert!(
+                (q(&pose) - g.q).abs() <= 1e-9 * g.q.abs(),
+                "{objective:?}: ranking and refinement agree on Q"
+            );
+            // the largest gradient component per metre of pad motion (rotations over ℓ)
+            let scale = (0..6)
+                .map(|i| g.dq_dxi[i].abs() / if i < 3 { cfg.rotation_length } else { 1.0 })
+                .fold(0.0, f64::max);
+            assert!(scale > 0.0, "{objective:?}: the gradient is not zero");
+            for i in 0..6 {
+                // 0.1 µm of pad motion: small enough that no contact edge appears or vanishes
+                // (the contact set is piecewise constant), large enough for f64 rounding
+                let h = if i < 3 {
+                    1e-7 / cfg.rotation_length
+                } else {
+                    1e-7
+                };
+                let mut e = [0.0; 6];
+                e[i] = h;
+                let plus = q(&apply_twist(&pose, &e));
+                e[i] = -h;
+                let minus = q(&apply_twist(&pose, &e));
+                let fd = (plus - minus) / (2.0 * h);
+                let err = (fd - g.dq_dxi[i]).abs();
+                eprintln!(
+                    "{objective:?} τ {tau} ∂Q/∂ξ_{i}: autograd {:+.6e}, finite difference {fd:+.6e}",
+                    g.dq_dxi[i]
+                );
+                // compared per metre of pad motion: rotation components over ℓ
+                let per_m = |x: f64| if i < 3 { x / cfg.rotation_length } else { x };
+                assert!(
+                    per_m(err) <= 1e-6 * scale,
+                    "{objective:?} τ {tau} component {i}: autograd {} vs finite difference {fd} (scale {scale})",
+                    g.dq_dxi[i]
+                );
+            }
+            // sliding along the closing axis re-closes the fingers onto the same contact: Q is
+            // invariant, which holds only if the first-contact closures are differentiated
+            assert!(
+                g.dq_dxi[4].abs() <= 1e-6 * scale,
+                "{objective:?}: ∂Q/∂v_y = {} (scale {scale})",
+                g.dq_dxi[4]
+            );
+        }
+    }
+
+    #[test]
+    fn descent_without_annealing_never_increases_q_and_stays_valid() {
+        let model = small_model(Kind::Float);
+        let obj = cube(7, 0.006);
+        let start = cube_grasp([0.1, 0.05], [0.003, 0.0, 0.002]);
+        for (objective, direction) in [
+            (Objective::MeanDeformation, Direction::Minimize),
+            (Objective::MaxStress, Direction::Maximize),
+        ] {
+            let cfg = RefineConfig {
+                anneal: None,
+                steps: 6,
+                kind: Kind::Float,
+                ..config(objective)
+            };
+            let planner = Planner::new(&model, cfg.clone()).unwrap();
+            let ctx = ObjectContext::new(&obj, &cfg, Device::Cpu).unwrap();
+            let r = planner.refine(
+                &ctx,
+                &start,
+                direction,
+                &mut defgrasp_core::rng::stream(0, "descent"),
+            );
+            assert_eq!(r.q_history.len(), cfg.steps + 1);
+            let s = direction.sign();
+            for w in r.q_history.windows(2) {
+                assert!(
+                    s * w[1] <= s * w[0],
+                    "{objective:?} {direction:?}: history {:?}",
+                    r.q_history
+                );
+            }
+            assert!(
+                r.accepted.iter().any(|&a| a),
+                "{objective:?}: some step was taken ({:?})",
+                r.q_history
+            );
+            assert!(s * r.q_after < s * r.q_before);
+            planner.validate(&ctx, &r.pose).unwrap();
+            assert!((r.q_after - r.q_history.last().unwrap()).abs() <= 1e-12 * r.q_after.abs());
+        }
+    }
+
+    #[test]
+    fn annealed_refinement_returns_a_valid_grasp_no_worse_than_the_start() {
+        let model = small_model(Kind::Float);
+        let obj = cube(7, 0.006);
+        let start = cube_grasp([0.0, 0.1], [0.0, 0.001, 0.0]);
+        let cfg = RefineConfig {
+            steps: 5,
+            kind: Kind::Float,
+            ..config(Objective::MeanStress)
+        };
+        let planner = Planner::new(&model, cfg.clone()).unwrap();
+        let ctx = ObjectContext::new(&obj, &cfg, Device::Cpu).unwrap();
+        let a = planner.refine(
+            &ctx,
+            &start,
+            Direction::Minimize,
+            &mut defgrasp_core::rng::stream(3, "anneal"),
+        );
+        let b = planner.refine(
+            &ctx,
+            &start,
+            Direction::Minimize,
+            &mut defgrasp_core::rng::stream(3, "anneal"),
+        );
+        assert_eq!(a, b, "seeded: the same stream gives the same refinement");
+        let q = planner.validate(&ctx, &a.pose).unwrap();
+        assert_eq!(a.finger_q, q);
+        assert!(contact_width(&q) <= MAX_GRASP_WIDTH);
+        assert!(a.q_after <= a.q_before);
+        assert!(a.contacts.iter().all(|x| x.is_finite()));
+        // an invalid start is reported, not refined: the open pad inside the cube
+        let bad = cube_grasp([0.0, 0.0], [0.0, 0.03, 0.0]);
+        let r = planner.refine(
+            &ctx,
+            &bad,
+            Direction::Minimize,
+            &mut defgrasp_core::rng::stream(3, "bad"),
+        );
+        assert!(
+            matches!(r.status, RefineStatus::InvalidStart(_)),
+            "{:?}",
+            r.status
+        );
+        assert_eq!(r.pose, bad);
+    }
+
+    #[test]
+    fn selection_takes_extremes_and_random_others() {
+        let q: Vec<f64> = (0..40)
+            .map(|i| ((i * 17) % 40) as f64)
+            .chain([f64::NAN])
+            .collect();
+        let spec = parse_select("low:5,high:5,random:5").unwrap();
+        let sel = select(&q, &spec, &mut defgrasp_core::rng::stream(1, "select"));
+        assert_eq!(sel.len(), 15);
+        let of = |g: Group| {
+            sel.iter()
+                .filter(|s| s.1 == g)
+                .map(|s| q[s.0])
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(of(Group::Low), vec![0.0, 1.0, 2.0, 3.0, 4.0]);
+        assert_eq!(of(Group::High), vec![39.0, 38.0, 37.0, 36.0, 35.0]);
+        assert!(of(Group::Random).iter().all(|&v| (5.0..35.0).contains(&v)));
+        let mut idx: Vec<usize> = sel.iter().map(|s| s.0).collect();
+        idx.sort_unstable();
+        idx.dedup();
+        assert_eq!(idx.len(), 15, "groups are disjoint");
+        assert_eq!(
+            sel,
+            select(&q, &spec, &mut defgrasp_core::rng::stream(1, "select"))
+        );
+        // fewer candidates than asked: low first, then high, then random
+        assert_eq!(
+            select(&q[..6], &spec, &mut defgrasp_core::rng::stream(1, "s")).len(),
+            6
+        );
+        assert!(
+            parse_select("low:x").is_err()
+                && parse_select("mid:3").is_err()
+                && parse_select("low:1,low:2").is_err()
+        );
+    }
+}

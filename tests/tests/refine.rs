@@ -1,0 +1,321 @@
+//! End-to-end tests of `refine` (build the binary first: `cargo build --release -p refine`).
+//! The model is the small golden model directory of the network crate's PyTorch reference
+//! (`lib/nn/reference/fixtures/per_block_layernorm`): untrained, but a real model directory.
+
+mod common;
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use common::Workdir;
+use defgrasp_core::io::{Location, read_table, write_table};
+use defgrasp_core::schema::grasps::{self, GraspRow};
+use defgrasp_core::schema::objects::{self, ObjectRow};
+use defgrasp_core::schema::refined::{self, REFINED_ID_OFFSET, RefinedRow};
+
+fn model_dir() -> String {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../lib/nn/reference/fixtures/per_block_layernorm")
+        .display()
+        .to_string()
+}
+
+fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+fn det(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> f64 {
+    a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
+        + a[2] * (b[0] * c[1] - b[1] * c[0])
+}
+
+/// A cube of n³ lattice vertices, spacing h (m), 6 positive tets per cell, outward boundary.
+fn cube(id: &str, n: usize, h: f64) -> ObjectRow {
+    let c = (n - 1) as f64 * h / 2.0;
+    let idx = |i: usize, j: usize, k: usize| ((i * n + j) * n + k) as u32;
+    let mut vertices = Vec::new();
+    for i in 0..n {
+        for j in 0..n {
+            for k in 0..n {
+                vertices.push([i as f64 * h - c, j as f64 * h - c, k as f64 * h - c]);
+            }
+        }
+    }
+    let mut tets = Vec::new();
+    for i in 0..n - 1 {
+        for j in 0..n - 1 {
+            for k in 0..n - 1 {
+                for p in [
+                    [0, 1, 2],
+                    [0, 2, 1],
+                    [1, 0, 2],
+                    [1, 2, 0],
+                    [2, 0, 1],
+                    [2, 1, 0],
+                ] {
+                    let mut at = [i, j, k];
+                    let mut t = [idx(i, j, k); 4];
+                    for (s, axis) in p.into_iter().enumerate() {
+                        at[axis] += 1;
+                        t[s + 1] = idx(at[0], at[1], at[2]);
+                    }
+                    let v = |q: u32| vertices[q as usize];
+                    if det(
+                        sub(v(t[1]), v(t[0])),
+                        sub(v(t[2]), v(t[0])),
+                        sub(v(t[3]), v(t[0])),
+                    ) < 0.0
+                    {
+                        t.swap(2, 3);
+                    }
+                    tets.push(t);
+                }
+            }
+        }
+    }
+    // boundary faces: faces of one tet only, wound outward (for a positive tet)
+    let mut count: HashMap<[u32; 3], (u32, [u32; 3])> = HashMap::new();
+    for t in &tets {
+        for f in [
+            [t[0], t[2], t[1]],
+            [t[0], t[1], t[3]],
+            [t[0], t[3], t[2]],
+            [t[1], t[2], t[3]],
+        ] {
+            let mut key = f;
+            key.sort_unstable();
+            count.entry(key).and_modify(|e| e.0 += 1).or_insert((1, f));
+        }
+    }
+    let mut surface_faces: Vec<[u32; 3]> = count
+        .into_values()
+        .filter(|e| e.0 == 1)
+        .map(|e| e.1)
+        .collect();
+    surface_faces.sort_unstable();
+    let mut is_surface = vec![false; vertices.len()];
+    for f in &surface_faces {
+        for &v in f {
+            is_surface[v as usize] = true;
+        }
+    }
+    let side = 2.0 * c;
+    ObjectRow {
+        object_id: id.into(),
+        category: "cuboid".into(),
+        params: "{}".into(),
+        vertices,
+        tets,
+        surface_faces,
+        is_surface,
+        volume: side * side * side,
+        min_dihedral_deg: 45.0,
+        max_dihedral_deg: 90.0,
+        volume_error: 0.0,
+        hausdorff: 0.0,
+        edge_length: h,
+    }
+}
+
+/// Grasps approaching the cube from +z, the closing axis turned by `angles` (rad) about z, the
+/// pads' contact-face centres at the cube's centre.
+fn grasps(id: &str, angles: &[f64]) -> Vec<GraspRow> {
+    let zc = 0.0584 + 0.054 / 2.0;
+    angles
+        .iter()
+        .enumerate()
+        .map(|(k, &a)| {
+            let (c, s) = (a.cos(), a.sin());
+            // R = diag(1, −1, −1) · Rz(a)
+            let r = [[c, -s, 0.0], [-s, -c, 0.0], [0.0, 0.0, -1.0]];
+            let t = [-r[0][2] * zc, -r[1][2] * zc, -r[2][2] * zc];
+            GraspRow {
+                object_id: id.into(),
+                grasp_id: k as u32,
+                pose: [
+                    r[0][0], r[0][1], r[0][2], t[0], r[1][0], r[1][1], r[1][2], t[1], r[2][0],
+                    r[2][1], r[2][2], t[2], 0.0, 0.0, 0.0, 1.0,
+                ],
+                width: 0.036,
+                finger_q: [0.027, 0.027],
+                contacts: [0.0; 6],
+                status: "ok".into(),
+            }
+        })
+        .collect()
+}
+
+fn setup(w: &Workdir) {
+    write_table(
+        &Location::parse(w.path("objects.parquet").to_str().unwrap()),
+        &objects::to_batch(&[cube("cube", 7, 0.006)]),
+    )
+    .unwrap();
+    let angles: Vec<f64> = (0..8).map(|k| 0.15 * k as f64).collect();
+    write_table(
+        &Location::parse(w.path("grasps.parquet").to_str().unwrap()),
+        &grasps::to_batch(&grasps("cube", &angles)),
+    )
+    .unwrap();
+}
+
+fn read_refined(w: &Workdir, name: &str) -> Vec<RefinedRow> {
+    let t = read_table(
+        &Location::parse(w.path(name).to_str().unwrap()),
+        Some(&refined::spec()),
+    )
+    .unwrap();
+    // a `refined` table is also a `grasps` table
+    grasps::spec().check(&t.schema).unwrap();
+    assert_eq!(
+        t.metadata.get("defgrasp.stage").map(String::as_str),
+        Some("refine")
+    );
+    t.rows(refined::from_batch).unwrap()
+}
+
+#[test]
+fn help_lists_flags_with_units_and_examples() {
+    let w = Workdir::new();
+    let r = w.run("refine", &["--help"]).ok();
+    for needle in [
+        "--model-dir",
+        "--objective",
+        "--select",
+        "--steps",
+        "--maximize",
+        "newtons",
+        "Examples:",
+    ] {
+        assert!(
+            r.stdout().contains(needle),
+            "--help lacks {needle}:\n{}",
+            r.stdout()
+        );
+    }
+}
+
+#[test]
+fn refines_selected_groups_before_and_after_deterministically() {
+    let w = Workdir::new();
+    setup(&w);
+    let model = model_dir();
+    let args = |out: &'static str| -> Vec<String> {
+        [
+            "--model-dir",
+            &model,
+            "--objects",
+            "objects.parquet",
+            "--grasps",
+            "grasps.parquet",
+            "--objective",
+            "mean-deformation",
+            "--select",
+            "low:2,high:2,random:1",
+            "--steps",
+            "3",
+            "--seed",
+            "5",
+            "--device",
+            "cpu",
+            "-o",
+            out,
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
+    };
+    let a: Vec<String> = args("refined.parquet");
+    let r = w
+        .run("refine", &a.iter().map(String::as_str).collect::<Vec<_>>())
+        .ok();
+    assert!(r.stderr().contains("5 selected"), "{}", r.stderr());
+    let rows = read_refined(&w, "refined.parquet");
+    assert_eq!(rows.len(), 10);
+    for pair in rows.chunks(2) {
+        let (b, a) = (&pair[0], &pair[1]);
+        assert_eq!((b.stage.as_str(), a.stage.as_str()), ("before", "after"));
+        assert_eq!(b.grasp.grasp_id, b.source_grasp_id);
+        assert_eq!(a.grasp.grasp_id, REFINED_ID_OFFSET + b.source_grasp_id);
+        assert_eq!(a.q_history.len(), 4);
+        assert_eq!(a.accepted.len(), 3);
+        assert!(
+            a.grasp.width > 0.0 && a.grasp.width <= 0.08,
+            "{}",
+            a.grasp.width
+        );
+        assert!(a.grasp.finger_q.iter().all(|q| (0.0..=0.04).contains(q)));
+        // the pose's rotation stays orthonormal
+        let p = &a.grasp.pose;
+        for i in 0..3 {
+            for j in 0..3 {
+                let d: f64 = (0..3).map(|k| p[4 * k + i] * p[4 * k + j]).sum();
+                assert!((d - if i == j { 1.0 } else { 0.0 }).abs() < 1e-9);
+            }
+        }
+        assert!(
+            !a.refine_status.starts_with("invalid"),
+            "{}",
+            a.refine_status
+        );
+        match b.group.as_str() {
+            "low" | "random" => assert!(a.q_pred_after <= a.q_pred_before && a.direction == "min"),
+            "high" => assert!(a.q_pred_after >= a.q_pred_before && a.direction == "max"),
+            g => panic!("group {g}"),
+        }
+    }
+    // the low group holds the two lowest predicted Q, the high group the two highest
+    let q = |g: &str| {
+        rows.iter()
+            .filter(|r| r.stage == "before" && r.group == g)
+            .map(|r| r.q_pred_before)
+            .collect::<Vec<_>>()
+    };
+    let (low, high, random) = (q("low"), q("high"), q("random"));
+    assert!(
+        low.iter()
+            .all(|l| random.iter().chain(&high).all(|o| l <= o))
+    );
+    assert!(high.iter().all(|h| random.iter().all(|o| h >= o)));
+    // seeded: the same run gives the same rows
+    let b: Vec<String> = args("again.parquet");
+    w.run("refine", &b.iter().map(String::as_str).collect::<Vec<_>>())
+        .ok();
+    assert_eq!(read_refined(&w, "again.parquet"), rows);
+}
+
+#[test]
+fn bad_inputs_exit_2_naming_the_problem() {
+    let w = Workdir::new();
+    setup(&w);
+    let model = model_dir();
+    let base = [
+        "--objects",
+        "objects.parquet",
+        "--grasps",
+        "grasps.parquet",
+        "--objective",
+        "max-stress",
+        "--device",
+        "cpu",
+        "-o",
+        "out.parquet",
+    ];
+    let mut a = vec!["--model-dir", "no-such-model"];
+    a.extend(base);
+    w.run("refine", &a).status(2).stderr_has("--model-dir");
+    let mut a = vec!["--model-dir", model.as_str(), "--select", "middle:3"];
+    a.extend(base);
+    w.run("refine", &a).status(2).stderr_has("--select");
+    // a grasp of an object that is not in the objects table
+    let mut g = grasps("cube", &[0.0]);
+    g[0].object_id = "sphere".into();
+    write_table(
+        &Location::parse(w.path("grasps.parquet").to_str().unwrap()),
+        &grasps::to_batch(&g),
+    )
+    .unwrap();
+    let mut a = vec!["--model-dir", model.as_str()];
+    a.extend(base);
+    w.run("refine", &a).status(2).stderr_has("'sphere'");
+    assert!(!w.path("out.parquet").exists(), "no output on bad input");
+}

@@ -1,0 +1,329 @@
+//! End-to-end tests of `train` and `predict` on a small hand-made `graphs` table (build the
+//! binaries first: `cargo build --release -p train -p predict`).
+
+mod common;
+
+use common::Workdir;
+use defgrasp_core::io::{Location, read_table, write_table};
+use defgrasp_core::schema::graphs::{self, GraphRow, NODE_GRIPPER, NODE_INTERIOR, NODE_SURFACE};
+use defgrasp_core::schema::preds;
+
+/// A 3 × 2 × 2 lattice (1 cm) with two of its vertices declared interior, squeezed along y by
+/// two 2 × 2 pads; 3 substeps with targets proportional to the force.
+fn row(grasp_id: u32, split: &str) -> GraphRow {
+    let mut position = Vec::new();
+    let mut node_type = Vec::new();
+    for i in 0..3 {
+        for j in 0..2 {
+            for k in 0..2 {
+                position.push([
+                    0.01 * i as f64,
+                    0.01 * j as f64 - 0.005,
+                    0.01 * k as f64 + 0.001 * grasp_id as f64,
+                ]);
+                node_type.push(if (i, j, k) == (1, 0, 1) || (i, j, k) == (1, 1, 0) {
+                    NODE_INTERIOR
+                } else {
+                    NODE_SURFACE
+                });
+            }
+        }
+    }
+    let no = position.len();
+    let mut direction = vec![[0.0f32; 3]; no];
+    for s in [1.0, -1.0] {
+        for (x, z) in [(0.005, 0.0), (0.015, 0.0), (0.005, 0.01), (0.015, 0.01)] {
+            position.push([x, s * 0.0075, z]);
+            node_type.push(NODE_GRIPPER);
+            direction.push([0.0, -s as f32, 0.0]);
+        }
+    }
+    let mut mesh_edges = Vec::new();
+    for a in 0..no {
+        for b in a + 1..no {
+            let d: f64 = (0..3)
+                .map(|c| (position[a][c] - position[b][c]).abs())
+                .sum();
+            if d < 0.0101 + 0.002 {
+                mesh_edges.push([a as u32, b as u32]);
+            }
+        }
+    }
+    for base in [no, no + 4] {
+        for (a, b) in [(0, 1), (0, 2), (1, 3), (2, 3)] {
+            mesh_edges.push([(base + a) as u32, (base + b) as u32]);
+        }
+    }
+    let mut contact_edges = Vec::new();
+    for i in 0..no {
+        for j in no..position.len() {
+            let d2: f64 = (0..3)
+                .map(|c| (position[i][c] - position[j][c]).powi(2))
+                .sum();
+            if node_type[i] == NODE_SURFACE && d2 < 0.008f64.powi(2) {
+                contact_edges.push([i as u32, j as u32]);
+            }
+        }
+    }
+    let force = vec![5.0, 10.0, 15.0];
+    let stress = force
+        .iter()
+        .map(|f| {
+            (0..no)
+                .map(|i| (f * 100.0 * (1.0 + i as f64 * 0.1)) as f32)
+                .collect()
+        })
+        .collect();
+    let displacement = force
+        .iter()
+        .map(|f| {
+            (0..no)
+                .map(|i| [0.0, (-position[i][1] * f * 1e-2) as f32, 0.0])
+                .collect()
+        })
+        .collect();
+    GraphRow {
+        object_id: "lattice".into(),
+        category: "cuboid".into(),
+        grasp_id,
+        youngs_modulus: 5e5,
+        poisson_ratio: 0.3,
+        pose: [
+            1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+        ],
+        finger_q: [0.03, 0.03],
+        n_object: no as u32,
+        node_type,
+        position,
+        direction,
+        mesh_edges,
+        contact_edges,
+        substep: vec![1, 2, 3],
+        force,
+        stress,
+        displacement,
+        split_grasp: split.into(),
+        split_modulus: "train".into(),
+        split_object: "train".into(),
+    }
+}
+
+fn write_graphs(w: &Workdir) {
+    let rows: Vec<GraphRow> = (0..6)
+        .map(|k| row(k, if k >= 4 { "test" } else { "train" }))
+        .collect();
+    write_table(
+        &Location::Path(w.path("graphs.parquet")),
+        &graphs::to_batch(&rows),
+    )
+    .unwrap();
+}
+
+const FAST: &[&str] = &[
+    "--preset",
+    "small",
+    "--lr-start",
+    "1e-3",
+    "--lr-end",
+    "1e-4",
+    "-j",
+    "2",
+];
+
+#[test]
+fn help_names_the_presets_and_examples() {
+    let w = Workdir::new();
+    let out = w.run("train", &["--help"]).ok().stdout();
+    assert!(
+        out.contains("--preset") && out.contains("small") && out.contains("Examples:"),
+        "{out}"
+    );
+    let out = w.run("predict", &["--help"]).ok().stdout();
+    assert!(
+        out.contains("--model-dir") && out.contains("--bf16"),
+        "{out}"
+    );
+}
+
+#[test]
+fn train_resume_and_predict() {
+    let w = Workdir::new();
+    write_graphs(&w);
+    let mut args = vec![
+        "-i",
+        "graphs.parquet",
+        "--model-dir",
+        "model",
+        "--epochs",
+        "2",
+    ];
+    args.extend_from_slice(FAST);
+    let r = w.run("train", &args).ok();
+    assert!(
+        r.stderr()
+            .contains("train: epochs 1..2 on 12 samples (6 validation)"),
+        "{}",
+        r.stderr()
+    );
+    for f in [
+        "config.json",
+        "weights.safetensors",
+        "normalizers.safetensors",
+        "state.json",
+        "history.parquet",
+        "loss.png",
+        "provenance.json",
+    ] {
+        assert!(w.path("model").join(f).exists(), "model/{f} written");
+    }
+    let hist = read_table(&Location::Path(w.path("model/history.parquet")), None).unwrap();
+    assert_eq!(hist.num_rows(), 2);
+
+    // the same directory again without --resume is refused; with it, training goes on
+    w.run("train", &args).status(2).stderr_has("--resume");
+    let mut more = vec![
+        "-i",
+        "graphs.parquet",
+        "--model-dir",
+        "model",
+        "--epochs",
+        "3",
+        "--resume",
+    ];
+    more.extend_from_slice(FAST);
+    w.run("train", &more).ok().stderr_has("epochs 3..3");
+    assert_eq!(
+        read_table(&Location::Path(w.path("model/history.parquet")), None)
+            .unwrap()
+            .num_rows(),
+        3
+    );
+
+    let r = w
+        .run(
+            "predict",
+            &[
+                "--model-dir",
+                "model",
+                "-i",
+                "graphs.parquet",
+                "--split",
+                "test",
+                "-o",
+                "preds.parquet",
+            ],
+        )
+        .ok();
+    assert!(
+        r.stderr().contains("2 rows → 6 predictions"),
+        "{}",
+        r.stderr()
+    );
+    let p = read_table(
+        &Location::Path(w.path("preds.parquet")),
+        Some(&preds::spec()),
+    )
+    .unwrap()
+    .rows(preds::from_batch)
+    .unwrap();
+    assert_eq!(p.len(), 6);
+    for q in &p {
+        assert_eq!(q.split, "test");
+        assert!(q.grasp_id >= 4);
+        assert_eq!(q.stress.len(), 12);
+        assert_eq!(q.displacement.len(), 12);
+        assert!(q.stress.iter().all(|s| *s >= 0.0 && s.is_finite()));
+    }
+    assert_eq!(
+        p.iter().map(|q| q.substep).collect::<Vec<_>>(),
+        vec![1, 2, 3, 1, 2, 3]
+    );
+
+    // stdout carries an Arrow IPC stream with the same predictions (bf16 changes values a little)
+    let r = w
+        .run(
+            "predict",
+            &[
+                "--model-dir",
+                "model",
+                "-i",
+                "graphs.parquet",
+                "--split",
+                "test",
+                "--batch-size",
+                "1",
+                "-o",
+                "-",
+            ],
+        )
+        .ok();
+    std::fs::write(w.path("preds.arrow"), &r.output.stdout).unwrap();
+    let s = read_table(&Location::Path(w.path("preds.arrow")), Some(&preds::spec()))
+        .unwrap()
+        .rows(preds::from_batch)
+        .unwrap();
+    assert_eq!(s.len(), 6);
+    for (a, b) in s.iter().zip(&p) {
+        for (x, y) in a.stress.iter().zip(&b.stress) {
+            assert!(
+                (x - y).abs() <= 1e-3 * (1.0 + y.abs()),
+                "batch size does not change predictions: {x} vs {y}"
+            );
+        }
+    }
+}
+
+#[test]
+fn bad_inputs_exit_2_with_the_reason() {
+    let w = Workdir::new();
+    write_graphs(&w);
+    // a table that is not `graphs`
+    write_table(
+        &Location::Path(w.path("preds.parquet")),
+        &preds::to_batch(&[]),
+    )
+    .unwrap();
+    w.run("train", &["-i", "preds.parquet", "--model-dir", "m"])
+        .status(2)
+        .stderr_has("missing column");
+    // no model directory
+    w.run(
+        "predict",
+        &[
+            "--model-dir",
+            "nowhere",
+            "-i",
+            "graphs.parquet",
+            "-o",
+            "p.parquet",
+        ],
+    )
+    .status(2)
+    .stderr_has("config.json");
+    assert!(!w.path("p.parquet").exists());
+    // an unknown config key
+    std::fs::write(w.path("ablation.json"), r#"{"shared_blokcs": true}"#).unwrap();
+    w.run(
+        "train",
+        &[
+            "-i",
+            "graphs.parquet",
+            "--model-dir",
+            "m",
+            "--config",
+            "ablation.json",
+        ],
+    )
+    .status(2)
+    .stderr_has("shared_blokcs");
+    // a split with no training rows
+    let rows: Vec<GraphRow> = (0..2).map(|k| row(k, "test")).collect();
+    write_table(
+        &Location::Path(w.path("all-test.parquet")),
+        &graphs::to_batch(&rows),
+    )
+    .unwrap();
+    w.run("train", &["-i", "all-test.parquet", "--model-dir", "m2"])
+        .status(2)
+        .stderr_has("no row has split_grasp = 'train'");
+}
