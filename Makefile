@@ -19,7 +19,7 @@ BIN := $(CARGO_TARGET_DIR)/release
 STAGES := meshgen antipodal femsim graphify train predict evaluate refine
 
 .PHONY: help setup build test test-unit test-e2e bench bench-meshgen bench-antipodal bench-femsim \
-        bench-graphify bench-nn bench-evaluate schemas fmt demo
+        bench-graphify bench-nn bench-evaluate bench-refine schemas fmt demo
 
 help:
 	@echo "make demo    run the whole pipeline on a small built-in configuration (out/demo/REPORT.md)"
@@ -47,7 +47,7 @@ schemas: setup
 fmt:
 	$(CARGO) fmt --all
 
-bench: bench-meshgen bench-antipodal bench-femsim bench-graphify bench-evaluate bench-nn
+bench: bench-meshgen bench-antipodal bench-femsim bench-graphify bench-evaluate bench-nn bench-refine
 
 bench-meshgen: setup
 	$(CARGO) bench -p defgrasp-geom --bench meshgen
@@ -61,6 +61,8 @@ bench-evaluate: setup
 	$(CARGO) bench -p defgrasp-eval --bench evaluate
 bench-nn: setup
 	$(CARGO) bench -p defgrasp-nn --bench nn
+bench-refine: setup
+	$(CARGO) bench -p defgrasp-nn --bench refine
 
 -include pipelines/demo.mk
 -include pipelines/paper.mk

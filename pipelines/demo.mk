@@ -18,8 +18,13 @@ DEMO_REFINE_SELECT ?= low:3,high:3,random:3
 DEMO_REFINE_STEPS ?= 6
 DEMO_REFINE_E ?= 5e5
 
+# What `demo` builds first (empty to use binaries already built, as the end-to-end test does), and
+# how the planner table is made (an example of the refine package).
+DEMO_BUILD ?= build
+PLANNER_TABLE ?= $(CARGO) run --release -q -p refine --example planner_table --
+
 .PHONY: demo demo-clean
-demo: build $(DEMO)/REPORT.md
+demo: $(DEMO_BUILD) $(DEMO)/REPORT.md
 	@echo "demo: report at $(DEMO)/REPORT.md"
 
 demo-clean:
@@ -83,7 +88,7 @@ $(DEMO)/refine/sims.parquet: $(DEMO)/refine/refined.parquet $(BIN)/femsim
 	  --substeps $(DEMO_SUBSTEPS) -o $@
 
 $(DEMO)/refine/table.md: $(DEMO)/refine/sims.parquet $(DEMO)/heldout/sims.parquet
-	$(CARGO) run --release -q -p refine --example planner_table -- $(DEMO)/heldout/sims.parquet \
+	$(PLANNER_TABLE) $(DEMO)/heldout/sims.parquet \
 	  $(DEMO)/refine/refined.parquet $< mean-deformation $(DEMO)/refine/boxplot.png > $@.tmp && mv $@.tmp $@
 
 $(DEMO)/REPORT.md: $(DEMO)/metrics.parquet $(DEMO)/fields/.done $(DEMO)/refine/table.md pipelines/report.sh

@@ -1,0 +1,61 @@
+//! The demo pipeline at a tiny scale, end to end: every stage runs through `make demo`, and the
+//! report exists with numeric Kendall τ values.
+
+mod common;
+
+use std::path::PathBuf;
+use std::process::Command;
+
+#[test]
+fn tiny_demo_pipeline_writes_a_report_with_numeric_taus() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let bin = common::bin_dir();
+    for stage in ["meshgen", "antipodal", "femsim", "graphify", "train", "predict", "evaluate", "render", "refine"] {
+        common::bin(stage);
+    }
+    let planner = bin.join("examples").join("planner_table");
+    assert!(planner.exists(), "{} not built (cargo test builds examples)", planner.display());
+    let dir = tempfile::tempdir().unwrap();
+    let demo = dir.path().join("demo");
+    let out = Command::new("make")
+        .arg("-C")
+        .arg(&root)
+        .arg("demo")
+        .arg(format!("DEMO={}", demo.display()))
+        .arg(format!("BIN={}", bin.display()))
+        .arg("DEMO_BUILD=")
+        .arg(format!("PLANNER_TABLE={}", planner.display()))
+        .args([
+            "DEMO_FAMILIES=cuboid,ellipsoid,cylinder",
+            "DEMO_PER_FAMILY=1",
+            "DEMO_VERTICES=200",
+            "DEMO_GRASPS=8",
+            "DEMO_YOUNGS=5e5",
+            "DEMO_SUBSTEPS=10",
+            "DEMO_EPOCHS=1",
+            "DEMO_MAX_SAMPLES=60",
+            "DEMO_HELDOUT_GRASPS=8",
+            "DEMO_REFINE_SELECT=low:1,high:1,random:1",
+            "DEMO_REFINE_STEPS=2",
+        ])
+        .env_remove("MAKEFLAGS")
+        .env_remove("MFLAGS")
+        .env_remove("MAKELEVEL")
+        .output()
+        .unwrap();
+    let log = format!("{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "make demo failed:\n{log}");
+    let report = std::fs::read_to_string(demo.join("REPORT.md")).unwrap_or_else(|e| panic!("no REPORT.md ({e}):\n{log}"));
+    // Table I row of the unseen-grasp level: τ_s and τ_d are numbers in [-1, 1]
+    let row = report
+        .lines()
+        .find(|l| l.starts_with('|') && l.to_lowercase().contains("grasp"))
+        .unwrap_or_else(|| panic!("no Table I row for the grasp level:\n{report}"));
+    let taus: Vec<f64> = row.split('|').filter_map(|c| c.trim().parse::<f64>().ok()).filter(|v| v.abs() <= 1.0).collect();
+    assert!(!taus.is_empty(), "no numeric τ in {row:?}\n{report}");
+    for png in ["plots", "fields", "refine"] {
+        let n = std::fs::read_dir(demo.join(png)).map(|d| d.filter(|e| e.as_ref().is_ok_and(|e| e.path().extension().is_some_and(|x| x == "png"))).count()).unwrap_or(0);
+        assert!(n > 0, "no PNG under {png}/:\n{report}");
+    }
+    assert!(demo.join("model").join("config.json").exists());
+}
