@@ -10,7 +10,8 @@ DEMO_GRASPS ?= 8
 DEMO_YOUNGS ?= 5e4,5e5
 DEMO_SUBSTEPS ?= 50
 DEMO_EPOCHS ?= 4
-DEMO_MAX_SAMPLES ?= 1500
+DEMO_MAX_SAMPLES ?= 500
+DEMO_MAX_VAL_SAMPLES ?= 200
 # Refinement on a shape outside the training categories, checked in femsim.
 DEMO_HELDOUT ?= datasets/shapes/lemon.obj
 DEMO_HELDOUT_GRASPS ?= 16
@@ -51,7 +52,8 @@ $(DEMO)/graphs.parquet: $(DEMO)/objects.parquet $(DEMO)/grasps.parquet $(DEMO)/s
 $(DEMO)/model/config.json: $(DEMO)/graphs.parquet $(BIN)/train
 	rm -rf $(DEMO)/model
 	$(BIN)/train -i $< --model-dir $(DEMO)/model --split-column split_grasp --preset small \
-	  --epochs $(DEMO_EPOCHS) --max-samples $(DEMO_MAX_SAMPLES) --lr-start 1e-3 --lr-end 1e-4 --seed $(SEED)
+	  --epochs $(DEMO_EPOCHS) --max-samples $(DEMO_MAX_SAMPLES) --max-val-samples $(DEMO_MAX_VAL_SAMPLES) \
+	  --lr-start 1e-3 --lr-end 1e-4 --seed $(SEED)
 
 $(DEMO)/preds.parquet: $(DEMO)/model/config.json $(DEMO)/graphs.parquet $(BIN)/predict
 	$(BIN)/predict --model-dir $(DEMO)/model -i $(DEMO)/graphs.parquet \

@@ -10,11 +10,25 @@ use std::process::Command;
 fn tiny_demo_pipeline_writes_a_report_with_numeric_taus() {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
     let bin = common::bin_dir();
-    for stage in ["meshgen", "antipodal", "femsim", "graphify", "train", "predict", "evaluate", "render", "refine"] {
+    for stage in [
+        "meshgen",
+        "antipodal",
+        "femsim",
+        "graphify",
+        "train",
+        "predict",
+        "evaluate",
+        "render",
+        "refine",
+    ] {
         common::bin(stage);
     }
     let planner = bin.join("examples").join("planner_table");
-    assert!(planner.exists(), "{} not built (cargo test builds examples)", planner.display());
+    assert!(
+        planner.exists(),
+        "{} not built (cargo test builds examples)",
+        planner.display()
+    );
     let dir = tempfile::tempdir().unwrap();
     let demo = dir.path().join("demo");
     let out = Command::new("make")
@@ -34,6 +48,7 @@ fn tiny_demo_pipeline_writes_a_report_with_numeric_taus() {
             "DEMO_SUBSTEPS=10",
             "DEMO_EPOCHS=1",
             "DEMO_MAX_SAMPLES=60",
+            "DEMO_MAX_VAL_SAMPLES=30",
             "DEMO_HELDOUT_GRASPS=8",
             "DEMO_REFINE_SELECT=low:1,high:1,random:1",
             "DEMO_REFINE_STEPS=2",
@@ -43,18 +58,52 @@ fn tiny_demo_pipeline_writes_a_report_with_numeric_taus() {
         .env_remove("MAKELEVEL")
         .output()
         .unwrap();
-    let log = format!("{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    let log = format!(
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(out.status.success(), "make demo failed:\n{log}");
-    let report = std::fs::read_to_string(demo.join("REPORT.md")).unwrap_or_else(|e| panic!("no REPORT.md ({e}):\n{log}"));
-    // Table I row of the unseen-grasp level: τ_s and τ_d are numbers in [-1, 1]
+    let report = std::fs::read_to_string(demo.join("REPORT.md"))
+        .unwrap_or_else(|e| panic!("no REPORT.md ({e}):\n{log}"));
+    // Table I: the unseen-grasp row's pooled τ_s and τ_d (ours, not the paper's) are numbers in [-1, 1]
+    let cells = |l: &str| {
+        l.trim()
+            .trim_matches('|')
+            .split('|')
+            .map(|c| c.trim().to_string())
+            .collect::<Vec<_>>()
+    };
+    let header = report
+        .lines()
+        .find(|l| l.starts_with("| generalisation level"))
+        .unwrap_or_else(|| panic!("no Table I header:\n{report}"));
+    let header = cells(header);
     let row = report
         .lines()
-        .find(|l| l.starts_with('|') && l.to_lowercase().contains("grasp"))
+        .find(|l| l.contains("`split_grasp`") && l.starts_with("| unseen grasps"))
         .unwrap_or_else(|| panic!("no Table I row for the grasp level:\n{report}"));
-    let taus: Vec<f64> = row.split('|').filter_map(|c| c.trim().parse::<f64>().ok()).filter(|v| v.abs() <= 1.0).collect();
-    assert!(!taus.is_empty(), "no numeric τ in {row:?}\n{report}");
+    let row = cells(row);
+    for col in ["τ_s pooled", "τ_d pooled"] {
+        let i = header
+            .iter()
+            .position(|h| h == col)
+            .unwrap_or_else(|| panic!("no column {col}: {header:?}"));
+        let tau: f64 = row[i]
+            .parse()
+            .unwrap_or_else(|_| panic!("{col} is {:?}, not a number: {row:?}", row[i]));
+        assert!((-1.0..=1.0).contains(&tau), "{col} = {tau}");
+    }
     for png in ["plots", "fields", "refine"] {
-        let n = std::fs::read_dir(demo.join(png)).map(|d| d.filter(|e| e.as_ref().is_ok_and(|e| e.path().extension().is_some_and(|x| x == "png"))).count()).unwrap_or(0);
+        let n = std::fs::read_dir(demo.join(png))
+            .map(|d| {
+                d.filter(|e| {
+                    e.as_ref()
+                        .is_ok_and(|e| e.path().extension().is_some_and(|x| x == "png"))
+                })
+                .count()
+            })
+            .unwrap_or(0);
         assert!(n > 0, "no PNG under {png}/:\n{report}");
     }
     assert!(demo.join("model").join("config.json").exists());
