@@ -11,10 +11,10 @@ if [ -f "$dir/tables.md" ]; then
   cat "$dir/tables.md"
   echo
 fi
-if [ -f "$dir/model/history.png" ]; then
+if [ -f "$dir/model/loss.png" ]; then
   echo "## Training"
   echo
-  echo "![loss curve]($(rel "$dir/model/history.png"))"
+  echo "![loss curve]($(rel "$dir/model/loss.png"))"
   echo
 fi
 shopt -s nullglob

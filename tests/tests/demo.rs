@@ -107,4 +107,8 @@ fn tiny_demo_pipeline_writes_a_report_with_numeric_taus() {
         assert!(n > 0, "no PNG under {png}/:\n{report}");
     }
     assert!(demo.join("model").join("config.json").exists());
+    assert!(
+        report.contains("](model/loss.png)"),
+        "the report shows the loss curve:\n{report}"
+    );
 }

@@ -70,20 +70,8 @@ struct Args {
 }
 
 fn main() -> ExitCode {
-    defgrasp_cli::ensure_omp_passive();
-    enable_huge_pages();
+    defgrasp_cli::ensure_torch_env();
     defgrasp_cli::run_main("predict", || run(Args::parse()))
-}
-
-/// libtorch's CPU allocator backs large tensors with transparent huge pages when
-/// `THP_MEM_ALLOC_ENABLE` is set (read at its first allocation); that halves the page-fault
-/// time of the many short-lived activation tensors of a forward pass.
-#[allow(unsafe_code)]
-fn enable_huge_pages() {
-    if std::env::var_os("THP_MEM_ALLOC_ENABLE").is_none() {
-        // SAFETY: called first thing in main, before any other thread exists.
-        unsafe { std::env::set_var("THP_MEM_ALLOC_ENABLE", "1") };
-    }
 }
 
 fn run(args: Args) -> anyhow::Result<()> {

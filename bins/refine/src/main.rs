@@ -141,7 +141,7 @@ struct Args {
 }
 
 fn main() -> ExitCode {
-    defgrasp_cli::ensure_omp_passive();
+    defgrasp_cli::ensure_torch_env();
     defgrasp_cli::run_main("refine", || run(Args::parse()))
 }
 

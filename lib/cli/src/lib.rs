@@ -6,7 +6,8 @@
 //! - [`run_main`]: prints `<stage>: error: <what>: <cause>` and maps failures to exit statuses
 //!   (0 ok, 1 internal failure, 2 bad usage or bad input; a broken pipe exits 0 quietly);
 //! - [`progress`]: `indicatif` bars on stderr, hidden off a terminal or with `--quiet`;
-//! - [`ensure_omp_passive`]: re-executes a libtorch binary with `OMP_WAIT_POLICY=PASSIVE`.
+//! - [`ensure_torch_env`]: re-executes a libtorch binary with `OMP_WAIT_POLICY=PASSIVE` (and
+//!   huge-page tensors) set before libtorch loads.
 //!
 //! Library crates never depend on this one.
 
@@ -162,11 +163,25 @@ pub fn summary(stage: &str, quiet: bool, line: impl std::fmt::Display) {
     }
 }
 
-/// libtorch's OpenMP reads `OMP_WAIT_POLICY` when it loads, before `main` runs; spinning worker
-/// threads stall 2-thread runs on virtual machines. If it is unset, re-execute this binary with
-/// `OMP_WAIT_POLICY=PASSIVE` (and nothing else changed). Call first thing in `main`.
-pub fn ensure_omp_passive() {
-    if std::env::var_os("OMP_WAIT_POLICY").is_some() {
+/// The environment libtorch binaries run best with, each applied only where the user has not set it:
+/// - `OMP_WAIT_POLICY=PASSIVE`: libtorch's OpenMP reads it when it loads, before `main` runs;
+///   spinning worker threads stall 2-thread runs on virtual machines;
+/// - `THP_MEM_ALLOC_ENABLE=1`: libtorch's CPU allocator backs large tensors with transparent huge
+///   pages, which halves the page-fault time of a forward pass's short-lived activations.
+pub const TORCH_ENV: [(&str, &str); 2] = [
+    ("OMP_WAIT_POLICY", "PASSIVE"),
+    ("THP_MEM_ALLOC_ENABLE", "1"),
+];
+
+/// Re-executes this binary with [`TORCH_ENV`] when any of it is unset (and nothing else
+/// changed), since libtorch reads it before `main` runs. Call first thing in `main`.
+pub fn ensure_torch_env() {
+    let missing: Vec<(&str, &str)> = TORCH_ENV
+        .iter()
+        .copied()
+        .filter(|(k, _)| std::env::var_os(k).is_none())
+        .collect();
+    if missing.is_empty() {
         return;
     }
     #[cfg(unix)]
@@ -175,10 +190,10 @@ pub fn ensure_omp_passive() {
         if let Ok(exe) = std::env::current_exe() {
             let err = std::process::Command::new(exe)
                 .args(std::env::args_os().skip(1))
-                .env("OMP_WAIT_POLICY", "PASSIVE")
+                .envs(missing)
                 .exec();
-            // exec only returns on failure: carry on with the default policy.
-            eprintln!("warning: could not re-execute with OMP_WAIT_POLICY=PASSIVE: {err}");
+            // exec only returns on failure: carry on with libtorch's defaults.
+            eprintln!("warning: could not re-execute with {TORCH_ENV:?}: {err}");
         }
     }
 }
