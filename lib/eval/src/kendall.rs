@@ -214,9 +214,7 @@ mod tests {
     #[test]
     fn matches_scipy_reference_vectors() {
         let Some(fx) = fixtures() else {
-            panic!(
-                "kendall_vectors.json not found: set DEFGRASP_FIXTURES or place shared/ beside the repository"
-            );
+            panic!("kendall_vectors.json not found in datasets/fixtures (or $DEFGRASP_FIXTURES)");
         };
         let cases = fx["cases"].as_array().unwrap();
         assert!(cases.len() >= 10);

@@ -66,12 +66,12 @@ pub enum EvalError {
     Column(#[from] defgrasp_core::schema::access::AccessError),
 }
 
-/// The shared reference fixtures: `$DEFGRASP_FIXTURES`, else `shared/fixtures` beside the
-/// repository (`<repo>/../shared/fixtures`). `None` when neither exists.
+/// The reference fixtures computed with scipy and numpy: `$DEFGRASP_FIXTURES`, else the copy
+/// shipped in `datasets/fixtures` (see its README). `None` when neither exists.
 pub fn fixtures_dir() -> Option<std::path::PathBuf> {
     if let Some(d) = std::env::var_os("DEFGRASP_FIXTURES") {
         return Some(d.into());
     }
-    let d = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures");
+    let d = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../datasets/fixtures");
     d.is_dir().then_some(d)
 }
