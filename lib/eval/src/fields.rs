@@ -9,9 +9,9 @@ use std::ops::Range;
 
 use arrow_array::cast::AsArray;
 use arrow_array::types::Float32Type;
-use arrow_array::{Array, ArrayRef, RecordBatch};
+use arrow_array::{Array, RecordBatch};
 use arrow_buffer::ScalarBuffer;
-use defgrasp_core::schema::access::{self, AccessError};
+use defgrasp_core::schema::access::{self, AccessError, list_parts, no_nulls};
 use defgrasp_core::schema::preds::PredRow;
 use defgrasp_core::schema::sims::SimRow;
 
@@ -57,48 +57,6 @@ fn err(column: &str, what: String) -> AccessError {
         row: None,
         what,
     }
-}
-
-fn no_nulls(column: &str, a: &dyn Array) -> Result<(), AccessError> {
-    if a.null_count() > 0 {
-        let row = (0..a.len()).find(|&i| a.is_null(i));
-        return Err(AccessError {
-            column: column.into(),
-            row,
-            what: "is null".into(),
-        });
-    }
-    Ok(())
-}
-
-/// Row ranges and child array of a List / LargeList column.
-fn list_parts<'a>(
-    column: &str,
-    a: &'a dyn Array,
-) -> Result<(Vec<Range<usize>>, &'a ArrayRef), AccessError> {
-    no_nulls(column, a)?;
-    if let Some(l) = a.as_list_opt::<i32>() {
-        let o = l.value_offsets();
-        return Ok((
-            (0..l.len())
-                .map(|i| o[i] as usize..o[i + 1] as usize)
-                .collect(),
-            l.values(),
-        ));
-    }
-    if let Some(l) = a.as_list_opt::<i64>() {
-        let o = l.value_offsets();
-        return Ok((
-            (0..l.len())
-                .map(|i| o[i] as usize..o[i + 1] as usize)
-                .collect(),
-            l.values(),
-        ));
-    }
-    Err(err(
-        column,
-        format!("is {:?}, expected a List", a.data_type()),
-    ))
 }
 
 fn f32_values(column: &str, a: &dyn Array) -> Result<ScalarBuffer<f32>, AccessError> {

@@ -33,7 +33,8 @@ pub fn column<'a>(batch: &'a RecordBatch, name: &str) -> Result<&'a ArrayRef, Ac
         .ok_or_else(|| err(name, None, "missing"))
 }
 
-fn no_nulls(name: &str, a: &dyn Array) -> Result<(), AccessError> {
+/// Fails naming the first null row of `a`, the column `name`.
+pub fn no_nulls(name: &str, a: &dyn Array) -> Result<(), AccessError> {
     if a.null_count() > 0 {
         let row = (0..a.len()).find(|&i| a.is_null(i));
         return Err(err(name, row, "is null"));
@@ -131,7 +132,7 @@ pub fn fixed_f64<const N: usize>(
 }
 
 /// Splits a `List`/`LargeList` column into (per-row value ranges, child values).
-fn list_parts<'a>(
+pub fn list_parts<'a>(
     name: &str,
     a: &'a dyn Array,
 ) -> Result<(Vec<std::ops::Range<usize>>, &'a ArrayRef), AccessError> {
