@@ -50,6 +50,8 @@ pub fn stream_of(seed: u64, parts: &[&dyn std::fmt::Display]) -> StreamRng {
 mod tests {
     use super::*;
 
+    const PINNED: u64 = 11_311_168_605_867_127_377;
+
     #[test]
     fn streams_are_stable_and_distinct() {
         let a: u64 = stream(0, "cuboid-01").random();
@@ -60,10 +62,7 @@ mod tests {
         assert_ne!(a, c);
         assert_ne!(a, d);
         // pinned: a change here silently changes every dataset
-        assert_eq!(
-            stream(42, "x").random::<u64>(),
-            stream(42, "x").random::<u64>()
-        );
+        assert_eq!(stream(42, "x").random::<u64>(), PINNED);
         assert_eq!(
             stream_of(3, &[&"obj", &7u32]).random::<u32>(),
             stream(3, "obj\u{1f}7").random::<u32>()
