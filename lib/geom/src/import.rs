@@ -251,52 +251,33 @@ fn read_ply(bytes: &[u8]) -> Result<Surface, String> {
     let text = String::from_utf8_lossy(&bytes[body..]).to_string();
     let mut tokens = text.split_whitespace();
     let mut pos = body;
+    // The next value of type `ty` in the body, ASCII or binary little-endian.
+    let mut next = |ty: &str| -> Result<f64, String> {
+        if format == "ascii" {
+            tokens
+                .next()
+                .ok_or("PLY body ends early")?
+                .parse::<f64>()
+                .map_err(|e| e.to_string())
+        } else {
+            let k = size(ty)?;
+            let b = bytes.get(pos..pos + k).ok_or("PLY body ends early")?;
+            pos += k;
+            Ok(read_bin(ty, b))
+        }
+    };
     for (name, count, props) in &elems {
         for _ in 0..*count {
             let mut xyz = [0.0; 3];
             let mut poly: Vec<u32> = Vec::new();
             for (ty, pname, list) in props {
                 if let Some(cty) = list {
-                    let n = if format == "ascii" {
-                        tokens
-                            .next()
-                            .ok_or("PLY body ends early")?
-                            .parse::<f64>()
-                            .map_err(|e| e.to_string())? as usize
-                    } else {
-                        let k = size(cty)?;
-                        let b = bytes.get(pos..pos + k).ok_or("PLY body ends early")?;
-                        pos += k;
-                        read_bin(cty, b) as usize
-                    };
+                    let n = next(cty)? as usize;
                     for _ in 0..n {
-                        let v = if format == "ascii" {
-                            tokens
-                                .next()
-                                .ok_or("PLY body ends early")?
-                                .parse::<f64>()
-                                .map_err(|e| e.to_string())?
-                        } else {
-                            let k = size(ty)?;
-                            let b = bytes.get(pos..pos + k).ok_or("PLY body ends early")?;
-                            pos += k;
-                            read_bin(ty, b)
-                        };
-                        poly.push(v as u32);
+                        poly.push(next(ty)? as u32);
                     }
                 } else {
-                    let v = if format == "ascii" {
-                        tokens
-                            .next()
-                            .ok_or("PLY body ends early")?
-                            .parse::<f64>()
-                            .map_err(|e| e.to_string())?
-                    } else {
-                        let k = size(ty)?;
-                        let b = bytes.get(pos..pos + k).ok_or("PLY body ends early")?;
-                        pos += k;
-                        read_bin(ty, b)
-                    };
+                    let v = next(ty)?;
                     match pname.as_str() {
                         "x" => xyz[0] = v,
                         "y" => xyz[1] = v,
