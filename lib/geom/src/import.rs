@@ -920,8 +920,23 @@ pub(crate) mod tests {
             ply.push_str(&format!("3 {} {} {}\n", f[0], f[1], f[2]));
         }
         std::fs::write(dir.join("a.ply"), ply).unwrap();
+        let mut bply = format!(
+            "ply\nformat binary_little_endian 1.0\nelement vertex {}\nproperty double x\nproperty double y\nproperty double z\nelement face {}\nproperty list uchar int vertex_indices\nend_header\n",
+            s.vertices.len(),
+            s.faces.len()
+        )
+        .into_bytes();
+        for p in &s.vertices {
+            p.iter().for_each(|c| bply.extend(c.to_le_bytes()));
+        }
+        for f in &s.faces {
+            bply.push(3);
+            f.iter()
+                .for_each(|&i| bply.extend((i as i32).to_le_bytes()));
+        }
+        std::fs::write(dir.join("b.ply"), bply).unwrap();
         let v0 = enclosed_volume(&s.vertices, &s.faces);
-        for name in ["a.obj", "a.stl", "b.stl", "a.ply"] {
+        for name in ["a.obj", "a.stl", "b.stl", "a.ply", "b.ply"] {
             let r = read_surface(&dir.join(name)).unwrap();
             let (c, _) = clean_surface(&r, 1e-9);
             let v = enclosed_volume(&c.vertices, &c.faces);
