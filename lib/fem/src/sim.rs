@@ -399,6 +399,7 @@ pub fn grasp_scene<'a>(
             max_total_newton: 40 * params.substeps.max(1),
             ..Settings::new(params.max_force, mesh.h_mean)
         },
+        reuse: Default::default(),
     })
 }
 

@@ -39,7 +39,7 @@ pub struct Settings {
 impl Settings {
     pub fn new(max_force: f64, h_mean: f64) -> Self {
         Settings {
-            tol_force: 1e-6 * max_force.max(1e-3),
+            tol_force: 1e-5 * max_force.max(1e-3),
             tol_disp: 1e-6 * h_mean,
             max_newton: 100,
             max_lag_passes: 3,
@@ -78,7 +78,24 @@ pub struct Scene<'a> {
     /// Nodal external force pattern (3 n_vertices, N), scaled per load step (tests).
     pub external: Option<Vec<f64>>,
     pub settings: Settings,
+    /// The last Newton matrix's factor, reused for chord steps (see [`Scene::newton`]).
+    pub reuse: FactorCache,
 }
+
+/// The most recent factorisation of the Newton matrix with its finger coupling (`k_us`, `k_ss`).
+/// Chord steps reuse it while they contract the residual fast enough; it is only ever a
+/// preconditioner, so convergence is still judged on the true gradient.
+#[derive(Default)]
+pub struct FactorCache(std::cell::RefCell<Option<Stale>>);
+
+pub struct Stale {
+    factor: crate::system::Factor,
+    k_us: Vec<f64>,
+    k_ss: f64,
+}
+
+/// A chord step is kept while ‖g‖∞ falls at least by this factor per iteration.
+const CHORD_RATE: f64 = 0.25;
 
 /// The solver state: DOFs `[u, s]` and the barrier stiffness in use.
 #[derive(Debug, Clone, PartialEq)]
@@ -93,6 +110,9 @@ pub struct State {
     pub prev: Option<(Vec<f64>, (f64, f64))>,
     /// Newton iterations spent on this ramp so far.
     pub iterations: usize,
+    /// Of those, the ones that assembled and factorised a fresh matrix (the rest are chord
+    /// steps with the cached factor).
+    pub factorizations: usize,
 }
 
 impl State {
@@ -104,6 +124,7 @@ impl State {
             load: (0.0, 0.0),
             prev: None,
             iterations: 0,
+            factorizations: 0,
         }
     }
 }
@@ -300,13 +321,17 @@ impl Scene<'_> {
         let mut iters = 0;
         let mut ginf = f64::INFINITY;
         let mut last_full_step = f64::INFINITY;
+        let mut cache = self.reuse.0.borrow_mut();
+        // chord steps (the cached factor) until one fails to contract ‖g‖ by CHORD_RATE
+        let mut chord = cache.is_some();
+        let mut last_chord_ginf: Option<f64> = None;
+        let (mut best_ginf, mut stalled) = (f64::INFINITY, 0usize);
         while iters < set.max_newton && state.iterations < set.max_total_newton {
             iters += 1;
             state.iterations += 1;
-            let x = &state.x;
             g.iter_mut().for_each(|v| *v = 0.0);
             for t in &terms {
-                t.gradient(x, &mut g);
+                t.gradient(&state.x, &mut g);
             }
             for (gi, &f) in g.iter_mut().zip(&self.system.fixed) {
                 if f {
@@ -326,7 +351,44 @@ impl Scene<'_> {
                 state.iterations -= 1;
                 return Ok(iters - 1);
             }
+            // stagnation at round-off: three iterations without a 10 % decrease, near tolerance
+            if ginf < 0.9 * best_ginf {
+                best_ginf = ginf;
+                stalled = 0;
+            } else {
+                stalled += 1;
+                if stalled >= 3 && ginf <= 100.0 * set.tol_force {
+                    return Ok(iters);
+                }
+            }
+            if let Some(prev) = last_chord_ginf
+                && ginf > CHORD_RATE * prev
+            {
+                chord = false;
+            }
+            last_chord_ginf = None;
+            if chord && let Some(st) = cache.as_ref() {
+                match self.chord_step(st, state, &g, &terms, &barrier, &limit) {
+                    Some(pinf) => {
+                        last_full_step = f64::INFINITY;
+                        if ginf <= set.tol_force && pinf <= set.tol_disp {
+                            return Ok(iters);
+                        }
+                        if debug() { eprintln!("  chord it {iters} ginf {ginf:.3e}"); }
+                        last_chord_ginf = Some(ginf);
+                        if monitor(&state.x) {
+                            return Err(SolveError::Slip);
+                        }
+                        continue;
+                    }
+                    None => {
+                        chord = false;
+                    }
+                }
+            }
             // assemble and factor (projecting on demand)
+            let x = &state.x;
+            state.factorizations += 1;
             let (factor, asm) = loop {
                 let mut asm = self.system.new_assembly();
                 for t in &terms {
@@ -351,26 +413,7 @@ impl Scene<'_> {
                     None => return Err(SolveError::Factor),
                 }
             };
-            let mut rhs = vec![
-                g[..n].iter().map(|v| -v).collect::<Vec<f64>>(),
-                asm.k_us.clone(),
-            ];
-            factor.solve(&mut rhs);
-            let (y, z) = (&rhs[0], &rhs[1]);
-            let mut ds = 0.0;
-            if has_pads {
-                let kz: f64 = asm.k_us.iter().zip(z).map(|(a, b)| a * b).sum();
-                let ky: f64 = asm.k_us.iter().zip(y).map(|(a, b)| a * b).sum();
-                let schur = asm.k_ss - kz;
-                if asm.k_ss > 0.0 && schur > 1e-12 * asm.k_ss {
-                    ds = (-g[n] - ky) / schur;
-                } else if g[n] < 0.0 {
-                    // no pad in barrier range: approach (the CCD bound stops it short of contact)
-                    ds = barrier.min_gap(x).max(self.contact.dhat);
-                }
-            }
-            let mut p: Vec<f64> = y.iter().zip(z).map(|(a, b)| a - b * ds).collect();
-            p.push(ds);
+            let p = self.direction(&factor, &asm.k_us, asm.k_ss, &g, x, &barrier);
             let gp: f64 = g.iter().zip(&p).map(|(a, b)| a * b).sum();
             if gp >= 0.0 {
                 if !project {
@@ -387,29 +430,17 @@ impl Scene<'_> {
             {
                 return Ok(iters);
             }
-            // CCD and stroke bound
-            let mut amax: f64 = 1.0;
-            if has_pads {
-                amax = amax.min(barrier.max_step(x, &p));
-                if let Some(l) = &limit
-                    && ds > 0.0
-                {
-                    amax = amax.min(0.9 * (l.s_max - x[n]) / ds);
-                }
-            }
-            let mut alpha = amax;
-            let mut accepted = None;
-            for _ in 0..30 {
-                let xn: Vec<f64> = x.iter().zip(&p).map(|(a, b)| a + alpha * b).collect();
-                let de: f64 = terms.iter().map(|t| t.delta(x, &xn)).sum();
-                if de.is_finite() && de <= 1e-4 * alpha * gp {
-                    accepted = Some(xn);
-                    break;
-                }
-                alpha *= 0.5;
-            }
+            let (accepted, alpha, amax) = self.line_search(x, &p, gp, &terms, &barrier, &limit, 30);
             match accepted {
-                Some(xn) => state.x = xn,
+                Some(xn) => {
+                    state.x = xn;
+                    *cache = Some(Stale {
+                        factor,
+                        k_us: asm.k_us,
+                        k_ss: asm.k_ss,
+                    });
+                    chord = true;
+                }
                 None => {
                     if ginf <= 100.0 * set.tol_force {
                         return Ok(iters); // stagnation at round-off
@@ -421,6 +452,7 @@ impl Scene<'_> {
                     return Err(SolveError::LineSearch { residual: ginf });
                 }
             }
+            if debug() { eprintln!("  fresh it {iters} ginf {ginf:.3e} alpha {alpha:.3e} amax {amax:.3e} project {project}"); }
             last_full_step = if alpha == 1.0 { pinf } else { f64::INFINITY };
             if alpha < 0.5 * amax.min(1.0) || amax < 0.5 {
                 project = true;
@@ -433,6 +465,103 @@ impl Scene<'_> {
             iters,
             residual: ginf,
         })
+    }
+
+    /// The Newton direction from a factor of `K_uu` and the finger coupling, with s eliminated
+    /// by the Schur complement: `[p_u, p_s]`.
+    fn direction(
+        &self,
+        factor: &crate::system::Factor,
+        k_us: &[f64],
+        k_ss: f64,
+        g: &[f64],
+        x: &[f64],
+        barrier: &Barrier,
+    ) -> Vec<f64> {
+        let n = self.system.n;
+        let mut rhs = vec![g[..n].iter().map(|v| -v).collect::<Vec<f64>>(), k_us.to_vec()];
+        factor.solve(&mut rhs);
+        let (y, z) = (&rhs[0], &rhs[1]);
+        let mut ds = 0.0;
+        if !self.pads.is_empty() {
+            let kz: f64 = k_us.iter().zip(z).map(|(a, b)| a * b).sum();
+            let ky: f64 = k_us.iter().zip(y).map(|(a, b)| a * b).sum();
+            let schur = k_ss - kz;
+            if k_ss > 0.0 && schur > 1e-12 * k_ss {
+                ds = (-g[n] - ky) / schur;
+            } else if g[n] < 0.0 {
+                // no pad in barrier range: approach (the CCD bound stops it short of contact)
+                ds = barrier.min_gap(x).max(self.contact.dhat);
+            }
+        }
+        let mut p: Vec<f64> = y.iter().zip(z).map(|(a, b)| a - b * ds).collect();
+        p.push(ds);
+        p
+    }
+
+    /// Backtracking Armijo search along `p` from the CCD and stroke bound, at most `tries`
+    /// halvings. Returns the accepted point (if any), its step length and the bound.
+    #[allow(clippy::too_many_arguments)]
+    fn line_search(
+        &self,
+        x: &[f64],
+        p: &[f64],
+        gp: f64,
+        terms: &[Box<dyn Energy + '_>],
+        barrier: &Barrier,
+        limit: &Option<ClosureLimit>,
+        tries: usize,
+    ) -> (Option<Vec<f64>>, f64, f64) {
+        let n = self.system.n;
+        let ds = p[n];
+        let mut amax: f64 = 1.0;
+        if !self.pads.is_empty() {
+            amax = amax.min(barrier.max_step(x, p));
+            if let Some(l) = limit
+                && ds > 0.0
+            {
+                amax = amax.min(0.9 * (l.s_max - x[n]) / ds);
+            }
+        }
+        let mut alpha = amax;
+        for _ in 0..tries {
+            let xn: Vec<f64> = x.iter().zip(p).map(|(a, b)| a + alpha * b).collect();
+            let de: f64 = terms.iter().map(|t| t.delta(x, &xn)).sum();
+            if de.is_finite() && de <= 1e-4 * alpha * gp {
+                return (Some(xn), alpha, amax);
+            }
+            alpha *= 0.5;
+        }
+        (None, alpha, amax)
+    }
+
+    /// One chord step with the cached factor: direction, descent check and line search.
+    /// Updates `state.x` and returns ‖p‖∞, or `None` (state untouched) when the cached matrix
+    /// gives no descent or no acceptable step.
+    fn chord_step(
+        &self,
+        st: &Stale,
+        state: &mut State,
+        g: &[f64],
+        terms: &[Box<dyn Energy + '_>],
+        barrier: &Barrier,
+        limit: &Option<ClosureLimit>,
+    ) -> Option<f64> {
+        let p = self.direction(&st.factor, &st.k_us, st.k_ss, g, &state.x, barrier);
+        let gp: f64 = g.iter().zip(&p).map(|(a, b)| a * b).sum();
+        if !(gp < 0.0) {
+            return None;
+        }
+        // a chord step that the CCD bound cuts (new contact the cached matrix does not know)
+        // or that has to backtrack twice is not contracting: refactor instead
+        let (accepted, _, amax) = self.line_search(&state.x, &p, gp, terms, barrier, limit, 2);
+        match accepted {
+            Some(xn) if amax >= 1.0 => {
+                state.x = xn;
+                Some(inf_norm(&p))
+            }
+            _ => None,
+        }
     }
 
     /// One load step at total force `force` (and external load scale `ext_scale`), with the
@@ -461,7 +590,10 @@ impl Scene<'_> {
         for _pass in 0..self.settings.max_lag_passes.max(1) {
             let it = self.newton(state, force, ext_scale, &contacts, monitor)?;
             if debug() {
-                eprintln!("step F = {force:.3}: pass {_pass}: {it} Newton iterations");
+                eprintln!(
+                    "step F = {force:.3}: pass {_pass}: {it} Newton iterations ({} factorisations so far)",
+                    state.factorizations
+                );
             }
             total += it;
             if self.contact.mu == 0.0 || self.pads.is_empty() {

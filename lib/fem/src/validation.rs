@@ -280,6 +280,7 @@ fn patch_test_affine_field_is_reproduced() {
                 tol_disp: 1e-14,
                 ..Settings::new(1.0, mesh.h_mean)
             },
+            reuse: Default::default(),
         };
         scene.newton(&mut state, 0.0, 0.0, &[], &|_| false).unwrap();
         let l = 0.03;
@@ -360,6 +361,7 @@ fn plates(mesh: &FemMesh, e: f64, nu: f64, max_force: f64, n: usize, dhat: f64) 
             tol_force: 1e-9 * max_force,
             ..Settings::new(max_force, mesh.h_mean)
         },
+        reuse: Default::default(),
     };
     let mut state = State::new(mesh, e);
     let loads: Vec<(f64, f64)> = (1..=n)
@@ -592,6 +594,7 @@ fn stick_slip(ratio: f64) -> (Vec<StepOutput>, FemMesh) {
         s_max: f64::INFINITY,
         external: Some(ext),
         settings: Settings::new(fg, mesh.h_mean),
+        reuse: Default::default(),
     };
     let mut state = State::new(&mesh, e);
     let mut loads: Vec<(f64, f64)> = (1..=5).map(|k| (fg * k as f64 / 5.0, 0.0)).collect();
