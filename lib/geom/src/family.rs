@@ -20,7 +20,19 @@ pub fn family(name: &str, per_family: usize, seed: u64) -> Option<Vec<Shape>> {
     if !FAMILIES.contains(&name) {
         return None;
     }
-    Some((0..per_family).map(|i| instance(name, i, seed)).collect())
+    // dimensions are whole millimetres, so two draws can coincide: redraw (from a stream of
+    // its own) any instance whose id an earlier one already has
+    let mut seen = std::collections::HashSet::new();
+    Some(
+        (0..per_family)
+            .map(|i| {
+                (0..)
+                    .map(|retry| instance(name, i, retry, seed))
+                    .find(|s| seen.insert(s.id()))
+                    .expect("an unbounded search")
+            })
+            .collect(),
+    )
 }
 
 /// The thinnest wall (whole mm, from `want` up to `limit`) that a 1000-vertex lattice resolves
@@ -33,9 +45,14 @@ fn resolvable_wall(want: f64, limit: f64, volume: impl Fn(f64) -> f64) -> f64 {
     (t * 1e3).round() * 1e-3
 }
 
-/// Instance `i` of family `name`.
-fn instance(name: &str, i: usize, seed: u64) -> Shape {
-    let mut rng = stream(seed, &format!("family/{name}/{i}"));
+/// Instance `i` of family `name` (draw `retry` after id collisions).
+fn instance(name: &str, i: usize, retry: usize, seed: u64) -> Shape {
+    let key = if retry == 0 {
+        format!("family/{name}/{i}")
+    } else {
+        format!("family/{name}/{i}/retry{retry}")
+    };
+    let mut rng = stream(seed, &key);
     let mut mm = |lo: u32, hi: u32| rng.random_range(lo..=hi) as f64 * 1e-3;
     match name {
         "cuboid" => {
@@ -108,6 +125,19 @@ fn instance(name: &str, i: usize, seed: u64) -> Shape {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn ids_are_unique_whatever_the_seed() {
+        // seed 42 once drew two identical cups
+        for seed in [42, 0, 1, 7] {
+            let mut ids = std::collections::HashSet::new();
+            for name in FAMILIES {
+                for s in family(name, 10, seed).unwrap() {
+                    assert!(ids.insert(s.id()), "seed {seed}: {} repeats", s.id());
+                }
+            }
+        }
+    }
 
     #[test]
     fn families_are_seeded_sized_and_distinct() {
