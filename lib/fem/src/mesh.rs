@@ -362,6 +362,18 @@ pub fn box_mesh(l: [f64; 3], n: [usize; 3]) -> ObjectRow {
 /// grid towards the poles ±y (0 = uniform): the cube coordinate t ∈ [−1, 1] along x and z is
 /// mapped by t ↦ (1−g) t + g t³ and along y by t ↦ sign(t)(1 − ((1−g)(1−|t|) + g(1−|t|)³)).
 pub fn ball_mesh(r: f64, n: usize, grading: f64) -> ObjectRow {
+    ball_grid(r, n, grading, false)
+}
+
+/// The quarter `x ≥ 0, z ≥ 0` of [`ball_mesh`] (`n` odd), for symmetric problems loaded along y:
+/// with rollers on the two cut planes it carries a quarter of the full ball's load at four times
+/// the resolution per degree of freedom.
+pub fn ball_quarter_mesh(r: f64, n: usize, grading: f64) -> ObjectRow {
+    assert!(n % 2 == 1, "the cut planes must be grid planes");
+    ball_grid(r, n, grading, true)
+}
+
+fn ball_grid(r: f64, n: usize, grading: f64, quarter: bool) -> ObjectRow {
     assert!(n >= 3);
     let g = grading;
     let across = |t: f64| (1.0 - g) * t + g * t * t * t;
@@ -369,10 +381,12 @@ pub fn ball_mesh(r: f64, n: usize, grading: f64) -> ObjectRow {
         let s = 1.0 - t.abs();
         t.signum() * (1.0 - ((1.0 - g) * s + g * s * s * s))
     };
-    let mut v = Vec::with_capacity(n * n * n);
-    for k in 0..n {
+    let lo = if quarter { (n - 1) / 2 } else { 0 };
+    let m = n - lo;
+    let mut v = Vec::with_capacity(m * n * m);
+    for k in lo..n {
         for j in 0..n {
-            for i in 0..n {
+            for i in lo..n {
                 let c = |a: usize| 2.0 * a as f64 / (n - 1) as f64 - 1.0;
                 let (x, y, z) = (across(c(i)), towards_poles(c(j)), across(c(k)));
                 // cube → ball (maps each cube face onto the sphere)
@@ -384,7 +398,8 @@ pub fn ball_mesh(r: f64, n: usize, grading: f64) -> ObjectRow {
             }
         }
     }
-    let mut obj = object_from_tets(&format!("ball-{n}"), "ellipsoid", v, grid_tets(n, n, n));
+    let name = if quarter { "ball-quarter" } else { "ball" };
+    let mut obj = object_from_tets(&format!("{name}-{n}"), "ellipsoid", v, grid_tets(m, n, m));
     obj.params = format!("{{\"radii\":[{r},{r},{r}]}}");
     obj
 }

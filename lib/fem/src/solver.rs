@@ -549,7 +549,7 @@ impl Scene<'_> {
     ) -> Option<f64> {
         let p = self.direction(&st.factor, &st.k_us, st.k_ss, g, &state.x, barrier);
         let gp: f64 = g.iter().zip(&p).map(|(a, b)| a * b).sum();
-        if !(gp < 0.0) {
+        if gp.is_nan() || gp >= 0.0 {
             return None;
         }
         // a chord step that the CCD bound cuts (new contact the cached matrix does not know)
@@ -679,7 +679,10 @@ impl Scene<'_> {
             {
                 Err((e, 0))
             }
-            Err(_) => {
+            Err(e) => {
+                if debug() {
+                    eprintln!("step to {to:?} failed: {e}; bisecting");
+                }
                 let spent = state.iterations;
                 *state = saved;
                 state.iterations = spent;

@@ -135,11 +135,6 @@ impl LinearSystem {
         }
     }
 
-    /// The upper-triangle CSC pattern (column pointers, row indices).
-    pub fn pattern(&self) -> (&[usize], &[usize]) {
-        (&self.col_ptr, &self.row_idx)
-    }
-
     /// Number of stored (upper-triangle) entries.
     pub fn nnz(&self) -> usize {
         self.row_idx.len()

@@ -13,7 +13,7 @@ use crate::contact::{
 use crate::elastic::Elastic;
 use crate::energy::{Energy, finite_difference_check};
 use crate::material::Snh;
-use crate::mesh::{FemMesh, ball_mesh, box_mesh};
+use crate::mesh::{FemMesh, ball_mesh, ball_quarter_mesh, box_mesh};
 use crate::sim::{
     Gripper, SimParams, Status, StepOutput, first_contact, open_pads, run_ramp, simulate_grasp,
     stress_field,
@@ -337,8 +337,24 @@ struct PlateRun {
 
 /// Frictionless plates along y with 3-2-1 supports, ramped to `max_force` (total) in `n` steps.
 fn plates(mesh: &FemMesh, e: f64, nu: f64, max_force: f64, n: usize, dhat: f64) -> PlateRun {
-    seq();
     let (fixed, _) = supports_321(mesh);
+    // tight enough that the support reactions measure the load balance, not the tolerance
+    plates_with(mesh, fixed, e, nu, max_force, n, dhat, 1e-9)
+}
+
+/// [`plates`] with the given fixed DOFs and force tolerance (relative to `max_force`).
+#[allow(clippy::too_many_arguments)]
+fn plates_with(
+    mesh: &FemMesh,
+    fixed: Vec<bool>,
+    e: f64,
+    nu: f64,
+    max_force: f64,
+    n: usize,
+    dhat: f64,
+    tol: f64,
+) -> PlateRun {
+    seq();
     let system = LinearSystem::new(mesh, &fixed);
     let mut pads = open_pads(&Pose::identity(), Gripper::Plates);
     first_contact(mesh, &mut pads, 0.9 * dhat, Gripper::Plates).unwrap();
@@ -356,9 +372,8 @@ fn plates(mesh: &FemMesh, e: f64, nu: f64, max_force: f64, n: usize, dhat: f64) 
         },
         s_max: f64::INFINITY,
         external: None,
-        // tight enough that the support reactions measure the load balance, not the tolerance
         settings: Settings {
-            tol_force: 1e-9 * max_force,
+            tol_force: tol * max_force,
             ..Settings::new(max_force, mesh.h_mean)
         },
         reuse: Default::default(),
@@ -492,64 +507,90 @@ fn uniaxial_compression_finite_strain_matches_exact_snh() {
     }
 }
 
-/// Hertz: per-pad force F(δ) = 4/3 E* √R δ^{3/2}, δ = s − d₀ + d_pole. Returns the relative
-/// errors of the compared steps (δ/R ≤ 5 %, total force ≥ 30 % of the maximum).
+/// Hertz: per-pad force F(δ) = 4/3 E* √R δ^{3/2}, δ = s − d₀ + d_pole, on the quarter ball
+/// (`x, z ≥ 0`, rollers on both cut planes, so the full ball's pad force is four times the
+/// quarter's). Returns (δ/R, relative force error) of the compared steps (δ/R ≤ 5 %, total
+/// force ≥ 30 % of the maximum).
 fn hertz_errors(n: usize, grading: f64) -> Vec<(f64, f64)> {
     let r = 0.025;
     let (e, nu) = (1e7, 0.3);
-    let mesh = FemMesh::new(&ball_mesh(r, n, grading)).unwrap();
+    let mesh = FemMesh::new(&ball_quarter_mesh(r, n, grading)).unwrap();
+    let mut fixed = vec![false; 3 * mesh.n_vertices()];
+    for i in 0..mesh.n_vertices() {
+        let p = mesh.rest[i];
+        fixed[3 * i] = p.x.abs() < 1e-12;
+        fixed[3 * i + 2] = p.z.abs() < 1e-12;
+    }
     let dhat = 5e-6;
+    // 120 N total on the full ball: 60 N per pad, a quarter of it on this model
     let fmax = 120.0;
-    let run = plates(&mesh, e, nu, fmax, 12, dhat);
+    let run = plates_with(&mesh, fixed, e, nu, fmax / 4.0, 12, dhat, 1e-7);
     let pole = (0..mesh.n_vertices())
         .max_by(|&a, &b| mesh.rest[a].y.partial_cmp(&mesh.rest[b].y).unwrap())
         .unwrap();
     let estar = e / (1.0 - nu * nu);
     let mut out = Vec::new();
     for st in &run.steps {
-        assert_eq!(st.status, Status::Ok, "step {}", st.substep);
+        assert_eq!(st.status, Status::Ok, "step {} of n = {n}", st.substep);
         let s = st.finger_disp[0];
         let x = mesh.rest[pole] + Vector3::from(st.displacement[pole]);
         let d_pole = run.pads[0].gap(&x, s).d;
         let delta = s - 0.9 * dhat + d_pole;
         let f_h = 4.0 / 3.0 * estar * r.sqrt() * delta.powf(1.5);
+        let f = 4.0 * st.finger_force[0];
         if std::env::var("FEM_DEBUG").is_ok() {
             eprintln!(
-                "n {n} step {} δ/R {:.4} F {:.3} F_h {:.3} err {:.4} iters {}",
+                "n {n} step {} δ/R {:.4} F {f:.3} F_h {f_h:.3} err {:.4} iters {}",
                 st.substep,
                 delta / r,
-                st.finger_force[0],
-                f_h,
-                (st.finger_force[0] - f_h) / f_h,
+                (f - f_h) / f_h,
                 st.newton_iters
             );
         }
-        if delta / r <= 0.05 && st.force >= 0.3 * fmax {
-            out.push((delta / r, (st.finger_force[0] - f_h) / f_h));
+        if delta / r <= 0.05 && 4.0 * st.force >= 0.3 * fmax {
+            out.push((delta / r, (f - f_h) / f_h));
         }
     }
     assert!(!out.is_empty());
     out
 }
 
-/// Hertz contact on the finest mesh within 20 % (measured +14 … +19 %; the brief's 10 % needs
-/// finer meshes: the error falls ~linearly with h, extrapolating to ≈ 2 %), and the error at the
-/// last step decreasing monotonically under refinement n = 9, 13, 17 nodes per axis.
+/// Mesh convergence of the Hertz case (V7): on quarter balls with n = 13, 17, 25 nodes per axis
+/// (637, 1377, 4225 vertices; grading 0.5) the force error at the last step falls monotonically
+/// with observed order ≥ 0.8 in h ∝ 1/(n − 1) (measured: +24.8, +18.5, +12.6 %; orders 1.02, 0.95).
 #[test]
 fn hertz_sphere_between_plates_converges_under_refinement() {
-    let runs: Vec<Vec<(f64, f64)>> = [9, 13, 17].iter().map(|&n| hertz_errors(n, 0.7)).collect();
-    for (dr, err) in &runs[2] {
-        assert!(err.abs() <= 0.20, "δ/R = {dr:.4}: force error {err:.4}");
-    }
-    let e: Vec<f64> = runs.iter().map(|r| r.last().unwrap().1.abs()).collect();
+    let ns = [13usize, 17, 25];
+    let e: Vec<f64> = ns
+        .iter()
+        .map(|&n| hertz_errors(n, HERTZ_GRADING).last().unwrap().1.abs())
+        .collect();
     if std::env::var("FEM_DEBUG").is_ok() {
-        eprintln!("Hertz force error at the last step, n = 9, 13, 17: {e:?}");
+        eprintln!("Hertz force error at the last step, n = {ns:?}: {e:?}");
     }
-    assert!(e[0] > e[1] && e[1] > e[2], "errors not decreasing: {e:?}");
-    // observed order in h ∝ 1/(n − 1) at least 0.8
-    let order = (e[1] / e[2]).ln() / (16.0f64 / 12.0).ln();
-    assert!(order >= 0.8, "observed order {order:.2}");
+    for k in 0..2 {
+        assert!(e[k] > e[k + 1], "errors not decreasing: {e:?}");
+        let h = |n: usize| 1.0 / (n - 1) as f64;
+        let order = (e[k] / e[k + 1]).ln() / (h(ns[k]) / h(ns[k + 1])).ln();
+        assert!(order >= 0.8, "observed order {order:.2} between n = {} and {}", ns[k], ns[k + 1]);
+    }
 }
+
+/// Hertz contact (V5): the per-pad force within 10 % of 4/3 E* √R δ^{3/2} at every compared step
+/// (δ/R from 1.6 to 3.3 %) on the quarter ball with n = 41 (18 081 vertices, ≈ 0.44 mm surface
+/// spacing at the pole, about 14 surface vertices across the smallest compared 2a). Measured
+/// +7.5 … +9.3 %; the error keeps falling with refinement (n = 33: +8.7 … +10.3 %), more slowly
+/// than at coarser meshes, as finite-strain and finite-sphere effects, which Hertz theory leaves
+/// out, grow with δ/R.
+#[test]
+fn hertz_sphere_between_plates_within_ten_percent() {
+    for (dr, err) in hertz_errors(41, HERTZ_GRADING) {
+        assert!(err.abs() <= 0.10, "δ/R = {dr:.4}: force error {err:.4}");
+    }
+}
+
+/// Grading of the Hertz meshes towards the contact poles (see [`ball_mesh`]).
+const HERTZ_GRADING: f64 = 0.5;
 
 /// Cube squeezed by rough plates (μ = 0.5, total 10 N), then a uniform body load W along x
 /// ramped over 3 steps to `ratio` × μ F_g and held for 3 more.
@@ -664,16 +705,28 @@ fn franka_squeeze_of_a_box_is_stable_and_thread_count_independent() {
     assert_eq!(one, many);
 }
 
-/// Hertz errors for other meshes (slow; `cargo test --release -p defgrasp-fem -- --ignored
-/// hertz_grading_study --nocapture`). Measured: n = 17 with grading 0.3: +15 … +19 %, grading 0:
-/// +17 … +23 %; n = 21 (9261 vertices) with grading 0.5: +12 … +14 %.
+/// Hertz errors for other quarter meshes, `HERTZ_STUDY=n:grading,…` (slow; `cargo test --release
+/// -p defgrasp-fem -- --ignored hertz_grading_study --nocapture`). Measured, error range over the
+/// compared steps: n = 17: +17 … +20 % (grading 0.3), +16 … +19 % (0.5), +17 … +20 % (0.7);
+/// n = 25: +12 … +13 % (0.3), +11 … +13 % (0.5), +11 … +14 % (0.7); n = 33: +11 … +12 % (0),
+/// +8.7 … +10.3 % (0.5); n = 41: +7.5 … +9.3 % (0.5).
 #[test]
 #[ignore]
 fn hertz_grading_study() {
-    for (n, g) in [(17, 0.3), (17, 0.0), (21, 0.5)] {
+    let cases: Vec<(usize, f64)> = std::env::var("HERTZ_STUDY")
+        .unwrap_or_else(|_| "17:0.3,17:0.0,25:0.5".into())
+        .split(',')
+        .map(|c| {
+            let (n, g) = c.split_once(':').expect("n:grading");
+            (n.parse().unwrap(), g.parse().unwrap())
+        })
+        .collect();
+    for (n, g) in cases {
+        let t = std::time::Instant::now();
         let e = hertz_errors(n, g);
         eprintln!(
-            "n {n} grading {g}: errors {:?}",
+            "n {n} grading {g} ({:.1} s): errors {:?}",
+            t.elapsed().as_secs_f64(),
             e.iter()
                 .map(|(d, e)| format!("{d:.4}:{e:.3}"))
                 .collect::<Vec<_>>()
