@@ -17,10 +17,11 @@ use arrow_ipc::reader::{FileReader, StreamReader};
 use arrow_ipc::writer::{FileWriter, StreamWriter};
 use arrow_schema::SchemaRef;
 use parquet::arrow::ArrowWriter;
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::arrow_reader::{ArrowReaderMetadata, ParquetRecordBatchReaderBuilder};
 use parquet::basic::Compression;
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
+use rayon::prelude::*;
 
 use crate::schema::TableSpec;
 use crate::schema::access::AccessError;
@@ -489,9 +490,132 @@ pub fn with_metadata(batch: RecordBatch, metadata: HashMap<String, String>) -> R
     batch.with_schema(schema).expect("same fields")
 }
 
-/// Reads a table batch by batch, handing each to `f` and keeping none, so memory stays at one
-/// batch whatever the table's size (stages that pass over large tables, e.g. `graphify` over
-/// `sims`, twice). The schema is checked against `spec` first (for each shard of a directory).
+/// The files of `p` when every one is Parquet: `p` itself, or a directory's shards (at least one).
+fn parquet_files(p: &Path) -> Result<Option<Vec<PathBuf>>, IoError> {
+    if p.is_dir() {
+        let files = shard_files(p)?;
+        let all = !files.is_empty()
+            && files
+                .iter()
+                .all(|f| matches!(Format::of(f), Some(Format::Parquet)));
+        Ok(all.then_some(files))
+    } else {
+        Ok(matches!(Format::of(p), Some(Format::Parquet)).then(|| vec![p.to_path_buf()]))
+    }
+}
+
+/// Column check of one file: the indices of the requested columns (None: all).
+type ColumnCheck<'a> = dyn Fn(&str, &SchemaRef) -> Result<Option<Vec<usize>>, IoError> + Sync + 'a;
+
+/// [`stream_batches`] over Parquet files: metadata and schema checks first, file by file, then
+/// the row groups decoded up to one per rayon thread at a time and handed to `f` in order.
+fn stream_parquet<E: From<IoError>>(
+    name: &str,
+    files: &[PathBuf],
+    check: &ColumnCheck,
+    f: &mut dyn FnMut(RecordBatch) -> Result<(), E>,
+) -> Result<SchemaRef, E> {
+    struct Opened {
+        path: String,
+        meta: ArrowReaderMetadata,
+        mask: Option<parquet::arrow::ProjectionMask>,
+        order: Option<Vec<usize>>,
+    }
+    let mut opened = Vec::with_capacity(files.len());
+    let mut first: Option<SchemaRef> = None;
+    let mut units: Vec<(usize, usize)> = Vec::new();
+    for (k, p) in files.iter().enumerate() {
+        let pname = p.display().to_string();
+        let file = File::open(p).map_err(|e| IoError::read(&pname, e))?;
+        if file.metadata().map_err(|e| IoError::read(&pname, e))?.len() == 0 {
+            return Err(IoError::read(&pname, "file is empty (0 bytes)").into());
+        }
+        let meta = ArrowReaderMetadata::load(&file, Default::default()).map_err(|e| {
+            IoError::read(
+                &pname,
+                format!("not a valid Parquet file: truncated or corrupt ({e})"),
+            )
+        })?;
+        let schema = meta.schema().clone();
+        let idx = check(&pname, &schema)?;
+        match &first {
+            None => first = Some(schema.clone()),
+            Some(fs) if fs.fields() != schema.fields() => {
+                return Err(IoError::read(
+                    &pname,
+                    format!("shard's columns differ from the first shard of '{name}'"),
+                )
+                .into());
+            }
+            Some(_) => {}
+        }
+        // ProjectionMask keeps file order: decode the columns, then reorder
+        let mask = idx.as_ref().map(|i| {
+            parquet::arrow::ProjectionMask::roots(
+                meta.metadata().file_metadata().schema_descr(),
+                i.iter().copied(),
+            )
+        });
+        let order: Option<Vec<usize>> = idx.as_ref().map(|i| {
+            let mut sorted = i.clone();
+            sorted.sort_unstable();
+            i.iter()
+                .map(|c| sorted.iter().position(|s| s == c).expect("projected"))
+                .collect()
+        });
+        units.extend((0..meta.metadata().num_row_groups()).map(|g| (k, g)));
+        opened.push(Opened {
+            path: pname,
+            meta,
+            mask,
+            order,
+        });
+    }
+    let decode = |&(k, g): &(usize, usize)| -> Result<Vec<RecordBatch>, IoError> {
+        let o = &opened[k];
+        // a file handle of its own: clones of one would share the read offset
+        let file = File::open(&files[k]).map_err(|e| IoError::read(&o.path, e))?;
+        let mut b = ParquetRecordBatchReaderBuilder::new_with_metadata(file, o.meta.clone())
+            .with_row_groups(vec![g])
+            .with_batch_size(1024);
+        if let Some(m) = &o.mask {
+            b = b.with_projection(m.clone());
+        }
+        let reader = b.build().map_err(|e| IoError::read(&o.path, e))?;
+        reader
+            .map(|b| {
+                let b = b.map_err(|e| {
+                    IoError::read(&o.path, format!("truncated or corrupt data ({e})"))
+                })?;
+                match &o.order {
+                    Some(i) => b.project(i).map_err(|e| IoError::read(&o.path, e)),
+                    None => Ok(b),
+                }
+            })
+            .collect()
+    };
+    let threads = rayon::current_num_threads().max(1);
+    for window in units.chunks(threads) {
+        let decoded: Vec<Result<Vec<RecordBatch>, IoError>> = if window.len() == 1 {
+            vec![decode(&window[0])]
+        } else {
+            window.par_iter().map(decode).collect()
+        };
+        for batches in decoded {
+            for b in batches? {
+                f(b)?;
+            }
+        }
+    }
+    Ok(first.expect("at least one file"))
+}
+
+/// Reads a table batch by batch, handing each to `f` and keeping none, so memory stays at a few
+/// row groups whatever the table's size (stages that pass over large tables, e.g. `graphify` over
+/// `sims`, twice). Parquet row groups (of one file or of every shard of a directory) are decoded
+/// up to one per rayon thread at a time and handed over in file and row-group order, so `f` sees
+/// the same sequence at any thread count. The schema is checked against `spec` first (for each
+/// shard of a directory).
 /// With `columns`, batches hold only those top-level columns, in that order; Parquet files then
 /// decode nothing else. Returns the table's full schema and metadata (no batches).
 pub fn stream_batches<E: From<IoError>>(
@@ -606,6 +730,10 @@ pub fn stream_batches<E: From<IoError>>(
             }
             schema
         }
+        Location::Path(p) if parquet_files(p)?.is_some() => {
+            let files = parquet_files(p)?.expect("checked");
+            stream_parquet(&name, &files, &check, &mut f)?
+        }
         Location::Path(p) if p.is_dir() => {
             let files = shard_files(p)?;
             if files.is_empty() {
@@ -714,6 +842,52 @@ mod tests {
         )
         .unwrap();
         assert_eq!(t.rows(grasps::from_batch).unwrap(), rows);
+    }
+
+    #[test]
+    fn row_groups_of_every_shard_stream_in_order_at_any_thread_count() {
+        let dir = tempfile::tempdir().unwrap();
+        let rows = sample(23);
+        // two shards of several row groups each (one per written batch)
+        for (k, half) in rows.chunks(12).enumerate() {
+            let loc = Location::Path(dir.path().join(format!("part-{k}.parquet")));
+            let mut w = TableWriter::create(&loc, grasps::to_batch(&half[..1]).schema()).unwrap();
+            for chunk in half.chunks(5) {
+                w.write(&grasps::to_batch(chunk)).unwrap();
+            }
+            w.finish().unwrap();
+        }
+        let loc = Location::Path(dir.path().to_path_buf());
+        let read = |threads: usize| -> Vec<(u32, String)> {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let mut out = Vec::new();
+                stream_batches(
+                    &loc,
+                    Some(&grasps::spec()),
+                    Some(&["grasp_id", "object_id"]),
+                    |b| -> Result<(), IoError> {
+                        assert_eq!(b.schema().field(0).name(), "grasp_id");
+                        let ids = crate::schema::access::u32s(&b, "grasp_id").unwrap();
+                        let obj = crate::schema::access::strings(&b, "object_id").unwrap();
+                        out.extend(ids.iter().copied().zip(obj.iter().map(|s| s.to_string())));
+                        Ok(())
+                    },
+                )
+                .unwrap();
+                out
+            })
+        };
+        let want: Vec<(u32, String)> = rows
+            .iter()
+            .map(|r| (r.grasp_id, r.object_id.clone()))
+            .collect();
+        for threads in [1, 2, 3] {
+            assert_eq!(read(threads), want, "{threads} threads");
+        }
     }
 
     #[test]
