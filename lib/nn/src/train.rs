@@ -499,8 +499,13 @@ pub fn plot_history(history: &[EpochRecord], path: &Path) -> Result<(), NnError>
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
             (a.min(v), b.max(v))
         });
+    // whole decades, so the log axis always has labelled ticks (a run whose losses stay
+    // within one decade would otherwise get none)
     let (lo, hi) = if lo.is_finite() {
-        (lo / 1.5, hi * 1.5)
+        (
+            10f64.powf((lo / 1.2).log10().floor()),
+            10f64.powf((hi * 1.2).log10().ceil()),
+        )
     } else {
         (1e-3, 1.0)
     };
