@@ -1,7 +1,8 @@
 //! Projected Newton on the incremental potential of one load step, with the finger closure
 //! eliminated by a Schur complement, a Levenberg–Marquardt shift in the linear system only,
-//! an exact/conservative CCD step bound, backtracking Armijo line search, lagged friction
-//! passes and load-increment bisection.
+//! an exact/conservative CCD step bound, backtracking Armijo line search, chord steps that
+//! reuse the last factorisation while they converge fast, lagged friction passes and
+//! load-increment bisection.
 
 use nalgebra::Point3;
 
@@ -82,9 +83,8 @@ pub struct Scene<'a> {
     pub reuse: FactorCache,
 }
 
-/// The most recent factorisation of the Newton matrix with its finger coupling (`k_us`, `k_ss`).
-/// Chord steps reuse it while they contract the residual fast enough; it is only ever a
-/// preconditioner, so convergence is still judged on the true gradient.
+/// The most recent factorisation of the Newton matrix with its finger coupling (`k_us`, `k_ss`),
+/// reused by chord steps while they contract the residual fast enough.
 #[derive(Default)]
 pub struct FactorCache(std::cell::RefCell<Option<Stale>>);
 
@@ -290,6 +290,12 @@ impl Scene<'_> {
     }
 
     /// One Newton solve with fixed friction contacts. Returns the iterations used.
+    ///
+    /// An iteration first tries a chord step with the cached factor of an earlier Newton matrix
+    /// (this solve's, the previous pass's or the previous load step's): it is kept while each
+    /// such step cuts ‖g‖∞ by [`CHORD_RATE`] and needs at most one halving; otherwise the
+    /// matrix is assembled and factorised afresh (and cached). Convergence is always judged on
+    /// the true gradient.
     pub fn newton(
         &self,
         state: &mut State,
@@ -374,7 +380,9 @@ impl Scene<'_> {
                         if ginf <= set.tol_force && pinf <= set.tol_disp {
                             return Ok(iters);
                         }
-                        if debug() { eprintln!("  chord it {iters} ginf {ginf:.3e}"); }
+                        if debug() {
+                            eprintln!("  chord it {iters} ginf {ginf:.3e}");
+                        }
                         last_chord_ginf = Some(ginf);
                         if monitor(&state.x) {
                             return Err(SolveError::Slip);
@@ -452,7 +460,11 @@ impl Scene<'_> {
                     return Err(SolveError::LineSearch { residual: ginf });
                 }
             }
-            if debug() { eprintln!("  fresh it {iters} ginf {ginf:.3e} alpha {alpha:.3e} amax {amax:.3e} project {project}"); }
+            if debug() {
+                eprintln!(
+                    "  fresh it {iters} ginf {ginf:.3e} alpha {alpha:.3e} amax {amax:.3e} project {project}"
+                );
+            }
             last_full_step = if alpha == 1.0 { pinf } else { f64::INFINITY };
             if alpha < 0.5 * amax.min(1.0) || amax < 0.5 {
                 project = true;
@@ -479,7 +491,10 @@ impl Scene<'_> {
         barrier: &Barrier,
     ) -> Vec<f64> {
         let n = self.system.n;
-        let mut rhs = vec![g[..n].iter().map(|v| -v).collect::<Vec<f64>>(), k_us.to_vec()];
+        let mut rhs = vec![
+            g[..n].iter().map(|v| -v).collect::<Vec<f64>>(),
+            k_us.to_vec(),
+        ];
         factor.solve(&mut rhs);
         let (y, z) = (&rhs[0], &rhs[1]);
         let mut ds = 0.0;

@@ -572,7 +572,12 @@ fn hertz_sphere_between_plates_converges_under_refinement() {
         assert!(e[k] > e[k + 1], "errors not decreasing: {e:?}");
         let h = |n: usize| 1.0 / (n - 1) as f64;
         let order = (e[k] / e[k + 1]).ln() / (h(ns[k]) / h(ns[k + 1])).ln();
-        assert!(order >= 0.8, "observed order {order:.2} between n = {} and {}", ns[k], ns[k + 1]);
+        assert!(
+            order >= 0.8,
+            "observed order {order:.2} between n = {} and {}",
+            ns[k],
+            ns[k + 1]
+        );
     }
 }
 
