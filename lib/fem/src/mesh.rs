@@ -365,9 +365,9 @@ pub fn ball_mesh(r: f64, n: usize, grading: f64) -> ObjectRow {
     ball_grid(r, n, grading, false)
 }
 
-/// The quarter `x ≥ 0, z ≥ 0` of [`ball_mesh`] (`n` odd), for symmetric problems loaded along y:
-/// with rollers on the two cut planes it carries a quarter of the full ball's load at four times
-/// the resolution per degree of freedom.
+/// The quarter `x ≥ 0, z ≥ 0` of [`ball_mesh`] (`n` odd), for problems symmetric about both cut
+/// planes (loads along y): with rollers on the cut planes it carries a quarter of the full ball's
+/// load, at the full ball's resolution for a quarter of its degrees of freedom.
 pub fn ball_quarter_mesh(r: f64, n: usize, grading: f64) -> ObjectRow {
     assert!(n % 2 == 1, "the cut planes must be grid planes");
     ball_grid(r, n, grading, true)
