@@ -490,20 +490,6 @@ pub fn with_metadata(batch: RecordBatch, metadata: HashMap<String, String>) -> R
     batch.with_schema(schema).expect("same fields")
 }
 
-/// The files of `p` when every one is Parquet: `p` itself, or a directory's shards (at least one).
-fn parquet_files(p: &Path) -> Result<Option<Vec<PathBuf>>, IoError> {
-    if p.is_dir() {
-        let files = shard_files(p)?;
-        let all = !files.is_empty()
-            && files
-                .iter()
-                .all(|f| matches!(Format::of(f), Some(Format::Parquet)));
-        Ok(all.then_some(files))
-    } else {
-        Ok(matches!(Format::of(p), Some(Format::Parquet)).then(|| vec![p.to_path_buf()]))
-    }
-}
-
 /// Column check of one file: the indices of the requested columns (None: all).
 type ColumnCheck<'a> = dyn Fn(&str, &SchemaRef) -> Result<Option<Vec<usize>>, IoError> + Sync + 'a;
 
@@ -651,37 +637,15 @@ pub fn stream_batches<E: From<IoError>>(
     let each_file = |p: &Path,
                      f: &mut dyn FnMut(RecordBatch) -> Result<(), E>|
      -> Result<SchemaRef, E> {
+        if let Some(Format::Parquet) = Format::of(p) {
+            return stream_parquet(&name, std::slice::from_ref(&p.to_path_buf()), &check, f);
+        }
         let pname = p.display().to_string();
         let file = File::open(p).map_err(|e| IoError::read(&pname, e))?;
         if file.metadata().map_err(|e| IoError::read(&pname, e))?.len() == 0 {
             return Err(IoError::read(&pname, "file is empty (0 bytes)").into());
         }
         match Format::of(p) {
-            Some(Format::Parquet) => {
-                let builder = ParquetRecordBatchReaderBuilder::try_new(file)
-                    .map_err(|e| IoError::read(&pname, format!("not a valid Parquet file: truncated or corrupt ({e})")))?;
-                let schema = builder.schema().clone();
-                let idx = check(&pname, &schema)?;
-                let builder = match &idx {
-                    Some(i) => {
-                        // ProjectionMask keeps file order: decode the columns, then reorder
-                        let mask = parquet::arrow::ProjectionMask::roots(builder.parquet_schema(), i.iter().copied());
-                        builder.with_projection(mask)
-                    }
-                    None => builder,
-                };
-                let reader = builder.with_batch_size(1024).build().map_err(|e| IoError::read(&pname, e))?;
-                let order: Option<Vec<usize>> = idx.as_ref().map(|i| {
-                    let mut sorted = i.clone();
-                    sorted.sort_unstable();
-                    i.iter().map(|c| sorted.iter().position(|s| s == c).expect("projected")).collect()
-                });
-                for b in reader {
-                    let b = b.map_err(|e| IoError::read(&pname, format!("truncated or corrupt data ({e})")))?;
-                    f(project(&pname, b, &order)?)?;
-                }
-                Ok(schema)
-            }
             Some(Format::Ipc) => {
                 let ipc_file = FileReader::try_new(BufReader::new(file), None);
                 let (schema, batches): (SchemaRef, Box<dyn Iterator<Item = Result<RecordBatch, arrow_schema::ArrowError>>>) =
@@ -702,7 +666,8 @@ pub fn stream_batches<E: From<IoError>>(
                 }
                 Ok(schema)
             }
-            None => Err(IoError::read(
+            // (Parquet returned above)
+            _ => Err(IoError::read(
                 &pname,
                 "unknown table format: use a .parquet or .arrow file, a directory of .parquet shards, or - for stdin",
             )
@@ -730,16 +695,22 @@ pub fn stream_batches<E: From<IoError>>(
             }
             schema
         }
-        Location::Path(p) if parquet_files(p)?.is_some() => {
-            let files = parquet_files(p)?.expect("checked");
-            stream_parquet(&name, &files, &check, &mut f)?
-        }
         Location::Path(p) if p.is_dir() => {
             let files = shard_files(p)?;
             if files.is_empty() {
                 return Err(
                     IoError::read(&name, "directory holds no .parquet or .arrow shards").into(),
                 );
+            }
+            // all Parquet: row groups of every shard share the decode window
+            if files
+                .iter()
+                .all(|f| matches!(Format::of(f), Some(Format::Parquet)))
+            {
+                return Ok(table_of(
+                    location,
+                    stream_parquet(&name, &files, &check, &mut f)?,
+                ));
             }
             let mut first: Option<SchemaRef> = None;
             for file in files {
@@ -760,13 +731,18 @@ pub fn stream_batches<E: From<IoError>>(
         }
         Location::Path(p) => each_file(p, &mut f)?,
     };
+    Ok(table_of(location, schema))
+}
+
+/// The batch-less [`Table`] that [`stream_batches`] returns.
+fn table_of(location: &Location, schema: SchemaRef) -> Table {
     let metadata = schema.metadata().clone();
-    Ok(Table {
+    Table {
         source: location.clone(),
         schema,
         batches: Vec::new(),
         metadata: metadata.into(),
-    })
+    }
 }
 
 #[cfg(test)]
