@@ -165,7 +165,7 @@ const MARGIN: usize = 2;
 /// Boundary vertices within this many edge lengths of a crease may snap onto it ...
 const SNAP_RADIUS: f64 = 1.0;
 /// Lattice cells across the thinnest wall (coarser lattices can perforate it).
-const WALL_CELLS: f64 = 1.6;
+pub const WALL_CELLS: f64 = 1.6;
 /// ... unless an earlier snapped vertex lies within this many edge lengths of the target.
 const SNAP_SPACING: f64 = 0.45;
 
@@ -213,7 +213,9 @@ fn count_vertices(dom: &Domain, lat: &Lattice) -> usize {
 }
 
 /// Lattice spacing meeting the vertex target (or the requested edge length).
-fn choose_lattice(dom: &Domain, opts: &MeshOptions) -> Result<Lattice, MeshError> {
+/// Lattice spacing for the vertex target; unaligned spacings stay at or below `cap` (a thin
+/// wall's need) and aligned axes get enough cells for it.
+fn choose_lattice(dom: &Domain, opts: &MeshOptions, cap: f64) -> Result<Lattice, MeshError> {
     if let Some(h) = opts.edge_length {
         if !(h.is_finite() && h > 0.0) {
             return Err(MeshError::InvalidOptions(format!(
@@ -267,7 +269,8 @@ fn choose_lattice(dom: &Domain, opts: &MeshOptions) -> Result<Lattice, MeshError
     let len = dom.half.map(|b| 2.0 * b);
     let mut best: Option<(f64, Lattice)> = None;
     for shift in [0i64, -1, 1] {
-        let cells = len.map(|l| ((l / h0).round() as i64 + shift).max(1) as f64);
+        let cells =
+            len.map(|l| (((l / h0).round() as i64 + shift).max(1) as f64).max((l / cap).ceil()));
         let fixed_h = |d: usize| len[d] / cells[d];
         let haligned = (0..3)
             .filter(|&d| dom.aligned[d])
@@ -280,6 +283,7 @@ fn choose_lattice(dom: &Domain, opts: &MeshOptions) -> Result<Lattice, MeshError
             if !haligned.is_nan() {
                 h = h.clamp(0.75 * haligned, 1.33 * haligned);
             }
+            h = h.min(cap);
             let lat = lattice_for(
                 dom,
                 [0, 1, 2].map(|d| if dom.aligned[d] { fixed_h(d) } else { h }),
@@ -329,7 +333,7 @@ fn choose_lattice(dom: &Domain, opts: &MeshOptions) -> Result<Lattice, MeshError
                     if dom.aligned[d] {
                         base.h[d]
                     } else {
-                        base.h[d] * f
+                        (base.h[d] * f).min(cap)
                     }
                 });
                 let lat = lattice_shifted(dom, hs, shift);
@@ -348,23 +352,39 @@ fn choose_lattice(dom: &Domain, opts: &MeshOptions) -> Result<Lattice, MeshError
 
 /// The mesh pipeline on a domain.
 pub(crate) fn mesh_domain(dom: &Domain, opts: &MeshOptions) -> Result<Built, MeshError> {
-    let mut lat = choose_lattice(dom, opts)?;
-    let hmax = lat.h.iter().copied().fold(0.0, f64::max);
-    // Thin walls: refine until the wall is resolved (about two lattice cells across).
-    if let Some(t) = dom.min_wall {
-        let need = t / WALL_CELLS;
-        if hmax > need {
+    // Thin walls need about two lattice cells across.
+    let need = dom.min_wall.map(|t| t / WALL_CELLS);
+    let mut lat = match (need, opts.edge_length) {
+        (Some(need), None) => {
             // Refine automatically, unless that multiplies the requested size beyond reason.
             let estimate = 2.6 * dom.volume / need.powi(3);
-            if opts.edge_length.is_none() && estimate > 8.0 * opts.target_vertices as f64 {
+            if estimate > 8.0 * opts.target_vertices as f64 {
+                let lat = choose_lattice(dom, opts, f64::INFINITY)?;
                 return Err(MeshError::WallsNotResolved {
-                    wall: t,
-                    h: hmax,
+                    wall: dom.min_wall.unwrap(),
+                    h: lat.h.iter().copied().fold(0.0, f64::max),
                     needed: need,
                 });
             }
-            lat = lattice_for(dom, [need; 3]);
+            choose_lattice(dom, opts, need)?
         }
+        _ => choose_lattice(dom, opts, f64::INFINITY)?,
+    };
+    // An explicit edge length coarser than the wall needs is refined on the axes that need it;
+    // aligned axes keep a whole number of cells.
+    if let Some(need) = need
+        && lat.h.iter().any(|&h| h > need * (1.0 + 1e-9))
+    {
+        let h = [0, 1, 2].map(|d| {
+            let hd = lat.h[d].min(need);
+            if dom.aligned[d] {
+                let len = 2.0 * dom.half[d];
+                len / (len / hd).ceil()
+            } else {
+                hd
+            }
+        });
+        lat = lattice_for(dom, h);
     }
     let mut attempts = 0;
     loop {
@@ -439,14 +459,14 @@ fn build(dom: &Domain, lat: &Lattice) -> Result<Built, MeshError> {
             remap[v as usize]
         }));
     }
-    let faces = boundary_faces(&tets);
+    let mut faces = boundary_faces(&tets);
     let mut is_surface = vec![false; vertices.len()];
     for f in &faces {
         for &v in f {
             is_surface[v as usize] = true;
         }
     }
-    let adj = vertex_tets(vertices.len(), &tets);
+    let mut adj = vertex_tets(vertices.len(), &tets);
     let mut fixed = vec![false; vertices.len()];
     smooth(dom, &mut vertices, &tets, &faces, &adj, &is_surface, &fixed);
     let before_snap = vertices.clone();
@@ -488,6 +508,16 @@ fn build(dom: &Domain, lat: &Lattice) -> Result<Built, MeshError> {
     if undone {
         smooth(dom, &mut vertices, &tets, &faces, &adj, &is_surface, &fixed);
     }
+    fill_gaps(
+        dom,
+        &mut vertices,
+        &mut tets,
+        &mut faces,
+        &mut adj,
+        &mut is_surface,
+        &mut fixed,
+        h,
+    );
     if dom.match_volume {
         match_volume(dom, &mut vertices, &tets, &faces, &adj, &fixed);
     }
@@ -749,6 +779,249 @@ fn snap_creases(
                     break;
                 }
             }
+        }
+    }
+}
+
+/// Crease points and boundary face centroids farther than this many edge lengths from the other
+/// surface are gaps to fill.
+const GAP: f64 = 0.2;
+/// A split whose new tets miss the angle targets by at most this many degrees is tried with
+/// smoothing afterwards.
+const RELAXED: f64 = 8.0;
+/// Rounds of gap filling (each finds the gaps again).
+const GAP_PASSES: usize = 5;
+
+/// Where the boundary is still far from the true surface after snapping (a crease point more
+/// than `GAP` h from the boundary, typically where a snap was undone for quality, or a face
+/// cutting a corner or a strongly curved cap), splits a nearby boundary edge and puts the new
+/// vertex on the crease or the surface. A split is kept only if every tet keeps the dihedral
+/// targets (10°–165°), directly or after guarded smoothing.
+#[allow(clippy::too_many_arguments)]
+fn fill_gaps(
+    dom: &Domain,
+    pos: &mut Vec<[f64; 3]>,
+    tets: &mut Vec<[u32; 4]>,
+    faces: &mut Vec<[u32; 3]>,
+    adj: &mut Vec<Vec<u32>>,
+    is_surface: &mut Vec<bool>,
+    fixed: &mut Vec<bool>,
+    h: f64,
+) {
+    let samples: Vec<(usize, [f64; 3])> = dom
+        .creases
+        .iter()
+        .enumerate()
+        .flat_map(|(i, c)| c.samples(0.25 * h).into_iter().map(move |p| (i, p)))
+        .collect();
+    let fine: Vec<Vec<[f64; 3]>> = dom.creases.iter().map(|c| c.samples(0.05 * h)).collect();
+    let dist = |a: [f64; 3], b: [f64; 3]| quality::norm(quality::sub(a, b));
+    // Closest crease point within `r` of p.
+    let crease_near = |p: [f64; 3], r: f64| {
+        dom.creases
+            .iter()
+            .map(|c| c.closest(p))
+            .filter(|q| dist(*q, p) < r)
+            .min_by(|x, y| dist(*x, p).total_cmp(&dist(*y, p)))
+    };
+    for _pass in 0..GAP_PASSES {
+        // (distance, location, candidate splits (a, b, new position, on a crease))
+        type Split = (u32, u32, [f64; 3], bool);
+        let mut gaps: Vec<(f64, [f64; 3], Vec<Split>)> = Vec::new();
+        if !samples.is_empty() {
+            let Ok(mesh) = TriMesh::new(
+                pos.iter().map(|p| Vector::new(p[0], p[1], p[2])).collect(),
+                faces.clone(),
+            ) else {
+                return;
+            };
+            for &(c, sp) in &samples {
+                let d = mesh.distance_to_local_point(Vector::new(sp[0], sp[1], sp[2]), false);
+                if d <= GAP * h {
+                    continue;
+                }
+                // Boundary edges with both ends near the gap, onto crease points near it.
+                let near = |v: u32| dist(pos[v as usize], sp) < 1.5 * h;
+                let mut edges: Vec<(u32, u32)> = Vec::new();
+                for f in faces.iter() {
+                    for k in 0..3 {
+                        let (a, b) = (f[k].min(f[(k + 1) % 3]), f[k].max(f[(k + 1) % 3]));
+                        if near(a) && near(b) && !edges.contains(&(a, b)) {
+                            edges.push((a, b));
+                        }
+                    }
+                }
+                let mut splits = Vec::new();
+                for (a, b) in edges {
+                    let (pa, pb) = (pos[a as usize], pos[b as usize]);
+                    let mid = [0, 1, 2].map(|d| 0.5 * (pa[d] + pb[d]));
+                    splits.push((a, b, sp, true));
+                    let cm = dom.creases[c].closest(mid);
+                    if dist(cm, sp) < 0.3 * h {
+                        splits.push((a, b, cm, true));
+                    }
+                    for &q in fine[c].iter().filter(|q| dist(**q, sp) < 0.2 * h) {
+                        splits.push((a, b, q, true));
+                    }
+                }
+                gaps.push((d, sp, splits));
+            }
+        }
+        for f in faces.iter() {
+            let p = f.map(|v| pos[v as usize]);
+            let cen = [0, 1, 2].map(|d| (p[0][d] + p[1][d] + p[2][d]) / 3.0);
+            let d = (dom.distance)(cen);
+            if d <= GAP * h {
+                continue;
+            }
+            let mut splits = Vec::new();
+            for k in 0..3 {
+                let (a, b) = (f[k].min(f[(k + 1) % 3]), f[k].max(f[(k + 1) % 3]));
+                let (pa, pb) = (pos[a as usize], pos[b as usize]);
+                let mid = [0, 1, 2].map(|d| 0.5 * (pa[d] + pb[d]));
+                splits.push((a, b, (dom.project)(mid), false));
+                if let Some(q) = crease_near(mid, h) {
+                    splits.push((a, b, q, true));
+                }
+                if let Some(q) = crease_near(cen, h) {
+                    splits.push((a, b, q, true));
+                }
+            }
+            gaps.push((d, (dom.project)(cen), splits));
+        }
+        if gaps.is_empty() {
+            return;
+        }
+        // A pass is kept only if it lowers the Hausdorff distance.
+        let h_before = hausdorff(dom, pos, faces, h);
+        let saved = (
+            pos.clone(),
+            tets.clone(),
+            faces.clone(),
+            adj.clone(),
+            is_surface.clone(),
+            fixed.clone(),
+        );
+        gaps.sort_by(|a, b| b.0.total_cmp(&a.0));
+        let mut inserted: Vec<[f64; 3]> = Vec::new();
+        for (_, at, splits) in gaps {
+            if inserted.iter().any(|q| dist(*q, at) < 0.75 * h) {
+                continue;
+            }
+            let mut best: Option<(f64, Split)> = None;
+            for (a, b, m, on_crease) in splits {
+                let shared: Vec<u32> = adj[a as usize]
+                    .iter()
+                    .copied()
+                    .filter(|t| adj[b as usize].contains(t))
+                    .collect();
+                // An earlier split in this pass may have removed the edge.
+                let on_boundary = faces
+                    .iter()
+                    .filter(|f| f.contains(&a) && f.contains(&b))
+                    .count();
+                if shared.is_empty() || on_boundary != 2 {
+                    continue;
+                }
+                let mut worst = f64::INFINITY;
+                'tets: for &ti in &shared {
+                    let t = tets[ti as usize];
+                    for from in [a, b] {
+                        let p = t.map(|w| if w == from { m } else { pos[w as usize] });
+                        if quality::tet_volume(p[0], p[1], p[2], p[3]) <= 1e-9 * h.powi(3) {
+                            worst = f64::NEG_INFINITY;
+                            break 'tets;
+                        }
+                        let (lo, hi) = tet_dihedral_range(p);
+                        worst = worst.min((lo - 10.0).min(165.0 - hi));
+                    }
+                }
+                if best.is_none_or(|b| worst > b.0) {
+                    best = Some((worst, (a, b, m, on_crease)));
+                }
+            }
+            let Some((worst, (a, b, m, on_crease))) = best else {
+                continue;
+            };
+            if worst < -RELAXED {
+                continue;
+            }
+            if worst >= 0.0 {
+                split_boundary_edge(pos, tets, faces, adj, a, b, m);
+                is_surface.push(true);
+                fixed.push(on_crease);
+            } else {
+                // Close to the targets: split, let guarded smoothing repair the neighbourhood,
+                // and keep it only if the mesh is no worse than before against the targets.
+                let margin = |pos: &[[f64; 3]], tets: &[[u32; 4]]| {
+                    let (lo, hi) = dihedral_range(pos, tets);
+                    (lo - 10.0).min(165.0 - hi)
+                };
+                let before = margin(pos, tets);
+                let saved = (pos.clone(), tets.clone(), faces.clone(), adj.clone());
+                split_boundary_edge(pos, tets, faces, adj, a, b, m);
+                is_surface.push(true);
+                fixed.push(on_crease);
+                smooth(dom, pos, tets, faces, adj, is_surface, fixed);
+                if margin(pos, tets) < before.min(0.0) {
+                    (*pos, *tets, *faces, *adj) = saved;
+                    is_surface.pop();
+                    fixed.pop();
+                    continue;
+                }
+            }
+            inserted.push(m);
+        }
+        if inserted.is_empty() {
+            return;
+        }
+        if hausdorff(dom, pos, faces, h) >= h_before {
+            (*pos, *tets, *faces, *adj, *is_surface, *fixed) = saved;
+            return;
+        }
+    }
+}
+
+/// Splits edge a–b of the tet mesh at a new vertex placed at `m`: every tet and boundary face
+/// on the edge becomes two, with the orientation kept.
+fn split_boundary_edge(
+    pos: &mut Vec<[f64; 3]>,
+    tets: &mut Vec<[u32; 4]>,
+    faces: &mut Vec<[u32; 3]>,
+    adj: &mut Vec<Vec<u32>>,
+    a: u32,
+    b: u32,
+    m: [f64; 3],
+) {
+    let mv = pos.len() as u32;
+    pos.push(m);
+    adj.push(Vec::new());
+    let shared: Vec<u32> = adj[a as usize]
+        .iter()
+        .copied()
+        .filter(|t| adj[b as usize].contains(t))
+        .collect();
+    for ti in shared {
+        let t = tets[ti as usize];
+        let j = tets.len() as u32;
+        // Tet ti keeps a (b → m); the new tet j keeps b (a → m).
+        tets[ti as usize] = t.map(|w| if w == b { mv } else { w });
+        tets.push(t.map(|w| if w == a { mv } else { w }));
+        adj[b as usize].retain(|&x| x != ti);
+        for &w in &t {
+            if w != a {
+                adj[w as usize].push(j);
+            }
+        }
+        adj[mv as usize].push(ti);
+        adj[mv as usize].push(j);
+    }
+    let n = faces.len();
+    for i in 0..n {
+        let f = faces[i];
+        if f.contains(&a) && f.contains(&b) {
+            faces[i] = f.map(|w| if w == b { mv } else { w });
+            faces.push(f.map(|w| if w == a { mv } else { w }));
         }
     }
 }

@@ -1,4 +1,4 @@
-//! Every quality target of the mesher on every instance of every default family.
+//! Every quality target of the mesher on every instance of every family, for two seeds.
 
 use defgrasp_geom::family::{DEFAULT_PER_FAMILY, FAMILIES, family};
 use defgrasp_geom::quality::{
@@ -29,23 +29,20 @@ fn check(s: &Shape, opts: &MeshOptions, report: &mut Vec<String>) -> Vec<String>
     if r.volume_error > vmax {
         bad.push(format!("volume: {line}"));
     }
-    // Sharp creases (cylinder, annulus, prism, cup): snapping recovers most crease points, but a
-    // vertex the quality guard will not move leaves a stretch chamfered; the design brief's bound
-    // for snapped creases is 0.5 h (hard limit 1 h). Smooth shapes and the cuboid: 0.25 h.
-    let hmax = if s.creases().is_empty() || matches!(s, Shape::Cuboid { .. }) {
-        0.25
-    } else {
-        0.35
-    };
-    if r.hausdorff > hmax * h + 1e-12 {
+    // Crease points the snapping could not reach are filled by edge splits, so sharp creases
+    // meet the same bound as smooth surfaces.
+    if r.hausdorff > 0.25 * h + 1e-12 {
         bad.push(format!("hausdorff: {line}"));
     }
     {
+        // ±10 %, except that a thin wall may need a finer lattice than the target gives: then
+        // the spacing sits at the wall's need and only the lower bound holds.
         let t = opts.target_vertices as f64;
-        // Thin walls may refine past the target; N(h) is a step function for small objects, so
-        // a few land just outside ±10 % (worst in the default set: +11.5 %).
-        let slack = if s.min_wall().is_some() { 0.5 } else { 0.12 };
-        if (r.vertices.len() as f64 - t).abs() > slack * t {
+        let n = r.vertices.len() as f64;
+        let wall_bound = s
+            .min_wall()
+            .is_some_and(|w| h <= w / defgrasp_geom::mesher::WALL_CELLS * (1.0 + 1e-9));
+        if n < 0.9 * t || (n > 1.1 * t && !wall_bound) {
             bad.push(format!("count: {line}"));
         }
     }
@@ -102,8 +99,11 @@ fn run_family(name: &str) {
             target_vertices: target,
             edge_length: None,
         };
-        for s in family(name, DEFAULT_PER_FAMILY, 0).unwrap() {
-            bad.extend(check(&s, &opts, &mut report));
+        // seed 0 is the default set, 42 the one the pipelines use
+        for seed in [0, 42] {
+            for s in family(name, DEFAULT_PER_FAMILY, seed).unwrap() {
+                bad.extend(check(&s, &opts, &mut report));
+            }
         }
     }
     println!("{}", report.join("\n"));
