@@ -1,7 +1,7 @@
 //! Meshing speed and quality per family: `cargo bench -p defgrasp-geom --bench meshgen`.
 //!
 //! For each family at 1000 and 3000 target vertices, over its 10 default instances (seed 0):
-//! the median time of one mesh on one core, vertex/tet counts (mean), worst dihedral angles,
+//! the median and maximum over instances of the best-of-three time of one mesh on one core, vertex/tet counts (mean), worst dihedral angles,
 //! worst volume error and worst Hausdorff/h; then the time of the whole 60-object default family
 //! on one core and on all cores.
 
@@ -30,11 +30,19 @@ fn main() {
             let (mut nv, mut nt) = (0usize, 0usize);
             let (mut lo, mut hi, mut ve, mut hh) = (180.0f64, 0.0f64, 0.0f64, 0.0f64);
             for s in &shapes {
-                let t0 = Instant::now();
-                let row = one
-                    .install(|| mesh_shape(s, &opts))
-                    .unwrap_or_else(|e| panic!("{}: {e}", s.id()));
-                times.push(t0.elapsed().as_secs_f64() * 1e3);
+                // best of three, so a scheduler hiccup does not pass for a slow shape
+                let mut best = f64::INFINITY;
+                let mut row = None;
+                for _ in 0..3 {
+                    let t0 = Instant::now();
+                    row = Some(
+                        one.install(|| mesh_shape(s, &opts))
+                            .unwrap_or_else(|e| panic!("{}: {e}", s.id())),
+                    );
+                    best = best.min(t0.elapsed().as_secs_f64() * 1e3);
+                }
+                times.push(best);
+                let row = row.unwrap();
                 nv += row.vertices.len();
                 nt += row.tets.len();
                 lo = lo.min(row.min_dihedral_deg);

@@ -824,6 +824,7 @@ fn fill_gaps(
             .filter(|q| dist(*q, p) < r)
             .min_by(|x, y| dist(*x, p).total_cmp(&dist(*y, p)))
     };
+    let mut h_cur: Option<f64> = None;
     for _pass in 0..GAP_PASSES {
         // (distance, location, candidate splits (a, b, new position, on a crease))
         type Split = (u32, u32, [f64; 3], bool);
@@ -893,7 +894,7 @@ fn fill_gaps(
             return;
         }
         // A pass is kept only if it lowers the Hausdorff distance.
-        let h_before = hausdorff(dom, pos, faces, h);
+        let h_before = *h_cur.get_or_insert_with(|| hausdorff(dom, pos, faces, h));
         let saved = (
             pos.clone(),
             tets.clone(),
@@ -962,7 +963,19 @@ fn fill_gaps(
                 split_boundary_edge(pos, tets, faces, adj, a, b, m);
                 is_surface.push(true);
                 fixed.push(on_crease);
-                smooth(dom, pos, tets, faces, adj, is_surface, fixed);
+                // the new vertex's two-ring
+                let mut ring: Vec<u32> = vec![pos.len() as u32 - 1];
+                for _ in 0..2 {
+                    let more: Vec<u32> = ring
+                        .iter()
+                        .flat_map(|&v| adj[v as usize].iter())
+                        .flat_map(|&ti| tets[ti as usize])
+                        .collect();
+                    ring.extend(more);
+                    ring.sort_unstable();
+                    ring.dedup();
+                }
+                smooth_some(dom, pos, tets, faces, adj, is_surface, fixed, Some(&ring));
                 if margin(pos, tets) < before.min(0.0) {
                     (*pos, *tets, *faces, *adj) = saved;
                     is_surface.pop();
@@ -975,10 +988,12 @@ fn fill_gaps(
         if inserted.is_empty() {
             return;
         }
-        if hausdorff(dom, pos, faces, h) >= h_before {
+        let h_after = hausdorff(dom, pos, faces, h);
+        if h_after >= h_before {
             (*pos, *tets, *faces, *adj, *is_surface, *fixed) = saved;
             return;
         }
+        h_cur = Some(h_after);
     }
 }
 
@@ -1038,11 +1053,34 @@ fn smooth(
     is_surface: &[bool],
     fixed: &[bool],
 ) {
+    smooth_some(dom, pos, tets, faces, adj, is_surface, fixed, None);
+}
+
+/// [`smooth`] restricted to the vertices in `only` (all when `None`).
+#[allow(clippy::too_many_arguments)]
+fn smooth_some(
+    dom: &Domain,
+    pos: &mut [[f64; 3]],
+    tets: &[[u32; 4]],
+    faces: &[[u32; 3]],
+    adj: &[Vec<u32>],
+    is_surface: &[bool],
+    fixed: &[bool],
+    only: Option<&[u32]>,
+) {
     let nv = pos.len();
+    let verts: Vec<u32> = match only {
+        Some(list) => list.to_vec(),
+        None => (0..nv as u32).collect(),
+    };
+    let mut wanted = vec![only.is_none(); nv];
+    for &v in &verts {
+        wanted[v as usize] = true;
+    }
     let mut nbr: Vec<Vec<u32>> = vec![Vec::new(); nv];
-    for t in tets {
-        for &a in t {
-            for &b in t {
+    for &a in &verts {
+        for &ti in &adj[a as usize] {
+            for &b in &tets[ti as usize] {
                 if a != b {
                     nbr[a as usize].push(b);
                 }
@@ -1052,6 +1090,9 @@ fn smooth(
     let mut bnbr: Vec<Vec<u32>> = vec![Vec::new(); nv];
     for f in faces {
         for &a in f {
+            if !wanted[a as usize] {
+                continue;
+            }
             for &b in f {
                 if a != b {
                     bnbr[a as usize].push(b);
@@ -1067,16 +1108,24 @@ fn smooth(
         let mut moved = 0;
         // Only vertices of tets outside 15°..160° are worth a look.
         let mut todo = vec![false; nv];
-        for t in tets {
+        let mut mark = |t: &[u32; 4]| {
             let (lo, hi) = tet_dihedral_range(t.map(|w| pos[w as usize]));
             if lo < 15.0 || hi > 160.0 {
                 for &w in t {
                     todo[w as usize] = true;
                 }
             }
+        };
+        match only {
+            None => tets.iter().for_each(&mut mark),
+            Some(list) => list
+                .iter()
+                .flat_map(|&v| adj[v as usize].iter())
+                .for_each(|&ti| mark(&tets[ti as usize])),
         }
-        for v in 0..nv {
-            if fixed[v] || !todo[v] {
+        for &v in &verts {
+            let v = v as usize;
+            if fixed[v] || !todo[v] || !wanted[v] {
                 continue;
             }
             let q0 = star_quality(v, pos, tets, adj);
