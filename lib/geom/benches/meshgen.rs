@@ -19,6 +19,7 @@ fn main() {
         "{:<10} {:>6} {:>9} {:>9} {:>7} {:>7} {:>8} {:>8} {:>9} {:>7}",
         "family", "target", "ms(med)", "ms(max)", "verts", "tets", "min°", "max°", "vol.err", "H/h"
     );
+    let mut slow = Vec::new();
     for target in [1000usize, 3000] {
         for name in FAMILIES {
             let shapes = family(name, DEFAULT_PER_FAMILY, 0).unwrap();
@@ -27,6 +28,7 @@ fn main() {
                 edge_length: None,
             };
             let mut times = Vec::new();
+            let mut slowest = (0.0, String::new());
             let (mut nv, mut nt) = (0usize, 0usize);
             let (mut lo, mut hi, mut ve, mut hh) = (180.0f64, 0.0f64, 0.0f64, 0.0f64);
             for s in &shapes {
@@ -42,6 +44,9 @@ fn main() {
                     best = best.min(t0.elapsed().as_secs_f64() * 1e3);
                 }
                 times.push(best);
+                if best > slowest.0 {
+                    slowest = (best, s.id());
+                }
                 let row = row.unwrap();
                 nv += row.vertices.len();
                 nt += row.tets.len();
@@ -51,6 +56,10 @@ fn main() {
                 hh = hh.max(row.hausdorff / row.edge_length);
             }
             times.sort_by(f64::total_cmp);
+            slow.push(format!(
+                "{name} {target}: {} {:.1} ms",
+                slowest.1, slowest.0
+            ));
             let n = shapes.len();
             println!(
                 "{:<10} {:>6} {:>9.1} {:>9.1} {:>7} {:>7} {:>8.2} {:>8.2} {:>9.2e} {:>7.3}",
@@ -67,6 +76,7 @@ fn main() {
             );
         }
     }
+    println!("slowest instance per row: {}", slow.join("; "));
     let all: Vec<_> = FAMILIES
         .iter()
         .flat_map(|f| family(f, DEFAULT_PER_FAMILY, 0).unwrap())

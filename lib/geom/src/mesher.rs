@@ -213,6 +213,9 @@ fn count_vertices(dom: &Domain, lat: &Lattice) -> usize {
 }
 
 /// Lattice spacing meeting the vertex target (or the requested edge length).
+/// Relative vertex-count error at which the lattice search stops looking (the target is ±10 %).
+const COUNT_OK: f64 = 0.05;
+
 /// Lattice spacing for the vertex target; unaligned spacings stay at or below `cap` (a thin
 /// wall's need) and aligned axes get enough cells for it.
 fn choose_lattice(dom: &Domain, opts: &MeshOptions, cap: f64) -> Result<Lattice, MeshError> {
@@ -314,18 +317,23 @@ fn choose_lattice(dom: &Domain, opts: &MeshOptions, cap: f64) -> Result<Lattice,
             if hi_h.is_finite() && lo_h > 0.0 && !(hn > lo_h && hn < hi_h) {
                 hn = 0.5 * (lo_h + hi_h);
             }
+            // the same limits as at the top of the loop: a step they undo is no step
+            if !haligned.is_nan() {
+                hn = hn.clamp(0.75 * haligned, 1.33 * haligned);
+            }
+            hn = hn.min(cap);
             if (hn - h).abs() < 1e-6 * h {
                 break;
             }
             prev = Some((h, n));
             h = hn;
         }
-        if best.as_ref().is_some_and(|(e, _)| *e < 0.04) || haligned.is_nan() {
+        if best.as_ref().is_some_and(|(e, _)| *e < COUNT_OK) || haligned.is_nan() {
             break;
         }
     }
     // Still off: the count jumps over the target; try shifted lattices near the best spacing.
-    if best.as_ref().is_some_and(|(e, _)| *e >= 0.04) {
+    if best.as_ref().is_some_and(|(e, _)| *e >= COUNT_OK) {
         let base = best.as_ref().unwrap().1;
         for shift in [0.25, 0.5, 0.125, 0.375] {
             for f in [1.0, 0.98, 1.02, 0.96, 1.04] {
@@ -342,7 +350,7 @@ fn choose_lattice(dom: &Domain, opts: &MeshOptions, cap: f64) -> Result<Lattice,
                     best = Some((err, lat));
                 }
             }
-            if best.as_ref().unwrap().0 < 0.04 {
+            if best.as_ref().unwrap().0 < COUNT_OK {
                 break;
             }
         }
@@ -796,7 +804,8 @@ const GAP_PASSES: usize = 5;
 /// than `GAP` h from the boundary, typically where a snap was undone for quality, or a face
 /// cutting a corner or a strongly curved cap), splits a nearby boundary edge and puts the new
 /// vertex on the crease or the surface. A split is kept only if every tet keeps the dihedral
-/// targets (10°–165°), directly or after guarded smoothing.
+/// targets (10°–165°), directly or after guarded smoothing, and a pass of splits only if it
+/// lowers the worst gap.
 #[allow(clippy::too_many_arguments)]
 fn fill_gaps(
     dom: &Domain,
@@ -824,8 +833,18 @@ fn fill_gaps(
             .filter(|q| dist(*q, p) < r)
             .min_by(|x, y| dist(*x, p).total_cmp(&dist(*y, p)))
     };
-    let mut h_cur: Option<f64> = None;
-    for _pass in 0..GAP_PASSES {
+    // The worst gap before the last pass and the state to go back to if the pass did not
+    // lower it.
+    type Saved = (
+        Vec<[f64; 3]>,
+        Vec<[u32; 4]>,
+        Vec<[u32; 3]>,
+        Vec<Vec<u32>>,
+        Vec<bool>,
+        Vec<bool>,
+    );
+    let mut last: Option<(f64, Saved)> = None;
+    for pass in 0..=GAP_PASSES {
         // (distance, location, candidate splits (a, b, new position, on a crease))
         type Split = (u32, u32, [f64; 3], bool);
         let mut gaps: Vec<(f64, [f64; 3], Vec<Split>)> = Vec::new();
@@ -890,19 +909,27 @@ fn fill_gaps(
             }
             gaps.push((d, (dom.project)(cen), splits));
         }
-        if gaps.is_empty() {
+        let worst = gaps.iter().map(|g| g.0).fold(0.0, f64::max);
+        if let Some((before, saved)) = last.take()
+            && worst >= before
+        {
+            (*pos, *tets, *faces, *adj, *is_surface, *fixed) = saved;
             return;
         }
-        // A pass is kept only if it lowers the Hausdorff distance.
-        let h_before = *h_cur.get_or_insert_with(|| hausdorff(dom, pos, faces, h));
-        let saved = (
-            pos.clone(),
-            tets.clone(),
-            faces.clone(),
-            adj.clone(),
-            is_surface.clone(),
-            fixed.clone(),
-        );
+        if gaps.is_empty() || pass == GAP_PASSES {
+            return;
+        }
+        last = Some((
+            worst,
+            (
+                pos.clone(),
+                tets.clone(),
+                faces.clone(),
+                adj.clone(),
+                is_surface.clone(),
+                fixed.clone(),
+            ),
+        ));
         gaps.sort_by(|a, b| b.0.total_cmp(&a.0));
         let mut inserted: Vec<[f64; 3]> = Vec::new();
         for (_, at, splits) in gaps {
@@ -988,12 +1015,6 @@ fn fill_gaps(
         if inserted.is_empty() {
             return;
         }
-        let h_after = hausdorff(dom, pos, faces, h);
-        if h_after >= h_before {
-            (*pos, *tets, *faces, *adj, *is_surface, *fixed) = saved;
-            return;
-        }
-        h_cur = Some(h_after);
     }
 }
 
