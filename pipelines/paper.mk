@@ -1,9 +1,10 @@
 # pipelines/paper.mk: the paper's tables from raw data, at a chosen scale.
 #
 #   make paper-table1            Table I: four generalisation levels (grasp, modulus, object, real)
+#   make paper-table2            Table II: unseen real objects per training group (groups by Chamfer distance)
 #   make paper-table3            Table III: the ablations V1-V4 against the baseline
 #   make paper-planning          grasp-planning box plots (sample-and-rank and refinement, femsim check)
-#   make paper                   all three
+#   make paper                   all four
 #
 # SCALE=laptop (default) runs in tens of minutes on 2 cores; SCALE=full is the paper's scale
 # (60 primitives x 100 grasps, ten moduli, the paper preset for 25 epochs; use a GPU for training:
@@ -19,6 +20,8 @@ PAPER_EPOCHS ?= 25
 PAPER_TRAIN_FLAGS ?=
 PAPER_SELECT ?= low:10,high:10,random:10
 PAPER_STEPS ?= 12
+PAPER_GROUPS ?= 3
+PAPER_GROUP_SIZE ?= 5
 else
 PAPER_PER_FAMILY ?= 2
 PAPER_GRASPS ?= 8
@@ -28,6 +31,8 @@ PAPER_EPOCHS ?= 3
 PAPER_TRAIN_FLAGS ?= --max-samples 2000 --lr-start 1e-3 --lr-end 1e-4
 PAPER_SELECT ?= low:2,high:2,random:2
 PAPER_STEPS ?= 6
+PAPER_GROUPS ?= 3
+PAPER_GROUP_SIZE ?= 4
 endif
 PAPER_DEVICE ?= auto
 # The default modulus of the reference simulator, and ten log-spaced moduli in 1e4..1e7 Pa.
@@ -40,10 +45,12 @@ REAL_IDS := $(basename $(notdir $(TEST_MESHES)))
 P := $(PAPER)
 TRAIN_ARGS = --preset $(PAPER_PRESET) --epochs $(PAPER_EPOCHS) --device $(PAPER_DEVICE) --seed $(SEED) $(PAPER_TRAIN_FLAGS)
 
-.PHONY: paper paper-table1 paper-table3 paper-planning
-paper: paper-table1 paper-table3 paper-planning
+.PHONY: paper paper-table1 paper-table2 paper-table3 paper-planning
+paper: paper-table1 paper-table2 paper-table3 paper-planning
 paper-table1: build $(P)/table1.md
 	@echo "paper: Table I at $(P)/table1.md"
+paper-table2: build $(P)/table2.md
+	@echo "paper: Table II at $(P)/table2.md"
 paper-table3: build $(P)/table3.md
 	@echo "paper: Table III at $(P)/table3.md"
 paper-planning: build $(P)/planning/table.md
@@ -113,6 +120,27 @@ $(P)/table1.md: $(foreach l,grasp modulus object real,$(P)/$(l)/preds.parquet) $
 	  --preds $(P)/object/preds.parquet --level split_object \
 	  --preds $(P)/real/preds.parquet --level split_real \
 	  -o $(P)/table1-metrics.parquet --markdown $@.tmp --plots $(P)/plots && mv $@.tmp $@
+
+# Table II: the primitives nearest the test shapes by Chamfer distance, in groups (group1 the
+# nearest PAPER_GROUP_SIZE, then the next, ...; `all` is their union); one model per group on the
+# unseen-real-object split, trained on that group's objects only, scored on the test shapes.
+TABLE2_SETS := $(foreach g,$(shell seq 1 $(PAPER_GROUPS)),group$(g)) all
+$(P)/groups.txt: $(OBJECTS) $(BIN)/meshgen
+	$(BIN)/meshgen groups -i $(P)/objects --test-objects $(subst $(space),$(comma),$(REAL_IDS)) \
+	  --groups $(PAPER_GROUPS) --size $(PAPER_GROUP_SIZE) --seed $(SEED) -o $@
+define group
+$(P)/table2/$(1)/model/config.json: $(P)/graphs-e0.parquet $(P)/groups.txt $(BIN)/train
+	rm -rf $(P)/table2/$(1)/model
+	$(BIN)/train -i $(P)/graphs-e0.parquet --model-dir $(P)/table2/$(1)/model --split-column split_object \
+	  --train-objects $$$$(sed -n 's/^$(1) //p' $(P)/groups.txt) $(TRAIN_ARGS)
+$(P)/table2/$(1)/preds.parquet: $(P)/table2/$(1)/model/config.json $(BIN)/predict
+	$(BIN)/predict --model-dir $(P)/table2/$(1)/model -i $(P)/graphs-e0.parquet --split-column split_object --split test -o $$@
+endef
+$(foreach g,$(TABLE2_SETS),$(eval $(call group,$(g))))
+$(P)/table2.md: $(foreach g,$(TABLE2_SETS),$(P)/table2/$(g)/preds.parquet) $(P)/truth/.done $(BIN)/evaluate
+	$(BIN)/evaluate --truth $(P)/truth --objects $(P)/objects \
+	  $(foreach g,$(TABLE2_SETS),--preds $(P)/table2/$(g)/preds.parquet --level $(g) --train-objects $$(sed -n 's/^$(g) //p' $(P)/groups.txt)) \
+	  -o $(P)/table2-metrics.parquet --markdown $@.tmp && mv $@.tmp $@
 
 # Table III: the ablations as network options, each trained on the grasp split.
 $(P)/ablations/%.json:

@@ -591,3 +591,61 @@ fn seeded_and_schema_checked() {
         .stderr_has("--train-objects: object 'cube-z'");
     assert!(!w.path("x.parquet").exists());
 }
+
+#[test]
+fn training_sets_pair_with_preds_in_table_two() {
+    let w = Workdir::new();
+    let d = data();
+    let preds: Vec<PredRow> = d
+        .truth
+        .iter()
+        .map(|t| {
+            pred_of(
+                t,
+                if t.object_id == "cube-a" {
+                    "test"
+                } else {
+                    "train"
+                },
+            )
+        })
+        .collect();
+    write(&w, &d, &preds);
+    std::fs::copy(w.path("preds.parquet"), w.path("preds2.parquet")).unwrap();
+    let mut args = BASE.to_vec();
+    args.extend([
+        "--level",
+        "group1",
+        "--train-objects",
+        "cube-b",
+        "--preds",
+        "preds2.parquet",
+        "--level",
+        "group2",
+        "--train-objects",
+        "cube-c",
+        "--chamfer-samples",
+        "2000",
+        "--markdown",
+        "t.md",
+        "-q",
+        "-o",
+        "m.parquet",
+    ]);
+    w.run("evaluate", &args).ok();
+    let rows = metric_rows(&w, "m.parquet");
+    let dc = |level: &str| get(&rows, level, "cube-a", "chamfer_mm").value;
+    // cube-b (5 cm) is nearer the 4 cm cube-a than cube-c (6 cm) is
+    assert!(dc("group1") > 0.0 && dc("group1") < dc("group2"));
+    let md = std::fs::read_to_string(w.path("t.md")).unwrap();
+    assert!(md.contains("## Table II by training set"), "{md}");
+    assert!(
+        md.contains("| group1 | 1 |") && md.contains("| group2 | 1 |"),
+        "{md}"
+    );
+    // three lists for two tables is refused
+    args.splice(0..0, ["--train-objects", "cube-b"]);
+    w.run("evaluate", &args)
+        .status(2)
+        .stderr_has("3 --train-objects lists for 2 --preds tables");
+}

@@ -406,3 +406,98 @@ fn export_writes_vtu_and_msh_per_object() {
     )
     .status(2);
 }
+
+#[test]
+fn groups_rank_objects_by_chamfer_distance_to_the_test_objects() {
+    let w = Workdir::new();
+    // a 4 cm test cube; candidates at growing distance from it in shape
+    let shapes: [(&str, &[&str]); 5] = [
+        ("test", &["cuboid", "--size", "0.04,0.04,0.04"]),
+        ("near", &["cuboid", "--size", "0.042,0.04,0.04"]),
+        ("mid", &["cuboid", "--size", "0.05,0.04,0.04"]),
+        ("far", &["cuboid", "--size", "0.08,0.04,0.04"]),
+        ("farther", &["cuboid", "--size", "0.11,0.04,0.04"]),
+    ];
+    std::fs::create_dir(w.path("objects")).unwrap();
+    for (id, args) in shapes {
+        let mut a = vec!["shape"];
+        a.extend_from_slice(args);
+        let out = format!("objects/{id}.parquet");
+        a.extend(["--target-vertices", "200", "-o", &out]);
+        w.run("meshgen", &a).ok();
+    }
+    let ids: Vec<String> = rows(&w, "objects")
+        .iter()
+        .map(|r| r.object_id.clone())
+        .collect();
+    let id = |size: &str| {
+        ids.iter()
+            .find(|i| i.contains(size))
+            .unwrap_or_else(|| panic!("{size} in {ids:?}"))
+            .clone()
+    };
+    let test = id("0.040x0.040x0.040");
+    let out = w
+        .run(
+            "meshgen",
+            &[
+                "groups",
+                "-i",
+                "objects",
+                "--test-objects",
+                &test,
+                "--groups",
+                "2",
+                "--size",
+                "2",
+                "--samples",
+                "2000",
+            ],
+        )
+        .ok()
+        .stdout();
+    let expect = format!(
+        "group1 {},{}\ngroup2 {},{}\nall {},{},{},{}\n",
+        id("0.042x"),
+        id("0.050x"),
+        id("0.080x"),
+        id("0.110x"),
+        id("0.042x"),
+        id("0.050x"),
+        id("0.080x"),
+        id("0.110x")
+    );
+    assert_eq!(out, expect);
+    // too few objects, an unknown test id: exit 2 with the reason, no file
+    w.run(
+        "meshgen",
+        &[
+            "groups",
+            "-i",
+            "objects",
+            "--test-objects",
+            &test,
+            "--size",
+            "5",
+            "-o",
+            "g.txt",
+        ],
+    )
+    .status(2)
+    .stderr_has("fewer than 3 group(s) of 5");
+    w.run(
+        "meshgen",
+        &[
+            "groups",
+            "-i",
+            "objects",
+            "--test-objects",
+            "pear",
+            "-o",
+            "g.txt",
+        ],
+    )
+    .status(2)
+    .stderr_has("no object 'pear'");
+    assert!(!w.path("g.txt").exists());
+}

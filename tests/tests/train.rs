@@ -327,3 +327,51 @@ fn bad_inputs_exit_2_with_the_reason() {
         .status(2)
         .stderr_has("no row has split_grasp = 'train'");
 }
+
+#[test]
+fn train_objects_restricts_the_training_rows() {
+    let w = Workdir::new();
+    // two objects: grasps 0-1 of "lattice", 2-3 of "lattice-b" train; 4-5 test
+    let rows: Vec<GraphRow> = (0..6)
+        .map(|k| {
+            let mut r = row(k, if k >= 4 { "test" } else { "train" });
+            if (2..4).contains(&k) {
+                r.object_id = "lattice-b".into();
+            }
+            r
+        })
+        .collect();
+    write_table(
+        &Location::Path(w.path("graphs.parquet")),
+        &graphs::to_batch(&rows),
+    )
+    .unwrap();
+    let mut args = vec![
+        "-i",
+        "graphs.parquet",
+        "--model-dir",
+        "model",
+        "--epochs",
+        "1",
+        "--train-objects",
+        "lattice-b",
+    ];
+    args.extend_from_slice(FAST);
+    // 2 rows × 3 substeps of lattice-b instead of 4 × 3
+    w.run("train", &args)
+        .ok()
+        .stderr_has("epochs 1..1 on 6 samples (6 validation)");
+    let mut bad = vec![
+        "-i",
+        "graphs.parquet",
+        "--model-dir",
+        "model2",
+        "--train-objects",
+        "lattice-b,pear",
+    ];
+    bad.extend_from_slice(FAST);
+    w.run("train", &bad)
+        .status(2)
+        .stderr_has("no row of 'pear' (from --train-objects)");
+    assert!(!w.path("model2/config.json").exists());
+}

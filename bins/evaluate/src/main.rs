@@ -79,12 +79,13 @@ struct Args {
     #[arg(long, value_name = "PATH")]
     objects: Location,
 
-    /// Training object ids, comma-separated, that d_C compares each test object with.
-    /// Default: the objects of the preds' `train` rows; without any, every object of the truth at
-    /// the grasp and modulus levels (test objects were trained on), else the truth's objects that
-    /// have no scored row.
-    #[arg(long, value_name = "IDS", value_delimiter = ',')]
-    train_objects: Option<Vec<String>>,
+    /// Training object ids, comma-separated, that d_C compares each test object with. Give it
+    /// once for every level, or once per --preds (paired in order, as for Table II's training
+    /// groups). Default: the objects of the preds' `train` rows; without any, every object of the
+    /// truth at the grasp and modulus levels (test objects were trained on), else the truth's
+    /// objects that have no scored row.
+    #[arg(long, value_name = "IDS")]
+    train_objects: Vec<String>,
 
     /// Which preds rows to score, by their `split` value.
     #[arg(long, value_name = "SPLIT", default_value = "test", value_parser = ["test", "train", "all"])]
@@ -173,6 +174,13 @@ fn run(args: Args) -> anyhow::Result<()> {
             args.preds.len()
         )));
     }
+    if !(args.train_objects.len() <= 1 || args.train_objects.len() == args.preds.len()) {
+        return Err(bad_input(format!(
+            "{} --train-objects lists for {} --preds tables: give one for all, or one per table",
+            args.train_objects.len(),
+            args.preds.len()
+        )));
+    }
     if args.stress_mask.is_nan() || args.stress_mask < 0.0 {
         return Err(bad_input("--stress-mask must be a stress ≥ 0 Pa"));
     }
@@ -199,8 +207,8 @@ fn run(args: Args) -> anyhow::Result<()> {
     if let Some(id) = args
         .train_objects
         .iter()
-        .flatten()
-        .find(|id| !objects.contains_key(id.as_str()))
+        .flat_map(|list| list.split(','))
+        .find(|id| !id.is_empty() && !objects.contains_key(id))
     {
         return Err(bad_input(format!(
             "--train-objects: object '{id}' is not in the objects table '{}'",
@@ -358,10 +366,19 @@ fn run(args: Args) -> anyhow::Result<()> {
     }
 
     let mut reports = Vec::new();
-    for l in &levels {
+    for (li, l) in levels.iter().enumerate() {
         let test_ids: BTreeSet<&str> = l.scores.iter().map(|s| s.key.object_id.as_str()).collect();
-        let train_ids: Vec<String> = match &args.train_objects {
-            Some(ids) => ids.clone(),
+        let given = match args.train_objects.len() {
+            0 => None,
+            1 => Some(&args.train_objects[0]),
+            _ => Some(&args.train_objects[li]),
+        };
+        let train_ids: Vec<String> = match given {
+            Some(ids) => ids
+                .split(',')
+                .filter(|s| !s.is_empty())
+                .map(str::to_string)
+                .collect(),
             None if !l.train_rows_objects.is_empty() => {
                 l.train_rows_objects.iter().cloned().collect()
             }

@@ -65,6 +65,10 @@ struct Args {
     /// Samples per optimiser step (joined into one graph).
     #[arg(long = "batch-size", value_name = "N", default_value_t = 1)]
     batch_size: usize,
+    /// Train only on these objects' `train` rows (comma-separated ids), e.g. one of the
+    /// `meshgen groups` training groups.
+    #[arg(long = "train-objects", value_name = "IDS", value_delimiter = ',')]
+    train_objects: Option<Vec<String>>,
     /// Train on at most N samples (a seeded random subset of the training split).
     #[arg(long = "max-samples", value_name = "N")]
     max_samples: Option<usize>,
@@ -125,7 +129,18 @@ fn run(args: Args) -> anyhow::Result<()> {
         max_val_samples: args.max_val_samples,
         seed: args.seed.seed,
     };
-    let all_train = train::samples_of(&rows, &args.split_column, "train");
+    let mut all_train = train::samples_of(&rows, &args.split_column, "train");
+    if let Some(ids) = &args.train_objects {
+        for id in ids {
+            if !all_train.iter().any(|&(i, _)| &rows[i].object_id == id) {
+                return Err(bad_input(format!(
+                    "reading '{}': column object_id: no row of '{id}' (from --train-objects) has {} = 'train'",
+                    args.input.input, args.split_column
+                )));
+            }
+        }
+        all_train.retain(|&(i, _)| ids.contains(&rows[i].object_id));
+    }
     if all_train.is_empty() {
         return Err(bad_input(format!(
             "reading '{}': no row has {} = 'train' (with at least one substep)",

@@ -328,6 +328,57 @@ pub fn markdown(levels: &[LevelReport], opts: &Options) -> String {
              The paper's values are its Table II row \"All 15\" for the object of the same name.\n"
         ));
     }
+    md.push_str(&table2_by_training_set(levels));
+    md
+}
+
+/// The paper's layout of Table II when every level scores the same test objects (one model per
+/// training set, e.g. the `meshgen groups` groups): a row per level, five columns per test object.
+fn table2_by_training_set(levels: &[LevelReport]) -> String {
+    let scored: Vec<&LevelReport> = levels.iter().filter(|l| !l.objects.is_empty()).collect();
+    if scored.len() < 2 {
+        return String::new();
+    }
+    let set = |l: &LevelReport| -> std::collections::BTreeSet<String> {
+        l.objects.iter().map(|o| o.object_id.clone()).collect()
+    };
+    let first = set(scored[0]);
+    if scored.iter().any(|l| set(l) != first) {
+        return String::new();
+    }
+    let ids: Vec<&str> = first.iter().map(String::as_str).collect();
+    let mut md = String::from("\n## Table II by training set\n\n| training set | objects |");
+    for id in &ids {
+        md.push_str(&format!(
+            " `{id}` d_C (mm) | MAE_u (mm) | τ_d | MAE_σ (kPa) | τ_s |"
+        ));
+    }
+    md.push_str("\n|---|---|");
+    md.push_str(&"---|".repeat(5 * ids.len()));
+    md.push('\n');
+    for l in &scored {
+        md.push_str(&format!("| {} | {} |", l.level, l.train_objects.len()));
+        for id in &ids {
+            match l.objects.iter().find(|o| o.object_id == **id) {
+                Some(o) => {
+                    let s = &o.summary;
+                    md.push_str(&format!(
+                        " {} | {} | {} | {} | {} |",
+                        o.chamfer.as_ref().map_or("–".into(), |c| f2(c.d_c * 1e3)),
+                        f2(s.mae_deformation_mm.value),
+                        f2(s.tau_deformation.value),
+                        f2(s.mae_stress_kpa.value),
+                        f2(s.tau_stress.value)
+                    ));
+                }
+                None => md.push_str(&" – |".repeat(5)),
+            }
+        }
+        md.push('\n');
+    }
+    md.push_str(
+        "\n*Table II by training set.* One model per row, trained on that set's objects only;          d_C is the test object's smallest Chamfer distance to the set. Columns as in the per-level tables above.\n",
+    );
     md
 }
 
