@@ -21,6 +21,7 @@ use defgrasp_core::io;
 use defgrasp_core::schema::graphs;
 use defgrasp_nn::config::{ModelConfig, Preset, with_overrides};
 use defgrasp_nn::device::DeviceChoice;
+use defgrasp_nn::graph::prune_unreachable;
 use defgrasp_nn::net::GraspNet;
 use defgrasp_nn::train::{self, Dataset, Event, TrainOptions, TrainState};
 
@@ -159,8 +160,10 @@ fn run(args: Args) -> anyhow::Result<()> {
         opts.seed,
         "val-subset",
     );
-    let data = Dataset::new(&rows, device)
-        .map_err(|e| bad_input(format!("reading '{}': {e}", args.input.input)))?;
+    let dataset = |rows: &[graphs::GraphRow]| {
+        Dataset::new(rows, device)
+            .map_err(|e| bad_input(format!("reading '{}': {e}", args.input.input)))
+    };
 
     tch::manual_seed(args.seed.seed as i64);
     let (mut model, state, history) = if args.resume {
@@ -193,9 +196,21 @@ fn run(args: Args) -> anyhow::Result<()> {
             }
         };
         let mut model = GraspNet::new(cfg, device)?;
-        train::fit_normalizers(&mut model, &data, &train_samples);
+        // statistics over the whole graphs, as predict and refine see them
+        train::fit_normalizers(&mut model, &dataset(&rows)?, &train_samples);
         (model, TrainState::default(), vec![])
     };
+    // Forward and backward passes on graphs without the gripper nodes farther from every object
+    // node than the network's receptive field (one edge per block): they cannot reach the object
+    // outputs the loss is taken over, so the losses and gradients are the same, at less cost.
+    let hops = model.config.blocks as usize;
+    let data = dataset(
+        &rows
+            .iter()
+            .map(|r| prune_unreachable(r, hops))
+            .collect::<Vec<_>>(),
+    )?;
+    drop(rows);
     std::fs::create_dir_all(dir)
         .map_err(|e| anyhow::anyhow!("creating '{}': {e}", dir.display()))?;
     let prov_json = serde_json::to_string_pretty(&prov.to_metadata())?;

@@ -499,3 +499,43 @@ fn chunked_inference_matches_the_autograd_path() {
     let inference = tch::no_grad(|| m.forward_normalized(&g, &pos, &f));
     assert_close("chunked inference", &inference, &with_grad.detach(), 1e-5);
 }
+
+#[test]
+fn pruning_unreachable_gripper_nodes_keeps_the_outputs() {
+    let row = box_graph(&BoxSpec::default(), 1);
+    let cfg = small_config();
+    let m = model_with_stats(cfg.clone(), std::slice::from_ref(&row));
+    let run = |r: &GraphRow| {
+        let g = GraphInput::from_row(r, Device::Cpu).unwrap();
+        m.predict(
+            &g,
+            &GraphInput::positions(r, Device::Cpu),
+            &Tensor::from_slice(&[12.0f32]),
+        )
+    };
+    let full = run(&row);
+    let pruned_row = crate::graph::prune_unreachable(&row, cfg.blocks as usize);
+    assert!(
+        pruned_row.node_type.len() < row.node_type.len(),
+        "the box graph has gripper nodes out of reach"
+    );
+    let pruned = run(&pruned_row);
+    let ds = max_abs(&(&full.stress - &pruned.stress));
+    let dd = max_abs(&(&full.displacement - &pruned.displacement));
+    assert!(
+        ds <= 1e-5 * (1.0 + max_abs(&full.stress)),
+        "stress differs by {ds}"
+    );
+    assert!(
+        dd <= 1e-5 * (1e-6 + max_abs(&full.displacement)),
+        "displacement differs by {dd}"
+    );
+    // one hop short of the receptive field drops nodes that matter
+    let short = run(&crate::graph::prune_unreachable(
+        &row,
+        cfg.blocks as usize - 1,
+    ));
+    assert!(
+        max_abs(&(&full.displacement - &short.displacement)) > 1e-3 * max_abs(&full.displacement)
+    );
+}
