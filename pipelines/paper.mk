@@ -70,6 +70,8 @@ $(P)/grasps/%.parquet: $(P)/objects/%.parquet $(BIN)/antipodal
 	mkdir -p $(@D)
 	$(BIN)/antipodal -i $< --count $(PAPER_GRASPS) --seed $(SEED) -o $@
 GRASPS := $(patsubst $(P)/objects/%,$(P)/grasps/%,$(OBJECTS))
+# kept after use (make would otherwise delete them as intermediates)
+.SECONDARY: $(GRASPS)
 
 # Simulations: E0 for the grasp/object/real levels, ten moduli for the modulus level. Each is a
 # shard directory; $(P)/truth links every shard, the ground truth that evaluate reads.

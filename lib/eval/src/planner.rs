@@ -43,7 +43,8 @@ fn ascending(q: &[f64]) -> Vec<usize> {
 }
 
 /// Planner hits for one set of candidate grasps, `pred[i]` and `truth[i]` being grasp i's
-/// predicted and true Q. `k` and `m` are clamped to the number of grasps.
+/// predicted and true Q. `k` and `m` are clamped to the number of grasps; with a NaN Q nothing
+/// is checked (k = 0).
 pub fn planner_hits(pred: &[f64], truth: &[f64], k: usize, m: usize) -> PlannerHits {
     assert_eq!(
         pred.len(),
@@ -51,6 +52,15 @@ pub fn planner_hits(pred: &[f64], truth: &[f64], k: usize, m: usize) -> PlannerH
         "one predicted and one true Q per grasp"
     );
     let n = pred.len();
+    if pred.iter().chain(truth).any(|q| q.is_nan()) {
+        // a field the model does not predict (a single-head ablation): nothing to check
+        return PlannerHits {
+            low: 0,
+            high: 0,
+            k: 0,
+            m: 0,
+        };
+    }
     let (k, m) = (k.min(n), m.min(n));
     let (p, t) = (ascending(pred), ascending(truth));
     let mut true_low = vec![false; n];
@@ -76,6 +86,13 @@ pub fn scaled_counts(k_per_100: usize, m_per_100: usize, n: usize) -> (usize, us
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_nan_q_checks_nothing() {
+        let h = planner_hits(&[1.0, f64::NAN, 3.0], &[1.0, 2.0, 3.0], 1, 1);
+        assert_eq!(h.k, 0);
+        assert!(h.fraction().is_nan());
+    }
 
     #[test]
     fn perfect_and_reversed_rankings() {

@@ -377,7 +377,8 @@ fn table2_by_training_set(levels: &[LevelReport]) -> String {
         md.push('\n');
     }
     md.push_str(
-        "\n*Table II by training set.* One model per row, trained on that set's objects only;          d_C is the test object's smallest Chamfer distance to the set. Columns as in the per-level tables above.\n",
+        "\n*Table II by training set.* One model per row, trained on that set's objects only; \
+         d_C is the test object's smallest Chamfer distance to the set. Columns as in the per-level tables above.\n",
     );
     md
 }

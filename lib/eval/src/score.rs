@@ -96,12 +96,19 @@ fn first_non_finite(values: impl Iterator<Item = f32>) -> Option<(usize, f32)> {
     values.enumerate().find(|(_, v)| !v.is_finite())
 }
 
+/// Every value finite; in preds, a field may instead be NaN at every vertex: a field the model
+/// does not predict (a stress-only or deformation-only network), whose metrics are then NaN.
 fn check_finite(
     key: &SampleKey,
     table: &'static str,
     stress: &[f32],
     disp: &[f32],
 ) -> Result<(), EvalError> {
+    let absent = |v: &[f32]| table == "preds" && !v.is_empty() && v.iter().all(|x| x.is_nan());
+    let (stress, disp) = (
+        if absent(stress) { &[][..] } else { stress },
+        if absent(disp) { &[][..] } else { disp },
+    );
     if let Some((vertex, value)) = first_non_finite(stress.iter().copied()) {
         return Err(EvalError::NotFinite {
             key: key.clone(),
@@ -493,6 +500,31 @@ mod tests {
                 .pred_stress_masked,
             None
         );
+    }
+
+    #[test]
+    fn a_field_nan_at_every_vertex_is_not_predicted() {
+        let t = sim("a", 1, 1e5, 1, vec![1.0; 2], vec![[0.001, 0.0, 0.0]; 2]);
+        // a deformation-only network: stress NaN everywhere, displacement scored
+        let p = pred(
+            "a",
+            1,
+            1e5,
+            1,
+            vec![f32::NAN; 2],
+            vec![[0.002, 0.0, 0.0]; 2],
+        );
+        let s = score_sample(&p, &t, STRESS_MASK_PA).unwrap();
+        assert!(s.pred_stress_mean.is_nan() && s.mae_stress.is_nan());
+        assert!((s.mae_def - 0.001).abs() < 1e-9);
+        // a stress-only one
+        let p = pred("a", 1, 1e5, 1, vec![2.0; 2], vec![[f32::NAN; 3]; 2]);
+        let s = score_sample(&p, &t, STRESS_MASK_PA).unwrap();
+        assert!(s.pred_def_mean.is_nan() && (s.mae_stress - 1.0).abs() < 1e-9);
+        // in the truth, NaN is always an error
+        let bad_truth = sim("a", 1, 1e5, 1, vec![f32::NAN; 2], vec![[0.0; 3]; 2]);
+        let p = pred("a", 1, 1e5, 1, vec![1.0; 2], vec![[0.0; 3]; 2]);
+        assert!(score_sample(&p, &bad_truth, STRESS_MASK_PA).is_err());
     }
 
     #[test]

@@ -25,13 +25,13 @@ pub fn spec() -> TableSpec {
                 "stress",
                 list_of(Float32),
                 "Pa",
-                "predicted von Mises stress per object vertex (≥ 0)",
+                "predicted von Mises stress per object vertex (≥ 0; NaN at every vertex from a displacement-only network)",
             ),
             col(
                 "displacement",
                 list_of(fixed_of(Float32, 3)),
                 "m",
-                "predicted displacement per object vertex (n_vertices, 3)",
+                "predicted displacement per object vertex (n_vertices, 3; NaN at every vertex from a stress-only network)",
             ),
         ],
     }
