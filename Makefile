@@ -34,6 +34,7 @@ setup:
 
 build: setup
 	$(CARGO) build --release --workspace --bins
+	$(CARGO) build --release -p refine --example planner_table
 
 # Every test of the workspace (torch crates included), then the end-to-end tests of the binaries.
 test: setup

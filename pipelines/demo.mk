@@ -9,7 +9,7 @@ DEMO_VERTICES ?= 300
 DEMO_GRASPS ?= 8
 DEMO_YOUNGS ?= 5e4,5e5
 DEMO_SUBSTEPS ?= 50
-DEMO_EPOCHS ?= 4
+DEMO_EPOCHS ?= 3
 DEMO_MAX_SAMPLES ?= 500
 DEMO_MAX_VAL_SAMPLES ?= 200
 # Refinement on a shape outside the training categories, checked in femsim.
@@ -20,9 +20,9 @@ DEMO_REFINE_STEPS ?= 6
 DEMO_REFINE_E ?= 5e5
 
 # What `demo` builds first (empty to use binaries already built, as the end-to-end test does), and
-# how the planner table is made (an example of the refine package).
+# how the planner table is made (an example of the refine package, built by `make build`).
 DEMO_BUILD ?= build
-PLANNER_TABLE ?= $(CARGO) run --release -q -p refine --example planner_table --
+PLANNER_TABLE ?= $(BIN)/examples/planner_table
 
 .PHONY: demo demo-clean
 demo: $(DEMO_BUILD) $(DEMO)/REPORT.md

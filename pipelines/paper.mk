@@ -174,5 +174,5 @@ $(P)/planning/refined.parquet: $(P)/real/model/config.json $(P)/grasps/real-$(PA
 $(P)/planning/sims.parquet: $(P)/planning/refined.parquet $(BIN)/femsim
 	$(BIN)/femsim --objects $(P)/objects/real-$(PAPER_PLAN_OBJECT).parquet --grasps $< --youngs $(PAPER_E0) -o $@
 $(P)/planning/table.md: $(P)/planning/sims.parquet $(P)/sims-e0/real-$(PAPER_PLAN_OBJECT).parquet
-	$(CARGO) run --release -q -p refine --example planner_table -- $(P)/sims-e0/real-$(PAPER_PLAN_OBJECT).parquet \
+	$(PLANNER_TABLE) $(P)/sims-e0/real-$(PAPER_PLAN_OBJECT).parquet \
 	  $(P)/planning/refined.parquet $< mean-deformation $(P)/planning/boxplot.png > $@.tmp && mv $@.tmp $@
