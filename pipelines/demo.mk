@@ -10,8 +10,8 @@ DEMO_GRASPS ?= 8
 DEMO_YOUNGS ?= 5e4,5e5
 DEMO_SUBSTEPS ?= 50
 DEMO_EPOCHS ?= 3
-DEMO_MAX_SAMPLES ?= 500
-DEMO_MAX_VAL_SAMPLES ?= 200
+DEMO_MAX_SAMPLES ?= 400
+DEMO_MAX_VAL_SAMPLES ?= 100
 # Refinement on a shape outside the training categories, checked in femsim.
 DEMO_HELDOUT ?= datasets/shapes/lemon.obj
 DEMO_HELDOUT_GRASPS ?= 16
