@@ -1,9 +1,10 @@
 //! Meshing speed and quality per family: `cargo bench -p defgrasp-geom --bench meshgen`.
 //!
 //! For each family at 1000 and 3000 target vertices, over its 10 default instances (seed 0):
-//! the median and maximum over instances of the best-of-three time of one mesh on one core, vertex/tet counts (mean), worst dihedral angles,
-//! worst volume error and worst Hausdorff/h; then the time of the whole 60-object default family
-//! on one core and on all cores.
+//! the median and maximum over instances of the best-of-three time of one mesh on one core,
+//! vertex/tet counts (mean), worst dihedral angles, worst volume error and worst Hausdorff/h, and
+//! the slowest instance; then the time of the whole 60-object default family on one core and on
+//! all cores.
 
 use std::time::Instant;
 

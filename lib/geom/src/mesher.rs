@@ -212,12 +212,11 @@ fn count_vertices(dom: &Domain, lat: &Lattice) -> usize {
     crate::stuffing::count_vertices(dom.f, lat, 1e-12 * scale(dom))
 }
 
-/// Lattice spacing meeting the vertex target (or the requested edge length).
 /// Relative vertex-count error at which the lattice search stops looking (the target is ±10 %).
 const COUNT_OK: f64 = 0.05;
 
-/// Lattice spacing for the vertex target; unaligned spacings stay at or below `cap` (a thin
-/// wall's need) and aligned axes get enough cells for it.
+/// Lattice spacing meeting the vertex target (or the requested edge length); unaligned spacings
+/// stay at or below `cap` (a thin wall's need) and aligned axes get enough cells for it.
 fn choose_lattice(dom: &Domain, opts: &MeshOptions, cap: f64) -> Result<Lattice, MeshError> {
     if let Some(h) = opts.edge_length {
         if !(h.is_finite() && h > 0.0) {

@@ -38,6 +38,16 @@ pub mod refine;
 pub mod synthetic;
 pub mod train;
 
+/// Tests that seed or draw from libtorch's global generator (model initialisation, `randn`,
+/// training noise) hold this, so tests running in parallel threads cannot interleave their draws.
+#[cfg(test)]
+pub(crate) static TEST_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+#[cfg(test)]
+pub(crate) fn test_rng() -> std::sync::MutexGuard<'static, ()> {
+    TEST_RNG.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 #[cfg(test)]
 mod tests {
     use tch::{Device, Kind, Tensor, nn, nn::Module, nn::OptimizerConfig};
@@ -45,6 +55,7 @@ mod tests {
     /// Proves libtorch loads and autograd works: one forward and backward pass, one Adam step.
     #[test]
     fn tch_forward_backward_smoke() {
+        let _rng = crate::test_rng();
         tch::manual_seed(0);
         let vs = nn::VarStore::new(Device::Cpu);
         let net = nn::seq()

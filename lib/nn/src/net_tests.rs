@@ -90,6 +90,7 @@ fn model_with_stats(cfg: ModelConfig, rows: &[GraphRow]) -> GraspNet {
 
 #[test]
 fn shapes_on_a_five_node_graph() {
+    let _rng = crate::test_rng();
     let row = five_node_row();
     for cfg in [
         small_config(),
@@ -180,6 +181,7 @@ fn permute(row: &GraphRow, perm: &[usize]) -> GraphRow {
 
 #[test]
 fn permuting_nodes_permutes_outputs() {
+    let _rng = crate::test_rng();
     let spec = BoxSpec::default();
     let row = box_graph(&spec, 1);
     let m = model_with_stats(small_config(), std::slice::from_ref(&row));
@@ -284,6 +286,7 @@ fn assert_close(what: &str, a: &Tensor, b: &Tensor, rel: f64) {
 
 #[test]
 fn golden_against_the_pytorch_reference() {
+    let _rng = crate::test_rng();
     for name in [
         "per_block_layernorm",
         "shared_force_on_nodes",
@@ -350,6 +353,7 @@ fn golden_against_the_pytorch_reference() {
 
 #[test]
 fn overfitting_one_graph_drops_the_loss_a_hundredfold() {
+    let _rng = crate::test_rng();
     // every node within the 3 blocks' reach of the contacts, so the targets are learnable
     let row = five_node_row();
     let m = model_with_stats(
@@ -387,6 +391,7 @@ fn overfitting_one_graph_drops_the_loss_a_hundredfold() {
 
 #[test]
 fn save_then_load_gives_identical_outputs() {
+    let _rng = crate::test_rng();
     let row = box_graph(&BoxSpec::default(), 3);
     let mut cfg = small_config();
     cfg.layer_norm = true;
@@ -417,6 +422,7 @@ fn save_then_load_gives_identical_outputs() {
 
 #[test]
 fn gradients_wrt_gripper_positions_match_finite_differences() {
+    let _rng = crate::test_rng();
     let row = box_graph(&BoxSpec::default(), 0);
     let mut m = model_with_stats(small_config(), std::slice::from_ref(&row));
     m.vs.double();
@@ -466,6 +472,7 @@ fn gradients_wrt_gripper_positions_match_finite_differences() {
 
 #[test]
 fn paper_preset_starts_with_bounded_outputs() {
+    let _rng = crate::test_rng();
     let mut spec = BoxSpec::with_vertices(300);
     spec.substeps = 2;
     let row = box_graph(&spec, 1);
@@ -485,6 +492,7 @@ fn paper_preset_starts_with_bounded_outputs() {
 
 #[test]
 fn chunked_inference_matches_the_autograd_path() {
+    let _rng = crate::test_rng();
     // more directed mesh edges than one chunk, so chunk boundaries are crossed
     let mut spec = BoxSpec::with_vertices(300);
     spec.substeps = 1;
@@ -502,6 +510,7 @@ fn chunked_inference_matches_the_autograd_path() {
 
 #[test]
 fn pruning_unreachable_gripper_nodes_keeps_the_outputs() {
+    let _rng = crate::test_rng();
     let row = box_graph(&BoxSpec::default(), 1);
     let cfg = small_config();
     let m = model_with_stats(cfg.clone(), std::slice::from_ref(&row));

@@ -1287,6 +1287,7 @@ mod tests {
 
     #[test]
     fn twists_turn_about_the_grasp_centre_and_compose_with_the_exponential() {
+        let _rng = crate::test_rng();
         let pose = cube_grasp([0.1, -0.2], [0.001, 0.002, -0.001]);
         let c = Point3::new(0.0, 0.0, FACE_CENTER_Z);
         let turned = apply_twist(&pose, &[0.2, -0.1, 0.3, 0.0, 0.0, 0.0]);
@@ -1314,6 +1315,7 @@ mod tests {
 
     #[test]
     fn soft_gap_is_below_the_minimum_within_tau_ln_k() {
+        let _rng = crate::test_rng();
         let d = [0.003, 0.003, 0.0031, 0.01];
         for tau in [1e-5, 1e-4, 1e-3] {
             let s = soft_min(&d, tau);
@@ -1329,6 +1331,7 @@ mod tests {
     /// the graph at the moved pose), for every objective and both first-contact forms.
     #[test]
     fn twist_gradient_matches_finite_differences() {
+        let _rng = crate::test_rng();
         let model = small_model(Kind::Double);
         let obj = cube(7, 0.006); // 3.6 cm cube
         let pose = cube_grasp([0.12, 0.07], [0.002, -0.001, 0.003]);
@@ -1399,6 +1402,7 @@ mod tests {
 
     #[test]
     fn descent_without_annealing_never_increases_q_and_stays_valid() {
+        let _rng = crate::test_rng();
         let model = small_model(Kind::Float);
         let obj = cube(7, 0.006);
         let start = cube_grasp([0.1, 0.05], [0.003, 0.0, 0.002]);
@@ -1442,6 +1446,7 @@ mod tests {
 
     #[test]
     fn annealed_refinement_returns_a_valid_grasp_no_worse_than_the_start() {
+        let _rng = crate::test_rng();
         let model = small_model(Kind::Float);
         let obj = cube(7, 0.006);
         let start = cube_grasp([0.0, 0.1], [0.0, 0.001, 0.0]);
@@ -1488,6 +1493,7 @@ mod tests {
 
     #[test]
     fn selection_takes_extremes_and_random_others() {
+        let _rng = crate::test_rng();
         let q: Vec<f64> = (0..40)
             .map(|i| ((i * 17) % 40) as f64)
             .chain([f64::NAN])
