@@ -421,7 +421,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         }
     }
     if let Some(path) = &args.markdown {
-        write_atomically(path, &report::markdown(&reports, &opts))
+        defgrasp_cli::write_text_atomically(path, &report::markdown(&reports, &opts))
             .with_context(|| format!("writing '{}'", path.display()))?;
     }
     let rows: Vec<_> = reports.iter().flat_map(|r| r.metric_rows()).collect();
@@ -456,18 +456,4 @@ fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     Ok(())
-}
-
-fn write_atomically(path: &std::path::Path, text: &str) -> std::io::Result<()> {
-    let dir = path
-        .parent()
-        .filter(|d| !d.as_os_str().is_empty())
-        .unwrap_or(std::path::Path::new("."));
-    let name = path
-        .file_name()
-        .and_then(|n| n.to_str())
-        .unwrap_or("tables.md");
-    let tmp = dir.join(format!(".{name}.partial"));
-    std::fs::write(&tmp, text)?;
-    std::fs::rename(&tmp, path)
 }

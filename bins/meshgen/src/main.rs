@@ -461,9 +461,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             if output.as_os_str() == "-" {
                 print!("{lines}");
             } else {
-                let tmp = output.with_extension("tmp");
-                std::fs::write(&tmp, &lines)
-                    .and_then(|_| std::fs::rename(&tmp, &output))
+                defgrasp_cli::write_text_atomically(&output, &lines)
                     .with_context(|| format!("writing '{}'", output.display()))?;
             }
             Ok(())
