@@ -937,11 +937,7 @@ fn fill_gaps(
             }
             let mut best: Option<(f64, Split)> = None;
             for (a, b, m, on_crease) in splits {
-                let shared: Vec<u32> = adj[a as usize]
-                    .iter()
-                    .copied()
-                    .filter(|t| adj[b as usize].contains(t))
-                    .collect();
+                let shared = edge_tets(adj, a, b);
                 // An earlier split in this pass may have removed the edge.
                 let on_boundary = faces
                     .iter()
@@ -959,8 +955,7 @@ fn fill_gaps(
                             worst = f64::NEG_INFINITY;
                             break 'tets;
                         }
-                        let (lo, hi) = tet_dihedral_range(p);
-                        worst = worst.min((lo - 10.0).min(165.0 - hi));
+                        worst = worst.min(angle_margin(tet_dihedral_range(p)));
                     }
                 }
                 if best.is_none_or(|b| worst > b.0) {
@@ -973,23 +968,18 @@ fn fill_gaps(
             if worst < -RELAXED {
                 continue;
             }
-            if worst >= 0.0 {
-                split_boundary_edge(pos, tets, faces, adj, a, b, m);
-                is_surface.push(true);
-                fixed.push(on_crease);
-            } else {
-                // Close to the targets: split, let guarded smoothing repair the neighbourhood,
-                // and keep it only if the mesh is no worse than before against the targets.
-                let margin = |pos: &[[f64; 3]], tets: &[[u32; 4]]| {
-                    let (lo, hi) = dihedral_range(pos, tets);
-                    (lo - 10.0).min(165.0 - hi)
-                };
-                let before = margin(pos, tets);
-                let saved = (pos.clone(), tets.clone(), faces.clone(), adj.clone());
-                split_boundary_edge(pos, tets, faces, adj, a, b, m);
-                is_surface.push(true);
-                fixed.push(on_crease);
-                // the new vertex's two-ring
+            // Close to the targets: let guarded smoothing repair the new vertex's two-ring, and
+            // keep the split only if the mesh is then no worse than before against the targets.
+            let relaxed = (worst < 0.0).then(|| {
+                (
+                    angle_margin(dihedral_range(pos, tets)),
+                    (pos.clone(), tets.clone(), faces.clone(), adj.clone()),
+                )
+            });
+            split_boundary_edge(pos, tets, faces, adj, a, b, m);
+            is_surface.push(true);
+            fixed.push(on_crease);
+            if let Some((before, saved)) = relaxed {
                 let mut ring: Vec<u32> = vec![pos.len() as u32 - 1];
                 for _ in 0..2 {
                     let more: Vec<u32> = ring
@@ -1002,7 +992,7 @@ fn fill_gaps(
                     ring.dedup();
                 }
                 smooth_some(dom, pos, tets, faces, adj, is_surface, fixed, Some(&ring));
-                if margin(pos, tets) < before.min(0.0) {
+                if angle_margin(dihedral_range(pos, tets)) < before.min(0.0) {
                     (*pos, *tets, *faces, *adj) = saved;
                     is_surface.pop();
                     fixed.pop();
@@ -1015,6 +1005,21 @@ fn fill_gaps(
             return;
         }
     }
+}
+
+/// Degrees by which a dihedral range (min, max) clears the targets 10° and 165° (negative when it
+/// misses one).
+fn angle_margin((lo, hi): (f64, f64)) -> f64 {
+    (lo - 10.0).min(165.0 - hi)
+}
+
+/// The tets on edge a–b.
+fn edge_tets(adj: &[Vec<u32>], a: u32, b: u32) -> Vec<u32> {
+    adj[a as usize]
+        .iter()
+        .copied()
+        .filter(|t| adj[b as usize].contains(t))
+        .collect()
 }
 
 /// Splits edge a–b of the tet mesh at a new vertex placed at `m`: every tet and boundary face
@@ -1031,12 +1036,7 @@ fn split_boundary_edge(
     let mv = pos.len() as u32;
     pos.push(m);
     adj.push(Vec::new());
-    let shared: Vec<u32> = adj[a as usize]
-        .iter()
-        .copied()
-        .filter(|t| adj[b as usize].contains(t))
-        .collect();
-    for ti in shared {
+    for ti in edge_tets(adj, a, b) {
         let t = tets[ti as usize];
         let j = tets.len() as u32;
         // Tet ti keeps a (b → m); the new tet j keeps b (a → m).
