@@ -179,6 +179,16 @@ fn permute(row: &GraphRow, perm: &[usize]) -> GraphRow {
     }
 }
 
+/// The model's prediction for one row at a 12 N grasp force.
+fn predict_at_12_newtons(m: &GraspNet, r: &GraphRow) -> Prediction {
+    let g = GraphInput::from_row(r, Device::Cpu).unwrap();
+    m.predict(
+        &g,
+        &GraphInput::positions(r, Device::Cpu),
+        &Tensor::from_slice(&[12.0f32]),
+    )
+}
+
 #[test]
 fn permuting_nodes_permutes_outputs() {
     let _rng = crate::test_rng();
@@ -191,14 +201,7 @@ fn permuting_nodes_permutes_outputs() {
     let mut perm: Vec<usize> = (0..no).rev().collect();
     perm.extend((no..n).map(|i| no + (i - no + 7) % (n - no)));
     let prow = permute(&row, &perm);
-    let run = |r: &GraphRow| {
-        let g = GraphInput::from_row(r, Device::Cpu).unwrap();
-        m.predict(
-            &g,
-            &GraphInput::positions(r, Device::Cpu),
-            &Tensor::from_slice(&[12.0f32]),
-        )
-    };
+    let run = |r: &GraphRow| predict_at_12_newtons(&m, r);
     let (a, b) = (run(&row), run(&prow));
     let idx = Tensor::from_slice(&perm[..no].iter().map(|&i| i as i64).collect::<Vec<_>>());
     let ds = max_abs(&(a.stress.index_select(0, &idx) - &b.stress));
@@ -514,14 +517,7 @@ fn pruning_unreachable_gripper_nodes_keeps_the_outputs() {
     let row = box_graph(&BoxSpec::default(), 1);
     let cfg = small_config();
     let m = model_with_stats(cfg.clone(), std::slice::from_ref(&row));
-    let run = |r: &GraphRow| {
-        let g = GraphInput::from_row(r, Device::Cpu).unwrap();
-        m.predict(
-            &g,
-            &GraphInput::positions(r, Device::Cpu),
-            &Tensor::from_slice(&[12.0f32]),
-        )
-    };
+    let run = |r: &GraphRow| predict_at_12_newtons(&m, r);
     let full = run(&row);
     let pruned_row = crate::graph::prune_unreachable(&row, cfg.blocks as usize);
     assert!(
