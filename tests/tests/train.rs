@@ -271,6 +271,39 @@ fn train_resume_and_predict() {
             );
         }
     }
+
+    // one worker thread or two: identical predictions
+    let mut by_threads = Vec::new();
+    for j in ["1", "2"] {
+        let out = format!("preds-j{j}.parquet");
+        w.run(
+            "predict",
+            &[
+                "--model-dir",
+                "model",
+                "-i",
+                "graphs.parquet",
+                "-j",
+                j,
+                "--batch-size",
+                "2",
+                "-o",
+                &out,
+            ],
+        )
+        .ok();
+        by_threads.push(
+            read_table(&Location::Path(w.path(&out)), Some(&preds::spec()))
+                .unwrap()
+                .rows(preds::from_batch)
+                .unwrap(),
+        );
+    }
+    assert_eq!(by_threads[0].len(), 18);
+    assert_eq!(
+        by_threads[0], by_threads[1],
+        "-j 1 and -j 2 predict the same"
+    );
 }
 
 #[test]

@@ -20,7 +20,7 @@ use defgrasp_core::io;
 use defgrasp_core::schema::{graphs, preds};
 use defgrasp_nn::device::DeviceChoice;
 use defgrasp_nn::net::GraspNet;
-use defgrasp_nn::predict::{PredictOptions, predict_rows};
+use defgrasp_nn::predict::{PredictOptions, predict_rows, predict_rows_parallel};
 
 const EXAMPLES: &str = "Examples:
   predict --model-dir model/ -i graphs.parquet -o preds.parquet
@@ -77,9 +77,6 @@ fn main() -> ExitCode {
 fn run(args: Args) -> anyhow::Result<()> {
     let start = Instant::now();
     args.threads.init()?;
-    if let Some(n) = args.threads.threads {
-        tch::set_num_threads(n as i32);
-    }
     if args.batch_size == 0 {
         return Err(bad_input("--batch-size must be at least 1"));
     }
@@ -120,13 +117,37 @@ fn run(args: Args) -> anyhow::Result<()> {
         split_column: args.split_column.clone(),
         prune: !args.no_prune,
     };
-    let out =
-        predict_rows(&model, &rows, &opts, &mut |n| pb.inc(n as u64)).map_err(|e| match e {
-            defgrasp_nn::net::NnError::Graph(g) => {
-                bad_input(format!("reading '{}': {g}", args.input.input))
+    // on the CPU, whole groups of rows per worker thread (one libtorch thread each), which
+    // keeps the outputs independent of -j; on a GPU, one stream of passes
+    let workers = match device {
+        tch::Device::Cpu => args
+            .threads
+            .threads
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+        _ => 1,
+    };
+    let result = if workers > 1 {
+        drop(model);
+        let load = || {
+            let mut m = GraspNet::load(&args.model_dir, device)?;
+            if args.bf16 {
+                m.set_kind(tch::Kind::BFloat16);
             }
-            other => anyhow::Error::from(other),
-        })?;
+            Ok(m)
+        };
+        predict_rows_parallel(&load, &rows, &opts, workers, &|n| pb.inc(n as u64))
+    } else {
+        if device == tch::Device::Cpu {
+            tch::set_num_threads(1);
+        }
+        predict_rows(&model, &rows, &opts, &mut |n| pb.inc(n as u64))
+    };
+    let out = result.map_err(|e| match e {
+        defgrasp_nn::net::NnError::Graph(g) => {
+            bad_input(format!("reading '{}': {g}", args.input.input))
+        }
+        other => anyhow::Error::from(other),
+    })?;
     pb.finish_and_clear();
 
     let batch = io::with_metadata(preds::to_batch(&out), prov.to_metadata());

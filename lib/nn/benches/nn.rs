@@ -24,6 +24,7 @@ use defgrasp_core::schema::graphs::GraphRow;
 use defgrasp_nn::config::{ModelConfig, Preset};
 use defgrasp_nn::graph::{GraphInput, prune_unreachable};
 use defgrasp_nn::net::GraspNet;
+use defgrasp_nn::predict::{PredictOptions, predict_rows_parallel};
 use defgrasp_nn::synthetic::{BoxSpec, box_graph};
 use defgrasp_nn::train::{Dataset, fit_normalizers};
 use tch::nn::OptimizerConfig;
@@ -266,6 +267,46 @@ fn infer(
     (t0.elapsed().as_secs_f64(), out)
 }
 
+/// As [`infer`] through [`predict_rows_parallel`]: `workers` threads, each with its own model
+/// from `dir` and one libtorch thread (what `predict` does on the CPU).
+fn infer_workers(
+    dir: &Path,
+    kind: Kind,
+    rows: &[GraphRow],
+    batch: usize,
+    hops: usize,
+    workers: usize,
+    device: Device,
+) -> (f64, Fields) {
+    let t0 = Instant::now();
+    let pruned: Vec<GraphRow> = rows.iter().map(|r| prune_unreachable(r, hops)).collect();
+    let load = || {
+        let mut m = GraspNet::load(dir, device)?;
+        m.set_kind(kind);
+        Ok(m)
+    };
+    let opts = PredictOptions {
+        batch_size: batch,
+        ..Default::default()
+    };
+    let preds = predict_rows_parallel(&load, &pruned, &opts, workers, &|_| {}).unwrap();
+    let secs = t0.elapsed().as_secs_f64();
+    let out = Fields {
+        stress: preds
+            .iter()
+            .map(|p| Tensor::from_slice(&p.stress))
+            .collect(),
+        disp: preds
+            .iter()
+            .map(|p| {
+                let flat: Vec<f32> = p.displacement.iter().flatten().copied().collect();
+                Tensor::from_slice(&flat).view([-1, 3])
+            })
+            .collect(),
+    };
+    (secs, out)
+}
+
 fn mean_rel(a: &[Tensor], b: &[Tensor]) -> f64 {
     let num: f64 = a
         .iter()
@@ -345,25 +386,57 @@ fn section_inference(device: Device, threads: usize, quick: bool, full: bool) {
     );
     println!();
     println!(
-        "| precision | grasps per pass | gripper nodes kept | seconds for {n_grasps} grasps | stress rel. error | displacement rel. error | τ mean stress | τ mean displacement |"
+        "| precision | workers × libtorch threads | grasps per pass | gripper nodes kept | seconds for {n_grasps} grasps | stress rel. error | displacement rel. error | τ mean stress | τ mean displacement |"
     );
-    println!("|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|");
     // float32, one grasp per pass: the reference the others are compared with
     let (t_ref, reference) = infer(&m, &rows, 1, l, device);
     let s_ref = per_grasp(&reference.stress, false);
     let d_ref = per_grasp(&reference.disp, true);
-    println!("| float32 | 1 | within {l} hops | {t_ref:.1} | – | – | – | – |");
-    let mut variants: Vec<(&str, usize, usize)> =
-        vec![("bfloat16", 1, l), ("bfloat16", 1, 4), ("bfloat16", 1, 2)];
-    if full {
-        variants.splice(0..0, [("float32", 5, l)]);
-        variants.extend([("bfloat16", 5, l), ("bfloat16", 10, l)]);
+    println!("| float32 | 1 × {threads} | 1 | within {l} hops | {t_ref:.1} | – | – | – | – |");
+    let model_dir = tempfile::tempdir().unwrap();
+    m.save(model_dir.path()).unwrap();
+    // (precision, workers, grasps per pass, hops); 1 worker runs with `threads` libtorch
+    // threads, more workers with one each (what `predict` does on the CPU)
+    let w = if device == Device::Cpu { threads } else { 1 };
+    let mut variants: Vec<(&str, usize, usize, usize)> = vec![("bfloat16", 1, 1, l)];
+    if w > 1 {
+        variants.extend([
+            ("float32", w, 1, l),
+            ("bfloat16", w, 1, l),
+            ("bfloat16", w, 4, l),
+            ("bfloat16", w, 1, 4),
+            ("bfloat16", w, 1, 2),
+        ]);
+    } else {
+        variants.extend([("bfloat16", 1, 1, 4), ("bfloat16", 1, 1, 2)]);
     }
-    for &(kind, batch, k) in &variants {
-        let model = if kind == "float32" { &m } else { &m16 };
-        let (t, f) = infer(model, &rows, batch, k, device);
+    if full {
+        variants.extend([
+            ("float32", 1, 5, l),
+            ("bfloat16", 1, 5, l),
+            ("bfloat16", 1, 10, l),
+        ]);
+    }
+    for &(kind, workers, batch, k) in &variants {
+        let (t, f) = if workers > 1 {
+            let kd = if kind == "float32" {
+                Kind::Float
+            } else {
+                Kind::BFloat16
+            };
+            infer_workers(model_dir.path(), kd, &rows, batch, k, workers, device)
+        } else {
+            let model = if kind == "float32" { &m } else { &m16 };
+            infer(model, &rows, batch, k, device)
+        };
+        let wt = if workers > 1 {
+            format!("{workers} × 1")
+        } else {
+            format!("1 × {threads}")
+        };
         println!(
-            "| {kind} | {batch} | within {k} hops{} | {t:.1} | {:.2e} | {:.2e} | {:.3} | {:.3} |",
+            "| {kind} | {wt} | {batch} | within {k} hops{} | {t:.1} | {:.2e} | {:.2e} | {:.3} | {:.3} |",
             if k < l { " (approximate)" } else { "" },
             mean_rel(&f.stress, &reference.stress),
             mean_rel(&f.disp, &reference.disp),

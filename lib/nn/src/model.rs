@@ -65,7 +65,7 @@ impl Mlp {
     fn rest(&self, mut z: Tensor) -> Tensor {
         for l in &self.layers[1..] {
             let _ = z.relu_();
-            z = l.forward(&z);
+            z = linear(l, &z);
         }
         match &self.layer_norm {
             Some(ln) => ln.forward(&z),
@@ -74,7 +74,7 @@ impl Mlp {
     }
 
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        self.rest(self.layers[0].forward(x))
+        self.rest(linear(&self.layers[0], x))
     }
 
     /// The MLP of `[h[senders], h[receivers], e]` ((E, 2·latent + d_e)) without building the
@@ -158,6 +158,16 @@ impl Mlp {
             ec += delta;
             start += len;
         }
+    }
+}
+
+/// `x Wᵀ + b` as one `addmm`: the bias goes into the product's output instead of a separate
+/// broadcast add over the result (tch's `Linear::forward` is `matmul` then `+`), which on the
+/// CPU saves a pass over every activation.
+fn linear(l: &nn::Linear, x: &Tensor) -> Tensor {
+    match &l.bs {
+        Some(b) => b.addmm(x, &l.ws.tr()),
+        None => x.matmul(&l.ws.tr()),
     }
 }
 

@@ -2,9 +2,18 @@
 //!
 //! Several samples go through the network in one pass as a disjoint union of their graphs.
 //! Cost: one forward pass per sample (see [`crate::train`] for the per-sample flops).
+//!
+//! On the CPU, [`predict_rows_parallel`] runs groups of rows on several worker threads, each
+//! with its own copy of the model and one libtorch thread. A forward pass is a long chain of
+//! small operations, and splitting each one over threads spends much of the time waking and
+//! joining them (two intra-op threads ran this network no faster than one on a 2-core
+//! machine); whole graphs per worker keep every core busy without that synchronisation.
 
 use defgrasp_core::schema::graphs::GraphRow;
 use defgrasp_core::schema::preds::PredRow;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
 use tch::Tensor;
 
 use crate::graph::{GraphInput, prune_unreachable};
@@ -103,4 +112,141 @@ pub fn predict_rows(
         }
     }
     Ok(out)
+}
+
+/// As [`predict_rows`], with the groups of `opts.batch_size` rows shared out to `workers`
+/// threads (capped at the number of groups). Each worker calls `load` for its own model (a
+/// libtorch model cannot be shared between threads) and runs with one libtorch thread, so the
+/// outputs are the same for every worker count. `on_samples` is called from the workers. The
+/// first error, in row order, is returned.
+pub fn predict_rows_parallel(
+    load: &(dyn Fn() -> Result<GraspNet, NnError> + Sync),
+    rows: &[GraphRow],
+    opts: &PredictOptions,
+    workers: usize,
+    on_samples: &(dyn Fn(usize) + Sync),
+) -> Result<Vec<PredRow>, NnError> {
+    let groups: Vec<&[GraphRow]> = rows.chunks(opts.batch_size.max(1)).collect();
+    let workers = workers.clamp(1, groups.len().max(1));
+    let next = AtomicUsize::new(0);
+    // the lowest failed group: later groups are skipped, earlier ones still run
+    let first_failed = AtomicUsize::new(usize::MAX);
+    let results: Mutex<Vec<Option<Result<Vec<PredRow>, NnError>>>> =
+        Mutex::new((0..groups.len()).map(|_| None).collect());
+    let load_error: Mutex<Option<NnError>> = Mutex::new(None);
+    std::thread::scope(|scope| {
+        for _ in 0..workers {
+            scope.spawn(|| {
+                tch::set_num_threads(1);
+                let model = match load() {
+                    Ok(m) => m,
+                    Err(e) => {
+                        load_error.lock().expect("no panics").get_or_insert(e);
+                        first_failed.store(0, Ordering::SeqCst);
+                        return;
+                    }
+                };
+                loop {
+                    let i = next.fetch_add(1, Ordering::SeqCst);
+                    if i >= groups.len() || i > first_failed.load(Ordering::SeqCst) {
+                        break;
+                    }
+                    let r = predict_rows(&model, groups[i], opts, &mut |n| on_samples(n));
+                    if r.is_err() {
+                        first_failed.fetch_min(i, Ordering::SeqCst);
+                    }
+                    results.lock().expect("no panics")[i] = Some(r);
+                }
+            });
+        }
+    });
+    if let Some(e) = load_error.into_inner().expect("no panics") {
+        return Err(e);
+    }
+    let mut out = Vec::with_capacity(rows.iter().map(|r| r.force.len()).sum());
+    for r in results
+        .into_inner()
+        .expect("no panics")
+        .into_iter()
+        .flatten()
+    {
+        out.extend(r?);
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use std::path::Path;
+
+    use super::*;
+    use crate::config::{ModelConfig, Preset};
+    use crate::synthetic::{BoxSpec, box_graph};
+
+    fn model_dir() -> tempfile::TempDir {
+        let _rng = crate::test_rng();
+        tch::manual_seed(3);
+        let cfg = ModelConfig {
+            latent: 16,
+            blocks: 3,
+            zero_init_residual: false,
+            ..ModelConfig::preset(Preset::Small)
+        };
+        let m = GraspNet::new(cfg, tch::Device::Cpu).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        m.save(dir.path()).unwrap();
+        dir
+    }
+
+    fn rows() -> Vec<GraphRow> {
+        let spec = BoxSpec {
+            substeps: 3,
+            ..BoxSpec::default()
+        };
+        (0..5).map(|k| box_graph(&spec, k)).collect()
+    }
+
+    #[test]
+    fn workers_give_the_rows_in_order_and_the_same_outputs_for_any_count() {
+        let dir = model_dir();
+        let rows = rows();
+        let opts = PredictOptions {
+            batch_size: 2,
+            ..Default::default()
+        };
+        let serial = {
+            let m = GraspNet::load(dir.path(), tch::Device::Cpu).unwrap();
+            tch::set_num_threads(1);
+            predict_rows(&m, &rows, &opts, &mut |_| {}).unwrap()
+        };
+        assert_eq!(serial.len(), 15);
+        let load = || GraspNet::load(dir.path(), tch::Device::Cpu);
+        for workers in [1, 2, 3, 8] {
+            let done = AtomicUsize::new(0);
+            let par = predict_rows_parallel(&load, &rows, &opts, workers, &|n| {
+                done.fetch_add(n, Ordering::SeqCst);
+            })
+            .unwrap();
+            assert_eq!(done.load(Ordering::SeqCst), 15, "{workers} workers");
+            assert_eq!(par, serial, "{workers} workers");
+        }
+    }
+
+    #[test]
+    fn a_bad_row_is_the_error_whatever_the_workers() {
+        let dir = model_dir();
+        let mut rows = rows();
+        rows[3].youngs_modulus = -1.0;
+        let opts = PredictOptions {
+            batch_size: 1,
+            ..Default::default()
+        };
+        let load = || GraspNet::load(dir.path(), tch::Device::Cpu);
+        for workers in [1, 2] {
+            let e = predict_rows_parallel(&load, &rows, &opts, workers, &|_| {}).unwrap_err();
+            assert!(matches!(e, NnError::Graph(_)), "{workers} workers: {e}");
+        }
+        let missing = || GraspNet::load(Path::new("/nonexistent/model"), tch::Device::Cpu);
+        assert!(predict_rows_parallel(&missing, &rows, &opts, 2, &|_| {}).is_err());
+    }
 }
