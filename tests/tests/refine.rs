@@ -276,11 +276,14 @@ fn refines_selected_groups_before_and_after_deterministically() {
             .all(|l| random.iter().chain(&high).all(|o| l <= o))
     );
     assert!(high.iter().all(|h| random.iter().all(|o| h >= o)));
-    // seeded: the same run gives the same rows
-    let b: Vec<String> = args("again.parquet");
-    w.run("refine", &b.iter().map(String::as_str).collect::<Vec<_>>())
-        .ok();
-    assert_eq!(read_refined(&w, "again.parquet"), rows);
+    // seeded: the same run gives the same rows, with one worker thread or two
+    for j in ["1", "2"] {
+        let mut b: Vec<String> = args("again.parquet");
+        b.extend(["-j".to_string(), j.to_string()]);
+        w.run("refine", &b.iter().map(String::as_str).collect::<Vec<_>>())
+            .ok();
+        assert_eq!(read_refined(&w, "again.parquet"), rows, "-j {j}");
+    }
 }
 
 #[test]

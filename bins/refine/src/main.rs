@@ -25,6 +25,8 @@
 
 use std::collections::BTreeMap;
 use std::process::ExitCode;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use clap::Parser;
@@ -130,7 +132,8 @@ struct Args {
     /// cpu, cuda, or auto (CUDA when available).
     #[arg(long, value_name = "DEVICE", default_value = "auto")]
     device: DeviceChoice,
-    /// libtorch intra-op threads (default: libtorch's choice, all cores).
+    /// Worker threads on the CPU, each ranking whole batches and refining whole grasps with one
+    /// libtorch thread (default: all cores); the output does not depend on it.
     #[arg(short = 'j', long = "threads", value_name = "N")]
     threads: Option<i32>,
     #[command(flatten)]
@@ -175,7 +178,6 @@ fn run(args: Args) -> anyhow::Result<()> {
         if n < 1 {
             return Err(bad_input("-j/--threads must be at least 1"));
         }
-        tch::set_num_threads(n);
     }
     let spec = parse_select(&args.select).map_err(|e| bad_input(format!("--select: {e}")))?;
     let (t0, t1) = parse_pair(&args.anneal_temperature, "--anneal-temperature")?;
@@ -208,7 +210,8 @@ fn run(args: Args) -> anyhow::Result<()> {
             "--contact-radius and --pad-spacing must be > 0 m, --perturbation ≥ 0 m",
         ));
     }
-    let planner = Planner::new(&model, cfg.clone()).map_err(|e| bad_input(e.to_string()))?;
+    Planner::new(&model, cfg.clone()).map_err(|e| bad_input(e.to_string()))?;
+    drop(model);
 
     let mut prov = Provenance::new("refine", env!("CARGO_PKG_VERSION")).seed(args.seed);
     let t = io::read_table(&args.objects, Some(&objects::spec()))?;
@@ -255,99 +258,145 @@ fn run(args: Args) -> anyhow::Result<()> {
         per_object[k].1.push(g);
     }
 
+    // on the CPU, ranking batches and refined grasps are shared out to worker threads, each
+    // with its own model and object contexts and one libtorch thread (libtorch models cannot be
+    // shared between threads, and splitting each small operation over threads gains little);
+    // per-grasp random streams make the output the same for any -j
+    let workers = match device {
+        tch::Device::Cpu => args.threads.map_or_else(
+            || std::thread::available_parallelism().map_or(1, |n| n.get()),
+            |n| n as usize,
+        ),
+        _ => 1,
+    };
+    let pool = Workers {
+        workers,
+        model_dir: &args.model_dir,
+        device,
+        cfg: &cfg,
+        objects: &object_rows,
+    };
+
     // rank and select, object by object
     let mut bad_objects = Vec::new();
-    let mut plans: Vec<(usize, ObjectContext, Vec<(&GraspRow, f64, Group)>)> = Vec::new();
-    let mut ranked = 0usize;
+    let mut plans: Vec<(usize, Vec<&GraspRow>)> = Vec::new();
     for (o, cands) in &per_object {
+        match ObjectContext::new(&object_rows[*o], &cfg, device) {
+            Ok(_) => plans.push((*o, cands.clone())),
+            Err(e) => bad_objects.push(e.to_string()),
+        }
+    }
+    let batches: Vec<(usize, usize, usize)> = plans
+        .iter()
+        .flat_map(|(o, cands)| {
+            (0..cands.len())
+                .step_by(cfg.batch_size)
+                .map(move |k| (*o, k, cfg.batch_size.min(cands.len() - k)))
+        })
+        .collect();
+    let slot_of: BTreeMap<usize, usize> = plans.iter().enumerate().map(|(k, p)| (p.0, k)).collect();
+    let batch_q = pool.run(
+        batches.len(),
+        |i| batches[i].0,
+        |planner, ctx, i| {
+            let (o, k, n) = batches[i];
+            let cands = &plans[slot_of[&o]].1;
+            let poses: Vec<Pose> = cands[k..k + n]
+                .iter()
+                .map(|g| Pose::from_row_major(&g.pose))
+                .collect();
+            (o, planner.evaluate(ctx, &poses))
+        },
+    )?;
+    let mut q_of: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
+    for (o, q) in batch_q {
+        q_of.entry(o)
+            .or_default()
+            .extend(q.into_iter().map(|r| r.unwrap_or(f64::NAN)));
+    }
+    let mut ranked = 0usize;
+    // every selected grasp, in output order: (object, grasp, predicted Q, group)
+    let mut units: Vec<(usize, &GraspRow, f64, Group)> = Vec::new();
+    for (o, cands) in &plans {
         let obj = &object_rows[*o];
-        let ctx = match ObjectContext::new(obj, &cfg, device) {
-            Ok(c) => c,
-            Err(e) => {
-                bad_objects.push(e.to_string());
-                continue;
-            }
-        };
-        let poses: Vec<Pose> = cands
-            .iter()
-            .map(|g| Pose::from_row_major(&g.pose))
-            .collect();
-        let q: Vec<f64> = planner
-            .evaluate(&ctx, &poses)
-            .into_iter()
-            .map(|r| r.unwrap_or(f64::NAN))
-            .collect();
+        let q = &q_of[o];
         ranked += q.iter().filter(|x| x.is_finite()).count();
         let mut srng = rng::stream_of(args.seed, &[&"select", &obj.object_id]);
-        let chosen = select(&q, &spec, &mut srng);
-        plans.push((
-            *o,
-            ctx,
-            chosen
-                .into_iter()
-                .map(|(i, g)| (cands[i], q[i], g))
-                .collect(),
-        ));
+        for (i, g) in select(q, &spec, &mut srng) {
+            units.push((*o, cands[i], q[i], g));
+        }
     }
 
-    let total: usize = plans.iter().map(|p| p.2.len()).sum();
+    let total = units.len();
     let pb = defgrasp_cli::progress(total as u64, "refine", quiet);
+    let results = pool.run(
+        total,
+        |i| units[i].0,
+        |planner, ctx, i| {
+            let (o, g, _, group) = units[i];
+            let obj = &object_rows[o];
+            let mut rrng = rng::stream_of(args.seed, &[&"refine", &obj.object_id, &g.grasp_id]);
+            let r = planner.refine(
+                ctx,
+                &Pose::from_row_major(&g.pose),
+                group.direction(args.maximize),
+                &mut rrng,
+            );
+            pb.inc(1);
+            r
+        },
+    )?;
+
     let mut rows = Vec::with_capacity(2 * total);
     let (mut n_refined, mut n_unchanged, mut n_invalid, mut passes) =
         (0usize, 0usize, 0usize, 0usize);
     let mut gains = Vec::new();
-    for (o, ctx, chosen) in &plans {
-        let obj = &object_rows[*o];
-        for &(g, q_rank, group) in chosen {
-            let dir = group.direction(args.maximize);
-            let mut rrng = rng::stream_of(args.seed, &[&"refine", &obj.object_id, &g.grasp_id]);
-            let r = planner.refine(ctx, &Pose::from_row_major(&g.pose), dir, &mut rrng);
-            passes += r.forward_passes;
-            match r.status {
-                RefineStatus::Refined => n_refined += 1,
-                RefineStatus::Unchanged => n_unchanged += 1,
-                RefineStatus::InvalidStart(_) => n_invalid += 1,
-            }
-            let q_after = if matches!(r.status, RefineStatus::InvalidStart(_)) {
-                q_rank
+    for (&(_, g, q_rank, group), r) in units.iter().zip(results) {
+        let dir = group.direction(args.maximize);
+        passes += r.forward_passes;
+        match r.status {
+            RefineStatus::Refined => n_refined += 1,
+            RefineStatus::Unchanged => n_unchanged += 1,
+            RefineStatus::InvalidStart(_) => n_invalid += 1,
+        }
+        let q_after = if matches!(r.status, RefineStatus::InvalidStart(_)) {
+            q_rank
+        } else {
+            r.q_after
+        };
+        if q_rank.is_finite() && q_after.is_finite() && q_rank != 0.0 {
+            // improvement in the refinement's own direction
+            let s = if dir == defgrasp_nn::refine::Direction::Maximize {
+                1.0
             } else {
-                r.q_after
+                -1.0
             };
-            if q_rank.is_finite() && q_after.is_finite() && q_rank != 0.0 {
-                // improvement in the refinement's own direction
-                let s = if dir == defgrasp_nn::refine::Direction::Maximize {
-                    1.0
-                } else {
-                    -1.0
-                };
-                gains.push(s * (q_after - q_rank) / q_rank.abs());
-            }
-            let mut after = g.clone();
-            after.grasp_id = REFINED_ID_OFFSET + g.grasp_id;
-            if !matches!(r.status, RefineStatus::InvalidStart(_)) {
-                after.pose = r.pose.to_row_major();
-                after.finger_q = r.finger_q;
-                after.width = contact_width(&r.finger_q);
-                after.contacts = r.contacts;
-            }
-            for (stage, grasp) in [("before", g.clone()), ("after", after)] {
-                rows.push(RefinedRow {
-                    grasp,
-                    source_grasp_id: g.grasp_id,
-                    group: group.name().into(),
-                    stage: stage.into(),
-                    direction: dir.name().into(),
-                    objective: args.objective.name().into(),
-                    force: args.force,
-                    youngs_modulus: args.youngs_modulus,
-                    q_pred_before: q_rank,
-                    q_pred_after: q_after,
-                    q_history: r.q_history.clone(),
-                    accepted: r.accepted.clone(),
-                    refine_status: r.status.describe(),
-                });
-            }
-            pb.inc(1);
+            gains.push(s * (q_after - q_rank) / q_rank.abs());
+        }
+        let mut after = g.clone();
+        after.grasp_id = REFINED_ID_OFFSET + g.grasp_id;
+        if !matches!(r.status, RefineStatus::InvalidStart(_)) {
+            after.pose = r.pose.to_row_major();
+            after.finger_q = r.finger_q;
+            after.width = contact_width(&r.finger_q);
+            after.contacts = r.contacts;
+        }
+        for (stage, grasp) in [("before", g.clone()), ("after", after)] {
+            rows.push(RefinedRow {
+                grasp,
+                source_grasp_id: g.grasp_id,
+                group: group.name().into(),
+                stage: stage.into(),
+                direction: dir.name().into(),
+                objective: args.objective.name().into(),
+                force: args.force,
+                youngs_modulus: args.youngs_modulus,
+                q_pred_before: q_rank,
+                q_pred_after: q_after,
+                q_history: r.q_history.clone(),
+                accepted: r.accepted.clone(),
+                refine_status: r.status.describe(),
+            });
         }
     }
     pb.finish_and_clear();
@@ -375,4 +424,77 @@ fn run(args: Args) -> anyhow::Result<()> {
     }
     defgrasp_cli::summary("refine", quiet, line);
     Ok(())
+}
+
+/// Runs units of work on worker threads, each with its own model (loaded from `model_dir`),
+/// planner and lazily built object contexts, and one libtorch thread; one worker runs on the
+/// calling thread.
+struct Workers<'a> {
+    workers: usize,
+    model_dir: &'a std::path::Path,
+    device: tch::Device,
+    cfg: &'a RefineConfig,
+    objects: &'a [objects::ObjectRow],
+}
+
+impl Workers<'_> {
+    /// `work(planner, context, unit)` for every unit in `0..n`, with the context of the object
+    /// (an index into `objects`) `object_of(unit)`; results in unit order.
+    fn run<T: Send>(
+        &self,
+        n: usize,
+        object_of: impl Fn(usize) -> usize + Sync,
+        work: impl Fn(&Planner, &ObjectContext, usize) -> T + Sync,
+    ) -> anyhow::Result<Vec<T>> {
+        let next = AtomicUsize::new(0);
+        let done: Mutex<Vec<Option<T>>> = Mutex::new((0..n).map(|_| None).collect());
+        let failed: Mutex<Option<String>> = Mutex::new(None);
+        let worker = || {
+            tch::set_num_threads(1);
+            let model = match GraspNet::load(self.model_dir, self.device) {
+                Ok(m) => m,
+                Err(e) => {
+                    failed
+                        .lock()
+                        .expect("no panics")
+                        .get_or_insert(e.to_string());
+                    return;
+                }
+            };
+            let planner = Planner::new(&model, self.cfg.clone()).expect("checked before");
+            let mut contexts: BTreeMap<usize, ObjectContext> = BTreeMap::new();
+            loop {
+                let i = next.fetch_add(1, Ordering::SeqCst);
+                if i >= n {
+                    break;
+                }
+                let o = object_of(i);
+                let ctx = contexts.entry(o).or_insert_with(|| {
+                    ObjectContext::new(&self.objects[o], self.cfg, self.device)
+                        .expect("checked before")
+                });
+                let r = work(&planner, ctx, i);
+                done.lock().expect("no panics")[i] = Some(r);
+            }
+        };
+        let w = self.workers.clamp(1, n.max(1));
+        if w == 1 {
+            worker();
+        } else {
+            std::thread::scope(|scope| {
+                for _ in 0..w {
+                    scope.spawn(worker);
+                }
+            });
+        }
+        if let Some(e) = failed.into_inner().expect("no panics") {
+            return Err(bad_input(format!("--model-dir: {e}")));
+        }
+        Ok(done
+            .into_inner()
+            .expect("no panics")
+            .into_iter()
+            .map(|r| r.expect("every unit ran"))
+            .collect())
+    }
 }

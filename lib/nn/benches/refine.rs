@@ -6,7 +6,9 @@
 //! zero-initialised last layers (so the gradient, and hence the line search, is not trivial).
 //! Refinement is timed on `DEFGRASP_BENCH_GRASPS` grasps (default 2) × 12 steps, with the default
 //! annealing and without, and extrapolated to 100 grasps: grasps are refined one after another, so the time
-//! is linear in their number.
+//! is linear in their number. On the CPU it is timed twice: one stream of grasps on all libtorch
+//! threads, and (what the `refine` binary does) one grasp per worker thread with one libtorch
+//! thread each, `DEFGRASP_BENCH_GRASPS` grasps per worker.
 //!
 //! Run: `cargo bench -p defgrasp-nn --bench refine` (set `RAYON_NUM_THREADS`/`OMP_NUM_THREADS`
 //! or taskset to fix the core count; the figure in the report used the machine's 2 cores).
@@ -143,6 +145,72 @@ fn main() {
         rows.push((anneal, improved, passes, t.elapsed().as_secs_f64()));
     }
 
+    // what `refine` does on the CPU: whole grasps on worker threads, one libtorch thread each
+    let workers = if device == Device::Cpu {
+        tch::get_num_threads().max(1) as usize
+    } else {
+        1
+    };
+    let mut worker_rows = Vec::new();
+    let mut rank_workers = None;
+    if workers > 1 {
+        let dir = tempfile::tempdir().unwrap();
+        model.save(dir.path()).unwrap();
+        let n = n_refine * workers;
+        // ranking: batches of candidates shared out to the workers
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let batches: Vec<&[_]> = poses.chunks(cfg.batch_size).collect();
+        let t = Instant::now();
+        std::thread::scope(|scope| {
+            for _ in 0..workers {
+                scope.spawn(|| {
+                    tch::set_num_threads(1);
+                    let m = GraspNet::load(dir.path(), device).unwrap();
+                    let planner = Planner::new(&m, cfg.clone()).unwrap();
+                    let ctx = ObjectContext::new(&obj, &cfg, device).unwrap();
+                    loop {
+                        let k = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                        if k >= batches.len() {
+                            break;
+                        }
+                        let _ = planner.evaluate(&ctx, batches[k]);
+                    }
+                });
+            }
+        });
+        rank_workers = Some(t.elapsed().as_secs_f64());
+        for anneal in [true, false] {
+            let cfg = RefineConfig {
+                anneal: if anneal { cfg.anneal } else { None },
+                ..cfg.clone()
+            };
+            let next = std::sync::atomic::AtomicUsize::new(0);
+            let t = Instant::now();
+            std::thread::scope(|scope| {
+                for _ in 0..workers {
+                    scope.spawn(|| {
+                        tch::set_num_threads(1);
+                        let m = GraspNet::load(dir.path(), device).unwrap();
+                        let planner = Planner::new(&m, cfg.clone()).unwrap();
+                        let ctx = ObjectContext::new(&obj, &cfg, device).unwrap();
+                        loop {
+                            let k = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                            if k >= n {
+                                break;
+                            }
+                            let _ = planner.refine(
+                                &ctx,
+                                &poses[k],
+                                Direction::Minimize,
+                                &mut defgrasp_core::rng::stream(k as u64, "bench"),
+                            );
+                        }
+                    });
+                }
+            });
+            worker_rows.push((anneal, n, t.elapsed().as_secs_f64()));
+        }
+    }
     println!();
     println!(
         "| stage | grasps | steps | forward passes | time (s) | per grasp (s) | 100 grasps (min) |"
@@ -154,11 +222,28 @@ fn main() {
         rank_s / 100.0,
         rank_s / 60.0
     );
+    if let Some(secs) = rank_workers {
+        println!(
+            "| rank (batches of {}), {workers} workers × 1 libtorch thread (as `refine` runs) | 100 | – | 100 | {secs:.1} | {:.2} | {:.2} |",
+            cfg.batch_size,
+            secs / 100.0,
+            secs / 60.0
+        );
+    }
     println!("| one forward + backward (∂Q/∂ξ) | 1 | – | 1 | {grad_s:.2} | {grad_s:.2} | – |");
     for (anneal, improved, passes, secs) in rows {
         let per_grasp = secs / n_refine as f64;
         println!(
             "| refine, annealing {} | {n_refine} ({improved} improved) | {} | {passes} | {secs:.1} | {per_grasp:.1} | {:.1} (extrapolated) |",
+            if anneal { "on" } else { "off" },
+            cfg.steps,
+            100.0 * per_grasp / 60.0
+        );
+    }
+    for (anneal, n, secs) in worker_rows {
+        let per_grasp = secs / n as f64;
+        println!(
+            "| refine, annealing {}, {workers} workers × 1 libtorch thread (as `refine` runs) | {n} | {} | – | {secs:.1} | {per_grasp:.1} | {:.1} (extrapolated) |",
             if anneal { "on" } else { "off" },
             cfg.steps,
             100.0 * per_grasp / 60.0
