@@ -174,10 +174,8 @@ fn run(args: Args) -> anyhow::Result<()> {
             "only one of --objects, --grasps can be - (stdin)",
         ));
     }
-    if let Some(n) = args.threads {
-        if n < 1 {
-            return Err(bad_input("-j/--threads must be at least 1"));
-        }
+    if args.threads.is_some_and(|n| n < 1) {
+        return Err(bad_input("-j/--threads must be at least 1"));
     }
     let spec = parse_select(&args.select).map_err(|e| bad_input(format!("--select: {e}")))?;
     let (t0, t1) = parse_pair(&args.anneal_temperature, "--anneal-temperature")?;

@@ -116,10 +116,10 @@ fn classify(e: &anyhow::Error) -> Option<u8> {
         if cause.downcast_ref::<UsageError>().is_some() {
             return Some(2);
         }
-        if let Some(ioe) = cause.downcast_ref::<std::io::Error>() {
-            if ioe.kind() == std::io::ErrorKind::BrokenPipe {
-                return None;
-            }
+        if let Some(ioe) = cause.downcast_ref::<std::io::Error>()
+            && ioe.kind() == std::io::ErrorKind::BrokenPipe
+        {
+            return None;
         }
     }
     Some(1)

@@ -114,6 +114,8 @@ pub fn predict_rows(
     Ok(out)
 }
 
+type GroupResult = Result<Vec<PredRow>, NnError>;
+
 /// As [`predict_rows`], with the groups of `opts.batch_size` rows shared out to `workers`
 /// threads (capped at the number of groups). Each worker calls `load` for its own model (a
 /// libtorch model cannot be shared between threads) and runs with one libtorch thread, so the
@@ -131,7 +133,7 @@ pub fn predict_rows_parallel(
     let next = AtomicUsize::new(0);
     // the lowest failed group: later groups are skipped, earlier ones still run
     let first_failed = AtomicUsize::new(usize::MAX);
-    let results: Mutex<Vec<Option<Result<Vec<PredRow>, NnError>>>> =
+    let results: Mutex<Vec<Option<GroupResult>>> =
         Mutex::new((0..groups.len()).map(|_| None).collect());
     let load_error: Mutex<Option<NnError>> = Mutex::new(None);
     std::thread::scope(|scope| {

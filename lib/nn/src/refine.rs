@@ -1136,16 +1136,16 @@ impl<'a> Planner<'a> {
                 for _ in 0..cfg.max_backtracks.max(1) {
                     let step: [f64; 6] = dir.map(|x| alpha * x);
                     let p = apply_twist(&base, &step);
-                    if check_gripper(ctx, &p).is_ok() {
-                        if let Ok(e) = self.eval_diff(ctx, &p) {
-                            passes += 1;
-                            let j = sign * e.q;
-                            if j.is_finite() && j <= base_j + cfg.armijo * alpha * slope {
-                                cand = Some((p, e, j));
-                                // the next line search starts at twice this step (at most max_step)
-                                trial_len = (2.0 * alpha * dnorm).min(cfg.max_step);
-                                break;
-                            }
+                    if check_gripper(ctx, &p).is_ok()
+                        && let Ok(e) = self.eval_diff(ctx, &p)
+                    {
+                        passes += 1;
+                        let j = sign * e.q;
+                        if j.is_finite() && j <= base_j + cfg.armijo * alpha * slope {
+                            cand = Some((p, e, j));
+                            // the next line search starts at twice this step (at most max_step)
+                            trial_len = (2.0 * alpha * dnorm).min(cfg.max_step);
+                            break;
                         }
                     }
                     alpha *= cfg.backtrack;
