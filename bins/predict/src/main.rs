@@ -27,7 +27,6 @@ const EXAMPLES: &str = "Examples:
   predict --model-dir model/ -i graphs.parquet --split test -o preds-test.parquet
   predict --model-dir model/ -i graphs.parquet --split-column split_object --split test -o preds.parquet
   predict --model-dir model/ -i graphs.parquet --bf16 -o preds.parquet   # fast CPU inference
-  predict --model-dir model/ -i graphs.parquet --device cuda --batch-size 16 -o preds.parquet
   predict --model-dir model/ -i graphs/ --shard 2/8 -o preds/part-002.parquet";
 
 /// Predict per-vertex von Mises stress and displacement for every substep of every graph row
@@ -47,10 +46,8 @@ struct Args {
     #[arg(long, value_name = "VALUE")]
     split: Option<String>,
     /// Samples (row, substep) per forward pass, joined into one graph.
-    /// Default: 1 on the CPU (joining graphs gains nothing there; the worker threads share out
-    /// the rows), 8 on a GPU.
-    #[arg(long = "batch-size", value_name = "N")]
-    batch_size: Option<usize>,
+    #[arg(long = "batch-size", value_name = "N", default_value_t = 8)]
+    batch_size: usize,
     /// Device: auto (CUDA when present), cpu or cuda.
     #[arg(long, value_name = "DEV", default_value = "auto")]
     device: DeviceChoice,
@@ -80,7 +77,7 @@ fn main() -> ExitCode {
 fn run(args: Args) -> anyhow::Result<()> {
     let start = Instant::now();
     args.threads.init()?;
-    if args.batch_size == Some(0) {
+    if args.batch_size == 0 {
         return Err(bad_input("--batch-size must be at least 1"));
     }
     if let Some(s) = &args.split
@@ -92,9 +89,6 @@ fn run(args: Args) -> anyhow::Result<()> {
         )));
     }
     let device = args.device.resolve().map_err(bad_input)?;
-    let batch_size = args
-        .batch_size
-        .unwrap_or(if device == tch::Device::Cpu { 1 } else { 8 });
     let quiet = args.quiet.quiet;
     let mut model = GraspNet::load(&args.model_dir, device)
         .map_err(|e| bad_input(format!("loading the model: {e}")))?;
@@ -119,7 +113,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     let n_samples: usize = rows.iter().map(|r| r.force.len()).sum();
     let pb = defgrasp_cli::progress(n_samples as u64, "samples", quiet);
     let opts = PredictOptions {
-        batch_size,
+        batch_size: args.batch_size,
         split_column: args.split_column.clone(),
         prune: !args.no_prune,
     };
@@ -168,7 +162,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             out.len(),
             format!("{device:?}").to_lowercase(),
             if args.bf16 { ", bf16" } else { "" },
-            batch_size,
+            args.batch_size,
             args.output.output
         ),
     );
