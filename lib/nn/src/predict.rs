@@ -9,11 +9,11 @@
 //! joining them (two intra-op threads ran this network no faster than one on a 2-core
 //! machine); whole graphs per worker keep every core busy without that synchronisation.
 
-use defgrasp_core::schema::graphs::GraphRow;
-use defgrasp_core::schema::preds::PredRow;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+use defgrasp_core::schema::graphs::GraphRow;
+use defgrasp_core::schema::preds::PredRow;
 use tch::Tensor;
 
 use crate::graph::{GraphInput, prune_unreachable};
