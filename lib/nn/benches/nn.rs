@@ -5,15 +5,16 @@
 //!    backward + Adam) times of this crate and of the PyTorch reference
 //!    (`reference/gnn_reference.py bench`, spawned on the same normalised features), same threads.
 //! 2. 100 grasps of a 1000-vertex object (one force each): inference time in float32 and
-//!    bfloat16, one grasp per pass (or several joined, with `--full`), keeping the gripper nodes within the network's
-//!    15-hop reach (exact) or only those within 4 or 2 hops (approximate), and what each variant
-//!    costs in accuracy against float32 (relative mean error of the fields, Kendall τ of the
-//!    grasps ranked by mean stress and by mean displacement). Graph building is timed too.
+//!    bfloat16, as one stream of passes on `--threads` libtorch threads and (on the CPU) on that
+//!    many worker threads with one libtorch thread each, as `predict` and `refine` run; one grasp
+//!    per pass or 4 joined; keeping the gripper nodes within the network's 15-hop reach (exact)
+//!    or only those within 4 or 2 hops (approximate); and what each variant costs in accuracy
+//!    against float32 (relative mean error of the fields, Kendall τ of the grasps ranked by mean
+//!    stress and by mean displacement). Graph building is timed too.
 //!
 //! Arguments (after `--`): `--threads N` (default 2), `--device cpu|cuda`, `--quick` (fewer
-//! repetitions and grasps), `--full` (also float32 with 5 grasps per pass and bfloat16 with 5
-//! and 10; on this CPU joining graphs was 2–2.5× slower than one per pass, so the default run
-//! leaves them out), `--inference-only` (part 2 only). The weights are random (PyTorch's default init) unless
+//! repetitions and grasps), `--full` (also one stream with 5 grasps per pass in float32 and 5
+//! and 10 in bfloat16), `--inference-only` (part 2 only). The weights are random (PyTorch's default init) unless
 //! `DEFGRASP_BENCH_MODEL=DIR` names a trained model directory.
 
 use std::path::Path;
