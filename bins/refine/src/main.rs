@@ -25,8 +25,6 @@
 
 use std::collections::BTreeMap;
 use std::process::ExitCode;
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use clap::Parser;
@@ -40,11 +38,12 @@ use defgrasp_core::schema::refined::{self, REFINED_ID_OFFSET, RefinedRow};
 use defgrasp_grasp::contact::contact_width;
 use defgrasp_grasp::gripper::Pose;
 use defgrasp_nn::device::DeviceChoice;
-use defgrasp_nn::net::GraspNet;
+use defgrasp_nn::net::{GraspNet, NnError};
 use defgrasp_nn::refine::{
     Anneal, Group, ObjectContext, Objective, Planner, RefineConfig, RefineStatus, parse_select,
     select,
 };
+use defgrasp_nn::workers::run_on_workers;
 
 const EXAMPLES: &str = "Examples:
   refine --model-dir model/ --objects objects.parquet --grasps grasps.parquet \\
@@ -424,9 +423,8 @@ fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Runs units of work on worker threads, each with its own model (loaded from `model_dir`),
-/// planner and lazily built object contexts, and one libtorch thread; one worker runs on the
-/// calling thread.
+/// Runs units of work on worker threads ([`run_on_workers`]), each with its own model (loaded
+/// from `model_dir`), lazily built object contexts, and one libtorch thread.
 struct Workers<'a> {
     workers: usize,
     model_dir: &'a std::path::Path,
@@ -444,55 +442,18 @@ impl Workers<'_> {
         object_of: impl Fn(usize) -> usize + Sync,
         work: impl Fn(&Planner, &ObjectContext, usize) -> T + Sync,
     ) -> anyhow::Result<Vec<T>> {
-        let next = AtomicUsize::new(0);
-        let done: Mutex<Vec<Option<T>>> = Mutex::new((0..n).map(|_| None).collect());
-        let failed: Mutex<Option<String>> = Mutex::new(None);
-        let worker = || {
-            tch::set_num_threads(1);
-            let model = match GraspNet::load(self.model_dir, self.device) {
-                Ok(m) => m,
-                Err(e) => {
-                    failed
-                        .lock()
-                        .expect("no panics")
-                        .get_or_insert(e.to_string());
-                    return;
-                }
-            };
-            let planner = Planner::new(&model, self.cfg.clone()).expect("checked before");
-            let mut contexts: BTreeMap<usize, ObjectContext> = BTreeMap::new();
-            loop {
-                let i = next.fetch_add(1, Ordering::SeqCst);
-                if i >= n {
-                    break;
-                }
-                let o = object_of(i);
-                let ctx = contexts.entry(o).or_insert_with(|| {
-                    ObjectContext::new(&self.objects[o], self.cfg, self.device)
-                        .expect("checked before")
-                });
-                let r = work(&planner, ctx, i);
-                done.lock().expect("no panics")[i] = Some(r);
-            }
+        let init = || {
+            let model = GraspNet::load(self.model_dir, self.device)?;
+            Ok::<_, NnError>((model, BTreeMap::<usize, ObjectContext>::new()))
         };
-        let w = self.workers.clamp(1, n.max(1));
-        if w == 1 {
-            worker();
-        } else {
-            std::thread::scope(|scope| {
-                for _ in 0..w {
-                    scope.spawn(worker);
-                }
+        run_on_workers(self.workers, n, init, |(model, contexts), i| {
+            let o = object_of(i);
+            let ctx = contexts.entry(o).or_insert_with(|| {
+                ObjectContext::new(&self.objects[o], self.cfg, self.device).expect("checked before")
             });
-        }
-        if let Some(e) = failed.into_inner().expect("no panics") {
-            return Err(bad_input(format!("--model-dir: {e}")));
-        }
-        Ok(done
-            .into_inner()
-            .expect("no panics")
-            .into_iter()
-            .map(|r| r.expect("every unit ran"))
-            .collect())
+            let planner = Planner::new(model, self.cfg.clone()).expect("checked before");
+            Ok(work(&planner, ctx, i))
+        })
+        .map_err(|e| bad_input(format!("--model-dir: {e}")))
     }
 }

@@ -20,6 +20,7 @@ use defgrasp_nn::net::GraspNet;
 use defgrasp_nn::normalize::Accumulator;
 use defgrasp_nn::refine::fixtures::{cube, cube_grasp};
 use defgrasp_nn::refine::{Direction, ObjectContext, Objective, Planner, RefineConfig};
+use defgrasp_nn::workers::run_on_workers;
 use tch::{Device, Kind, Tensor};
 
 fn main() {
@@ -157,58 +158,42 @@ fn main() {
         let dir = tempfile::tempdir().unwrap();
         model.save(dir.path()).unwrap();
         let n = n_refine * workers;
+        // each worker: its own model, planner and context, one libtorch thread (as `refine`)
+        let timed = |cfg: &RefineConfig,
+                     units: usize,
+                     work: &(dyn Fn(&Planner, &ObjectContext, usize) + Sync)| {
+            let init = || {
+                let m = GraspNet::load(dir.path(), device)?;
+                let ctx = ObjectContext::new(&obj, cfg, device).unwrap();
+                Ok::<_, defgrasp_nn::net::NnError>((m, ctx))
+            };
+            let t = Instant::now();
+            run_on_workers(workers, units, init, |(m, ctx), k| {
+                work(&Planner::new(m, cfg.clone()).unwrap(), ctx, k);
+                Ok(())
+            })
+            .unwrap();
+            t.elapsed().as_secs_f64()
+        };
         // ranking: batches of candidates shared out to the workers
-        let next = std::sync::atomic::AtomicUsize::new(0);
         let batches: Vec<&[_]> = poses.chunks(cfg.batch_size).collect();
-        let t = Instant::now();
-        std::thread::scope(|scope| {
-            for _ in 0..workers {
-                scope.spawn(|| {
-                    tch::set_num_threads(1);
-                    let m = GraspNet::load(dir.path(), device).unwrap();
-                    let planner = Planner::new(&m, cfg.clone()).unwrap();
-                    let ctx = ObjectContext::new(&obj, &cfg, device).unwrap();
-                    loop {
-                        let k = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-                        if k >= batches.len() {
-                            break;
-                        }
-                        let _ = planner.evaluate(&ctx, batches[k]);
-                    }
-                });
-            }
-        });
-        rank_workers = Some(t.elapsed().as_secs_f64());
+        rank_workers = Some(timed(&cfg, batches.len(), &|planner, ctx, k| {
+            let _ = planner.evaluate(ctx, batches[k]);
+        }));
         for anneal in [true, false] {
             let cfg = RefineConfig {
                 anneal: if anneal { cfg.anneal } else { None },
                 ..cfg.clone()
             };
-            let next = std::sync::atomic::AtomicUsize::new(0);
-            let t = Instant::now();
-            std::thread::scope(|scope| {
-                for _ in 0..workers {
-                    scope.spawn(|| {
-                        tch::set_num_threads(1);
-                        let m = GraspNet::load(dir.path(), device).unwrap();
-                        let planner = Planner::new(&m, cfg.clone()).unwrap();
-                        let ctx = ObjectContext::new(&obj, &cfg, device).unwrap();
-                        loop {
-                            let k = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-                            if k >= n {
-                                break;
-                            }
-                            let _ = planner.refine(
-                                &ctx,
-                                &poses[k],
-                                Direction::Minimize,
-                                &mut defgrasp_core::rng::stream(k as u64, "bench"),
-                            );
-                        }
-                    });
-                }
+            let secs = timed(&cfg, n, &|planner, ctx, k| {
+                let _ = planner.refine(
+                    ctx,
+                    &poses[k],
+                    Direction::Minimize,
+                    &mut defgrasp_core::rng::stream(k as u64, "bench"),
+                );
             });
-            worker_rows.push((anneal, n, t.elapsed().as_secs_f64()));
+            worker_rows.push((anneal, n, secs));
         }
     }
     println!();

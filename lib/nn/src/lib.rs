@@ -10,6 +10,7 @@
 //! - [`model`]: the Encode-Process-Decode core (MeshGraphNets), builder functions over `nn::Path`;
 //! - [`net::GraspNet`]: the task model (features, normalisers, core, loss, decoding, save/load);
 //! - [`train`]: the training loop, its history table and loss plot; [`predict`]: `preds` rows;
+//! - [`workers`]: units of work on worker threads with one libtorch thread each (CPU inference);
 //! - [`config`]: presets (`paper`, `small`) and the paper's ablation switches;
 //! - [`synthetic`]: box-shaped graphs with analytic targets for tests, demos and benchmarks.
 //!
@@ -37,6 +38,7 @@ pub mod predict;
 pub mod refine;
 pub mod synthetic;
 pub mod train;
+pub mod workers;
 
 /// Tests that seed or draw from libtorch's global generator (model initialisation, `randn`,
 /// training noise) hold this, so tests running in parallel threads cannot interleave their draws.

@@ -3,14 +3,8 @@
 //! Several samples go through the network in one pass as a disjoint union of their graphs.
 //! Cost: one forward pass per sample (see [`crate::train`] for the per-sample flops).
 //!
-//! On the CPU, [`predict_rows_parallel`] runs groups of rows on several worker threads, each
-//! with its own copy of the model and one libtorch thread. A forward pass is a long chain of
-//! small operations, and splitting each one over threads spends much of the time waking and
-//! joining them (two intra-op threads ran this network no faster than one on a 2-core
-//! machine); whole graphs per worker keep every core busy without that synchronisation.
-
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
+//! On the CPU, [`predict_rows_parallel`] runs groups of rows on worker threads
+//! ([`crate::workers`]), each with its own copy of the model and one libtorch thread.
 
 use defgrasp_core::schema::graphs::GraphRow;
 use defgrasp_core::schema::preds::PredRow;
@@ -18,6 +12,7 @@ use tch::Tensor;
 
 use crate::graph::{GraphInput, prune_unreachable};
 use crate::net::{GraspNet, NnError};
+use crate::workers::run_on_workers;
 
 /// Options of a prediction run.
 #[derive(Debug, Clone, PartialEq)]
@@ -114,13 +109,10 @@ pub fn predict_rows(
     Ok(out)
 }
 
-type GroupResult = Result<Vec<PredRow>, NnError>;
-
 /// As [`predict_rows`], with the groups of `opts.batch_size` rows shared out to `workers`
-/// threads (capped at the number of groups). Each worker calls `load` for its own model (a
-/// libtorch model cannot be shared between threads) and runs with one libtorch thread, so the
-/// outputs are the same for every worker count. `on_samples` is called from the workers. The
-/// first error, in row order, is returned.
+/// threads by [`run_on_workers`]. Each worker calls `load` for its own model and runs with one
+/// libtorch thread, so the outputs are the same for every worker count. `on_samples` is called
+/// from the workers. The first error, in row order, is returned.
 pub fn predict_rows_parallel(
     load: &(dyn Fn() -> Result<GraspNet, NnError> + Sync),
     rows: &[GraphRow],
@@ -129,57 +121,16 @@ pub fn predict_rows_parallel(
     on_samples: &(dyn Fn(usize) + Sync),
 ) -> Result<Vec<PredRow>, NnError> {
     let groups: Vec<&[GraphRow]> = rows.chunks(opts.batch_size.max(1)).collect();
-    let workers = workers.clamp(1, groups.len().max(1));
-    let next = AtomicUsize::new(0);
-    // the lowest failed group: later groups are skipped, earlier ones still run
-    let first_failed = AtomicUsize::new(usize::MAX);
-    let results: Mutex<Vec<Option<GroupResult>>> =
-        Mutex::new((0..groups.len()).map(|_| None).collect());
-    let load_error: Mutex<Option<NnError>> = Mutex::new(None);
-    std::thread::scope(|scope| {
-        for _ in 0..workers {
-            scope.spawn(|| {
-                tch::set_num_threads(1);
-                let model = match load() {
-                    Ok(m) => m,
-                    Err(e) => {
-                        load_error.lock().expect("no panics").get_or_insert(e);
-                        first_failed.store(0, Ordering::SeqCst);
-                        return;
-                    }
-                };
-                loop {
-                    let i = next.fetch_add(1, Ordering::SeqCst);
-                    if i >= groups.len() || i > first_failed.load(Ordering::SeqCst) {
-                        break;
-                    }
-                    let r = predict_rows(&model, groups[i], opts, &mut |n| on_samples(n));
-                    if r.is_err() {
-                        first_failed.fetch_min(i, Ordering::SeqCst);
-                    }
-                    results.lock().expect("no panics")[i] = Some(r);
-                }
-            });
-        }
-    });
-    if let Some(e) = load_error.into_inner().expect("no panics") {
-        return Err(e);
-    }
-    let mut out = Vec::with_capacity(rows.iter().map(|r| r.force.len()).sum());
-    for r in results
-        .into_inner()
-        .expect("no panics")
-        .into_iter()
-        .flatten()
-    {
-        out.extend(r?);
-    }
-    Ok(out)
+    let parts = run_on_workers(workers, groups.len(), load, |model, i| {
+        predict_rows(model, groups[i], opts, &mut |n| on_samples(n))
+    })?;
+    Ok(parts.into_iter().flatten().collect())
 }
 
 #[cfg(test)]
 mod tests {
     use std::path::Path;
+    use std::sync::atomic::{AtomicUsize, Ordering};
 
     use super::*;
     use crate::config::{ModelConfig, Preset};
