@@ -4,7 +4,8 @@
 //!
 //! `cargo bench -p defgrasp-fem --bench femsim`. Environment knobs: FEMSIM_BENCH_SIZES
 //! (default "1000,3000"), FEMSIM_BENCH_FAMILIES (default "cuboid,ellipsoid"; also "cylinder"),
-//! FEMSIM_BENCH_SUBSTEPS (default 50), FEMSIM_BENCH_GRASPS (poses per configuration, default 1).
+//! FEMSIM_BENCH_SUBSTEPS (default 50), FEMSIM_BENCH_GRASPS (poses per configuration, default 1),
+//! FEMSIM_BENCH_YOUNGS (default "5e4,5e5,5e6"), FEMSIM_BENCH_PARALLEL (0 skips the speed-up run).
 
 use std::time::Instant;
 
@@ -70,6 +71,11 @@ fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(1);
+    let youngs: Vec<f64> = env_list("FEMSIM_BENCH_YOUNGS", "5e4,5e5,5e6")
+        .iter()
+        .map(|s| s.parse().unwrap())
+        .collect();
+    let parallel = std::env::var("FEMSIM_BENCH_PARALLEL").map_or(true, |v| v != "0");
     let single = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
         .build()
@@ -101,7 +107,7 @@ fn main() {
             let t0 = Instant::now();
             let system = LinearSystem::new(&mesh, &[]);
             let setup = t0.elapsed().as_secs_f64();
-            for e in [5e4, 5e5, 5e6] {
+            for &e in &youngs {
                 let mut params = SimParams::new(e);
                 params.substeps = substeps;
                 let (mut secs, mut iters, mut maxit) = (0.0, 0usize, 0usize);
@@ -134,7 +140,7 @@ fn main() {
         }
     }
     // parallel speed-up across grasps
-    if let Some((family, mesh, system)) = first_mesh {
+    if let Some((family, mesh, system)) = first_mesh.filter(|_| parallel) {
         let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
         let mut params = SimParams::new(5e5);
         params.substeps = substeps;

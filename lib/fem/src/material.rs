@@ -115,6 +115,11 @@ macro_rules! psd_projection {
         /// Projects a symmetric matrix onto the positive semidefinite cone by clamping negative
         /// eigenvalues to zero (returns the input unchanged when it is PSD up to round-off, 1e-12 of the largest |eigenvalue|).
         pub fn $name(m: &SMatrix<f64, $n, $n>) -> SMatrix<f64, $n, $n> {
+            // a Cholesky factor exists only for a positive definite matrix, which is returned
+            // unchanged below anyway; it costs a small fraction of the eigendecomposition
+            if nalgebra::Cholesky::new(*m).is_some() {
+                return *m;
+            }
             let eig = SymmetricEigen::new(*m);
             let big = eig.eigenvalues.iter().fold(0.0f64, |a, l| a.max(l.abs()));
             if eig.eigenvalues.iter().all(|&l| l >= -1e-12 * big) {

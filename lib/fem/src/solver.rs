@@ -595,10 +595,31 @@ impl Scene<'_> {
             state.kappa,
             if state.first { Some(force) } else { None },
         );
-        // lagged normal forces scaled to the new load (a predictor for the lagging loop)
+        // lagged normal forces predicted at the new load: the secant through the last two
+        // equilibria of a force ramp, else scaled with the force
         if !state.first && state.load.0 > 0.0 && ext_scale == state.load.1 {
-            let r = force / state.load.0;
-            contacts.iter_mut().for_each(|c| c.lambda *= r);
+            match &state.prev {
+                Some((px, pl)) if pl.1 == ext_scale && state.load.0 - pl.0 > 0.0 => {
+                    let r = (force - state.load.0) / (state.load.0 - pl.0);
+                    let key = |c: &FrictionContact| c.vertex * self.pads.len() + c.pad;
+                    let before: std::collections::HashMap<usize, f64> = self
+                        .lag_friction(px, px, state.kappa, None)
+                        .iter()
+                        .map(|c| (key(c), c.lambda))
+                        .collect();
+                    let scale = force / state.load.0;
+                    for c in contacts.iter_mut() {
+                        let l0 = before.get(&key(c)).copied().unwrap_or(0.0);
+                        let secant = c.lambda + r * (c.lambda - l0);
+                        // bounded by the two simple predictors' range around it
+                        c.lambda = secant.clamp(c.lambda, 2.0 * scale * c.lambda);
+                    }
+                }
+                _ => {
+                    let r = force / state.load.0;
+                    contacts.iter_mut().for_each(|c| c.lambda *= r);
+                }
+            }
         }
         self.predict(state, (force, ext_scale));
         let mut total = 0;
