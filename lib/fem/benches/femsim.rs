@@ -10,6 +10,7 @@
 use std::time::Instant;
 
 use defgrasp_fem::sim::{SimParams, Status, simulate_grasp};
+use defgrasp_fem::system::Ordering;
 use defgrasp_fem::{FemMesh, LinearSystem};
 use defgrasp_geom::{MeshOptions, Shape, mesh_shape};
 use defgrasp_grasp::gripper::Pose;
@@ -134,6 +135,35 @@ fn main() {
                 "",
                 mesh.n_vertices()
             );
+            // the factorisation alone, rest-state matrix, both orderings
+            let elastic = defgrasp_fem::elastic::Elastic {
+                mesh: &mesh,
+                material: defgrasp_fem::material::Snh::from_youngs(5e5, 0.3),
+            };
+            let u0 = vec![0.0; 3 * mesh.n_vertices() + 1];
+            for (name, ordering) in [
+                ("nested dissection", Ordering::NestedDissection),
+                ("AMD", Ordering::Amd),
+            ] {
+                let sys = LinearSystem::with_ordering(&mesh, &[], ordering);
+                let mut asm = sys.new_assembly();
+                defgrasp_fem::energy::Energy::hessian(&elastic, &u0, false, &mut asm);
+                let shift = 1e-8 * sys.mean_diagonal(&asm.values);
+                let best = (0..20)
+                    .map(|_| {
+                        let t = Instant::now();
+                        let _ = sys.factor(&asm.values, shift).expect("SPD");
+                        t.elapsed().as_secs_f64()
+                    })
+                    .fold(f64::INFINITY, f64::min);
+                println!(
+                    "{:<10} {:>6}  (Cholesky with {name}: {} factor entries, {:.2} ms per factorisation, best of 20)",
+                    "",
+                    mesh.n_vertices(),
+                    sys.factor_nnz(),
+                    1e3 * best
+                );
+            }
             if first_mesh.is_none() {
                 first_mesh = Some((family.clone(), mesh, system));
             }

@@ -1,19 +1,23 @@
 //! Elastic energy `Σ_e V_e Ψ(F_e)` of linear tets (stable Neo-Hookean, [`crate::material`]).
 //! Element forces are the columns of `−V_e P B_eᵀ` (vertex 0 takes minus their sum); the 12×12
 //! Hessian is `V_e Gᵀ (∂²Ψ/∂F²) G` with the constant map `G = ∂vec F/∂x_e` (Sifakis & Barbič
-//! 2012). Projection clamps the 9×9 `∂²Ψ/∂F²` to PSD, which makes the 12×12 block PSD.
+//! 2012). Projection clamps the 9×9 `∂²Ψ/∂F²` to PSD in its analytic eigenbasis
+//! ([`crate::material::project_psd_isotropic`]), which makes the 12×12 block PSD.
 
 use nalgebra::{Matrix3, SMatrix, Vector3};
 use rayon::prelude::*;
 
 use crate::energy::{Energy, HessianSink};
-use crate::material::{Matrix9, Snh, project_psd9};
+use crate::material::{Matrix9, Snh, project_psd_isotropic};
 use crate::mesh::FemMesh;
 
 pub type Matrix12 = SMatrix<f64, 12, 12>;
 
 /// Elements per rayon task.
 const CHUNK: usize = 256;
+
+/// Elements whose Hessians are computed together before they are added to the matrix.
+const ASSEMBLY_BLOCK: usize = 1024;
 
 pub struct Elastic<'a> {
     pub mesh: &'a FemMesh,
@@ -68,20 +72,14 @@ impl Elastic<'_> {
             .collect()
     }
 
-    /// Per-element 12×12 Hessians (projected or not), in element order.
-    pub fn element_hessians(&self, u: &[f64], project: bool) -> Vec<Matrix12> {
-        (0..self.mesh.tets.len())
-            .into_par_iter()
-            .with_min_len(CHUNK)
-            .map(|e| {
-                let f = self.mesh.deformation_gradient(u, e);
-                let mut a = self.material.dpdf(&f);
-                if project {
-                    a = project_psd9(&a);
-                }
-                element_hessian(&a, &coeffs(&self.mesh.dm_inv[e]), self.mesh.volume[e])
-            })
-            .collect()
+    /// The 12×12 Hessian of element `e` (projected or not).
+    pub fn element_hessian_at(&self, u: &[f64], e: usize, project: bool) -> Matrix12 {
+        let f = self.mesh.deformation_gradient(u, e);
+        let mut a = self.material.dpdf(&f);
+        if project {
+            a = project_psd_isotropic(&a, &f);
+        }
+        element_hessian(&a, &coeffs(&self.mesh.dm_inv[e]), self.mesh.volume[e])
     }
 }
 
@@ -116,9 +114,19 @@ impl Energy for Elastic<'_> {
     }
 
     fn hessian(&self, x: &[f64], project: bool, sink: &mut dyn HessianSink) {
-        let hs = self.element_hessians(x, project);
-        for (e, h) in hs.iter().enumerate() {
-            sink.add_tet(e, &self.mesh.tets[e], h);
+        // blocks of elements, so the 12×12 matrices stay in cache between computing and adding
+        let nt = self.mesh.tets.len();
+        let mut block = Vec::with_capacity(ASSEMBLY_BLOCK.min(nt));
+        for start in (0..nt).step_by(ASSEMBLY_BLOCK) {
+            let end = (start + ASSEMBLY_BLOCK).min(nt);
+            (start..end)
+                .into_par_iter()
+                .with_min_len(CHUNK)
+                .map(|e| self.element_hessian_at(x, e, project))
+                .collect_into_vec(&mut block);
+            for (k, h) in block.iter().enumerate() {
+                sink.add_tet(start + k, &self.mesh.tets[start + k], h);
+            }
         }
     }
 

@@ -110,6 +110,76 @@ pub fn von_mises(s: &Matrix3<f64>) -> f64 {
         .sqrt()
 }
 
+/// Projects the stable Neo-Hookean Hessian `h = ∂²Ψ/∂F²` at `f` onto the PSD cone in the
+/// analytic eigenbasis of isotropic energies (Smith, de Goes & Kim 2019): with `F = U Σ Vᵀ`,
+/// the matrices `U M Vᵀ` for the three twists `(e_j e_kᵀ − e_k e_jᵀ)/√2`, the three flips
+/// `(e_j e_kᵀ + e_k e_jᵀ)/√2` and the three scalings `e_i e_iᵀ` are orthonormal, `h` is
+/// diagonal on the first six and leaves the span of the scalings invariant, so only a 3×3
+/// eigenproblem remains. Falls back to [`project_psd9`] if the block structure does not hold
+/// to round-off (it always should).
+pub fn project_psd_isotropic(h: &Matrix9, f: &Matrix3<f64>) -> Matrix9 {
+    if nalgebra::Cholesky::new(*h).is_some() {
+        return *h;
+    }
+    analytic_projection(h, f).unwrap_or_else(|| project_psd9(h))
+}
+
+/// The projection of [`project_psd_isotropic`] in the analytic eigenbasis, `None` if `h` is
+/// not block-diagonal there to round-off.
+fn analytic_projection(h: &Matrix9, f: &Matrix3<f64>) -> Option<Matrix9> {
+    let svd = f.svd(true, true);
+    let (u, vt) = (svd.u?, svd.v_t?);
+    let r = std::f64::consts::FRAC_1_SQRT_2;
+    let mut q = Matrix9::zeros();
+    let basis = |m: Matrix3<f64>| vec9(&(u * m * vt));
+    for (col, (j, k)) in [(1usize, 2usize), (2, 0), (0, 1)].into_iter().enumerate() {
+        let mut t = Matrix3::zeros();
+        t[(j, k)] = r;
+        t[(k, j)] = -r;
+        q.set_column(col, &basis(t));
+        t[(k, j)] = r;
+        q.set_column(3 + col, &basis(t));
+        let mut d = Matrix3::zeros();
+        d[(col, col)] = 1.0;
+        q.set_column(6 + col, &basis(d));
+    }
+    let b = q.transpose() * h * q;
+    // off-block entries: everything but the diagonal of the first six and the 3×3 corner
+    let scale = b.abs().max().max(1e-300);
+    let mut off = 0.0f64;
+    for i in 0..9 {
+        for j in 0..9 {
+            if i != j && (i < 6 || j < 6) {
+                off = off.max(b[(i, j)].abs());
+            }
+        }
+    }
+    if off > 1e-9 * scale {
+        return None;
+    }
+    let mut lam = Vector9::zeros();
+    let mut w = Matrix9::zeros();
+    for i in 0..6 {
+        lam[i] = b[(i, i)];
+        w.set_column(i, &q.column(i));
+    }
+    let corner = b.fixed_view::<3, 3>(6, 6).into_owned();
+    let eig = SymmetricEigen::new((corner + corner.transpose()) * 0.5);
+    let qs = q.fixed_view::<9, 3>(0, 6) * eig.eigenvectors;
+    for i in 0..3 {
+        lam[6 + i] = eig.eigenvalues[i];
+        w.set_column(6 + i, &qs.column(i));
+    }
+    let mut out = Matrix9::zeros();
+    for i in 0..9 {
+        if lam[i] > 0.0 {
+            let c = w.column(i);
+            out += c * c.transpose() * lam[i];
+        }
+    }
+    Some((out + out.transpose()) * 0.5)
+}
+
 macro_rules! psd_projection {
     ($name:ident, $n:literal) => {
         /// Projects a symmetric matrix onto the positive semidefinite cone by clamping negative
@@ -199,6 +269,57 @@ mod tests {
         );
         let spd = m.dpdf(&Matrix3::identity());
         assert_eq!(project_psd9(&spd), spd);
+    }
+
+    #[test]
+    fn analytic_projection_matches_the_eigendecomposition() {
+        let m = Snh::from_youngs(5e4, 0.3);
+        let mut checked = 0;
+        let fs = [
+            Matrix3::new(0.6, 0.1, 0.0, -0.05, 0.7, 0.1, 0.02, -0.1, 0.9),
+            Matrix3::new(0.3, 0.1, 0.0, 0.0, -0.2, 0.1, 0.1, 0.0, 0.4), // inverted
+            Matrix3::from_diagonal(&Vector3::new(0.8, 0.8, 1.1)),       // repeated singular values
+            Matrix3::from_diagonal(&Vector3::new(0.7, 0.7, 0.7)),
+            Matrix3::identity(),
+            sample_f(),
+        ];
+        for f in fs {
+            let h = m.dpdf(&f);
+            let want = project_psd9(&h);
+            let got = analytic_projection(&h, &f).expect("block structure");
+            assert!(
+                (got - want).norm() <= 1e-9 * h.norm(),
+                "F = {f}: |Δ| = {:e}",
+                (got - want).norm()
+            );
+            checked += 1;
+        }
+        // pseudo-random deformation gradients around compression
+        let mut state = 12345u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 11) as f64 / (1u64 << 53) as f64) - 0.5
+        };
+        for _ in 0..200 {
+            let f = Matrix3::identity() * 0.8 + Matrix3::from_fn(|_, _| 0.6 * next());
+            let h = m.dpdf(&f);
+            let got = analytic_projection(&h, &f).expect("block structure");
+            assert!(
+                (got - project_psd9(&h)).norm() <= 1e-8 * h.norm(),
+                "F = {f}"
+            );
+            assert_eq!(project_psd_isotropic(&h, &f), {
+                if nalgebra::Cholesky::new(h).is_some() {
+                    h
+                } else {
+                    got
+                }
+            });
+            checked += 1;
+        }
+        assert_eq!(checked, 206);
     }
 
     #[test]

@@ -1,11 +1,20 @@
 //! The Newton system `K_uu` on a fixed sparse pattern (the tet adjacency, upper triangle, CSC)
 //! with precomputed scatter slots, and its Cholesky factorisation whose symbolic part (ordering,
 //! elimination tree, supernodes) is computed once per mesh.
+//!
+//! The fill-reducing ordering is METIS nested dissection of the vertex graph, each vertex's
+//! three DOFs kept together; on tet meshes of 1000–3000 vertices it leaves a smaller factor
+//! than faer's approximate minimum degree ([`Ordering::Amd`], kept for comparison).
 
-use faer::Side;
-use faer::linalg::solvers::Solve;
-use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
+use std::sync::Arc;
+
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::perm::PermRef;
+use faer::sparse::linalg::cholesky::{
+    LltRef, SymbolicCholesky, SymmetricOrdering, factorize_symbolic_cholesky,
+};
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMatRef};
+use faer::{Conj, Par, Side};
 use nalgebra::{Matrix3, SMatrix, Vector3};
 
 use crate::energy::HessianSink;
@@ -27,7 +36,61 @@ pub struct LinearSystem {
     diag: Vec<u32>,
     /// Fixed (Dirichlet) DOFs: rows and columns dropped, unit diagonal.
     pub fixed: Vec<bool>,
-    symbolic: SymbolicLlt<usize>,
+    symbolic: Arc<SymbolicCholesky<usize>>,
+}
+
+/// Fill-reducing ordering of the Newton matrix.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Ordering {
+    /// METIS nested dissection of the vertex graph (default).
+    #[default]
+    NestedDissection,
+    /// faer's approximate minimum degree on the DOF graph.
+    Amd,
+}
+
+/// METIS nested dissection of the graph `nbrs` (vertex → neighbours, self excluded or not):
+/// `perm[new] = old`. `None` when METIS refuses the graph.
+#[allow(unsafe_code)] // one call into METIS
+fn nested_dissection(nbrs: &[Vec<usize>]) -> Option<Vec<usize>> {
+    let nv = nbrs.len();
+    let mut xadj: Vec<metis_sys::idx_t> = Vec::with_capacity(nv + 1);
+    let mut adjncy: Vec<metis_sys::idx_t> = Vec::new();
+    xadj.push(0);
+    for (v, l) in nbrs.iter().enumerate() {
+        adjncy.extend(
+            l.iter()
+                .filter(|&&w| w != v)
+                .map(|&w| w as metis_sys::idx_t),
+        );
+        xadj.push(adjncy.len() as metis_sys::idx_t);
+    }
+    if nv == 0 || adjncy.is_empty() {
+        return None;
+    }
+    let mut n = nv as metis_sys::idx_t;
+    let mut perm = vec![0 as metis_sys::idx_t; nv];
+    let mut iperm = vec![0 as metis_sys::idx_t; nv];
+    // one call at a time: METIS is not documented as reentrant
+    static METIS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _guard = METIS.lock().unwrap_or_else(|e| e.into_inner());
+    // SAFETY: xadj (nv + 1 entries) and adjncy describe a symmetric graph without self loops,
+    // perm and iperm have nv entries; null vertex weights and options select METIS defaults.
+    let status = unsafe {
+        metis_sys::METIS_NodeND(
+            &mut n,
+            xadj.as_mut_ptr(),
+            adjncy.as_mut_ptr(),
+            std::ptr::null_mut(),
+            std::ptr::null_mut(),
+            perm.as_mut_ptr(),
+            iperm.as_mut_ptr(),
+        )
+    };
+    if status != metis_sys::rstatus_et_METIS_OK as std::os::raw::c_int {
+        return None;
+    }
+    Some(perm.into_iter().map(|p| p as usize).collect())
 }
 
 /// Why a factorisation failed.
@@ -39,6 +102,11 @@ impl LinearSystem {
     /// Builds the pattern and the symbolic factorisation. `fixed` has 3 n_vertices entries
     /// (empty = none fixed).
     pub fn new(mesh: &FemMesh, fixed: &[bool]) -> Self {
+        Self::with_ordering(mesh, fixed, Ordering::default())
+    }
+
+    /// [`LinearSystem::new`] with a chosen fill-reducing ordering.
+    pub fn with_ordering(mesh: &FemMesh, fixed: &[bool], ordering: Ordering) -> Self {
         let nv = mesh.n_vertices();
         let n = 3 * nv;
         let fixed = if fixed.is_empty() {
@@ -122,7 +190,37 @@ impl LinearSystem {
             })
             .collect();
         let sym = SymbolicSparseColMatRef::new_checked(n, n, &col_ptr, None, &row_idx);
-        let symbolic = SymbolicLlt::try_new(sym, Side::Upper).expect("symbolic Cholesky");
+        let nd = match ordering {
+            Ordering::NestedDissection => nested_dissection(&nbrs),
+            Ordering::Amd => None,
+        };
+        let symbolic = match nd {
+            Some(vperm) => {
+                let fwd: Vec<usize> = vperm
+                    .iter()
+                    .flat_map(|&v| [3 * v, 3 * v + 1, 3 * v + 2])
+                    .collect();
+                let mut inv = vec![0usize; n];
+                for (new, &old) in fwd.iter().enumerate() {
+                    inv[old] = new;
+                }
+                let perm = PermRef::new_checked(&fwd, &inv, n);
+                factorize_symbolic_cholesky(
+                    sym,
+                    Side::Upper,
+                    SymmetricOrdering::Custom(perm),
+                    Default::default(),
+                )
+            }
+            None => factorize_symbolic_cholesky(
+                sym,
+                Side::Upper,
+                SymmetricOrdering::Amd,
+                Default::default(),
+            ),
+        }
+        .expect("symbolic Cholesky");
+        let symbolic = Arc::new(symbolic);
         LinearSystem {
             n,
             col_ptr,
@@ -138,6 +236,11 @@ impl LinearSystem {
     /// Number of stored (upper-triangle) entries.
     pub fn nnz(&self) -> usize {
         self.row_idx.len()
+    }
+
+    /// Number of stored entries of the Cholesky factor.
+    pub fn factor_nnz(&self) -> usize {
+        self.symbolic.len_val()
     }
 
     /// A zeroed assembly target.
@@ -180,21 +283,64 @@ impl LinearSystem {
             &self.row_idx,
         );
         let m = SparseColMatRef::new(sym, &v);
-        Llt::try_new_with_symbolic(self.symbolic.clone(), m, Side::Upper)
-            .map(Factor)
-            .map_err(|e| FactorError(format!("{e:?}")))
+        let symbolic = self.symbolic.clone();
+        // faer overwrites every entry, so a recycled buffer needs no zeroing
+        let mut values = SPARE_FACTOR.with(|s| std::mem::take(&mut *s.borrow_mut()));
+        values.resize(symbolic.len_val(), 0.0);
+        let par = Par::Seq;
+        let mut mem =
+            MemBuffer::new(symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default()));
+        symbolic
+            .factorize_numeric_llt(
+                &mut values,
+                m,
+                Side::Upper,
+                Default::default(),
+                par,
+                MemStack::new(&mut mem),
+                Default::default(),
+            )
+            .map_err(|e| FactorError(format!("{e:?}")))?;
+        Ok(Factor { symbolic, values })
     }
 }
 
 /// A numeric Cholesky factor.
-pub struct Factor(Llt<usize, f64>);
+pub struct Factor {
+    symbolic: Arc<SymbolicCholesky<usize>>,
+    values: Vec<f64>,
+}
+
+thread_local! {
+    /// The storage of this thread's last dropped factor, reused by the next one.
+    static SPARE_FACTOR: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+impl Drop for Factor {
+    fn drop(&mut self) {
+        let v = std::mem::take(&mut self.values);
+        SPARE_FACTOR.with(|s| {
+            let mut s = s.borrow_mut();
+            if v.capacity() > s.capacity() {
+                *s = v;
+            }
+        });
+    }
+}
 
 impl Factor {
     /// Solves in place for each of the given right-hand sides.
     pub fn solve(&self, rhs: &mut [Vec<f64>]) {
         let n = rhs[0].len();
         let mut m = faer::Mat::<f64>::from_fn(n, rhs.len(), |i, j| rhs[j][i]);
-        self.0.solve_in_place(m.as_mut());
+        let par = Par::Seq;
+        let mut mem = MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(rhs.len(), par));
+        LltRef::new(&self.symbolic, &self.values).solve_in_place_with_conj(
+            Conj::No,
+            m.as_mut(),
+            par,
+            MemStack::new(&mut mem),
+        );
         for (j, r) in rhs.iter_mut().enumerate() {
             for (i, v) in r.iter_mut().enumerate() {
                 *v = m[(i, j)];
