@@ -12,8 +12,8 @@
 //! # Main types
 //! - [`FemMesh`]: rest geometry of an `objects` row (D_m⁻¹, volumes, surface weights).
 //! - [`LinearSystem`]: the fixed CSC pattern of K_uu (tet adjacency, upper triangle) with
-//!   precomputed scatter slots and the symbolic Cholesky (faer `SymbolicLlt`), built once per
-//!   mesh and shared by every grasp and modulus on it.
+//!   precomputed scatter slots and the symbolic Cholesky (faer, METIS nested-dissection
+//!   ordering), built once per mesh and shared by every grasp and modulus on it.
 //! - [`energy::Energy`]: value / gradient / Hessian of one term; [`energy::finite_difference_check`]
 //!   is the one checker every energy test calls. Terms: [`elastic::Elastic`],
 //!   [`contact::Barrier`], [`contact::Friction`], [`contact::ClosureLimit`], [`contact::Work`].
@@ -35,9 +35,10 @@
 //! # Model and constants
 //! - **Material**: stable Neo-Hookean `Ψ = μ/2(I_C − 3) − μ(J − 1) + λ'/2(J − 1)²`, `μ = μ_L`,
 //!   `λ' = λ_L + μ_L` (matches linear elasticity at small strain; [`material`]). Element
-//!   Hessians are projected to PSD (negative eigenvalues of the 9×9 ∂²Ψ/∂F² clamped to 0) *on
-//!   demand*: each Newton solve starts unprojected and switches to projection after a failed
-//!   Cholesky, a non-descent direction or a short line-search step.
+//!   Hessians are projected to PSD (negative eigenvalues of the 9×9 ∂²Ψ/∂F² clamped to 0, in
+//!   the analytic twist / flip / scaling eigenbasis of isotropic energies) *on demand*: each
+//!   Newton solve starts unprojected and switches to projection after a failed Cholesky, a
+//!   non-descent direction or a short line-search step.
 //! - **Barrier** (IPC, area-weighted "physical" form): `κ Σ_{i,f} w_if b(d_if)/d̂`,
 //!   `b(d) = −(d − d̂)² ln(d/d̂)`, between every surface vertex and each rigid pad, with
 //!   `w_if` the lumped rest area of vertex i *facing* pad f (`Σ_t A_t/3 · max(0, −n_t·a_f)`, so
@@ -47,17 +48,19 @@
 //!   (found from the pose by conservative advancement along the closing direction).
 //! - **Friction** (IPC lagged smoothed Coulomb): `Σ_k μ λ_k f₀(‖ū_k‖)` with the incremental slip
 //!   ū since the start of the load step, **ε_u = 1e-6 m**; λ_k and tangents lagged at the last
-//!   converged state (scaled by the load ratio as a predictor) and re-lagged until
+//!   converged state (λ_k predicted at the new load by the secant through the last two loaded
+//!   equilibria, or scaled by the load ratio after the first step) and re-lagged until
 //!   max|Δλ| ≤ 1e-2·max λ (≤ 3 passes). The first step uses λ shared by facing area among the
 //!   pad's active vertices.
 //! - **Finger work and stroke**: `−F_n s` (both fingers close by s: work of F_n/2 on each) and a
 //!   closure-limit barrier at the remaining stroke (Franka: 40 mm minus the first-contact closure).
-//! - **Newton**: sparse Cholesky (faer supernodal LLᵀ, AMD ordering, symbolic once per mesh),
+//! - **Newton**: sparse Cholesky (faer supernodal LLᵀ, METIS nested dissection of the vertex
+//!   graph, each vertex's 3 DOFs together, symbolic once per mesh),
 //!   LM shift `1e-8·mean diag(K)` in the linear system only (×10 on failure up to 1e-2), Schur
 //!   complement for s, exact CCD on flat faces / conservative advancement on fillets keeping 10 %
 //!   of every gap, Armijo (c = 1e-4, ≤ 30 halvings, ΔE summed element by element), secant
 //!   predictor across load steps, load-increment bisection (≤ 5 levels) on failure.
-//! - **Tolerances**: converged when ‖g‖_∞ ≤ 1e-6·F_max (N) on free DOFs and the step
+//! - **Tolerances**: converged when ‖g‖_∞ ≤ 1e-5·F_max (N) on free DOFs and the step
 //!   ‖p‖_∞ ≤ 1e-6·(mean edge length) or the Newton decrement −gᵀp ≤ their product; ≤ 100
 //!   iterations per lagging pass.
 //!
@@ -78,13 +81,13 @@
 //! # Validation (unit tests in `validation.rs`)
 //! Finite-difference checks of every energy; rigid motions; patch test; frictionless uniaxial
 //! compression (small strain and exact finite-strain SNH); Hertz sphere and its mesh
-//! refinement; stick vs slip at 0.8× / 1.2× the friction limit; 1 vs 4 threads bit-identical.
-//! Known gap: the Hertz force–approach curve is 14–19 % stiffer than Hertz on the 4913-vertex
-//! test mesh (the brief asks ≤ 10 %); it decreases with refinement.
+//! refinement (the force–approach curve within 10 % of Hertz on the 18 081-vertex quarter ball,
+//! +7.5 … +9.3 %); stick vs slip at 0.8× / 1.2× the friction limit; 1 vs 4 threads
+//! bit-identical.
 //!
 //! # Not done
-//! Self-contact, pad-edge penetration checks between vertices, the analytic SNH eigensystem, and
-//! the sliding-fraction / twist slip criteria.
+//! Self-contact, pad-edge penetration checks between vertices, and the sliding-fraction / twist
+//! slip criteria.
 
 pub mod contact;
 pub mod elastic;

@@ -18,7 +18,7 @@ use crate::system::LinearSystem;
 /// Solver tolerances and limits.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Settings {
-    /// Converged when ‖g‖_∞ ≤ this (N) on free DOFs (default 1e-6 · max force).
+    /// Converged when ‖g‖_∞ ≤ this (N) on free DOFs (default 1e-5 · max force).
     pub tol_force: f64,
     /// … and the Newton step ‖p‖_∞ ≤ this (m) (default 1e-6 · mean edge length), or the
     /// Newton decrement −gᵀp ≤ tol_force · tol_disp, or the last full step was ≤ 1e3 · tol_disp
@@ -596,10 +596,12 @@ impl Scene<'_> {
             if state.first { Some(force) } else { None },
         );
         // lagged normal forces predicted at the new load: the secant through the last two
-        // equilibria of a force ramp, else scaled with the force
+        // loaded equilibria of a force ramp, else scaled with the force
         if !state.first && state.load.0 > 0.0 && ext_scale == state.load.1 {
             match &state.prev {
-                Some((px, pl)) if pl.1 == ext_scale && state.load.0 - pl.0 > 0.0 => {
+                // two loaded equilibria: the first one (at first contact, unloaded) carries
+                // barrier forces of the approach, not of the load
+                Some((px, pl)) if pl.1 == ext_scale && pl.0 > 0.0 && state.load.0 > pl.0 => {
                     let r = (force - state.load.0) / (state.load.0 - pl.0);
                     let key = |c: &FrictionContact| c.vertex * self.pads.len() + c.pad;
                     let before: std::collections::HashMap<usize, f64> = self

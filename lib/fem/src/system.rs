@@ -393,3 +393,46 @@ impl HessianSink for Assembly<'_> {
         self.k_ss += hss;
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::elastic::Elastic;
+    use crate::energy::Energy;
+    use crate::material::Snh;
+    use crate::mesh::box_mesh;
+
+    /// Both orderings factor the same matrix: equal solutions, and nested dissection fills less.
+    #[test]
+    fn orderings_give_the_same_solution() {
+        let mesh = FemMesh::new(&box_mesh([0.04, 0.03, 0.05], [7, 6, 8])).unwrap();
+        let elastic = Elastic {
+            mesh: &mesh,
+            material: Snh::from_youngs(5e5, 0.3),
+        };
+        let u = vec![0.0; 3 * mesh.n_vertices() + 1];
+        let n = 3 * mesh.n_vertices();
+        let rhs: Vec<f64> = (0..n).map(|i| ((i * 7919) % 13) as f64 - 6.0).collect();
+        let mut solutions = Vec::new();
+        let mut sizes = Vec::new();
+        for ordering in [Ordering::NestedDissection, Ordering::Amd] {
+            let sys = LinearSystem::with_ordering(&mesh, &[], ordering);
+            let mut asm = sys.new_assembly();
+            elastic.hessian(&u, false, &mut asm);
+            // a small shift removes the rigid modes of the free body
+            let shift = 1e-6 * sys.mean_diagonal(&asm.values);
+            let f = sys.factor(&asm.values, shift).expect("SPD");
+            let mut b = vec![rhs.clone()];
+            f.solve(&mut b);
+            solutions.push(b.pop().unwrap());
+            sizes.push(sys.factor_nnz());
+        }
+        let scale = solutions[1].iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let diff = solutions[0]
+            .iter()
+            .zip(&solutions[1])
+            .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+        assert!(diff <= 1e-8 * scale, "max difference {diff:e} of {scale:e}");
+        assert!(sizes[0] < sizes[1], "factor entries {sizes:?}");
+    }
+}
