@@ -174,7 +174,7 @@ fn main() {
         let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
         let mut params = SimParams::new(5e5);
         params.substeps = substeps;
-        let batch = poses(2 * threads);
+        let batch = poses(4 * threads);
         let time = |nt: usize| {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(nt)
