@@ -3,12 +3,11 @@
 
 mod common;
 
-use std::path::PathBuf;
 use std::process::Command;
 
 #[test]
 fn tiny_demo_pipeline_writes_a_report_with_numeric_taus() {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let root = common::manifest_dir().join("..");
     let bin = common::bin_dir();
     for stage in [
         "meshgen",

@@ -5,7 +5,6 @@
 mod common;
 
 use std::collections::HashMap;
-use std::path::PathBuf;
 
 use common::Workdir;
 use defgrasp_core::io::{Location, read_table, write_table};
@@ -14,7 +13,7 @@ use defgrasp_core::schema::objects::{self, ObjectRow};
 use defgrasp_core::schema::refined::{self, REFINED_ID_OFFSET, RefinedRow};
 
 fn model_dir() -> String {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+    common::manifest_dir()
         .join("../lib/nn/reference/fixtures/per_block_layernorm")
         .display()
         .to_string()

@@ -1,11 +1,13 @@
 //! The Slurm recipe: a dry run prints the job array of femsim shards and the dependent graphify
 //! job; a submission through a stand-in `sbatch` passes the same commands.
 
+mod common;
+
 use std::path::PathBuf;
 use std::process::Command;
 
 fn script() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../pipelines/slurm/submit.sh")
+    common::manifest_dir().join("../pipelines/slurm/submit.sh")
 }
 
 #[test]

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use defgrasp_core::schema::{self, TableSpec};
 
 fn schemas_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../schemas")
+    manifest_dir().join("../../schemas")
 }
 
 fn index(tables: &[TableSpec]) -> String {
@@ -69,4 +69,13 @@ fn schema_docs_are_up_to_date() {
         "schemas/ is stale ({}); run `make schemas`",
         stale.join(", ")
     );
+}
+
+/// This package's directory: cargo's run-time `CARGO_MANIFEST_DIR` (it sets it for tests and
+/// benches), else the compile-time one. A test binary reused from a checkout at another path
+/// keeps that path in its compile-time value.
+fn manifest_dir() -> std::path::PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())
 }

@@ -67,11 +67,17 @@ pub enum EvalError {
 }
 
 /// The reference fixtures computed with scipy and numpy: `$DEFGRASP_FIXTURES`, else the copy
-/// shipped in `datasets/fixtures` (see its README). `None` when neither exists.
+/// shipped in `datasets/fixtures` (see its README) beside this crate. `None` when neither exists.
 pub fn fixtures_dir() -> Option<std::path::PathBuf> {
     if let Some(d) = std::env::var_os("DEFGRASP_FIXTURES") {
         return Some(d.into());
     }
-    let d = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../datasets/fixtures");
-    d.is_dir().then_some(d)
+    // cargo's run-time CARGO_MANIFEST_DIR first: a test binary reused from a checkout at
+    // another path keeps that path in the compile-time value
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(std::path::PathBuf::from)
+        .into_iter()
+        .chain([std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))])
+        .map(|m| m.join("../../datasets/fixtures"))
+        .find(|d| d.is_dir())
 }

@@ -613,8 +613,9 @@ impl Scene<'_> {
                     for c in contacts.iter_mut() {
                         let l0 = before.get(&key(c)).copied().unwrap_or(0.0);
                         let secant = c.lambda + r * (c.lambda - l0);
-                        // bounded by the two simple predictors' range around it
-                        c.lambda = secant.clamp(c.lambda, 2.0 * scale * c.lambda);
+                        // kept between the lagged force and twice the proportionally scaled one
+                        let (lo, hi) = (c.lambda, 2.0 * scale * c.lambda);
+                        c.lambda = secant.max(lo.min(hi)).min(lo.max(hi));
                     }
                 }
                 _ => {

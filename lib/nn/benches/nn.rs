@@ -98,7 +98,7 @@ fn python() -> String {
 
 /// Times the PyTorch reference on `file`; None when Python or torch is unavailable.
 fn reference(file: &Path, threads: usize, reps: usize) -> Option<(f64, f64)> {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("reference/gnn_reference.py");
+    let script = manifest_dir().join("reference/gnn_reference.py");
     let out = Command::new(python())
         .arg(&script)
         .arg("bench")
@@ -482,4 +482,13 @@ fn main() {
     }
     section_inference(device, threads, quick, args.iter().any(|a| a == "--full"));
     println!("bench time {:.0} s", t0.elapsed().as_secs_f64());
+}
+
+/// This package's directory: cargo's run-time `CARGO_MANIFEST_DIR` (it sets it for tests and
+/// benches), else the compile-time one. A test binary reused from a checkout at another path
+/// keeps that path in its compile-time value.
+fn manifest_dir() -> std::path::PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())
 }

@@ -217,9 +217,7 @@ fn permuting_nodes_permutes_outputs() {
 }
 
 fn fixture_dir(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("reference/fixtures")
-        .join(name)
+    manifest_dir().join("reference/fixtures").join(name)
 }
 
 fn tensors(path: &Path) -> std::collections::HashMap<String, Tensor> {
@@ -543,4 +541,13 @@ fn pruning_unreachable_gripper_nodes_keeps_the_outputs() {
     assert!(
         max_abs(&(&full.displacement - &short.displacement)) > 1e-3 * max_abs(&full.displacement)
     );
+}
+
+/// This package's directory: cargo's run-time `CARGO_MANIFEST_DIR` (it sets it for tests and
+/// benches), else the compile-time one. A test binary reused from a checkout at another path
+/// keeps that path in its compile-time value.
+fn manifest_dir() -> std::path::PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())
 }
