@@ -1,6 +1,7 @@
 //! Seconds per grasp (all substeps) and Newton iterations per substep of the force ramp, Franka
-//! pads, E ∈ {5e4, 5e5, 5e6}, on 1000- and 3000-vertex meshes of each family; then the speed-up
-//! of running grasps in parallel on 1 vs all threads.
+//! pads, E ∈ {5e4, 5e5, 5e6}, on 1000- and 3000-vertex meshes of each family, with the size and
+//! time of one Cholesky factorisation per mesh under both fill-reducing orderings; then the
+//! speed-up of running grasps in parallel on 1 vs all threads.
 //!
 //! `cargo bench -p defgrasp-fem --bench femsim`. Environment knobs: FEMSIM_BENCH_SIZES
 //! (default "1000,3000"), FEMSIM_BENCH_FAMILIES (default "cuboid,ellipsoid"; also "cylinder"),
