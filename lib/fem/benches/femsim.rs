@@ -4,7 +4,8 @@
 //! speed-up of running grasps in parallel on 1 vs all threads.
 //!
 //! `cargo bench -p defgrasp-fem --bench femsim`. Environment knobs: FEMSIM_BENCH_SIZES
-//! (default "1000,3000"), FEMSIM_BENCH_FAMILIES (default "cuboid,ellipsoid"; also "cylinder"),
+//! (default "1000,3000"), FEMSIM_BENCH_FAMILIES (default all six primitive families:
+//! "cuboid,ellipsoid,cylinder,annulus,prism,cup"),
 //! FEMSIM_BENCH_SUBSTEPS (default 50), FEMSIM_BENCH_GRASPS (poses per configuration, default 1),
 //! FEMSIM_BENCH_YOUNGS (default "5e4,5e5,5e6"), FEMSIM_BENCH_PARALLEL (0 skips the speed-up run).
 
@@ -40,6 +41,22 @@ fn shape(family: &str) -> Shape {
             height: 0.07,
             fillet: 0.0,
         },
+        "annulus" => Shape::Annulus {
+            outer: 0.025,
+            inner: 0.011,
+            height: 0.06,
+        },
+        "prism" => Shape::Prism {
+            sides: 6,
+            radius: 0.024,
+            height: 0.06,
+            fillet: 0.003,
+        },
+        "cup" => Shape::Cup {
+            radius: 0.03,
+            height: 0.07,
+            wall: 0.015,
+        },
         other => panic!("unknown family {other}"),
     }
 }
@@ -64,7 +81,10 @@ fn main() {
         .iter()
         .map(|s| s.parse().unwrap())
         .collect();
-    let families = env_list("FEMSIM_BENCH_FAMILIES", "cuboid,ellipsoid");
+    let families = env_list(
+        "FEMSIM_BENCH_FAMILIES",
+        "cuboid,ellipsoid,cylinder,annulus,prism,cup",
+    );
     let substeps: usize = std::env::var("FEMSIM_BENCH_SUBSTEPS")
         .ok()
         .and_then(|s| s.parse().ok())
