@@ -21,6 +21,7 @@ use defgrasp_core::schema::{graphs, preds};
 use defgrasp_nn::device::DeviceChoice;
 use defgrasp_nn::net::GraspNet;
 use defgrasp_nn::predict::{PredictOptions, predict_rows, predict_rows_parallel};
+use defgrasp_nn::workers::worker_count;
 
 const EXAMPLES: &str = "Examples:
   predict --model-dir model/ -i graphs.parquet -o preds.parquet
@@ -119,13 +120,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     };
     // on the CPU, whole groups of rows per worker thread (one libtorch thread each), which
     // keeps the outputs independent of -j; on a GPU, one stream of passes
-    let workers = match device {
-        tch::Device::Cpu => args
-            .threads
-            .threads
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
-        _ => 1,
-    };
+    let workers = worker_count(device, args.threads.threads);
     let result = if workers > 1 {
         drop(model);
         let load = || {

@@ -43,7 +43,7 @@ use defgrasp_nn::refine::{
     Anneal, Group, ObjectContext, Objective, Planner, RefineConfig, RefineStatus, parse_select,
     select,
 };
-use defgrasp_nn::workers::run_on_workers;
+use defgrasp_nn::workers::{run_on_workers, worker_count};
 
 const EXAMPLES: &str = "Examples:
   refine --model-dir model/ --objects objects.parquet --grasps grasps.parquet \\
@@ -259,13 +259,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     // with its own model and object contexts and one libtorch thread (libtorch models cannot be
     // shared between threads, and splitting each small operation over threads gains little);
     // per-grasp random streams make the output the same for any -j
-    let workers = match device {
-        tch::Device::Cpu => args.threads.map_or_else(
-            || std::thread::available_parallelism().map_or(1, |n| n.get()),
-            |n| n as usize,
-        ),
-        _ => 1,
-    };
+    let workers = worker_count(device, args.threads.map(|n| n as usize));
     let pool = Workers {
         workers,
         model_dir: &args.model_dir,

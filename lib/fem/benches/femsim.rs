@@ -162,11 +162,8 @@ fn main() {
                 material: defgrasp_fem::material::Snh::from_youngs(5e5, 0.3),
             };
             let u0 = vec![0.0; 3 * mesh.n_vertices() + 1];
-            for (name, ordering) in [
-                ("nested dissection", Ordering::NestedDissection),
-                ("AMD", Ordering::Amd),
-            ] {
-                let sys = LinearSystem::with_ordering(&mesh, &[], ordering);
+            let amd = LinearSystem::with_ordering(&mesh, &[], Ordering::Amd);
+            for (name, sys) in [("nested dissection", &system), ("AMD", &amd)] {
                 let mut asm = sys.new_assembly();
                 defgrasp_fem::energy::Energy::hessian(&elastic, &u0, false, &mut asm);
                 let shift = 1e-8 * sys.mean_diagonal(&asm.values);

@@ -216,23 +216,22 @@ fn main() {
         );
     }
     println!("| one forward + backward (∂Q/∂ξ) | 1 | – | 1 | {grad_s:.2} | {grad_s:.2} | – |");
-    for (anneal, improved, passes, secs) in rows {
-        let per_grasp = secs / n_refine as f64;
-        println!(
-            "| refine, annealing {} | {n_refine} ({improved} improved) | {} | {passes} | {secs:.1} | {per_grasp:.1} | {:.1} (extrapolated) |",
-            if anneal { "on" } else { "off" },
-            cfg.steps,
-            100.0 * per_grasp / 60.0
-        );
-    }
-    for (anneal, n, secs) in worker_rows {
+    let refine_row = |anneal: bool, how: &str, grasps: &str, passes: &str, n: usize, secs: f64| {
         let per_grasp = secs / n as f64;
         println!(
-            "| refine, annealing {}, {workers} workers × 1 libtorch thread (as `refine` runs) | {n} | {} | – | {secs:.1} | {per_grasp:.1} | {:.1} (extrapolated) |",
+            "| refine, annealing {}{how} | {grasps} | {} | {passes} | {secs:.1} | {per_grasp:.1} | {:.1} (extrapolated) |",
             if anneal { "on" } else { "off" },
             cfg.steps,
             100.0 * per_grasp / 60.0
         );
+    };
+    for (anneal, improved, passes, secs) in rows {
+        let grasps = format!("{n_refine} ({improved} improved)");
+        refine_row(anneal, "", &grasps, &passes.to_string(), n_refine, secs);
+    }
+    let how = format!(", {workers} workers × 1 libtorch thread (as `refine` runs)");
+    for (anneal, n, secs) in worker_rows {
+        refine_row(anneal, &how, &n.to_string(), "–", n, secs);
     }
     println!();
     println!(

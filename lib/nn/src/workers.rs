@@ -10,6 +10,17 @@
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+/// How many workers `predict` and `refine` run on `device`: the requested count (`-j`), else
+/// every core, on the CPU; one (a single stream of passes) on a GPU.
+pub fn worker_count(device: tch::Device, requested: Option<usize>) -> usize {
+    match device {
+        tch::Device::Cpu => {
+            requested.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+        }
+        _ => 1,
+    }
+}
+
 /// `work(state, i)` for every unit `i` in `0..n` on `workers` threads (capped at `n`; one runs
 /// on the calling thread), each with its own `init()` state and one libtorch thread; the results
 /// in unit order. An `init` error is returned first; otherwise the error of the lowest failed
