@@ -1,14 +1,14 @@
 //! Elastic energy `Σ_e V_e Ψ(F_e)` of linear tets (stable Neo-Hookean, [`crate::material`]).
 //! Element forces are the columns of `−V_e P B_eᵀ` (vertex 0 takes minus their sum); the 12×12
 //! Hessian is `V_e Gᵀ (∂²Ψ/∂F²) G` with the constant map `G = ∂vec F/∂x_e` (Sifakis & Barbič
-//! 2012). Projection clamps the 9×9 `∂²Ψ/∂F²` to PSD in its analytic eigenbasis
-//! ([`crate::material::project_psd_isotropic`]), which makes the 12×12 block PSD.
+//! 2012). Projection clamps the 9×9 `∂²Ψ/∂F²` to PSD in its closed-form eigensystem
+//! ([`crate::material::Snh::dpdf_projected`]), which makes the 12×12 block PSD.
 
 use nalgebra::{Matrix3, SMatrix, Vector3};
 use rayon::prelude::*;
 
 use crate::energy::{Energy, HessianSink};
-use crate::material::{Matrix9, Snh, project_psd_isotropic};
+use crate::material::{Matrix9, Snh};
 use crate::mesh::FemMesh;
 
 pub type Matrix12 = SMatrix<f64, 12, 12>;
@@ -75,10 +75,11 @@ impl Elastic<'_> {
     /// The 12×12 Hessian of element `e` (projected or not).
     pub fn element_hessian_at(&self, u: &[f64], e: usize, project: bool) -> Matrix12 {
         let f = self.mesh.deformation_gradient(u, e);
-        let mut a = self.material.dpdf(&f);
-        if project {
-            a = project_psd_isotropic(&a, &f);
-        }
+        let a = if project {
+            self.material.dpdf_projected(&f)
+        } else {
+            self.material.dpdf(&f)
+        };
         element_hessian(&a, &coeffs(&self.mesh.dm_inv[e]), self.mesh.volume[e])
     }
 }

@@ -36,7 +36,8 @@
 //! - **Material**: stable Neo-Hookean `Ψ = μ/2(I_C − 3) − μ(J − 1) + λ'/2(J − 1)²`, `μ = μ_L`,
 //!   `λ' = λ_L + μ_L` (matches linear elasticity at small strain; [`material`]). Element
 //!   Hessians are projected to PSD (negative eigenvalues of the 9×9 ∂²Ψ/∂F² clamped to 0, in
-//!   the analytic twist / flip / scaling eigenbasis of isotropic energies) *on demand*: each
+//!   closed form from the twist / flip / scaling eigensystem of isotropic energies,
+//!   [`material::Snh::dpdf_projected`]) *on demand*: each
 //!   Newton solve starts unprojected and switches to projection after a failed Cholesky, a
 //!   non-descent direction or a short line-search step.
 //! - **Barrier** (IPC, area-weighted "physical" form): `κ Σ_{i,f} w_if b(d_if)/d̂`,

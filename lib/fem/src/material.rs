@@ -85,6 +85,80 @@ impl Snh {
     }
 }
 
+impl Snh {
+    /// [`Snh::dpdf`] projected onto the PSD cone in closed form. With the rotation-variant SVD
+    /// `F = U Σ Vᵀ` (det U = det V = 1, so σ₃ < 0 for an inverted element) and
+    /// `c = λ'(J − 1) − μ`, the eigenpairs of `∂²Ψ/∂F²` are (Smith, de Goes & Kim 2019):
+    /// twists `vec(U (e_j e_kᵀ − e_k e_jᵀ) Vᵀ)/√2` with `μ + c σ_i` and flips
+    /// `vec(U (e_j e_kᵀ + e_k e_jᵀ) Vᵀ)/√2` with `μ − c σ_i` (`i` the index not in `{j, k}`),
+    /// and in the span of the scalings `vec(U e_i e_iᵀ Vᵀ)` the 3×3 matrix
+    /// `μ I + λ' p pᵀ + c S` (`p_i = J/σ_i`, `S_ij = σ_k` off the diagonal). Only the negative
+    /// modes are removed from the Hessian: `H − Σ_{λ<0} λ w wᵀ`, so a PSD Hessian is returned
+    /// unchanged and no 9×9 eigenproblem is solved.
+    pub fn dpdf_projected(&self, f: &Matrix3<f64>) -> Matrix9 {
+        let mut h = self.dpdf(f);
+        // a positive definite Hessian (a 9×9 Cholesky factor exists) is its own projection
+        if nalgebra::Cholesky::new(h).is_some() {
+            return h;
+        }
+        let Some((u, sig, v)) = rotation_variant_svd(f) else {
+            return project_psd9(&h);
+        };
+        let j = sig[0] * sig[1] * sig[2];
+        let c = self.lambda * (j - 1.0) - self.mu;
+        let r = std::f64::consts::FRAC_1_SQRT_2;
+        let outer = |a: &Vector3<f64>, b: &Vector3<f64>| vec9(&(a * b.transpose()));
+        let remove = |h: &mut Matrix9, lam: f64, w: &Vector9| {
+            if lam < 0.0 {
+                *h -= w * w.transpose() * lam;
+            }
+        };
+        for (i, (a, b)) in [(0usize, (1usize, 2usize)), (1, (2, 0)), (2, (0, 1))] {
+            let (ua, ub) = (u.column(a).into_owned(), u.column(b).into_owned());
+            let (va, vb) = (v.column(a).into_owned(), v.column(b).into_owned());
+            let (x, y) = (outer(&ua, &vb), outer(&ub, &va));
+            remove(&mut h, self.mu + c * sig[i], &((x - y) * r));
+            remove(&mut h, self.mu - c * sig[i], &((x + y) * r));
+        }
+        let pv = Vector3::new(sig[1] * sig[2], sig[0] * sig[2], sig[0] * sig[1]);
+        let mut a = Matrix3::identity() * self.mu + pv * pv.transpose() * self.lambda;
+        for (p, q, k) in [(0usize, 1usize, 2usize), (0, 2, 1), (1, 2, 0)] {
+            a[(p, q)] += c * sig[k];
+            a[(q, p)] += c * sig[k];
+        }
+        if nalgebra::Cholesky::new(a).is_none() {
+            let eig = SymmetricEigen::new(a);
+            let d: [Vector9; 3] =
+                std::array::from_fn(|i| outer(&u.column(i).into_owned(), &v.column(i).into_owned()));
+            for (k, &lam) in eig.eigenvalues.iter().enumerate() {
+                let e = eig.eigenvectors.column(k);
+                remove(&mut h, lam, &(d[0] * e[0] + d[1] * e[1] + d[2] * e[2]));
+            }
+        }
+        h
+    }
+}
+
+/// `F = U diag(σ) Vᵀ` with proper rotations U and V: a reflection is moved into the sign of
+/// the smallest singular value. `None` if the SVD does not converge.
+pub fn rotation_variant_svd(
+    f: &Matrix3<f64>,
+) -> Option<(Matrix3<f64>, Vector3<f64>, Matrix3<f64>)> {
+    let svd = f.svd_unordered(true, true);
+    let (mut u, mut v) = (svd.u?, svd.v_t?.transpose());
+    let mut sig = svd.singular_values;
+    let k = sig.imin();
+    if u.determinant() < 0.0 {
+        u.column_mut(k).neg_mut();
+        sig[k] = -sig[k];
+    }
+    if v.determinant() < 0.0 {
+        v.column_mut(k).neg_mut();
+        sig[k] = -sig[k];
+    }
+    Some((u, sig, v))
+}
+
 /// Cofactor matrix: columns `[f₁×f₂, f₂×f₀, f₀×f₁]` (= J F⁻ᵀ).
 pub fn cofactor(f: &Matrix3<f64>) -> Matrix3<f64> {
     let (f0, f1, f2) = (f.column(0), f.column(1), f.column(2));
@@ -108,76 +182,6 @@ pub fn von_mises(s: &Matrix3<f64>) -> f64 {
     (0.5 * ((a - b).powi(2) + (b - c).powi(2) + (c - a).powi(2)) + 3.0 * sh)
         .max(0.0)
         .sqrt()
-}
-
-/// Projects the stable Neo-Hookean Hessian `h = ∂²Ψ/∂F²` at `f` onto the PSD cone in the
-/// analytic eigenbasis of isotropic energies (Smith, de Goes & Kim 2019): with `F = U Σ Vᵀ`,
-/// the matrices `U M Vᵀ` for the three twists `(e_j e_kᵀ − e_k e_jᵀ)/√2`, the three flips
-/// `(e_j e_kᵀ + e_k e_jᵀ)/√2` and the three scalings `e_i e_iᵀ` are orthonormal, `h` is
-/// diagonal on the first six and leaves the span of the scalings invariant, so only a 3×3
-/// eigenproblem remains. Falls back to [`project_psd9`] if the block structure does not hold
-/// to round-off (it always should).
-pub fn project_psd_isotropic(h: &Matrix9, f: &Matrix3<f64>) -> Matrix9 {
-    if nalgebra::Cholesky::new(*h).is_some() {
-        return *h;
-    }
-    analytic_projection(h, f).unwrap_or_else(|| project_psd9(h))
-}
-
-/// The projection of [`project_psd_isotropic`] in the analytic eigenbasis, `None` if `h` is
-/// not block-diagonal there to round-off.
-fn analytic_projection(h: &Matrix9, f: &Matrix3<f64>) -> Option<Matrix9> {
-    let svd = f.svd(true, true);
-    let (u, vt) = (svd.u?, svd.v_t?);
-    let r = std::f64::consts::FRAC_1_SQRT_2;
-    let mut q = Matrix9::zeros();
-    let basis = |m: Matrix3<f64>| vec9(&(u * m * vt));
-    for (col, (j, k)) in [(1usize, 2usize), (2, 0), (0, 1)].into_iter().enumerate() {
-        let mut t = Matrix3::zeros();
-        t[(j, k)] = r;
-        t[(k, j)] = -r;
-        q.set_column(col, &basis(t));
-        t[(k, j)] = r;
-        q.set_column(3 + col, &basis(t));
-        let mut d = Matrix3::zeros();
-        d[(col, col)] = 1.0;
-        q.set_column(6 + col, &basis(d));
-    }
-    let b = q.transpose() * h * q;
-    // off-block entries: everything but the diagonal of the first six and the 3×3 corner
-    let scale = b.abs().max().max(1e-300);
-    let mut off = 0.0f64;
-    for i in 0..9 {
-        for j in 0..9 {
-            if i != j && (i < 6 || j < 6) {
-                off = off.max(b[(i, j)].abs());
-            }
-        }
-    }
-    if off > 1e-9 * scale {
-        return None;
-    }
-    let mut lam = Vector9::zeros();
-    let mut w = Matrix9::zeros();
-    for i in 0..6 {
-        lam[i] = b[(i, i)];
-        w.set_column(i, &q.column(i));
-    }
-    let corner = b.fixed_view::<3, 3>(6, 6).into_owned();
-    let eig = SymmetricEigen::new((corner + corner.transpose()) * 0.5);
-    let qs = q.fixed_view::<9, 3>(0, 6) * eig.eigenvectors;
-    for i in 0..3 {
-        lam[6 + i] = eig.eigenvalues[i];
-        w.set_column(6 + i, &qs.column(i));
-    }
-    let mut out = Matrix9::zeros();
-    for i in 0..9 {
-        if lam[i] > 0.0 {
-            let c = w.column(i);
-            out += c * c.transpose() * lam[i];
-        }
-    }
-    Some((out + out.transpose()) * 0.5)
 }
 
 macro_rules! psd_projection {
@@ -272,54 +276,43 @@ mod tests {
     }
 
     #[test]
-    fn analytic_projection_matches_the_eigendecomposition() {
+    fn closed_form_projection_matches_the_eigendecomposition() {
         let m = Snh::from_youngs(5e4, 0.3);
-        let mut checked = 0;
-        let fs = [
+        let mut fs = vec![
             Matrix3::new(0.6, 0.1, 0.0, -0.05, 0.7, 0.1, 0.02, -0.1, 0.9),
             Matrix3::new(0.3, 0.1, 0.0, 0.0, -0.2, 0.1, 0.1, 0.0, 0.4), // inverted
             Matrix3::from_diagonal(&Vector3::new(0.8, 0.8, 1.1)),       // repeated singular values
             Matrix3::from_diagonal(&Vector3::new(0.7, 0.7, 0.7)),
+            Matrix3::from_diagonal(&Vector3::new(1.2, -0.9, 1.0)), // a reflection
             Matrix3::identity(),
             sample_f(),
         ];
-        for f in fs {
-            let h = m.dpdf(&f);
-            let want = project_psd9(&h);
-            let got = analytic_projection(&h, &f).expect("block structure");
-            assert!(
-                (got - want).norm() <= 1e-9 * h.norm(),
-                "F = {f}: |Δ| = {:e}",
-                (got - want).norm()
-            );
-            checked += 1;
-        }
-        // pseudo-random deformation gradients around compression
-        let mut state = 12345u64;
+        let mut state = 987654321u64;
         let mut next = || {
             state = state
                 .wrapping_mul(6364136223846793005)
                 .wrapping_add(1442695040888963407);
             ((state >> 11) as f64 / (1u64 << 53) as f64) - 0.5
         };
-        for _ in 0..200 {
-            let f = Matrix3::identity() * 0.8 + Matrix3::from_fn(|_, _| 0.6 * next());
-            let h = m.dpdf(&f);
-            let got = analytic_projection(&h, &f).expect("block structure");
-            assert!(
-                (got - project_psd9(&h)).norm() <= 1e-8 * h.norm(),
-                "F = {f}"
-            );
-            assert_eq!(project_psd_isotropic(&h, &f), {
-                if nalgebra::Cholesky::new(h).is_some() {
-                    h
-                } else {
-                    got
-                }
-            });
-            checked += 1;
+        for k in 0..400 {
+            // around rest (near-zero twist modes), around compression, and far from both
+            let (base, spread) = [(1.0, 0.05), (0.8, 0.6), (0.5, 1.5)][k % 3];
+            fs.push(Matrix3::identity() * base + Matrix3::from_fn(|_, _| spread * next()));
         }
-        assert_eq!(checked, 206);
+        let mut projected = 0;
+        for f in &fs {
+            let h = m.dpdf(f);
+            let want = project_psd9(&h);
+            let got = m.dpdf_projected(f);
+            assert!(
+                (got - want).norm() <= 1e-8 * h.norm(),
+                "F = {f}: |Δ| = {:e}",
+                (got - want).norm()
+            );
+            projected += usize::from(got != h);
+        }
+        // most of these Hessians are indefinite, so the test exercises the removal
+        assert!(projected > fs.len() / 2, "{projected} of {}", fs.len());
     }
 
     #[test]
