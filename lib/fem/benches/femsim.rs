@@ -7,7 +7,8 @@
 //! (default "1000,3000"), FEMSIM_BENCH_FAMILIES (default all six primitive families:
 //! "cuboid,ellipsoid,cylinder,annulus,prism,cup"),
 //! FEMSIM_BENCH_SUBSTEPS (default 50), FEMSIM_BENCH_GRASPS (poses per configuration, default 1),
-//! FEMSIM_BENCH_YOUNGS (default "5e4,5e5,5e6"), FEMSIM_BENCH_PARALLEL (0 skips the speed-up run).
+//! FEMSIM_BENCH_YOUNGS (default "5e4,5e5,5e6"), FEMSIM_BENCH_REPEATS (runs of each grasp, the
+//! fastest is reported; default 1), FEMSIM_BENCH_PARALLEL (0 skips the speed-up run).
 
 use std::time::Instant;
 
@@ -97,13 +98,18 @@ fn main() {
         .iter()
         .map(|s| s.parse().unwrap())
         .collect();
+    let repeats: usize = std::env::var("FEMSIM_BENCH_REPEATS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1)
+        .max(1);
     let parallel = std::env::var("FEMSIM_BENCH_PARALLEL").map_or(true, |v| v != "0");
     let single = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
         .build()
         .unwrap();
     println!(
-        "femsim benchmark: one thread, Franka pads, friction 0.7, 15 N, {substeps} substeps, {ngrasps} pose(s) per row"
+        "femsim benchmark: one thread, Franka pads, friction 0.7, 15 N, {substeps} substeps, {ngrasps} pose(s) per row, fastest of {repeats} run(s) of each"
     );
     println!(
         "{:<10} {:>6} {:>6} {:>8} {:>12} {:>14} {:>10}  status",
@@ -135,9 +141,14 @@ fn main() {
                 let (mut secs, mut iters, mut maxit) = (0.0, 0usize, 0usize);
                 let mut statuses = Vec::new();
                 for pose in poses(ngrasps) {
-                    let t = Instant::now();
-                    let out = single.install(|| simulate_grasp(&mesh, &system, &pose, &params));
-                    secs += t.elapsed().as_secs_f64();
+                    let mut best = f64::INFINITY;
+                    let mut out = Vec::new();
+                    for _ in 0..repeats {
+                        let t = Instant::now();
+                        out = single.install(|| simulate_grasp(&mesh, &system, &pose, &params));
+                        best = best.min(t.elapsed().as_secs_f64());
+                    }
+                    secs += best;
                     iters += out.iter().map(|s| s.newton_iters).sum::<usize>();
                     maxit = maxit.max(out.iter().map(|s| s.newton_iters).max().unwrap_or(0));
                     statuses.push(out.last().map_or(Status::Ok, |s| s.status).as_str());
@@ -192,23 +203,34 @@ fn main() {
         let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
         let mut params = SimParams::new(5e5);
         params.substeps = substeps;
-        let batch = poses(4 * threads);
-        let time = |nt: usize| {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(nt)
-                .build()
-                .unwrap();
-            let t = Instant::now();
-            pool.install(|| {
-                batch.par_iter().for_each(|p| {
+        let batch = poses(8 * threads);
+        // one thread, grasp by grasp: the lengths bound what any schedule of whole grasps gets
+        let lengths: Vec<f64> = single.install(|| {
+            batch
+                .iter()
+                .map(|p| {
+                    let t = Instant::now();
                     let _ = simulate_grasp(&mesh, &system, p, &params);
+                    t.elapsed().as_secs_f64()
                 })
-            });
-            t.elapsed().as_secs_f64()
-        };
-        let (t1, tn) = (time(1), time(threads));
+                .collect()
+        });
+        let t1: f64 = lengths.iter().sum();
+        let longest = lengths.iter().cloned().fold(0.0, f64::max);
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        let t = Instant::now();
+        pool.install(|| {
+            batch.par_iter().for_each(|p| {
+                let _ = simulate_grasp(&mesh, &system, p, &params);
+            })
+        });
+        let tn = t.elapsed().as_secs_f64();
+        let bound = t1 / longest.max(t1 / threads as f64);
         println!(
-            "parallel across grasps ({family}, {} vertices, E = 5e5, {} grasps): 1 thread {t1:.2} s, {threads} threads {tn:.2} s, speed-up {:.2}×",
+            "parallel across grasps ({family}, {} vertices, E = 5e5, {} grasps): 1 thread {t1:.2} s, {threads} threads {tn:.2} s, speed-up {:.2}× (at most {bound:.2}× with whole grasps per thread: the longest takes {longest:.2} s)",
             mesh.n_vertices(),
             batch.len(),
             t1 / tn

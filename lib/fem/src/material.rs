@@ -83,9 +83,6 @@ impl Snh {
         f * f.transpose() * (self.mu / j)
             + Matrix3::identity() * (self.lambda * (j - 1.0) - self.mu)
     }
-}
-
-impl Snh {
     /// [`Snh::dpdf`] projected onto the PSD cone in closed form. With the rotation-variant SVD
     /// `F = U Σ Vᵀ` (det U = det V = 1, so σ₃ < 0 for an inverted element) and
     /// `c = λ'(J − 1) − μ`, the eigenpairs of `∂²Ψ/∂F²` are (Smith, de Goes & Kim 2019):
