@@ -114,14 +114,13 @@ fn check(stage: &str, args_before: &[&str], file: &str, expect: &[&str]) -> Vec<
 
 #[test]
 fn objects_readers_reject_bad_files() {
-    for (stage, args) in [("antipodal", vec!["-i"])] {
-        check(
-            stage,
-            &args,
-            "wrong",
-            &["column 'tets' is List<Int64>, expected List<FixedSizeList<UInt32, 4>>"],
-        );
-        check(stage, &args, "truncated", &["truncated"]);
-        check(stage, &args, "empty", &["empty"]);
-    }
+    let (stage, args) = ("antipodal", ["-i"]);
+    check(
+        stage,
+        &args,
+        "wrong",
+        &["column 'tets' is List<Int64>, expected List<FixedSizeList<UInt32, 4>>"],
+    );
+    check(stage, &args, "truncated", &["truncated"]);
+    check(stage, &args, "empty", &["empty"]);
 }

@@ -142,7 +142,13 @@ fn run(args: Args) -> Result<()> {
     if !(args.poisson > -1.0 && args.poisson < 0.5) {
         return Err(bad_input("--poisson must lie in (−1, 0.5)"));
     }
-    if !(args.friction >= 0.0) || !(args.max_force > 0.0) || args.substeps == 0 {
+    // NaN fails these checks too
+    if args.friction.is_nan()
+        || args.friction < 0.0
+        || args.max_force.is_nan()
+        || args.max_force <= 0.0
+        || args.substeps == 0
+    {
         return Err(bad_input(
             "--friction must be ≥ 0, --max-force > 0 and --substeps ≥ 1",
         ));

@@ -122,13 +122,13 @@ fn run(args: Args) -> anyhow::Result<()> {
     let p = preds.iter().find(|r| {
         r.object_id == oid && r.grasp_id == gid && r.youngs_modulus == e && r.substep == sub
     });
-    if let Some(p) = p {
-        if p.stress.len() != n || p.displacement.len() != n {
-            return Err(bad_input(format!(
-                "reading preds: object '{oid}' grasp {gid}: {} values for {n} vertices",
-                p.stress.len()
-            )));
-        }
+    if let Some(p) = p
+        && (p.stress.len() != n || p.displacement.len() != n)
+    {
+        return Err(bad_input(format!(
+            "reading preds: object '{oid}' grasp {gid}: {} values for {n} vertices",
+            p.stress.len()
+        )));
     }
     std::fs::create_dir_all(&args.out_dir)
         .with_context(|| format!("creating '{}'", args.out_dir.display()))?;

@@ -125,8 +125,9 @@ impl Snh {
         }
         if nalgebra::Cholesky::new(a).is_none() {
             let eig = SymmetricEigen::new(a);
-            let d: [Vector9; 3] =
-                std::array::from_fn(|i| outer(&u.column(i).into_owned(), &v.column(i).into_owned()));
+            let d: [Vector9; 3] = std::array::from_fn(|i| {
+                outer(&u.column(i).into_owned(), &v.column(i).into_owned())
+            });
             for (k, &lam) in eig.eigenvalues.iter().enumerate() {
                 let e = eig.eigenvectors.column(k);
                 remove(&mut h, lam, &(d[0] * e[0] + d[1] * e[1] + d[2] * e[2]));

@@ -85,7 +85,8 @@ impl FemMesh {
                 .norm()
                 .max(dm.column(1).norm())
                 .max(dm.column(2).norm());
-            if !(vol > 1e-14 * scale.powi(3)) {
+            // NaN (a degenerate or non-finite vertex) counts as inverted too
+            if vol.is_nan() || vol <= 1e-14 * scale.powi(3) {
                 return Err(MeshError::Inverted {
                     tet: t,
                     volume: vol,

@@ -131,10 +131,10 @@ impl LinearSystem {
         let mut col_ptr = Vec::with_capacity(n + 1);
         let mut row_idx = Vec::new();
         col_ptr.push(0);
-        for vb in 0..nv {
+        for (vb, nb) in nbrs.iter().enumerate().take(nv) {
             for k in 0..3 {
                 let c = 3 * vb + k;
-                for &va in &nbrs[vb] {
+                for &va in nb {
                     if va > vb {
                         break;
                     }

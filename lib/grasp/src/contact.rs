@@ -141,20 +141,20 @@ mod tests {
         let q = first_contact(&verts, &pose).unwrap();
         assert!((q[0] - (PAD_INNER_OPEN - 0.018 + FIRST_CONTACT_SQUEEZE)).abs() < 1e-12);
         assert!((q[1] - (PAD_INNER_OPEN - 0.021 + FIRST_CONTACT_SQUEEZE)).abs() < 1e-12);
-        for f in 0..2 {
+        for (f, &qf) in q.iter().enumerate() {
             // overlap along the closing axis of the nearest vertex under the face, in the hand frame
             let overlap = verts
                 .iter()
                 .map(|v| pose.inverse_apply(v))
                 .filter(under_contact_face)
-                .map(|p| finger_sign(f) * p.y - inner_face_y(q[f]))
+                .map(|p| finger_sign(f) * p.y - inner_face_y(qf))
                 .fold(f64::NEG_INFINITY, f64::max);
             assert!(
                 (overlap - FIRST_CONTACT_SQUEEZE).abs() < 1e-12,
                 "finger {f}: overlap {overlap}"
             );
             // and the pad's exact shape agrees: that vertex is 0.5 mm inside the closed pad
-            let pad = pad_box(&pose, f, q[f]);
+            let pad = pad_box(&pose, f, qf);
             let depth = verts
                 .iter()
                 .map(|v| pad.sdf(v).0)
