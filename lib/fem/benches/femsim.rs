@@ -20,6 +20,14 @@ use defgrasp_grasp::gripper::Pose;
 use nalgebra::{Rotation3, Vector3};
 use rayon::prelude::*;
 
+/// The number in variable `name`, else `default`.
+fn env_usize(name: &str, default: usize) -> usize {
+    std::env::var(name)
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(default)
+}
+
 fn env_list(name: &str, default: &str) -> Vec<String> {
     std::env::var(name)
         .unwrap_or_else(|_| default.into())
@@ -86,23 +94,13 @@ fn main() {
         "FEMSIM_BENCH_FAMILIES",
         "cuboid,ellipsoid,cylinder,annulus,prism,cup",
     );
-    let substeps: usize = std::env::var("FEMSIM_BENCH_SUBSTEPS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(50);
-    let ngrasps: usize = std::env::var("FEMSIM_BENCH_GRASPS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(1);
+    let substeps = env_usize("FEMSIM_BENCH_SUBSTEPS", 50);
+    let ngrasps = env_usize("FEMSIM_BENCH_GRASPS", 1);
     let youngs: Vec<f64> = env_list("FEMSIM_BENCH_YOUNGS", "5e4,5e5,5e6")
         .iter()
         .map(|s| s.parse().unwrap())
         .collect();
-    let repeats: usize = std::env::var("FEMSIM_BENCH_REPEATS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(1)
-        .max(1);
+    let repeats = env_usize("FEMSIM_BENCH_REPEATS", 1).max(1);
     let parallel = std::env::var("FEMSIM_BENCH_PARALLEL").map_or(true, |v| v != "0");
     let single = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
