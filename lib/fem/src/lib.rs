@@ -37,9 +37,9 @@
 //!   `λ' = λ_L + μ_L` (matches linear elasticity at small strain; [`material`]). Element
 //!   Hessians are projected to PSD (negative eigenvalues of the 9×9 ∂²Ψ/∂F² clamped to 0, in
 //!   closed form from the twist / flip / scaling eigensystem of isotropic energies,
-//!   [`material::Snh::dpdf_projected`]) *on demand*: each
-//!   Newton solve starts unprojected and switches to projection after a failed Cholesky, a
-//!   non-descent direction or a short line-search step.
+//!   [`material::Snh::dpdf_projected`]) *on demand*: each Newton solve starts unprojected and
+//!   switches to projection after a failed Cholesky, a non-descent direction or a short
+//!   line-search step.
 //! - **Barrier** (IPC, area-weighted "physical" form): `κ Σ_{i,f} w_if b(d_if)/d̂`,
 //!   `b(d) = −(d − d̂)² ln(d/d̂)`, between every surface vertex and each rigid pad, with
 //!   `w_if` the lumped rest area of vertex i *facing* pad f (`Σ_t A_t/3 · max(0, −n_t·a_f)`, so
