@@ -46,7 +46,8 @@ struct Args {
     /// Only rows whose split column has this value (`train` or `test`); default: every row.
     #[arg(long, value_name = "VALUE")]
     split: Option<String>,
-    /// Samples (row, substep) per forward pass, joined into one graph.
+    /// Samples (row, substep) per forward pass, joined into one graph (on the CPU, only with
+    /// --no-reuse; otherwise samples run one at a time and this sets rows per work unit).
     #[arg(long = "batch-size", value_name = "N", default_value_t = 8)]
     batch_size: usize,
     /// Device: auto (CUDA when present), cpu or cuda.
@@ -60,6 +61,11 @@ struct Args {
     /// change the outputs; dropping them only saves time).
     #[arg(long = "no-prune")]
     no_prune: bool,
+    /// On the CPU, run full passes instead of computing each object's latents once and per
+    /// sample only what the grasp changes (the outputs are the same up to rounding; reusing
+    /// them saves a quarter to a half of the work).
+    #[arg(long = "no-reuse")]
+    no_reuse: bool,
     #[command(flatten)]
     shard: ShardArg,
     #[command(flatten)]
@@ -117,6 +123,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         batch_size: args.batch_size,
         split_column: args.split_column.clone(),
         prune: !args.no_prune,
+        reuse: !args.no_reuse,
     };
     // on the CPU, whole groups of rows per worker thread (one libtorch thread each), which
     // keeps the outputs independent of -j; on a GPU, one stream of passes

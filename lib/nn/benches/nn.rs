@@ -8,13 +8,20 @@
 //!    bfloat16, as one stream of passes on `--threads` libtorch threads and (on the CPU) on that
 //!    many worker threads with one libtorch thread each, as `predict` and `refine` run; one grasp
 //!    per pass or 4 joined; keeping the gripper nodes within the network's 15-hop reach (exact)
-//!    or only those within 4 or 2 hops (approximate); and what each variant costs in accuracy
-//!    against float32 (relative mean error of the fields, Kendall τ of the grasps ranked by mean
-//!    stress and by mean displacement). Graph building is timed too.
+//!    or only those within 4 or 2 hops (approximate); computing the object's latents once and
+//!    per grasp only what the grasp changes (`defgrasp_nn::reuse`, exact; what `predict` does on
+//!    the CPU); and what each variant costs in accuracy against float32 (relative mean error of
+//!    the fields, Kendall τ of the grasps ranked by mean stress and by mean displacement). Graph
+//!    building is timed too.
+//! 3. On the CPU with more than one thread: 100 antipodal grasps on one object of each default
+//!    family, meshed at about 1000 vertices (the box's pads touch a whole face, real grasps a
+//!    patch): full passes against reused object latents, bfloat16 (and float32 for the cuboid),
+//!    with the fraction of a full pass's edge and node updates the reuse runs.
 //!
 //! Arguments (after `--`): `--threads N` (default 2), `--device cpu|cuda`, `--quick` (fewer
 //! repetitions and grasps), `--full` (also one stream with 5 grasps per pass in float32 and 5
-//! and 10 in bfloat16), `--inference-only` (part 2 only). The weights are random (PyTorch's default init) unless
+//! and 10 in bfloat16, and part 3 in float32 for every family), `--inference-only` (parts 2
+//! and 3 only). The weights are random (PyTorch's default init) unless
 //! `DEFGRASP_BENCH_MODEL=DIR` names a trained model directory.
 
 use std::path::Path;
@@ -268,17 +275,26 @@ fn infer(
     (t0.elapsed().as_secs_f64(), out)
 }
 
+/// How [`infer_workers`] runs: grasps per pass, gripper nodes kept within `hops`, whether the
+/// object's latents are reused.
+#[derive(Clone, Copy)]
+struct Run {
+    batch: usize,
+    hops: usize,
+    reuse: bool,
+}
+
 /// As [`infer`] through [`predict_rows_parallel`]: `workers` threads, each with its own model
 /// from `dir` and one libtorch thread (what `predict` does on the CPU).
 fn infer_workers(
     dir: &Path,
     kind: Kind,
     rows: &[GraphRow],
-    batch: usize,
-    hops: usize,
+    run: Run,
     workers: usize,
     device: Device,
 ) -> (f64, Fields) {
+    let (batch, hops, reuse) = (run.batch, run.hops, run.reuse);
     let t0 = Instant::now();
     let pruned: Vec<GraphRow> = rows.iter().map(|r| prune_unreachable(r, hops)).collect();
     let load = || {
@@ -288,6 +304,7 @@ fn infer_workers(
     };
     let opts = PredictOptions {
         batch_size: batch,
+        reuse,
         ..Default::default()
     };
     let preds = predict_rows_parallel(&load, &pruned, &opts, workers, &|_| {}).unwrap();
@@ -385,48 +402,70 @@ fn section_inference(device: Device, threads: usize, quick: bool, full: bool) {
         hops(4),
         hops(2)
     );
+    let plans: Vec<_> = rows
+        .iter()
+        .filter_map(|r| defgrasp_nn::reuse::plan(r, l, Device::Cpu))
+        .collect();
+    let mean = |f: &dyn Fn(&defgrasp_nn::reuse::GraspPlan) -> f64| {
+        plans.iter().map(f).sum::<f64>() / plans.len().max(1) as f64
+    };
+    println!(
+        "reusing the object's latents, a grasp runs {:.0} % of a full pass's edge updates and {:.0} % of its node updates",
+        100.0 * mean(&|p| p.edge_work),
+        100.0 * mean(&|p| p.node_work)
+    );
     println!();
     println!(
-        "| precision | workers × libtorch threads | grasps per pass | gripper nodes kept | seconds for {n_grasps} grasps | stress rel. error | displacement rel. error | τ mean stress | τ mean displacement |"
+        "| precision | workers × libtorch threads | grasps per pass | gripper nodes kept | object latents | seconds for {n_grasps} grasps | stress rel. error | displacement rel. error | τ mean stress | τ mean displacement |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     // float32, one grasp per pass: the reference the others are compared with
     let (t_ref, reference) = infer(&m, &rows, 1, l, device);
     let s_ref = per_grasp(&reference.stress, false);
     let d_ref = per_grasp(&reference.disp, true);
-    println!("| float32 | 1 × {threads} | 1 | within {l} hops | {t_ref:.1} | – | – | – | – |");
+    println!(
+        "| float32 | 1 × {threads} | 1 | within {l} hops | per grasp | {t_ref:.1} | – | – | – | – |"
+    );
     let model_dir = tempfile::tempdir().unwrap();
     m.save(model_dir.path()).unwrap();
-    // (precision, workers, grasps per pass, hops); 1 worker runs with `threads` libtorch
-    // threads, more workers with one each (what `predict` does on the CPU)
+    // (precision, workers, grasps per pass, hops, reuse the object's latents); 1 worker runs
+    // with `threads` libtorch threads, more workers with one each (what `predict` does on the
+    // CPU, where it reuses the object's latents by default)
     let w = if device == Device::Cpu { threads } else { 1 };
-    let mut variants: Vec<(&str, usize, usize, usize)> = vec![("bfloat16", 1, 1, l)];
+    let mut variants: Vec<(&str, usize, usize, usize, bool)> = vec![("bfloat16", 1, 1, l, false)];
     if w > 1 {
         variants.extend([
-            ("float32", w, 1, l),
-            ("bfloat16", w, 1, l),
-            ("bfloat16", w, 4, l),
-            ("bfloat16", w, 1, 4),
-            ("bfloat16", w, 1, 2),
+            ("float32", w, 1, l, false),
+            ("bfloat16", w, 1, l, false),
+            ("bfloat16", w, 4, l, false),
+            ("bfloat16", w, 1, 4, false),
+            ("bfloat16", w, 1, 2, false),
+            ("float32", w, 1, l, true),
+            ("bfloat16", w, 1, l, true),
         ]);
     } else {
-        variants.extend([("bfloat16", 1, 1, 4), ("bfloat16", 1, 1, 2)]);
+        variants.extend([("bfloat16", 1, 1, 4, false), ("bfloat16", 1, 1, 2, false)]);
     }
     if full {
         variants.extend([
-            ("float32", 1, 5, l),
-            ("bfloat16", 1, 5, l),
-            ("bfloat16", 1, 10, l),
+            ("float32", 1, 5, l, false),
+            ("bfloat16", 1, 5, l, false),
+            ("bfloat16", 1, 10, l, false),
         ]);
     }
-    for &(kind, workers, batch, k) in &variants {
+    for &(kind, workers, batch, k, reuse) in &variants {
         let (t, f) = if workers > 1 {
             let kd = if kind == "float32" {
                 Kind::Float
             } else {
                 Kind::BFloat16
             };
-            infer_workers(model_dir.path(), kd, &rows, batch, k, workers, device)
+            let run = Run {
+                batch,
+                hops: k,
+                reuse,
+            };
+            infer_workers(model_dir.path(), kd, &rows, run, workers, device)
         } else {
             let model = if kind == "float32" { &m } else { &m16 };
             infer(model, &rows, batch, k, device)
@@ -437,8 +476,9 @@ fn section_inference(device: Device, threads: usize, quick: bool, full: bool) {
             format!("1 × {threads}")
         };
         println!(
-            "| {kind} | {wt} | {batch} | within {k} hops{} | {t:.1} | {:.2e} | {:.2e} | {:.3} | {:.3} |",
+            "| {kind} | {wt} | {batch} | within {k} hops{} | {} | {t:.1} | {:.2e} | {:.2e} | {:.3} | {:.3} |",
             if k < l { " (approximate)" } else { "" },
+            if reuse { "reused (exact)" } else { "per grasp" },
             mean_rel(&f.stress, &reference.stress),
             mean_rel(&f.disp, &reference.disp),
             kendall_tau(&per_grasp(&f.stress, false), &s_ref),
@@ -452,6 +492,116 @@ fn section_inference(device: Device, threads: usize, quick: bool, full: bool) {
         );
         println!(" set DEFGRASP_BENCH_MODEL=DIR to measure them on a trained model)");
     }
+}
+
+/// Rows of `n` antipodal grasps (15 N) on the first object of a default family, meshed at about
+/// 1000 vertices, built as the planner builds them.
+fn family_rows(name: &str, n: usize, model: &GraspNet) -> Option<Vec<GraphRow>> {
+    use defgrasp_geom::{MeshOptions, mesh_shape};
+    use defgrasp_grasp::gripper::Pose;
+    use defgrasp_grasp::sampler::{SamplerConfig, sample_grasps};
+    use defgrasp_nn::refine::{ObjectContext, Planner, RefineConfig};
+    let shape = defgrasp_geom::family::family(name, 1, 42)?
+        .into_iter()
+        .next()?;
+    let opts = MeshOptions {
+        target_vertices: 1000,
+        edge_length: None,
+    };
+    let mut obj = mesh_shape(&shape, &opts).ok()?;
+    obj.object_id = format!("{name}-0");
+    let grasps = sample_grasps(
+        &obj,
+        &SamplerConfig {
+            count: n,
+            ..SamplerConfig::default()
+        },
+        42,
+    );
+    let cfg = RefineConfig::default();
+    let ctx = ObjectContext::new(&obj, &cfg, Device::Cpu).ok()?;
+    let planner = Planner::new(model, cfg).ok()?;
+    let rows: Vec<GraphRow> = grasps
+        .rows
+        .iter()
+        .filter(|g| g.status == "ok")
+        .filter_map(|g| {
+            let mut r = planner.row_at(&ctx, &Pose::from_row_major(&g.pose)).ok()?;
+            r.grasp_id = g.grasp_id;
+            r.substep = vec![50];
+            r.force = vec![15.0];
+            Some(r)
+        })
+        .collect();
+    (!rows.is_empty()).then_some(rows)
+}
+
+/// Reusing the object's latents against full passes, 100 grasps on one object of each default
+/// family (about 1000 vertices), bfloat16 (and float32 for the cuboid, or all with `full`) on
+/// the CPU workers.
+fn section_family(threads: usize, quick: bool, full: bool) {
+    let n_grasps = if quick { 20 } else { 100 };
+    let mut spec = BoxSpec::with_vertices(1000);
+    spec.substeps = 1;
+    let boxes: Vec<GraphRow> = (0..10).map(|k| box_graph(&spec, k)).collect();
+    let m = model_for(&boxes, Device::Cpu);
+    let dir = tempfile::tempdir().unwrap();
+    m.save(dir.path()).unwrap();
+    let l = m.config.blocks as usize;
+    println!(
+        "## {n_grasps} antipodal grasps on one object of each default family, about 1000 vertices, paper preset, {threads} workers × 1 libtorch thread, Cpu"
+    );
+    println!();
+    println!(
+        "| object | vertices | nodes | edge updates run | node updates run | precision | full passes (s) | object latents reused (s) | speed-up | reused vs full, rel. error |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|");
+    for name in ["cuboid", "ellipsoid", "cylinder", "annulus", "prism", "cup"] {
+        let Some(rows) = family_rows(name, n_grasps, &m) else {
+            println!("| {name} | meshing or sampling failed | | | | | | | | |");
+            continue;
+        };
+        let plans: Vec<_> = rows
+            .iter()
+            .filter_map(|r| defgrasp_nn::reuse::plan(r, l, Device::Cpu))
+            .collect();
+        let mean = |f: &dyn Fn(&defgrasp_nn::reuse::GraspPlan) -> f64| {
+            plans.iter().map(f).sum::<f64>() / plans.len().max(1) as f64
+        };
+        let nodes = rows.iter().map(|r| r.node_type.len()).sum::<usize>() / rows.len();
+        // float32 for the first object (to show the reuse is exact), bfloat16 for all
+        let kinds: &[(&str, Kind)] = if full || name == "cuboid" {
+            &[("bfloat16", Kind::BFloat16), ("float32", Kind::Float)]
+        } else {
+            &[("bfloat16", Kind::BFloat16)]
+        };
+        for &(kname, kind) in kinds {
+            let run = |reuse| Run {
+                batch: 1,
+                hops: l,
+                reuse,
+            };
+            let (t_full, f_full) =
+                infer_workers(dir.path(), kind, &rows, run(false), threads, Device::Cpu);
+            let (t_reuse, f_reuse) =
+                infer_workers(dir.path(), kind, &rows, run(true), threads, Device::Cpu);
+            println!(
+                "| {name} ({} grasps) | {} | {nodes} | {:.0} % | {:.0} % | {kname} | {t_full:.1} | {t_reuse:.1} | {:.2}× | {:.1e} / {:.1e} |",
+                rows.len(),
+                rows[0].n_object,
+                100.0 * mean(&|p| p.edge_work),
+                100.0 * mean(&|p| p.node_work),
+                t_full / t_reuse,
+                mean_rel(&f_reuse.stress, &f_full.stress),
+                mean_rel(&f_reuse.disp, &f_full.disp),
+            );
+        }
+    }
+    println!();
+    println!(
+        "(rel. error: stress / displacement, reused against full passes in the same precision)"
+    );
+    println!();
 }
 
 #[allow(unsafe_code)]
@@ -480,7 +630,11 @@ fn main() {
     if !args.iter().any(|a| a == "--inference-only") {
         section_speed(device, threads, quick);
     }
-    section_inference(device, threads, quick, args.iter().any(|a| a == "--full"));
+    let full = args.iter().any(|a| a == "--full");
+    section_inference(device, threads, quick, full);
+    if device == Device::Cpu && threads > 1 {
+        section_family(threads, quick, full);
+    }
     println!("bench time {:.0} s", t0.elapsed().as_secs_f64());
 }
 

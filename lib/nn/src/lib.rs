@@ -10,6 +10,7 @@
 //! - [`model`]: the Encode-Process-Decode core (MeshGraphNets), builder functions over `nn::Path`;
 //! - [`net::GraspNet`]: the task model (features, normalisers, core, loss, decoding, save/load);
 //! - [`train`]: the training loop, its history table and loss plot; [`predict`]: `preds` rows;
+//! - [`reuse`]: inference that reuses the object's latents across its grasps (CPU prediction);
 //! - [`workers`]: units of work on worker threads with one libtorch thread each (CPU inference);
 //! - [`config`]: presets (`paper`, `small`) and the paper's ablation switches;
 //! - [`synthetic`]: box-shaped graphs with analytic targets for tests, demos and benchmarks.
@@ -36,6 +37,7 @@ pub mod net;
 pub mod normalize;
 pub mod predict;
 pub mod refine;
+pub mod reuse;
 pub mod synthetic;
 pub mod train;
 pub mod workers;

@@ -20,6 +20,57 @@ use crate::config::ModelConfig;
 /// Edges per chunk in [`Mlp::update_edges_in_place`]: 4096 × 128 latents are 1–2 MB.
 pub const EDGE_CHUNK: i64 = 4096;
 
+/// Row granularity of [`row_pieces`].
+const ROW_STEP: i64 = 64;
+
+/// `n` rows as consecutive pieces `(start, len, padded)`: [`EDGE_CHUNK`]s, then the rest, to be
+/// computed as `padded` rows (`len` rounded up to a multiple of 64) whose extra rows are
+/// discarded. oneDNN builds one bfloat16 matmul kernel per row count and caches about a
+/// thousand; row counts that change from grasp to grasp would build new kernels all the time,
+/// each costing several times the product itself, so only 65 row counts are ever used.
+pub fn row_pieces(n: i64) -> Vec<(i64, i64, i64)> {
+    let mut out = Vec::new();
+    let mut start = 0;
+    while start < n {
+        let len = EDGE_CHUNK.min(n - start);
+        out.push((start, len, (len + ROW_STEP - 1) / ROW_STEP * ROW_STEP));
+        start += len;
+    }
+    out
+}
+
+/// `x` with `padded − rows` zero rows appended.
+fn pad_rows(x: &Tensor, padded: i64) -> Tensor {
+    let n = x.size()[0];
+    if padded == n {
+        return x.shallow_clone();
+    }
+    let mut shape = x.size();
+    shape[0] = padded - n;
+    Tensor::cat(
+        &[
+            x.shallow_clone(),
+            Tensor::zeros(shape, (x.kind(), x.device())),
+        ],
+        0,
+    )
+}
+
+/// `f` over the [`row_pieces`] of `x`'s rows, each padded, the padding dropped.
+fn by_pieces(x: &Tensor, f: impl Fn(&Tensor) -> Tensor) -> Tensor {
+    let pieces = row_pieces(x.size()[0]);
+    let out: Vec<Tensor> = pieces
+        .iter()
+        .map(|&(start, len, padded)| {
+            f(&pad_rows(&x.narrow(0, start, len), padded)).narrow(0, 0, len)
+        })
+        .collect();
+    if out.len() == 1 {
+        return out.into_iter().next().expect("one piece");
+    }
+    Tensor::cat(&out, 0)
+}
+
 /// An MLP: `hidden_layers` Linear + ReLU layers of width `hidden`, a final Linear, then an
 /// optional LayerNorm.
 #[derive(Debug)]
@@ -77,6 +128,15 @@ impl Mlp {
         self.rest(linear(&self.layers[0], x))
     }
 
+    /// [`Mlp::forward`] over the [`row_pieces`] of `x` (inference: the same rows, computed in
+    /// pieces of a few fixed row counts).
+    pub fn forward_rows(&self, x: &Tensor) -> Tensor {
+        if x.size()[0] == 0 {
+            return self.forward(x);
+        }
+        by_pieces(x, |p| self.forward(p))
+    }
+
     /// The MLP of `[h[senders], h[receivers], e]` ((E, 2·latent + d_e)) without building the
     /// concatenation: the first layer's weight is split into its sender, receiver and edge
     /// column blocks, the node terms (with the bias) are computed per node and gathered (when
@@ -115,8 +175,10 @@ impl Mlp {
         self.rest(z)
     }
 
-    /// Inference without autograd: `e += MLP([h_s, h_r, e])` and `agg[r] += Δe`, over chunks of
-    /// [`EDGE_CHUNK`] edges so each chunk's activations stay in cache.
+    /// Inference without autograd: `e += MLP([h_s, h_r, e])` and `agg[r] += Δe`, over
+    /// [`row_pieces`] of the edges, so each piece's activations stay in cache. `e` may be a view
+    /// into a larger latent table. With fewer edges than nodes, the first layer is applied to
+    /// the concatenation instead of per node.
     pub fn update_edges_in_place(
         &self,
         h: &Tensor,
@@ -126,39 +188,68 @@ impl Mlp {
         agg: &mut Tensor,
     ) {
         let n_edges = e.size()[0];
-        if n_edges < h.size()[0] {
-            let mut d = self.forward_edges(h, e, senders, receivers);
-            let _ = agg.index_add_(0, receivers, &d);
-            d += &*e;
-            *e = d;
-            return;
-        }
+        let per_node = n_edges >= h.size()[0];
         let l0 = &self.layers[0];
         let d = h.size()[1];
         let w = &l0.ws;
-        let we = w.narrow(1, 2 * d, w.size()[1] - 2 * d).tr();
-        let ps = match &l0.bs {
-            Some(b) => b.addmm(h, &w.narrow(1, 0, d).tr()),
-            None => h.matmul(&w.narrow(1, 0, d).tr()),
-        };
-        let pr = h.matmul(&w.narrow(1, d, d).tr());
-        let mut start = 0;
-        while start < n_edges {
-            let len = EDGE_CHUNK.min(n_edges - start);
+        // per node, [W_s h + b, W_r h] as one product, read as a (2N, d_out) table whose rows
+        // 2i and 2i + 1 are node i's sender and receiver terms; each edge's sum of its two rows
+        // is one `embedding_bag` (a fused gather-and-add) over the indices [2s, 2r + 1]
+        let projections = per_node.then(|| {
+            let d_out = w.size()[0];
+            let w2 = Tensor::cat(&[w.narrow(1, 0, d).tr(), w.narrow(1, d, d).tr()], 1);
+            let b2 = l0
+                .bs
+                .as_ref()
+                .map(|b| Tensor::cat(&[b.shallow_clone(), b.zeros_like()], 0));
+            let table = product_rows(h, &w2, b2.as_ref()).view([-1, d_out]);
+            let bags = Tensor::stack(&[senders * 2, receivers * 2 + 1], 1).view([-1]);
+            (table, bags, w.narrow(1, 2 * d, w.size()[1] - 2 * d).tr())
+        });
+        for (start, len, padded) in row_pieces(n_edges) {
             let (s, r) = (
                 senders.narrow(0, start, len),
                 receivers.narrow(0, start, len),
             );
             let mut ec = e.narrow(0, start, len);
-            let mut z = ps.index_select(0, &s);
-            z += pr.index_select(0, &r);
-            let _ = z.addmm_(&ec, &we);
-            let delta = self.rest(z);
+            // padding edges run from node 0 to node 0; their results are dropped
+            let ep = pad_rows(&ec, padded);
+            let delta = match &projections {
+                Some((table, bags, we)) => {
+                    let idx = pad_rows(&bags.narrow(0, 2 * start, 2 * len), 2 * padded);
+                    let offsets =
+                        Tensor::arange_start_step(0, 2 * padded, 2, (Kind::Int64, idx.device()));
+                    let (mut z, _, _, _) = Tensor::embedding_bag::<Tensor>(
+                        table, &idx, &offsets, false, 0, false, None, false,
+                    );
+                    let _ = z.addmm_(&ep, we);
+                    self.rest(z)
+                }
+                None => {
+                    let (sp, rp) = (pad_rows(&s, padded), pad_rows(&r, padded));
+                    self.forward(&Tensor::cat(
+                        &[h.index_select(0, &sp), h.index_select(0, &rp), ep],
+                        1,
+                    ))
+                }
+            };
+            let delta = delta.narrow(0, 0, len);
             let _ = agg.index_add_(0, &r, &delta);
             ec += delta;
-            start += len;
         }
     }
+}
+
+/// `x w (+ b)` over the [`row_pieces`] of `x`.
+fn product_rows(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
+    let one = |x: &Tensor| match b {
+        Some(b) => b.addmm(x, w),
+        None => x.matmul(w),
+    };
+    if x.size()[0] == 0 {
+        return one(x);
+    }
+    by_pieces(x, one)
 }
 
 /// `x Wᵀ + b` as one `addmm`: the bias goes into the product's output instead of a separate
@@ -271,10 +362,19 @@ impl EncodeProcessDecode {
         idx: &EdgeIndex,
         output_nodes: Option<&Tensor>,
     ) -> Tensor {
-        let mut h = self.encode_node.forward(node);
-        let mut em = self.encode_mesh_edge.forward(mesh_edge);
-        let mut ec = self.encode_contact_edge.forward(contact_edge);
-        if !h.requires_grad() {
+        // in pieces, as in inference (the same function; a split costs training nothing here)
+        let mut h = self.encode_node.forward_rows(node);
+        let infer = !h.requires_grad();
+        let encode = |m: &Mlp, x: &Tensor| {
+            if infer {
+                m.forward_rows(x)
+            } else {
+                m.forward(x)
+            }
+        };
+        let mut em = encode(&self.encode_mesh_edge, mesh_edge);
+        let mut ec = encode(&self.encode_contact_edge, contact_edge);
+        if infer {
             for s in &self.steps {
                 // inference: edges in cache-sized chunks, latents updated in place
                 let mut agg_m = h.zeros_like();
@@ -293,7 +393,7 @@ impl EncodeProcessDecode {
                     idx.contact_receivers,
                     &mut agg_c,
                 );
-                let dh = self.mlps[s.node].forward(&Tensor::cat(&[&h, &agg_m, &agg_c], 1));
+                let dh = self.mlps[s.node].forward_rows(&Tensor::cat(&[&h, &agg_m, &agg_c], 1));
                 h += dh;
             }
         } else {
@@ -326,8 +426,8 @@ impl EncodeProcessDecode {
             }
         }
         match output_nodes {
-            Some(i) => self.decoder.forward(&h.index_select(0, i)),
-            None => self.decoder.forward(&h),
+            Some(i) => encode(&self.decoder, &h.index_select(0, i)),
+            None => encode(&self.decoder, &h),
         }
     }
 
@@ -352,6 +452,205 @@ impl EncodeProcessDecode {
                 + n * lin(&self.mlps[s.node]);
         }
         f + n * lin(&self.decoder)
+    }
+}
+
+/// Latents of an object's graph alone (its nodes and mesh edges, no gripper and no contact
+/// edges) after the encoder (index 0) and after each block k (index k): what a grasp does not
+/// change. A block moves information one edge, so after block k an object node more than k
+/// edges from every gripper node has exactly these latents in any grasp's graph, and so has an
+/// object edge into such a node (see [`EncodeProcessDecode::forward_reusing`]).
+#[derive(Debug)]
+pub struct ObjectLatents {
+    /// (No, latent) per level, object vertex order.
+    pub nodes: Vec<Tensor>,
+    /// (Eo, latent) per level, in the order of the object's directed mesh edges.
+    pub edges: Vec<Tensor>,
+}
+
+/// How one grasp's graph is laid out to reuse an object's [`ObjectLatents`] (built by
+/// `crate::reuse::plan`). Object rows are sorted by their distance in edges from the gripper
+/// and gripper rows by their distance from the object, so the nodes a block must update are two
+/// prefixes of the rows; edges are sorted by the distance of their receiver, so the edges a block
+/// must update are two prefixes of the edges. Node rows are `[object rows; gripper rows]`.
+#[derive(Debug)]
+pub struct ReusePlan {
+    /// (No,) object vertex of each object row.
+    pub object_rows: Tensor,
+    /// (No,) object row of each object vertex (the inverse of `object_rows`).
+    pub row_of_vertex: Tensor,
+    /// Object rows within k edges of the gripper, k = 0..=L+1.
+    pub object_within: Vec<i64>,
+    /// (Eo,) index into [`ObjectLatents::edges`] of each object edge, edges sorted by receiver.
+    pub object_edges: Tensor,
+    /// (Eo,) object rows.
+    pub object_senders: Tensor,
+    /// (Eo,) object rows.
+    pub object_receivers: Tensor,
+    /// Object edges whose receiver is within k edges of the gripper, k = 0..=L+1.
+    pub object_edges_within: Vec<i64>,
+    /// Gripper rows within k edges of the object, k = 0..=L (rows farther than L are left out).
+    pub gripper_within: Vec<i64>,
+    /// (Eg,) gripper rows (0-based within the gripper rows).
+    pub gripper_senders: Tensor,
+    /// (Eg,) gripper rows.
+    pub gripper_receivers: Tensor,
+    /// Gripper edges whose receiver is within k edges of the object, k = 0..=L.
+    pub gripper_edges_within: Vec<i64>,
+    /// (Ec,) rows of `[object rows; gripper rows]`.
+    pub contact_senders: Tensor,
+    /// (Ec,) rows of `[object rows; gripper rows]`.
+    pub contact_receivers: Tensor,
+}
+
+impl EncodeProcessDecode {
+    /// The latents of an object's graph alone from its normalised node (No, d_node) and mesh
+    /// edge (Eo, d_mesh) features; inference only (no autograd).
+    pub fn object_latents(
+        &self,
+        node: &Tensor,
+        mesh_edge: &Tensor,
+        senders: &Tensor,
+        receivers: &Tensor,
+    ) -> ObjectLatents {
+        let mut h = self.encode_node.forward_rows(node);
+        let mut e = self.encode_mesh_edge.forward_rows(mesh_edge);
+        let mut out = ObjectLatents {
+            nodes: vec![h.copy()],
+            edges: vec![e.copy()],
+        };
+        for s in &self.steps {
+            let mut agg_m = h.zeros_like();
+            self.mlps[s.mesh_edge]
+                .update_edges_in_place(&h, &mut e, senders, receivers, &mut agg_m);
+            // no contact edges: their sum is zero, as for every node without one in a grasp
+            let agg_c = h.zeros_like();
+            let dh = self.mlps[s.node].forward_rows(&Tensor::cat(&[&h, &agg_m, &agg_c], 1));
+            h += dh;
+            out.nodes.push(h.copy());
+            out.edges.push(e.copy());
+        }
+        out
+    }
+
+    /// Normalised outputs (No, d_out), object vertex order, of one grasp's graph laid out by
+    /// `plan`, from the object's latents `lat` and the normalised features of the gripper nodes
+    /// (Ng, d_node), gripper mesh edges (Eg, d_mesh) and contact edges (Ec, d_contact), each in
+    /// the plan's order; inference only.
+    ///
+    /// Block k (1-based, of L) updates only what can reach an output and what the grasp can
+    /// have changed: object nodes within k edges of the gripper and gripper nodes within L − k
+    /// edges of the object, with the edges into them. Every other object latent it reads is
+    /// taken from `lat` at level k − 1. The result is the full graph's (the same operations on
+    /// the same values, summed in another order), at a fraction of the cost when the contact
+    /// patch is small.
+    pub fn forward_reusing(
+        &self,
+        lat: &ObjectLatents,
+        plan: &ReusePlan,
+        gripper_node: &Tensor,
+        gripper_edge: &Tensor,
+        contact_edge: &Tensor,
+    ) -> Tensor {
+        let blocks = self.steps.len();
+        let no = plan.object_rows.size()[0];
+        let ng = gripper_node.size()[0];
+        let h0 = lat.nodes[0].index_select(0, &plan.object_rows);
+        let h = if ng > 0 {
+            Tensor::cat(&[h0, self.encode_node.forward_rows(gripper_node)], 0)
+        } else {
+            h0
+        };
+        let h_obj = h.narrow(0, 0, no);
+        let h_grip = h.narrow(0, no, ng);
+        let e_obj = lat.edges[0].zeros_like();
+        let e_grip = self.encode_mesh_edge.forward_rows(gripper_edge);
+        let mut e_con = self.encode_contact_edge.forward_rows(contact_edge);
+        let n_contact = e_con.size()[0];
+        let (d, opts) = (h.size()[1], (h.kind(), h.device()));
+        // object rows [lo, hi) take level `level` of the object's latents
+        let refresh_nodes = |level: usize, lo: i64, hi: i64| {
+            if hi > lo {
+                let src =
+                    lat.nodes[level].index_select(0, &plan.object_rows.narrow(0, lo, hi - lo));
+                h_obj.narrow(0, lo, hi - lo).copy_(&src);
+            }
+        };
+        for (k, s) in self.steps.iter().enumerate() {
+            let b = k + 1;
+            let ow = |i: usize| plan.object_within[i.min(blocks + 1)];
+            // object nodes first reached now or next (read as senders) and edges into nodes
+            // first reached now hold the object's own values of the previous level
+            refresh_nodes(b - 1, ow(b - 1), ow(b + 1));
+            let (lo, hi) = (plan.object_edges_within[b - 1], plan.object_edges_within[b]);
+            if hi > lo {
+                let src =
+                    lat.edges[b - 1].index_select(0, &plan.object_edges.narrow(0, lo, hi - lo));
+                e_obj.narrow(0, lo, hi - lo).copy_(&src);
+            }
+            let mesh = &self.mlps[s.mesh_edge];
+            // object mesh edges into reached nodes; their senders are reached next block at most
+            let (a_n, a_s, n_e) = (ow(b), ow(b + 1), plan.object_edges_within[b]);
+            let mut agg_o = Tensor::zeros([a_s, d], opts);
+            if n_e > 0 {
+                mesh.update_edges_in_place(
+                    &h_obj.narrow(0, 0, a_s),
+                    &mut e_obj.narrow(0, 0, n_e),
+                    &plan.object_senders.narrow(0, 0, n_e),
+                    &plan.object_receivers.narrow(0, 0, n_e),
+                    &mut agg_o,
+                );
+            }
+            // gripper mesh edges into nodes that still reach the object
+            let gi = blocks - b;
+            let (g_n, g_s, n_ge) = (
+                plan.gripper_within[gi],
+                plan.gripper_within[gi + 1],
+                plan.gripper_edges_within[gi],
+            );
+            let mut agg_g = Tensor::zeros([g_s, d], opts);
+            if n_ge > 0 {
+                mesh.update_edges_in_place(
+                    &h_grip.narrow(0, 0, g_s),
+                    &mut e_grip.narrow(0, 0, n_ge),
+                    &plan.gripper_senders.narrow(0, 0, n_ge),
+                    &plan.gripper_receivers.narrow(0, 0, n_ge),
+                    &mut agg_g,
+                );
+            }
+            let mut agg_c = h.zeros_like();
+            if n_contact > 0 {
+                self.mlps[s.contact_edge].update_edges_in_place(
+                    &h,
+                    &mut e_con,
+                    &plan.contact_senders,
+                    &plan.contact_receivers,
+                    &mut agg_c,
+                );
+            }
+            let node = &self.mlps[s.node];
+            if a_n > 0 {
+                let mut rows = h_obj.narrow(0, 0, a_n);
+                let x = Tensor::cat(
+                    &[&rows, &agg_o.narrow(0, 0, a_n), &agg_c.narrow(0, 0, a_n)],
+                    1,
+                );
+                rows += node.forward_rows(&x);
+            }
+            if g_n > 0 {
+                let mut rows = h_grip.narrow(0, 0, g_n);
+                let x = Tensor::cat(
+                    &[&rows, &agg_g.narrow(0, 0, g_n), &agg_c.narrow(0, no, g_n)],
+                    1,
+                );
+                rows += node.forward_rows(&x);
+            }
+        }
+        // object nodes the grasp never reached keep the object's own final latents
+        refresh_nodes(blocks, plan.object_within[blocks], no);
+        self.decoder
+            .forward_rows(&h_obj)
+            .index_select(0, &plan.row_of_vertex)
     }
 }
 

@@ -23,6 +23,10 @@ pub struct PredictOptions {
     pub split_column: String,
     /// Drop gripper nodes farther than L hops from the object (no effect on the outputs).
     pub prune: bool,
+    /// On the CPU, compute each object's latents once and per sample only what the grasp
+    /// changes ([`crate::reuse`]; no effect on the outputs beyond rounding). Samples then go
+    /// through the network one at a time and `batch_size` only sets how rows are grouped.
+    pub reuse: bool,
 }
 
 impl Default for PredictOptions {
@@ -31,6 +35,7 @@ impl Default for PredictOptions {
             batch_size: 8,
             split_column: "split_grasp".into(),
             prune: true,
+            reuse: true,
         }
     }
 }
@@ -46,6 +51,18 @@ pub fn predict_rows(
     let device = model.device();
     let b = opts.batch_size.max(1);
     let mut out = Vec::new();
+    if opts.reuse && device == tch::Device::Cpu && model.reuses_object() {
+        let mut cache = None;
+        for r in rows {
+            let forces: Vec<f32> = r.force.iter().map(|&f| f as f32).collect();
+            let preds = model.predict_row_reusing(&mut cache, r, &forces)?;
+            for (p, &substep) in preds.iter().zip(&r.substep) {
+                out.push(pred_row(r, substep, p, &opts.split_column)?);
+            }
+            on_samples(forces.len());
+        }
+        return Ok(out);
+    }
     // rows in groups of `b`: each group's graphs are built once and shared by its substeps
     for group in rows.chunks(b) {
         let mut inputs = Vec::with_capacity(group.len());
@@ -109,7 +126,53 @@ pub fn predict_rows(
     Ok(out)
 }
 
-/// As [`predict_rows`], with the groups of `opts.batch_size` rows shared out to `workers`
+/// The `preds` row of one sample from its prediction.
+fn pred_row(
+    r: &GraphRow,
+    substep: u16,
+    p: &crate::net::Prediction,
+    split_column: &str,
+) -> Result<PredRow, NnError> {
+    let stress: Vec<f32> = Vec::try_from(p.stress.to_device(tch::Device::Cpu).contiguous())?;
+    let disp: Vec<f32> = Vec::try_from(
+        p.displacement
+            .to_device(tch::Device::Cpu)
+            .contiguous()
+            .view(-1),
+    )?;
+    Ok(PredRow {
+        object_id: r.object_id.clone(),
+        grasp_id: r.grasp_id,
+        youngs_modulus: r.youngs_modulus,
+        substep,
+        split: r.split(split_column).unwrap_or("").to_string(),
+        stress,
+        displacement: disp.chunks_exact(3).map(|d| [d[0], d[1], d[2]]).collect(),
+    })
+}
+
+/// Groups of rows for the workers: `opts.batch_size` rows each, or, with `opts.reuse`, runs of
+/// rows of one object and modulus cut into at most `workers` pieces each, so a worker builds an
+/// object's latents once per piece.
+fn groups<'a>(rows: &'a [GraphRow], opts: &PredictOptions, workers: usize) -> Vec<&'a [GraphRow]> {
+    if !opts.reuse {
+        return rows.chunks(opts.batch_size.max(1)).collect();
+    }
+    let mut out = Vec::new();
+    let mut start = 0;
+    while start < rows.len() {
+        let same = |r: &GraphRow| {
+            r.object_id == rows[start].object_id && r.youngs_modulus == rows[start].youngs_modulus
+        };
+        let len = rows[start..].iter().take_while(|r| same(r)).count();
+        let piece = len.div_ceil(workers.max(1)).max(opts.batch_size.max(1));
+        out.extend(rows[start..start + len].chunks(piece));
+        start += len;
+    }
+    out
+}
+
+/// As [`predict_rows`], with groups of rows (see [`groups`]) shared out to `workers`
 /// threads by [`run_on_workers`]. Each worker calls `load` for its own model and runs with one
 /// libtorch thread, so the outputs are the same for every worker count. `on_samples` is called
 /// from the workers. The first error, in row order, is returned.
@@ -120,7 +183,7 @@ pub fn predict_rows_parallel(
     workers: usize,
     on_samples: &(dyn Fn(usize) + Sync),
 ) -> Result<Vec<PredRow>, NnError> {
-    let groups: Vec<&[GraphRow]> = rows.chunks(opts.batch_size.max(1)).collect();
+    let groups = groups(rows, opts, workers);
     let parts = run_on_workers(workers, groups.len(), load, |model, i| {
         predict_rows(model, groups[i], opts, &mut |n| on_samples(n))
     })?;
@@ -182,6 +245,46 @@ mod tests {
             .unwrap();
             assert_eq!(done.load(Ordering::SeqCst), 15, "{workers} workers");
             assert_eq!(par, serial, "{workers} workers");
+        }
+    }
+
+    #[test]
+    fn reusing_the_object_gives_the_batched_outputs() {
+        let dir = model_dir();
+        let rows = rows();
+        let m = GraspNet::load(dir.path(), tch::Device::Cpu).unwrap();
+        let run = |reuse: bool| {
+            let opts = PredictOptions {
+                batch_size: 3,
+                reuse,
+                ..Default::default()
+            };
+            predict_rows(&m, &rows, &opts, &mut |_| {}).unwrap()
+        };
+        let (a, b) = (run(true), run(false));
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            assert_eq!(
+                (&x.object_id, x.grasp_id, x.substep, &x.split),
+                (&y.object_id, y.grasp_id, y.substep, &y.split)
+            );
+            let scale = y.stress.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-30);
+            for (s, t) in x.stress.iter().zip(&y.stress) {
+                assert!((s - t).abs() <= 1e-5 * scale, "{s} vs {t}");
+            }
+            let scale = y
+                .displacement
+                .iter()
+                .flatten()
+                .fold(0f32, |m, v| m.max(v.abs()));
+            for (s, t) in x
+                .displacement
+                .iter()
+                .flatten()
+                .zip(y.displacement.iter().flatten())
+            {
+                assert!((s - t).abs() <= 1e-5 * scale.max(1e-30), "{s} vs {t}");
+            }
         }
     }
 

@@ -400,6 +400,14 @@ fn soft_min(d: &[f64], tau: f64) -> f64 {
     m - tau * d.iter().map(|&x| (-(x - m) / tau).exp()).sum::<f64>().ln()
 }
 
+/// A pose's grasp graph and its `graphs` row.
+struct BuiltRow {
+    gaps: [(Vec<i64>, Vec<f64>); 2],
+    graph: GraspGraph,
+    keep: Vec<usize>,
+    row: GraphRow,
+}
+
 /// A pose's graph: the structure every evaluation at that pose shares.
 struct Placement {
     /// Per finger: indices into the surface vertices under its contact face.
@@ -798,7 +806,14 @@ impl<'a> Planner<'a> {
         Ok(q)
     }
 
-    fn place(&self, ctx: &ObjectContext, pose: &Pose) -> Result<Placement, Invalid> {
+    /// The `graphs` row at `pose` as the planner builds it (first contact from the pose, contact
+    /// edges within the contact radius, gripper nodes beyond the model's reach dropped when
+    /// pruning), with no substeps or targets.
+    pub fn row_at(&self, ctx: &ObjectContext, pose: &Pose) -> Result<GraphRow, Invalid> {
+        self.build_row(ctx, pose).map(|b| b.row)
+    }
+
+    fn build_row(&self, ctx: &ObjectContext, pose: &Pose) -> Result<BuiltRow, Invalid> {
         let gaps = face_gaps(ctx, pose);
         let mut q = [0.0; 2];
         for f in 0..2 {
@@ -825,6 +840,23 @@ impl<'a> Planner<'a> {
         }
         let keep = reachable(&graph, self.hops());
         let row = graph_row(ctx, &graph, &keep, pose, q, self.cfg.youngs_modulus);
+        Ok(BuiltRow {
+            gaps,
+            graph,
+            keep,
+            row,
+        })
+    }
+
+    fn place(&self, ctx: &ObjectContext, pose: &Pose) -> Result<Placement, Invalid> {
+        let BuiltRow {
+            gaps,
+            graph,
+            keep,
+            row,
+        } = self.build_row(ctx, pose)?;
+        let no = graph.n_object;
+        let n_pad = ctx.pad.vertices.len();
         let input =
             GraphInput::from_row(&row, ctx.device).expect("a rebuilt grasp graph is well formed");
         let dev = ctx.device;

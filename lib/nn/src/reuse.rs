@@ -1,0 +1,460 @@
+//! Inference that computes only what a grasp changes.
+//!
+//! The object's part of the graph (its node and mesh-edge features) is the same in every grasp
+//! of the object at one Young's modulus, and a message-passing block moves information one edge.
+//! So after block k, an object node more than k edges from every gripper node has the latent it
+//! would have with no gripper at all, and a gripper node more than L − k edges from the object
+//! can no longer reach an output. [`ObjectCache`] holds the object's latents without a gripper
+//! at every level (one pass per object and modulus); [`GraspNet::predict_row_reusing`] then
+//! updates, in block k, only the object nodes within k edges of the gripper, the gripper nodes
+//! within L − k edges of the object, and the edges into them
+//! ([`crate::model::EncodeProcessDecode::forward_reusing`]).
+//!
+//! The outputs are those of [`GraspNet::predict`] up to the order of floating-point sums; on the
+//! default family's graphs a grasp costs about half to three quarters of a full pass. It applies
+//! when the force is a contact-edge feature (the paper's design) and no mesh edge joins the
+//! object to the gripper; otherwise [`GraspNet::predict_row_reusing`] runs full passes.
+
+use defgrasp_core::schema::graphs::GraphRow;
+use tch::{Device, Kind, Tensor};
+
+use crate::config::ForcePlacement;
+use crate::graph::GraphInput;
+use crate::model::{ObjectLatents, ReusePlan, weight_kind};
+use crate::net::{GraspNet, NnError, Prediction};
+
+/// What an object's latents depend on: its nodes and mesh edges and its modulus.
+#[derive(Debug, Clone, PartialEq)]
+struct ObjectKey {
+    youngs_modulus: f64,
+    node_type: Vec<u8>,
+    position: Vec<[f64; 3]>,
+    /// Mesh edges between object nodes, in row order.
+    edges: Vec<[u32; 2]>,
+}
+
+fn object_key(row: &GraphRow) -> ObjectKey {
+    let no = row.n_object as usize;
+    ObjectKey {
+        youngs_modulus: row.youngs_modulus,
+        node_type: row.node_type[..no.min(row.node_type.len())].to_vec(),
+        position: row.position[..no.min(row.position.len())].to_vec(),
+        edges: row
+            .mesh_edges
+            .iter()
+            .filter(|e| (e[0] as usize) < no && (e[1] as usize) < no)
+            .copied()
+            .collect(),
+    }
+}
+
+/// An object's latents without a gripper (see the module docs), for the rows whose object part
+/// and modulus match the row it was built from.
+#[derive(Debug)]
+pub struct ObjectCache {
+    key: ObjectKey,
+    latents: ObjectLatents,
+}
+
+/// A row laid out for reuse: the [`ReusePlan`] and which of the row's gripper nodes and directed
+/// mesh edges (in [`GraphInput::from_row`] order) feed it, in the plan's order.
+#[derive(Debug)]
+pub struct GraspPlan {
+    pub plan: ReusePlan,
+    /// (Ng,) node indices of the row.
+    pub gripper_nodes: Tensor,
+    /// (Eg,) directed mesh-edge indices of the row.
+    pub gripper_edges: Tensor,
+    /// Fraction of a full pass's edge updates (all blocks, all directed edges) this layout runs.
+    pub edge_work: f64,
+    /// Fraction of a full pass's node updates this layout runs.
+    pub node_work: f64,
+}
+
+/// Edge counts from every node set `sources` over the undirected mesh and contact edges
+/// (`usize::MAX` where unreachable).
+fn hops_from(adj: &[Vec<usize>], sources: impl Iterator<Item = usize>) -> Vec<usize> {
+    let mut dist = vec![usize::MAX; adj.len()];
+    let mut queue = std::collections::VecDeque::new();
+    for s in sources {
+        dist[s] = 0;
+        queue.push_back(s);
+    }
+    while let Some(i) = queue.pop_front() {
+        for &j in &adj[i] {
+            if dist[j] == usize::MAX {
+                dist[j] = dist[i] + 1;
+                queue.push_back(j);
+            }
+        }
+    }
+    dist
+}
+
+/// `counts[k]` = how many of `keys` are ≤ k, for k = 0..=max_k.
+fn within(keys: impl Iterator<Item = usize>, max_k: usize) -> Vec<i64> {
+    let mut counts = vec![0i64; max_k + 1];
+    for d in keys {
+        if d <= max_k {
+            counts[d] += 1;
+        }
+    }
+    for k in 1..=max_k {
+        counts[k] += counts[k - 1];
+    }
+    counts
+}
+
+fn long(v: &[i64], device: Device) -> Tensor {
+    Tensor::from_slice(v).to_kind(Kind::Int64).to_device(device)
+}
+
+/// The layout of `row` for a network of `blocks` message-passing blocks, or `None` when a mesh
+/// edge joins an object node to a gripper node or a contact edge has no object end (the row
+/// then runs full passes). The row must have passed [`GraphInput::from_row`]'s checks.
+pub fn plan(row: &GraphRow, blocks: usize, device: Device) -> Option<GraspPlan> {
+    let n = row.node_type.len();
+    let no = row.n_object as usize;
+    let is_obj = |i: u32| (i as usize) < no;
+    if row.mesh_edges.iter().any(|e| is_obj(e[0]) != is_obj(e[1]))
+        || row
+            .contact_edges
+            .iter()
+            .any(|e| !is_obj(e[0]) && !is_obj(e[1]))
+    {
+        return None;
+    }
+    let mut adj = vec![Vec::new(); n];
+    for e in row.mesh_edges.iter().chain(&row.contact_edges) {
+        adj[e[0] as usize].push(e[1] as usize);
+        adj[e[1] as usize].push(e[0] as usize);
+    }
+    let from_object = hops_from(&adj, 0..no);
+    let from_gripper = hops_from(&adj, no..n);
+
+    // object rows by hops from the gripper, then vertex
+    let mut obj: Vec<usize> = (0..no).collect();
+    obj.sort_by_key(|&v| (from_gripper[v], v));
+    let mut row_of_vertex = vec![0i64; no];
+    for (r, &v) in obj.iter().enumerate() {
+        row_of_vertex[v] = r as i64;
+    }
+    // object directed edges, indexed as in the object-only graph (pair c → 2c and 2c + 1)
+    let mut oe: Vec<(usize, usize, usize)> = Vec::new();
+    for e in row.mesh_edges.iter().filter(|e| is_obj(e[0])) {
+        let (a, b, c) = (e[0] as usize, e[1] as usize, oe.len());
+        oe.push((c, a, b));
+        oe.push((c + 1, b, a));
+    }
+    // by receiver within each distance (scatter-adds into consecutive rows), edges into one
+    // receiver in their original order (so its sum is taken in the full pass's order)
+    oe.sort_by_key(|&(c, _, r)| (from_gripper[r], row_of_vertex[r], c));
+
+    // gripper rows within L edges of the object, by hops, then index
+    let mut grip: Vec<usize> = (no..n).filter(|&i| from_object[i] <= blocks).collect();
+    grip.sort_by_key(|&i| (from_object[i], i));
+    let mut grip_row = vec![i64::MAX; n];
+    for (r, &i) in grip.iter().enumerate() {
+        grip_row[i] = r as i64;
+    }
+    // gripper directed edges whose receiver a block still updates (within L − 1 edges)
+    let mut ge: Vec<(usize, usize, usize)> = Vec::new();
+    for (j, e) in row.mesh_edges.iter().enumerate() {
+        let (a, b) = (e[0] as usize, e[1] as usize);
+        if a < no {
+            continue;
+        }
+        for (idx, s, r) in [(2 * j, a, b), (2 * j + 1, b, a)] {
+            if from_object[r] < blocks {
+                ge.push((idx, s, r));
+            }
+        }
+    }
+    ge.sort_by_key(|&(idx, _, r)| (from_object[r], grip_row[r], idx));
+
+    let node_row = |v: usize| -> i64 {
+        if v < no {
+            row_of_vertex[v]
+        } else {
+            no as i64 + grip_row[v]
+        }
+    };
+    let (mut cs, mut cr) = (Vec::new(), Vec::new());
+    for e in &row.contact_edges {
+        let (a, b) = (node_row(e[0] as usize), node_row(e[1] as usize));
+        cs.extend([a, b]);
+        cr.extend([b, a]);
+    }
+    let obj_i: Vec<i64> = obj.iter().map(|&v| v as i64).collect();
+    let object_within = within(obj.iter().map(|&v| from_gripper[v]), blocks + 1);
+    let object_edges_within = within(oe.iter().map(|x| from_gripper[x.2]), blocks + 1);
+    let gripper_within = within(grip.iter().map(|&i| from_object[i]), blocks);
+    let gripper_edges_within = within(ge.iter().map(|x| from_object[x.2]), blocks);
+    let (mut edges_run, mut nodes_run) = (0i64, 0i64);
+    for b in 1..=blocks {
+        edges_run += object_edges_within[b] + gripper_edges_within[blocks - b] + cs.len() as i64;
+        nodes_run += object_within[b] + gripper_within[blocks - b];
+    }
+    let full_edges = (2 * (row.mesh_edges.len() + row.contact_edges.len()) * blocks) as f64;
+    let full_nodes = (n * blocks) as f64;
+    let plan = ReusePlan {
+        object_rows: long(&obj_i, device),
+        row_of_vertex: long(&row_of_vertex, device),
+        object_within,
+        object_edges: long(&oe.iter().map(|x| x.0 as i64).collect::<Vec<_>>(), device),
+        object_senders: long(
+            &oe.iter().map(|x| row_of_vertex[x.1]).collect::<Vec<_>>(),
+            device,
+        ),
+        object_receivers: long(
+            &oe.iter().map(|x| row_of_vertex[x.2]).collect::<Vec<_>>(),
+            device,
+        ),
+        object_edges_within,
+        gripper_within,
+        gripper_senders: long(
+            &ge.iter().map(|x| grip_row[x.1]).collect::<Vec<_>>(),
+            device,
+        ),
+        gripper_receivers: long(
+            &ge.iter().map(|x| grip_row[x.2]).collect::<Vec<_>>(),
+            device,
+        ),
+        gripper_edges_within,
+        contact_senders: long(&cs, device),
+        contact_receivers: long(&cr, device),
+    };
+    Some(GraspPlan {
+        plan,
+        gripper_nodes: long(&grip.iter().map(|&i| i as i64).collect::<Vec<_>>(), device),
+        gripper_edges: long(&ge.iter().map(|x| x.0 as i64).collect::<Vec<_>>(), device),
+        edge_work: edges_run as f64 / full_edges.max(1.0),
+        node_work: nodes_run as f64 / full_nodes.max(1.0),
+    })
+}
+
+impl GraspNet {
+    /// Whether the object's latents can be shared by its grasps: the force must not be a node
+    /// feature.
+    pub fn reuses_object(&self) -> bool {
+        self.config.features.force_placement == ForcePlacement::ContactEdges
+    }
+
+    /// The latents of `row`'s object alone (one pass over its nodes and mesh edges).
+    pub fn object_cache(&self, row: &GraphRow) -> Result<ObjectCache, NnError> {
+        let key = object_key(row);
+        let object_row = GraphRow {
+            object_id: row.object_id.clone(),
+            category: String::new(),
+            grasp_id: row.grasp_id,
+            youngs_modulus: row.youngs_modulus,
+            poisson_ratio: row.poisson_ratio,
+            pose: row.pose,
+            finger_q: row.finger_q,
+            n_object: row.n_object,
+            node_type: key.node_type.clone(),
+            position: key.position.clone(),
+            direction: row.direction[..key.node_type.len()].to_vec(),
+            mesh_edges: key.edges.clone(),
+            contact_edges: Vec::new(),
+            substep: Vec::new(),
+            force: Vec::new(),
+            stress: Vec::new(),
+            displacement: Vec::new(),
+            split_grasp: String::new(),
+            split_modulus: String::new(),
+            split_object: String::new(),
+        };
+        let device = self.device();
+        let g = GraphInput::from_row(&object_row, device)?;
+        let pos = GraphInput::positions(&object_row, device);
+        let f = self.features(&g, &pos, &Tensor::zeros([1], (Kind::Float, device)));
+        let k = weight_kind(&self.net);
+        let node = self.norms.node.normalize(&f.node).to_kind(k);
+        let mesh = self.norms.mesh_edge.normalize(&f.mesh_edge).to_kind(k);
+        let latents = tch::no_grad(|| {
+            self.net
+                .object_latents(&node, &mesh, &g.mesh_senders, &g.mesh_receivers)
+        });
+        Ok(ObjectCache { key, latents })
+    }
+
+    /// Predictions for `row` at each total grasp force of `forces` (N), reusing `cache` when
+    /// it holds this row's object and building it there when it does not. Rows the reuse does
+    /// not apply to (see the module docs) run [`GraspNet::predict`]. Inference only.
+    pub fn predict_row_reusing(
+        &self,
+        cache: &mut Option<ObjectCache>,
+        row: &GraphRow,
+        forces: &[f32],
+    ) -> Result<Vec<Prediction>, NnError> {
+        let device = self.device();
+        let g = GraphInput::from_row(row, device)?;
+        let pos = GraphInput::positions(row, device);
+        let force = |f: f32| Tensor::from_slice(&[f]).to_device(device);
+        let layout = if self.reuses_object() {
+            plan(row, self.config.blocks as usize, device)
+        } else {
+            None
+        };
+        let Some(gp) = layout else {
+            return Ok(forces
+                .iter()
+                .map(|&f| tch::no_grad(|| self.predict(&g, &pos, &force(f))))
+                .collect());
+        };
+        let key = object_key(row);
+        if cache.as_ref().is_none_or(|c| c.key != key) {
+            *cache = Some(self.object_cache(row)?);
+        }
+        let lat = &cache.as_ref().expect("built above").latents;
+        let k = weight_kind(&self.net);
+        Ok(forces
+            .iter()
+            .map(|&f| {
+                tch::no_grad(|| {
+                    let x = self.features(&g, &pos, &force(f));
+                    let node = self.norms.node.normalize(&x.node).to_kind(k);
+                    let mesh = self.norms.mesh_edge.normalize(&x.mesh_edge).to_kind(k);
+                    let contact = self
+                        .norms
+                        .contact_edge
+                        .normalize(&x.contact_edge)
+                        .to_kind(k);
+                    let out = self.net.forward_reusing(
+                        lat,
+                        &gp.plan,
+                        &node.index_select(0, &gp.gripper_nodes),
+                        &mesh.index_select(0, &gp.gripper_edges),
+                        &contact,
+                    );
+                    self.denormalize(&out.to_kind(x.node.kind()))
+                })
+            })
+            .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{ModelConfig, Preset};
+    use crate::synthetic::{BoxSpec, box_graph};
+
+    fn max_rel(a: &Tensor, b: &Tensor) -> f64 {
+        let scale = b.abs().max().double_value(&[]).max(1e-30);
+        (a - b).abs().max().double_value(&[]) / scale
+    }
+
+    fn model(cfg: ModelConfig) -> GraspNet {
+        let _rng = crate::test_rng();
+        tch::manual_seed(11);
+        GraspNet::new(cfg, Device::Cpu).unwrap()
+    }
+
+    /// Reusing the object's latents gives the full pass's outputs, for several block counts
+    /// (fewer blocks than the object is wide, so some object nodes are never reached), with a
+    /// shared edge MLP and with LayerNorm, over grasps of one object sharing one cache.
+    #[test]
+    fn reusing_the_object_gives_the_full_pass() {
+        let base = ModelConfig {
+            latent: 16,
+            zero_init_residual: false,
+            ..ModelConfig::preset(Preset::Small)
+        };
+        let configs = [
+            ModelConfig {
+                blocks: 2,
+                ..base.clone()
+            },
+            ModelConfig {
+                blocks: 6,
+                shared_edge_mlp: true,
+                ..base.clone()
+            },
+            ModelConfig {
+                blocks: 4,
+                layer_norm: true,
+                ..base.clone()
+            },
+        ];
+        let spec = BoxSpec {
+            substeps: 2,
+            ..BoxSpec::default()
+        };
+        let rows: Vec<GraphRow> = (0..3).map(|k| box_graph(&spec, k)).collect();
+        for cfg in configs {
+            let m = model(cfg.clone());
+            let mut cache = None;
+            let mut rebuilt = 0;
+            for row in &rows {
+                let before = cache.as_ref().map(|c: &ObjectCache| c.key.clone());
+                let forces: Vec<f32> = row.force.iter().map(|&f| f as f32).collect();
+                let got = m.predict_row_reusing(&mut cache, row, &forces).unwrap();
+                if before.as_ref() != cache.as_ref().map(|c| &c.key) {
+                    rebuilt += 1;
+                }
+                let g = GraphInput::from_row(row, Device::Cpu).unwrap();
+                let pos = GraphInput::positions(row, Device::Cpu);
+                for (p, &f) in got.iter().zip(&forces) {
+                    let full = tch::no_grad(|| m.predict(&g, &pos, &Tensor::from_slice(&[f])));
+                    let (es, ed) = (
+                        max_rel(&p.stress, &full.stress),
+                        max_rel(&p.displacement, &full.displacement),
+                    );
+                    assert!(
+                        es < 1e-5 && ed < 1e-5,
+                        "{cfg:?}: stress {es:e}, disp {ed:e}"
+                    );
+                }
+            }
+            assert_eq!(rebuilt, 1, "the box's grasps share one object cache");
+            // the layout really skips work: in the first block only nodes next to the pads
+            let gp = plan(&rows[0], cfg.blocks as usize, Device::Cpu).unwrap();
+            let no = rows[0].n_object as i64;
+            assert!(
+                gp.plan.object_within[1] < no / 2,
+                "{:?}",
+                gp.plan.object_within
+            );
+            assert!(gp.plan.object_within[0] == 0);
+        }
+    }
+
+    /// A row whose modulus differs gets its own cache; a model with the force on every node
+    /// falls back to full passes and gives their outputs.
+    #[test]
+    fn the_cache_follows_the_object_and_the_fallback_is_the_full_pass() {
+        let cfg = ModelConfig {
+            latent: 16,
+            blocks: 3,
+            zero_init_residual: false,
+            ..ModelConfig::preset(Preset::Small)
+        };
+        let m = model(cfg.clone());
+        let spec = BoxSpec {
+            substeps: 1,
+            ..BoxSpec::default()
+        };
+        let a = box_graph(&spec, 0);
+        let mut b = box_graph(&spec, 1);
+        b.youngs_modulus *= 10.0;
+        let mut cache = None;
+        m.predict_row_reusing(&mut cache, &a, &[5.0]).unwrap();
+        let ka = cache.as_ref().unwrap().key.clone();
+        m.predict_row_reusing(&mut cache, &b, &[5.0]).unwrap();
+        assert_ne!(cache.as_ref().unwrap().key, ka);
+
+        let mut all = cfg;
+        all.features.force_placement = ForcePlacement::AllNodes;
+        let m = model(all);
+        assert!(!m.reuses_object());
+        let mut cache = None;
+        let got = m.predict_row_reusing(&mut cache, &a, &[5.0]).unwrap();
+        assert!(cache.is_none());
+        let g = GraphInput::from_row(&a, Device::Cpu).unwrap();
+        let pos = GraphInput::positions(&a, Device::Cpu);
+        let full = tch::no_grad(|| m.predict(&g, &pos, &Tensor::from_slice(&[5.0f32])));
+        assert_eq!(max_rel(&got[0].stress, &full.stress), 0.0);
+    }
+}
