@@ -362,9 +362,15 @@ impl EncodeProcessDecode {
         idx: &EdgeIndex,
         output_nodes: Option<&Tensor>,
     ) -> Tensor {
-        // in pieces, as in inference (the same function; a split costs training nothing here)
-        let mut h = self.encode_node.forward_rows(node);
-        let infer = !h.requires_grad();
+        // autograd records only when an input or (outside `no_grad`) a view of a weight
+        // requires the gradient
+        let infer = !node.requires_grad()
+            && !mesh_edge.requires_grad()
+            && !contact_edge.requires_grad()
+            && !self.encode_node.layers[0]
+                .ws
+                .narrow(0, 0, 1)
+                .requires_grad();
         let encode = |m: &Mlp, x: &Tensor| {
             if infer {
                 m.forward_rows(x)
@@ -372,6 +378,7 @@ impl EncodeProcessDecode {
                 m.forward(x)
             }
         };
+        let mut h = encode(&self.encode_node, node);
         let mut em = encode(&self.encode_mesh_edge, mesh_edge);
         let mut ec = encode(&self.encode_contact_edge, contact_edge);
         if infer {
