@@ -404,7 +404,7 @@ fn section_inference(device: Device, threads: usize, quick: bool, full: bool) {
     );
     let plans: Vec<_> = rows
         .iter()
-        .filter_map(|r| defgrasp_nn::reuse::plan(r, l, Device::Cpu))
+        .filter_map(|r| defgrasp_nn::reuse::plan(&[r], l, Device::Cpu))
         .collect();
     let mean = |f: &dyn Fn(&defgrasp_nn::reuse::GraspPlan) -> f64| {
         plans.iter().map(f).sum::<f64>() / plans.len().max(1) as f64
@@ -442,6 +442,7 @@ fn section_inference(device: Device, threads: usize, quick: bool, full: bool) {
             ("bfloat16", w, 1, 2, false),
             ("float32", w, 1, l, true),
             ("bfloat16", w, 1, l, true),
+            ("bfloat16", w, 4, l, true),
         ]);
     } else {
         variants.extend([("bfloat16", 1, 1, 4, false), ("bfloat16", 1, 1, 2, false)]);
@@ -553,17 +554,17 @@ fn section_family(threads: usize, quick: bool, full: bool) {
     );
     println!();
     println!(
-        "| object | vertices | nodes | edge updates run | node updates run | precision | full passes (s) | object latents reused (s) | speed-up | reused vs full, rel. error |"
+        "| object | vertices | nodes | edge updates run | node updates run | precision | full passes, 1 grasp per pass (s) | object latents reused, 1 per pass (s) | reused, 4 per pass (s) | best speed-up | rel. error, reused 1 per pass | rel. error, reused 4 per pass |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     for name in ["cuboid", "ellipsoid", "cylinder", "annulus", "prism", "cup"] {
         let Some(rows) = family_rows(name, n_grasps, &m) else {
-            println!("| {name} | meshing or sampling failed | | | | | | | | |");
+            println!("| {name} | meshing or sampling failed | | | | | | | | | | |");
             continue;
         };
         let plans: Vec<_> = rows
             .iter()
-            .filter_map(|r| defgrasp_nn::reuse::plan(r, l, Device::Cpu))
+            .filter_map(|r| defgrasp_nn::reuse::plan(&[r], l, Device::Cpu))
             .collect();
         let mean = |f: &dyn Fn(&defgrasp_nn::reuse::GraspPlan) -> f64| {
             plans.iter().map(f).sum::<f64>() / plans.len().max(1) as f64
@@ -576,24 +577,28 @@ fn section_family(threads: usize, quick: bool, full: bool) {
             &[("bfloat16", Kind::BFloat16)]
         };
         for &(kname, kind) in kinds {
-            let run = |reuse| Run {
-                batch: 1,
+            let run = |reuse, batch| Run {
+                batch,
                 hops: l,
                 reuse,
             };
             let (t_full, f_full) =
-                infer_workers(dir.path(), kind, &rows, run(false), threads, Device::Cpu);
+                infer_workers(dir.path(), kind, &rows, run(false, 1), threads, Device::Cpu);
             let (t_reuse, f_reuse) =
-                infer_workers(dir.path(), kind, &rows, run(true), threads, Device::Cpu);
+                infer_workers(dir.path(), kind, &rows, run(true, 1), threads, Device::Cpu);
+            let (t_reuse4, f_reuse4) =
+                infer_workers(dir.path(), kind, &rows, run(true, 4), threads, Device::Cpu);
             println!(
-                "| {name} ({} grasps) | {} | {nodes} | {:.0} % | {:.0} % | {kname} | {t_full:.1} | {t_reuse:.1} | {:.2}× | {:.1e} / {:.1e} |",
+                "| {name} ({} grasps) | {} | {nodes} | {:.0} % | {:.0} % | {kname} | {t_full:.1} | {t_reuse:.1} | {t_reuse4:.1} | {:.2}× | {:.1e} / {:.1e} | {:.1e} / {:.1e} |",
                 rows.len(),
                 rows[0].n_object,
                 100.0 * mean(&|p| p.edge_work),
                 100.0 * mean(&|p| p.node_work),
-                t_full / t_reuse,
+                t_full / t_reuse.min(t_reuse4),
                 mean_rel(&f_reuse.stress, &f_full.stress),
                 mean_rel(&f_reuse.disp, &f_full.disp),
+                mean_rel(&f_reuse4.stress, &f_full.stress),
+                mean_rel(&f_reuse4.disp, &f_full.disp),
             );
         }
     }

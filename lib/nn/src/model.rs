@@ -570,7 +570,10 @@ impl EncodeProcessDecode {
         };
         let h_obj = h.narrow(0, 0, no);
         let h_grip = h.narrow(0, no, ng);
-        let e_obj = lat.edges[0].zeros_like();
+        let e_obj = Tensor::zeros(
+            [plan.object_edges.size()[0], lat.edges[0].size()[1]],
+            (lat.edges[0].kind(), lat.edges[0].device()),
+        );
         let e_grip = self.encode_mesh_edge.forward_rows(gripper_edge);
         let mut e_con = self.encode_contact_edge.forward_rows(contact_edge);
         let n_contact = e_con.size()[0];

@@ -24,8 +24,8 @@ pub struct PredictOptions {
     /// Drop gripper nodes farther than L hops from the object (no effect on the outputs).
     pub prune: bool,
     /// On the CPU, compute each object's latents once and per sample only what the grasp
-    /// changes ([`crate::reuse`]; no effect on the outputs beyond rounding). Samples then go
-    /// through the network one at a time and `batch_size` only sets how rows are grouped.
+    /// changes ([`crate::reuse`]; no effect on the outputs beyond rounding). A pass then joins
+    /// up to `batch_size` samples of one object.
     pub reuse: bool,
 }
 
@@ -53,13 +53,18 @@ pub fn predict_rows(
     let mut out = Vec::new();
     if opts.reuse && device == tch::Device::Cpu && model.reuses_object() {
         let mut cache = None;
-        for r in rows {
-            let forces: Vec<f32> = r.force.iter().map(|&f| f as f32).collect();
-            let preds = model.predict_row_reusing(&mut cache, r, &forces)?;
-            for (p, &substep) in preds.iter().zip(&r.substep) {
-                out.push(pred_row(r, substep, p, &opts.split_column)?);
+        let samples: Vec<(&GraphRow, usize)> = rows
+            .iter()
+            .flat_map(|r| (0..r.force.len()).map(move |s| (r, s)))
+            .collect();
+        for chunk in samples.chunks(b) {
+            let pass: Vec<(&GraphRow, f32)> =
+                chunk.iter().map(|&(r, s)| (r, r.force[s] as f32)).collect();
+            let preds = model.predict_reusing(&mut cache, &pass)?;
+            for (p, &(r, s)) in preds.iter().zip(chunk) {
+                out.push(pred_row(r, r.substep[s], p, &opts.split_column)?);
             }
-            on_samples(forces.len());
+            on_samples(chunk.len());
         }
         return Ok(out);
     }
