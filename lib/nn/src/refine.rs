@@ -79,10 +79,13 @@ use defgrasp_grasp::gripper::{
 };
 use defgrasp_grasp::surface::ObjectSurface;
 use nalgebra::{Matrix3, Point3, Rotation3, Vector3};
+use std::cell::RefCell;
+
 use tch::{Device, Kind, Tensor};
 
 use crate::graph::GraphInput;
 use crate::net::{GraspNet, NnError, Prediction};
+use crate::reuse::ObjectCache;
 
 /// What the refinement optimises, from the predicted fields of the object vertices.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -302,6 +305,9 @@ pub struct ObjectContext {
     /// Per finger, (n_pad, 3) f64: the open pad's hand-frame vertices.
     pad_hand: [Tensor; 2],
     device: Device,
+    /// The object's latents for [`Planner::evaluate`] on the CPU, with the model (address and
+    /// weight kind) they were computed by.
+    latents: RefCell<Option<((usize, Kind), ObjectCache)>>,
 }
 
 impl ObjectContext {
@@ -346,6 +352,7 @@ impl ObjectContext {
             object_positions,
             pad_hand,
             device,
+            latents: RefCell::new(None),
         })
     }
 
@@ -942,6 +949,12 @@ impl<'a> Planner<'a> {
     /// Q at each pose (no gradient), in batches of `batch_size` forward passes; an invalid pose
     /// (no first contact, no contact edge) gives its reason. Collisions are not checked here.
     pub fn evaluate(&self, ctx: &ObjectContext, poses: &[Pose]) -> Vec<Result<f64, Invalid>> {
+        if self.device() == Device::Cpu
+            && self.cfg.kind == Kind::Float
+            && self.model.reuses_object()
+        {
+            return self.evaluate_reusing(ctx, poses);
+        }
         let placed: Vec<Result<Placement, Invalid>> =
             poses.iter().map(|p| self.place(ctx, p)).collect();
         let mut out: Vec<Result<f64, Invalid>> = placed
@@ -975,6 +988,45 @@ impl<'a> Planner<'a> {
                 out[i] = Ok(q);
             }
         }
+        out
+    }
+
+    /// [`Planner::evaluate`] on the CPU in float32: the same values (the planner's rows give
+    /// the same features), computed reusing the object's latents ([`crate::reuse`]), which are
+    /// kept in `ctx` for this model.
+    fn evaluate_reusing(&self, ctx: &ObjectContext, poses: &[Pose]) -> Vec<Result<f64, Invalid>> {
+        let built: Vec<Result<GraphRow, Invalid>> =
+            poses.iter().map(|p| self.row_at(ctx, p)).collect();
+        let mut out: Vec<Result<f64, Invalid>> = built
+            .iter()
+            .map(|r| r.as_ref().map(|_| f64::NAN).map_err(Clone::clone))
+            .collect();
+        let ok: Vec<usize> = (0..poses.len()).filter(|&i| built[i].is_ok()).collect();
+        let model_id = (
+            self.model as *const GraspNet as usize,
+            crate::model::weight_kind(&self.model.net),
+        );
+        let mut slot = ctx.latents.borrow_mut();
+        if slot.as_ref().is_some_and(|(id, _)| *id != model_id) {
+            *slot = None;
+        }
+        let mut cache = slot.take().map(|(_, c)| c);
+        let force = self.cfg.force as f32;
+        for chunk in ok.chunks(self.cfg.batch_size.max(1)) {
+            let samples: Vec<(&GraphRow, f32)> = chunk
+                .iter()
+                .map(|&i| (built[i].as_ref().expect("built"), force))
+                .collect();
+            match self.model.predict_reusing(&mut cache, &samples) {
+                Ok(preds) => {
+                    for (&i, p) in chunk.iter().zip(&preds) {
+                        out[i] = Ok(tch::no_grad(|| self.objective(p).double_value(&[])));
+                    }
+                }
+                Err(e) => panic!("a rebuilt grasp graph is well formed: {e}"),
+            }
+        }
+        *slot = cache.map(|c| (model_id, c));
         out
     }
 
@@ -1430,6 +1482,47 @@ mod tests {
                 g.dq_dxi[4]
             );
         }
+    }
+
+    #[test]
+    fn ranking_with_reused_object_latents_gives_the_full_passes_q() {
+        let _rng = crate::test_rng();
+        let model = small_model(Kind::Float);
+        let obj = cube(7, 0.006);
+        let cfg = RefineConfig {
+            kind: Kind::Float,
+            batch_size: 3,
+            ..config(Objective::MaxStress)
+        };
+        let planner = Planner::new(&model, cfg.clone()).unwrap();
+        let ctx = ObjectContext::new(&obj, &cfg, Device::Cpu).unwrap();
+        let poses: Vec<Pose> = (0..5)
+            .map(|k| {
+                let a = k as f64;
+                cube_grasp([0.05 * a, 0.2 * a], [0.001 * a, 0.0, -0.001 * a])
+            })
+            .collect();
+        let q = planner.evaluate(&ctx, &poses);
+        assert!(
+            ctx.latents.borrow().is_some(),
+            "the CPU float32 path reuses"
+        );
+        for (p, q) in poses.iter().zip(&q) {
+            let (g, pos) = planner.graph_at(&ctx, p).unwrap();
+            let full = tch::no_grad(|| {
+                let pred = model.predict(&g, &pos.to_kind(Kind::Float), &planner.force(1));
+                planner.objective(&pred).double_value(&[])
+            });
+            let q = *q.as_ref().unwrap();
+            assert!((q - full).abs() <= 1e-5 * full.abs(), "{q} vs {full}");
+        }
+        // another model on the same context does not use the first one's latents
+        let other = small_model(Kind::Float);
+        let _ = Planner::new(&other, cfg)
+            .unwrap()
+            .evaluate(&ctx, &poses[..1]);
+        let id = ctx.latents.borrow().as_ref().unwrap().0;
+        assert_eq!(id.0, &other as *const GraspNet as usize);
     }
 
     #[test]
