@@ -475,24 +475,26 @@ pub struct ObjectLatents {
     pub edges: Vec<Tensor>,
 }
 
-/// How one grasp's graph is laid out to reuse an object's [`ObjectLatents`] (built by
-/// `crate::reuse::plan`). Object rows are sorted by their distance in edges from the gripper
+/// How the graphs of one pass (samples of one object) are laid out to reuse the object's
+/// [`ObjectLatents`] (built by `crate::reuse::plan`). Object rows of all samples are sorted by their distance in edges from the gripper
 /// and gripper rows by their distance from the object, so the nodes a block must update are two
 /// prefixes of the rows; edges are sorted by the distance of their receiver, so the edges a block
 /// must update are two prefixes of the edges. Node rows are `[object rows; gripper rows]`.
 #[derive(Debug)]
 pub struct ReusePlan {
-    /// (No,) object vertex of each object row.
+    /// (K·No,) object vertex of each object row, for K samples.
     pub object_rows: Tensor,
-    /// (No,) object row of each object vertex (the inverse of `object_rows`).
+    /// (K·No,) object row of each sample's vertex, sample by sample (the inverse of
+    /// `object_rows`).
     pub row_of_vertex: Tensor,
     /// Object rows within k edges of the gripper, k = 0..=L+1.
     pub object_within: Vec<i64>,
-    /// (Eo,) index into [`ObjectLatents::edges`] of each object edge, edges sorted by receiver.
+    /// (K·Eo,) index into [`ObjectLatents::edges`] of each object edge, edges sorted by
+    /// receiver.
     pub object_edges: Tensor,
-    /// (Eo,) object rows.
+    /// (K·Eo,) object rows.
     pub object_senders: Tensor,
-    /// (Eo,) object rows.
+    /// (K·Eo,) object rows.
     pub object_receivers: Tensor,
     /// Object edges whose receiver is within k edges of the gripper, k = 0..=L+1.
     pub object_edges_within: Vec<i64>,
@@ -540,17 +542,17 @@ impl EncodeProcessDecode {
         out
     }
 
-    /// Normalised outputs (No, d_out), object vertex order, of one grasp's graph laid out by
-    /// `plan`, from the object's latents `lat` and the normalised features of the gripper nodes
+    /// Normalised outputs (K·No, d_out), sample by sample in object vertex order, of the graphs
+    /// laid out by `plan`, from the object's latents `lat` and the normalised features of the gripper nodes
     /// (Ng, d_node), gripper mesh edges (Eg, d_mesh) and contact edges (Ec, d_contact), each in
     /// the plan's order; inference only.
     ///
     /// Block k (1-based, of L) updates only what can reach an output and what the grasp can
     /// have changed: object nodes within k edges of the gripper and gripper nodes within L − k
     /// edges of the object, with the edges into them. Every other object latent it reads is
-    /// taken from `lat` at level k − 1. The result is the full graph's (the same operations on
-    /// the same values, summed in another order), at a fraction of the cost when the contact
-    /// patch is small.
+    /// taken from `lat` at level k − 1. The result is the full graphs' (the same operations on
+    /// the same values; in float32 bit for bit in this crate's tests and benchmark), at a
+    /// fraction of the cost when the contact patch is small.
     pub fn forward_reusing(
         &self,
         lat: &ObjectLatents,

@@ -1,5 +1,5 @@
 //! Mean/std normalisers for every input and output (the authors' `normalization.py`): statistics
-//! accumulated in one pre-pass over the training split, std = sqrt(E[x²] − E[x]²) floored at
+//! accumulated in one pre-pass over the training split, std = `sqrt(E[x²] − E[x]²)` floored at
 //! 1e-8, then frozen and saved with the model (`normalizers.safetensors`).
 
 use tch::{Device, Kind, Tensor, nn};

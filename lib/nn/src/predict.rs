@@ -177,7 +177,7 @@ fn groups<'a>(rows: &'a [GraphRow], opts: &PredictOptions, workers: usize) -> Ve
     out
 }
 
-/// As [`predict_rows`], with groups of rows (see [`groups`]) shared out to `workers`
+/// As [`predict_rows`], with groups of rows (runs of one object, see `groups`) shared out to `workers`
 /// threads by [`run_on_workers`]. Each worker calls `load` for its own model and runs with one
 /// libtorch thread, so the outputs are the same for every worker count. `on_samples` is called
 /// from the workers. The first error, in row order, is returned.

@@ -10,8 +10,10 @@
 //! within L − k edges of the object, and the edges into them
 //! ([`crate::model::EncodeProcessDecode::forward_reusing`]).
 //!
-//! The outputs are those of [`GraspNet::predict`] up to the order of floating-point sums; on the
-//! default family's graphs a grasp costs about half to three quarters of a full pass. It applies
+//! The outputs are those of [`GraspNet::predict`] (in float32 bit for bit in the tests and the
+//! benchmark; each edge sum is taken in the full pass's order). On antipodal grasps of the
+//! default family with the paper preset a grasp runs 60–72 % of a full pass's edge updates
+//! (`make bench-nn` prints the fractions and times). It applies
 //! when the force is a contact-edge feature (the paper's design) and no mesh edge joins the
 //! object to the gripper; otherwise [`GraspNet::predict_reusing`] runs full passes. Several
 //! samples of one object go through one pass: their rows are interleaved by distance, so each
