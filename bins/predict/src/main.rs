@@ -46,8 +46,8 @@ struct Args {
     /// Only rows whose split column has this value (`train` or `test`); default: every row.
     #[arg(long, value_name = "VALUE")]
     split: Option<String>,
-    /// Samples (row, substep) per forward pass, joined into one graph (on the CPU, only with
-    /// --no-reuse; otherwise samples run one at a time and this sets rows per work unit).
+    /// Samples (row, substep) per forward pass, joined into one graph (when reusing object
+    /// latents on the CPU, samples of one object).
     #[arg(long = "batch-size", value_name = "N", default_value_t = 8)]
     batch_size: usize,
     /// Device: auto (CUDA when present), cpu or cuda.
@@ -62,8 +62,8 @@ struct Args {
     #[arg(long = "no-prune")]
     no_prune: bool,
     /// On the CPU, run full passes instead of computing each object's latents once and per
-    /// sample only what the grasp changes (the outputs are the same up to rounding; reusing
-    /// them saves a quarter to a half of the work).
+    /// sample only what the grasp changes (the same outputs; on antipodal grasps of the default
+    /// family the reuse runs 60–72 % of a full pass's edge updates).
     #[arg(long = "no-reuse")]
     no_reuse: bool,
     #[command(flatten)]

@@ -65,6 +65,8 @@
 //! forward and backward pass plus one forward pass per line-search trial (two with annealing,
 //! whose perturbed start needs its own gradient).
 
+use std::cell::RefCell;
+
 use defgrasp_core::rng::{RngExt, StreamRng};
 use defgrasp_core::schema::graphs::GraphRow;
 use defgrasp_core::schema::objects::ObjectRow;
@@ -79,8 +81,6 @@ use defgrasp_grasp::gripper::{
 };
 use defgrasp_grasp::surface::ObjectSurface;
 use nalgebra::{Matrix3, Point3, Rotation3, Vector3};
-use std::cell::RefCell;
-
 use tch::{Device, Kind, Tensor};
 
 use crate::graph::GraphInput;
