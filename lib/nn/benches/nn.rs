@@ -402,17 +402,11 @@ fn section_inference(device: Device, threads: usize, quick: bool, full: bool) {
         hops(4),
         hops(2)
     );
-    let plans: Vec<_> = rows
-        .iter()
-        .filter_map(|r| defgrasp_nn::reuse::plan(&[r], l, Device::Cpu))
-        .collect();
-    let mean = |f: &dyn Fn(&defgrasp_nn::reuse::GraspPlan) -> f64| {
-        plans.iter().map(f).sum::<f64>() / plans.len().max(1) as f64
-    };
+    let (edge_work, node_work) = reuse_work(&rows, l);
     println!(
         "reusing the object's latents, a grasp runs {:.0} % of a full pass's edge updates and {:.0} % of its node updates",
-        100.0 * mean(&|p| p.edge_work),
-        100.0 * mean(&|p| p.node_work)
+        100.0 * edge_work,
+        100.0 * node_work
     );
     println!();
     println!(
@@ -495,6 +489,20 @@ fn section_inference(device: Device, threads: usize, quick: bool, full: bool) {
     }
 }
 
+/// Mean fractions (edges, nodes) of a full pass's updates that reusing the object's latents runs
+/// on `rows`, one grasp per pass, for `blocks` blocks.
+fn reuse_work(rows: &[GraphRow], blocks: usize) -> (f64, f64) {
+    let plans: Vec<_> = rows
+        .iter()
+        .filter_map(|r| defgrasp_nn::reuse::plan(&[r], blocks, Device::Cpu))
+        .collect();
+    let n = plans.len().max(1) as f64;
+    (
+        plans.iter().map(|p| p.edge_work).sum::<f64>() / n,
+        plans.iter().map(|p| p.node_work).sum::<f64>() / n,
+    )
+}
+
 /// Rows of `n` antipodal grasps (15 N) on the first object of a default family, meshed at about
 /// 1000 vertices, built as the planner builds them.
 fn family_rows(name: &str, n: usize, model: &GraspNet) -> Option<Vec<GraphRow>> {
@@ -562,13 +570,7 @@ fn section_family(threads: usize, quick: bool, full: bool) {
             println!("| {name} | meshing or sampling failed | | | | | | | | | | |");
             continue;
         };
-        let plans: Vec<_> = rows
-            .iter()
-            .filter_map(|r| defgrasp_nn::reuse::plan(&[r], l, Device::Cpu))
-            .collect();
-        let mean = |f: &dyn Fn(&defgrasp_nn::reuse::GraspPlan) -> f64| {
-            plans.iter().map(f).sum::<f64>() / plans.len().max(1) as f64
-        };
+        let (edge_work, node_work) = reuse_work(&rows, l);
         let nodes = rows.iter().map(|r| r.node_type.len()).sum::<usize>() / rows.len();
         // float32 for the first object (to show the reuse is exact), bfloat16 for all
         let kinds: &[(&str, Kind)] = if full || name == "cuboid" {
@@ -592,8 +594,8 @@ fn section_family(threads: usize, quick: bool, full: bool) {
                 "| {name} ({} grasps) | {} | {nodes} | {:.0} % | {:.0} % | {kname} | {t_full:.1} | {t_reuse:.1} | {t_reuse4:.1} | {:.2}× | {:.1e} / {:.1e} | {:.1e} / {:.1e} |",
                 rows.len(),
                 rows[0].n_object,
-                100.0 * mean(&|p| p.edge_work),
-                100.0 * mean(&|p| p.node_work),
+                100.0 * edge_work,
+                100.0 * node_work,
                 t_full / t_reuse.min(t_reuse4),
                 mean_rel(&f_reuse.stress, &f_full.stress),
                 mean_rel(&f_reuse.disp, &f_full.disp),

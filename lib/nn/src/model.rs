@@ -601,18 +601,32 @@ impl EncodeProcessDecode {
                 e_obj.narrow(0, lo, hi - lo).copy_(&src);
             }
             let mesh = &self.mlps[s.mesh_edge];
+            // the first `n_e` edges of `e` (in place), between the first `rows` rows of `h`;
+            // returns their sums per receiver row
+            let update_prefix =
+                |h: &Tensor, rows: i64, e: &Tensor, send: &Tensor, recv: &Tensor, n_e: i64| {
+                    let mut agg = Tensor::zeros([rows, d], opts);
+                    if n_e > 0 {
+                        mesh.update_edges_in_place(
+                            &h.narrow(0, 0, rows),
+                            &mut e.narrow(0, 0, n_e),
+                            &send.narrow(0, 0, n_e),
+                            &recv.narrow(0, 0, n_e),
+                            &mut agg,
+                        );
+                    }
+                    agg
+                };
             // object mesh edges into reached nodes; their senders are reached next block at most
             let (a_n, a_s, n_e) = (ow(b), ow(b + 1), plan.object_edges_within[b]);
-            let mut agg_o = Tensor::zeros([a_s, d], opts);
-            if n_e > 0 {
-                mesh.update_edges_in_place(
-                    &h_obj.narrow(0, 0, a_s),
-                    &mut e_obj.narrow(0, 0, n_e),
-                    &plan.object_senders.narrow(0, 0, n_e),
-                    &plan.object_receivers.narrow(0, 0, n_e),
-                    &mut agg_o,
-                );
-            }
+            let agg_o = update_prefix(
+                &h_obj,
+                a_s,
+                &e_obj,
+                &plan.object_senders,
+                &plan.object_receivers,
+                n_e,
+            );
             // gripper mesh edges into nodes that still reach the object
             let gi = blocks - b;
             let (g_n, g_s, n_ge) = (
@@ -620,16 +634,14 @@ impl EncodeProcessDecode {
                 plan.gripper_within[gi + 1],
                 plan.gripper_edges_within[gi],
             );
-            let mut agg_g = Tensor::zeros([g_s, d], opts);
-            if n_ge > 0 {
-                mesh.update_edges_in_place(
-                    &h_grip.narrow(0, 0, g_s),
-                    &mut e_grip.narrow(0, 0, n_ge),
-                    &plan.gripper_senders.narrow(0, 0, n_ge),
-                    &plan.gripper_receivers.narrow(0, 0, n_ge),
-                    &mut agg_g,
-                );
-            }
+            let agg_g = update_prefix(
+                &h_grip,
+                g_s,
+                &e_grip,
+                &plan.gripper_senders,
+                &plan.gripper_receivers,
+                n_ge,
+            );
             let mut agg_c = h.zeros_like();
             if n_contact > 0 {
                 self.mlps[s.contact_edge].update_edges_in_place(

@@ -100,29 +100,14 @@ pub fn predict_rows(
                 .collect();
             let p =
                 tch::no_grad(|| model.predict(&g, &pos, &Tensor::from_slice(&f).to_device(device)));
-            let stress: Vec<f32> =
-                Vec::try_from(p.stress.to_device(tch::Device::Cpu).contiguous())?;
-            let disp: Vec<f32> = Vec::try_from(
-                p.displacement
-                    .to_device(tch::Device::Cpu)
-                    .contiguous()
-                    .view(-1),
-            )?;
-            let mut off = 0usize;
+            let mut off = 0i64;
             for (&(i, s), &no) in chunk.iter().zip(&g.object_counts) {
                 let r = &group[i];
-                let no = no as usize;
-                out.push(PredRow {
-                    object_id: r.object_id.clone(),
-                    grasp_id: r.grasp_id,
-                    youngs_modulus: r.youngs_modulus,
-                    substep: r.substep[s],
-                    split: r.split(&opts.split_column).unwrap_or("").to_string(),
-                    stress: stress[off..off + no].to_vec(),
-                    displacement: (off..off + no)
-                        .map(|k| [disp[3 * k], disp[3 * k + 1], disp[3 * k + 2]])
-                        .collect(),
-                });
+                let one = crate::net::Prediction {
+                    stress: p.stress.narrow(0, off, no),
+                    displacement: p.displacement.narrow(0, off, no),
+                };
+                out.push(pred_row(r, r.substep[s], &one, &opts.split_column)?);
                 off += no;
             }
             on_samples(chunk.len());
