@@ -32,11 +32,16 @@ pub fn row_pieces(n: i64) -> Vec<(i64, i64, i64)> {
     let mut out = Vec::new();
     let mut start = 0;
     while start < n {
-        let len = EDGE_CHUNK.min(n - start);
+        let len = chunk().min(n - start);
         out.push((start, len, (len + ROW_STEP - 1) / ROW_STEP * ROW_STEP));
         start += len;
     }
     out
+}
+
+fn chunk() -> i64 {
+    static C: std::sync::OnceLock<i64> = std::sync::OnceLock::new();
+    *C.get_or_init(|| std::env::var("DEFGRASP_EDGE_CHUNK").ok().and_then(|s| s.parse().ok()).unwrap_or(EDGE_CHUNK))
 }
 
 /// `x` with `padded − rows` zero rows appended.
@@ -110,6 +115,22 @@ pub fn mlp(
     Mlp { layers, layer_norm }
 }
 
+/// ReLU in place, for inference. In bfloat16 and float16 it runs on the bit patterns read as
+/// int16: a negative value has its sign bit set, so it reads as a negative integer and becomes
+/// 0 (+0.0). The results are libtorch's ReLU's (except that a NaN with its sign bit set becomes
+/// 0), about 5× faster on the CPU, where libtorch's reduced-precision ReLU converts every value
+/// to float32 and back.
+fn relu_in_place(z: &mut Tensor) {
+    match z.kind() {
+        Kind::BFloat16 | Kind::Half => {
+            let _ = z.view_dtype(Kind::Int16).clamp_min_(0);
+        }
+        _ => {
+            let _ = z.relu_();
+        }
+    }
+}
+
 impl Mlp {
     /// Applies every layer after the first to the first layer's pre-activation `z`. ReLUs run
     /// in place (autograd keeps their outputs, which is all their backward needs).
@@ -124,17 +145,36 @@ impl Mlp {
         }
     }
 
+    /// Inference: layers 1..`upto`, each after a ReLU, applied to the first layer's
+    /// pre-activation `z`.
+    fn through(&self, mut z: Tensor, upto: usize) -> Tensor {
+        for l in &self.layers[1..upto] {
+            relu_in_place(&mut z);
+            z = linear(l, &z);
+        }
+        z
+    }
+
+    /// [`Mlp::rest`] for inference.
+    fn rest_infer(&self, z: Tensor) -> Tensor {
+        let z = self.through(z, self.layers.len());
+        match &self.layer_norm {
+            Some(ln) => ln.forward(&z),
+            None => z,
+        }
+    }
+
     pub fn forward(&self, x: &Tensor) -> Tensor {
         self.rest(linear(&self.layers[0], x))
     }
 
-    /// [`Mlp::forward`] over the [`row_pieces`] of `x` (inference: the same rows, computed in
-    /// pieces of a few fixed row counts).
+    /// [`Mlp::forward`] for inference, over the [`row_pieces`] of `x` (the same rows, computed
+    /// in pieces of a few fixed row counts).
     pub fn forward_rows(&self, x: &Tensor) -> Tensor {
         if x.size()[0] == 0 {
             return self.forward(x);
         }
-        by_pieces(x, |p| self.forward(p))
+        by_pieces(x, |p| self.rest_infer(linear(&self.layers[0], p)))
     }
 
     /// The MLP of `[h[senders], h[receivers], e]` ((E, 2·latent + d_e)) without building the
@@ -175,10 +215,35 @@ impl Mlp {
         self.rest(z)
     }
 
+    /// Whether [`Mlp::update_edges_in_place`] leaves this MLP's last bias out of the edge
+    /// latents it stores: without LayerNorm and with a hidden layer.
+    pub fn folds_bias(&self) -> bool {
+        self.layer_norm.is_none() && self.layers.len() > 1
+    }
+
+    /// The offset (float32, (latent,)) of stored edge latents from the network's after this
+    /// MLP's [`Mlp::update_edges_in_place`] with `Some(shift)`, from the offset `shift` before it.
+    pub fn next_shift(&self, shift: &Tensor) -> Tensor {
+        match self.layers.last().and_then(|l| l.bs.as_ref()) {
+            Some(b) if self.folds_bias() => shift + b.to_kind(Kind::Float),
+            _ => shift.shallow_clone(),
+        }
+    }
+
     /// Inference without autograd: `e += MLP([h_s, h_r, e])` and `agg[r] += Δe`, over
     /// [`row_pieces`] of the edges, so each piece's activations stay in cache. `e` may be a view
     /// into a larger latent table. With fewer edges than nodes, the first layer is applied to
     /// the concatenation instead of per node.
+    ///
+    /// With `shift = None`, `e` holds the network's latents. With `Some(shift)` (float32,
+    /// (latent,)), an edge set with many edges per node (mesh edges) is stored as the network's
+    /// latents minus `shift`, which starts at zero after the encoder and becomes
+    /// [`Mlp::next_shift`] after each update. Where the MLP [`folds_bias`](Mlp::folds_bias), its
+    /// last layer then adds into `e` in place (`e += hid W`, the residual inside the product)
+    /// and its bias goes into the shift, which the next update's first layer takes into its
+    /// bias (`b + W_e shift`): no pass over the edge latents for the residual or the bias.
+    /// `agg` is then summed from the last hidden layer's activations: `Σ Δe = (Σ hid) W + deg·b`
+    /// per receiver, a pass over the nodes instead.
     pub fn update_edges_in_place(
         &self,
         h: &Tensor,
@@ -186,25 +251,46 @@ impl Mlp {
         senders: &Tensor,
         receivers: &Tensor,
         agg: &mut Tensor,
+        shift: Option<&Tensor>,
     ) {
         let n_edges = e.size()[0];
         let per_node = n_edges >= h.size()[0];
         let l0 = &self.layers[0];
         let d = h.size()[1];
         let w = &l0.ws;
-        // per node, [W_s h + b, W_r h] as one product, read as a (2N, d_out) table whose rows
+        let kind = w.kind();
+        let we = w.narrow(1, 2 * d, w.size()[1] - 2 * d);
+        // the first layer's bias for the stored latents: b + W_e shift
+        let b0 = match (shift, &l0.bs) {
+            (None, Some(b)) => b.shallow_clone(),
+            (None, None) => Tensor::zeros([w.size()[0]], (kind, w.device())),
+            (Some(shift), b) => {
+                let s = we.to_kind(Kind::Float).mv(shift);
+                match b {
+                    Some(b) => b.to_kind(Kind::Float) + s,
+                    None => s,
+                }
+                .to_kind(kind)
+            }
+        };
+        // per node, [W_s h + b0, W_r h] as one product, read as a (2N, d_out) table whose rows
         // 2i and 2i + 1 are node i's sender and receiver terms; each edge's sum of its two rows
         // is one `embedding_bag` (a fused gather-and-add) over the indices [2s, 2r + 1]
         let projections = per_node.then(|| {
             let d_out = w.size()[0];
             let w2 = Tensor::cat(&[w.narrow(1, 0, d).tr(), w.narrow(1, d, d).tr()], 1);
-            let b2 = l0
-                .bs
-                .as_ref()
-                .map(|b| Tensor::cat(&[b.shallow_clone(), b.zeros_like()], 0));
-            let table = product_rows(h, &w2, b2.as_ref()).view([-1, d_out]);
+            let b2 = Tensor::cat(&[b0.shallow_clone(), b0.zeros_like()], 0);
+            let table = product_rows(h, &w2, Some(&b2)).view([-1, d_out]);
             let bags = Tensor::stack(&[senders * 2, receivers * 2 + 1], 1).view([-1]);
-            (table, bags, w.narrow(1, 2 * d, w.size()[1] - 2 * d).tr())
+            (table, bags)
+        });
+        let last = self.layers.last().expect("an MLP has a layer");
+        let w_last = last.ws.tr();
+        let mut agg_hidden = (shift.is_some() && self.folds_bias()).then(|| {
+            Tensor::zeros(
+                [agg.size()[0], last.ws.size()[1]],
+                (kind, agg.device()),
+            )
         });
         for (start, len, padded) in row_pieces(n_edges) {
             let (s, r) = (
@@ -214,28 +300,51 @@ impl Mlp {
             let mut ec = e.narrow(0, start, len);
             // padding edges run from node 0 to node 0; their results are dropped
             let ep = pad_rows(&ec, padded);
-            let delta = match &projections {
-                Some((table, bags, we)) => {
+            let z = match &projections {
+                Some((table, bags)) => {
                     let idx = pad_rows(&bags.narrow(0, 2 * start, 2 * len), 2 * padded);
                     let offsets =
                         Tensor::arange_start_step(0, 2 * padded, 2, (Kind::Int64, idx.device()));
                     let (mut z, _, _, _) = Tensor::embedding_bag::<Tensor>(
                         table, &idx, &offsets, false, 0, false, None, false,
                     );
-                    let _ = z.addmm_(&ep, we);
-                    self.rest(z)
+                    let _ = z.addmm_(&ep, &we.tr());
+                    z
                 }
                 None => {
                     let (sp, rp) = (pad_rows(&s, padded), pad_rows(&r, padded));
-                    self.forward(&Tensor::cat(
-                        &[h.index_select(0, &sp), h.index_select(0, &rp), ep],
-                        1,
-                    ))
+                    let x = Tensor::cat(&[h.index_select(0, &sp), h.index_select(0, &rp), ep], 1);
+                    b0.addmm(&x, &w.tr())
                 }
             };
-            let delta = delta.narrow(0, 0, len);
-            let _ = agg.index_add_(0, &r, &delta);
-            ec += delta;
+            match &mut agg_hidden {
+                Some(agg_h) => {
+                    let mut hid = self.through(z, self.layers.len() - 1);
+                    relu_in_place(&mut hid);
+                    if len == padded {
+                        let _ = ec.addmm_(&hid, &w_last);
+                    } else {
+                        // a product of `padded` rows (see `row_pieces`), not `len`
+                        ec += hid.matmul(&w_last).narrow(0, 0, len);
+                    }
+                    let _ = agg_h.index_add_(0, &r, &hid.narrow(0, 0, len));
+                }
+                None => {
+                    let delta = self.rest_infer(z).narrow(0, 0, len);
+                    let _ = agg.index_add_(0, &r, &delta);
+                    ec += delta;
+                }
+            }
+        }
+        if let Some(agg_h) = agg_hidden {
+            *agg += product_rows(&agg_h, &w_last, None);
+            if let Some(b) = &last.bs {
+                let deg = receivers
+                    .bincount::<Tensor>(None, agg.size()[0])
+                    .to_kind(kind)
+                    .unsqueeze(1);
+                *agg += deg * b;
+            }
         }
     }
 }
@@ -362,15 +471,14 @@ impl EncodeProcessDecode {
         idx: &EdgeIndex,
         output_nodes: Option<&Tensor>,
     ) -> Tensor {
-        // autograd records only when an input or (outside `no_grad`) a view of a weight
-        // requires the gradient
+        // autograd records only when an input requires the gradient, or grad mode is on and
+        // the weights require it; a product with one weight element tells the latter (a view of
+        // a weight requires the gradient even under `no_grad`)
+        let w = &self.encode_node.layers[0].ws;
         let infer = !node.requires_grad()
             && !mesh_edge.requires_grad()
             && !contact_edge.requires_grad()
-            && !self.encode_node.layers[0]
-                .ws
-                .narrow(0, 0, 1)
-                .requires_grad();
+            && !(w.narrow(0, 0, 1).narrow(1, 0, 1) * 1.0).requires_grad();
         let encode = |m: &Mlp, x: &Tensor| {
             if infer {
                 m.forward_rows(x)
@@ -382,23 +490,30 @@ impl EncodeProcessDecode {
         let mut em = encode(&self.encode_mesh_edge, mesh_edge);
         let mut ec = encode(&self.encode_contact_edge, contact_edge);
         if infer {
+            // offset of the stored mesh-edge latents (see `Mlp::update_edges_in_place`)
+            let mut shift_m = self.zero_shift();
             for s in &self.steps {
                 // inference: edges in cache-sized chunks, latents updated in place
                 let mut agg_m = h.zeros_like();
-                self.mlps[s.mesh_edge].update_edges_in_place(
+                let mesh = &self.mlps[s.mesh_edge];
+                mesh.update_edges_in_place(
                     &h,
                     &mut em,
                     idx.mesh_senders,
                     idx.mesh_receivers,
                     &mut agg_m,
+                    Some(&shift_m),
                 );
+                shift_m = mesh.next_shift(&shift_m);
                 let mut agg_c = h.zeros_like();
-                self.mlps[s.contact_edge].update_edges_in_place(
+                let contact = &self.mlps[s.contact_edge];
+                contact.update_edges_in_place(
                     &h,
                     &mut ec,
                     idx.contact_senders,
                     idx.contact_receivers,
                     &mut agg_c,
+                    None,
                 );
                 let dh = self.mlps[s.node].forward_rows(&Tensor::cat(&[&h, &agg_m, &agg_c], 1));
                 h += dh;
@@ -438,6 +553,12 @@ impl EncodeProcessDecode {
         }
     }
 
+    /// The offset of the encoder's edge latents (none): float32 zeros (latent,).
+    fn zero_shift(&self) -> Tensor {
+        let w = &self.decoder.layers[0].ws;
+        Tensor::zeros([w.size()[1]], (Kind::Float, w.device()))
+    }
+
     /// Floating-point operations of one forward pass (multiply-adds count 2), for benchmarks.
     pub fn forward_flops(&self, n_nodes: i64, n_mesh: i64, n_contact: i64) -> f64 {
         fn lin(m: &Mlp) -> f64 {
@@ -471,7 +592,8 @@ impl EncodeProcessDecode {
 pub struct ObjectLatents {
     /// (No, latent) per level, object vertex order.
     pub nodes: Vec<Tensor>,
-    /// (Eo, latent) per level, in the order of the object's directed mesh edges.
+    /// (Eo, latent) per level, in the order of the object's directed mesh edges, as
+    /// [`Mlp::update_edges_in_place`] stores them (offset by the level's shift).
     pub edges: Vec<Tensor>,
 }
 
@@ -528,10 +650,12 @@ impl EncodeProcessDecode {
             nodes: vec![h.copy()],
             edges: vec![e.copy()],
         };
+        let mut shift = self.zero_shift();
         for s in &self.steps {
             let mut agg_m = h.zeros_like();
-            self.mlps[s.mesh_edge]
-                .update_edges_in_place(&h, &mut e, senders, receivers, &mut agg_m);
+            let mesh = &self.mlps[s.mesh_edge];
+            mesh.update_edges_in_place(&h, &mut e, senders, receivers, &mut agg_m, Some(&shift));
+            shift = mesh.next_shift(&shift);
             // no contact edges: their sum is zero, as for every node without one in a grasp
             let agg_c = h.zeros_like();
             let dh = self.mlps[s.node].forward_rows(&Tensor::cat(&[&h, &agg_m, &agg_c], 1));
@@ -588,6 +712,9 @@ impl EncodeProcessDecode {
                 h_obj.narrow(0, lo, hi - lo).copy_(&src);
             }
         };
+        // offset of the stored mesh-edge latents, object and gripper (see
+        // `Mlp::update_edges_in_place`)
+        let mut shift_m = self.zero_shift();
         for (k, s) in self.steps.iter().enumerate() {
             let b = k + 1;
             let ow = |i: usize| plan.object_within[i.min(blocks + 1)];
@@ -613,6 +740,7 @@ impl EncodeProcessDecode {
                             &send.narrow(0, 0, n_e),
                             &recv.narrow(0, 0, n_e),
                             &mut agg,
+                            Some(&shift_m),
                         );
                     }
                     agg
@@ -650,8 +778,10 @@ impl EncodeProcessDecode {
                     &plan.contact_senders,
                     &plan.contact_receivers,
                     &mut agg_c,
+                    None,
                 );
             }
+            shift_m = mesh.next_shift(&shift_m);
             let node = &self.mlps[s.node];
             if a_n > 0 {
                 let mut rows = h_obj.narrow(0, 0, a_n);

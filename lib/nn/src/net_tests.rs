@@ -507,6 +507,14 @@ fn chunked_inference_matches_the_autograd_path() {
     assert!(with_grad.requires_grad());
     let inference = tch::no_grad(|| m.forward_normalized(&g, &pos, &f));
     assert_close("chunked inference", &inference, &with_grad.detach(), 1e-5);
+    // bfloat16 inference (its own ReLU) stays within bfloat16's rounding of float32
+    let dir = tempfile::tempdir().unwrap();
+    m.save(dir.path()).unwrap();
+    let mut m16 = GraspNet::load(dir.path(), Device::Cpu).unwrap();
+    m16.set_kind(Kind::BFloat16);
+    let bf16 = tch::no_grad(|| m16.forward_normalized(&g, &pos, &f));
+    let rel = max_abs(&(&bf16 - &inference)) / max_abs(&inference);
+    assert!(rel < 5e-2, "bfloat16 inference is {rel:.2e} from float32");
 }
 
 #[test]
