@@ -21,8 +21,11 @@
 //! Arguments (after `--`): `--threads N` (default 2), `--device cpu|cuda`, `--quick` (fewer
 //! repetitions and grasps), `--full` (also one stream with 5 grasps per pass in float32 and 5
 //! and 10 in bfloat16, and part 3 in float32 for every family), `--inference-only` (parts 2
-//! and 3 only). The weights are random (PyTorch's default init) unless
-//! `DEFGRASP_BENCH_MODEL=DIR` names a trained model directory.
+//! and 3 only), `--family-only` (part 3 only). The weights are random (PyTorch's default
+//! init) unless `DEFGRASP_BENCH_MODEL=DIR` names a trained model directory.
+//! `DEFGRASP_BENCH_FAMILIES=cuboid,cup` limits part 3 to those families;
+//! `DEFGRASP_BENCH_REPEATS=N` reports the fastest of N runs of each part-3 timing (on shared
+//! machines one run can take 1.5× another).
 
 use std::path::Path;
 use std::process::Command;
@@ -557,6 +560,11 @@ fn section_family(threads: usize, quick: bool, full: bool) {
     let dir = tempfile::tempdir().unwrap();
     m.save(dir.path()).unwrap();
     let l = m.config.blocks as usize;
+    let repeats: usize = std::env::var("DEFGRASP_BENCH_REPEATS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1)
+        .max(1);
     println!(
         "## {n_grasps} antipodal grasps on one object of each default family, about 1000 vertices, paper preset, {threads} workers × 1 libtorch thread, Cpu"
     );
@@ -565,7 +573,9 @@ fn section_family(threads: usize, quick: bool, full: bool) {
         "| object | vertices | nodes | edge updates run | node updates run | precision | full passes, 1 grasp per pass (s) | object latents reused, 1 per pass (s) | reused, 4 per pass (s) | best speed-up | rel. error, reused 1 per pass | rel. error, reused 4 per pass |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
-    for name in ["cuboid", "ellipsoid", "cylinder", "annulus", "prism", "cup"] {
+    let families = std::env::var("DEFGRASP_BENCH_FAMILIES")
+        .unwrap_or_else(|_| "cuboid,ellipsoid,cylinder,annulus,prism,cup".to_string());
+    for name in families.split(',') {
         let Some(rows) = family_rows(name, n_grasps, &m) else {
             println!("| {name} | meshing or sampling failed | | | | | | | | | | |");
             continue;
@@ -584,12 +594,18 @@ fn section_family(threads: usize, quick: bool, full: bool) {
                 hops: l,
                 reuse,
             };
-            let (t_full, f_full) =
-                infer_workers(dir.path(), kind, &rows, run(false, 1), threads, Device::Cpu);
-            let (t_reuse, f_reuse) =
-                infer_workers(dir.path(), kind, &rows, run(true, 1), threads, Device::Cpu);
-            let (t_reuse4, f_reuse4) =
-                infer_workers(dir.path(), kind, &rows, run(true, 4), threads, Device::Cpu);
+            // the fastest of `repeats` runs (the outputs are the same in each)
+            let timed = |r: Run| {
+                let (mut best, f) = infer_workers(dir.path(), kind, &rows, r, threads, Device::Cpu);
+                for _ in 1..repeats {
+                    best =
+                        best.min(infer_workers(dir.path(), kind, &rows, r, threads, Device::Cpu).0);
+                }
+                (best, f)
+            };
+            let (t_full, f_full) = timed(run(false, 1));
+            let (t_reuse, f_reuse) = timed(run(true, 1));
+            let (t_reuse4, f_reuse4) = timed(run(true, 4));
             println!(
                 "| {name} ({} grasps) | {} | {nodes} | {:.0} % | {:.0} % | {kname} | {t_full:.1} | {t_reuse:.1} | {t_reuse4:.1} | {:.2}× | {:.1e} / {:.1e} | {:.1e} / {:.1e} |",
                 rows.len(),
@@ -606,7 +622,7 @@ fn section_family(threads: usize, quick: bool, full: bool) {
     }
     println!();
     println!(
-        "(rel. error: stress / displacement, reused against full passes in the same precision)"
+        "(rel. error: stress / displacement, reused against full passes in the same precision; times: the fastest of {repeats} run(s), DEFGRASP_BENCH_REPEATS)"
     );
     println!();
 }
@@ -634,11 +650,14 @@ fn main() {
     };
     tch::set_num_threads(threads as i32);
     let t0 = Instant::now();
-    if !args.iter().any(|a| a == "--inference-only") {
+    let family_only = args.iter().any(|a| a == "--family-only");
+    if !family_only && !args.iter().any(|a| a == "--inference-only") {
         section_speed(device, threads, quick);
     }
     let full = args.iter().any(|a| a == "--full");
-    section_inference(device, threads, quick, full);
+    if !family_only {
+        section_inference(device, threads, quick, full);
+    }
     if device == Device::Cpu && threads > 1 {
         section_family(threads, quick, full);
     }

@@ -32,16 +32,11 @@ pub fn row_pieces(n: i64) -> Vec<(i64, i64, i64)> {
     let mut out = Vec::new();
     let mut start = 0;
     while start < n {
-        let len = chunk().min(n - start);
+        let len = EDGE_CHUNK.min(n - start);
         out.push((start, len, (len + ROW_STEP - 1) / ROW_STEP * ROW_STEP));
         start += len;
     }
     out
-}
-
-fn chunk() -> i64 {
-    static C: std::sync::OnceLock<i64> = std::sync::OnceLock::new();
-    *C.get_or_init(|| std::env::var("DEFGRASP_EDGE_CHUNK").ok().and_then(|s| s.parse().ok()).unwrap_or(EDGE_CHUNK))
 }
 
 /// `x` with `padded − rows` zero rows appended.
@@ -74,6 +69,15 @@ fn by_pieces(x: &Tensor, f: impl Fn(&Tensor) -> Tensor) -> Tensor {
         return out.into_iter().next().expect("one piece");
     }
     Tensor::cat(&out, 0)
+}
+
+/// Offsets (float32, (latent,)) of stored node and edge latents from the network's, for
+/// [`Mlp::update_edges_in_place`].
+#[derive(Debug, Clone, Copy)]
+pub struct Shifts<'a> {
+    pub nodes: &'a Tensor,
+    /// `None`: the edge latents are stored as they are and the update adds its residual.
+    pub edges: Option<&'a Tensor>,
 }
 
 /// An MLP: `hidden_layers` Linear + ReLU layers of width `hidden`, a final Linear, then an
@@ -215,6 +219,68 @@ impl Mlp {
         self.rest(z)
     }
 
+    /// Inference over the [`row_pieces`] of `x`, stored as the input minus `shift` (float32,
+    /// (d_in,)): the first layer's bias becomes `b + W shift`.
+    pub fn forward_rows_shifted(&self, x: &Tensor, shift: &Tensor) -> Tensor {
+        let l0 = &self.layers[0];
+        let b0 = shifted_bias(l0, shift, 0);
+        if x.size()[0] == 0 {
+            return self.forward(x);
+        }
+        by_pieces(x, |p| self.rest_infer(b0.addmm(p, &l0.ws.tr())))
+    }
+
+    /// Inference: the node update `x += MLP([x, a, c])` in place, `x` (n, d) being stored as
+    /// the network's latents minus `shift` (float32, (d,)), `a` (n, d) the mesh-edge sums and
+    /// `c` the contact-edge sums of the first rows of `x` (zero for the rest). The first layer
+    /// is applied as `W_x x + W_a a + W_c c + b + W_x shift`, without building the
+    /// concatenation. Where the MLP [`folds_bias`](Mlp::folds_bias), the last layer adds into
+    /// `x` in place and its bias goes into the shift ([`Mlp::next_shift`]), as for edges in
+    /// [`Mlp::update_edges_in_place`].
+    pub fn update_nodes_in_place(
+        &self,
+        x: &mut Tensor,
+        a: &Tensor,
+        c: Option<&Tensor>,
+        shift: &Tensor,
+    ) {
+        let n = x.size()[0];
+        if n == 0 {
+            return;
+        }
+        let l0 = &self.layers[0];
+        let d = x.size()[1];
+        let w = &l0.ws;
+        let (wx, wa) = (w.narrow(1, 0, d).tr(), w.narrow(1, d, d).tr());
+        let wc = w.narrow(1, 2 * d, w.size()[1] - 2 * d).tr();
+        let b0 = shifted_bias(l0, shift, 0);
+        let last = self.layers.last().expect("an MLP has a layer");
+        let w_last = last.ws.tr();
+        let n_c = c.map_or(0, |c| c.size()[0]);
+        for (start, len, padded) in row_pieces(n) {
+            let mut xc = x.narrow(0, start, len);
+            let mut z = b0.addmm(&pad_rows(&xc, padded), &wx);
+            let _ = z.addmm_(&pad_rows(&a.narrow(0, start, len), padded), &wa);
+            if let Some(c) = c
+                && start < n_c
+            {
+                let m = len.min(n_c - start);
+                let _ = z.addmm_(&pad_rows(&c.narrow(0, start, m), padded), &wc);
+            }
+            if self.folds_bias() {
+                let mut hid = self.through(z, self.layers.len() - 1);
+                relu_in_place(&mut hid);
+                if len == padded {
+                    let _ = xc.addmm_(&hid, &w_last);
+                } else {
+                    xc += hid.matmul(&w_last).narrow(0, 0, len);
+                }
+            } else {
+                xc += self.rest_infer(z).narrow(0, 0, len);
+            }
+        }
+    }
+
     /// Whether [`Mlp::update_edges_in_place`] leaves this MLP's last bias out of the edge
     /// latents it stores: without LayerNorm and with a hidden layer.
     pub fn folds_bias(&self) -> bool {
@@ -230,13 +296,15 @@ impl Mlp {
         }
     }
 
-    /// Inference without autograd: `e += MLP([h_s, h_r, e])` and `agg[r] += Δe`, over
-    /// [`row_pieces`] of the edges, so each piece's activations stay in cache. `e` may be a view
+    /// Inference without autograd: `e += MLP([h_s, h_r, e])`, returning `Σ Δe` per receiver
+    /// row ((n_recv, d_out); every receiver must be below `n_recv`), over [`row_pieces`] of the
+    /// edges, so each piece's activations stay in cache. `e` may be a view
     /// into a larger latent table. With fewer edges than nodes, the first layer is applied to
     /// the concatenation instead of per node.
     ///
-    /// With `shift = None`, `e` holds the network's latents. With `Some(shift)` (float32,
-    /// (latent,)), an edge set with many edges per node (mesh edges) is stored as the network's
+    /// Node latents `h` are stored as the network's minus `shifts.nodes` (see
+    /// [`Mlp::update_nodes_in_place`]). With `shifts.edges = None`, `e` holds the network's
+    /// latents. With `Some(shift)`, an edge set with many edges per node (mesh edges) is stored as the network's
     /// latents minus `shift`, which starts at zero after the encoder and becomes
     /// [`Mlp::next_shift`] after each update. Where the MLP [`folds_bias`](Mlp::folds_bias), its
     /// last layer then adds into `e` in place (`e += hid W`, the residual inside the product)
@@ -250,9 +318,10 @@ impl Mlp {
         e: &mut Tensor,
         senders: &Tensor,
         receivers: &Tensor,
-        agg: &mut Tensor,
-        shift: Option<&Tensor>,
-    ) {
+        n_recv: i64,
+        shifts: Shifts,
+    ) -> Tensor {
+        let (shift, node_shift) = (shifts.edges, shifts.nodes);
         let n_edges = e.size()[0];
         let per_node = n_edges >= h.size()[0];
         let l0 = &self.layers[0];
@@ -260,18 +329,19 @@ impl Mlp {
         let w = &l0.ws;
         let kind = w.kind();
         let we = w.narrow(1, 2 * d, w.size()[1] - 2 * d);
-        // the first layer's bias for the stored latents: b + W_e shift
-        let b0 = match (shift, &l0.bs) {
-            (None, Some(b)) => b.shallow_clone(),
-            (None, None) => Tensor::zeros([w.size()[0]], (kind, w.device())),
-            (Some(shift), b) => {
-                let s = we.to_kind(Kind::Float).mv(shift);
-                match b {
-                    Some(b) => b.to_kind(Kind::Float) + s,
-                    None => s,
-                }
-                .to_kind(kind)
+        // the first layer's bias for the stored latents: b + (W_s + W_r) node_shift + W_e shift
+        // (each edge reads one sender and one receiver row)
+        let b0 = {
+            let wf = w.to_kind(Kind::Float);
+            let mut s = (wf.narrow(1, 0, d) + wf.narrow(1, d, d)).mv(node_shift);
+            if let Some(shift) = shift {
+                s += wf.narrow(1, 2 * d, w.size()[1] - 2 * d).mv(shift);
             }
+            match &l0.bs {
+                Some(b) => b.to_kind(Kind::Float) + s,
+                None => s,
+            }
+            .to_kind(kind)
         };
         // per node, [W_s h + b0, W_r h] as one product, read as a (2N, d_out) table whose rows
         // 2i and 2i + 1 are node i's sender and receiver terms; each edge's sum of its two rows
@@ -286,12 +356,16 @@ impl Mlp {
         });
         let last = self.layers.last().expect("an MLP has a layer");
         let w_last = last.ws.tr();
-        let mut agg_hidden = (shift.is_some() && self.folds_bias()).then(|| {
-            Tensor::zeros(
-                [agg.size()[0], last.ws.size()[1]],
-                (kind, agg.device()),
-            )
-        });
+        let opts = (kind, h.device());
+        // folded: sums of the last hidden activations, rows padded to a multiple of ROW_STEP so
+        // the product below runs on fixed row counts; else the sums of Δe
+        let n_pad = (n_recv + ROW_STEP - 1) / ROW_STEP * ROW_STEP;
+        let mut agg_hidden = (shift.is_some() && self.folds_bias())
+            .then(|| Tensor::zeros([n_pad, last.ws.size()[1]], opts));
+        let mut agg = match agg_hidden {
+            Some(_) => None,
+            None => Some(Tensor::zeros([n_recv, w.size()[0]], opts)),
+        };
         for (start, len, padded) in row_pieces(n_edges) {
             let (s, r) = (
                 senders.narrow(0, start, len),
@@ -331,22 +405,47 @@ impl Mlp {
                 }
                 None => {
                     let delta = self.rest_infer(z).narrow(0, 0, len);
+                    let agg = agg.as_mut().expect("not folded");
                     let _ = agg.index_add_(0, &r, &delta);
                     ec += delta;
                 }
             }
         }
-        if let Some(agg_h) = agg_hidden {
-            *agg += product_rows(&agg_h, &w_last, None);
-            if let Some(b) = &last.bs {
-                let deg = receivers
-                    .bincount::<Tensor>(None, agg.size()[0])
-                    .to_kind(kind)
-                    .unsqueeze(1);
-                *agg += deg * b;
+        match agg_hidden {
+            Some(agg_h) => {
+                // deg·b + (Σ hid) W, the product added in place piece by piece
+                let c = match &last.bs {
+                    Some(b) => {
+                        receivers
+                            .bincount::<Tensor>(None, n_pad)
+                            .to_kind(kind)
+                            .unsqueeze(1)
+                            * b
+                    }
+                    None => Tensor::zeros([n_pad, w_last.size()[1]], opts),
+                };
+                for (start, len, _) in row_pieces(n_pad) {
+                    let _ = c
+                        .narrow(0, start, len)
+                        .addmm_(&agg_h.narrow(0, start, len), &w_last);
+                }
+                c.narrow(0, 0, n_recv)
             }
+            None => agg.expect("not folded"),
         }
     }
+}
+
+/// The bias of `l` for inputs whose columns `[offset, offset + len)` are stored minus `shift`
+/// (float32, (len,)): `b + W[:, offset..] shift`, in `l`'s kind.
+fn shifted_bias(l: &nn::Linear, shift: &Tensor, offset: i64) -> Tensor {
+    let w = l.ws.to_kind(Kind::Float).narrow(1, offset, shift.size()[0]);
+    let s = w.mv(shift);
+    match &l.bs {
+        Some(b) => b.to_kind(Kind::Float) + s,
+        None => s,
+    }
+    .to_kind(l.ws.kind())
 }
 
 /// `x w (+ b)` over the [`row_pieces`] of `x`.
@@ -490,34 +589,45 @@ impl EncodeProcessDecode {
         let mut em = encode(&self.encode_mesh_edge, mesh_edge);
         let mut ec = encode(&self.encode_contact_edge, contact_edge);
         if infer {
-            // offset of the stored mesh-edge latents (see `Mlp::update_edges_in_place`)
-            let mut shift_m = self.zero_shift();
+            // offsets of the stored node and mesh-edge latents (see `Mlp::update_edges_in_place`)
+            let (mut shift_h, mut shift_m) = (self.zero_shift(), self.zero_shift());
             for s in &self.steps {
                 // inference: edges in cache-sized chunks, latents updated in place
-                let mut agg_m = h.zeros_like();
+                let n = h.size()[0];
                 let mesh = &self.mlps[s.mesh_edge];
-                mesh.update_edges_in_place(
+                let agg_m = mesh.update_edges_in_place(
                     &h,
                     &mut em,
                     idx.mesh_senders,
                     idx.mesh_receivers,
-                    &mut agg_m,
-                    Some(&shift_m),
+                    n,
+                    Shifts {
+                        nodes: &shift_h,
+                        edges: Some(&shift_m),
+                    },
                 );
                 shift_m = mesh.next_shift(&shift_m);
-                let mut agg_c = h.zeros_like();
-                let contact = &self.mlps[s.contact_edge];
-                contact.update_edges_in_place(
+                let agg_c = self.mlps[s.contact_edge].update_edges_in_place(
                     &h,
                     &mut ec,
                     idx.contact_senders,
                     idx.contact_receivers,
-                    &mut agg_c,
-                    None,
+                    n,
+                    Shifts {
+                        nodes: &shift_h,
+                        edges: None,
+                    },
                 );
-                let dh = self.mlps[s.node].forward_rows(&Tensor::cat(&[&h, &agg_m, &agg_c], 1));
-                h += dh;
+                let node = &self.mlps[s.node];
+                node.update_nodes_in_place(&mut h, &agg_m, Some(&agg_c), &shift_h);
+                shift_h = node.next_shift(&shift_h);
             }
+            return match output_nodes {
+                Some(i) => self
+                    .decoder
+                    .forward_rows_shifted(&h.index_select(0, i), &shift_h),
+                None => self.decoder.forward_rows_shifted(&h, &shift_h),
+            };
         } else {
             for s in &self.steps {
                 let dm = self.mlps[s.mesh_edge].forward_edges(
@@ -628,9 +738,11 @@ pub struct ReusePlan {
     pub gripper_receivers: Tensor,
     /// Gripper edges whose receiver is within k edges of the object, k = 0..=L.
     pub gripper_edges_within: Vec<i64>,
-    /// (Ec,) rows of `[object rows; gripper rows]`.
+    /// (Ec,) rows of `[object rows within 1 edge; gripper rows within 1 edge]` (the nodes
+    /// contact edges join: the first `object_within[1]` object rows and the first
+    /// `gripper_within[1]` gripper rows).
     pub contact_senders: Tensor,
-    /// (Ec,) rows of `[object rows; gripper rows]`.
+    /// (Ec,) rows, as `contact_senders`.
     pub contact_receivers: Tensor,
 }
 
@@ -650,16 +762,26 @@ impl EncodeProcessDecode {
             nodes: vec![h.copy()],
             edges: vec![e.copy()],
         };
-        let mut shift = self.zero_shift();
+        let (mut shift_h, mut shift) = (self.zero_shift(), self.zero_shift());
         for s in &self.steps {
-            let mut agg_m = h.zeros_like();
             let mesh = &self.mlps[s.mesh_edge];
-            mesh.update_edges_in_place(&h, &mut e, senders, receivers, &mut agg_m, Some(&shift));
+            let n = h.size()[0];
+            let agg_m = mesh.update_edges_in_place(
+                &h,
+                &mut e,
+                senders,
+                receivers,
+                n,
+                Shifts {
+                    nodes: &shift_h,
+                    edges: Some(&shift),
+                },
+            );
             shift = mesh.next_shift(&shift);
             // no contact edges: their sum is zero, as for every node without one in a grasp
-            let agg_c = h.zeros_like();
-            let dh = self.mlps[s.node].forward_rows(&Tensor::cat(&[&h, &agg_m, &agg_c], 1));
-            h += dh;
+            let node = &self.mlps[s.node];
+            node.update_nodes_in_place(&mut h, &agg_m, None, &shift_h);
+            shift_h = node.next_shift(&shift_h);
             out.nodes.push(h.copy());
             out.edges.push(e.copy());
         }
@@ -712,9 +834,11 @@ impl EncodeProcessDecode {
                 h_obj.narrow(0, lo, hi - lo).copy_(&src);
             }
         };
-        // offset of the stored mesh-edge latents, object and gripper (see
+        // offsets of the stored mesh-edge (object and gripper) and contact-edge latents (see
         // `Mlp::update_edges_in_place`)
-        let mut shift_m = self.zero_shift();
+        let (mut shift_m, mut shift_c) = (self.zero_shift(), self.zero_shift());
+        // and of the node latents
+        let mut shift_h = self.zero_shift();
         for (k, s) in self.steps.iter().enumerate() {
             let b = k + 1;
             let ow = |i: usize| plan.object_within[i.min(blocks + 1)];
@@ -729,22 +853,29 @@ impl EncodeProcessDecode {
             }
             let mesh = &self.mlps[s.mesh_edge];
             // the first `n_e` edges of `e` (in place), between the first `rows` rows of `h`;
-            // returns their sums per receiver row
-            let update_prefix =
-                |h: &Tensor, rows: i64, e: &Tensor, send: &Tensor, recv: &Tensor, n_e: i64| {
-                    let mut agg = Tensor::zeros([rows, d], opts);
-                    if n_e > 0 {
-                        mesh.update_edges_in_place(
-                            &h.narrow(0, 0, rows),
-                            &mut e.narrow(0, 0, n_e),
-                            &send.narrow(0, 0, n_e),
-                            &recv.narrow(0, 0, n_e),
-                            &mut agg,
-                            Some(&shift_m),
-                        );
-                    }
-                    agg
-                };
+            // returns their sums over the first `n_recv` rows (every receiver among them)
+            let update_prefix = |h: &Tensor,
+                                 rows: i64,
+                                 e: &Tensor,
+                                 send: &Tensor,
+                                 recv: &Tensor,
+                                 n_e: i64,
+                                 n_recv: i64| {
+                if n_e == 0 {
+                    return Tensor::zeros([n_recv, d], opts);
+                }
+                mesh.update_edges_in_place(
+                    &h.narrow(0, 0, rows),
+                    &mut e.narrow(0, 0, n_e),
+                    &send.narrow(0, 0, n_e),
+                    &recv.narrow(0, 0, n_e),
+                    n_recv,
+                    Shifts {
+                        nodes: &shift_h,
+                        edges: Some(&shift_m),
+                    },
+                )
+            };
             // object mesh edges into reached nodes; their senders are reached next block at most
             let (a_n, a_s, n_e) = (ow(b), ow(b + 1), plan.object_edges_within[b]);
             let agg_o = update_prefix(
@@ -754,6 +885,7 @@ impl EncodeProcessDecode {
                 &plan.object_senders,
                 &plan.object_receivers,
                 n_e,
+                a_n,
             );
             // gripper mesh edges into nodes that still reach the object
             let gi = blocks - b;
@@ -769,41 +901,53 @@ impl EncodeProcessDecode {
                 &plan.gripper_senders,
                 &plan.gripper_receivers,
                 n_ge,
+                g_n,
             );
-            let mut agg_c = h.zeros_like();
-            if n_contact > 0 {
-                self.mlps[s.contact_edge].update_edges_in_place(
-                    &h,
+            // contact edges, between the object and gripper rows 1 edge apart
+            let (c_o, c_g) = (ow(1), plan.gripper_within[1.min(blocks)]);
+            let agg_c = (n_contact > 0).then(|| {
+                let contact = &self.mlps[s.contact_edge];
+                let hc = Tensor::cat(&[h_obj.narrow(0, 0, c_o), h_grip.narrow(0, 0, c_g)], 0);
+                let agg = contact.update_edges_in_place(
+                    &hc,
                     &mut e_con,
                     &plan.contact_senders,
                     &plan.contact_receivers,
-                    &mut agg_c,
-                    None,
+                    c_o + c_g,
+                    Shifts {
+                        nodes: &shift_h,
+                        edges: Some(&shift_c),
+                    },
                 );
-            }
+                shift_c = contact.next_shift(&shift_c);
+                agg
+            });
             shift_m = mesh.next_shift(&shift_m);
             let node = &self.mlps[s.node];
             if a_n > 0 {
-                let mut rows = h_obj.narrow(0, 0, a_n);
-                let x = Tensor::cat(
-                    &[&rows, &agg_o.narrow(0, 0, a_n), &agg_c.narrow(0, 0, a_n)],
-                    1,
+                let c = agg_c.as_ref().map(|a| a.narrow(0, 0, c_o.min(a_n)));
+                node.update_nodes_in_place(
+                    &mut h_obj.narrow(0, 0, a_n),
+                    &agg_o,
+                    c.as_ref(),
+                    &shift_h,
                 );
-                rows += node.forward_rows(&x);
             }
             if g_n > 0 {
-                let mut rows = h_grip.narrow(0, 0, g_n);
-                let x = Tensor::cat(
-                    &[&rows, &agg_g.narrow(0, 0, g_n), &agg_c.narrow(0, no, g_n)],
-                    1,
+                let c = agg_c.as_ref().map(|a| a.narrow(0, c_o, c_g.min(g_n)));
+                node.update_nodes_in_place(
+                    &mut h_grip.narrow(0, 0, g_n),
+                    &agg_g,
+                    c.as_ref(),
+                    &shift_h,
                 );
-                rows += node.forward_rows(&x);
             }
+            shift_h = node.next_shift(&shift_h);
         }
         // object nodes the grasp never reached keep the object's own final latents
         refresh_nodes(blocks, plan.object_within[blocks], no);
         self.decoder
-            .forward_rows(&h_obj)
+            .forward_rows_shifted(&h_obj, &shift_h)
             .index_select(0, &plan.row_of_vertex)
     }
 }

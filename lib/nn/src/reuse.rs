@@ -213,11 +213,18 @@ pub fn plan(rows: &[&GraphRow], blocks: usize, device: Device) -> Option<GraspPl
     }
     ge.sort_by_key(|&(k, idx, _, r)| (from_object[k][r], grip_row[k][r], idx));
 
+    // contact edges join object rows 1 edge from the gripper (the first object_within[1]) to
+    // gripper rows 1 edge from the object (the first gripper_within[1]); they index the
+    // concatenation of those two sets of rows
+    let contact_objects = obj
+        .iter()
+        .filter(|&&(k, v)| from_gripper[k][v] <= 1)
+        .count() as i64;
     let node_row = |k: usize, v: usize| -> i64 {
         if v < no {
             row_of[k][v]
         } else {
-            (k_rows * no) as i64 + grip_row[k][v]
+            contact_objects + grip_row[k][v]
         }
     };
     let (mut cs, mut cr) = (Vec::new(), Vec::new());
