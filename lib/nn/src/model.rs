@@ -281,14 +281,15 @@ impl Mlp {
         }
     }
 
-    /// Whether [`Mlp::update_edges_in_place`] leaves this MLP's last bias out of the edge
-    /// latents it stores: without LayerNorm and with a hidden layer.
+    /// Whether [`Mlp::update_edges_in_place`] and [`Mlp::update_nodes_in_place`] leave this
+    /// MLP's last bias out of the latents they store: without LayerNorm and with a hidden layer.
     pub fn folds_bias(&self) -> bool {
         self.layer_norm.is_none() && self.layers.len() > 1
     }
 
-    /// The offset (float32, (latent,)) of stored edge latents from the network's after this
-    /// MLP's [`Mlp::update_edges_in_place`] with `Some(shift)`, from the offset `shift` before it.
+    /// The offset (float32, (latent,)) of stored latents from the network's after this MLP's
+    /// [`Mlp::update_nodes_in_place`] or [`Mlp::update_edges_in_place`] (with an edge shift),
+    /// from the offset `shift` before it.
     pub fn next_shift(&self, shift: &Tensor) -> Tensor {
         match self.layers.last().and_then(|l| l.bs.as_ref()) {
             Some(b) if self.folds_bias() => shift + b.to_kind(Kind::Float),
@@ -298,20 +299,21 @@ impl Mlp {
 
     /// Inference without autograd: `e += MLP([h_s, h_r, e])`, returning `Σ Δe` per receiver
     /// row ((n_recv, d_out); every receiver must be below `n_recv`), over [`row_pieces`] of the
-    /// edges, so each piece's activations stay in cache. `e` may be a view
-    /// into a larger latent table. With fewer edges than nodes, the first layer is applied to
-    /// the concatenation instead of per node.
+    /// edges, so each piece's activations stay in cache. `e` may be a view into a larger latent
+    /// table. With fewer edges than nodes, the first layer is applied to the concatenation
+    /// instead of per node.
     ///
     /// Node latents `h` are stored as the network's minus `shifts.nodes` (see
     /// [`Mlp::update_nodes_in_place`]). With `shifts.edges = None`, `e` holds the network's
-    /// latents. With `Some(shift)`, an edge set with many edges per node (mesh edges) is stored as the network's
-    /// latents minus `shift`, which starts at zero after the encoder and becomes
-    /// [`Mlp::next_shift`] after each update. Where the MLP [`folds_bias`](Mlp::folds_bias), its
-    /// last layer then adds into `e` in place (`e += hid W`, the residual inside the product)
-    /// and its bias goes into the shift, which the next update's first layer takes into its
-    /// bias (`b + W_e shift`): no pass over the edge latents for the residual or the bias.
-    /// `agg` is then summed from the last hidden layer's activations: `Σ Δe = (Σ hid) W + deg·b`
-    /// per receiver, a pass over the nodes instead.
+    /// latents. With `Some(shift)`, `e` holds the network's latents minus `shift`, which
+    /// starts at zero after the encoder and becomes [`Mlp::next_shift`] after each update (one
+    /// shift per edge set and level, so every edge of a set must take the same path). Where the
+    /// MLP [`folds_bias`](Mlp::folds_bias), its last layer then adds into `e` in place
+    /// (`e += hid W`, the residual inside the product) and its bias goes into the shift, which
+    /// the next update's first layer takes into its bias (`b + W_e shift`): no pass over the
+    /// edge latents for the residual or the bias. The sums are then taken over the last hidden
+    /// layer's activations, `Σ Δe = (Σ hid) W + deg·b` per receiver: a pass over the receivers
+    /// instead of the edges.
     pub fn update_edges_in_place(
         &self,
         h: &Tensor,
@@ -663,7 +665,7 @@ impl EncodeProcessDecode {
         }
     }
 
-    /// The offset of the encoder's edge latents (none): float32 zeros (latent,).
+    /// The offset of the encoder's latents (none): float32 zeros (latent,).
     fn zero_shift(&self) -> Tensor {
         let w = &self.decoder.layers[0].ws;
         Tensor::zeros([w.size()[1]], (Kind::Float, w.device()))
@@ -700,7 +702,8 @@ impl EncodeProcessDecode {
 /// object edge into such a node (see [`EncodeProcessDecode::forward_reusing`]).
 #[derive(Debug)]
 pub struct ObjectLatents {
-    /// (No, latent) per level, object vertex order.
+    /// (No, latent) per level, object vertex order, as [`Mlp::update_nodes_in_place`] stores
+    /// them (offset by the level's node shift).
     pub nodes: Vec<Tensor>,
     /// (Eo, latent) per level, in the order of the object's directed mesh edges, as
     /// [`Mlp::update_edges_in_place`] stores them (offset by the level's shift).
@@ -796,9 +799,9 @@ impl EncodeProcessDecode {
     /// Block k (1-based, of L) updates only what can reach an output and what the grasp can
     /// have changed: object nodes within k edges of the gripper and gripper nodes within L − k
     /// edges of the object, with the edges into them. Every other object latent it reads is
-    /// taken from `lat` at level k − 1. The result is the full graphs' (the same operations on
-    /// the same values; in float32 bit for bit in this crate's tests and benchmark), at a
-    /// fraction of the cost when the contact patch is small.
+    /// taken from `lat` at level k − 1. The result is the full graphs' up to floating-point
+    /// rounding (the same function on the same values; contact edges are computed over their
+    /// own rows), at a fraction of the cost when the contact patch is small.
     pub fn forward_reusing(
         &self,
         lat: &ObjectLatents,

@@ -10,8 +10,10 @@
 //! within L − k edges of the object, and the edges into them
 //! ([`crate::model::EncodeProcessDecode::forward_reusing`]).
 //!
-//! The outputs are those of [`GraspNet::predict`] (in float32 bit for bit in the tests and the
-//! benchmark; each edge sum is taken in the full pass's order). On antipodal grasps of the
+//! The outputs are those of [`GraspNet::predict`] up to floating-point rounding: the same
+//! function, with each edge sum taken in the full pass's order, but some products are computed
+//! on other row sets (float32 on the cuboid's 100 antipodal grasps in `make bench-nn`: relative
+//! mean difference 1.3e-5 in stress, 1.8e-6 in displacement). On antipodal grasps of the
 //! default family with the paper preset a grasp runs 60–72 % of a full pass's edge updates
 //! (`make bench-nn` prints the fractions and times). It applies
 //! when the force is a contact-edge feature (the paper's design) and no mesh edge joins the
