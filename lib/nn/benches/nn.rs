@@ -298,8 +298,18 @@ fn infer_workers(
     device: Device,
 ) -> (f64, Fields) {
     let (batch, hops, reuse) = (run.batch, run.hops, run.reuse);
+    let blocks = GraspNet::load(dir, Device::Cpu).map_or(0, |m| m.config.blocks as usize);
     let t0 = Instant::now();
-    let pruned: Vec<GraphRow> = rows.iter().map(|r| prune_unreachable(r, hops)).collect();
+    // within the network's reach `predict` keeps the same nodes itself (pruning, or the reuse
+    // plan), so only the approximate variants are pruned here
+    let pruned: std::borrow::Cow<[GraphRow]> = if hops >= blocks {
+        rows.into()
+    } else {
+        rows.iter()
+            .map(|r| prune_unreachable(r, hops))
+            .collect::<Vec<_>>()
+            .into()
+    };
     let load = || {
         let mut m = GraspNet::load(dir, device)?;
         m.set_kind(kind);

@@ -152,7 +152,8 @@ pub fn plan(rows: &[&GraphRow], blocks: usize, device: Device) -> Option<GraspPl
     let mut obj: Vec<(usize, usize)> = (0..k_rows)
         .flat_map(|k| (0..no).map(move |v| (k, v)))
         .collect();
-    obj.sort_by_key(|&(k, v)| (from_gripper[k][v], k, v));
+    // (every sort key below is unique, so an unstable sort gives the one order)
+    obj.sort_unstable_by_key(|&(k, v)| (from_gripper[k][v], k, v));
     let mut row_of = vec![vec![0i64; no]; k_rows];
     for (r, &(k, v)) in obj.iter().enumerate() {
         row_of[k][v] = r as i64;
@@ -171,7 +172,7 @@ pub fn plan(rows: &[&GraphRow], blocks: usize, device: Device) -> Option<GraspPl
     }
     // by receiver within each distance (scatter-adds into consecutive rows), edges into one
     // receiver in their original order (so its sum is taken in the full pass's order)
-    oe.sort_by_key(|&(k, c, _, r)| (from_gripper[k][r], row_of[k][r], c));
+    oe.sort_unstable_by_key(|&(k, c, _, r)| (from_gripper[k][r], row_of[k][r], c));
 
     // gripper rows within L edges of the object, by hops, then sample, then index
     let mut grip: Vec<(usize, usize)> = Vec::new();
@@ -182,7 +183,7 @@ pub fn plan(rows: &[&GraphRow], blocks: usize, device: Device) -> Option<GraspPl
                 .map(|i| (k, i)),
         );
     }
-    grip.sort_by_key(|&(k, i)| (from_object[k][i], k, i));
+    grip.sort_unstable_by_key(|&(k, i)| (from_object[k][i], k, i));
     let mut grip_row: Vec<Vec<i64>> = rows
         .iter()
         .map(|r| vec![i64::MAX; r.node_type.len()])
@@ -213,7 +214,7 @@ pub fn plan(rows: &[&GraphRow], blocks: usize, device: Device) -> Option<GraspPl
             }
         }
     }
-    ge.sort_by_key(|&(k, idx, _, r)| (from_object[k][r], grip_row[k][r], idx));
+    ge.sort_unstable_by_key(|&(k, idx, _, r)| (from_object[k][r], grip_row[k][r], idx));
 
     // contact edges join object rows 1 edge from the gripper (the first object_within[1]) to
     // gripper rows 1 edge from the object (the first gripper_within[1]); they index the
