@@ -12,6 +12,11 @@
 //! the latents (residuals). The first layer of an edge MLP is applied as
 //! `W_s h_s + W_r h_r + W_e e`, with `W_s h` and `W_r h` computed once per node and gathered,
 //! which is the same function as the concatenated form with about 40 % fewer operations per edge.
+//!
+//! Inference (no autograd) runs the same function with fewer passes over memory: rows in pieces
+//! of fixed counts, ReLUs on bfloat16 bit patterns, and latents stored minus per-level shifts, so
+//! that each residual add and last bias goes into a product instead of a pass of its own
+//! ([`Mlp::update_edges_in_place`], [`Mlp::update_nodes_in_place`]).
 
 use tch::{Kind, Tensor, nn, nn::Module};
 
