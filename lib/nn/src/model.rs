@@ -259,8 +259,6 @@ impl Mlp {
         let (wx, wa) = (w.narrow(1, 0, d).tr(), w.narrow(1, d, d).tr());
         let wc = w.narrow(1, 2 * d, w.size()[1] - 2 * d).tr();
         let b0 = shifted_bias(l0, shift, 0);
-        let last = self.layers.last().expect("an MLP has a layer");
-        let w_last = last.ws.tr();
         let n_c = c.map_or(0, |c| c.size()[0]);
         for (start, len, padded) in row_pieces(n) {
             let mut xc = x.narrow(0, start, len);
@@ -273,17 +271,27 @@ impl Mlp {
                 let _ = z.addmm_(&pad_rows(&c.narrow(0, start, m), padded), &wc);
             }
             if self.folds_bias() {
-                let mut hid = self.through(z, self.layers.len() - 1);
-                relu_in_place(&mut hid);
-                if len == padded {
-                    let _ = xc.addmm_(&hid, &w_last);
-                } else {
-                    xc += hid.matmul(&w_last).narrow(0, 0, len);
-                }
+                let _ = self.add_last_unbiased(z, &mut xc, len, padded);
             } else {
                 xc += self.rest_infer(z).narrow(0, 0, len);
             }
         }
+    }
+
+    /// The folded tail of an update: from the first layer's pre-activation `z` (`padded`
+    /// rows), the last hidden activations `hid`, and `target += hid W_last` in place over the
+    /// first `len` rows, without the last bias (it goes into the shift). Returns `hid`.
+    fn add_last_unbiased(&self, z: Tensor, target: &mut Tensor, len: i64, padded: i64) -> Tensor {
+        let mut hid = self.through(z, self.layers.len() - 1);
+        relu_in_place(&mut hid);
+        let w_last = self.layers.last().expect("an MLP has a layer").ws.tr();
+        if len == padded {
+            let _ = target.addmm_(&hid, &w_last);
+        } else {
+            // a product of `padded` rows (see `row_pieces`), not `len`
+            *target += hid.matmul(&w_last).narrow(0, 0, len);
+        }
+        hid
     }
 
     /// Whether [`Mlp::update_edges_in_place`] and [`Mlp::update_nodes_in_place`] leave this
@@ -400,14 +408,7 @@ impl Mlp {
             };
             match &mut agg_hidden {
                 Some(agg_h) => {
-                    let mut hid = self.through(z, self.layers.len() - 1);
-                    relu_in_place(&mut hid);
-                    if len == padded {
-                        let _ = ec.addmm_(&hid, &w_last);
-                    } else {
-                        // a product of `padded` rows (see `row_pieces`), not `len`
-                        ec += hid.matmul(&w_last).narrow(0, 0, len);
-                    }
+                    let hid = self.add_last_unbiased(z, &mut ec, len, padded);
                     let _ = agg_h.index_add_(0, &r, &hid.narrow(0, 0, len));
                 }
                 None => {

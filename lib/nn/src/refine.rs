@@ -529,13 +529,7 @@ fn graph_row(
             .collect(),
         mesh_edges: remap(&g.mesh_edges),
         contact_edges: remap(&g.contact_edges),
-        substep: Vec::new(),
-        force: Vec::new(),
-        stress: Vec::new(),
-        displacement: Vec::new(),
-        split_grasp: String::new(),
-        split_modulus: String::new(),
-        split_object: String::new(),
+        ..GraphRow::default()
     }
 }
 

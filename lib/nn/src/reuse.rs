@@ -290,7 +290,6 @@ impl GraspNet {
         let key = object_key(row);
         let object_row = GraphRow {
             object_id: row.object_id.clone(),
-            category: String::new(),
             grasp_id: row.grasp_id,
             youngs_modulus: row.youngs_modulus,
             poisson_ratio: row.poisson_ratio,
@@ -301,14 +300,7 @@ impl GraspNet {
             position: key.position.clone(),
             direction: row.direction[..key.node_type.len()].to_vec(),
             mesh_edges: key.edges.clone(),
-            contact_edges: Vec::new(),
-            substep: Vec::new(),
-            force: Vec::new(),
-            stress: Vec::new(),
-            displacement: Vec::new(),
-            split_grasp: String::new(),
-            split_modulus: String::new(),
-            split_object: String::new(),
+            ..GraphRow::default()
         };
         let device = self.device();
         let g = GraphInput::from_row(&object_row, device)?;

@@ -130,7 +130,7 @@ pub fn spec() -> TableSpec {
     }
 }
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct GraphRow {
     pub object_id: String,
     pub category: String,
