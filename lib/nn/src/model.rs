@@ -28,16 +28,25 @@ pub const EDGE_CHUNK: i64 = 4096;
 /// Row granularity of [`row_pieces`].
 const ROW_STEP: i64 = 64;
 
-/// `n` rows as consecutive pieces `(start, len, padded)`: [`EDGE_CHUNK`]s, then the rest, to be
-/// computed as `padded` rows (`len` rounded up to a multiple of 64) whose extra rows are
-/// discarded. oneDNN builds one bfloat16 matmul kernel per row count and caches about a
-/// thousand; row counts that change from grasp to grasp would build new kernels all the time,
-/// each costing several times the product itself, so only 65 row counts are ever used.
+/// `n` rows as consecutive pieces `(start, len, padded)`: [`EDGE_CHUNK`]s, then the rest as
+/// one piece of a multiple of 64 rows and a tail of fewer than 64, to be computed as `padded`
+/// rows (`len` rounded up to a multiple of 64) whose extra rows are discarded. oneDNN builds
+/// one bfloat16 matmul kernel per row count and caches about a thousand; row counts that change
+/// from grasp to grasp would build new kernels all the time, each costing several times the
+/// product itself, so only 65 row counts are ever used. Only the tail needs padding (a copy),
+/// so at most 63 rows per call take the slower padded path.
 pub fn row_pieces(n: i64) -> Vec<(i64, i64, i64)> {
     let mut out = Vec::new();
     let mut start = 0;
     while start < n {
-        let len = EDGE_CHUNK.min(n - start);
+        let rest = n - start;
+        let len = if rest >= EDGE_CHUNK {
+            EDGE_CHUNK
+        } else if rest >= ROW_STEP {
+            rest / ROW_STEP * ROW_STEP
+        } else {
+            rest
+        };
         out.push((start, len, (len + ROW_STEP - 1) / ROW_STEP * ROW_STEP));
         start += len;
     }
@@ -964,4 +973,29 @@ impl EncodeProcessDecode {
 /// The kind of the network's weights (float32, or bfloat16 after conversion).
 pub fn weight_kind(net: &EncodeProcessDecode) -> Kind {
     net.decoder.layers[0].ws.kind()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{EDGE_CHUNK, ROW_STEP, row_pieces};
+
+    /// Pieces tile the rows in order, each computed on a multiple of 64 rows, with at most one
+    /// padded piece (the tail, under 64 rows).
+    #[test]
+    fn row_pieces_tile_the_rows_with_one_short_tail() {
+        for n in [0, 1, 63, 64, 65, 127, 1000, 4096, 4097, 4160, 9000, 12_345] {
+            let pieces = row_pieces(n);
+            let mut next = 0;
+            for &(start, len, padded) in &pieces {
+                assert_eq!(start, next, "n = {n}");
+                assert!(len > 0 && len <= EDGE_CHUNK && padded >= len);
+                assert_eq!(padded % ROW_STEP, 0);
+                next += len;
+            }
+            assert_eq!(next, n);
+            let short: Vec<_> = pieces.iter().filter(|p| p.1 != p.2).collect();
+            assert!(short.len() <= 1, "n = {n}: {pieces:?}");
+            assert!(short.iter().all(|p| p.1 < ROW_STEP && p.0 + p.1 == n));
+        }
+    }
 }
