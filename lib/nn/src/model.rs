@@ -471,11 +471,11 @@ fn add_rows(target: &mut Tensor, r: &Tensor, v: &Tensor, len: i64, sorted: bool)
 }
 
 /// `target[r[i]] += v[i]` for non-decreasing `r` (int64), `target` and `v` float32 or bfloat16
-/// (both the same), contiguous, on the CPU, without autograd; false (nothing done) otherwise.
-/// Each target row's sum is formed as libtorch's `index_add_` forms it: in bfloat16, the row
-/// read into float32, its terms added in order and rounded once to nearest even; in float32,
-/// added in order. So the results are `index_add_`'s bit for bit, in a quarter of its time
-/// (it sorts the indices and converts each row on its own).
+/// (both the same), contiguous, apart, on the CPU, without autograd; false (nothing done)
+/// otherwise. Each target row's sum is formed as libtorch's `index_add_` forms it: in bfloat16,
+/// the row read into float32, its terms added in order and rounded once to nearest even; in
+/// float32, added in order. So the results are `index_add_`'s bit for bit, without its sort of
+/// the indices and its per-row conversions.
 #[allow(unsafe_code)] // the tensors' data as slices, for the one pass (see SAFETY below)
 fn add_sorted_rows(target: &mut Tensor, r: &Tensor, v: &Tensor) -> bool {
     let kind = target.kind();
@@ -506,51 +506,77 @@ fn add_sorted_rows(target: &mut Tensor, r: &Tensor, v: &Tensor) -> bool {
     if len == 0 || d == 0 {
         return true;
     }
+    let width = if kind == Kind::Float { 4 } else { 2 };
+    let span = |t: &Tensor, bytes: usize| {
+        let a = t.data_ptr() as usize;
+        a..a + bytes
+    };
+    let t_span = span(target, n_rows * d * width);
+    let apart = |o: std::ops::Range<usize>| o.end <= t_span.start || t_span.end <= o.start;
+    if !(apart(span(v, len * d * width)) && apart(span(r, len * 8))) {
+        return false;
+    }
     // SAFETY: the three tensors are contiguous CPU tensors of the checked kinds and shapes
-    // (`len` indices, `len` × d values, n_rows × d targets); `target` is written only at rows
-    // checked to be below n_rows, and it does not overlap `v` or `r` (a fresh sum table).
+    // (`len` indices, `len` × d values, n_rows × d targets) whose memory does not overlap
+    // `target`'s, so the one mutable slice aliases nothing; rows are checked before use.
     let idx = unsafe { std::slice::from_raw_parts(r.data_ptr() as *const i64, len) };
+    match kind {
+        Kind::BFloat16 => {
+            let (dst, src) = unsafe {
+                (
+                    std::slice::from_raw_parts_mut(target.data_ptr() as *mut u16, n_rows * d),
+                    std::slice::from_raw_parts(v.data_ptr() as *const u16, len * d),
+                )
+            };
+            sum_runs(idx, src, dst, d, bf16_to_f32, f32_to_bf16);
+        }
+        _ => {
+            let (dst, src) = unsafe {
+                (
+                    std::slice::from_raw_parts_mut(target.data_ptr() as *mut f32, n_rows * d),
+                    std::slice::from_raw_parts(v.data_ptr() as *const f32, len * d),
+                )
+            };
+            sum_runs(idx, src, dst, d, |x| x, |x| x);
+        }
+    }
+    true
+}
+
+/// For each run of equal indices `idx[i..end]` (value `row`): `dst` row `row` read into
+/// float32, rows `i..end` of `src` added in order, written back (`d` values per row).
+fn sum_runs<T: Copy>(
+    idx: &[i64],
+    src: &[T],
+    dst: &mut [T],
+    d: usize,
+    to_f32: impl Fn(T) -> f32,
+    from_f32: impl Fn(f32) -> T,
+) {
+    let n_rows = dst.len() / d;
     let mut acc = vec![0f32; d];
     let mut i = 0;
-    while i < len {
+    while i < idx.len() {
         let row = idx[i];
         assert!(
             row >= 0 && (row as usize) < n_rows,
             "receiver {row} out of range"
         );
         let end = i + idx[i..].iter().take_while(|&&x| x == row).count();
-        let at = row as usize * d;
-        match kind {
-            Kind::BFloat16 => unsafe {
-                let t = std::slice::from_raw_parts_mut(target.data_ptr() as *mut u16, n_rows * d);
-                let src = std::slice::from_raw_parts(v.data_ptr() as *const u16, len * d);
-                let dst = &mut t[at..at + d];
-                for (a, &b) in acc.iter_mut().zip(dst.iter()) {
-                    *a = bf16_to_f32(b);
-                }
-                for k in i..end {
-                    for (a, &b) in acc.iter_mut().zip(&src[k * d..(k + 1) * d]) {
-                        *a += bf16_to_f32(b);
-                    }
-                }
-                for (o, &a) in dst.iter_mut().zip(&acc) {
-                    *o = f32_to_bf16(a);
-                }
-            },
-            _ => unsafe {
-                let t = std::slice::from_raw_parts_mut(target.data_ptr() as *mut f32, n_rows * d);
-                let src = std::slice::from_raw_parts(v.data_ptr() as *const f32, len * d);
-                let dst = &mut t[at..at + d];
-                for k in i..end {
-                    for (o, &b) in dst.iter_mut().zip(&src[k * d..(k + 1) * d]) {
-                        *o += b;
-                    }
-                }
-            },
+        let out = &mut dst[row as usize * d..(row as usize + 1) * d];
+        for (a, &o) in acc.iter_mut().zip(out.iter()) {
+            *a = to_f32(o);
+        }
+        for term in src[i * d..end * d].chunks_exact(d) {
+            for (a, &b) in acc.iter_mut().zip(term) {
+                *a += to_f32(b);
+            }
+        }
+        for (o, &a) in out.iter_mut().zip(&acc) {
+            *o = from_f32(a);
         }
         i = end;
     }
-    true
 }
 
 fn bf16_to_f32(b: u16) -> f32 {
@@ -1108,12 +1134,22 @@ mod tests {
             let want = start.copy().index_add_(0, &r, &v);
             let mut got = start.copy();
             assert!(add_sorted_rows(&mut got, &r, &v));
+            let bits = if kind == Kind::Float {
+                Kind::Int
+            } else {
+                Kind::Int16
+            };
             assert!(
-                got.view_dtype(Kind::Int16)
-                    .equal(&want.view_dtype(Kind::Int16))
-                    || kind == Kind::Float
+                got.view_dtype(bits).equal(&want.view_dtype(bits)),
+                "{kind:?}"
             );
-            assert!(got.equal(&want), "{kind:?}");
+            // not applicable: values in the target's memory
+            let one = r.narrow(0, 0, 1);
+            assert!(!add_sorted_rows(
+                &mut got.shallow_clone(),
+                &one,
+                &got.narrow(0, 0, 1)
+            ));
             // not applicable: another kind
             let mut h = start.to_kind(Kind::Half);
             assert!(!add_sorted_rows(&mut h, &r, &v.to_kind(Kind::Half)));
