@@ -12,7 +12,7 @@
 
 use std::time::Instant;
 
-use defgrasp_fem::sim::{SimParams, Status, simulate_grasp};
+use defgrasp_fem::sim::{SimParams, Status, simulate_grasp, simulate_grasp_counted};
 use defgrasp_fem::system::Ordering;
 use defgrasp_fem::{FemMesh, LinearSystem};
 use defgrasp_geom::{MeshOptions, Shape, mesh_shape};
@@ -110,8 +110,8 @@ fn main() {
         "femsim benchmark: one thread, Franka pads, friction 0.7, 15 N, {substeps} substeps, {ngrasps} pose(s) per row, fastest of {repeats} run(s) of each"
     );
     println!(
-        "{:<10} {:>6} {:>6} {:>8} {:>12} {:>14} {:>10}  status",
-        "family", "verts", "tets", "E (Pa)", "s/grasp", "Newton/substep", "max/subst"
+        "{:<10} {:>6} {:>6} {:>8} {:>12} {:>14} {:>10} {:>12}  status",
+        "family", "verts", "tets", "E (Pa)", "s/grasp", "Newton/substep", "max/subst", "fresh/subst"
     );
     let mut first_mesh = None;
     for family in &families {
@@ -136,27 +136,31 @@ fn main() {
             for &e in &youngs {
                 let mut params = SimParams::new(e);
                 params.substeps = substeps;
-                let (mut secs, mut iters, mut maxit) = (0.0, 0usize, 0usize);
+                let (mut secs, mut iters, mut maxit, mut facts) = (0.0, 0usize, 0usize, 0usize);
                 let mut statuses = Vec::new();
                 for pose in poses(ngrasps) {
                     let mut best = f64::INFINITY;
-                    let mut out = Vec::new();
+                    let (mut out, mut fresh) = (Vec::new(), 0);
                     for _ in 0..repeats {
                         let t = Instant::now();
-                        out = single.install(|| simulate_grasp(&mesh, &system, &pose, &params));
+                        let (o, f) = single
+                            .install(|| simulate_grasp_counted(&mesh, &system, &pose, &params));
                         best = best.min(t.elapsed().as_secs_f64());
+                        (out, fresh) = (o, f);
                     }
+                    facts += fresh;
                     secs += best;
                     iters += out.iter().map(|s| s.newton_iters).sum::<usize>();
                     maxit = maxit.max(out.iter().map(|s| s.newton_iters).max().unwrap_or(0));
                     statuses.push(out.last().map_or(Status::Ok, |s| s.status).as_str());
                 }
                 println!(
-                    "{family:<10} {:>6} {:>6} {e:>8.0e} {:>12.3} {:>14.2} {maxit:>10}  {}",
+                    "{family:<10} {:>6} {:>6} {e:>8.0e} {:>12.3} {:>14.2} {maxit:>10} {:>12.2}  {}",
                     mesh.n_vertices(),
                     mesh.tets.len(),
                     secs / ngrasps as f64,
                     iters as f64 / (ngrasps * substeps) as f64,
+                    facts as f64 / (ngrasps * substeps) as f64,
                     statuses.join(",")
                 );
             }

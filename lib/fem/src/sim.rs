@@ -410,14 +410,26 @@ pub fn simulate_grasp(
     pose: &Pose,
     params: &SimParams,
 ) -> Vec<StepOutput> {
+    simulate_grasp_counted(mesh, system, pose, params).0
+}
+
+/// [`simulate_grasp`] and the number of Newton matrices it assembled and factorised (the rest of
+/// its Newton iterations reuse a cached factor).
+pub fn simulate_grasp_counted(
+    mesh: &FemMesh,
+    system: &LinearSystem,
+    pose: &Pose,
+    params: &SimParams,
+) -> (Vec<StepOutput>, usize) {
     match grasp_scene(mesh, system, pose, params) {
-        Err(st) => failed_ramp(mesh.n_vertices(), params, st),
+        Err(st) => (failed_ramp(mesh.n_vertices(), params, st), 0),
         Ok(scene) => {
             let mut state = State::new(mesh, scene.contact.kappa);
             let loads: Vec<(f64, f64)> = (1..=params.substeps)
                 .map(|k| (params.max_force * k as f64 / params.substeps as f64, 0.0))
                 .collect();
-            run_ramp(&scene, &mut state, &loads)
+            let out = run_ramp(&scene, &mut state, &loads);
+            (out, state.factorizations)
         }
     }
 }

@@ -1,8 +1,8 @@
 //! Projected Newton on the incremental potential of one load step, with the finger closure
 //! eliminated by a Schur complement, a Levenberg–Marquardt shift in the linear system only,
-//! an exact/conservative CCD step bound, backtracking Armijo line search, chord steps that
-//! reuse the last factorisation while they converge fast, lagged friction passes and
-//! load-increment bisection.
+//! an exact/conservative CCD step bound, backtracking Armijo line search, quasi-Newton steps
+//! (L-BFGS on top of the last factorised Newton matrix) while they converge fast, lagged
+//! friction passes and load-increment bisection.
 
 use nalgebra::Point3;
 
@@ -79,12 +79,12 @@ pub struct Scene<'a> {
     /// Nodal external force pattern (3 n_vertices, N), scaled per load step (tests).
     pub external: Option<Vec<f64>>,
     pub settings: Settings,
-    /// The last Newton matrix's factor, reused for chord steps (see [`Scene::newton`]).
+    /// The last Newton matrix's factor, reused by quasi-Newton steps (see [`Scene::newton`]).
     pub reuse: FactorCache,
 }
 
 /// The most recent factorisation of the Newton matrix with its finger coupling (`k_us`, `k_ss`),
-/// reused by chord steps while they contract the residual fast enough.
+/// reused by quasi-Newton steps while they contract the residual fast enough.
 #[derive(Default)]
 pub struct FactorCache(std::cell::RefCell<Option<Stale>>);
 
@@ -92,10 +92,44 @@ pub struct Stale {
     factor: crate::system::Factor,
     k_us: Vec<f64>,
     k_ss: f64,
+    /// `K_uu⁻¹ k_us`, the finger column of the Schur complement.
+    z: Vec<f64>,
 }
 
-/// A chord step is kept while ‖g‖∞ falls at least by this factor per iteration.
-const CHORD_RATE: f64 = 0.25;
+/// Quasi-Newton steps are kept while ‖g‖∞ falls at least by this factor per iteration. A fresh
+/// Newton matrix costs about as much as ten quasi-Newton iterations, so a slow but steady
+/// contraction is still the cheaper way to converge.
+const CHORD_RATE: f64 = 0.7;
+
+/// Step lengths a quasi-Newton step may try (1, ½, ¼) before the matrix is assembled afresh.
+const CHORD_TRIES: usize = 3;
+
+/// Secant pairs kept by the L-BFGS update of the cached matrix.
+const LBFGS_MEMORY: usize = 8;
+
+/// The L-BFGS secant pairs `(s, y, 1/yᵀs)` of the steps taken since the cached matrix was
+/// factorised, oldest first.
+#[derive(Default)]
+struct Secants(std::collections::VecDeque<(Vec<f64>, Vec<f64>, f64)>);
+
+impl Secants {
+    /// Adds the pair of a step from `(x0, g0)` to `(x1, g1)` if it has positive curvature.
+    fn push(&mut self, x0: &[f64], g0: &[f64], x1: &[f64], g1: &[f64]) {
+        let s: Vec<f64> = x1.iter().zip(x0).map(|(a, b)| a - b).collect();
+        let y: Vec<f64> = g1.iter().zip(g0).map(|(a, b)| a - b).collect();
+        let ys = dot(&s, &y);
+        if ys > 1e-8 * dot(&s, &s).sqrt() * dot(&y, &y).sqrt() {
+            if self.0.len() >= LBFGS_MEMORY {
+                self.0.pop_front();
+            }
+            self.0.push_back((s, y, 1.0 / ys));
+        }
+    }
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
 
 /// The solver state: DOFs `[u, s]` and the barrier stiffness in use.
 #[derive(Debug, Clone, PartialEq)]
@@ -110,8 +144,8 @@ pub struct State {
     pub prev: Option<(Vec<f64>, (f64, f64))>,
     /// Newton iterations spent on this ramp so far.
     pub iterations: usize,
-    /// Of those, the ones that assembled and factorised a fresh matrix (the rest are chord
-    /// steps with the cached factor).
+    /// Of those, the ones that assembled and factorised a fresh matrix (the rest are
+    /// quasi-Newton steps on the cached factor).
     pub factorizations: usize,
 }
 
@@ -291,11 +325,12 @@ impl Scene<'_> {
 
     /// One Newton solve with fixed friction contacts. Returns the iterations used.
     ///
-    /// An iteration first tries a chord step with the cached factor of an earlier Newton matrix
-    /// (this solve's, the previous pass's or the previous load step's): it is kept while each
-    /// such step cuts ‖g‖∞ by [`CHORD_RATE`] and needs at most one halving; otherwise the
-    /// matrix is assembled and factorised afresh (and cached). Convergence is always judged on
-    /// the true gradient.
+    /// An iteration first tries a quasi-Newton step: the cached factor of an earlier Newton
+    /// matrix (this solve's, the previous pass's or the previous load step's) as the initial
+    /// Hessian of L-BFGS, corrected by the secant pairs of this solve's steps since that matrix
+    /// was factorised. Such steps are kept while each cuts ‖g‖∞ by [`CHORD_RATE`] within
+    /// [`CHORD_TRIES`] halvings and no contact cuts it short; otherwise the matrix is assembled
+    /// and factorised afresh (and cached). Convergence is always judged on the true gradient.
     pub fn newton(
         &self,
         state: &mut State,
@@ -306,7 +341,6 @@ impl Scene<'_> {
     ) -> Result<usize, SolveError> {
         let set = &self.settings;
         let n = self.system.n;
-        let has_pads = !self.pads.is_empty();
         let ext: Option<Vec<f64>> = self
             .external
             .as_ref()
@@ -328,28 +362,23 @@ impl Scene<'_> {
         let mut ginf = f64::INFINITY;
         let mut last_full_step = f64::INFINITY;
         let mut cache = self.reuse.0.borrow_mut();
-        // chord steps (the cached factor) until one fails to contract ‖g‖ by CHORD_RATE
+        // quasi-Newton steps (the cached factor) until one fails to contract ‖g‖ by CHORD_RATE
         let mut chord = cache.is_some();
         let mut last_chord_ginf: Option<f64> = None;
         let (mut best_ginf, mut stalled) = (f64::INFINITY, 0usize);
+        let mut secants = Secants::default();
+        // the point and gradient a step was taken from, for its secant pair
+        let mut from: Option<(Vec<f64>, Vec<f64>)> = None;
         while iters < set.max_newton && state.iterations < set.max_total_newton {
             iters += 1;
             state.iterations += 1;
-            g.iter_mut().for_each(|v| *v = 0.0);
-            for t in &terms {
-                t.gradient(&state.x, &mut g);
-            }
-            for (gi, &f) in g.iter_mut().zip(&self.system.fixed) {
-                if f {
-                    *gi = 0.0;
-                }
-            }
-            if !has_pads {
-                g[n] = 0.0;
-            }
+            self.free_gradient(&terms, &state.x, &mut g);
             ginf = inf_norm(&g);
             if !ginf.is_finite() {
                 return Err(SolveError::LineSearch { residual: ginf });
+            }
+            if let Some((x0, g0)) = from.take() {
+                secants.push(&x0, &g0, &state.x, &g);
             }
             // Already in equilibrium (a lagging pass that changed little), or a full Newton step
             // so short that the next one is ~(‖p‖/h)² h below tol_disp (quadratic convergence).
@@ -373,8 +402,9 @@ impl Scene<'_> {
                 chord = false;
             }
             last_chord_ginf = None;
+            from = Some((state.x.clone(), g.clone()));
             if chord && let Some(st) = cache.as_ref() {
-                match self.chord_step(st, state, &g, &terms, &barrier, &limit) {
+                match self.chord_step(st, &secants, state, &g, &terms, &barrier, &limit) {
                     Some(pinf) => {
                         last_full_step = f64::INFINITY;
                         if ginf <= set.tol_force && pinf <= set.tol_disp {
@@ -394,6 +424,8 @@ impl Scene<'_> {
                     }
                 }
             }
+            // a fresh matrix: the secant pairs that corrected the old one are dropped
+            secants.0.clear();
             // assemble and factor (projecting on demand)
             let x = &state.x;
             state.factorizations += 1;
@@ -421,7 +453,7 @@ impl Scene<'_> {
                     None => return Err(SolveError::Factor),
                 }
             };
-            let p = self.direction(&factor, &asm.k_us, asm.k_ss, &g, x, &barrier);
+            let (p, z) = self.newton_direction(&factor, &asm.k_us, asm.k_ss, &g, x, &barrier);
             let gp: f64 = g.iter().zip(&p).map(|(a, b)| a * b).sum();
             if gp >= 0.0 {
                 if !project {
@@ -438,7 +470,25 @@ impl Scene<'_> {
             {
                 return Ok(iters);
             }
-            let (accepted, alpha, amax) = self.line_search(x, &p, gp, &terms, &barrier, &limit, 30);
+            // A step below the displacement tolerance changes the energy by less than its
+            // evaluation resolves (−gᵀp ~ 1e-17 J in a stiff contact mode), so Armijo cannot
+            // judge it; the full Newton step is taken if it reduces the residual.
+            let (mut accepted, mut alpha, mut amax) = (None, 1.0, 1.0);
+            if pinf <= set.tol_disp {
+                let xn: Vec<f64> = x.iter().zip(&p).map(|(a, b)| a + b).collect();
+                let mut gn = vec![0.0; n + 1];
+                self.free_gradient(&terms, &xn, &mut gn);
+                let gninf = inf_norm(&gn);
+                if debug() {
+                    eprintln!("    tiny step {pinf:.3e}: residual {ginf:.3e} -> {gninf:.3e}");
+                }
+                if gninf < ginf {
+                    accepted = Some(xn);
+                }
+            }
+            if accepted.is_none() {
+                (accepted, alpha, amax) = self.line_search(x, &p, gp, &terms, &barrier, &limit, 30);
+            }
             match accepted {
                 Some(xn) => {
                     state.x = xn;
@@ -446,6 +496,7 @@ impl Scene<'_> {
                         factor,
                         k_us: asm.k_us,
                         k_ss: asm.k_ss,
+                        z,
                     });
                     chord = true;
                 }
@@ -479,9 +530,26 @@ impl Scene<'_> {
         })
     }
 
+    /// The gradient at `x` on the free DOFs (zero at fixed DOFs, and at s without pads).
+    fn free_gradient(&self, terms: &[Box<dyn Energy + '_>], x: &[f64], g: &mut [f64]) {
+        let n = self.system.n;
+        g.iter_mut().for_each(|v| *v = 0.0);
+        for t in terms {
+            t.gradient(x, g);
+        }
+        for (gi, &f) in g.iter_mut().zip(&self.system.fixed) {
+            if f {
+                *gi = 0.0;
+            }
+        }
+        if self.pads.is_empty() {
+            g[n] = 0.0;
+        }
+    }
+
     /// The Newton direction from a factor of `K_uu` and the finger coupling, with s eliminated
-    /// by the Schur complement: `[p_u, p_s]`.
-    fn direction(
+    /// by the Schur complement: `[p_u, p_s]`, and `z = K_uu⁻¹ k_us`.
+    fn newton_direction(
         &self,
         factor: &crate::system::Factor,
         k_us: &[f64],
@@ -489,18 +557,36 @@ impl Scene<'_> {
         g: &[f64],
         x: &[f64],
         barrier: &Barrier,
-    ) -> Vec<f64> {
+    ) -> (Vec<f64>, Vec<f64>) {
         let n = self.system.n;
         let mut rhs = vec![
             g[..n].iter().map(|v| -v).collect::<Vec<f64>>(),
             k_us.to_vec(),
         ];
         factor.solve(&mut rhs);
-        let (y, z) = (&rhs[0], &rhs[1]);
+        let z = rhs.pop().expect("two columns");
+        let y = rhs.pop().expect("two columns");
+        (self.schur(y, &z, k_us, k_ss, g, x, barrier), z)
+    }
+
+    /// `[y − z ds, ds]` with `ds` from the Schur complement of the finger row, where
+    /// `y = −K_uu⁻¹ g_u` and `z = K_uu⁻¹ k_us`.
+    #[allow(clippy::too_many_arguments)]
+    fn schur(
+        &self,
+        y: Vec<f64>,
+        z: &[f64],
+        k_us: &[f64],
+        k_ss: f64,
+        g: &[f64],
+        x: &[f64],
+        barrier: &Barrier,
+    ) -> Vec<f64> {
+        let n = self.system.n;
         let mut ds = 0.0;
         if !self.pads.is_empty() {
-            let kz: f64 = k_us.iter().zip(z).map(|(a, b)| a * b).sum();
-            let ky: f64 = k_us.iter().zip(y).map(|(a, b)| a * b).sum();
+            let kz = dot(k_us, z);
+            let ky = dot(k_us, &y);
             let schur = k_ss - kz;
             if k_ss > 0.0 && schur > 1e-12 * k_ss {
                 ds = (-g[n] - ky) / schur;
@@ -509,8 +595,45 @@ impl Scene<'_> {
                 ds = barrier.min_gap(x).max(self.contact.dhat);
             }
         }
-        let mut p: Vec<f64> = y.iter().zip(z).map(|(a, b)| a - b * ds).collect();
+        let mut p = y;
+        p.iter_mut().zip(z).for_each(|(a, b)| *a -= b * ds);
         p.push(ds);
+        p
+    }
+
+    /// The cached matrix's direction `−H⁻¹ g` (one solve, the Schur column is cached).
+    fn stale_direction(&self, st: &Stale, g: &[f64], x: &[f64], barrier: &Barrier) -> Vec<f64> {
+        let n = self.system.n;
+        let mut rhs = vec![g[..n].iter().map(|v| -v).collect::<Vec<f64>>()];
+        st.factor.solve(&mut rhs);
+        let y = rhs.pop().expect("one column");
+        self.schur(y, &st.z, &st.k_us, st.k_ss, g, x, barrier)
+    }
+
+    /// The L-BFGS direction (two-loop recursion, Nocedal & Wright Alg. 7.4) with the cached
+    /// matrix as the initial Hessian: the cached matrix's direction corrected by the secant
+    /// pairs of the steps taken since it was factorised.
+    fn quasi_newton_direction(
+        &self,
+        st: &Stale,
+        secants: &Secants,
+        g: &[f64],
+        x: &[f64],
+        barrier: &Barrier,
+    ) -> Vec<f64> {
+        let mut q = g.to_vec();
+        let mut alphas = Vec::with_capacity(secants.0.len());
+        for (s, y, rho) in secants.0.iter().rev() {
+            let a = rho * dot(s, &q);
+            q.iter_mut().zip(y).for_each(|(qi, yi)| *qi -= a * yi);
+            alphas.push(a);
+        }
+        // p = −r with r the two-loop's H q, so the second loop runs on p with flipped signs
+        let mut p = self.stale_direction(st, &q, x, barrier);
+        for ((s, y, rho), a) in secants.0.iter().zip(alphas.iter().rev()) {
+            let b = rho * dot(y, &p);
+            p.iter_mut().zip(s).for_each(|(pi, si)| *pi -= (a + b) * si);
+        }
         p
     }
 
@@ -545,31 +668,35 @@ impl Scene<'_> {
             if de.is_finite() && de <= 1e-4 * alpha * gp {
                 return (Some(xn), alpha, amax);
             }
+
             alpha *= 0.5;
         }
         (None, alpha, amax)
     }
 
-    /// One chord step with the cached factor: direction, descent check and line search.
-    /// Updates `state.x` and returns ‖p‖∞, or `None` (state untouched) when the cached matrix
-    /// gives no descent or no acceptable step.
+    /// One quasi-Newton step with the cached factor and the secant pairs: direction, descent
+    /// check and line search. Updates `state.x` and returns ‖p‖∞, or `None` (state untouched)
+    /// when it gives no descent or no acceptable step.
+    #[allow(clippy::too_many_arguments)]
     fn chord_step(
         &self,
         st: &Stale,
+        secants: &Secants,
         state: &mut State,
         g: &[f64],
         terms: &[Box<dyn Energy + '_>],
         barrier: &Barrier,
         limit: &Option<ClosureLimit>,
     ) -> Option<f64> {
-        let p = self.direction(&st.factor, &st.k_us, st.k_ss, g, &state.x, barrier);
-        let gp: f64 = g.iter().zip(&p).map(|(a, b)| a * b).sum();
+        let p = self.quasi_newton_direction(st, secants, g, &state.x, barrier);
+        let gp = dot(g, &p);
         if gp.is_nan() || gp >= 0.0 {
             return None;
         }
-        // a chord step that the CCD bound cuts (new contact the cached matrix does not know)
-        // or that has to backtrack twice is not contracting: refactor instead
-        let (accepted, _, amax) = self.line_search(&state.x, &p, gp, terms, barrier, limit, 2);
+        // a step that the CCD bound cuts (new contact the cached matrix does not know) or that
+        // backtracks CHORD_TRIES times is not contracting: refactor instead
+        let (accepted, _, amax) =
+            self.line_search(&state.x, &p, gp, terms, barrier, limit, CHORD_TRIES);
         match accepted {
             Some(xn) if amax >= 1.0 => {
                 state.x = xn;
