@@ -258,6 +258,14 @@ impl Energy for Barrier<'_> {
         });
     }
 
+    fn base(&self, x0: &[f64]) -> Vec<f64> {
+        vec![self.value(x0)]
+    }
+
+    fn delta_from(&self, _x0: &[f64], base: &[f64], x1: &[f64]) -> f64 {
+        self.value(x1) - base[0]
+    }
+
     fn hessian(&self, x: &[f64], project: bool, sink: &mut dyn HessianSink) {
         self.for_active(x, |k, f, g| {
             let i = self.mesh.surface[k];
@@ -369,6 +377,14 @@ impl Energy for Friction<'_> {
             }
             g[ns] -= gx.dot(&dir);
         }
+    }
+
+    fn base(&self, x0: &[f64]) -> Vec<f64> {
+        vec![self.value(x0)]
+    }
+
+    fn delta_from(&self, _x0: &[f64], base: &[f64], x1: &[f64]) -> f64 {
+        self.value(x1) - base[0]
     }
 
     fn hessian(&self, x: &[f64], _project: bool, sink: &mut dyn HessianSink) {

@@ -18,6 +18,15 @@ pub trait Energy: Sync {
     fn delta(&self, x0: &[f64], x1: &[f64]) -> f64 {
         self.value(x1) - self.value(x0)
     }
+    /// What [`Energy::delta_from`] keeps of `x0` to evaluate `E(x1) − E(x0)` at several `x1`
+    /// (the trial points of a line search); by default nothing.
+    fn base(&self, _x0: &[f64]) -> Vec<f64> {
+        Vec::new()
+    }
+    /// `E(x1) − E(x0)` from `base(x0)`: the value [`Energy::delta`] gives, bit for bit.
+    fn delta_from(&self, x0: &[f64], _base: &[f64], x1: &[f64]) -> f64 {
+        self.delta(x0, x1)
+    }
 }
 
 /// Receives local Hessian blocks. Contact and friction only touch the 3×3 diagonal block of a

@@ -662,9 +662,15 @@ impl Scene<'_> {
             }
         }
         let mut alpha = amax;
+        // every term's energy at x, evaluated once for all trial points
+        let bases: Vec<Vec<f64>> = terms.iter().map(|t| t.base(x)).collect();
         for _ in 0..tries {
             let xn: Vec<f64> = x.iter().zip(p).map(|(a, b)| a + alpha * b).collect();
-            let de: f64 = terms.iter().map(|t| t.delta(x, &xn)).sum();
+            let de: f64 = terms
+                .iter()
+                .zip(&bases)
+                .map(|(t, b)| t.delta_from(x, b, &xn))
+                .sum();
             if de.is_finite() && de <= 1e-4 * alpha * gp {
                 return (Some(xn), alpha, amax);
             }
