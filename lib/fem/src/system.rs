@@ -1,6 +1,8 @@
-//! The Newton system `K_uu` on a fixed sparse pattern (the tet adjacency, upper triangle, CSC)
-//! with precomputed scatter slots, and its Cholesky factorisation whose symbolic part (ordering,
-//! elimination tree, supernodes) is computed once per mesh.
+//! The Newton system `K_uu` on a fixed sparse pattern (the tet adjacency, CSC) with
+//! precomputed scatter slots, and its Cholesky factorisation whose symbolic part (ordering,
+//! elimination tree, supernodes) is computed once per mesh. The pattern is stored already in
+//! the fill-reducing order (lower triangle of `P K Pᵀ`), so a numeric factorisation reads the
+//! assembled values as they are.
 //!
 //! The fill-reducing ordering is METIS nested dissection of the vertex graph, each vertex's
 //! three DOFs kept together; on tet meshes of 1000–3000 vertices it leaves a smaller factor
@@ -9,7 +11,6 @@
 use std::sync::Arc;
 
 use faer::dyn_stack::{MemBuffer, MemStack};
-use faer::perm::PermRef;
 use faer::sparse::linalg::cholesky::{
     LltRef, SymbolicCholesky, SymmetricOrdering, factorize_symbolic_cholesky,
 };
@@ -36,6 +37,8 @@ pub struct LinearSystem {
     diag: Vec<u32>,
     /// Fixed (Dirichlet) DOFs: rows and columns dropped, unit diagonal.
     pub fixed: Vec<bool>,
+    /// Position of each DOF in the fill-reducing order.
+    inv: Arc<Vec<usize>>,
     symbolic: Arc<SymbolicCholesky<usize>>,
 }
 
@@ -93,6 +96,32 @@ fn nested_dissection(nbrs: &[Vec<usize>]) -> Option<Vec<usize>> {
     Some(perm.into_iter().map(|p| p as usize).collect())
 }
 
+/// faer's approximate minimum degree ordering of the DOF graph of `nbrs`: `perm[new] = old`.
+fn amd_order(nbrs: &[Vec<usize>]) -> Vec<usize> {
+    let n = 3 * nbrs.len();
+    let mut col_ptr = vec![0usize];
+    let mut row_idx = Vec::new();
+    for (v, l) in nbrs.iter().enumerate() {
+        for k in 0..3 {
+            let c = 3 * v + k;
+            row_idx.extend(
+                l.iter()
+                    .flat_map(|&w| [3 * w, 3 * w + 1, 3 * w + 2])
+                    .filter(|&r| r <= c),
+            );
+            col_ptr.push(row_idx.len());
+        }
+    }
+    let sym = SymbolicSparseColMatRef::new_checked(n, n, &col_ptr, None, &row_idx);
+    let symbolic =
+        factorize_symbolic_cholesky(sym, Side::Upper, SymmetricOrdering::Amd, Default::default())
+            .expect("symbolic Cholesky");
+    match symbolic.perm() {
+        Some(p) => p.arrays().0.to_vec(),
+        None => (0..n).collect(),
+    }
+}
+
 /// Why a factorisation failed.
 #[derive(Debug, Clone, thiserror::Error)]
 #[error("Cholesky factorisation failed: {0}")]
@@ -128,32 +157,50 @@ impl LinearSystem {
             l.sort_unstable();
             l.dedup();
         }
+        // the DOF ordering: new → old (`fwd`) and old → new (`inv`)
+        let nd = match ordering {
+            Ordering::NestedDissection => nested_dissection(&nbrs),
+            Ordering::Amd => None,
+        };
+        let fwd: Vec<usize> = match nd {
+            Some(vperm) => vperm
+                .iter()
+                .flat_map(|&v| [3 * v, 3 * v + 1, 3 * v + 2])
+                .collect(),
+            None => amd_order(&nbrs),
+        };
+        let mut inv = vec![0usize; n];
+        for (new, &old) in fwd.iter().enumerate() {
+            inv[old] = new;
+        }
+        // the lower triangle of P K Pᵀ, CSC: the factorisation then needs no permuted copy
         let mut col_ptr = Vec::with_capacity(n + 1);
         let mut row_idx = Vec::new();
         col_ptr.push(0);
-        for (vb, nb) in nbrs.iter().enumerate().take(nv) {
-            for k in 0..3 {
-                let c = 3 * vb + k;
-                for &va in nb {
-                    if va > vb {
-                        break;
-                    }
-                    for i in 0..3 {
-                        let r = 3 * va + i;
-                        if r <= c {
-                            row_idx.push(r);
-                        }
+        let mut rows = Vec::new();
+        for (c_new, &c) in fwd.iter().enumerate() {
+            rows.clear();
+            for &w in &nbrs[c / 3] {
+                for i in 0..3 {
+                    let r_new = inv[3 * w + i];
+                    if r_new >= c_new {
+                        rows.push(r_new);
                     }
                 }
-                col_ptr.push(row_idx.len());
             }
+            rows.sort_unstable();
+            row_idx.extend_from_slice(&rows);
+            col_ptr.push(row_idx.len());
         }
+        // slot of the entry (r, c) of K (original DOFs), or NONE when it is in the other
+        // triangle or on a fixed row or column
         let slot = |r: usize, c: usize| -> u32 {
-            if r > c || fixed[r] || fixed[c] {
+            let (rn, cn) = (inv[r], inv[c]);
+            if rn < cn || fixed[r] || fixed[c] {
                 return NONE;
             }
-            let rows = &row_idx[col_ptr[c]..col_ptr[c + 1]];
-            (col_ptr[c] + rows.binary_search(&r).expect("entry in pattern")) as u32
+            let rows = &row_idx[col_ptr[cn]..col_ptr[cn + 1]];
+            (col_ptr[cn] + rows.binary_search(&rn).expect("entry in pattern")) as u32
         };
         let tet_slots = mesh
             .tets
@@ -184,43 +231,37 @@ impl LinearSystem {
             })
             .collect();
         let diag = (0..n)
-            .map(|c| {
-                let rows = &row_idx[col_ptr[c]..col_ptr[c + 1]];
-                (col_ptr[c] + rows.binary_search(&c).unwrap()) as u32
+            .map(|d| {
+                let cn = inv[d];
+                let rows = &row_idx[col_ptr[cn]..col_ptr[cn + 1]];
+                (col_ptr[cn] + rows.binary_search(&cn).unwrap()) as u32
             })
             .collect();
-        let sym = SymbolicSparseColMatRef::new_checked(n, n, &col_ptr, None, &row_idx);
-        let nd = match ordering {
-            Ordering::NestedDissection => nested_dissection(&nbrs),
-            Ordering::Amd => None,
-        };
-        let symbolic = match nd {
-            Some(vperm) => {
-                let fwd: Vec<usize> = vperm
-                    .iter()
-                    .flat_map(|&v| [3 * v, 3 * v + 1, 3 * v + 2])
-                    .collect();
-                let mut inv = vec![0usize; n];
-                for (new, &old) in fwd.iter().enumerate() {
-                    inv[old] = new;
-                }
-                let perm = PermRef::new_checked(&fwd, &inv, n);
-                factorize_symbolic_cholesky(
-                    sym,
-                    Side::Upper,
-                    SymmetricOrdering::Custom(perm),
-                    Default::default(),
-                )
-            }
-            None => factorize_symbolic_cholesky(
-                sym,
-                Side::Upper,
-                SymmetricOrdering::Amd,
-                Default::default(),
-            ),
+        // the symbolic analysis without an ordering reads the upper triangle (whatever the
+        // side argument says), so it gets the transposed pattern
+        let mut up_ptr = vec![0usize; n + 1];
+        for &r in &row_idx {
+            up_ptr[r + 1] += 1;
         }
+        for c in 0..n {
+            up_ptr[c + 1] += up_ptr[c];
+        }
+        let mut up_rows = vec![0usize; row_idx.len()];
+        let mut next = up_ptr.clone();
+        for c in 0..n {
+            for &r in &row_idx[col_ptr[c]..col_ptr[c + 1]] {
+                up_rows[next[r]] = c;
+                next[r] += 1;
+            }
+        }
+        let sym = SymbolicSparseColMatRef::new_checked(n, n, &up_ptr, None, &up_rows);
+        let symbolic = factorize_symbolic_cholesky(
+            sym,
+            Side::Upper,
+            SymmetricOrdering::Identity,
+            Default::default(),
+        )
         .expect("symbolic Cholesky");
-        let symbolic = Arc::new(symbolic);
         LinearSystem {
             n,
             col_ptr,
@@ -229,11 +270,12 @@ impl LinearSystem {
             vertex_slots,
             diag,
             fixed,
-            symbolic,
+            inv: Arc::new(inv),
+            symbolic: Arc::new(symbolic),
         }
     }
 
-    /// Number of stored (upper-triangle) entries.
+    /// Number of stored (lower-triangle) entries.
     pub fn nnz(&self) -> usize {
         self.row_idx.len()
     }
@@ -294,14 +336,18 @@ impl LinearSystem {
             .factorize_numeric_llt(
                 &mut values,
                 m,
-                Side::Upper,
+                Side::Lower,
                 Default::default(),
                 par,
                 MemStack::new(&mut mem),
                 Default::default(),
             )
             .map_err(|e| FactorError(format!("{e:?}")))?;
-        Ok(Factor { symbolic, values })
+        Ok(Factor {
+            symbolic,
+            values,
+            inv: self.inv.clone(),
+        })
     }
 }
 
@@ -309,6 +355,7 @@ impl LinearSystem {
 pub struct Factor {
     symbolic: Arc<SymbolicCholesky<usize>>,
     values: Vec<f64>,
+    inv: Arc<Vec<usize>>,
 }
 
 thread_local! {
@@ -332,7 +379,13 @@ impl Factor {
     /// Solves in place for each of the given right-hand sides.
     pub fn solve(&self, rhs: &mut [Vec<f64>]) {
         let n = rhs[0].len();
-        let mut m = faer::Mat::<f64>::from_fn(n, rhs.len(), |i, j| rhs[j][i]);
+        let inv = &self.inv;
+        let mut m = faer::Mat::<f64>::zeros(n, rhs.len());
+        for (j, r) in rhs.iter().enumerate() {
+            for (i, &v) in r.iter().enumerate() {
+                m[(inv[i], j)] = v;
+            }
+        }
         let par = Par::Seq;
         let mut mem = MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(rhs.len(), par));
         LltRef::new(&self.symbolic, &self.values).solve_in_place_with_conj(
@@ -343,7 +396,7 @@ impl Factor {
         );
         for (j, r) in rhs.iter_mut().enumerate() {
             for (i, v) in r.iter_mut().enumerate() {
-                *v = m[(i, j)];
+                *v = m[(inv[i], j)];
             }
         }
     }
@@ -366,7 +419,7 @@ impl HessianSink for Assembly<'_> {
                 if s != NONE {
                     self.values[s as usize] += h[(r, c)];
                 }
-                // entries of the lower local triangle that map to the global upper triangle
+                // entries of the lower local triangle that map to the stored global triangle
                 if c != r {
                     let s2 = slots[c * 12 + r];
                     if s2 != NONE {
