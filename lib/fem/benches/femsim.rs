@@ -1,4 +1,5 @@
-//! Seconds per grasp (all substeps) and Newton iterations per substep of the force ramp, Franka
+//! Seconds per grasp (all substeps), Newton iterations per substep of the force ramp and how many
+//! of them assembled and factorised a fresh matrix (the rest are quasi-Newton steps), Franka
 //! pads, E ∈ {5e4, 5e5, 5e6}, on 1000- and 3000-vertex meshes of each family, with the size and
 //! time of one Cholesky factorisation per mesh under both fill-reducing orderings; then the
 //! speed-up of running grasps in parallel on 1 vs all threads.

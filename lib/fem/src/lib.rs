@@ -11,14 +11,16 @@
 //!
 //! # Main types
 //! - [`FemMesh`]: rest geometry of an `objects` row (D_m⁻¹, volumes, surface weights).
-//! - [`LinearSystem`]: the fixed CSC pattern of K_uu (tet adjacency, upper triangle) with
-//!   precomputed scatter slots and the symbolic Cholesky (faer, METIS nested-dissection
-//!   ordering), built once per mesh and shared by every grasp and modulus on it.
+//! - [`LinearSystem`]: the fixed CSC pattern of K_uu (tet adjacency, stored as the lower
+//!   triangle of P K Pᵀ in the METIS nested-dissection order) with precomputed scatter slots and
+//!   the symbolic Cholesky (faer), built once per mesh and shared by every grasp and modulus on
+//!   it.
 //! - [`energy::Energy`]: value / gradient / Hessian of one term; [`energy::finite_difference_check`]
 //!   is the one checker every energy test calls. Terms: [`elastic::Elastic`],
 //!   [`contact::Barrier`], [`contact::Friction`], [`contact::ClosureLimit`], [`contact::Work`].
 //! - [`solver::Scene`]: Newton with Schur complement for s, LM shift, CCD bound, Armijo,
-//!   friction lagging and load-step bisection; [`sim::run_ramp`] runs a ramp on a scene.
+//!   quasi-Newton steps on the cached factor, friction lagging and load-step bisection;
+//!   [`sim::run_ramp`] runs a ramp on a scene.
 //! - [`simulate_grasp`]: one grasp pose → `substeps` [`StepOutput`]s with a [`Status`] each.
 //!
 //! ```no_run
@@ -61,6 +63,13 @@
 //!   complement for s, exact CCD on flat faces / conservative advancement on fillets keeping 10 %
 //!   of every gap, Armijo (c = 1e-4, ≤ 30 halvings, ΔE summed element by element), secant
 //!   predictor across load steps, load-increment bisection (≤ 5 levels) on failure.
+//! - **Quasi-Newton steps**: an iteration first tries L-BFGS (8 secant pairs, Nocedal & Wright
+//!   Alg. 7.4) with the last factorised Newton matrix as its initial Hessian, kept while each
+//!   step cuts ‖g‖_∞ by 0.7 within 3 step lengths (1, ½, ¼) and no contact cuts it short;
+//!   otherwise the matrix is assembled and factorised afresh. A fresh factorisation costs about
+//!   ten quasi-Newton iterations; on the benchmark's 1000-vertex meshes 1 iteration in 4 to 1 in
+//!   14 factorises. A Newton step shorter than the displacement tolerance is
+//!   taken when it lowers ‖g‖_∞ (its energy change is below what the energy sum resolves).
 //! - **Tolerances**: converged when ‖g‖_∞ ≤ 1e-5·F_max (N) on free DOFs and the step
 //!   ‖p‖_∞ ≤ 1e-6·(mean edge length) or the Newton decrement −gᵀp ≤ their product; ≤ 100
 //!   iterations per lagging pass.

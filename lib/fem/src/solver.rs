@@ -99,10 +99,10 @@ pub struct Stale {
 /// Quasi-Newton steps are kept while ‖g‖∞ falls at least by this factor per iteration. A fresh
 /// Newton matrix costs about as much as ten quasi-Newton iterations, so a slow but steady
 /// contraction is still the cheaper way to converge.
-const CHORD_RATE: f64 = 0.7;
+const QN_RATE: f64 = 0.7;
 
 /// Step lengths a quasi-Newton step may try (1, ½, ¼) before the matrix is assembled afresh.
-const CHORD_TRIES: usize = 3;
+const QN_TRIES: usize = 3;
 
 /// Secant pairs kept by the L-BFGS update of the cached matrix.
 const LBFGS_MEMORY: usize = 8;
@@ -328,9 +328,10 @@ impl Scene<'_> {
     /// An iteration first tries a quasi-Newton step: the cached factor of an earlier Newton
     /// matrix (this solve's, the previous pass's or the previous load step's) as the initial
     /// Hessian of L-BFGS, corrected by the secant pairs of this solve's steps since that matrix
-    /// was factorised. Such steps are kept while each cuts ‖g‖∞ by [`CHORD_RATE`] within
-    /// [`CHORD_TRIES`] halvings and no contact cuts it short; otherwise the matrix is assembled
-    /// and factorised afresh (and cached). Convergence is always judged on the true gradient.
+    /// was factorised. Such steps are kept while each cuts ‖g‖∞ by [`QN_RATE`], is accepted at
+    /// one of [`QN_TRIES`] step lengths and no contact cuts it short; otherwise the matrix is
+    /// assembled and factorised afresh (and cached). Convergence is always judged on the true
+    /// gradient.
     pub fn newton(
         &self,
         state: &mut State,
@@ -362,9 +363,9 @@ impl Scene<'_> {
         let mut ginf = f64::INFINITY;
         let mut last_full_step = f64::INFINITY;
         let mut cache = self.reuse.0.borrow_mut();
-        // quasi-Newton steps (the cached factor) until one fails to contract ‖g‖ by CHORD_RATE
-        let mut chord = cache.is_some();
-        let mut last_chord_ginf: Option<f64> = None;
+        // quasi-Newton steps (the cached factor) until one fails to contract ‖g‖ by QN_RATE
+        let mut quasi = cache.is_some();
+        let mut last_qn_ginf: Option<f64> = None;
         let (mut best_ginf, mut stalled) = (f64::INFINITY, 0usize);
         let mut secants = Secants::default();
         // the point and gradient a step was taken from, for its secant pair
@@ -396,31 +397,31 @@ impl Scene<'_> {
                     return Ok(iters);
                 }
             }
-            if let Some(prev) = last_chord_ginf
-                && ginf > CHORD_RATE * prev
+            if let Some(prev) = last_qn_ginf
+                && ginf > QN_RATE * prev
             {
-                chord = false;
+                quasi = false;
             }
-            last_chord_ginf = None;
+            last_qn_ginf = None;
             from = Some((state.x.clone(), g.clone()));
-            if chord && let Some(st) = cache.as_ref() {
-                match self.chord_step(st, &secants, state, &g, &terms, &barrier, &limit) {
+            if quasi && let Some(st) = cache.as_ref() {
+                match self.quasi_newton_step(st, &secants, state, &g, &terms, &barrier, &limit) {
                     Some(pinf) => {
                         last_full_step = f64::INFINITY;
                         if ginf <= set.tol_force && pinf <= set.tol_disp {
                             return Ok(iters);
                         }
                         if debug() {
-                            eprintln!("  chord it {iters} ginf {ginf:.3e}");
+                            eprintln!("  quasi-Newton it {iters} ginf {ginf:.3e}");
                         }
-                        last_chord_ginf = Some(ginf);
+                        last_qn_ginf = Some(ginf);
                         if monitor(&state.x) {
                             return Err(SolveError::Slip);
                         }
                         continue;
                     }
                     None => {
-                        chord = false;
+                        quasi = false;
                     }
                 }
             }
@@ -498,7 +499,7 @@ impl Scene<'_> {
                         k_ss: asm.k_ss,
                         z,
                     });
-                    chord = true;
+                    quasi = true;
                 }
                 None => {
                     if ginf <= 100.0 * set.tol_force {
@@ -674,7 +675,6 @@ impl Scene<'_> {
             if de.is_finite() && de <= 1e-4 * alpha * gp {
                 return (Some(xn), alpha, amax);
             }
-
             alpha *= 0.5;
         }
         (None, alpha, amax)
@@ -684,7 +684,7 @@ impl Scene<'_> {
     /// check and line search. Updates `state.x` and returns ‖p‖∞, or `None` (state untouched)
     /// when it gives no descent or no acceptable step.
     #[allow(clippy::too_many_arguments)]
-    fn chord_step(
+    fn quasi_newton_step(
         &self,
         st: &Stale,
         secants: &Secants,
@@ -700,9 +700,9 @@ impl Scene<'_> {
             return None;
         }
         // a step that the CCD bound cuts (new contact the cached matrix does not know) or that
-        // backtracks CHORD_TRIES times is not contracting: refactor instead
+        // no step length of QN_TRIES satisfies is not contracting: refactor instead
         let (accepted, _, amax) =
-            self.line_search(&state.x, &p, gp, terms, barrier, limit, CHORD_TRIES);
+            self.line_search(&state.x, &p, gp, terms, barrier, limit, QN_TRIES);
         match accepted {
             Some(xn) if amax >= 1.0 => {
                 state.x = xn;
