@@ -239,22 +239,11 @@ impl LinearSystem {
             .collect();
         // the symbolic analysis without an ordering reads the upper triangle (whatever the
         // side argument says), so it gets the transposed pattern
-        let mut up_ptr = vec![0usize; n + 1];
-        for &r in &row_idx {
-            up_ptr[r + 1] += 1;
-        }
-        for c in 0..n {
-            up_ptr[c + 1] += up_ptr[c];
-        }
-        let mut up_rows = vec![0usize; row_idx.len()];
-        let mut next = up_ptr.clone();
-        for c in 0..n {
-            for &r in &row_idx[col_ptr[c]..col_ptr[c + 1]] {
-                up_rows[next[r]] = c;
-                next[r] += 1;
-            }
-        }
-        let sym = SymbolicSparseColMatRef::new_checked(n, n, &up_ptr, None, &up_rows);
+        let upper = SymbolicSparseColMatRef::new_checked(n, n, &col_ptr, None, &row_idx)
+            .transpose()
+            .to_col_major()
+            .expect("pattern fits in memory");
+        let sym = upper.as_ref();
         let symbolic = factorize_symbolic_cholesky(
             sym,
             Side::Upper,
