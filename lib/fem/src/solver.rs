@@ -868,3 +868,108 @@ impl Scene<'_> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::elastic::Elastic;
+    use crate::mesh::box_mesh;
+
+    /// The L-BFGS two-loop direction equals `−H g` with H the inverse BFGS updates
+    /// `H ← (I − ρ s yᵀ) H (I − ρ y sᵀ) + ρ s sᵀ` of the cached matrix's inverse, formed densely,
+    /// and it meets the newest secant equation `H y = s`.
+    #[test]
+    fn quasi_newton_direction_is_the_bfgs_update_of_the_cached_inverse() {
+        let mesh = FemMesh::new(&box_mesh([0.03, 0.02, 0.04], [3, 3, 4])).unwrap();
+        let system = LinearSystem::new(&mesh, &[]);
+        let material = Snh::from_youngs(5e5, 0.3);
+        let scene = Scene {
+            mesh: &mesh,
+            system: &system,
+            material,
+            pads: Vec::new(),
+            weights: Vec::new(),
+            contact: ContactParams {
+                kappa: 5e5,
+                dhat: 1e-4,
+                mu: 0.0,
+                eps_u: 1e-6,
+            },
+            s_max: f64::INFINITY,
+            external: None,
+            settings: Settings::new(15.0, mesh.h_mean),
+            reuse: Default::default(),
+        };
+        let n = system.n;
+        let x = vec![0.0; n + 1];
+        let mut asm = system.new_assembly();
+        Elastic {
+            mesh: &mesh,
+            material,
+        }
+        .hessian(&x, false, &mut asm);
+        let shift = 1e-3 * system.mean_diagonal(&asm.values);
+        let stale = Stale {
+            factor: system.factor(&asm.values, shift).unwrap(),
+            k_us: vec![0.0; n],
+            k_ss: 0.0,
+            z: vec![0.0; n],
+        };
+        let barrier = scene.barrier(5e5);
+        // steps and gradient changes with positive curvature (the finger entry stays 0)
+        let wave = |k: usize, a: f64| -> Vec<f64> {
+            (0..=n)
+                .map(|i| if i == n { 0.0 } else { (a * (i + 7 * k) as f64).sin() * 1e-4 })
+                .collect()
+        };
+        // the cached inverse, densely: column j is −direction(e_j) (the finger entry stays 0)
+        let m = n + 1;
+        let mut h = nalgebra::DMatrix::<f64>::zeros(m, m);
+        for j in 0..n {
+            let mut e = vec![0.0; m];
+            e[j] = 1.0;
+            let col = scene.stale_direction(&stale, &e, &x, &barrier);
+            for i in 0..m {
+                h[(i, j)] = -col[i];
+            }
+        }
+        let g: Vec<f64> = wave(9, 2.71).iter().map(|v| v * 1e4).collect();
+        let mut secants = Secants::default();
+        let zero = vec![0.0; n + 1];
+        for k in 0..3 {
+            let s = wave(k, 0.37);
+            let y: Vec<f64> = s
+                .iter()
+                .zip(wave(k, 1.91))
+                .map(|(a, b)| 1e4 * (3.0 * a + b))
+                .collect();
+            assert!(dot(&s, &y) > 0.0);
+            secants.push(&zero, &zero, &s, &y);
+            let p = scene.quasi_newton_direction(&stale, &secants, &y, &x, &barrier);
+            let scale = s.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let err = p
+                .iter()
+                .zip(&s)
+                .fold(0.0f64, |m, (a, b)| m.max((a + b).abs()));
+            assert!(err <= 1e-9 * scale, "pair {k}: |p + s| = {err:e} of {scale:e}");
+            // the dense inverse BFGS update with this pair, applied to a generic gradient
+            let (sv, yv) = (
+                nalgebra::DVector::from_vec(s.clone()),
+                nalgebra::DVector::from_vec(y.clone()),
+            );
+            let rho = 1.0 / sv.dot(&yv);
+            let id = nalgebra::DMatrix::<f64>::identity(m, m);
+            let left = &id - &sv * yv.transpose() * rho;
+            h = &left * &h * left.transpose() + &sv * sv.transpose() * rho;
+            let want = -(&h * nalgebra::DVector::from_vec(g.clone()));
+            let p = scene.quasi_newton_direction(&stale, &secants, &g, &x, &barrier);
+            let scale = want.amax();
+            let err = p
+                .iter()
+                .zip(want.iter())
+                .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+            assert!(err <= 1e-8 * scale, "pair {k}: |p − p_dense| = {err:e} of {scale:e}");
+        }
+        assert_eq!(secants.0.len(), 3);
+    }
+}

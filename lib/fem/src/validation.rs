@@ -738,3 +738,26 @@ fn hertz_grading_study() {
         );
     }
 }
+
+/// A stiff block between frictionless plates, solved to a force tolerance of 3e-8 N, converges
+/// with every load increment. Near that tolerance a Newton step of ~1e-13 m changes the energy
+/// by less than its evaluation resolves; such a step is judged by the residual it leaves (the
+/// solver stalled and failed for 3, 5, 6 and 8 increments when Armijo alone judged it).
+#[test]
+fn stiff_plate_compression_converges_for_any_load_increment() {
+    let l = 0.04;
+    let mesh = FemMesh::new(&box_mesh([l; 3], [7, 7, 7])).unwrap();
+    for n in [2, 3, 5, 6, 8] {
+        let run = plates(&mesh, 1e7, 0.3, 30.0, n, 1e-5);
+        let last = run.steps.last().unwrap();
+        assert_eq!(last.status, Status::Ok, "{n} increments");
+        for f in last.finger_force {
+            assert!((f - 15.0).abs() <= 1e-6 * 15.0, "{n} increments: pad force {f}");
+        }
+        assert!(
+            run.max_reaction <= 1e-6 * 15.0,
+            "{n} increments: support reaction {:e}",
+            run.max_reaction
+        );
+    }
+}
