@@ -72,7 +72,12 @@
 //!   taken when it lowers ‖g‖_∞ (its energy change is below what the energy sum resolves).
 //! - **Tolerances**: converged when ‖g‖_∞ ≤ 1e-5·F_max (N) on free DOFs and the step
 //!   ‖p‖_∞ ≤ 1e-6·(mean edge length) or the Newton decrement −gᵀp ≤ their product; ≤ 100
-//!   iterations per lagging pass.
+//!   iterations per lagging pass. At contact onset a floating object's near-rigid motion is
+//!   barely resisted, and there this force tolerance pins the state down only to about a
+//!   millimetre; lagged friction carries the offset through the ramp. On 300 default-family
+//!   ramps at E = 5e5, 13 ended more than 0.1 mm from where another solver path put them
+//!   (the median ramp agreed to 1e-5 of its largest displacement); 1e-7·F_max removes this at
+//!   about 1.5× the Newton iterations.
 //!
 //! # Outputs
 //! - Displacement u per vertex (m) from the pre-contact (rest) position.
