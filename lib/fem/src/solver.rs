@@ -328,9 +328,9 @@ impl Scene<'_> {
     /// An iteration first tries a quasi-Newton step: the cached factor of an earlier Newton
     /// matrix (this solve's, the previous pass's or the previous load step's) as the initial
     /// Hessian of L-BFGS, corrected by the secant pairs of this solve's steps since that matrix
-    /// was factorised. Such steps are kept while each cuts ‖g‖∞ by [`QN_RATE`], is accepted at
-    /// one of [`QN_TRIES`] step lengths and no contact cuts it short; otherwise the matrix is
-    /// assembled and factorised afresh (and cached). Convergence is always judged on the true
+    /// was factorised. Such steps are kept while each cuts ‖g‖∞ by 0.7 (`QN_RATE`), is accepted
+    /// at step length 1, ½ or ¼ (`QN_TRIES`) and no contact cuts it short; otherwise the matrix
+    /// is assembled and factorised afresh (and cached). Convergence is always judged on the true
     /// gradient.
     pub fn newton(
         &self,
