@@ -76,8 +76,9 @@
 //!   barely resisted, and there this force tolerance pins the state down only to about a
 //!   millimetre; lagged friction carries the offset through the ramp. On 300 default-family
 //!   ramps at E = 5e5, 13 ended more than 0.1 mm from where another solver path put them
-//!   (the median ramp agreed to 1e-5 of its largest displacement); 1e-7·F_max removes this at
-//!   about 1.5× the Newton iterations.
+//!   (the median ramp agreed to 1e-5 of its largest displacement). At 1e-7·F_max the four `ok`
+//!   ramps checked came within 0.13 mm of a 1e-9·F_max reference, for about 1.5× the Newton
+//!   iterations.
 //!
 //! # Outputs
 //! - Displacement u per vertex (m) from the pre-contact (rest) position.
