@@ -112,7 +112,14 @@ fn main() {
     );
     println!(
         "{:<10} {:>6} {:>6} {:>8} {:>12} {:>14} {:>10} {:>12}  status",
-        "family", "verts", "tets", "E (Pa)", "s/grasp", "Newton/substep", "max/subst", "fresh/subst"
+        "family",
+        "verts",
+        "tets",
+        "E (Pa)",
+        "s/grasp",
+        "Newton/substep",
+        "max/subst",
+        "fresh/subst"
     );
     let mut first_mesh = None;
     for family in &families {

@@ -919,7 +919,13 @@ mod tests {
         // steps and gradient changes with positive curvature (the finger entry stays 0)
         let wave = |k: usize, a: f64| -> Vec<f64> {
             (0..=n)
-                .map(|i| if i == n { 0.0 } else { (a * (i + 7 * k) as f64).sin() * 1e-4 })
+                .map(|i| {
+                    if i == n {
+                        0.0
+                    } else {
+                        (a * (i + 7 * k) as f64).sin() * 1e-4
+                    }
+                })
                 .collect()
         };
         // the cached inverse, densely: column j is −direction(e_j) (the finger entry stays 0)
@@ -951,7 +957,10 @@ mod tests {
                 .iter()
                 .zip(&s)
                 .fold(0.0f64, |m, (a, b)| m.max((a + b).abs()));
-            assert!(err <= 1e-9 * scale, "pair {k}: |p + s| = {err:e} of {scale:e}");
+            assert!(
+                err <= 1e-9 * scale,
+                "pair {k}: |p + s| = {err:e} of {scale:e}"
+            );
             // the dense inverse BFGS update with this pair, applied to a generic gradient
             let (sv, yv) = (
                 nalgebra::DVector::from_vec(s.clone()),
@@ -968,7 +977,10 @@ mod tests {
                 .iter()
                 .zip(want.iter())
                 .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
-            assert!(err <= 1e-8 * scale, "pair {k}: |p − p_dense| = {err:e} of {scale:e}");
+            assert!(
+                err <= 1e-8 * scale,
+                "pair {k}: |p − p_dense| = {err:e} of {scale:e}"
+            );
         }
         assert_eq!(secants.0.len(), 3);
     }

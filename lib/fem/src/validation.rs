@@ -752,7 +752,10 @@ fn stiff_plate_compression_converges_for_any_load_increment() {
         let last = run.steps.last().unwrap();
         assert_eq!(last.status, Status::Ok, "{n} increments");
         for f in last.finger_force {
-            assert!((f - 15.0).abs() <= 1e-6 * 15.0, "{n} increments: pad force {f}");
+            assert!(
+                (f - 15.0).abs() <= 1e-6 * 15.0,
+                "{n} increments: pad force {f}"
+            );
         }
         assert!(
             run.max_reaction <= 1e-6 * 15.0,
