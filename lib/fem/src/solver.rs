@@ -455,7 +455,7 @@ impl Scene<'_> {
                 }
             };
             let (p, z) = self.newton_direction(&factor, &asm.k_us, asm.k_ss, &g, x, &barrier);
-            let gp: f64 = g.iter().zip(&p).map(|(a, b)| a * b).sum();
+            let gp = dot(&g, &p);
             if gp >= 0.0 {
                 if !project {
                     project = true;
@@ -952,7 +952,7 @@ mod tests {
             assert!(dot(&s, &y) > 0.0);
             secants.push(&zero, &zero, &s, &y);
             let p = scene.quasi_newton_direction(&stale, &secants, &y, &x, &barrier);
-            let scale = s.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let scale = inf_norm(&s);
             let err = p
                 .iter()
                 .zip(&s)
