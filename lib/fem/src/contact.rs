@@ -83,6 +83,24 @@ impl PadShape {
     }
 }
 
+impl PadShape {
+    /// A lower bound of the signed distance of `p`, cheaper than [`PadShape::sdf`]: the largest
+    /// excess over the core box's half extents less the fillet radius (exact on planes).
+    #[inline]
+    pub fn sdf_lower_bound(&self, p: &Point3<f64>) -> f64 {
+        match self {
+            PadShape::Plane { point, normal } => normal.dot(&(p - point)),
+            PadShape::Rounded(b) => {
+                let q = b.axes.transpose() * (p - b.center);
+                (0..3)
+                    .map(|k| q[k].abs() - b.half[k])
+                    .fold(f64::NEG_INFINITY, f64::max)
+                    - b.radius
+            }
+        }
+    }
+}
+
 impl Pad {
     /// Pad translation at closure s.
     #[inline]
@@ -146,7 +164,9 @@ impl Barrier<'_> {
         for (k, &i) in self.mesh.surface.iter().enumerate() {
             let p = self.mesh.position(x, i);
             for (pi, pad) in self.pads.iter().enumerate() {
-                if self.weights[pi][k] <= 0.0 {
+                if self.weights[pi][k] <= 0.0
+                    || pad.shape.sdf_lower_bound(&(p - pad.offset(s))) >= self.dhat
+                {
                     continue;
                 }
                 let g = pad.gap(&p, s);

@@ -125,6 +125,36 @@ fn fd_barrier_flat_and_fillet() {
     assert_fd(&b, &x, 1e-8, "barrier");
 }
 
+/// The cheap bound that lets the barrier skip far pairs never exceeds the signed distance, and
+/// equals it inside the core box, on the flat faces' normal lines and on planes.
+#[test]
+fn pad_distance_lower_bound_never_exceeds_the_distance() {
+    let mesh = FemMesh::new(&box_mesh([0.02, 0.02, 0.02], [2, 2, 2])).unwrap();
+    let pads = contact_setup(&mesh);
+    let PadShape::Rounded(rb) = pads[1].shape else {
+        unreachable!()
+    };
+    let mut rng = stream(7, "pad-bound");
+    let (mut tight, mut loose) = (0, 0);
+    for _ in 0..20_000 {
+        let p = rb.center + Vector3::from_fn(|_, _| rng.random_range(-0.012..0.012));
+        for pad in &pads {
+            let (lb, d) = (pad.shape.sdf_lower_bound(&p), pad.shape.sdf(&p).d);
+            assert!(lb <= d + 1e-15, "bound {lb} above distance {d} at {p:?}");
+            if (d - lb).abs() <= 1e-15 {
+                tight += 1;
+            } else {
+                loose += 1;
+            }
+        }
+    }
+    // planes and the box's interior and face regions are exact; edge and corner regions are not
+    assert!(
+        tight > 20_000 && loose > 1000,
+        "tight {tight}, loose {loose}"
+    );
+}
+
 #[test]
 fn fd_friction_static_and_sliding() {
     let mesh = FemMesh::new(&box_mesh([0.02, 0.02, 0.02], [3, 3, 3])).unwrap();
