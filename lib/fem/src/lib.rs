@@ -72,13 +72,19 @@
 //!   taken when it lowers ‖g‖_∞ (its energy change is below what the energy sum resolves).
 //! - **Tolerances**: converged when ‖g‖_∞ ≤ 1e-5·F_max (N) on free DOFs and the step
 //!   ‖p‖_∞ ≤ 1e-6·(mean edge length) or the Newton decrement −gᵀp ≤ their product; ≤ 100
-//!   iterations per lagging pass. At contact onset a floating object's near-rigid motion is
-//!   barely resisted, and there this force tolerance pins the state down only to about a
-//!   millimetre; lagged friction carries the offset through the ramp. On 300 default-family
-//!   ramps at E = 5e5, 13 ended more than 0.1 mm from where another solver path put them
-//!   (the median ramp agreed to 1e-5 of its largest displacement). At 1e-7·F_max the four `ok`
-//!   ramps checked came within 0.13 mm of a 1e-9·F_max reference, for about 1.5× the Newton
-//!   iterations.
+//!   iterations per lagging pass. At contact onset each pad touches a floating object at
+//!   about one vertex, and a twist about the grasp axis is resisted only by the friction of
+//!   those few vertices: on the worst ramp below, the softest rigid mode of the Newton matrix
+//!   had 2e-6 to 7e-6 of its mean diagonal in the first substep, the next one 1e-2. A small torque (from the mesh's asymmetry)
+//!   turns the object along that mode, and how far depends on where the solve stops. On 100
+//!   default-family ramps at E = 5e5 (`--shard 0/60`), 5 of the 97 `ok` ones ended more than
+//!   0.1 mm from a 1e-9·F_max reference; the median ramp agreed to 9e-6 mm. The 5 differ by
+//!   rigid turns of 0.06°–3.8° (at most 0.11 mm left after a best-fit rigid motion). Such a
+//!   turn moves the patch on the pad: the largest per-vertex stress difference at the last
+//!   substep is 13 % of the peak for the 3.8° ellipsoid and at most 1 % for the others. The
+//!   brief's 1e-6·F_max brings the median to 8e-7 mm but leaves the same 5 ramps (worst 2.17
+//!   against 2.23 mm), for 19 % more Newton iterations. At 1e-7·F_max four checked ramps came
+//!   within 0.13 mm of the reference, for about 1.5× the iterations.
 //!
 //! # Outputs
 //! - Displacement u per vertex (m) from the pre-contact (rest) position.
