@@ -123,14 +123,6 @@ fn main() {
     let t = Instant::now();
     let gr = planner.gradient(&ctx, &poses[0]).unwrap();
     let grad_s = t.elapsed().as_secs_f64();
-    // an annealing line-search trial: one pose, no autograd graph (best of 3)
-    let trial_s = (0..3)
-        .map(|k| {
-            let t = Instant::now();
-            let _ = planner.evaluate(&ctx, &poses[k + 1..k + 2]);
-            t.elapsed().as_secs_f64()
-        })
-        .fold(f64::INFINITY, f64::min);
 
     let mut rows = Vec::new();
     for anneal in [true, false] {
@@ -224,9 +216,6 @@ fn main() {
         );
     }
     println!("| one forward + backward (∂Q/∂ξ) | 1 | – | 1 | {grad_s:.2} | {grad_s:.2} | – |");
-    println!(
-        "| one forward without autograd (an annealing trial, best of 3) | 1 | – | 1 | {trial_s:.2} | {trial_s:.2} | – |"
-    );
     let refine_row = |anneal: bool, how: &str, grasps: &str, passes: &str, n: usize, secs: f64| {
         let per_grasp = secs / n as f64;
         println!(

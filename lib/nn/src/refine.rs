@@ -53,10 +53,7 @@
 //! redrawn up to 4 times until valid), takes a line-search step from there, and the result is
 //! accepted if it lowers J or otherwise with the Metropolis probability exp(−ΔJ/t_k). Without
 //! annealing a step is accepted only when the line search succeeds, so J never increases. The
-//! refined pose is the best valid pose visited. With annealing the gradient is always taken at
-//! the perturbed start, so line-search trials run plain forward passes (no autograd graph;
-//! on the CPU in float32 they reuse the object's latents, [`crate::reuse`]); without it each
-//! trial keeps its graph, since the accepted one's gradient starts the next step.
+//! refined pose is the best valid pose visited.
 //!
 //! A valid grasp ([`Planner::validate`]): the open pads and the palm do not intersect the object,
 //! the sampler's closing region ([`CLOSING_REGION_HALF`] at [`CLOSING_REGION_CENTER`], between
@@ -1117,28 +1114,6 @@ impl<'a> Planner<'a> {
         })
     }
 
-    /// ∂Q/∂ξ at the current pose `pose`: taken once from its autograd evaluation, which is
-    /// made here (one more pass) when the pose was reached by a plain forward pass.
-    fn gradient_at(
-        &self,
-        ctx: &ObjectContext,
-        pose: &Pose,
-        eval: &mut Option<Eval>,
-        grad: &mut Option<[f64; 6]>,
-        passes: &mut usize,
-    ) -> [f64; 6] {
-        if let Some(g) = grad {
-            return *g;
-        }
-        if eval.is_none() {
-            *passes += 1;
-            *eval = self.eval_diff(ctx, pose).ok();
-        }
-        let g = eval.as_ref().map_or([0.0; 6], Eval::gradient);
-        *grad = Some(g);
-        g
-    }
-
     /// Refines one grasp from `start` in `direction`; `rng` drives the annealing.
     pub fn refine(
         &self,
@@ -1169,19 +1144,17 @@ impl<'a> Planner<'a> {
                 .unwrap_or(f64::NAN);
             return invalid(e, q);
         }
-        // the current pose's autograd evaluation, when it has one (an annealing trial is
-        // evaluated without), and its gradient once taken
         let mut cur_eval = match self.eval_diff(ctx, start) {
-            Ok(e) => Some(e),
+            Ok(e) => e,
             Err(e) => return invalid(e, f64::NAN),
         };
         passes += 1;
         let mut cur = *start;
-        let mut cur_j = sign * cur_eval.as_ref().map_or(f64::NAN, |e| e.q);
+        let mut cur_j = sign * cur_eval.q;
         let mut cur_grad: Option<[f64; 6]> = None;
         let (mut best, mut best_j) = (cur, cur_j);
         let j0 = cur_j.abs().max(1e-30);
-        let mut history = vec![sign * cur_j];
+        let mut history = vec![cur_eval.q];
         let mut accepted = Vec::with_capacity(cfg.steps);
         let l2 = cfg.rotation_length * cfg.rotation_length;
         let mut trial_len = cfg.max_step;
@@ -1196,7 +1169,7 @@ impl<'a> Planner<'a> {
             // the step's starting point: the current pose, or a random valid perturbation of it
             let (base, base_j, base_grad) = match cfg.anneal {
                 None => {
-                    let g = self.gradient_at(ctx, &cur, &mut cur_eval, &mut cur_grad, &mut passes);
+                    let g = *cur_grad.get_or_insert_with(|| cur_eval.gradient());
                     (cur, cur_j, g)
                 }
                 Some(a) => {
@@ -1224,13 +1197,7 @@ impl<'a> Planner<'a> {
                     match found {
                         Some((p, e)) => (p, sign * e.q, e.gradient()),
                         None => {
-                            let g = self.gradient_at(
-                                ctx,
-                                &cur,
-                                &mut cur_eval,
-                                &mut cur_grad,
-                                &mut passes,
-                            );
+                            let g = *cur_grad.get_or_insert_with(|| cur_eval.gradient());
                             (cur, cur_j, g)
                         }
                     }
@@ -1241,28 +1208,17 @@ impl<'a> Planner<'a> {
             let dir: [f64; 6] = std::array::from_fn(|i| -gj[i] / if i < 3 { l2 } else { 1.0 });
             let slope: f64 = (0..6).map(|i| gj[i] * dir[i]).sum(); // ∇Jᵀd = −∇Jᵀ M⁻¹ ∇J
             let dnorm = (-slope).max(0.0).sqrt(); // ‖d‖_M
-            let mut cand: Option<(Pose, Option<Eval>, f64)> = None;
+            let mut cand: Option<(Pose, Eval, f64)> = None;
             if dnorm > 0.0 && dnorm.is_finite() {
                 let mut alpha = trial_len / dnorm;
                 for _ in 0..cfg.max_backtracks.max(1) {
                     let step: [f64; 6] = dir.map(|x| alpha * x);
                     let p = apply_twist(&base, &step);
-                    // With annealing the next step starts from a new perturbed base, so a trial's
-                    // autograd graph would go unused: trials take a plain forward pass (which
-                    // reuses the object's latents on the CPU in float32).
-                    let trial = if check_gripper(ctx, &p).is_err() {
-                        None
-                    } else if cfg.anneal.is_some() {
-                        self.evaluate(ctx, std::slice::from_ref(&p))
-                            .remove(0)
-                            .ok()
-                            .map(|q| (q, None))
-                    } else {
-                        self.eval_diff(ctx, &p).ok().map(|e| (e.q, Some(e)))
-                    };
-                    if let Some((q, e)) = trial {
+                    if check_gripper(ctx, &p).is_ok()
+                        && let Ok(e) = self.eval_diff(ctx, &p)
+                    {
                         passes += 1;
-                        let j = sign * q;
+                        let j = sign * e.q;
                         if j.is_finite() && j <= base_j + cfg.armijo * alpha * slope {
                             cand = Some((p, e, j));
                             // the next line search starts at twice this step (at most max_step)
@@ -1283,10 +1239,9 @@ impl<'a> Planner<'a> {
                 }
             }
             let moved = cand.is_some() || base != cur;
-            // the candidate, its evaluation and, for the perturbed base itself, its gradient
-            let (cand_pose, cand_j, cand_eval, cand_grad) = match cand {
-                Some((p, e, j)) => (p, j, e, None),
-                None => (base, base_j, None, Some(base_grad)),
+            let (cand_pose, cand_j, cand_eval) = match cand {
+                Some((p, e, j)) => (p, j, Some(e)),
+                None => (base, base_j, None),
             };
             let dj = cand_j - cur_j;
             let accept = moved
@@ -1295,8 +1250,14 @@ impl<'a> Planner<'a> {
             if accept {
                 cur = cand_pose;
                 cur_j = cand_j;
-                cur_eval = cand_eval;
-                cur_grad = cand_grad;
+                cur_grad = None;
+                match cand_eval {
+                    Some(e) => cur_eval = e,
+                    None => {
+                        // the perturbed base itself: its gradient was already taken
+                        cur_grad = Some(base_grad);
+                    }
+                }
                 if cur_j < best_j {
                     best = cur;
                     best_j = cur_j;
@@ -1633,7 +1594,7 @@ mod tests {
         assert!(contact_width(&q) <= MAX_GRASP_WIDTH);
         assert!(a.q_after <= a.q_before);
         assert!(a.contacts.iter().all(|x| x.is_finite()));
-        // the reported Q is the network's at the returned pose, whichever pass computed it
+        // the reported Q is the network's at the returned pose
         let q_at = planner.evaluate(&ctx, std::slice::from_ref(&a.pose))[0]
             .clone()
             .unwrap();
