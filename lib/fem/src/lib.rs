@@ -75,8 +75,9 @@
 //!   iterations per lagging pass. At contact onset each pad touches a floating object at
 //!   about one vertex, and a twist about the grasp axis is resisted only by the friction of
 //!   those few vertices: on the worst ramp below, the softest rigid mode of the Newton matrix
-//!   had 2e-6 to 7e-6 of its mean diagonal in the first substep, the next one 1e-2. A small torque (from the mesh's asymmetry)
-//!   turns the object along that mode, and how far depends on where the solve stops. On 100
+//!   had 2e-6 to 7e-6 of its mean diagonal in the first substep, the next one 1e-2. A small
+//!   torque (from the mesh's asymmetry) turns the object along that mode, and how far depends
+//!   on where the solve stops. On 100
 //!   default-family ramps at E = 5e5 (`--shard 0/60`), 5 of the 97 `ok` ones ended more than
 //!   0.1 mm from a 1e-9·F_max reference; the median ramp agreed to 9e-6 mm. The 5 differ by
 //!   rigid turns of 0.06°–3.8° (at most 0.11 mm left after a best-fit rigid motion). Such a

@@ -138,21 +138,20 @@ fn pad_distance_lower_bound_never_exceeds_the_distance() {
     let (mut tight, mut loose) = (0, 0);
     for _ in 0..20_000 {
         let p = rb.center + Vector3::from_fn(|_, _| rng.random_range(-0.012..0.012));
-        for pad in &pads {
+        for (f, pad) in pads.iter().enumerate() {
             let (lb, d) = (pad.shape.sdf_lower_bound(&p), pad.shape.sdf(&p).d);
             assert!(lb <= d + 1e-15, "bound {lb} above distance {d} at {p:?}");
-            if (d - lb).abs() <= 1e-15 {
+            if f == 0 {
+                assert!((d - lb).abs() <= 1e-15, "plane: bound {lb}, distance {d}");
+            } else if (d - lb).abs() <= 1e-15 {
                 tight += 1;
             } else {
                 loose += 1;
             }
         }
     }
-    // planes and the box's interior and face regions are exact; edge and corner regions are not
-    assert!(
-        tight > 20_000 && loose > 1000,
-        "tight {tight}, loose {loose}"
-    );
+    // the rounded box: exact inside the core box and in its face regions, not at edges and corners
+    assert!(tight > 1000 && loose > 1000, "tight {tight}, loose {loose}");
 }
 
 #[test]
