@@ -81,9 +81,7 @@ impl PadShape {
             }
         }
     }
-}
 
-impl PadShape {
     /// A lower bound of the signed distance of `p`, cheaper than [`PadShape::sdf`]: the largest
     /// excess over the core box's half extents less the fillet radius (exact on planes).
     #[inline]
@@ -278,14 +276,6 @@ impl Energy for Barrier<'_> {
         });
     }
 
-    fn base(&self, x0: &[f64]) -> Vec<f64> {
-        vec![self.value(x0)]
-    }
-
-    fn delta_from(&self, _x0: &[f64], base: &[f64], x1: &[f64]) -> f64 {
-        self.value(x1) - base[0]
-    }
-
     fn hessian(&self, x: &[f64], project: bool, sink: &mut dyn HessianSink) {
         self.for_active(x, |k, f, g| {
             let i = self.mesh.surface[k];
@@ -397,14 +387,6 @@ impl Energy for Friction<'_> {
             }
             g[ns] -= gx.dot(&dir);
         }
-    }
-
-    fn base(&self, x0: &[f64]) -> Vec<f64> {
-        vec![self.value(x0)]
-    }
-
-    fn delta_from(&self, _x0: &[f64], base: &[f64], x1: &[f64]) -> f64 {
-        self.value(x1) - base[0]
     }
 
     fn hessian(&self, x: &[f64], _project: bool, sink: &mut dyn HessianSink) {

@@ -131,21 +131,11 @@ impl Energy for Elastic<'_> {
         }
     }
 
-    fn delta(&self, x0: &[f64], x1: &[f64]) -> f64 {
-        (0..self.mesh.tets.len())
-            .into_par_iter()
-            .with_min_len(CHUNK)
-            .map(|e| self.element_value(x1, e) - self.element_value(x0, e))
-            .collect::<Vec<_>>()
-            .iter()
-            .sum()
-    }
-
     fn base(&self, x0: &[f64]) -> Vec<f64> {
         self.element_values(x0)
     }
 
-    fn delta_from(&self, _x0: &[f64], base: &[f64], x1: &[f64]) -> f64 {
+    fn delta_from(&self, base: &[f64], x1: &[f64]) -> f64 {
         (0..self.mesh.tets.len())
             .into_par_iter()
             .with_min_len(CHUNK)

@@ -14,18 +14,15 @@ pub trait Energy: Sync {
     fn gradient(&self, x: &[f64], g: &mut [f64]);
     /// Adds ∂²E/∂x² (projected to PSD per local block when `project`) to `sink`.
     fn hessian(&self, x: &[f64], project: bool, sink: &mut dyn HessianSink);
-    /// `E(x1) − E(x0)`, summed term by term where that avoids cancellation of large totals.
-    fn delta(&self, x0: &[f64], x1: &[f64]) -> f64 {
-        self.value(x1) - self.value(x0)
-    }
     /// What [`Energy::delta_from`] keeps of `x0` to evaluate `E(x1) − E(x0)` at several `x1`
-    /// (the trial points of a line search); by default nothing.
-    fn base(&self, _x0: &[f64]) -> Vec<f64> {
-        Vec::new()
+    /// (the trial points of a line search); by default `E(x0)`.
+    fn base(&self, x0: &[f64]) -> Vec<f64> {
+        vec![self.value(x0)]
     }
-    /// `E(x1) − E(x0)` from `base(x0)`: the value [`Energy::delta`] gives, bit for bit.
-    fn delta_from(&self, x0: &[f64], _base: &[f64], x1: &[f64]) -> f64 {
-        self.delta(x0, x1)
+    /// `E(x1) − E(x0)` from `base(x0)`; a term whose total would cancel (elasticity) overrides
+    /// both to sum per-element differences.
+    fn delta_from(&self, base: &[f64], x1: &[f64]) -> f64 {
+        self.value(x1) - base[0]
     }
 }
 

@@ -670,7 +670,7 @@ impl Scene<'_> {
             let de: f64 = terms
                 .iter()
                 .zip(&bases)
-                .map(|(t, b)| t.delta_from(x, b, &xn))
+                .map(|(t, b)| t.delta_from(b, &xn))
                 .sum();
             if de.is_finite() && de <= 1e-4 * alpha * gp {
                 return (Some(xn), alpha, amax);
