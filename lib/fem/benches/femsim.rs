@@ -1,20 +1,21 @@
 //! Seconds per grasp (all substeps), Newton iterations per substep of the force ramp and how many
 //! of them assembled and factorised a fresh matrix (the rest are quasi-Newton steps), Franka
 //! pads, E ∈ {5e4, 5e5, 5e6}, on 1000- and 3000-vertex meshes of each family, with the size and
-//! time of one Cholesky factorisation per mesh under both fill-reducing orderings; then the
-//! speed-up of running grasps in parallel on 1 vs all threads.
+//! time of one Cholesky factorisation per mesh under both fill-reducing orderings and both
+//! precisions; then the speed-up of running grasps in parallel on 1 vs all threads.
 //!
 //! `cargo bench -p defgrasp-fem --bench femsim`. Environment knobs: FEMSIM_BENCH_SIZES
 //! (default "1000,3000"), FEMSIM_BENCH_FAMILIES (default all six primitive families:
 //! "cuboid,ellipsoid,cylinder,annulus,prism,cup"),
 //! FEMSIM_BENCH_SUBSTEPS (default 50), FEMSIM_BENCH_GRASPS (poses per configuration, default 1),
 //! FEMSIM_BENCH_YOUNGS (default "5e4,5e5,5e6"), FEMSIM_BENCH_REPEATS (runs of each grasp, the
-//! fastest is reported; default 1), FEMSIM_BENCH_PARALLEL (0 skips the speed-up run).
+//! fastest is reported; default 1), FEMSIM_BENCH_PARALLEL (0 skips the speed-up run),
+//! FEMSIM_BENCH_PRECISION ("mixed", the default: f32 factors; "double": f64 factors).
 
 use std::time::Instant;
 
 use defgrasp_fem::sim::{SimParams, Status, simulate_grasp, simulate_grasp_counted};
-use defgrasp_fem::system::Ordering;
+use defgrasp_fem::system::{Ordering, Precision};
 use defgrasp_fem::{FemMesh, LinearSystem};
 use defgrasp_geom::{MeshOptions, Shape, mesh_shape};
 use defgrasp_grasp::gripper::Pose;
@@ -103,12 +104,17 @@ fn main() {
         .collect();
     let repeats = env_usize("FEMSIM_BENCH_REPEATS", 1).max(1);
     let parallel = std::env::var("FEMSIM_BENCH_PARALLEL").map_or(true, |v| v != "0");
+    let precision = match std::env::var("FEMSIM_BENCH_PRECISION").as_deref() {
+        Ok("double") => Precision::Double,
+        Ok("mixed") | Err(_) => Precision::Mixed,
+        Ok(other) => panic!("FEMSIM_BENCH_PRECISION: unknown precision {other}"),
+    };
     let single = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
         .build()
         .unwrap();
     println!(
-        "femsim benchmark: one thread, Franka pads, friction 0.7, 15 N, {substeps} substeps, {ngrasps} pose(s) per row, fastest of {repeats} run(s) of each"
+        "femsim benchmark: one thread, Franka pads, friction 0.7, 15 N, {substeps} substeps, {ngrasps} pose(s) per row, fastest of {repeats} run(s) of each, {precision:?} precision factors"
     );
     println!(
         "{:<10} {:>6} {:>6} {:>8} {:>12} {:>14} {:>10} {:>12}  status",
@@ -139,7 +145,8 @@ fn main() {
             };
             let mesh = FemMesh::new(&obj).expect("valid mesh");
             let t0 = Instant::now();
-            let system = LinearSystem::new(&mesh, &[]);
+            let mut system = LinearSystem::new(&mesh, &[]);
+            system.precision = precision;
             let setup = t0.elapsed().as_secs_f64();
             for &e in &youngs {
                 let mut params = SimParams::new(e);
@@ -177,30 +184,42 @@ fn main() {
                 "",
                 mesh.n_vertices()
             );
-            // the factorisation alone, rest-state matrix, both orderings
+            // the factorisation alone, rest-state matrix, both orderings and precisions
             let elastic = defgrasp_fem::elastic::Elastic {
                 mesh: &mesh,
                 material: defgrasp_fem::material::Snh::from_youngs(5e5, 0.3),
             };
             let u0 = vec![0.0; 3 * mesh.n_vertices() + 1];
-            let amd = LinearSystem::with_ordering(&mesh, &[], Ordering::Amd);
-            for (name, sys) in [("nested dissection", &system), ("AMD", &amd)] {
-                let mut asm = sys.new_assembly();
-                defgrasp_fem::energy::Energy::hessian(&elastic, &u0, false, &mut asm);
-                let shift = 1e-8 * sys.mean_diagonal(&asm.values);
-                let best = (0..20)
-                    .map(|_| {
-                        let t = Instant::now();
-                        let _ = sys.factor(&asm.values, shift).expect("SPD");
-                        t.elapsed().as_secs_f64()
-                    })
-                    .fold(f64::INFINITY, f64::min);
+            let mut nd = LinearSystem::new(&mesh, &[]);
+            let mut amd = LinearSystem::with_ordering(&mesh, &[], Ordering::Amd);
+            for (name, sys) in [("nested dissection", &mut nd), ("AMD", &mut amd)] {
+                let values = {
+                    let mut asm = sys.new_assembly();
+                    defgrasp_fem::energy::Energy::hessian(&elastic, &u0, false, &mut asm);
+                    asm.values
+                };
+                // large enough for f32 to hold the free body's rigid modes
+                let shift = 1e-4 * sys.mean_diagonal(&values);
+                let mut times = Vec::new();
+                for p in [Precision::Double, Precision::Mixed] {
+                    sys.precision = p;
+                    let best = (0..20)
+                        .map(|_| {
+                            let t = Instant::now();
+                            let f = sys.factor(&values, shift).expect("SPD");
+                            assert_eq!(f.is_single(), p == Precision::Mixed, "f32 factor failed");
+                            t.elapsed().as_secs_f64()
+                        })
+                        .fold(f64::INFINITY, f64::min);
+                    times.push(1e3 * best);
+                }
                 println!(
-                    "{:<10} {:>6}  (Cholesky with {name}: {} factor entries, {:.2} ms per factorisation, best of 20)",
+                    "{:<10} {:>6}  (Cholesky with {name}: {} factor entries, {:.2} ms in f64, {:.2} ms in f32 per factorisation, best of 20)",
                     "",
                     mesh.n_vertices(),
                     sys.factor_nnz(),
-                    1e3 * best
+                    times[0],
+                    times[1]
                 );
             }
             if first_mesh.is_none() {

@@ -58,8 +58,10 @@
 //! - **Finger work and stroke**: `−F_n s` (both fingers close by s: work of F_n/2 on each) and a
 //!   closure-limit barrier at the remaining stroke (Franka: 40 mm minus the first-contact closure).
 //! - **Newton**: sparse Cholesky (faer supernodal LLᵀ, METIS nested dissection of the vertex
-//!   graph, each vertex's 3 DOFs together, symbolic once per mesh),
-//!   LM shift `1e-8·mean diag(K)` in the linear system only (×10 on failure up to 1e-2), Schur
+//!   graph, each vertex's 3 DOFs together, symbolic once per mesh; the numeric factor in f32,
+//!   refactorised in f64 at the same shift when f32 meets a non-positive pivot, see
+//!   [`system::Precision`]: only the search directions use it, energies, gradients, line
+//!   searches and convergence tests are f64), LM shift `1e-8·mean diag(K)` in the linear system only (×10 on failure up to 1e-2), Schur
 //!   complement for s, exact CCD on flat faces / conservative advancement on fillets keeping 10 %
 //!   of every gap, Armijo (c = 1e-4, ≤ 30 halvings, ΔE summed element by element), secant
 //!   predictor across load steps, load-increment bisection (≤ 5 levels) on failure.
@@ -85,7 +87,10 @@
 //!   substep is 13 % of the peak for the 3.8° ellipsoid and at most 1 % for the others. The
 //!   brief's 1e-6·F_max brings the median to 8e-7 mm but leaves the same 5 ramps (worst 2.17
 //!   against 2.23 mm), for 19 % more Newton iterations. At 1e-7·F_max four checked ramps came
-//!   within 0.13 mm of the reference, for about 1.5× the iterations.
+//!   within 0.13 mm of the reference, for about 1.5× the iterations. The f32 factor leaves the
+//!   median at 7e-6 mm and 7 ramps beyond 0.1 mm, all rigid turns (0.09°–3.8°, at most 0.11 mm
+//!   after a rigid fit, at most 1.4 % stress difference at the last substep besides the same
+//!   ellipsoid's 13 %), with the same final status on all 100 and 0.1 % fewer iterations.
 //!
 //! # Outputs
 //! - Displacement u per vertex (m) from the pre-contact (rest) position.

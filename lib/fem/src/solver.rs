@@ -881,7 +881,9 @@ mod tests {
     #[test]
     fn quasi_newton_direction_is_the_bfgs_update_of_the_cached_inverse() {
         let mesh = FemMesh::new(&box_mesh([0.03, 0.02, 0.04], [3, 3, 4])).unwrap();
-        let system = LinearSystem::new(&mesh, &[]);
+        // f64 factors: the comparison with the dense update is to round-off
+        let mut system = LinearSystem::new(&mesh, &[]);
+        system.precision = crate::system::Precision::Double;
         let material = Snh::from_youngs(5e5, 0.3);
         let scene = Scene {
             mesh: &mesh,

@@ -4,6 +4,14 @@
 //! the fill-reducing order (lower triangle of `P K Pᵀ`), so a numeric factorisation reads the
 //! assembled values as they are.
 //!
+//! The numeric factor is single precision by default ([`Precision::Mixed`]): it only serves as
+//! the Newton and quasi-Newton preconditioner, while energies, gradients, line searches and the
+//! convergence tests stay in f64, so a converged equilibrium meets the same f64 tolerances. An
+//! f32 factor takes about three quarters of the time of an f64 one at 1000 vertices (4.6 against
+//! 6.1 ms on the cylinder), and its solves less; a matrix whose f32
+//! factorisation meets a non-positive pivot (near-rigid modes held by a tiny shift) is factorised
+//! again in f64 at the same shift, so the regularisation is never raised on account of f32.
+//!
 //! The fill-reducing ordering is METIS nested dissection of the vertex graph, each vertex's
 //! three DOFs kept together; on tet meshes of 1000–3000 vertices it leaves a smaller factor
 //! than faer's approximate minimum degree ([`Ordering::Amd`], kept for comparison).
@@ -15,6 +23,7 @@ use faer::sparse::linalg::cholesky::{
     LltRef, SymbolicCholesky, SymmetricOrdering, factorize_symbolic_cholesky,
 };
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMatRef};
+use faer::traits::ComplexField;
 use faer::{Conj, Par, Side};
 use nalgebra::{Matrix3, SMatrix, Vector3};
 
@@ -40,6 +49,18 @@ pub struct LinearSystem {
     /// Position of each DOF in the fill-reducing order.
     inv: Arc<Vec<usize>>,
     symbolic: Arc<SymbolicCholesky<usize>>,
+    /// Arithmetic of [`LinearSystem::factor`].
+    pub precision: Precision,
+}
+
+/// Arithmetic of the numeric Cholesky factor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Precision {
+    /// f32 factor, retried in f64 when the f32 factorisation fails (default).
+    #[default]
+    Mixed,
+    /// f64 factor.
+    Double,
 }
 
 /// Fill-reducing ordering of the Newton matrix.
@@ -261,6 +282,7 @@ impl LinearSystem {
             fixed,
             inv: Arc::new(inv),
             symbolic: Arc::new(symbolic),
+            precision: Precision::default(),
         }
     }
 
@@ -296,7 +318,8 @@ impl LinearSystem {
         if c == 0 { 1.0 } else { s / c as f64 }
     }
 
-    /// Factorises `K + shift·I` (free DOFs; fixed DOFs get a unit diagonal).
+    /// Factorises `K + shift·I` (free DOFs; fixed DOFs get a unit diagonal) in the arithmetic
+    /// of [`LinearSystem::precision`].
     pub fn factor(&self, values: &[f64], shift: f64) -> Result<Factor, FactorError> {
         let mut v = values.to_vec();
         for (d, &slot) in self.diag.iter().enumerate() {
@@ -306,6 +329,31 @@ impl LinearSystem {
                 v[slot as usize] += shift;
             }
         }
+        if self.precision == Precision::Mixed {
+            let v32: Vec<f32> = v.iter().map(|&a| a as f32).collect();
+            if let Ok(values) = self.numeric(&v32, &SPARE_F32) {
+                return Ok(self.wrap(Values::Single(values)));
+            }
+        }
+        let values = self.numeric(&v, &SPARE_F64).map_err(FactorError)?;
+        Ok(self.wrap(Values::Double(values)))
+    }
+
+    fn wrap(&self, values: Values) -> Factor {
+        Factor {
+            symbolic: self.symbolic.clone(),
+            values,
+            inv: self.inv.clone(),
+        }
+    }
+
+    /// The numeric supernodal LLᵀ of the (shifted) values `v` on the stored pattern, in the
+    /// storage of this thread's last dropped factor of the same type.
+    fn numeric<T: ComplexField + Copy + Default>(
+        &self,
+        v: &[T],
+        spare: &'static std::thread::LocalKey<std::cell::RefCell<Vec<T>>>,
+    ) -> Result<Vec<T>, String> {
         let sym = SymbolicSparseColMatRef::new_checked(
             self.n,
             self.n,
@@ -313,15 +361,15 @@ impl LinearSystem {
             None,
             &self.row_idx,
         );
-        let m = SparseColMatRef::new(sym, &v);
-        let symbolic = self.symbolic.clone();
+        let m = SparseColMatRef::new(sym, v);
+        let symbolic = &self.symbolic;
         // faer overwrites every entry, so a recycled buffer needs no zeroing
-        let mut values = SPARE_FACTOR.with(|s| std::mem::take(&mut *s.borrow_mut()));
-        values.resize(symbolic.len_val(), 0.0);
+        let mut values = spare.with(|s| std::mem::take(&mut *s.borrow_mut()));
+        values.resize(symbolic.len_val(), T::default());
         let par = Par::Seq;
         let mut mem =
-            MemBuffer::new(symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default()));
-        symbolic
+            MemBuffer::new(symbolic.factorize_numeric_llt_scratch::<T>(par, Default::default()));
+        let res = symbolic
             .factorize_numeric_llt(
                 &mut values,
                 m,
@@ -331,53 +379,89 @@ impl LinearSystem {
                 MemStack::new(&mut mem),
                 Default::default(),
             )
-            .map_err(|e| FactorError(format!("{e:?}")))?;
-        Ok(Factor {
-            symbolic,
-            values,
-            inv: self.inv.clone(),
-        })
+            .map(|_| ())
+            .map_err(|e| format!("{e:?}"));
+        match res {
+            Ok(()) => Ok(values),
+            Err(e) => {
+                recycle(values, spare);
+                Err(e)
+            }
+        }
     }
 }
 
 /// A numeric Cholesky factor.
 pub struct Factor {
     symbolic: Arc<SymbolicCholesky<usize>>,
-    values: Vec<f64>,
+    values: Values,
     inv: Arc<Vec<usize>>,
 }
 
+enum Values {
+    Single(Vec<f32>),
+    Double(Vec<f64>),
+}
+
 thread_local! {
-    /// The storage of this thread's last dropped factor, reused by the next one.
-    static SPARE_FACTOR: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// The storage of this thread's last dropped factors, reused by the next ones.
+    static SPARE_F32: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    static SPARE_F64: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Keeps `v` as this thread's spare factor storage if it is larger than the one kept.
+fn recycle<T>(v: Vec<T>, spare: &'static std::thread::LocalKey<std::cell::RefCell<Vec<T>>>) {
+    spare.with(|s| {
+        let mut s = s.borrow_mut();
+        if v.capacity() > s.capacity() {
+            *s = v;
+        }
+    });
 }
 
 impl Drop for Factor {
     fn drop(&mut self) {
-        let v = std::mem::take(&mut self.values);
-        SPARE_FACTOR.with(|s| {
-            let mut s = s.borrow_mut();
-            if v.capacity() > s.capacity() {
-                *s = v;
-            }
-        });
+        match &mut self.values {
+            Values::Single(v) => recycle(std::mem::take(v), &SPARE_F32),
+            Values::Double(v) => recycle(std::mem::take(v), &SPARE_F64),
+        }
     }
 }
 
 impl Factor {
+    /// Whether the values are single precision.
+    pub fn is_single(&self) -> bool {
+        matches!(self.values, Values::Single(_))
+    }
+
     /// Solves in place for each of the given right-hand sides.
     pub fn solve(&self, rhs: &mut [Vec<f64>]) {
+        match &self.values {
+            Values::Single(v) => self.solve_with(v, rhs, |a| a as f32, |a| a as f64),
+            Values::Double(v) => self.solve_with(v, rhs, |a| a, |a| a),
+        }
+    }
+
+    /// [`Factor::solve`] with the factor values `values` of type `T`: the right-hand sides are
+    /// permuted into the fill-reducing order and converted to `T` by `to`, and back by `from`.
+    fn solve_with<T: ComplexField + Copy>(
+        &self,
+        values: &[T],
+        rhs: &mut [Vec<f64>],
+        to: impl Fn(f64) -> T,
+        from: impl Fn(T) -> f64,
+    ) {
         let n = rhs[0].len();
         let inv = &self.inv;
-        let mut m = faer::Mat::<f64>::zeros(n, rhs.len());
+        let mut m = faer::Mat::<T>::from_fn(n, rhs.len(), |_, _| to(0.0));
         for (j, r) in rhs.iter().enumerate() {
             for (i, &v) in r.iter().enumerate() {
-                m[(inv[i], j)] = v;
+                m[(inv[i], j)] = to(v);
             }
         }
         let par = Par::Seq;
-        let mut mem = MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(rhs.len(), par));
-        LltRef::new(&self.symbolic, &self.values).solve_in_place_with_conj(
+        let mut mem = MemBuffer::new(self.symbolic.solve_in_place_scratch::<T>(rhs.len(), par));
+        LltRef::new(&self.symbolic, values).solve_in_place_with_conj(
             Conj::No,
             m.as_mut(),
             par,
@@ -385,7 +469,7 @@ impl Factor {
         );
         for (j, r) in rhs.iter_mut().enumerate() {
             for (i, v) in r.iter_mut().enumerate() {
-                *v = m[(inv[i], j)];
+                *v = from(m[(inv[i], j)]);
             }
         }
     }
@@ -458,7 +542,8 @@ mod tests {
         let mut solutions = Vec::new();
         let mut sizes = Vec::new();
         for ordering in [Ordering::NestedDissection, Ordering::Amd] {
-            let sys = LinearSystem::with_ordering(&mesh, &[], ordering);
+            let mut sys = LinearSystem::with_ordering(&mesh, &[], ordering);
+            sys.precision = Precision::Double;
             let mut asm = sys.new_assembly();
             elastic.hessian(&u, false, &mut asm);
             // a small shift removes the rigid modes of the free body
@@ -476,5 +561,52 @@ mod tests {
             .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
         assert!(diff <= 1e-8 * scale, "max difference {diff:e} of {scale:e}");
         assert!(sizes[0] < sizes[1], "factor entries {sizes:?}");
+    }
+
+    /// A mixed-precision factor solves a well-shifted system to f32 accuracy, and a matrix
+    /// whose f32 factorisation fails (free-body rigid modes held by a shift far below f32
+    /// resolution) is factorised in f64 with the same shift, giving the f64 solution exactly.
+    #[test]
+    fn mixed_precision_solves_to_single_accuracy_and_falls_back_to_double() {
+        let mesh = FemMesh::new(&box_mesh([0.04, 0.03, 0.05], [5, 4, 6])).unwrap();
+        let elastic = Elastic {
+            mesh: &mesh,
+            material: Snh::from_youngs(5e5, 0.3),
+        };
+        let u = vec![0.0; 3 * mesh.n_vertices() + 1];
+        let n = 3 * mesh.n_vertices();
+        let rhs: Vec<f64> = (0..n).map(|i| ((i * 7919) % 13) as f64 - 6.0).collect();
+        let mut sys = LinearSystem::new(&mesh, &[]);
+        assert_eq!(sys.precision, Precision::Mixed);
+        let mut asm = sys.new_assembly();
+        elastic.hessian(&u, false, &mut asm);
+        let values = asm.values;
+        let mean = sys.mean_diagonal(&values);
+        let solve = |sys: &LinearSystem, shift: f64| {
+            let f = sys.factor(&values, shift).expect("SPD");
+            let mut b = vec![rhs.clone()];
+            f.solve(&mut b);
+            (f.is_single(), b.pop().unwrap())
+        };
+        let rel = |a: &[f64], b: &[f64]| {
+            let d = a
+                .iter()
+                .zip(b)
+                .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
+            d / b.iter().fold(0.0f64, |m, y| m.max(y.abs()))
+        };
+        // well shifted: the f32 factor is used and agrees with the f64 one to f32 accuracy
+        let (single, x32) = solve(&sys, 1e-2 * mean);
+        sys.precision = Precision::Double;
+        let (double, x64) = solve(&sys, 1e-2 * mean);
+        assert!(single && !double);
+        let err = rel(&x32, &x64);
+        assert!(err > 0.0 && err <= 2e-5, "f32 against f64: {err:e}");
+        // a shift of 1e-12 of the diagonal: f32 meets a non-positive pivot, f64 does not
+        let (double, x64) = solve(&sys, 1e-12 * mean);
+        sys.precision = Precision::Mixed;
+        let (single, xm) = solve(&sys, 1e-12 * mean);
+        assert!(!single && !double);
+        assert_eq!(xm, x64);
     }
 }
