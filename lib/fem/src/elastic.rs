@@ -135,13 +135,8 @@ impl Energy for Elastic<'_> {
         self.element_values(x0)
     }
 
-    fn delta_from(&self, base: &[f64], x1: &[f64]) -> f64 {
-        (0..self.mesh.tets.len())
-            .into_par_iter()
-            .with_min_len(CHUNK)
-            .map(|e| self.element_value(x1, e) - base[e])
-            .collect::<Vec<_>>()
-            .iter()
-            .sum()
+    fn delta_from(&self, base: &[f64], x1: &[f64]) -> (f64, Vec<f64>) {
+        let values = self.element_values(x1);
+        (values.iter().zip(base).map(|(v, b)| v - b).sum(), values)
     }
 }

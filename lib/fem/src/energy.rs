@@ -19,10 +19,12 @@ pub trait Energy: Sync {
     fn base(&self, x0: &[f64]) -> Vec<f64> {
         vec![self.value(x0)]
     }
-    /// `E(x1) − E(x0)` from `base(x0)`; a term whose total would cancel (elasticity) overrides
-    /// both to sum per-element differences.
-    fn delta_from(&self, base: &[f64], x1: &[f64]) -> f64 {
-        self.value(x1) - base[0]
+    /// `E(x1) − E(x0)` from `base(x0)`, and `base(x1)` (a line search's accepted point is where
+    /// the next one starts); a term whose total would cancel (elasticity) overrides both to sum
+    /// per-element differences.
+    fn delta_from(&self, base: &[f64], x1: &[f64]) -> (f64, Vec<f64>) {
+        let v = self.value(x1);
+        (v - base[0], vec![v])
     }
 }
 

@@ -127,6 +127,9 @@ impl Secants {
     }
 }
 
+/// Every term's [`Energy::base`] at one point, in term order.
+type Bases = Vec<Vec<f64>>;
+
 fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
@@ -370,6 +373,8 @@ impl Scene<'_> {
         let mut secants = Secants::default();
         // the point and gradient a step was taken from, for its secant pair
         let mut from: Option<(Vec<f64>, Vec<f64>)> = None;
+        // the terms' line-search bases at state.x, once known
+        let mut bases: Option<Bases> = None;
         while iters < set.max_newton && state.iterations < set.max_total_newton {
             iters += 1;
             state.iterations += 1;
@@ -405,7 +410,9 @@ impl Scene<'_> {
             last_qn_ginf = None;
             from = Some((state.x.clone(), g.clone()));
             if quasi && let Some(st) = cache.as_ref() {
-                match self.quasi_newton_step(st, &secants, state, &g, &terms, &barrier, &limit) {
+                match self.quasi_newton_step(
+                    st, &secants, state, &g, &terms, &barrier, &limit, &mut bases,
+                ) {
                     Some(pinf) => {
                         last_full_step = f64::INFINITY;
                         if ginf <= set.tol_force && pinf <= set.tol_disp {
@@ -484,15 +491,19 @@ impl Scene<'_> {
                     eprintln!("    tiny step {pinf:.3e}: residual {ginf:.3e} -> {gninf:.3e}");
                 }
                 if gninf < ginf {
-                    accepted = Some(xn);
+                    accepted = Some((xn, None));
                 }
             }
             if accepted.is_none() {
-                (accepted, alpha, amax) = self.line_search(x, &p, gp, &terms, &barrier, &limit, 30);
+                let found;
+                (found, alpha, amax) =
+                    self.line_search(x, &p, gp, &terms, &barrier, &limit, 30, 0.0, &mut bases);
+                accepted = found.map(|(xn, b)| (xn, Some(b)));
             }
             match accepted {
-                Some(xn) => {
+                Some((xn, next)) => {
                     state.x = xn;
+                    bases = next;
                     *cache = Some(Stale {
                         factor,
                         k_us: asm.k_us,
@@ -639,7 +650,9 @@ impl Scene<'_> {
     }
 
     /// Backtracking Armijo search along `p` from the CCD and stroke bound, at most `tries`
-    /// halvings. Returns the accepted point (if any), its step length and the bound.
+    /// halvings; none when the bound is below `min_bound`. `bases` holds every term's
+    /// [`Energy::base`] at `x` (computed here if `None`). Returns the accepted point with its
+    /// bases (if any), its step length and the bound.
     #[allow(clippy::too_many_arguments)]
     fn line_search(
         &self,
@@ -650,7 +663,9 @@ impl Scene<'_> {
         barrier: &Barrier,
         limit: &Option<ClosureLimit>,
         tries: usize,
-    ) -> (Option<Vec<f64>>, f64, f64) {
+        min_bound: f64,
+        bases: &mut Option<Bases>,
+    ) -> (Option<(Vec<f64>, Bases)>, f64, f64) {
         let n = self.system.n;
         let ds = p[n];
         let mut amax: f64 = 1.0;
@@ -663,17 +678,21 @@ impl Scene<'_> {
             }
         }
         let mut alpha = amax;
+        if amax < min_bound {
+            return (None, alpha, amax);
+        }
         // every term's energy at x, evaluated once for all trial points
-        let bases: Vec<Vec<f64>> = terms.iter().map(|t| t.base(x)).collect();
+        let bases = bases.get_or_insert_with(|| terms.iter().map(|t| t.base(x)).collect());
         for _ in 0..tries {
             let xn: Vec<f64> = x.iter().zip(p).map(|(a, b)| a + alpha * b).collect();
-            let de: f64 = terms
-                .iter()
-                .zip(&bases)
-                .map(|(t, b)| t.delta_from(b, &xn))
-                .sum();
+            let (mut de, mut next) = (0.0, Vec::with_capacity(terms.len()));
+            for (t, b) in terms.iter().zip(bases.iter()) {
+                let (d, b1) = t.delta_from(b, &xn);
+                de += d;
+                next.push(b1);
+            }
             if de.is_finite() && de <= 1e-4 * alpha * gp {
-                return (Some(xn), alpha, amax);
+                return (Some((xn, next)), alpha, amax);
             }
             alpha *= 0.5;
         }
@@ -693,6 +712,7 @@ impl Scene<'_> {
         terms: &[Box<dyn Energy + '_>],
         barrier: &Barrier,
         limit: &Option<ClosureLimit>,
+        bases: &mut Option<Bases>,
     ) -> Option<f64> {
         let p = self.quasi_newton_direction(st, secants, g, &state.x, barrier);
         let gp = dot(g, &p);
@@ -701,15 +721,13 @@ impl Scene<'_> {
         }
         // a step that the CCD bound cuts (new contact the cached matrix does not know) or that
         // no step length of QN_TRIES satisfies is not contracting: refactor instead
-        let (accepted, _, amax) =
-            self.line_search(&state.x, &p, gp, terms, barrier, limit, QN_TRIES);
-        match accepted {
-            Some(xn) if amax >= 1.0 => {
-                state.x = xn;
-                Some(inf_norm(&p))
-            }
-            _ => None,
-        }
+        let (accepted, _, _) = self.line_search(
+            &state.x, &p, gp, terms, barrier, limit, QN_TRIES, 1.0, bases,
+        );
+        let (xn, next) = accepted?;
+        state.x = xn;
+        *bases = Some(next);
+        Some(inf_norm(&p))
     }
 
     /// One load step at total force `force` (and external load scale `ext_scale`), with the
