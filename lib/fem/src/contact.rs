@@ -368,6 +368,49 @@ impl Friction<'_> {
     }
 }
 
+/// A friction contact that slides at the current point and whose slip the Newton step reverses:
+/// the exact Hessian of `μλ‖ū‖` has no curvature along ū, so the quadratic model misses the
+/// kink at ū = 0 and the step overshoots it. The missing curvature `c w wᵀ` on the DOFs
+/// `[x_vertex, s]` (`w = [v, ws]`) turns the contact's model into the majoriser
+/// `μλ f₁(y)/y · I` of its smoothed friction.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Reversal {
+    pub vertex: usize,
+    /// ∂(ū·û)/∂x_vertex = T û (m/m).
+    pub v: Vector3<f64>,
+    /// ∂(ū·û)/∂s = −v·a.
+    pub ws: f64,
+    /// `μλ (f₁(y)/y − f₀''(y))` (N/m).
+    pub c: f64,
+}
+
+impl Friction<'_> {
+    /// The contacts that slide at `x` (‖ū‖ ≥ ε_u/2) and whose slip reverses along `p`
+    /// (ū(x + p)·ū(x) < 0).
+    pub fn reversals(&self, x: &[f64], p: &[f64]) -> Vec<Reversal> {
+        let x1: Vec<f64> = x.iter().zip(p).map(|(a, b)| a + b).collect();
+        let mut out = Vec::new();
+        for c in self.contacts {
+            let (u0, dir) = self.slip(x, c);
+            let y = u0.norm();
+            if y < 0.5 * self.eps_u || self.slip(&x1, c).0.dot(&u0) >= 0.0 {
+                continue;
+            }
+            // the radial eigenvalue of the exact inner Hessian is f1/y + c(y) y², of the
+            // majoriser f1/y
+            let cy = mollifier(y, self.eps_u).2;
+            let v = c.tangent * (u0 / y);
+            out.push(Reversal {
+                vertex: c.vertex,
+                v,
+                ws: -v.dot(&dir),
+                c: -cy * y * y * self.mu * c.lambda,
+            });
+        }
+        out
+    }
+}
+
 impl Energy for Friction<'_> {
     fn value(&self, x: &[f64]) -> f64 {
         self.contacts

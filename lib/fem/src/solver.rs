@@ -7,7 +7,8 @@
 use nalgebra::Point3;
 
 use crate::contact::{
-    Barrier, ClosureLimit, ContactParams, Friction, FrictionContact, Pad, Work, tangent_basis,
+    Barrier, ClosureLimit, ContactParams, Friction, FrictionContact, Pad, Reversal, Work,
+    tangent_basis,
 };
 use crate::elastic::Elastic;
 use crate::energy::Energy;
@@ -94,6 +95,35 @@ pub struct Stale {
     k_ss: f64,
     /// `K_uu⁻¹ k_us`, the finger column of the Schur complement.
     z: Vec<f64>,
+    /// The curvature added for reversing friction contacts, if any.
+    correction: Option<LowRank>,
+}
+
+/// A low-rank PSD addition `Σ_k c_k w_k w_kᵀ` to the Newton matrix M, applied to solves with M
+/// by the Sherman–Morrison–Woodbury identity: `M'⁻¹ b = M⁻¹ b − Y S⁻¹ Wᵀ M⁻¹ b` with
+/// `Y = M⁻¹ W` and `S = C⁻¹ + Wᵀ Y`.
+struct LowRank {
+    w: Vec<Reversal>,
+    y: Vec<Vec<f64>>,
+    s_inv: nalgebra::DMatrix<f64>,
+}
+
+impl LowRank {
+    /// `w_kᵀ p` on the DOFs `[x_vertex, s]`.
+    fn wt(r: &Reversal, p: &[f64]) -> f64 {
+        let i = 3 * r.vertex;
+        r.v[0] * p[i] + r.v[1] * p[i + 1] + r.v[2] * p[i + 2] + r.ws * p[p.len() - 1]
+    }
+
+    /// `q ← q − Y S⁻¹ Wᵀ q` (q = M⁻¹ b becomes M'⁻¹ b).
+    fn apply(&self, q: &mut [f64]) {
+        let t =
+            nalgebra::DVector::from_iterator(self.w.len(), self.w.iter().map(|r| Self::wt(r, q)));
+        let u = &self.s_inv * t;
+        for (yk, uk) in self.y.iter().zip(u.iter()) {
+            q.iter_mut().zip(yk).for_each(|(a, b)| *a -= uk * b);
+        }
+    }
 }
 
 /// Quasi-Newton steps are kept while ‖g‖∞ falls at least by this factor per iteration. A fresh
@@ -461,7 +491,14 @@ impl Scene<'_> {
                     None => return Err(SolveError::Factor),
                 }
             };
-            let (p, z) = self.newton_direction(&factor, &asm.k_us, asm.k_ss, &g, x, &barrier);
+            let (mut p, z) = self.newton_direction(&factor, &asm.k_us, asm.k_ss, &g, x, &barrier);
+            let correction = self.reversal_correction(contacts, &factor, &asm, &z, x, &p);
+            if let Some(c) = &correction {
+                c.apply(&mut p);
+                if debug() {
+                    eprintln!("    {} reversing friction contacts majorised", c.w.len());
+                }
+            }
             let gp = dot(&g, &p);
             if gp >= 0.0 {
                 if !project {
@@ -509,6 +546,7 @@ impl Scene<'_> {
                         k_us: asm.k_us,
                         k_ss: asm.k_ss,
                         z,
+                        correction,
                     });
                     quasi = true;
                 }
@@ -619,7 +657,71 @@ impl Scene<'_> {
         let mut rhs = vec![g[..n].iter().map(|v| -v).collect::<Vec<f64>>()];
         st.factor.solve(&mut rhs);
         let y = rhs.pop().expect("one column");
-        self.schur(y, &st.z, &st.k_us, st.k_ss, g, x, barrier)
+        let mut p = self.schur(y, &st.z, &st.k_us, st.k_ss, g, x, barrier);
+        if let Some(c) = &st.correction {
+            c.apply(&mut p);
+        }
+        p
+    }
+
+    /// The low-rank correction for the friction contacts that the Newton step `p` (from the
+    /// factor of `asm`, with `z = K_uu⁻¹ k_us`) reverses ([`Friction::reversals`]); `None` when
+    /// there are none or the finger row has no regular Schur complement.
+    fn reversal_correction(
+        &self,
+        contacts: &[FrictionContact],
+        factor: &crate::system::Factor,
+        asm: &crate::system::Assembly,
+        z: &[f64],
+        x: &[f64],
+        p: &[f64],
+    ) -> Option<LowRank> {
+        if contacts.is_empty() || self.pads.is_empty() {
+            return None;
+        }
+        let friction = Friction {
+            mesh: self.mesh,
+            pads: &self.pads,
+            contacts,
+            mu: self.contact.mu,
+            eps_u: self.contact.eps_u,
+        };
+        let w = friction.reversals(x, p);
+        let schur = asm.k_ss - dot(&asm.k_us, z);
+        if w.is_empty() || !(asm.k_ss > 0.0 && schur > 1e-12 * asm.k_ss) {
+            return None;
+        }
+        let n = self.system.n;
+        // Y = M⁻¹ W through the Schur complement: y_u = K⁻¹ w_u − z ds
+        let mut cols: Vec<Vec<f64>> = w
+            .iter()
+            .map(|r| {
+                let mut c = vec![0.0; n];
+                for a in 0..3 {
+                    if !self.system.fixed[3 * r.vertex + a] {
+                        c[3 * r.vertex + a] = r.v[a];
+                    }
+                }
+                c
+            })
+            .collect();
+        factor.solve(&mut cols);
+        let y: Vec<Vec<f64>> = cols
+            .into_iter()
+            .zip(&w)
+            .map(|(mut yu, r)| {
+                let ds = (r.ws - dot(&asm.k_us, &yu)) / schur;
+                yu.iter_mut().zip(z).for_each(|(a, b)| *a -= b * ds);
+                yu.push(ds);
+                yu
+            })
+            .collect();
+        let k = w.len();
+        let s = nalgebra::DMatrix::from_fn(k, k, |i, j| {
+            LowRank::wt(&w[i], &y[j]) + if i == j { 1.0 / w[i].c } else { 0.0 }
+        });
+        let s_inv = s.try_inverse()?;
+        Some(LowRank { w, y, s_inv })
     }
 
     /// The L-BFGS direction (two-loop recursion, Nocedal & Wright Alg. 7.4) with the cached
@@ -934,6 +1036,7 @@ mod tests {
             k_us: vec![0.0; n],
             k_ss: 0.0,
             z: vec![0.0; n],
+            correction: None,
         };
         let barrier = scene.barrier(5e5);
         // steps and gradient changes with positive curvature (the finger entry stays 0)
