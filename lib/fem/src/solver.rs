@@ -32,6 +32,10 @@ pub struct Settings {
     pub max_lag_passes: usize,
     /// Lagging stops when max |Δλ| ≤ this · max λ.
     pub lag_tol: f64,
+    /// A lagging pass other than the last stops early, the first time ‖g‖∞ ≤ this ·
+    /// `tol_force`, if the normal forces there already differ from the lagged ones by more
+    /// than `lag_tol` (the next pass re-solves anyway); 0 never stops early.
+    pub lag_early: f64,
     /// Load-increment halvings before giving up.
     pub max_bisections: usize,
     /// Newton iterations for a whole ramp (bounds the cost of a failing grasp).
@@ -46,6 +50,7 @@ impl Settings {
             max_newton: 100,
             max_lag_passes: 3,
             lag_tol: 1e-2,
+            lag_early: 10.0,
             max_bisections: 5,
             max_total_newton: 2000,
         }
@@ -373,6 +378,21 @@ impl Scene<'_> {
         contacts: &[FrictionContact],
         monitor: Monitor,
     ) -> Result<usize, SolveError> {
+        self.newton_until(state, force, ext_scale, contacts, monitor, None)
+    }
+
+    /// [`Scene::newton`] that also stops, unconverged, the first time ‖g‖∞ falls below
+    /// `early.0` if `early.1` at that point says so (the friction lagging will re-solve).
+    fn newton_until(
+        &self,
+        state: &mut State,
+        force: f64,
+        ext_scale: f64,
+        contacts: &[FrictionContact],
+        monitor: Monitor,
+        early: Option<(f64, &dyn Fn(&[f64]) -> bool)>,
+    ) -> Result<usize, SolveError> {
+        let mut early = early;
         let set = &self.settings;
         let n = self.system.n;
         let ext: Option<Vec<f64>> = self
@@ -415,6 +435,17 @@ impl Scene<'_> {
             }
             if let Some((x0, g0)) = from.take() {
                 secants.push(&x0, &g0, &state.x, &g);
+            }
+            if let Some((loose, stop)) = early
+                && ginf <= loose
+            {
+                early = None;
+                if stop(&state.x) {
+                    if debug() {
+                        eprintln!("  lagged forces changed: pass stopped at ginf {ginf:.3e}");
+                    }
+                    return Ok(iters);
+                }
             }
             // Already in equilibrium (a lagging pass that changed little), or a full Newton step
             // so short that the next one is ~(‖p‖/h)² h below tol_disp (quadratic convergence).
@@ -879,34 +910,33 @@ impl Scene<'_> {
         }
         self.predict(state, (force, ext_scale));
         let mut total = 0;
-        for _pass in 0..self.settings.max_lag_passes.max(1) {
-            let it = self.newton(state, force, ext_scale, &contacts, monitor)?;
+        let set = &self.settings;
+        let passes = set.max_lag_passes.max(1);
+        let lagging = self.contact.mu != 0.0 && !self.pads.is_empty();
+        for pass in 0..passes {
+            let kappa = state.kappa;
+            let changed = |x: &[f64]| {
+                let new = self.lag_friction(x, &anchor, kappa, None);
+                self.lag_change(&contacts, &new) > set.lag_tol
+            };
+            let early: Option<(f64, &dyn Fn(&[f64]) -> bool)> =
+                (lagging && pass + 1 < passes && set.lag_early > 0.0)
+                    .then_some((set.lag_early * set.tol_force, &changed));
+            let it = self.newton_until(state, force, ext_scale, &contacts, monitor, early)?;
             if debug() {
                 eprintln!(
-                    "step F = {force:.3}: pass {_pass}: {it} Newton iterations ({} factorisations so far)",
+                    "step F = {force:.3}: pass {pass}: {it} Newton iterations ({} factorisations so far)",
                     state.factorizations
                 );
             }
             total += it;
-            if self.contact.mu == 0.0 || self.pads.is_empty() {
+            if !lagging {
                 break;
             }
             let new = self.lag_friction(&state.x, &anchor, state.kappa, None);
-            let key = |c: &FrictionContact| c.vertex * self.pads.len() + c.pad;
-            let mut old = std::collections::HashMap::new();
-            for c in &contacts {
-                old.insert(key(c), c.lambda);
-            }
-            let max_new = new.iter().fold(0.0f64, |m, c| m.max(c.lambda));
-            let mut change = 0.0f64;
-            for c in &new {
-                change = change.max((c.lambda - old.remove(&key(c)).unwrap_or(0.0)).abs());
-            }
-            for (_, l) in old {
-                change = change.max(l);
-            }
+            let change = self.lag_change(&contacts, &new);
             contacts = new;
-            if change <= self.settings.lag_tol * max_new {
+            if change <= set.lag_tol {
                 break;
             }
         }
@@ -914,6 +944,25 @@ impl Scene<'_> {
         state.prev = Some((anchor, state.load));
         state.load = (force, ext_scale);
         Ok(total)
+    }
+
+    /// The largest change of a lagged normal force from `old` to `new` contacts (a contact in
+    /// only one of them counts with its whole force), relative to the largest new force.
+    fn lag_change(&self, old: &[FrictionContact], new: &[FrictionContact]) -> f64 {
+        let key = |c: &FrictionContact| c.vertex * self.pads.len() + c.pad;
+        let mut before = std::collections::HashMap::new();
+        for c in old {
+            before.insert(key(c), c.lambda);
+        }
+        let max_new = new.iter().fold(0.0f64, |m, c| m.max(c.lambda));
+        let mut change = 0.0f64;
+        for c in new {
+            change = change.max((c.lambda - before.remove(&key(c)).unwrap_or(0.0)).abs());
+        }
+        for (_, l) in before {
+            change = change.max(l);
+        }
+        if change == 0.0 { 0.0 } else { change / max_new }
     }
 
     /// Secant predictor `x + r (x − x_prev)` along a straight force ramp, kept only if it keeps
