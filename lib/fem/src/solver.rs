@@ -854,9 +854,12 @@ impl Scene<'_> {
         }
         // a step that the CCD bound cuts (new contact the cached matrix does not know) or that
         // no step length of QN_TRIES satisfies is not contracting: refactor instead
-        let (accepted, _, _) = self.line_search(
+        let (accepted, _, amax) = self.line_search(
             &state.x, &p, gp, terms, barrier, limit, QN_TRIES, 1.0, bases,
         );
+        if debug() && accepted.is_none() {
+            eprintln!("    quasi-Newton step refused: amax {amax:.3e}");
+        }
         let (xn, next) = accepted?;
         state.x = xn;
         *bases = Some(next);
