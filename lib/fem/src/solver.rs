@@ -162,6 +162,9 @@ impl Secants {
     }
 }
 
+/// A residual below which a Newton solve asks once whether to stop early, and the question.
+type EarlyStop<'a> = (f64, &'a dyn Fn(&[f64]) -> bool);
+
 /// Every term's [`Energy::base`] at one point, in term order.
 type Bases = Vec<Vec<f64>>;
 
@@ -390,7 +393,7 @@ impl Scene<'_> {
         ext_scale: f64,
         contacts: &[FrictionContact],
         monitor: Monitor,
-        early: Option<(f64, &dyn Fn(&[f64]) -> bool)>,
+        early: Option<EarlyStop>,
     ) -> Result<usize, SolveError> {
         let mut early = early;
         let set = &self.settings;
@@ -922,9 +925,8 @@ impl Scene<'_> {
                 let new = self.lag_friction(x, &anchor, kappa, None);
                 self.lag_change(&contacts, &new) > set.lag_tol
             };
-            let early: Option<(f64, &dyn Fn(&[f64]) -> bool)> =
-                (lagging && pass + 1 < passes && set.lag_early > 0.0)
-                    .then_some((set.lag_early * set.tol_force, &changed));
+            let early: Option<EarlyStop> = (lagging && pass + 1 < passes && set.lag_early > 0.0)
+                .then_some((set.lag_early * set.tol_force, &changed));
             let it = self.newton_until(state, force, ext_scale, &contacts, monitor, early)?;
             if debug() {
                 eprintln!(
