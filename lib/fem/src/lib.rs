@@ -53,8 +53,21 @@
 //!   ū since the start of the load step, **ε_u = 1e-6 m**; λ_k and tangents lagged at the last
 //!   converged state (λ_k predicted at the new load by the secant through the last two loaded
 //!   equilibria, or scaled by the load ratio after the first step) and re-lagged until
-//!   max|Δλ| ≤ 1e-2·max λ (≤ 3 passes). The first step uses λ shared by facing area among the
-//!   pad's active vertices.
+//!   max|Δλ| ≤ 1e-2·max λ (≤ 3 passes). A pass that is not the last stops as soon as
+//!   ‖g‖_∞ ≤ 10·tol_force if the forces there already moved by more than that (the next pass
+//!   re-solves with them), so only the last pass converges fully. The first step uses λ shared by
+//!   facing area among the pad's active vertices.
+//! - **Reversing friction contacts**: the exact Hessian of a sliding contact, `μλ/y (I − ûûᵀ)`
+//!   in the tangent plane, is flat along the slip, so the quadratic model cannot see the kink of
+//!   `‖ū‖` at the anchor: a Newton step that pulls a sliding vertex back overshoots it to the
+//!   other side (by 10–60 ε_u on the benchmark's cylinder), and the line search then shortens
+//!   the whole step to 1/8–1/16. For each contact that slides (‖ū‖ ≥ ε_u/2) and whose slip the
+//!   step reverses, the missing radial curvature is added, which turns its model into the
+//!   majoriser `μλ f₁(y)/y · I` of the smoothed friction, and the step is recomputed. The
+//!   addition is a sum of rank-one terms, applied to the factor by the Sherman–Morrison–Woodbury
+//!   identity (one extra triangular solve per contact) and kept with the cached factor for the
+//!   quasi-Newton steps that follow. It changes the model only: the energy, its gradient and the
+//!   convergence tests are the exact ones.
 //! - **Finger work and stroke**: `−F_n s` (both fingers close by s: work of F_n/2 on each) and a
 //!   closure-limit barrier at the remaining stroke (Franka: 40 mm minus the first-contact closure).
 //! - **Newton**: sparse Cholesky (faer supernodal LLᵀ, METIS nested dissection of the vertex

@@ -22,7 +22,7 @@ use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::sparse::linalg::cholesky::{
     LltRef, SymbolicCholesky, SymmetricOrdering, factorize_symbolic_cholesky,
 };
-use faer::sparse::{SparseColMatRef, SymbolicSparseColMatRef};
+use faer::sparse::{SparseColMatRef, SymbolicSparseColMat, SymbolicSparseColMatRef};
 use faer::traits::ComplexField;
 use faer::{Conj, Par, Side};
 use nalgebra::{Matrix3, SMatrix, Vector3};
@@ -32,14 +32,31 @@ use crate::mesh::FemMesh;
 
 const NONE: u32 = u32::MAX;
 
+/// The local index pairs (r, c), r ≤ c, of a symmetric 12×12 tet block, row by row.
+const UPPER: [(usize, usize); 78] = {
+    let mut out = [(0, 0); 78];
+    let (mut r, mut k) = (0, 0);
+    while r < 12 {
+        let mut c = r;
+        while c < 12 {
+            out[k] = (r, c);
+            k += 1;
+            c += 1;
+        }
+        r += 1;
+    }
+    out
+};
+
 /// Pattern, scatter slots and symbolic Cholesky of one mesh (and one set of fixed DOFs).
 pub struct LinearSystem {
     /// Number of displacement DOFs (3 n_vertices).
     pub n: usize,
-    col_ptr: Vec<usize>,
-    row_idx: Vec<usize>,
-    /// Per tet: slot of local entry (r, c) at `r * 12 + c`, or NONE (lower triangle / fixed).
-    tet_slots: Vec<[u32; 144]>,
+    /// The stored pattern (checked once, here, not at every factorisation).
+    pattern: SymbolicSparseColMat<usize>,
+    /// Per tet: for each local pair r ≤ c (in [`UPPER`] order) the slot of (r, c) or (c, r),
+    /// whichever lies in the stored triangle, or NONE (fixed DOF).
+    tet_slots: Vec<[u32; 78]>,
     /// Per vertex: slot of local entry (a, b) of its 3×3 diagonal block at `a * 3 + b`.
     vertex_slots: Vec<[u32; 9]>,
     /// Diagonal slot of each DOF.
@@ -227,17 +244,11 @@ impl LinearSystem {
             .tets
             .iter()
             .map(|t| {
-                let mut s = [NONE; 144];
-                for a in 0..4 {
-                    for b in 0..4 {
-                        for i in 0..3 {
-                            for k in 0..3 {
-                                s[(3 * a + i) * 12 + 3 * b + k] = slot(3 * t[a] + i, 3 * t[b] + k);
-                            }
-                        }
-                    }
-                }
-                s
+                let dof = |l: usize| 3 * t[l / 3] + l % 3;
+                UPPER.map(|(r, c)| {
+                    let s = slot(dof(r), dof(c));
+                    if s != NONE { s } else { slot(dof(c), dof(r)) }
+                })
             })
             .collect();
         let vertex_slots = (0..nv)
@@ -274,8 +285,7 @@ impl LinearSystem {
         .expect("symbolic Cholesky");
         LinearSystem {
             n,
-            col_ptr,
-            row_idx,
+            pattern: SymbolicSparseColMat::new_checked(n, n, col_ptr, None, row_idx),
             tet_slots,
             vertex_slots,
             diag,
@@ -288,7 +298,7 @@ impl LinearSystem {
 
     /// Number of stored (lower-triangle) entries.
     pub fn nnz(&self) -> usize {
-        self.row_idx.len()
+        self.pattern.row_idx().len()
     }
 
     /// Number of stored entries of the Cholesky factor.
@@ -354,14 +364,7 @@ impl LinearSystem {
         v: &[T],
         spare: &'static std::thread::LocalKey<std::cell::RefCell<Vec<T>>>,
     ) -> Result<Vec<T>, String> {
-        let sym = SymbolicSparseColMatRef::new_checked(
-            self.n,
-            self.n,
-            &self.col_ptr,
-            None,
-            &self.row_idx,
-        );
-        let m = SparseColMatRef::new(sym, v);
+        let m = SparseColMatRef::new(self.pattern.as_ref(), v);
         let symbolic = &self.symbolic;
         // faer overwrites every entry, so a recycled buffer needs no zeroing
         let mut values = spare.with(|s| std::mem::take(&mut *s.borrow_mut()));
@@ -485,20 +488,10 @@ pub struct Assembly<'a> {
 
 impl HessianSink for Assembly<'_> {
     fn add_tet(&mut self, e: usize, _v: &[usize; 4], h: &SMatrix<f64, 12, 12>) {
-        let slots = &self.sys.tet_slots[e];
-        for r in 0..12 {
-            for c in r..12 {
-                let s = slots[r * 12 + c];
-                if s != NONE {
-                    self.values[s as usize] += h[(r, c)];
-                }
-                // entries of the lower local triangle that map to the stored global triangle
-                if c != r {
-                    let s2 = slots[c * 12 + r];
-                    if s2 != NONE {
-                        self.values[s2 as usize] += h[(c, r)];
-                    }
-                }
+        // each unordered pair once, from the upper local triangle (the block is symmetric)
+        for (&s, &(r, c)) in self.sys.tet_slots[e].iter().zip(UPPER.iter()) {
+            if s != NONE {
+                self.values[s as usize] += h[(r, c)];
             }
         }
     }
