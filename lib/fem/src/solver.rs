@@ -721,8 +721,22 @@ impl Scene<'_> {
             eps_u: self.contact.eps_u,
         };
         let w = friction.reversals(x, p);
-        let schur = asm.k_ss - dot(&asm.k_us, z);
-        if w.is_empty() || !(asm.k_ss > 0.0 && schur > 1e-12 * asm.k_ss) {
+        self.low_rank(factor, &asm.k_us, asm.k_ss, z, w)
+    }
+
+    /// [`LowRank`] for the additions `w` to the matrix `M = [K_uu k_us; k_usᵀ k_ss]` whose
+    /// `K_uu` is factorised in `factor` (`z = K_uu⁻¹ k_us`); `None` for no additions or a finger
+    /// row without a regular Schur complement.
+    fn low_rank(
+        &self,
+        factor: &crate::system::Factor,
+        k_us: &[f64],
+        k_ss: f64,
+        z: &[f64],
+        w: Vec<Reversal>,
+    ) -> Option<LowRank> {
+        let schur = k_ss - dot(k_us, z);
+        if w.is_empty() || !(k_ss > 0.0 && schur > 1e-12 * k_ss) {
             return None;
         }
         let n = self.system.n;
@@ -744,7 +758,7 @@ impl Scene<'_> {
             .into_iter()
             .zip(&w)
             .map(|(mut yu, r)| {
-                let ds = (r.ws - dot(&asm.k_us, &yu)) / schur;
+                let ds = (r.ws - dot(k_us, &yu)) / schur;
                 yu.iter_mut().zip(z).for_each(|(a, b)| *a -= b * ds);
                 yu.push(ds);
                 yu
@@ -1160,5 +1174,124 @@ mod tests {
             );
         }
         assert_eq!(secants.0.len(), 3);
+    }
+
+    /// The Woodbury-corrected Newton direction equals the direction of the matrix with the
+    /// rank-one additions formed densely, finger row included; the stale direction carries the
+    /// correction too.
+    #[test]
+    fn reversal_correction_is_the_direction_of_the_modified_matrix() {
+        let mesh = FemMesh::new(&box_mesh([0.03, 0.02, 0.04], [3, 3, 4])).unwrap();
+        let mut system = LinearSystem::new(&mesh, &[]);
+        system.precision = crate::system::Precision::Double;
+        let material = Snh::from_youngs(5e5, 0.3);
+        let plane = crate::contact::PadShape::Plane {
+            point: Point3::new(0.0, -0.05, 0.0),
+            normal: nalgebra::Vector3::new(0.0, 1.0, 0.0),
+        };
+        let scene = Scene {
+            mesh: &mesh,
+            system: &system,
+            material,
+            pads: vec![Pad {
+                shape: plane,
+                dir: nalgebra::Vector3::new(0.0, 1.0, 0.0),
+                q0: 0.0,
+            }],
+            weights: Vec::new(),
+            contact: ContactParams {
+                kappa: 5e5,
+                dhat: 1e-4,
+                mu: 0.5,
+                eps_u: 1e-6,
+            },
+            s_max: f64::INFINITY,
+            external: None,
+            settings: Settings::new(15.0, mesh.h_mean),
+            reuse: Default::default(),
+        };
+        let n = system.n;
+        let x = vec![0.0; n + 1];
+        let mut asm = system.new_assembly();
+        Elastic {
+            mesh: &mesh,
+            material,
+        }
+        .hessian(&x, false, &mut asm);
+        let mean = system.mean_diagonal(&asm.values);
+        let shift = 1e-3 * mean;
+        // a finger coupling on a few DOFs, with a regular Schur complement
+        let mut k_us = vec![0.0; n];
+        for (k, i) in [4usize, 17, 30, 41].iter().enumerate() {
+            k_us[*i] = (k as f64 - 1.5) * 0.3 * mean;
+        }
+        let factor = system.factor(&asm.values, shift).unwrap();
+        let mut zc = vec![k_us.clone()];
+        factor.solve(&mut zc);
+        let z = zc.pop().unwrap();
+        let k_ss = 2.0 * dot(&k_us, &z) + mean;
+        let w: Vec<Reversal> = [(0usize, 0.3, 50.0), (5, -0.2, 300.0), (9, 0.1, 1e3)]
+            .iter()
+            .map(|&(vertex, ws, c)| Reversal {
+                vertex,
+                v: nalgebra::Vector3::new(0.6, -0.48, 0.64),
+                ws,
+                c: c * mean,
+            })
+            .collect();
+        let corr = scene.low_rank(&factor, &k_us, k_ss, &z, w.clone()).unwrap();
+        let g: Vec<f64> = (0..=n).map(|i| ((i * 37) % 11) as f64 - 5.0).collect();
+        let barrier = scene.barrier(5e5);
+        let (mut p, _) = scene.newton_direction(&factor, &k_us, k_ss, &g, &x, &barrier);
+        corr.apply(&mut p);
+        // the modified matrix, densely
+        let mut dense = crate::energy::DenseSink::new(n + 1);
+        Elastic {
+            mesh: &mesh,
+            material,
+        }
+        .hessian(&x, false, &mut dense);
+        let mut m = dense.0;
+        for i in 0..n {
+            m[(i, i)] += shift;
+            m[(i, n)] = k_us[i];
+            m[(n, i)] = k_us[i];
+        }
+        m[(n, n)] = k_ss;
+        for r in &w {
+            let mut wv = nalgebra::DVector::<f64>::zeros(n + 1);
+            for a in 0..3 {
+                wv[3 * r.vertex + a] = r.v[a];
+            }
+            wv[n] = r.ws;
+            m += &wv * wv.transpose() * r.c;
+        }
+        let want = m
+            .cholesky()
+            .expect("SPD")
+            .solve(&-nalgebra::DVector::from_vec(g.clone()));
+        let scale = want.amax();
+        let err = p
+            .iter()
+            .zip(want.iter())
+            .fold(0.0f64, |e, (a, b)| e.max((a - b).abs()));
+        assert!(err <= 1e-8 * scale, "|p − p_dense| = {err:e} of {scale:e}");
+        // without the correction the direction is a different one
+        let (p0, _) = scene.newton_direction(&factor, &k_us, k_ss, &g, &x, &barrier);
+        let d0 = p0
+            .iter()
+            .zip(want.iter())
+            .fold(0.0f64, |e, (a, b)| e.max((a - b).abs()));
+        assert!(d0 > 1e-3 * scale, "the additions change nothing: {d0:e}");
+        // the cached matrix applies the same correction
+        let stale = Stale {
+            factor,
+            k_us,
+            k_ss,
+            z,
+            correction: Some(corr),
+        };
+        let ps = scene.stale_direction(&stale, &g, &x, &barrier);
+        assert_eq!(ps, p);
     }
 }

@@ -202,6 +202,100 @@ fn fd_friction_static_and_sliding() {
     );
 }
 
+/// A step that pulls a sliding contact back past its anchor is caught by
+/// [`Friction::reversals`] (and only such a contact: not one that keeps sliding, nor one in
+/// the static zone, whose curvature is already at least μλ/ε_u), and the added curvature makes
+/// the contact's quadratic model an upper bound of its friction along the step, where the
+/// exact Hessian's model falls below it.
+#[test]
+fn friction_reversals_majorise_the_contacts_a_step_pulls_back() {
+    let mesh = FemMesh::new(&box_mesh([0.02, 0.02, 0.02], [3, 3, 3])).unwrap();
+    let pads = vec![Pad {
+        shape: PadShape::Plane {
+            point: Point3::new(0.0, -0.0105, 0.0),
+            normal: Vector3::y(),
+        },
+        dir: Vector3::y(),
+        q0: 0.0,
+    }];
+    let eps = 1e-6;
+    let t = tangent_basis(&Vector3::y());
+    let bottom: Vec<usize> = mesh
+        .surface
+        .iter()
+        .copied()
+        .filter(|&i| mesh.rest[i].y < -0.0099)
+        .take(3)
+        .collect();
+    let contacts: Vec<FrictionContact> = bottom
+        .iter()
+        .map(|&i| FrictionContact {
+            vertex: i,
+            pad: 0,
+            lambda: 0.2,
+            tangent: t,
+            anchor: mesh.rest[i],
+            anchor_s: 0.0,
+        })
+        .collect();
+    let fr = Friction {
+        mesh: &mesh,
+        pads: &pads,
+        contacts: &contacts,
+        mu: 0.5,
+        eps_u: eps,
+    };
+    let n = 3 * mesh.n_vertices();
+    let (mut x, mut p) = (vec![0.0; n + 1], vec![0.0; n + 1]);
+    let along = t.column(0).into_owned();
+    // sliding, pulled back past the anchor; sliding, pushed on; static, pulled back
+    for (&i, (slip, step)) in bottom.iter().zip([(5.0, -15.0), (5.0, 3.0), (0.2, -1.0)]) {
+        for a in 0..3 {
+            x[3 * i + a] = slip * eps * along[a];
+            p[3 * i + a] = step * eps * along[a];
+        }
+    }
+    let rev = fr.reversals(&x, &p);
+    assert_eq!(rev.len(), 1, "{rev:?}");
+    let r = &rev[0];
+    assert_eq!(r.vertex, bottom[0]);
+    assert!((r.v - along).norm() < 1e-12 && r.ws.abs() < 1e-12);
+    assert!((r.c - 0.5 * 0.2 / (5.0 * eps)).abs() < 1e-9 * r.c);
+    // the reversed contact's friction along the step and its models, exact Hessian and with
+    // the addition
+    let fr = Friction {
+        contacts: &contacts[..1],
+        ..fr
+    };
+    let e0 = fr.value(&x);
+    let mut g = vec![0.0; n + 1];
+    fr.gradient(&x, &mut g);
+    let mut h = crate::energy::DenseSink::new(n + 1);
+    fr.hessian(&x, false, &mut h);
+    let pv = nalgebra::DVector::from_vec(p.clone());
+    let gp: f64 = g.iter().zip(&p).map(|(a, b)| a * b).sum();
+    let php = pv.dot(&(&h.0 * &pv));
+    let wp = r.v.dot(&Vector3::new(
+        p[3 * r.vertex],
+        p[3 * r.vertex + 1],
+        p[3 * r.vertex + 2],
+    ));
+    for k in 1..=10 {
+        let alpha = k as f64 / 10.0;
+        let xa: Vec<f64> = x.iter().zip(&p).map(|(a, b)| a + alpha * b).collect();
+        let e = fr.value(&xa);
+        let exact = e0 + alpha * gp + 0.5 * alpha * alpha * php;
+        let majorised = exact + 0.5 * alpha * alpha * r.c * wp * wp;
+        assert!(majorised >= e - 1e-15, "α = {alpha}: {majorised:e} < {e:e}");
+        if k == 10 {
+            assert!(
+                exact < e - 1e-9,
+                "the exact model is not below: {exact:e} vs {e:e}"
+            );
+        }
+    }
+}
+
 #[test]
 fn fd_closure_limit_and_work() {
     let mesh = FemMesh::new(&box_mesh([0.01; 3], [2, 2, 2])).unwrap();
