@@ -1060,44 +1060,59 @@ impl Scene<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::elastic::Elastic;
     use crate::mesh::box_mesh;
 
-    /// The L-BFGS two-loop direction equals `−H g` with H the inverse BFGS updates
-    /// `H ← (I − ρ s yᵀ) H (I − ρ y sᵀ) + ρ s sᵀ` of the cached matrix's inverse, formed densely,
-    /// and it meets the newest secant equation `H y = s`.
-    #[test]
-    fn quasi_newton_direction_is_the_bfgs_update_of_the_cached_inverse() {
+    /// A small box mesh and its system with f64 factors (the tests compare with dense
+    /// algebra to round-off).
+    fn small_box() -> (FemMesh, LinearSystem) {
         let mesh = FemMesh::new(&box_mesh([0.03, 0.02, 0.04], [3, 3, 4])).unwrap();
-        // f64 factors: the comparison with the dense update is to round-off
         let mut system = LinearSystem::new(&mesh, &[]);
         system.precision = crate::system::Precision::Double;
-        let material = Snh::from_youngs(5e5, 0.3);
-        let scene = Scene {
-            mesh: &mesh,
-            system: &system,
-            material,
-            pads: Vec::new(),
+        (mesh, system)
+    }
+
+    fn test_scene<'a>(
+        mesh: &'a FemMesh,
+        system: &'a LinearSystem,
+        pads: Vec<Pad>,
+        mu: f64,
+    ) -> Scene<'a> {
+        Scene {
+            mesh,
+            system,
+            material: Snh::from_youngs(5e5, 0.3),
+            pads,
             weights: Vec::new(),
             contact: ContactParams {
                 kappa: 5e5,
                 dhat: 1e-4,
-                mu: 0.0,
+                mu,
                 eps_u: 1e-6,
             },
             s_max: f64::INFINITY,
             external: None,
             settings: Settings::new(15.0, mesh.h_mean),
             reuse: Default::default(),
-        };
-        let n = system.n;
-        let x = vec![0.0; n + 1];
-        let mut asm = system.new_assembly();
-        Elastic {
-            mesh: &mesh,
-            material,
         }
-        .hessian(&x, false, &mut asm);
+    }
+
+    /// The rest state and its elastic Newton matrix.
+    fn rest_hessian<'a>(scene: &'a Scene) -> (Vec<f64>, crate::system::Assembly<'a>) {
+        let x = vec![0.0; scene.system.n + 1];
+        let mut asm = scene.system.new_assembly();
+        scene.elastic().hessian(&x, false, &mut asm);
+        (x, asm)
+    }
+
+    /// The L-BFGS two-loop direction equals `−H g` with H the inverse BFGS updates
+    /// `H ← (I − ρ s yᵀ) H (I − ρ y sᵀ) + ρ s sᵀ` of the cached matrix's inverse, formed densely,
+    /// and it meets the newest secant equation `H y = s`.
+    #[test]
+    fn quasi_newton_direction_is_the_bfgs_update_of_the_cached_inverse() {
+        let (mesh, system) = small_box();
+        let scene = test_scene(&mesh, &system, Vec::new(), 0.0);
+        let (x, asm) = rest_hessian(&scene);
+        let n = system.n;
         let shift = 1e-3 * system.mean_diagonal(&asm.values);
         let stale = Stale {
             factor: system.factor(&asm.values, shift).unwrap(),
@@ -1181,43 +1196,18 @@ mod tests {
     /// correction too.
     #[test]
     fn reversal_correction_is_the_direction_of_the_modified_matrix() {
-        let mesh = FemMesh::new(&box_mesh([0.03, 0.02, 0.04], [3, 3, 4])).unwrap();
-        let mut system = LinearSystem::new(&mesh, &[]);
-        system.precision = crate::system::Precision::Double;
-        let material = Snh::from_youngs(5e5, 0.3);
-        let plane = crate::contact::PadShape::Plane {
-            point: Point3::new(0.0, -0.05, 0.0),
-            normal: nalgebra::Vector3::new(0.0, 1.0, 0.0),
-        };
-        let scene = Scene {
-            mesh: &mesh,
-            system: &system,
-            material,
-            pads: vec![Pad {
-                shape: plane,
-                dir: nalgebra::Vector3::new(0.0, 1.0, 0.0),
-                q0: 0.0,
-            }],
-            weights: Vec::new(),
-            contact: ContactParams {
-                kappa: 5e5,
-                dhat: 1e-4,
-                mu: 0.5,
-                eps_u: 1e-6,
+        let (mesh, system) = small_box();
+        let plane = Pad {
+            shape: crate::contact::PadShape::Plane {
+                point: Point3::new(0.0, -0.05, 0.0),
+                normal: nalgebra::Vector3::y(),
             },
-            s_max: f64::INFINITY,
-            external: None,
-            settings: Settings::new(15.0, mesh.h_mean),
-            reuse: Default::default(),
+            dir: nalgebra::Vector3::y(),
+            q0: 0.0,
         };
+        let scene = test_scene(&mesh, &system, vec![plane], 0.5);
+        let (x, asm) = rest_hessian(&scene);
         let n = system.n;
-        let x = vec![0.0; n + 1];
-        let mut asm = system.new_assembly();
-        Elastic {
-            mesh: &mesh,
-            material,
-        }
-        .hessian(&x, false, &mut asm);
         let mean = system.mean_diagonal(&asm.values);
         let shift = 1e-3 * mean;
         // a finger coupling on a few DOFs, with a regular Schur complement
@@ -1246,11 +1236,7 @@ mod tests {
         corr.apply(&mut p);
         // the modified matrix, densely
         let mut dense = crate::energy::DenseSink::new(n + 1);
-        Elastic {
-            mesh: &mesh,
-            material,
-        }
-        .hessian(&x, false, &mut dense);
+        scene.elastic().hessian(&x, false, &mut dense);
         let mut m = dense.0;
         for i in 0..n {
             m[(i, i)] += shift;

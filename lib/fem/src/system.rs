@@ -521,17 +521,22 @@ mod tests {
     use crate::material::Snh;
     use crate::mesh::box_mesh;
 
+    /// The elastic energy of `mesh`, its rest state and a right-hand side.
+    fn problem(mesh: &FemMesh) -> (Elastic<'_>, Vec<f64>, Vec<f64>) {
+        let elastic = Elastic {
+            mesh,
+            material: Snh::from_youngs(5e5, 0.3),
+        };
+        let n = 3 * mesh.n_vertices();
+        let rhs = (0..n).map(|i| ((i * 7919) % 13) as f64 - 6.0).collect();
+        (elastic, vec![0.0; n + 1], rhs)
+    }
+
     /// Both orderings factor the same matrix: equal solutions, and nested dissection fills less.
     #[test]
     fn orderings_give_the_same_solution() {
         let mesh = FemMesh::new(&box_mesh([0.04, 0.03, 0.05], [7, 6, 8])).unwrap();
-        let elastic = Elastic {
-            mesh: &mesh,
-            material: Snh::from_youngs(5e5, 0.3),
-        };
-        let u = vec![0.0; 3 * mesh.n_vertices() + 1];
-        let n = 3 * mesh.n_vertices();
-        let rhs: Vec<f64> = (0..n).map(|i| ((i * 7919) % 13) as f64 - 6.0).collect();
+        let (elastic, u, rhs) = problem(&mesh);
         let mut solutions = Vec::new();
         let mut sizes = Vec::new();
         for ordering in [Ordering::NestedDissection, Ordering::Amd] {
@@ -562,13 +567,7 @@ mod tests {
     #[test]
     fn mixed_precision_solves_to_single_accuracy_and_falls_back_to_double() {
         let mesh = FemMesh::new(&box_mesh([0.04, 0.03, 0.05], [5, 4, 6])).unwrap();
-        let elastic = Elastic {
-            mesh: &mesh,
-            material: Snh::from_youngs(5e5, 0.3),
-        };
-        let u = vec![0.0; 3 * mesh.n_vertices() + 1];
-        let n = 3 * mesh.n_vertices();
-        let rhs: Vec<f64> = (0..n).map(|i| ((i * 7919) % 13) as f64 - 6.0).collect();
+        let (elastic, u, rhs) = problem(&mesh);
         let mut sys = LinearSystem::new(&mesh, &[]);
         assert_eq!(sys.precision, Precision::Mixed);
         let mut asm = sys.new_assembly();

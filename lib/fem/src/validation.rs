@@ -154,8 +154,8 @@ fn pad_distance_lower_bound_never_exceeds_the_distance() {
     assert!(tight > 1000 && loose > 1000, "tight {tight}, loose {loose}");
 }
 
-#[test]
-fn fd_friction_static_and_sliding() {
+/// A 2 cm cube and a flat pad 0.5 mm below it, closing along +y.
+fn cube_on_plate() -> (FemMesh, Vec<Pad>) {
     let mesh = FemMesh::new(&box_mesh([0.02, 0.02, 0.02], [3, 3, 3])).unwrap();
     let pads = vec![Pad {
         shape: PadShape::Plane {
@@ -165,6 +165,12 @@ fn fd_friction_static_and_sliding() {
         dir: Vector3::y(),
         q0: 0.0,
     }];
+    (mesh, pads)
+}
+
+#[test]
+fn fd_friction_static_and_sliding() {
+    let (mesh, pads) = cube_on_plate();
     let eps = 1e-6;
     let mut rng = stream(4, "fric");
     let contacts: Vec<FrictionContact> = mesh
@@ -209,15 +215,7 @@ fn fd_friction_static_and_sliding() {
 /// exact Hessian's model falls below it.
 #[test]
 fn friction_reversals_majorise_the_contacts_a_step_pulls_back() {
-    let mesh = FemMesh::new(&box_mesh([0.02, 0.02, 0.02], [3, 3, 3])).unwrap();
-    let pads = vec![Pad {
-        shape: PadShape::Plane {
-            point: Point3::new(0.0, -0.0105, 0.0),
-            normal: Vector3::y(),
-        },
-        dir: Vector3::y(),
-        q0: 0.0,
-    }];
+    let (mesh, pads) = cube_on_plate();
     let eps = 1e-6;
     let t = tangent_basis(&Vector3::y());
     let bottom: Vec<usize> = mesh
