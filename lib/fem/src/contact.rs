@@ -200,7 +200,10 @@ impl Barrier<'_> {
         for &i in &self.mesh.surface {
             let p = self.mesh.position(x, i);
             for pad in self.pads {
-                m = m.min(pad.gap(&p, s).d);
+                // the distance is at least its bound: a bound above the minimum cannot lower it
+                if pad.shape.sdf_lower_bound(&(p - pad.offset(s))) < m {
+                    m = m.min(pad.gap(&p, s).d);
+                }
             }
         }
         m
@@ -217,6 +220,13 @@ impl Barrier<'_> {
             let pi = Vector3::new(p[3 * i], p[3 * i + 1], p[3 * i + 2]);
             for pad in self.pads {
                 let v = pi - pad.dir * ps;
+                // a vertex that cannot reach 90 % of its distance bound moves no closer than
+                // the full test below allows (the bound is below the distance)
+                if let PadShape::Rounded(_) = pad.shape
+                    && v.norm() * alpha <= 0.9 * pad.shape.sdf_lower_bound(&(y - pad.offset(s)))
+                {
+                    continue;
+                }
                 let g = pad.gap(&y, s);
                 if g.d <= 0.0 {
                     continue;

@@ -245,8 +245,13 @@ pub fn slipped(scene: &Scene, x: &[f64], kappa: f64, factor: f64) -> bool {
         let mut pts = Vec::new();
         for (k, &i) in scene.mesh.surface.iter().enumerate() {
             let p = scene.mesh.position(x, i);
+            if scene.weights[fi][k] <= 0.0
+                || pad.shape.sdf_lower_bound(&(p - pad.offset(s))) >= scene.contact.dhat
+            {
+                continue;
+            }
             let g = pad.gap(&p, s);
-            if g.d < scene.contact.dhat && scene.weights[fi][k] > 0.0 {
+            if g.d < scene.contact.dhat {
                 let lam = b.normal_force(k, fi, g.d);
                 let rel = Vector3::new(x[3 * i], x[3 * i + 1], x[3 * i + 2]) - pad.dir * s;
                 drift += (rel - pad.dir * rel.dot(&pad.dir)) * lam;

@@ -274,8 +274,13 @@ impl Scene<'_> {
         for (k, &i) in self.mesh.surface.iter().enumerate() {
             let p = self.mesh.position(lag, i);
             for (f, pad) in self.pads.iter().enumerate() {
+                if self.weights[f][k] <= 0.0
+                    || pad.shape.sdf_lower_bound(&(p - pad.offset(s))) >= self.contact.dhat
+                {
+                    continue;
+                }
                 let g = pad.gap(&p, s);
-                if g.d < self.contact.dhat && self.weights[f][k] > 0.0 {
+                if g.d < self.contact.dhat {
                     let lambda = if estimate.is_some() {
                         self.weights[f][k]
                     } else {

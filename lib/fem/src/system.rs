@@ -331,22 +331,30 @@ impl LinearSystem {
     /// Factorises `K + shift·I` (free DOFs; fixed DOFs get a unit diagonal) in the arithmetic
     /// of [`LinearSystem::precision`].
     pub fn factor(&self, values: &[f64], shift: f64) -> Result<Factor, FactorError> {
-        let mut v = values.to_vec();
-        for (d, &slot) in self.diag.iter().enumerate() {
-            if self.fixed[d] {
-                v[slot as usize] = 1.0;
-            } else {
-                v[slot as usize] += shift;
-            }
-        }
         if self.precision == Precision::Mixed {
-            let v32: Vec<f32> = v.iter().map(|&a| a as f32).collect();
+            let v32 = self.shifted(values, shift, |a| a as f32);
             if let Ok(values) = self.numeric(&v32, &SPARE_F32) {
                 return Ok(self.wrap(Values::Single(values)));
             }
         }
+        let v = self.shifted(values, shift, |a| a);
         let values = self.numeric(&v, &SPARE_F64).map_err(FactorError)?;
         Ok(self.wrap(Values::Double(values)))
+    }
+
+    /// `values` with `shift` added on the free diagonal and a unit fixed diagonal, converted by
+    /// `to`.
+    fn shifted<T: Copy>(&self, values: &[f64], shift: f64, to: impl Fn(f64) -> T) -> Vec<T> {
+        let mut v: Vec<T> = values.iter().map(|&a| to(a)).collect();
+        for (d, &slot) in self.diag.iter().enumerate() {
+            let s = slot as usize;
+            v[s] = to(if self.fixed[d] {
+                1.0
+            } else {
+                values[s] + shift
+            });
+        }
+        v
     }
 
     fn wrap(&self, values: Values) -> Factor {
