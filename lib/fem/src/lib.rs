@@ -82,7 +82,7 @@
 //!   Alg. 7.4) with the last factorised Newton matrix as its initial Hessian, kept while each
 //!   step cuts ‖g‖_∞ by 0.7 within 3 step lengths (1, ½, ¼) and no contact cuts it short;
 //!   otherwise the matrix is assembled and factorised afresh. A fresh factorisation costs about
-//!   ten quasi-Newton iterations; on the benchmark's 1000-vertex meshes 1 iteration in 4 to 1 in
+//!   ten quasi-Newton iterations; on the benchmark's 1000-vertex meshes 1 iteration in 5 to 1 in
 //!   14 factorises. A Newton step shorter than the displacement tolerance is
 //!   taken when it lowers ‖g‖_∞ (its energy change is below what the energy sum resolves).
 //! - **Tolerances**: converged when ‖g‖_∞ ≤ 1e-5·F_max (N) on free DOFs and the step
@@ -100,10 +100,12 @@
 //!   substep is 13 % of the peak for the 3.8° ellipsoid and at most 1 % for the others. The
 //!   brief's 1e-6·F_max brings the median to 8e-7 mm but leaves the same 5 ramps (worst 2.17
 //!   against 2.23 mm), for 19 % more Newton iterations. At 1e-7·F_max four checked ramps came
-//!   within 0.13 mm of the reference, for about 1.5× the iterations. The f32 factor leaves the
-//!   median at 7e-6 mm and 7 ramps beyond 0.1 mm, all rigid turns (0.09°–3.8°, at most 0.11 mm
-//!   after a rigid fit, at most 1.4 % stress difference at the last substep besides the same
-//!   ellipsoid's 13 %), with the same final status on all 100 and 0.1 % fewer iterations.
+//!   within 0.13 mm of the reference, for about 1.5× the iterations. With the f32 factor
+//!   (Newton), the reversal correction and the early lagging stop (above), the median ramp is
+//!   7e-5 mm off (the early stop lags forces from a state 10·tol_force from equilibrium) and 7
+//!   ramps end beyond 0.1 mm, all rigid turns (0.12°–3.8°, at most 0.11 mm after a rigid fit; at
+//!   the last substep at most 5.8 % stress difference besides the same ellipsoid's 13 %), with
+//!   the same final status on all 100 and 2 % fewer Newton iterations than before them.
 //!
 //! # Outputs
 //! - Displacement u per vertex (m) from the pre-contact (rest) position.
