@@ -190,9 +190,8 @@ fn main() {
                 material: defgrasp_fem::material::Snh::from_youngs(5e5, 0.3),
             };
             let u0 = vec![0.0; 3 * mesh.n_vertices() + 1];
-            let mut nd = LinearSystem::new(&mesh, &[]);
             let mut amd = LinearSystem::with_ordering(&mesh, &[], Ordering::Amd);
-            for (name, sys) in [("nested dissection", &mut nd), ("AMD", &mut amd)] {
+            for (name, sys) in [("nested dissection", &mut system), ("AMD", &mut amd)] {
                 let values = {
                     let mut asm = sys.new_assembly();
                     defgrasp_fem::energy::Energy::hessian(&elastic, &u0, false, &mut asm);
@@ -222,6 +221,7 @@ fn main() {
                     times[1]
                 );
             }
+            system.precision = precision;
             if first_mesh.is_none() {
                 first_mesh = Some((family.clone(), mesh, system));
             }

@@ -398,9 +398,8 @@ impl Scene<'_> {
         ext_scale: f64,
         contacts: &[FrictionContact],
         monitor: Monitor,
-        early: Option<EarlyStop>,
+        mut early: Option<EarlyStop>,
     ) -> Result<usize, SolveError> {
-        let mut early = early;
         let set = &self.settings;
         let n = self.system.n;
         let ext: Option<Vec<f64>> = self

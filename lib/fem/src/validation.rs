@@ -4,7 +4,7 @@
 
 use defgrasp_core::rng::{RngExt, stream};
 use defgrasp_grasp::gripper::Pose;
-use nalgebra::{Matrix3, Point3, Rotation3, Vector3};
+use nalgebra::{Matrix3, Matrix3x2, Point3, Rotation3, Vector3};
 
 use crate::contact::{
     Barrier, ClosureLimit, ContactParams, Friction, FrictionContact, Pad, PadShape, Work,
@@ -154,6 +154,18 @@ fn pad_distance_lower_bound_never_exceeds_the_distance() {
     assert!(tight > 1000 && loose > 1000, "tight {tight}, loose {loose}");
 }
 
+/// A friction contact of vertex `i` with pad 0, anchored at its rest position.
+fn anchored(mesh: &FemMesh, i: usize, lambda: f64, tangent: Matrix3x2<f64>) -> FrictionContact {
+    FrictionContact {
+        vertex: i,
+        pad: 0,
+        lambda,
+        tangent,
+        anchor: mesh.rest[i],
+        anchor_s: 0.0,
+    }
+}
+
 /// A 2 cm cube and a flat pad 0.5 mm below it, closing along +y.
 fn cube_on_plate() -> (FemMesh, Vec<Pad>) {
     let mesh = FemMesh::new(&box_mesh([0.02, 0.02, 0.02], [3, 3, 3])).unwrap();
@@ -177,13 +189,9 @@ fn fd_friction_static_and_sliding() {
         .surface
         .iter()
         .filter(|&&i| mesh.rest[i].y < -0.0099)
-        .map(|&i| FrictionContact {
-            vertex: i,
-            pad: 0,
-            lambda: 0.1 + rng.random::<f64>(),
-            tangent: tangent_basis(&Vector3::new(0.1, 1.0, 0.05).normalize()),
-            anchor: mesh.rest[i],
-            anchor_s: 0.0,
+        .map(|&i| {
+            let t = tangent_basis(&Vector3::new(0.1, 1.0, 0.05).normalize());
+            anchored(&mesh, i, 0.1 + rng.random::<f64>(), t)
         })
         .collect();
     let fr = Friction {
@@ -225,17 +233,8 @@ fn friction_reversals_majorise_the_contacts_a_step_pulls_back() {
         .filter(|&i| mesh.rest[i].y < -0.0099)
         .take(3)
         .collect();
-    let contacts: Vec<FrictionContact> = bottom
-        .iter()
-        .map(|&i| FrictionContact {
-            vertex: i,
-            pad: 0,
-            lambda: 0.2,
-            tangent: t,
-            anchor: mesh.rest[i],
-            anchor_s: 0.0,
-        })
-        .collect();
+    let contacts: Vec<FrictionContact> =
+        bottom.iter().map(|&i| anchored(&mesh, i, 0.2, t)).collect();
     let fr = Friction {
         mesh: &mesh,
         pads: &pads,
