@@ -408,3 +408,37 @@ fn train_objects_restricts_the_training_rows() {
         .stderr_has("no row of 'pear' (from --train-objects)");
     assert!(!w.path("model2/config.json").exists());
 }
+
+#[test]
+fn substeps_restricts_the_samples_to_those_load_steps() {
+    let w = Workdir::new();
+    // 4 train and 2 test rows of 3 substeps each
+    write_graphs(&w);
+    let run = |dir: &str, range: &str| {
+        let mut args = vec![
+            "-i",
+            "graphs.parquet",
+            "--model-dir",
+            dir,
+            "--epochs",
+            "1",
+            "--substeps",
+            range,
+        ];
+        args.extend_from_slice(FAST);
+        w.run("train", &args)
+    };
+    run("last", "3")
+        .ok()
+        .stderr_has("epochs 1..1 on 4 samples (2 validation)");
+    run("late", "2..")
+        .ok()
+        .stderr_has("epochs 1..1 on 8 samples (4 validation)");
+    run("none", "4..9")
+        .status(2)
+        .stderr_has("with at least one substep in --substeps");
+    assert!(!w.path("none/config.json").exists());
+    run("zero", "0..2")
+        .status(2)
+        .stderr_has("substeps are numbered from 1");
+}

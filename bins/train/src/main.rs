@@ -2,7 +2,8 @@
 //!
 //! Reads `graphs` (a file, a directory of shards, or - for stdin). A sample is one (row,
 //! substep); rows whose split column says `train` are trained on, `test` rows give the
-//! validation loss after every epoch. Writes into `--model-dir`: `config.json`,
+//! validation loss after every epoch. `--substeps` keeps only some load steps of each ramp (a
+//! planner that ranks grasps at the full force needs only the last). Writes into `--model-dir`: `config.json`,
 //! `weights.safetensors`, `normalizers.safetensors` (after every epoch), `state.json`,
 //! `history.parquet` (one row per epoch), `loss.png` and `provenance.json`. The network and
 //! the loop live in `defgrasp_nn::{net, train}`.
@@ -23,13 +24,14 @@ use defgrasp_nn::config::{ModelConfig, Preset, with_overrides};
 use defgrasp_nn::device::DeviceChoice;
 use defgrasp_nn::graph::prune_unreachable;
 use defgrasp_nn::net::GraspNet;
-use defgrasp_nn::train::{self, Dataset, Event, TrainOptions, TrainState};
+use defgrasp_nn::train::{self, Dataset, Event, SubstepRange, TrainOptions, TrainState};
 
 const EXAMPLES: &str = "Examples:
   train -i graphs.parquet --model-dir model/
   train -i graphs.parquet --model-dir model/ --preset small --epochs 5 --max-samples 2000
   train -i graphs.parquet --model-dir model/ --split-column split_modulus --device cuda
   train -i graphs.parquet --model-dir model/ --config ablation.json   # e.g. {\"shared_blocks\": true}
+  train -i graphs.parquet --model-dir model/ --substeps 41..50        # a planner's model: the largest forces
   train -i graphs.parquet --model-dir model/ --epochs 40 --resume     # continue to epoch 40";
 
 /// Train the DefGraspNets Encode-Process-Decode GNN to predict per-vertex von Mises stress and
@@ -73,6 +75,11 @@ struct Args {
     /// Train on at most N samples (a seeded random subset of the training split).
     #[arg(long = "max-samples", value_name = "N")]
     max_samples: Option<usize>,
+    /// Train and validate only on these load steps of each ramp: `A..B` (1-based, inclusive, as
+    /// the `sims` table numbers them), `A..`, `..B` or one step `N`. A planner that ranks grasps
+    /// at the full force (`refine --force`) needs only the last ones. Pass it again with --resume.
+    #[arg(long, value_name = "RANGE", value_parser = SubstepRange::parse)]
+    substeps: Option<SubstepRange>,
     /// Validate on at most N samples (a seeded random subset of the test split).
     #[arg(long = "max-val-samples", value_name = "N", default_value_t = 1000)]
     max_val_samples: usize,
@@ -142,10 +149,21 @@ fn run(args: Args) -> anyhow::Result<()> {
         }
         all_train.retain(|&(i, _)| ids.contains(&rows[i].object_id));
     }
+    let mut all_val = train::samples_of(&rows, &args.split_column, "test");
+    if let Some(range) = args.substeps {
+        all_train.retain(|&(_, s)| range.contains(s));
+        all_val.retain(|&(_, s)| range.contains(s));
+    }
     if all_train.is_empty() {
         return Err(bad_input(format!(
-            "reading '{}': no row has {} = 'train' (with at least one substep)",
-            args.input.input, args.split_column
+            "reading '{}': no row has {} = 'train' (with at least one substep{})",
+            args.input.input,
+            args.split_column,
+            if args.substeps.is_some() {
+                " in --substeps"
+            } else {
+                ""
+            }
         )));
     }
     let train_samples = train::subset(
@@ -154,12 +172,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         opts.seed,
         "train-subset",
     );
-    let val_samples = train::subset(
-        &train::samples_of(&rows, &args.split_column, "test"),
-        opts.max_val_samples,
-        opts.seed,
-        "val-subset",
-    );
+    let val_samples = train::subset(&all_val, opts.max_val_samples, opts.seed, "val-subset");
     let dataset = |rows: &[graphs::GraphRow]| {
         Dataset::new(rows, device)
             .map_err(|e| bad_input(format!("reading '{}': {e}", args.input.input)))

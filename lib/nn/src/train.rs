@@ -128,6 +128,46 @@ pub fn samples_of(rows: &[GraphRow], split_column: &str, split: &str) -> Vec<Sam
         .collect()
 }
 
+/// Load steps `first..=last` (1-based, as the `sims` table numbers them) of a force ramp: the
+/// samples `train --substeps` keeps, e.g. only the largest forces for a planner at `--force F_max`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SubstepRange {
+    pub first: usize,
+    pub last: usize,
+}
+
+impl SubstepRange {
+    /// `A..B` (inclusive) or a single `N`; `..B` and `A..` leave that end open.
+    pub fn parse(text: &str) -> Result<Self, String> {
+        let bad = || format!("'{text}' is not a substep range like 41..50, 50.. or 50");
+        let num = |t: &str, open: usize| -> Result<usize, String> {
+            if t.is_empty() {
+                Ok(open)
+            } else {
+                t.trim().parse::<usize>().map_err(|_| bad())
+            }
+        };
+        let (first, last) = match text.split_once("..") {
+            Some((a, b)) => (num(a, 1)?, num(b.trim_start_matches('='), usize::MAX)?),
+            None => {
+                let n = num(text, 0)?;
+                (n, n)
+            }
+        };
+        if first == 0 || first > last {
+            return Err(format!(
+                "'{text}': substeps are numbered from 1 and the range must not be empty"
+            ));
+        }
+        Ok(SubstepRange { first, last })
+    }
+
+    /// Whether the 0-based substep index `s` is in the range.
+    pub fn contains(&self, s: usize) -> bool {
+        (self.first..=self.last).contains(&(s + 1))
+    }
+}
+
 /// A seeded random subset of at most `n` samples (all of them, in order, when there are fewer).
 pub fn subset(samples: &[Sample], n: usize, seed: u64, key: &str) -> Vec<Sample> {
     if samples.len() <= n {
@@ -592,6 +632,33 @@ mod tests {
         let png = dir.path().join("loss.png");
         plot_history(&h, &png).unwrap();
         assert!(std::fs::metadata(&png).unwrap().len() > 1000);
+    }
+
+    #[test]
+    fn substep_ranges_parse_and_select_one_based_steps() {
+        let r = SubstepRange::parse("41..50").unwrap();
+        assert_eq!(
+            r,
+            SubstepRange {
+                first: 41,
+                last: 50
+            }
+        );
+        assert!(!r.contains(39) && r.contains(40) && r.contains(49) && !r.contains(50));
+        assert_eq!(
+            SubstepRange::parse("50").unwrap(),
+            SubstepRange {
+                first: 50,
+                last: 50
+            }
+        );
+        assert_eq!(SubstepRange::parse("41..=50").unwrap(), r);
+        let open = SubstepRange::parse("45..").unwrap();
+        assert!(open.contains(44) && open.contains(1000) && !open.contains(43));
+        assert!(SubstepRange::parse("..3").unwrap().contains(0));
+        for bad in ["0", "0..4", "9..3", "x", "3..y", ""] {
+            assert!(SubstepRange::parse(bad).is_err(), "{bad}");
+        }
     }
 
     #[test]
