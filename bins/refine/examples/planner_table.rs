@@ -3,16 +3,21 @@
 //! refined) as a Markdown table and a PNG box plot, and the planner metric (the fraction of the
 //! predicted low/high grasps that are among the true lowest/highest 30 % of the candidates).
 //!
-//! `cargo run --release -p refine --example planner_table -- ALL_SIMS REFINED REFINED_SIMS OBJECTIVE OUT.png`
+//! `cargo run --release -p refine --example planner_table -- ALL_SIMS REFINED REFINED_SIMS OBJECTIVE OUT.png [GRASPS]`
 //! with ALL_SIMS the `sims` of every candidate, REFINED the output of `refine`, REFINED_SIMS
 //! `femsim` run on it, OBJECTIVE `mean-deformation` or `mean-stress`. Q is taken at the last
-//! substep (the largest force).
+//! substep (the largest force). With GRASPS, the candidates' `grasps` table, it also prints the
+//! metric of a baseline that needs no model: the candidates ranked by their antipodal width
+//! (narrowest = low), with as many picks per end as the model's low group. A planning model is
+//! worth its cost only where it beats that ranking.
 
 use std::collections::HashMap;
 
 use defgrasp_core::io::{Location, read_rows};
+use defgrasp_core::schema::grasps::{self, GraspRow};
 use defgrasp_core::schema::refined::{self, RefinedRow};
 use defgrasp_core::schema::sims::{self, SimRow};
+use defgrasp_eval::planner::{PlannerHits, planner_hits};
 use plotters::prelude::*;
 
 fn truth(path: &str, objective: &str) -> HashMap<(String, u32), f64> {
@@ -153,6 +158,33 @@ fn main() {
         "\nplanner metric: {hits}/{n} = {:.0} % of the predicted low/high grasps are among the true lowest/highest 30 % (paper: 88 %)",
         100.0 * hits as f64 / n.max(1) as f64
     );
+    if let Some(path) = a.get(6) {
+        let candidates: Vec<GraspRow> =
+            read_rows(&Location::parse(path), &grasps::spec(), grasps::from_batch).expect("grasps");
+        let mut objects: Vec<&str> = per_object.keys().copied().collect();
+        objects.sort_unstable();
+        let mut total = PlannerHits::default();
+        for o in objects {
+            // (width, true Q) of the candidates femsim checked
+            let (width, q): (Vec<f64>, Vec<f64>) = candidates
+                .iter()
+                .filter(|g| g.object_id == o)
+                .filter_map(|g| Some((g.width, *all.get(&(g.object_id.clone(), g.grasp_id))?)))
+                .unzip();
+            let k = rows
+                .iter()
+                .filter(|r| r.grasp.object_id == o && r.group == "low" && r.stage == "before")
+                .count();
+            let m = ((0.3 * q.len() as f64).round() as usize).max(1);
+            total.add(planner_hits(&width, &q, k, m));
+        }
+        println!(
+            "width baseline: {}/{} = {:.0} % of the narrowest/widest candidates are among the true lowest/highest 30 %",
+            total.low + total.high,
+            2 * total.k,
+            100.0 * total.fraction()
+        );
+    }
 
     let lo = groups
         .iter()
