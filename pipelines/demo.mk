@@ -89,9 +89,10 @@ $(DEMO)/refine/sims.parquet: $(DEMO)/refine/refined.parquet $(BIN)/femsim
 	$(BIN)/femsim --objects $(DEMO)/heldout/objects.parquet --grasps $< --youngs $(DEMO_REFINE_E) \
 	  --substeps $(DEMO_SUBSTEPS) -o $@
 
-$(DEMO)/refine/table.md: $(DEMO)/refine/sims.parquet $(DEMO)/heldout/sims.parquet
+$(DEMO)/refine/table.md: $(DEMO)/refine/sims.parquet $(DEMO)/heldout/sims.parquet $(DEMO)/heldout/grasps.parquet
 	$(PLANNER_TABLE) $(DEMO)/heldout/sims.parquet \
-	  $(DEMO)/refine/refined.parquet $< mean-deformation $(DEMO)/refine/boxplot.png > $@.tmp && mv $@.tmp $@
+	  $(DEMO)/refine/refined.parquet $< mean-deformation $(DEMO)/refine/boxplot.png \
+	  $(DEMO)/heldout/grasps.parquet > $@.tmp && mv $@.tmp $@
 
 $(DEMO)/REPORT.md: $(DEMO)/metrics.parquet $(DEMO)/fields/.done $(DEMO)/refine/table.md pipelines/report.sh
 	bash pipelines/report.sh $(DEMO) > $@.tmp && mv $@.tmp $@

@@ -164,7 +164,8 @@ $(P)/table3.md: $(P)/grasp/preds.parquet $(foreach v,$(ABLATIONS),$(P)/ablations
 	  -o $(P)/table3-metrics.parquet --markdown $@.tmp && mv $@.tmp $@
 
 # Grasp planning on a held-out real object with the object-level model, checked in femsim:
-# ground-truth Q of all candidates, low, low refined, high, high refined, and the planner metric.
+# ground-truth Q of all candidates, low, low refined, high, high refined, the planner metric, and
+# the same metric for the candidates ranked by antipodal width (a baseline without a model).
 PAPER_PLAN_OBJECT ?= $(firstword $(REAL_IDS))
 $(P)/planning/refined.parquet: $(P)/real/model/config.json $(P)/grasps/real-$(PAPER_PLAN_OBJECT).parquet $(BIN)/refine
 	mkdir -p $(@D)
@@ -175,4 +176,5 @@ $(P)/planning/sims.parquet: $(P)/planning/refined.parquet $(BIN)/femsim
 	$(BIN)/femsim --objects $(P)/objects/real-$(PAPER_PLAN_OBJECT).parquet --grasps $< --youngs $(PAPER_E0) -o $@
 $(P)/planning/table.md: $(P)/planning/sims.parquet $(P)/sims-e0/real-$(PAPER_PLAN_OBJECT).parquet
 	$(PLANNER_TABLE) $(P)/sims-e0/real-$(PAPER_PLAN_OBJECT).parquet \
-	  $(P)/planning/refined.parquet $< mean-deformation $(P)/planning/boxplot.png > $@.tmp && mv $@.tmp $@
+	  $(P)/planning/refined.parquet $< mean-deformation $(P)/planning/boxplot.png \
+	  $(P)/grasps/real-$(PAPER_PLAN_OBJECT).parquet > $@.tmp && mv $@.tmp $@
