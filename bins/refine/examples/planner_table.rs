@@ -25,15 +25,19 @@ fn truth(path: &str, objective: &str) -> HashMap<(String, u32), f64> {
         read_rows(&Location::parse(path), &sims::spec(), sims::from_batch).expect("sims");
     let mut last: HashMap<(String, u32), SimRow> = HashMap::new();
     for r in rows {
-        if r.status != "ok" {
-            continue;
-        }
         let k = (r.object_id.clone(), r.grasp_id);
         if last.get(&k).is_none_or(|o| o.substep < r.substep) {
             last.insert(k, r);
         }
     }
+    // a ramp that failed (slip, lost contact, ...) is not a grasp at the full force: its earlier
+    // substeps are `ok` rows at smaller forces, and would enter the groups with a smaller Q
+    let failed = last.values().filter(|r| r.status != "ok").count();
+    if failed > 0 {
+        eprintln!("{path}: {failed} grasps left out, their ramps did not end `ok`");
+    }
     last.into_iter()
+        .filter(|(_, r)| r.status == "ok")
         .map(|(k, r)| {
             let n = r.stress.len() as f64;
             let q = match objective {

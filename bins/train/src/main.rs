@@ -3,10 +3,10 @@
 //! Reads `graphs` (a file, a directory of shards, or - for stdin). A sample is one (row,
 //! substep); rows whose split column says `train` are trained on, `test` rows give the
 //! validation loss after every epoch. `--substeps` keeps only some load steps of each ramp (a
-//! planner that ranks grasps at the full force needs only the last). Writes into `--model-dir`: `config.json`,
-//! `weights.safetensors`, `normalizers.safetensors` (after every epoch), `state.json`,
-//! `history.parquet` (one row per epoch), `loss.png` and `provenance.json`. The network and
-//! the loop live in `defgrasp_nn::{net, train}`.
+//! planner that ranks grasps at the full force needs only the last). Writes into `--model-dir`:
+//! `config.json`, `weights.safetensors`, `normalizers.safetensors` (after every epoch),
+//! `state.json`, `history.parquet` (one row per epoch), `loss.png` and `provenance.json`. The
+//! network and the loop live in `defgrasp_nn::{net, train}`.
 //!
 //! Cost grows with epochs × training samples × graph size (nodes + directed edges) × latent² ×
 //! blocks: with the paper preset about 100 GFLOP per sample of a 1000-vertex object.
