@@ -55,6 +55,11 @@ fn truth(path: &str, objective: &str) -> HashMap<(String, u32), f64> {
         .collect()
 }
 
+/// The size of the true lowest (highest) 30 % of `n` candidates, at least 1.
+fn true_extremes(n: usize) -> usize {
+    ((0.3 * n as f64).round() as usize).max(1)
+}
+
 fn quantiles(v: &[f64]) -> [f64; 5] {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
@@ -148,7 +153,7 @@ fn main() {
         let Some(q) = all.get(&(r.grasp.object_id.clone(), r.grasp.grasp_id)) else {
             continue;
         };
-        let k = ((0.3 * v.len() as f64).round() as usize).max(1);
+        let k = true_extremes(v.len());
         let rank = v.iter().filter(|&&x| x < *q).count();
         let hit = if r.group == "low" {
             rank < k
@@ -179,7 +184,7 @@ fn main() {
                 .iter()
                 .filter(|r| r.grasp.object_id == o && r.group == "low" && r.stage == "before")
                 .count();
-            let m = ((0.3 * q.len() as f64).round() as usize).max(1);
+            let m = true_extremes(q.len());
             total.add(planner_hits(&width, &q, k, m));
         }
         println!(
