@@ -20,7 +20,7 @@ use defgrasp_core::Provenance;
 use defgrasp_core::io::{self, IoError, Location, Table};
 use defgrasp_core::schema::access::AccessError;
 use defgrasp_core::schema::objects::{self, ObjectRow};
-use defgrasp_core::schema::{metrics, preds, sims};
+use defgrasp_core::schema::{grasps, metrics, preds, sims};
 use defgrasp_eval::chamfer::{self, NearestTrain};
 use defgrasp_eval::fields::FieldColumns;
 use defgrasp_eval::report::{self, LevelReport};
@@ -86,6 +86,12 @@ struct Args {
     /// objects that have no scored row.
     #[arg(long, value_name = "IDS")]
     train_objects: Vec<String>,
+
+    /// `grasps` table of the scored grasps: adds the width baseline (every grasp ranked by its
+    /// antipodal width, narrowest lowest) beside the model in Table I and the metrics (group
+    /// `baseline_width`).
+    #[arg(long, value_name = "PATH")]
+    grasps: Option<Location>,
 
     /// Which preds rows to score, by their `split` value.
     #[arg(long, value_name = "SPLIT", default_value = "test", value_parser = ["test", "train", "all"])]
@@ -216,9 +222,25 @@ fn run(args: Args) -> anyhow::Result<()> {
         )));
     }
 
+    let widths: Option<BTreeMap<(String, u32), f64>> = match &args.grasps {
+        None => None,
+        Some(loc) => {
+            let t = io::read_table(loc, Some(&grasps::spec()))?;
+            prov.input(&t);
+            Some(
+                t.rows(grasps::from_batch)?
+                    .into_iter()
+                    .map(|g| ((g.object_id, g.grasp_id), g.width))
+                    .collect(),
+            )
+        }
+    };
     let mut levels: Vec<Level> = Vec::new();
     for (i, loc) in args.preds.iter().enumerate() {
         let mut scorer = Scorer::empty(args.stress_mask);
+        for o in &object_rows {
+            scorer.add_rest_positions(&o.object_id, &o.vertices);
+        }
         let mut train_rows_objects = BTreeSet::new();
         let mut splits_seen = BTreeSet::new();
         let read_err = |e: AccessError| IoError::Read {
@@ -411,6 +433,9 @@ fn run(args: Args) -> anyhow::Result<()> {
             args.chamfer_samples
         };
         let mut r = LevelReport::new(&l.name, &l.scores, &opts, &near, samples);
+        if let Some(w) = &widths {
+            r = r.with_width_baseline(&l.scores, w, &opts);
+        }
         r.train_objects = train_ids;
         reports.push(r);
     }

@@ -8,6 +8,7 @@
 //! - [`score`]: the join of `preds` with `sims` and the per-sample reductions (Q, MAE), reading
 //!   the fields in place from the Arrow buffers ([`fields`]);
 //! - [`table`]: grouping and aggregation into τ per group, pooled τ, MAE, planner hit rate;
+//! - [`rigid`]: the best rigid fit of a displacement field and the residual deformation Q_res;
 //! - [`planner`]: the planner metric (predicted extremes among the true extremes);
 //! - [`report`]: `metrics` rows, Markdown Tables I and II, charts;
 //! - [`plot`]: small PNG chart functions (lines, scatter, box, bars) for any stage's reports.
@@ -28,6 +29,7 @@ pub mod kendall;
 pub mod planner;
 pub mod plot;
 pub mod report;
+pub mod rigid;
 pub mod score;
 pub mod table;
 
@@ -35,7 +37,9 @@ pub use score::{SampleKey, SampleScore, Scorer};
 
 /// The metric definitions, for `--help` texts and table captions.
 pub const DEFINITIONS: &str = "\
-Sample: one (object, grasp, Young's modulus, substep). Q_stress = mean over the object's vertices of the von Mises stress; Q_def = mean over the vertices of the displacement norm; the same for the predictions.
+Sample: one (object, grasp, Young's modulus, substep). Q_stress = mean over the object's vertices of the von Mises stress; Q_def = mean over the vertices of the displacement norm; Q_res = mean over the vertices of the residual displacement after the best rigid fit of the object's motion (Kabsch; deformation alone, without the floating object's rigid turn and shift); the same for the predictions.
+kendall_tau_residual, kendall_tau_residual_pooled: the per-group and pooled τ below for Q_res.
+baseline_width (metrics group): every metric with each predicted Q replaced by the grasp's antipodal width (evaluate --grasps), the baseline that needs no model.
 kendall_tau_stress, kendall_tau_deformation: Kendall τ-b (ties as scipy.stats.kendalltau) between predicted and true Q over the grasps of one (object, modulus, substep) group, then the mean over the groups with at least 3 grasps (--min-grasps; groups with fewer are skipped and counted: kendall_groups_skipped; groups with a constant Q have no τ and are left out of the mean: the row's n is the number of groups averaged).
 kendall_tau_*_pooled: one τ-b over all test trajectories (object, grasp, modulus), each reduced to the mean over its substeps of Q; for stress, Q averages only the vertices whose true stress exceeds 500 Pa (--stress-mask; substeps with no such vertex are left out, trajectories with none are left out of the τ), as the authors' code did.
 mae_deformation_mm: mean over samples of the mean over vertices of ‖u_pred − u_true‖ (mm); mae_stress_kpa: likewise of |σ_pred − σ_true| (kPa).

@@ -85,6 +85,9 @@ pub struct LevelReport {
     /// Surface samples per object behind the Chamfer distances (0 when none were computed).
     pub chamfer_samples: usize,
     pub train_objects: Vec<String>,
+    /// The same metrics with every predicted Q replaced by the grasp's antipodal width (a model
+    /// that ranks narrow grasps low): the baseline a network must beat. `None` without grasps.
+    pub width_baseline: Option<Summary>,
 }
 
 impl LevelReport {
@@ -111,7 +114,22 @@ impl LevelReport {
             objects,
             chamfer_samples,
             train_objects: Vec::new(),
+            width_baseline: None,
         }
+    }
+
+    /// Adds the width baseline over the same samples (`width` per (object, grasp), m); samples
+    /// whose grasp has no width are left out of it.
+    pub fn with_width_baseline(
+        mut self,
+        scores: &[SampleScore],
+        width: &BTreeMap<(String, u32), f64>,
+        opts: &Options,
+    ) -> Self {
+        let base = table::width_baseline(scores, width);
+        let refs: Vec<&SampleScore> = base.iter().collect();
+        self.width_baseline = Some(table::summarize(&refs, opts));
+        self
     }
 
     fn chamfer_mean(&self, f: fn(&NearestTrain) -> f64) -> Counted {
@@ -170,6 +188,18 @@ impl LevelReport {
                 );
                 push(
                     group,
+                    "kendall_tau_residual",
+                    s.tau_residual.value,
+                    s.tau_residual.n,
+                );
+                push(
+                    group,
+                    "kendall_tau_residual_pooled",
+                    s.tau_residual_pooled.value,
+                    s.tau_residual_pooled.n,
+                );
+                push(
+                    group,
                     "mae_deformation_mm",
                     s.mae_deformation_mm.value,
                     s.mae_deformation_mm.n,
@@ -187,6 +217,9 @@ impl LevelReport {
                 push(group, "planner_hit_rate_deformation", v, n);
             };
         summary_rows("all", &self.all, &mut push);
+        if let Some(b) = &self.width_baseline {
+            summary_rows("baseline_width", b, &mut push);
+        }
         if self.chamfer_samples > 0 {
             let (d, f) = (self.chamfer_mean(|c| c.d_c), self.chamfer_mean(|c| c.floor));
             push("all", "chamfer_mm", d.value, d.n);
@@ -238,35 +271,57 @@ fn pct(h: &PlannerHits) -> String {
 pub fn markdown(levels: &[LevelReport], opts: &Options) -> String {
     let mut md = String::from("# Evaluation\n\n");
     md.push_str("## Table I: Kendall τ per generalisation level\n\n");
-    md.push_str("| generalisation level | split | τ_s | τ_s paper | τ_d | τ_d paper | groups ranked (skipped) | τ_s pooled | τ_d pooled | trajectories | deformation MAE (mm) | stress MAE (kPa) | planner hits σ / u (paper 88 %) |\n");
-    md.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    md.push_str("| generalisation level | split | τ_s | τ_s paper | τ_d | τ_d paper | τ_r | groups ranked (skipped) | τ_s pooled | τ_d pooled | τ_r pooled | trajectories | deformation MAE (mm) | stress MAE (kPa) | planner hits σ / u (paper 88 %) |\n");
+    md.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for l in levels {
         let s = &l.all;
         let paper = paper_taus(&l.level);
         md.push_str(&format!(
-            "| {} | `{}` | {} | {} | {} | {} | {} ({}) | {} | {} | {} | {} | {} | {} / {} |\n",
+            "| {} | `{}` | {} | {} | {} | {} | {} | {} ({}) | {} | {} | {} | {} | {} | {} | {} / {} |\n",
             level_label(&l.level),
             l.level,
             f2(s.tau_stress.value),
             opt2(paper.map(|p| p.0)),
             f2(s.tau_deformation.value),
             opt2(paper.map(|p| p.1)),
+            f2(s.tau_residual.value),
             s.groups_ranked,
             s.groups - s.groups_ranked,
             f2(s.tau_stress_pooled.value),
             f2(s.tau_deformation_pooled.value),
+            f2(s.tau_residual_pooled.value),
             s.tau_deformation_pooled.n,
             f2(s.mae_deformation_mm.value),
             f2(s.mae_stress_kpa.value),
             pct(&s.planner_stress),
             pct(&s.planner_deformation),
         ));
+        if let Some(b) = &l.width_baseline {
+            md.push_str(&format!(
+                "| ↳ width baseline | `{}` | {} | | {} | | {} | {} ({}) | {} | {} | {} | {} | | | {} / {} |\n",
+                l.level,
+                f2(b.tau_stress.value),
+                f2(b.tau_deformation.value),
+                f2(b.tau_residual.value),
+                b.groups_ranked,
+                b.groups - b.groups_ranked,
+                f2(b.tau_stress_pooled.value),
+                f2(b.tau_deformation_pooled.value),
+                f2(b.tau_residual_pooled.value),
+                b.tau_deformation_pooled.n,
+                pct(&b.planner_stress),
+                pct(&b.planner_deformation),
+            ));
+        }
     }
     md.push_str(&format!(
         "\n*Table I.* τ_s, τ_d: mean over (object, modulus, substep) groups with at least {} grasps of the Kendall τ-b between predicted and \
          true Q over the group's grasps (groups where τ is undefined, a constant Q, are left out). Planner hits: per (object, modulus) at \
          the largest substep, the predicted {} lowest and highest per 100 grasps against the true {} lowest and highest. \
-         The paper's values are its Table I (unseen real objects: see Table II).\n\n",
+         τ_r: the same τ for the residual deformation Q_res, the mean displacement left after the best rigid fit of the object's \
+         motion (deformation alone; the paper's Q_def counts the object's rigid turn and shift too). The width baseline ranks \
+         every grasp by its antipodal width (narrowest = lowest Q) on the same samples: a network must beat it to be worth \
+         running. The paper's values are its Table I (unseen real objects: see Table II).\n\n",
         opts.min_grasps, opts.planner_k, opts.planner_m
     ));
     md.push_str(&definitions_block());

@@ -23,6 +23,8 @@ use rayon::prelude::*;
 
 use crate::EvalError;
 use crate::fields::{FieldColumns, FieldsRef};
+use crate::rigid;
+use nalgebra::Point3;
 
 /// The authors' "under stress" threshold for the pooled stress τ, Pa.
 pub const STRESS_MASK_PA: f64 = 500.0;
@@ -83,6 +85,10 @@ pub struct SampleScore {
     pub true_stress_mean: f64,
     pub pred_def_mean: f64,
     pub true_def_mean: f64,
+    /// Q_res: mean over the vertices of the residual ‖x + u − (R x + t)‖ after the best rigid
+    /// fit ([`crate::rigid`]), m, predicted and true; NaN when the scorer has no rest positions.
+    pub pred_res_mean: f64,
+    pub true_res_mean: f64,
     /// Means over the vertices whose true stress exceeds the mask; `None` where none does.
     pub pred_stress_masked: Option<f64>,
     pub true_stress_masked: Option<f64>,
@@ -142,16 +148,19 @@ pub fn score_sample(
         FieldsRef::of_pred(pred),
         FieldsRef::of_sim(truth),
         stress_mask_pa,
+        None,
     )
 }
 
-/// Scores one sample's predicted fields against the true ones.
+/// Scores one sample's predicted fields against the true ones; with the object's rest positions
+/// `rest` (one per vertex) also the residual deformation Q_res.
 pub fn score_fields(
     key: SampleKey,
     split: &str,
     pred: FieldsRef<'_>,
     truth: FieldsRef<'_>,
     stress_mask_pa: f64,
+    rest: Option<&[Point3<f64>]>,
 ) -> Result<SampleScore, EvalError> {
     let n = truth.stress.len();
     // displacement slices hold whole vectors (3 floats each) by construction
@@ -174,6 +183,22 @@ pub fn score_fields(
     }
     check_finite(&key, "preds", pred.stress, pred.displacement)?;
     check_finite(&key, "truth", truth.stress, truth.displacement)?;
+    if let Some(rest) = rest
+        && rest.len() != n
+    {
+        return Err(EvalError::VertexCount {
+            key,
+            detail: format!(
+                "the object has {} vertices, the truth's 'stress' has {n}",
+                rest.len()
+            ),
+        });
+    }
+    let residual = |u: &[f32]| match rest {
+        // a field the model does not predict is NaN everywhere: its Q_res is NaN too
+        Some(rest) if u.iter().all(|v| v.is_finite()) => rigid::residual_mean(rest, u),
+        _ => f64::NAN,
+    };
 
     // f32 inputs squared in f64 cannot overflow: a plain sqrt is exact enough and 10× cheaper than hypot
     let norm = |u: &[f32]| {
@@ -213,6 +238,8 @@ pub fn score_fields(
         true_stress_mean: ts / nf,
         pred_def_mean: pd / nf,
         true_def_mean: td / nf,
+        pred_res_mean: residual(pred.displacement),
+        true_res_mean: residual(truth.displacement),
         pred_stress_masked: masked(pm),
         true_stress_masked: masked(tm),
         mae_def: ed / nf,
@@ -280,6 +307,8 @@ pub struct Scorer {
     done: BTreeSet<SampleKey>,
     scores: Vec<SampleScore>,
     stress_mask_pa: f64,
+    /// Rest positions per object id, for Q_res.
+    rest: BTreeMap<String, Vec<Point3<f64>>>,
 }
 
 impl Scorer {
@@ -291,7 +320,16 @@ impl Scorer {
             done: BTreeSet::new(),
             scores: Vec::new(),
             stress_mask_pa,
+            rest: BTreeMap::new(),
         }
+    }
+
+    /// Gives the rest positions of an object's vertices, so its samples get Q_res.
+    pub fn add_rest_positions(&mut self, object_id: &str, vertices: &[[f64; 3]]) {
+        self.rest.insert(
+            object_id.to_string(),
+            vertices.iter().map(|&v| Point3::from(v)).collect(),
+        );
     }
 
     /// Indexes the predictions; a key given twice is an error.
@@ -375,7 +413,7 @@ impl Scorer {
                 None => {}
             }
         }
-        let (mask, preds) = (self.stress_mask_pa, &self.preds);
+        let (mask, preds, rest) = (self.stress_mask_pa, &self.preds, &self.rest);
         let scored: Vec<SampleScore> = matched
             .par_iter()
             .map(|&(key, (b, i), row)| {
@@ -386,6 +424,7 @@ impl Scorer {
                     cols.get(i as usize),
                     fields.get(row),
                     mask,
+                    rest.get(&key.object_id).map(Vec::as_slice),
                 )
             })
             .collect::<Result<_, _>>()?;

@@ -76,6 +76,8 @@ pub struct GroupTau {
     pub grasps: usize,
     pub tau_stress: f64,
     pub tau_deformation: f64,
+    /// τ of the residual deformation Q_res (NaN without rest positions).
+    pub tau_residual: f64,
 }
 
 /// One (object, grasp, modulus) trajectory reduced over its substeps.
@@ -91,6 +93,9 @@ pub struct Trajectory {
     /// Mean over substeps of the mean displacement norm, m.
     pub pred_deformation: f64,
     pub true_deformation: f64,
+    /// Mean over substeps of Q_res, m (NaN without rest positions).
+    pub pred_residual: f64,
+    pub true_residual: f64,
 }
 
 /// All metrics of one set of samples (a level, or one object of it).
@@ -105,6 +110,9 @@ pub struct Summary {
     pub tau_deformation: Counted,
     pub tau_stress_pooled: Counted,
     pub tau_deformation_pooled: Counted,
+    /// Per-group and pooled τ of the residual deformation Q_res (n = 0 without rest positions).
+    pub tau_residual: Counted,
+    pub tau_residual_pooled: Counted,
     /// Mean over samples of the mean vertex ‖u_pred − u_true‖, mm.
     pub mae_deformation_mm: Counted,
     /// Mean over samples of the mean vertex |σ_pred − σ_true|, kPa.
@@ -160,6 +168,7 @@ pub fn group_taus(scores: &[&SampleScore], min_grasps: usize) -> (Vec<GroupTau>,
                     &col(|s| s.pred_def_mean),
                     &col(|s| s.true_def_mean),
                 ),
+                tau_residual: kendall_tau_b(&col(|s| s.pred_res_mean), &col(|s| s.true_res_mean)),
             }
         })
         .collect();
@@ -193,6 +202,8 @@ pub fn trajectories(scores: &[&SampleScore]) -> Vec<Trajectory> {
                     .then(|| masked.iter().map(|p| p.1).sum::<f64>() / k),
                 pred_deformation: steps.iter().map(|s| s.pred_def_mean).sum::<f64>() / n,
                 true_deformation: steps.iter().map(|s| s.true_def_mean).sum::<f64>() / n,
+                pred_residual: steps.iter().map(|s| s.pred_res_mean).sum::<f64>() / n,
+                true_residual: steps.iter().map(|s| s.true_res_mean).sum::<f64>() / n,
             }
         })
         .collect()
@@ -237,6 +248,30 @@ pub fn planner(scores: &[&SampleScore], opts: &Options) -> (PlannerHits, Planner
     (hs, hd)
 }
 
+/// The scores with every predicted Q replaced by the grasp's antipodal width (`width` per
+/// (object, grasp)), for the width baseline; samples of a grasp without a width are left out.
+pub fn width_baseline(
+    scores: &[SampleScore],
+    width: &BTreeMap<(String, u32), f64>,
+) -> Vec<SampleScore> {
+    scores
+        .iter()
+        .filter_map(|s| {
+            let w = *width.get(&(s.key.object_id.clone(), s.key.grasp_id))?;
+            let mut b = s.clone();
+            b.pred_stress_mean = w;
+            b.pred_def_mean = w;
+            b.pred_res_mean = if s.true_res_mean.is_finite() {
+                w
+            } else {
+                f64::NAN
+            };
+            b.pred_stress_masked = s.true_stress_masked.map(|_| w);
+            Some(b)
+        })
+        .collect()
+}
+
 /// Every metric over a set of samples.
 pub fn summarize(scores: &[&SampleScore], opts: &Options) -> Summary {
     let (taus, groups) = group_taus(scores, opts.min_grasps);
@@ -248,6 +283,11 @@ pub fn summarize(scores: &[&SampleScore], opts: &Options) -> Summary {
     let def_pairs: Vec<(f64, f64)> = traj
         .iter()
         .map(|t| (t.pred_deformation, t.true_deformation))
+        .collect();
+    let res_pairs: Vec<(f64, f64)> = traj
+        .iter()
+        .map(|t| (t.pred_residual, t.true_residual))
+        .filter(|(p, t)| p.is_finite() && t.is_finite())
         .collect();
     let pooled = |pairs: &[(f64, f64)]| {
         let (p, t): (Vec<f64>, Vec<f64>) = pairs.iter().copied().unzip();
@@ -265,6 +305,8 @@ pub fn summarize(scores: &[&SampleScore], opts: &Options) -> Summary {
         tau_deformation: Counted::mean_of(taus.iter().map(|g| g.tau_deformation)),
         tau_stress_pooled: pooled(&stress_pairs),
         tau_deformation_pooled: pooled(&def_pairs),
+        tau_residual: Counted::mean_of(taus.iter().map(|g| g.tau_residual)),
+        tau_residual_pooled: pooled(&res_pairs),
         mae_deformation_mm: Counted::mean_of(scores.iter().map(|s| s.mae_def * 1e3)),
         mae_stress_kpa: Counted::mean_of(scores.iter().map(|s| s.mae_stress * 1e-3)),
         planner_stress,
@@ -288,6 +330,8 @@ mod tests {
             true_stress_mean: ts,
             pred_def_mean: pd,
             true_def_mean: td,
+            pred_res_mean: f64::NAN,
+            true_res_mean: f64::NAN,
             pred_stress_masked: (ts > 500.0).then_some(ps),
             true_stress_masked: (ts > 500.0).then_some(ts),
             mae_def: (pd - td).abs(),
