@@ -6,12 +6,21 @@ SEED ?= 0
 DEMO_FAMILIES ?= cuboid,cylinder,ellipsoid,annulus,prism,cup
 DEMO_PER_FAMILY ?= 2
 DEMO_VERTICES ?= 300
-DEMO_GRASPS ?= 8
+# 20 grasps per object leave at least 3 test grasps (20 %) per object and modulus to rank
+DEMO_GRASPS ?= 20
 DEMO_YOUNGS ?= 5e4,5e5
 DEMO_SUBSTEPS ?= 50
-DEMO_EPOCHS ?= 3
-DEMO_MAX_SAMPLES ?= 400
-DEMO_MAX_VAL_SAMPLES ?= 100
+# pad vertices 5 mm apart, about the object's own spacing at 300 vertices (2.5 mm gives the
+# pads three times the object's nodes)
+DEMO_PAD_SPACING ?= 0.005
+# the CPU model: global latent, force at the decoder (10 substeps of a ramp share one pass)
+DEMO_PRESET ?= cpu
+DEMO_EPOCHS ?= 6
+DEMO_MAX_SAMPLES ?= 6000
+DEMO_MAX_VAL_SAMPLES ?= 300
+DEMO_SUBSTEPS_PER_GRAPH ?= 10
+DEMO_BATCH ?= 2
+DEMO_LR ?= 2e-3
 # Refinement on a shape outside the training categories, checked in femsim.
 DEMO_HELDOUT ?= datasets/shapes/lemon.obj
 DEMO_HELDOUT_GRASPS ?= 16
@@ -47,21 +56,23 @@ $(DEMO)/sims.parquet: $(DEMO)/objects.parquet $(DEMO)/grasps.parquet $(BIN)/fems
 
 $(DEMO)/graphs.parquet: $(DEMO)/objects.parquet $(DEMO)/grasps.parquet $(DEMO)/sims.parquet $(BIN)/graphify
 	$(BIN)/graphify --objects $(DEMO)/objects.parquet --grasps $(DEMO)/grasps.parquet \
-	  --sims $(DEMO)/sims.parquet --seed $(SEED) -o $@
+	  --sims $(DEMO)/sims.parquet --pad-spacing $(DEMO_PAD_SPACING) --seed $(SEED) -o $@
 
 $(DEMO)/model/config.json: $(DEMO)/graphs.parquet $(BIN)/train
 	rm -rf $(DEMO)/model
-	$(BIN)/train -i $< --model-dir $(DEMO)/model --split-column split_grasp --preset small \
+	$(BIN)/train -i $< --model-dir $(DEMO)/model --split-column split_grasp --preset $(DEMO_PRESET) \
 	  --epochs $(DEMO_EPOCHS) --max-samples $(DEMO_MAX_SAMPLES) --max-val-samples $(DEMO_MAX_VAL_SAMPLES) \
-	  --lr-start 1e-3 --lr-end 1e-4 --seed $(SEED)
+	  --substeps-per-graph $(DEMO_SUBSTEPS_PER_GRAPH) --batch-size $(DEMO_BATCH) \
+	  --lr-start $(DEMO_LR) --lr-end 1e-4 --seed $(SEED)
 
 $(DEMO)/preds.parquet: $(DEMO)/model/config.json $(DEMO)/graphs.parquet $(BIN)/predict
 	$(BIN)/predict --model-dir $(DEMO)/model -i $(DEMO)/graphs.parquet \
 	  --split-column split_grasp --split test -o $@
 
-$(DEMO)/metrics.parquet: $(DEMO)/preds.parquet $(DEMO)/sims.parquet $(DEMO)/objects.parquet $(BIN)/evaluate
+$(DEMO)/metrics.parquet: $(DEMO)/preds.parquet $(DEMO)/sims.parquet $(DEMO)/objects.parquet $(DEMO)/grasps.parquet $(BIN)/evaluate
 	$(BIN)/evaluate --preds $(DEMO)/preds.parquet --truth $(DEMO)/sims.parquet \
-	  --objects $(DEMO)/objects.parquet -o $@ --markdown $(DEMO)/tables.md --plots $(DEMO)/plots
+	  --objects $(DEMO)/objects.parquet --grasps $(DEMO)/grasps.parquet \
+	  -o $@ --markdown $(DEMO)/tables.md --plots $(DEMO)/plots
 
 $(DEMO)/fields/.done: $(DEMO)/preds.parquet $(DEMO)/sims.parquet $(DEMO)/objects.parquet $(BIN)/render
 	$(BIN)/render --objects $(DEMO)/objects.parquet --truth $(DEMO)/sims.parquet \

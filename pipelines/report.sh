@@ -16,6 +16,12 @@ if [ -f "$dir/model/loss.png" ]; then
   echo
   echo "![loss curve]($(rel "$dir/model/loss.png"))"
   echo
+  if [ -f "$dir/model/learning.png" ]; then
+    echo "Learning curve: the ranking τ of the held-out grasps (largest force, per object and modulus) against training seconds."
+    echo
+    echo "![learning curve]($(rel "$dir/model/learning.png"))"
+    echo
+  fi
 fi
 shopt -s nullglob
 plots=("$dir"/plots/*.png)

@@ -3,9 +3,10 @@
 //! refined) as a Markdown table and a PNG box plot, and the planner metric (the fraction of the
 //! predicted low/high grasps that are among the true lowest/highest 30 % of the candidates).
 //!
-//! `cargo run --release -p refine --example planner_table -- ALL_SIMS REFINED REFINED_SIMS OBJECTIVE OUT.png [GRASPS]`
+//! `cargo run --release -p refine --example planner_table -- ALL_SIMS REFINED REFINED_SIMS OBJECTIVE OUT.png [GRASPS [OBJECTS]]`
 //! with ALL_SIMS the `sims` of every candidate, REFINED the output of `refine`, REFINED_SIMS
-//! `femsim` run on it, OBJECTIVE `mean-deformation` or `mean-stress`. Q is taken at the last
+//! `femsim` run on it, OBJECTIVE `mean-deformation`, `mean-residual-deformation` (which needs
+//! OBJECTS, the `objects` table, for the rest positions) or `mean-stress`. Q is taken at the last
 //! substep (the largest force). With GRASPS, the candidates' `grasps` table, it also prints the
 //! metric of a baseline that needs no model: the candidates ranked by their antipodal width
 //! (narrowest = low), with as many picks per end as the model's low group. A planning model is
@@ -15,12 +16,19 @@ use std::collections::HashMap;
 
 use defgrasp_core::io::{Location, read_rows};
 use defgrasp_core::schema::grasps::{self, GraspRow};
+use defgrasp_core::schema::objects;
 use defgrasp_core::schema::refined::{self, RefinedRow};
 use defgrasp_core::schema::sims::{self, SimRow};
 use defgrasp_eval::planner::{PlannerHits, planner_hits};
+use defgrasp_eval::rigid::residual_mean;
+use nalgebra::Point3;
 use plotters::prelude::*;
 
-fn truth(path: &str, objective: &str) -> HashMap<(String, u32), f64> {
+fn truth(
+    path: &str,
+    objective: &str,
+    rest: &HashMap<String, Vec<Point3<f64>>>,
+) -> HashMap<(String, u32), f64> {
     let rows: Vec<SimRow> =
         read_rows(&Location::parse(path), &sims::spec(), sims::from_batch).expect("sims");
     let mut last: HashMap<(String, u32), SimRow> = HashMap::new();
@@ -42,6 +50,12 @@ fn truth(path: &str, objective: &str) -> HashMap<(String, u32), f64> {
             let n = r.stress.len() as f64;
             let q = match objective {
                 "mean-stress" => r.stress.iter().map(|&s| s as f64).sum::<f64>() / n,
+                "mean-residual-deformation" => {
+                    let x = rest
+                        .get(&r.object_id)
+                        .expect("OBJECTS holds every object of the sims");
+                    residual_mean(x, r.displacement.as_flattened())
+                }
                 _ => {
                     r.displacement
                         .iter()
@@ -75,8 +89,25 @@ fn main() {
     let a: Vec<String> = std::env::args().collect();
     let (all_path, refined_path, rsims_path, objective, png) =
         (&a[1], &a[2], &a[3], a[4].as_str(), &a[5]);
-    let all = truth(all_path, objective);
-    let rsims = truth(rsims_path, objective);
+    let rest: HashMap<String, Vec<Point3<f64>>> = match a.get(7) {
+        Some(p) => read_rows(&Location::parse(p), &objects::spec(), objects::from_batch)
+            .expect("objects")
+            .into_iter()
+            .map(|o| {
+                let v = o.vertices.iter().map(|&v| Point3::from(v)).collect();
+                (o.object_id, v)
+            })
+            .collect(),
+        None => {
+            assert!(
+                objective != "mean-residual-deformation",
+                "mean-residual-deformation needs the objects table (7th argument)"
+            );
+            HashMap::new()
+        }
+    };
+    let all = truth(all_path, objective, &rest);
+    let rsims = truth(rsims_path, objective, &rest);
     let rows: Vec<RefinedRow> = read_rows(
         &Location::parse(refined_path),
         &refined::spec(),

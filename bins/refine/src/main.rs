@@ -70,8 +70,10 @@ struct Args {
     /// `grasps` table of candidates (rows whose status is not `ok` are skipped).
     #[arg(long, value_name = "PATH")]
     grasps: Location,
-    /// Q: mean-deformation (mean displacement norm over object vertices, m), mean-stress (mean
-    /// von Mises stress, Pa) or max-stress (smooth maximum: the p-norm of the stress, Pa).
+    /// Q: mean-deformation (the paper's Q_def: mean displacement norm over object vertices, m),
+    /// mean-residual-deformation (Q_res: the mean displacement left after the best rigid fit of
+    /// the object's motion, deformation alone, m), mean-stress (mean von Mises stress, Pa) or
+    /// max-stress (smooth maximum: the p-norm of the stress, Pa).
     #[arg(long, value_name = "Q")]
     objective: Objective,
     /// Refine the `random` group upwards (low is always refined down, high up).
@@ -116,12 +118,14 @@ struct Args {
     /// p of the smooth maximum of the stress (max-stress): (Σ σ^p)^(1/p).
     #[arg(long, value_name = "P", default_value_t = 20.0)]
     smooth_max_p: f64,
-    /// Contact radius ε in metres (as the training graphs were built).
-    #[arg(long, value_name = "M", default_value_t = defgrasp_graph::DEFAULT_CONTACT_RADIUS)]
-    contact_radius: f64,
-    /// Pad surface-mesh vertex spacing in metres (as the training graphs were built).
-    #[arg(long, value_name = "M", default_value_t = defgrasp_grasp::gripper::PAD_MESH_SPACING)]
-    pad_spacing: f64,
+    /// Contact radius ε in metres. Default: as the model's training graphs were built (its
+    /// `provenance.json`), else 5 mm.
+    #[arg(long, value_name = "M")]
+    contact_radius: Option<f64>,
+    /// Pad surface-mesh vertex spacing in metres. Default: as the model's training graphs were
+    /// built (its `provenance.json`), else 2.5 mm.
+    #[arg(long, value_name = "M")]
+    pad_spacing: Option<f64>,
     /// Candidates per forward pass when ranking.
     #[arg(long, value_name = "N", default_value_t = 8)]
     batch_size: usize,
@@ -140,6 +144,16 @@ struct Args {
     /// Output `refined` table: .parquet or .arrow (written atomically), or - for an Arrow IPC stream on stdout.
     #[arg(short = 'o', long = "output", value_name = "PATH")]
     output: Location,
+}
+
+/// A graph-building setting (metres) the model's training graphs were built with, as `train`
+/// records it in the model directory's `provenance.json`; None where it is not recorded.
+fn trained_graph_setting(model_dir: &std::path::Path) -> impl Fn(&str) -> Option<f64> {
+    let meta: Option<serde_json::Map<String, serde_json::Value>> =
+        std::fs::read_to_string(model_dir.join("provenance.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok());
+    move |key| meta.as_ref()?.get(key)?.as_str()?.parse().ok()
 }
 
 fn main() -> ExitCode {
@@ -182,14 +196,23 @@ fn run(args: Args) -> anyhow::Result<()> {
     let quiet = args.quiet.quiet;
     let model = GraspNet::load(&args.model_dir, device)
         .map_err(|e| bad_input(format!("--model-dir: {e}")))?;
+    let trained = trained_graph_setting(&args.model_dir);
+    let contact_radius = args
+        .contact_radius
+        .or_else(|| trained(defgrasp_graph::META_CONTACT_RADIUS))
+        .unwrap_or(defgrasp_graph::DEFAULT_CONTACT_RADIUS);
+    let pad_spacing = args
+        .pad_spacing
+        .or_else(|| trained(defgrasp_graph::META_PAD_SPACING))
+        .unwrap_or(defgrasp_grasp::gripper::PAD_MESH_SPACING);
     let cfg = RefineConfig {
         objective: args.objective,
         force: args.force,
         youngs_modulus: args.youngs_modulus,
         smooth_max_p: args.smooth_max_p,
         gap_temperature: args.gap_temperature,
-        contact_radius: args.contact_radius,
-        pad_spacing: args.pad_spacing,
+        contact_radius,
+        pad_spacing,
         steps: args.steps,
         max_step: args.max_step,
         rotation_length: args.rotation_length,
@@ -202,7 +225,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         batch_size: args.batch_size.max(1),
         ..RefineConfig::default()
     };
-    if !(args.contact_radius > 0.0 && args.pad_spacing > 0.0 && args.perturbation >= 0.0) {
+    if !(contact_radius > 0.0 && pad_spacing > 0.0 && args.perturbation >= 0.0) {
         return Err(bad_input(
             "--contact-radius and --pad-spacing must be > 0 m, --perturbation ≥ 0 m",
         ));

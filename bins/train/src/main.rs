@@ -29,6 +29,7 @@ use defgrasp_nn::train::{self, Dataset, Event, SubstepRange, TrainOptions, Train
 const EXAMPLES: &str = "Examples:
   train -i graphs.parquet --model-dir model/
   train -i graphs.parquet --model-dir model/ --preset small --epochs 5 --max-samples 2000
+  train -i graphs.parquet --model-dir model/ --preset cpu --substeps-per-graph 10 --batch-size 4
   train -i graphs.parquet --model-dir model/ --split-column split_modulus --device cuda
   train -i graphs.parquet --model-dir model/ --config ablation.json   # e.g. {\"shared_blocks\": true}
   train -i graphs.parquet --model-dir model/ --substeps 41..50        # a planner's model: the largest forces
@@ -48,7 +49,8 @@ struct Args {
     /// Split column: rows marked `train` are trained on, rows marked `test` validate.
     #[arg(long = "split-column", value_name = "NAME", default_value = "split_grasp", value_parser = ["split_grasp", "split_modulus", "split_object"])]
     split_column: String,
-    /// Model size: `paper` (latent 128, 15 blocks) or `small` (latent 64, 5 blocks; for CPUs).
+    /// Model: `paper` (latent 128, 15 blocks), `small` (latent 64, 5 blocks) or `cpu` (`small`
+    /// with a global latent, the force at the decoder and log stress: the CPU planning model).
     #[arg(long, value_name = "NAME", default_value = "paper")]
     preset: Preset,
     /// JSON file of config fields replacing the preset's (ablations), e.g.
@@ -80,6 +82,12 @@ struct Args {
     /// at the full force (`refine --force`) needs only the last ones. Pass it again with --resume.
     #[arg(long, value_name = "RANGE", value_parser = SubstepRange::parse)]
     substeps: Option<SubstepRange>,
+    /// Take up to K samples (substeps) of one ramp together as one unit of a batch; --batch-size
+    /// counts units. With the force at the decoder (`--preset cpu`, or the config's
+    /// `"force_placement": "decoder"`) a unit's samples share one encoder and processor pass, so
+    /// each extra substep costs only a decoder pass.
+    #[arg(long = "substeps-per-graph", value_name = "K", default_value_t = 1)]
+    substeps_per_graph: usize,
     /// Validate on at most N samples (a seeded random subset of the test split).
     #[arg(long = "max-val-samples", value_name = "N", default_value_t = 1000)]
     max_val_samples: usize,
@@ -108,9 +116,13 @@ fn run(args: Args) -> anyhow::Result<()> {
     if let Some(n) = args.threads.threads {
         tch::set_num_threads(n as i32);
     }
-    if args.epochs == 0 || args.batch_size == 0 || args.max_samples == Some(0) {
+    if args.epochs == 0
+        || args.batch_size == 0
+        || args.max_samples == Some(0)
+        || args.substeps_per_graph == 0
+    {
         return Err(bad_input(
-            "--epochs, --batch-size and --max-samples must be at least 1",
+            "--epochs, --batch-size, --max-samples and --substeps-per-graph must be at least 1",
         ));
     }
     for (name, lr) in [("--lr-start", args.lr_start), ("--lr-end", args.lr_end)] {
@@ -127,6 +139,12 @@ fn run(args: Args) -> anyhow::Result<()> {
     let mut prov = Provenance::new("train", env!("CARGO_PKG_VERSION")).seed(args.seed.seed);
     let table = io::read_table(&args.input.input, Some(&graphs::spec()))?;
     prov.input(&table);
+    let graph_settings: Vec<(String, String)> = table
+        .metadata
+        .iter()
+        .filter(|(k, _)| k.starts_with("defgrasp.graphify."))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
     let rows = table.rows(graphs::from_batch)?;
     let opts = TrainOptions {
         epochs: args.epochs,
@@ -135,6 +153,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         batch_size: args.batch_size,
         max_samples: args.max_samples,
         max_val_samples: args.max_val_samples,
+        substeps_per_graph: args.substeps_per_graph,
         seed: args.seed.seed,
     };
     let mut all_train = train::samples_of(&rows, &args.split_column, "train");
@@ -226,7 +245,11 @@ fn run(args: Args) -> anyhow::Result<()> {
     drop(rows);
     std::fs::create_dir_all(dir)
         .map_err(|e| anyhow::anyhow!("creating '{}': {e}", dir.display()))?;
-    let prov_json = serde_json::to_string_pretty(&prov.to_metadata())?;
+    // the graphs' build settings (pad spacing, contact radius), so that `refine` rebuilds
+    // graphs as this model was trained on
+    let mut meta = prov.to_metadata();
+    meta.extend(graph_settings);
+    let prov_json = serde_json::to_string_pretty(&meta)?;
     std::fs::write(dir.join("provenance.json"), prov_json)
         .map_err(|e| anyhow::anyhow!("writing '{}': {e}", dir.join("provenance.json").display()))?;
 
@@ -271,8 +294,13 @@ fn run(args: Args) -> anyhow::Result<()> {
             }
             Event::EpochEnd(r) => {
                 let line = format!(
-                    "epoch {:>3}: train loss {:.5}  validation loss {:.5}  ({:.1} s)",
-                    r.epoch, r.train_loss, r.val_loss, r.seconds
+                    "epoch {:>3}: train loss {:.5}  validation loss {:.5}  validation τ stress {:.3} deformation {:.3}  ({:.1} s)",
+                    r.epoch,
+                    r.train_loss,
+                    r.val_loss,
+                    r.val_tau_stress,
+                    r.val_tau_deformation,
+                    r.seconds
                 );
                 if pb.is_hidden() {
                     defgrasp_cli::summary("train", quiet, line);

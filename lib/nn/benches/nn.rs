@@ -18,6 +18,9 @@
 //!    patch): full passes against reused object latents, bfloat16 (and float32 for the cuboid),
 //!    with the fraction of a full pass's edge and node updates the reuse runs.
 //!
+//! 0. With `--train-graphs PATH` (a `graphs` table, e.g. the demo's): training throughput in
+//!    samples per second for the demo's former and present settings (`--train-only`: only this).
+//!
 //! Arguments (after `--`): `--threads N` (default 2), `--device cpu|cuda`, `--quick` (fewer
 //! repetitions and grasps), `--full` (also one stream with 5 grasps per pass in float32 and 5
 //! and 10 in bfloat16, and part 3 in float32 for every family), `--inference-only` (parts 2
@@ -638,6 +641,88 @@ fn section_family(threads: usize, quick: bool, full: bool) {
 }
 
 #[allow(unsafe_code)]
+/// Training throughput on real graphs (`--train-graphs PATH`, e.g. the demo's
+/// `out/demo/graphs.parquet`): samples (row, substep) per second of optimiser steps, forward,
+/// backward and Adam, over the rows' every substep, for the demo's former settings (`small`,
+/// one sample per step), `small` with 8 samples per step, and the `cpu` preset as the demo now
+/// trains (10 substeps of a ramp per unit sharing one processor pass, 2 units per step); with
+/// `--full` also the paper preset, one sample per step. Graphs pruned as `train` prunes them.
+fn section_training(path: &str, device: Device, quick: bool, full: bool) {
+    use defgrasp_core::io::{Location, read_rows};
+    use defgrasp_core::schema::graphs;
+    use defgrasp_nn::train::{Sample, epoch_units};
+    let rows: Vec<GraphRow> =
+        read_rows(&Location::parse(path), &graphs::spec(), graphs::from_batch)
+            .unwrap_or_else(|e| panic!("--train-graphs: {e}"));
+    let nodes: f64 =
+        rows.iter().map(|r| r.node_type.len() as f64).sum::<f64>() / rows.len().max(1) as f64;
+    let objects: f64 =
+        rows.iter().map(|r| r.n_object as f64).sum::<f64>() / rows.len().max(1) as f64;
+    println!(
+        "\n== training throughput on {path}: {} rows, mean {nodes:.0} nodes ({objects:.0} object vertices) ==",
+        rows.len()
+    );
+    let budget = if quick { 8.0 } else { 30.0 };
+    let mut cases: Vec<(&str, Preset, usize, usize)> = vec![
+        (
+            "small, 1 sample per step (the demo before)",
+            Preset::Small,
+            1,
+            1,
+        ),
+        ("small, 8 samples per step", Preset::Small, 8, 1),
+        (
+            "cpu, 2 units of 10 substeps per step (the demo now)",
+            Preset::Cpu,
+            2,
+            10,
+        ),
+    ];
+    if full {
+        cases.push(("paper, 1 sample per step", Preset::Paper, 1, 1));
+    }
+    for (name, preset, batch, k) in cases {
+        tch::manual_seed(0);
+        let mut m = GraspNet::new(ModelConfig::preset(preset), device).unwrap();
+        let hops = m.config.blocks as usize;
+        let pruned: Vec<GraphRow> = rows.iter().map(|r| prune_unreachable(r, hops)).collect();
+        let data = Dataset::new(&pruned, device).unwrap();
+        let samples: Vec<Sample> = (0..pruned.len())
+            .flat_map(|r| (0..pruned[r].force.len()).map(move |s| (r, s)))
+            .collect();
+        fit_normalizers(&mut m, &data, &samples[..samples.len().min(2000)]);
+        let mut opt = nn::Adam::default().build(&m.vs, 1e-4).unwrap();
+        let units = epoch_units(&samples, k, 0, 1);
+        let shared = m.config.force_at_decoder();
+        let (mut done, mut steps) = (0usize, 0usize);
+        let t0 = Instant::now();
+        for chunk in units.chunks(batch) {
+            let loss = if shared {
+                let refs: Vec<&[Sample]> = chunk.iter().map(Vec::as_slice).collect();
+                let (g, pos, graph_of, force, t) = data.batch_shared(&refs);
+                m.noisy_loss_shared(&g, &pos, &graph_of, &force, &t)
+            } else {
+                let flat: Vec<Sample> = chunk.iter().flatten().copied().collect();
+                let (g, pos, force, t) = data.batch(&flat);
+                m.noisy_loss(&g, &pos, &force, &t)
+            };
+            opt.backward_step(&loss);
+            let _ = loss.double_value(&[]);
+            done += chunk.iter().map(Vec::len).sum::<usize>();
+            steps += 1;
+            if t0.elapsed().as_secs_f64() > budget {
+                break;
+            }
+        }
+        sync(device);
+        let secs = t0.elapsed().as_secs_f64();
+        println!(
+            "{name}: {:.1} samples/s ({done} samples in {steps} steps, {secs:.1} s)",
+            done as f64 / secs
+        );
+    }
+}
+
 fn main() {
     ensure_omp_passive();
     if std::env::var_os("THP_MEM_ALLOC_ENABLE").is_none() {
@@ -660,11 +745,18 @@ fn main() {
     };
     tch::set_num_threads(threads as i32);
     let t0 = Instant::now();
+    let full = args.iter().any(|a| a == "--full");
+    if let Some(path) = arg("--train-graphs") {
+        section_training(&path, device, quick, full);
+        if args.iter().any(|a| a == "--train-only") {
+            println!("bench time {:.0} s", t0.elapsed().as_secs_f64());
+            return;
+        }
+    }
     let family_only = args.iter().any(|a| a == "--family-only");
     if !family_only && !args.iter().any(|a| a == "--inference-only") {
         section_speed(device, threads, quick);
     }
-    let full = args.iter().any(|a| a == "--full");
     if !family_only {
         section_inference(device, threads, quick, full);
     }

@@ -41,6 +41,11 @@ pub enum ForcePlacement {
     ContactEdges,
     /// A feature of every node instead (the paper's "force on all nodes" ablation).
     AllNodes,
+    /// An input of the decoder only, beside each object node's latent: the processor sees the
+    /// grasp's geometry and modulus but not the force, so the substeps of one force ramp (one
+    /// first-contact graph) share one pass of the encoder and processor, and each further
+    /// force costs one decoder pass over the object nodes.
+    Decoder,
 }
 
 /// How the input features are built from a `graphs` row (see [`crate::features`]).
@@ -76,6 +81,14 @@ pub struct ModelConfig {
     /// a 1000-vertex graph, which float32 training does not survive.
     #[serde(default)]
     pub zero_init_residual: bool,
+    /// A global latent per graph (the "global" of Battaglia et al.'s graph networks): encoded
+    /// from the means of the graph's normalised features (object nodes, gripper nodes, mesh
+    /// edges, contact edges), given to every node update, and updated after each block from
+    /// the means of the object's and the gripper's node latents. It lets every node see the
+    /// whole grasp (the pads' placement, the rigid motion of the floating object) whatever the
+    /// number of blocks. Off in the paper.
+    #[serde(default)]
+    pub global_block: bool,
     pub heads: Heads,
     /// Stress targets as log10(1 + σ / Pa) instead of σ in Pa.
     pub log_stress: bool,
@@ -91,8 +104,11 @@ pub struct ModelConfig {
 pub enum Preset {
     /// The paper: latent 128, 15 blocks with their own weights, 2 hidden layers, no LayerNorm.
     Paper,
-    /// A CPU-sized model for demos and tests: latent 64, 5 blocks, otherwise as `paper`.
+    /// A CPU-sized model for tests and benchmarks: latent 64, 5 blocks, otherwise as `paper`.
     Small,
+    /// The CPU model for planning: `small` with the global block, the force at the decoder
+    /// (a force ramp shares one processor pass) and log stress; the demo's and the study's model.
+    Cpu,
 }
 
 impl std::str::FromStr for Preset {
@@ -101,7 +117,8 @@ impl std::str::FromStr for Preset {
         match s {
             "paper" => Ok(Preset::Paper),
             "small" => Ok(Preset::Small),
-            _ => Err(format!("preset '{s}' is not one of paper, small")),
+            "cpu" => Ok(Preset::Cpu),
+            _ => Err(format!("preset '{s}' is not one of paper, small, cpu")),
         }
     }
 }
@@ -117,6 +134,7 @@ impl ModelConfig {
                 shared_edge_mlp: false,
                 layer_norm: false,
                 zero_init_residual: true,
+                global_block: false,
                 heads: Heads::Both,
                 log_stress: false,
                 noise_std: 3e-6,
@@ -131,6 +149,18 @@ impl ModelConfig {
                 blocks: 5,
                 ..ModelConfig::preset(Preset::Paper)
             },
+            Preset::Cpu => {
+                let small = ModelConfig::preset(Preset::Small);
+                ModelConfig {
+                    global_block: true,
+                    log_stress: true,
+                    features: FeatureConfig {
+                        force_placement: ForcePlacement::Decoder,
+                        ..small.features
+                    },
+                    ..small
+                }
+            }
         }
     }
 
@@ -145,6 +175,19 @@ impl ModelConfig {
     /// Width of the contact-edge features: displacement (3), length[, force].
     pub fn contact_edge_features(&self) -> i64 {
         4 + i64::from(self.features.force_placement == ForcePlacement::ContactEdges)
+    }
+    /// Width of the global block's input: the means of the object's and the gripper's node
+    /// features, of the mesh-edge and of the contact-edge features.
+    pub fn global_features(&self) -> i64 {
+        2 * self.node_features() + self.mesh_edge_features() + self.contact_edge_features()
+    }
+    /// Width of the decoder input: the latent [, the force].
+    pub fn decoder_inputs(&self) -> i64 {
+        self.latent + i64::from(self.force_at_decoder())
+    }
+    /// Whether the force enters at the decoder only ([`ForcePlacement::Decoder`]).
+    pub fn force_at_decoder(&self) -> bool {
+        self.features.force_placement == ForcePlacement::Decoder
     }
     /// Width of the decoder output.
     pub fn outputs(&self) -> i64 {
@@ -181,7 +224,7 @@ mod tests {
 
     #[test]
     fn presets_round_trip_through_json() {
-        for p in [Preset::Paper, Preset::Small] {
+        for p in [Preset::Paper, Preset::Small, Preset::Cpu] {
             let c = ModelConfig::preset(p);
             let s = serde_json::to_string(&c).unwrap();
             assert_eq!(serde_json::from_str::<ModelConfig>(&s).unwrap(), c);

@@ -6,7 +6,9 @@
 //!   direction (3, unit) [, force (N) when the force is placed on all nodes];
 //! - mesh edge (Em, 5): x_s − x_r (3, m), its length (m), Young's modulus on object edges (Pa or
 //!   log10 Pa; 0 on gripper edges);
-//! - contact edge (Ec, 5 or 4): x_s − x_r (3, m), its length (m) [, F_g / |E^C| (N)].
+//! - contact edge (Ec, 5 or 4): x_s − x_r (3, m), its length (m) [, F_g / |E^C| (N)];
+//! - with the force at the decoder, the same force value per graph goes to the decoder instead
+//!   ([`force_value`]).
 
 use tch::Tensor;
 
@@ -22,6 +24,8 @@ pub struct Features {
     pub mesh_edge: Tensor,
     /// (Ec, d_contact).
     pub contact_edge: Tensor,
+    /// (G,) the force value per graph ([`force_value`]) when the force enters at the decoder.
+    pub decoder_force: Option<Tensor>,
 }
 
 /// Displacement x_s − x_r and its length, (E, 4). The length is sqrt(|d|² + 1e-20) so its
@@ -37,7 +41,7 @@ fn edge_geometry(positions: &Tensor, senders: &Tensor, receivers: &Tensor) -> Te
 }
 
 /// The force value per graph, (G,) N: F_g / |E^C| or F_g.
-fn force_value(g: &GraphInput, force: &Tensor, cfg: &FeatureConfig) -> Tensor {
+pub fn force_value(g: &GraphInput, force: &Tensor, cfg: &FeatureConfig) -> Tensor {
     if cfg.force_per_contact_edge {
         force / g.contact_count.to_kind(force.kind())
     } else {
@@ -97,5 +101,6 @@ pub fn features(
         node,
         mesh_edge,
         contact_edge: Tensor::cat(&contact, 1),
+        decoder_force: (cfg.force_placement == ForcePlacement::Decoder).then_some(f),
     }
 }

@@ -632,6 +632,8 @@ struct Step {
     mesh_edge: usize,
     contact_edge: usize,
     node: usize,
+    /// The global update (with [`ModelConfig::global_block`]).
+    global: Option<usize>,
 }
 
 /// Encoder, processor and decoder.
@@ -640,9 +642,38 @@ pub struct EncodeProcessDecode {
     pub encode_node: Mlp,
     pub encode_mesh_edge: Mlp,
     pub encode_contact_edge: Mlp,
+    /// The global latent's encoder (with [`ModelConfig::global_block`]).
+    pub encode_global: Option<Mlp>,
     mlps: Vec<Mlp>,
     steps: Vec<Step>,
     pub decoder: Mlp,
+}
+
+/// Which graph of a union each node belongs to, for the global block's per-graph means.
+#[derive(Debug)]
+pub struct GraphIndex<'a> {
+    /// (N,) int64.
+    pub node_graph: &'a Tensor,
+    /// (N,) bool: gripper nodes.
+    pub is_gripper: &'a Tensor,
+    pub n_graphs: i64,
+}
+
+/// Per-graph means of the rows of `x` ((n, d)) selected by `weight` ((n,) of 0/1, or all),
+/// `graph` ((n,) int64) giving each row's graph: (n_graphs, d); 0 for a graph without rows.
+fn graph_mean(x: &Tensor, graph: &Tensor, weight: Option<&Tensor>, n_graphs: i64) -> Tensor {
+    let (kind, device) = (x.kind(), x.device());
+    let w = match weight {
+        Some(w) => w.to_kind(kind),
+        None => Tensor::ones([x.size()[0]], (kind, device)),
+    };
+    let sums = Tensor::zeros([n_graphs, x.size()[1]], (kind, device)).index_add(
+        0,
+        graph,
+        &(x * w.unsqueeze(1)),
+    );
+    let counts = Tensor::zeros([n_graphs], (kind, device)).index_add(0, graph, &w);
+    sums / counts.clamp_min(1.0).unsqueeze(1)
 }
 
 /// Edge sets of one graph (or a union), by index.
@@ -652,6 +683,8 @@ pub struct EdgeIndex<'a> {
     pub mesh_receivers: &'a Tensor,
     pub contact_senders: &'a Tensor,
     pub contact_receivers: &'a Tensor,
+    /// Graph membership; needed by a network with the global block.
+    pub graphs: Option<GraphIndex<'a>>,
 }
 
 /// Builds the network under `p` for `cfg`, with `d_node`, `d_mesh`, `d_contact` input features.
@@ -682,11 +715,21 @@ pub fn encode_process_decode(
             mlps.push(mlp(&b / "contact_edge", 3 * l, l, hl, l, ln));
             (mlps.len() - 2, mlps.len() - 1)
         };
-        mlps.push(mlp(&b / "node", 3 * l, l, hl, l, ln));
+        // with the global block the node update also reads the graph's global latent
+        let node_in = if cfg.global_block { 4 * l } else { 3 * l };
+        mlps.push(mlp(&b / "node", node_in, l, hl, l, ln));
+        let node = mlps.len() - 1;
+        // the global update after the last block would be read by nothing (the decoder reads
+        // node latents), so the last block has none
+        let global = (cfg.global_block && (cfg.shared_blocks || k + 1 < n_blocks)).then(|| {
+            mlps.push(mlp(&b / "global", 3 * l, l, hl, l, ln));
+            mlps.len() - 1
+        });
         steps.push(Step {
             mesh_edge,
             contact_edge,
-            node: mlps.len() - 1,
+            node,
+            global,
         });
     }
     if cfg.zero_init_residual {
@@ -708,16 +751,35 @@ pub fn encode_process_decode(
         encode_node: mlp(&enc / "node", d_node, l, hl, l, ln),
         encode_mesh_edge: mlp(&enc / "mesh_edge", d_mesh, l, hl, l, ln),
         encode_contact_edge: mlp(&enc / "contact_edge", d_contact, l, hl, l, ln),
+        encode_global: cfg.global_block.then(|| {
+            mlp(
+                &enc / "global",
+                2 * d_node + d_mesh + d_contact,
+                l,
+                hl,
+                l,
+                ln,
+            )
+        }),
         mlps,
         steps,
-        decoder: mlp(&p / "decoder", l, l, hl, cfg.outputs(), false),
+        decoder: mlp(
+            &p / "decoder",
+            cfg.decoder_inputs(),
+            l,
+            hl,
+            cfg.outputs(),
+            false,
+        ),
     }
 }
 
 impl EncodeProcessDecode {
     /// Node outputs (N, d_out) from normalised node (N, d_node), mesh-edge (Em, d_mesh) and
     /// contact-edge (Ec, d_contact) features. Inputs and weights must share a kind. With
-    /// `output_nodes` ((No,) int64) only those nodes are decoded, in that order.
+    /// `output_nodes` ((No,) int64) only those nodes are decoded, in that order; `decoder_extra`
+    /// ((No, k)) are further decoder inputs of those nodes (the force, with the force at the
+    /// decoder).
     pub fn forward(
         &self,
         node: &Tensor,
@@ -725,97 +787,170 @@ impl EncodeProcessDecode {
         contact_edge: &Tensor,
         idx: &EdgeIndex,
         output_nodes: Option<&Tensor>,
+        decoder_extra: Option<&Tensor>,
     ) -> Tensor {
         // autograd records only when an input requires the gradient, or grad mode is on and
         // the weights require it; a product with one weight element tells the latter (a view of
-        // a weight requires the gradient even under `no_grad`)
+        // a weight requires the gradient even under `no_grad`); the in-place inference kernels
+        // know nothing of the global latent or of decoder inputs
         let w = &self.encode_node.layers[0].ws;
-        let infer = !node.requires_grad()
+        let infer = self.encode_global.is_none()
+            && decoder_extra.is_none()
+            && !node.requires_grad()
             && !mesh_edge.requires_grad()
             && !contact_edge.requires_grad()
             && !(w.narrow(0, 0, 1).narrow(1, 0, 1) * 1.0).requires_grad();
-        let encode = |m: &Mlp, x: &Tensor| {
-            if infer {
-                m.forward_rows(x)
-            } else {
-                m.forward(x)
-            }
-        };
-        let mut h = encode(&self.encode_node, node);
-        let mut em = encode(&self.encode_mesh_edge, mesh_edge);
-        let mut ec = encode(&self.encode_contact_edge, contact_edge);
-        if infer {
-            // offsets of the stored node and mesh-edge latents (see `Mlp::update_edges_in_place`)
-            let (mut shift_h, mut shift_m) = (self.zero_shift(), self.zero_shift());
-            for s in &self.steps {
-                // inference: edges in cache-sized chunks, latents updated in place
-                let n = h.size()[0];
-                let mesh = &self.mlps[s.mesh_edge];
-                let agg_m = mesh.update_edges_in_place(
-                    &h,
-                    &mut em,
-                    idx.mesh_senders,
-                    idx.mesh_receivers,
-                    n,
-                    Shifts {
-                        nodes: &shift_h,
-                        edges: Some(&shift_m),
-                    },
-                );
-                shift_m = mesh.next_shift(&shift_m);
-                let agg_c = self.mlps[s.contact_edge].update_edges_in_place(
-                    &h,
-                    &mut ec,
-                    idx.contact_senders,
-                    idx.contact_receivers,
-                    n,
-                    Shifts {
-                        nodes: &shift_h,
-                        edges: None,
-                    },
-                );
-                let node = &self.mlps[s.node];
-                node.update_nodes_in_place(&mut h, &agg_m, Some(&agg_c), &shift_h);
-                shift_h = node.next_shift(&shift_h);
-            }
-            return match output_nodes {
-                Some(i) => self
-                    .decoder
-                    .forward_rows_shifted(&h.index_select(0, i), &shift_h),
-                None => self.decoder.forward_rows_shifted(&h, &shift_h),
+        if !infer {
+            let h = self.latents(node, mesh_edge, contact_edge, idx);
+            let h = match output_nodes {
+                Some(i) => h.index_select(0, i),
+                None => h,
             };
-        } else {
-            for s in &self.steps {
-                let dm = self.mlps[s.mesh_edge].forward_edges(
-                    &h,
-                    &em,
-                    idx.mesh_senders,
-                    idx.mesh_receivers,
-                );
-                let dc = self.mlps[s.contact_edge].forward_edges(
-                    &h,
-                    &ec,
-                    idx.contact_senders,
-                    idx.contact_receivers,
-                );
-                let mut agg_m = h.zeros_like();
-                let _ = agg_m.index_add_(0, idx.mesh_receivers, &dm);
-                let mut agg_c = h.zeros_like();
-                let _ = agg_c.index_add_(0, idx.contact_receivers, &dc);
-                let dh = self.mlps[s.node].forward(&Tensor::cat(&[&h, &agg_m, &agg_c], 1));
-                // out of place: tch's `+=` is in place, which autograd cannot differentiate
-                // through tensors it saved for the backward pass
-                #[allow(clippy::assign_op_pattern)]
-                {
-                    h = h + dh;
-                    em = em + dm;
-                    ec = ec + dc;
+            return self.decode(&h, decoder_extra);
+        }
+        let mut h = self.encode_node.forward_rows(node);
+        let mut em = self.encode_mesh_edge.forward_rows(mesh_edge);
+        let mut ec = self.encode_contact_edge.forward_rows(contact_edge);
+        // offsets of the stored node and mesh-edge latents (see `Mlp::update_edges_in_place`)
+        let (mut shift_h, mut shift_m) = (self.zero_shift(), self.zero_shift());
+        for s in &self.steps {
+            // inference: edges in cache-sized chunks, latents updated in place
+            let n = h.size()[0];
+            let mesh = &self.mlps[s.mesh_edge];
+            let agg_m = mesh.update_edges_in_place(
+                &h,
+                &mut em,
+                idx.mesh_senders,
+                idx.mesh_receivers,
+                n,
+                Shifts {
+                    nodes: &shift_h,
+                    edges: Some(&shift_m),
+                },
+            );
+            shift_m = mesh.next_shift(&shift_m);
+            let agg_c = self.mlps[s.contact_edge].update_edges_in_place(
+                &h,
+                &mut ec,
+                idx.contact_senders,
+                idx.contact_receivers,
+                n,
+                Shifts {
+                    nodes: &shift_h,
+                    edges: None,
+                },
+            );
+            let node = &self.mlps[s.node];
+            node.update_nodes_in_place(&mut h, &agg_m, Some(&agg_c), &shift_h);
+            shift_h = node.next_shift(&shift_h);
+        }
+        return match output_nodes {
+            Some(i) => self
+                .decoder
+                .forward_rows_shifted(&h.index_select(0, i), &shift_h),
+            None => self.decoder.forward_rows_shifted(&h, &shift_h),
+        };
+    }
+
+    /// Node latents (N, latent) after the processor, on the autograd path (with the global
+    /// latent where the network has one): what [`EncodeProcessDecode::decode`] reads.
+    pub fn latents(
+        &self,
+        node: &Tensor,
+        mesh_edge: &Tensor,
+        contact_edge: &Tensor,
+        idx: &EdgeIndex,
+    ) -> Tensor {
+        let mut h = self.encode_node.forward(node);
+        let mut em = self.encode_mesh_edge.forward(mesh_edge);
+        let mut ec = self.encode_contact_edge.forward(contact_edge);
+        let global = self.encode_global.as_ref().map(|enc| {
+            let gi = idx
+                .graphs
+                .as_ref()
+                .expect("a network with the global block needs the graph index");
+            let grip = gi.is_gripper.to_kind(node.kind());
+            let obj = grip.ones_like() - &grip;
+            let mean = |x: &Tensor, graph: &Tensor, w: Option<&Tensor>| {
+                graph_mean(x, graph, w, gi.n_graphs)
+            };
+            let x = Tensor::cat(
+                &[
+                    mean(node, gi.node_graph, Some(&obj)),
+                    mean(node, gi.node_graph, Some(&grip)),
+                    mean(
+                        mesh_edge,
+                        &gi.node_graph.index_select(0, idx.mesh_receivers),
+                        None,
+                    ),
+                    mean(
+                        contact_edge,
+                        &gi.node_graph.index_select(0, idx.contact_receivers),
+                        None,
+                    ),
+                ],
+                1,
+            );
+            (enc.forward(&x), gi, obj, grip)
+        });
+        let (mut u, gi) = match &global {
+            Some((u, gi, _, _)) => (Some(u.shallow_clone()), Some(gi)),
+            None => (None, None),
+        };
+        for s in &self.steps {
+            let dm =
+                self.mlps[s.mesh_edge].forward_edges(&h, &em, idx.mesh_senders, idx.mesh_receivers);
+            let dc = self.mlps[s.contact_edge].forward_edges(
+                &h,
+                &ec,
+                idx.contact_senders,
+                idx.contact_receivers,
+            );
+            let mut agg_m = h.zeros_like();
+            let _ = agg_m.index_add_(0, idx.mesh_receivers, &dm);
+            let mut agg_c = h.zeros_like();
+            let _ = agg_c.index_add_(0, idx.contact_receivers, &dc);
+            let dh = match (&u, gi) {
+                (Some(u), Some(gi)) => {
+                    let per_node = u.index_select(0, gi.node_graph);
+                    self.mlps[s.node].forward(&Tensor::cat(&[&h, &agg_m, &agg_c, &per_node], 1))
                 }
+                _ => self.mlps[s.node].forward(&Tensor::cat(&[&h, &agg_m, &agg_c], 1)),
+            };
+            // out of place: tch's `+=` is in place, which autograd cannot differentiate
+            // through tensors it saved for the backward pass
+            #[allow(clippy::assign_op_pattern)]
+            {
+                h = h + dh;
+                em = em + dm;
+                ec = ec + dc;
+            }
+            let last = std::ptr::eq(s, self.steps.last().expect("a step"));
+            if let (false, Some(uk), Some((_, gi, obj, grip)), Some(k)) =
+                (last, &u, &global, s.global)
+            {
+                let x = Tensor::cat(
+                    &[
+                        uk.shallow_clone(),
+                        graph_mean(&h, gi.node_graph, Some(obj), gi.n_graphs),
+                        graph_mean(&h, gi.node_graph, Some(grip), gi.n_graphs),
+                    ],
+                    1,
+                );
+                u = Some(uk + self.mlps[k].forward(&x));
             }
         }
-        match output_nodes {
-            Some(i) => encode(&self.decoder, &h.index_select(0, i)),
-            None => encode(&self.decoder, &h),
+        h
+    }
+
+    /// Decoder outputs (n, d_out) of node latents `h` ((n, latent)) with further inputs
+    /// `extra` ((n, k), the force with the force at the decoder).
+    pub fn decode(&self, h: &Tensor, extra: Option<&Tensor>) -> Tensor {
+        match extra {
+            Some(e) => self
+                .decoder
+                .forward(&Tensor::cat(&[h, &e.to_kind(h.kind())], 1)),
+            None => self.decoder.forward(h),
         }
     }
 
@@ -964,6 +1099,10 @@ impl EncodeProcessDecode {
         gripper_edge: &Tensor,
         contact_edge: &Tensor,
     ) -> Tensor {
+        assert!(
+            self.encode_global.is_none(),
+            "a network with the global block cannot reuse the object's latents"
+        );
         let blocks = self.steps.len();
         let no = plan.object_rows.size()[0];
         let ng = gripper_node.size()[0];
@@ -1123,6 +1262,9 @@ mod tests {
     /// a table that already holds sums (as the second piece of an edge set finds it).
     #[test]
     fn sorted_row_sums_are_index_adds() {
+        // it seeds and draws from libtorch's global generator: without the lock its draws could
+        // fall between another test's seed and that test's model initialisation
+        let _rng = crate::test_rng();
         tch::manual_seed(3);
         for kind in [Kind::BFloat16, Kind::Float] {
             let r = Tensor::randint(40, [700], (Kind::Int64, tch::Device::Cpu))

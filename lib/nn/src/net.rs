@@ -12,7 +12,9 @@ use tch::{Device, Kind, Tensor, nn};
 use crate::config::{Heads, ModelConfig};
 use crate::features::{Features, features};
 use crate::graph::GraphInput;
-use crate::model::{EdgeIndex, EncodeProcessDecode, encode_process_decode, weight_kind};
+use crate::model::{
+    EdgeIndex, EncodeProcessDecode, GraphIndex, encode_process_decode, weight_kind,
+};
 use crate::normalize::Normalizers;
 
 /// Version tag of the model directory format.
@@ -71,7 +73,7 @@ impl GraspNet {
             config.contact_edge_features(),
         );
         let net = encode_process_decode(vs.root(), &config, dn, dm, dc);
-        let norms = Normalizers::new(device, dn, dm, dc);
+        let norms = Normalizers::with_force(device, dn, dm, dc, config.force_at_decoder());
         Ok(GraspNet {
             config,
             vs,
@@ -107,15 +109,165 @@ impl GraspNet {
             .contact_edge
             .normalize(&f.contact_edge)
             .to_kind(k);
-        let idx = EdgeIndex {
+        let is_gripper = self.config.global_block.then(|| {
+            g.node_type
+                .eq(defgrasp_core::schema::graphs::NODE_GRIPPER as i64)
+        });
+        let idx = self.edge_index(g, is_gripper.as_ref());
+        // with the force at the decoder: each object node's graph's force value, normalised
+        let extra = f.decoder_force.as_ref().map(|fg| {
+            let graph = g.node_graph.index_select(0, &g.object_index);
+            self.decoder_force(&fg.index_select(0, &graph)).to_kind(k)
+        });
+        self.net
+            .forward(
+                &node,
+                &mesh,
+                &contact,
+                &idx,
+                Some(&g.object_index),
+                extra.as_ref(),
+            )
+            .to_kind(f.node.kind())
+    }
+
+    /// The decoder's normalised force input (n, 1) from force values (n,).
+    fn decoder_force(&self, v: &Tensor) -> Tensor {
+        let norm = self
+            .norms
+            .force
+            .as_ref()
+            .expect("a model with the force at the decoder has its normaliser");
+        norm.normalize(&v.unsqueeze(1))
+    }
+
+    /// The edge and graph index of `g` for the network.
+    fn edge_index<'a>(&self, g: &'a GraphInput, is_gripper: Option<&'a Tensor>) -> EdgeIndex<'a> {
+        EdgeIndex {
             mesh_senders: &g.mesh_senders,
             mesh_receivers: &g.mesh_receivers,
             contact_senders: &g.contact_senders,
             contact_receivers: &g.contact_receivers,
+            graphs: is_gripper.map(|is_gripper| GraphIndex {
+                node_graph: &g.node_graph,
+                is_gripper,
+                n_graphs: g.n_graphs(),
+            }),
+        }
+    }
+
+    /// Normalised outputs of samples that share graphs, for a model with the force at the
+    /// decoder: `g` a union of graphs, sample s on graph `graph_of[s]` under total force
+    /// `force[s]` (N). One encoder and processor pass over `g` serves every sample; each sample
+    /// costs one decoder pass over its graph's object nodes. Rows: each sample's object nodes in
+    /// vertex order, sample by sample.
+    pub fn forward_shared(
+        &self,
+        g: &GraphInput,
+        positions: &Tensor,
+        graph_of: &[i64],
+        force: &Tensor,
+    ) -> Tensor {
+        assert!(
+            self.config.force_at_decoder(),
+            "forward_shared needs a model with the force at the decoder"
+        );
+        assert_eq!(
+            graph_of.len() as i64,
+            force.size()[0],
+            "one force per sample"
+        );
+        let dev = positions.device();
+        // the processor does not read the force: any value per graph gives the same features
+        let f = self.features(g, positions, &g.contact_count.ones_like());
+        let k = weight_kind(&self.net);
+        let node = self.norms.node.normalize(&f.node).to_kind(k);
+        let mesh = self.norms.mesh_edge.normalize(&f.mesh_edge).to_kind(k);
+        let contact = self
+            .norms
+            .contact_edge
+            .normalize(&f.contact_edge)
+            .to_kind(k);
+        let is_gripper = self.config.global_block.then(|| {
+            g.node_type
+                .eq(defgrasp_core::schema::graphs::NODE_GRIPPER as i64)
+        });
+        let idx = self.edge_index(g, is_gripper.as_ref());
+        let h = self.net.latents(&node, &mesh, &contact, &idx);
+        // object rows and force value of every sample's object nodes
+        let mut first = Vec::with_capacity(g.object_counts.len());
+        let mut at = 0i64;
+        for &n in &g.object_counts {
+            first.push(at);
+            at += n;
+        }
+        let force = force.to_kind(positions.kind()).to_device(dev);
+        let value = if self.config.features.force_per_contact_edge {
+            let counts = g
+                .contact_count
+                .index_select(0, &Tensor::from_slice(graph_of).to_device(dev))
+                .to_kind(force.kind());
+            &force / counts
+        } else {
+            force
         };
+        let mut rows = Vec::with_capacity(graph_of.len());
+        let mut per_row = Vec::with_capacity(graph_of.len());
+        for (s, &j) in graph_of.iter().enumerate() {
+            let (off, n) = (first[j as usize], g.object_counts[j as usize]);
+            rows.push(g.object_index.narrow(0, off, n));
+            per_row.push(value.narrow(0, s as i64, 1).expand([n], false));
+        }
+        let rows = Tensor::cat(&rows, 0);
+        let extra = self.decoder_force(&Tensor::cat(&per_row, 0)).to_kind(k);
         self.net
-            .forward(&node, &mesh, &contact, &idx, Some(&g.object_index))
+            .decode(&h.index_select(0, &rows), Some(&extra))
             .to_kind(f.node.kind())
+    }
+
+    /// The training loss of [`GraspNet::forward_shared`] samples against their targets (rows as
+    /// its output), with the configured noise on interior-node positions (one draw per graph,
+    /// shared by its samples; the displacement targets are reduced by it, as in
+    /// [`GraspNet::noisy_loss`]).
+    pub fn noisy_loss_shared(
+        &self,
+        g: &GraphInput,
+        positions: &Tensor,
+        graph_of: &[i64],
+        force: &Tensor,
+        targets: &Tensor,
+    ) -> Tensor {
+        let (positions, targets) = if self.config.noise_std == 0.0 {
+            (positions.shallow_clone(), targets.shallow_clone())
+        } else {
+            let interior = g
+                .node_type
+                .eq(defgrasp_core::schema::graphs::NODE_INTERIOR as i64)
+                .to_kind(positions.kind())
+                .unsqueeze(1);
+            let noise = positions.randn_like() * self.config.noise_std * interior;
+            let mut first = Vec::with_capacity(g.object_counts.len());
+            let mut at = 0i64;
+            for &n in &g.object_counts {
+                first.push(at);
+                at += n;
+            }
+            let rows: Vec<Tensor> = graph_of
+                .iter()
+                .map(|&j| {
+                    g.object_index
+                        .narrow(0, first[j as usize], g.object_counts[j as usize])
+                })
+                .collect();
+            let obj_noise = noise.index_select(0, &Tensor::cat(&rows, 0));
+            let t = Tensor::cat(
+                &[targets.narrow(1, 0, 1), targets.narrow(1, 1, 3) - obj_noise],
+                1,
+            );
+            (positions + noise, t)
+        };
+        let out = self.forward_shared(g, &positions, graph_of, force);
+        loss_of(&out, &self.normalized_targets(&targets))
     }
 
     /// `[stress, dx, dy, dz]` targets (Pa, m; (No, 4)) as the network sees them: stress

@@ -559,3 +559,132 @@ fn manifest_dir() -> std::path::PathBuf {
         .map(std::path::PathBuf::from)
         .unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())
 }
+
+/// The CPU preset at test size: global block, force at the decoder, log stress.
+fn cpu_config() -> ModelConfig {
+    ModelConfig {
+        latent: 16,
+        blocks: 3,
+        noise_std: 0.0,
+        zero_init_residual: false,
+        ..ModelConfig::preset(Preset::Cpu)
+    }
+}
+
+/// Every trainable variable's gradient after `loss.backward()`, the gradients then cleared.
+fn gradients(m: &GraspNet, loss: &Tensor) -> Vec<Tensor> {
+    loss.backward();
+    m.vs.trainable_variables()
+        .iter()
+        .map(|v| {
+            let g = v.grad();
+            assert!(
+                g.defined(),
+                "every trainable variable takes part in the loss"
+            );
+            let c = g.copy();
+            let _ = v.grad().zero_();
+            c
+        })
+        .collect()
+}
+
+#[test]
+fn substeps_sharing_one_processor_pass_give_the_plain_losses_and_gradients() {
+    let _rng = crate::test_rng();
+    let rows = vec![
+        box_graph(&BoxSpec::default(), 0),
+        box_graph(&BoxSpec::default(), 1),
+    ];
+    let m = model_with_stats(cpu_config(), &rows);
+    let data = Dataset::new(&rows, Device::Cpu).unwrap();
+    let units: [&[crate::train::Sample]; 2] = [&[(0, 0), (0, 2), (0, 3)], &[(1, 1), (1, 0)]];
+    let (g, pos, graph_of, force, t) = data.batch_shared(&units);
+    assert_eq!(graph_of, [0, 0, 0, 1, 1]);
+    let shared = m.noisy_loss_shared(&g, &pos, &graph_of, &force, &t);
+    // the plain path: every sample's graph in the union, the force a per-graph input
+    let flat: Vec<crate::train::Sample> = units.iter().flat_map(|u| u.iter().copied()).collect();
+    let (g1, pos1, force1, t1) = data.batch(&flat);
+    let plain = m.loss(&g1, &pos1, &force1, &t1);
+    assert_close("loss", &shared.detach(), &plain.detach(), 1e-5);
+    let (gs, gp) = (gradients(&m, &shared), gradients(&m, &plain));
+    assert_eq!(gs.len(), gp.len());
+    for (i, (a, b)) in gs.iter().zip(&gp).enumerate() {
+        assert_close(&format!("gradient {i}"), a, b, 1e-4);
+    }
+    assert!(
+        gs.iter().map(max_abs).sum::<f64>() > 0.0,
+        "gradients flowed"
+    );
+    // and the force matters: the same graph at two forces gives two outputs
+    let out = tch::no_grad(|| m.forward_shared(&g, &pos, &graph_of, &force));
+    let no = rows[0].n_object as i64;
+    assert!(max_abs(&(out.narrow(0, 0, no) - out.narrow(0, no, no))) > 1e-6);
+}
+
+#[test]
+fn the_global_latent_reaches_every_object_node() {
+    let _rng = crate::test_rng();
+    let row = box_graph(&BoxSpec::default(), 1);
+    // the gripper node farthest from every object node: no contact edge, so beyond the reach
+    // of one block
+    let no = row.n_object as usize;
+    let dist = |a: [f64; 3], b: [f64; 3]| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>();
+    let far = (no..row.position.len())
+        .max_by(|&i, &j| {
+            let d = |g: usize| {
+                (0..no)
+                    .map(|o| dist(row.position[g], row.position[o]))
+                    .fold(f64::INFINITY, f64::min)
+            };
+            d(i).total_cmp(&d(j))
+        })
+        .unwrap();
+    assert!(
+        row.contact_edges
+            .iter()
+            .all(|e| e[0] as usize != far && e[1] as usize != far)
+    );
+    let moved_output = |cfg: ModelConfig| {
+        let m = model_with_stats(cfg, std::slice::from_ref(&row));
+        let g = GraphInput::from_row(&row, Device::Cpu).unwrap();
+        let pos = GraphInput::positions(&row, Device::Cpu);
+        let f = Tensor::from_slice(&[12.0f32]);
+        let base = tch::no_grad(|| m.forward_normalized(&g, &pos, &f));
+        // move that gripper node by 5 mm
+        let n = pos.size()[0];
+        let shift = Tensor::zeros([n, 3], (Kind::Float, Device::Cpu));
+        let _ = shift.get(far as i64).fill_(0.005);
+        let moved = tch::no_grad(|| m.forward_normalized(&g, &(&pos + shift), &f));
+        max_abs(&(moved - base))
+    };
+    let one_block = |global: bool| ModelConfig {
+        blocks: 1,
+        global_block: global,
+        ..cpu_config()
+    };
+    assert_eq!(
+        moved_output(one_block(false)),
+        0.0,
+        "without the global latent a far pad node is out of reach of one block"
+    );
+    assert!(
+        moved_output(one_block(true)) > 1e-6,
+        "the global latent carries it to the object"
+    );
+}
+
+#[test]
+fn the_cpu_preset_saves_and_loads() {
+    let _rng = crate::test_rng();
+    let row = box_graph(&BoxSpec::default(), 2);
+    let m = model_with_stats(cpu_config(), std::slice::from_ref(&row));
+    assert!(m.norms.force.is_some() && !m.reuses_object());
+    let dir = tempfile::tempdir().unwrap();
+    m.save(dir.path()).unwrap();
+    let back = GraspNet::load(dir.path(), Device::Cpu).unwrap();
+    let a = predict_at_12_newtons(&m, &row);
+    let b = predict_at_12_newtons(&back, &row);
+    assert_close("stress", &a.stress, &b.stress, 1e-6);
+    assert_close("displacement", &a.displacement, &b.displacement, 1e-6);
+}

@@ -110,10 +110,23 @@ pub struct Normalizers {
     pub contact_edge: Normalizer,
     /// `[stress, dx, dy, dz]` targets (stress after the optional log transform).
     pub output: Normalizer,
+    /// The decoder's force input (with the force at the decoder only).
+    pub force: Option<Normalizer>,
 }
 
 impl Normalizers {
     pub fn new(device: Device, node: i64, mesh_edge: i64, contact_edge: i64) -> Self {
+        Self::with_force(device, node, mesh_edge, contact_edge, false)
+    }
+
+    /// [`Normalizers::new`], with a normaliser of the decoder's force input when `force`.
+    pub fn with_force(
+        device: Device,
+        node: i64,
+        mesh_edge: i64,
+        contact_edge: i64,
+        force: bool,
+    ) -> Self {
         let vs = nn::VarStore::new(device);
         let r = vs.root();
         Normalizers {
@@ -121,6 +134,7 @@ impl Normalizers {
             mesh_edge: Normalizer::new(&r / "mesh_edge", mesh_edge),
             contact_edge: Normalizer::new(&r / "contact_edge", contact_edge),
             output: Normalizer::new(&r / "output", 4),
+            force: force.then(|| Normalizer::new(&r / "force", 1)),
             vs,
         }
     }
@@ -133,6 +147,8 @@ pub struct Accumulators {
     pub mesh_edge: Accumulator,
     pub contact_edge: Accumulator,
     pub output: Accumulator,
+    /// The decoder's force input, one value per sample.
+    pub force: Accumulator,
 }
 
 impl Accumulators {
@@ -142,6 +158,7 @@ impl Accumulators {
             mesh_edge: Accumulator::new(mesh_edge),
             contact_edge: Accumulator::new(contact_edge),
             output: Accumulator::new(4),
+            force: Accumulator::new(1),
         }
     }
 }

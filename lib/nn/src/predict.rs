@@ -72,7 +72,9 @@ pub fn predict_rows(
     for group in rows.chunks(b) {
         let mut inputs = Vec::with_capacity(group.len());
         for r in group {
-            let r = if opts.prune {
+            // with the global block every gripper node reaches the outputs, and the model was
+            // trained on graphs pruned at its number of blocks: pruning is part of its input
+            let r = if opts.prune || model.config.global_block {
                 prune_unreachable(r, model.config.blocks as usize)
             } else {
                 r.clone()
@@ -87,6 +89,33 @@ pub fn predict_rows(
             .enumerate()
             .flat_map(|(i, r)| (0..r.force.len()).map(move |s| (i, s)))
             .collect();
+        if model.config.force_at_decoder() {
+            // one encoder and processor pass for the group's graphs, a decoder pass per sample
+            let parts: Vec<&GraphInput> = inputs.iter().map(|x| &x.0).collect();
+            let g = GraphInput::union(&parts);
+            let pos = Tensor::cat(&inputs.iter().map(|x| &x.1).collect::<Vec<_>>(), 0);
+            let graph_of: Vec<i64> = samples.iter().map(|&(i, _)| i as i64).collect();
+            let f: Vec<f32> = samples
+                .iter()
+                .map(|&(i, s)| group[i].force[s] as f32)
+                .collect();
+            let p = tch::no_grad(|| {
+                let force = Tensor::from_slice(&f).to_device(device);
+                model.denormalize(&model.forward_shared(&g, &pos, &graph_of, &force))
+            });
+            let mut off = 0i64;
+            for &(i, s) in &samples {
+                let (r, no) = (&group[i], g.object_counts[i]);
+                let one = crate::net::Prediction {
+                    stress: p.stress.narrow(0, off, no),
+                    displacement: p.displacement.narrow(0, off, no),
+                };
+                out.push(pred_row(r, r.substep[s], &one, &opts.split_column)?);
+                off += no;
+            }
+            on_samples(samples.len());
+            continue;
+        }
         for chunk in samples.chunks(b) {
             let parts: Vec<&GraphInput> = chunk.iter().map(|&(i, _)| &inputs[i].0).collect();
             let g = GraphInput::union(&parts);

@@ -90,8 +90,12 @@ use crate::reuse::ObjectCache;
 /// What the refinement optimises, from the predicted fields of the object vertices.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Objective {
-    /// Mean over object vertices of the displacement norm |u_i| (m).
+    /// Mean over object vertices of the displacement norm |u_i| (m): the paper's Q_def, which
+    /// counts the floating object's rigid turn and shift too.
     MeanDeformation,
+    /// Mean over object vertices of the residual |x_i + u_i − (R x_i + t)| after the best rigid
+    /// fit (R, t) of the predicted motion (m): deformation alone (`evaluate`'s Q_res).
+    MeanResidualDeformation,
     /// Mean over object vertices of the von Mises stress σ_i (Pa).
     MeanStress,
     /// Smooth maximum of the stress: the p-norm ‖σ‖_p = (Σ_i σ_i^p)^{1/p} (Pa), with
@@ -106,10 +110,11 @@ impl std::str::FromStr for Objective {
     fn from_str(s: &str) -> Result<Self, String> {
         match s {
             "mean-deformation" => Ok(Objective::MeanDeformation),
+            "mean-residual-deformation" => Ok(Objective::MeanResidualDeformation),
             "mean-stress" => Ok(Objective::MeanStress),
             "max-stress" => Ok(Objective::MaxStress),
             _ => Err(format!(
-                "objective '{s}' is not one of mean-deformation, mean-stress, max-stress"
+                "objective '{s}' is not one of mean-deformation, mean-residual-deformation, mean-stress, max-stress"
             )),
         }
     }
@@ -119,16 +124,65 @@ impl Objective {
     pub fn name(self) -> &'static str {
         match self {
             Objective::MeanDeformation => "mean-deformation",
+            Objective::MeanResidualDeformation => "mean-residual-deformation",
             Objective::MeanStress => "mean-stress",
             Objective::MaxStress => "max-stress",
         }
     }
     pub fn unit(self) -> &'static str {
         match self {
-            Objective::MeanDeformation => "m",
+            Objective::MeanDeformation | Objective::MeanResidualDeformation => "m",
             _ => "Pa",
         }
     }
+}
+
+/// Mean over vertices of the residual ‖x + u − (R x + t)‖ of displacements `u` ((n, 3)) on
+/// rest positions `x` ((n, 3)) after the best rigid fit (Kabsch: the same Q_res as
+/// `defgrasp_eval::rigid`), differentiable in `u`. R is the orthogonal polar factor of the
+/// cross-covariance M = Σ (y_i − ȳ)(x_i − x̄)ᵀ, y = x + u, by scaled Newton iterations
+/// X ← ½(γX + γ⁻¹X⁻ᵀ), which autograd follows (no SVD, whose derivative is unstable where
+/// singular values meet, as on symmetric objects). Where det M ≤ 0 (a fit that would need a
+/// reflection, far from any grasp) the SVD fit of the detached fields is used, held fixed.
+pub fn residual_deformation(x: &Tensor, u: &Tensor) -> Tensor {
+    let k = u.kind();
+    let y = x + u;
+    let xc = x - x.mean_dim([0i64].as_slice(), true, k);
+    let yc = &y - y.mean_dim([0i64].as_slice(), true, k);
+    let m = yc.tr().matmul(&xc).to_kind(Kind::Double);
+    let det = tch::no_grad(|| m.det().double_value(&[]));
+    let r = if det > 0.0 {
+        let mut r = m;
+        for _ in 0..20 {
+            let inv_t = r.inverse().tr();
+            let gamma = tch::no_grad(|| {
+                let a = inv_t.square().sum(Kind::Double).double_value(&[]);
+                let b = r.square().sum(Kind::Double).double_value(&[]);
+                (a / b).sqrt().sqrt()
+            });
+            r = (&r * gamma + inv_t / gamma) * 0.5;
+        }
+        r.to_kind(k)
+    } else {
+        tch::no_grad(|| {
+            let h = xc.detach().tr().matmul(&yc.detach()).to_kind(Kind::Double);
+            let h: Vec<f64> = Vec::<f64>::try_from(h.reshape([9]).to_device(Device::Cpu))
+                .expect("a 3 × 3 double tensor");
+            let r = defgrasp_eval::rigid::kabsch_rotation(&Matrix3::from_row_slice(&h));
+            let rows: Vec<f64> = (0..3)
+                .flat_map(|i| (0..3).map(move |j| (i, j)))
+                .map(|(i, j)| r[(i, j)])
+                .collect();
+            Tensor::from_slice(&rows)
+                .reshape([3, 3])
+                .to_kind(k)
+                .to_device(x.device())
+        })
+    };
+    let res = yc - xc.matmul(&r.tr());
+    (res.square().sum_dim_intlist([1i64].as_slice(), false, k) + 1e-24)
+        .sqrt()
+        .mean(k)
 }
 
 /// Whether Q is to be lowered or raised.
@@ -753,7 +807,9 @@ impl<'a> Planner<'a> {
     pub fn new(model: &'a GraspNet, cfg: RefineConfig) -> Result<Self, RefineError> {
         let heads = model.config.heads;
         let ok = match cfg.objective {
-            Objective::MeanDeformation => heads.has_displacement(),
+            Objective::MeanDeformation | Objective::MeanResidualDeformation => {
+                heads.has_displacement()
+            }
             _ => heads.has_stress(),
         };
         if !ok {
@@ -795,8 +851,8 @@ impl<'a> Planner<'a> {
     }
 
     fn hops(&self) -> Option<usize> {
-        self.cfg
-            .prune
+        // with the global block, pruning is part of the model's input (train prunes)
+        (self.cfg.prune || self.model.config.global_block)
             .then_some(self.model.config.blocks.max(0) as usize)
     }
 
@@ -916,9 +972,12 @@ impl<'a> Planner<'a> {
     }
 
     /// Q of one graph's prediction (a scalar tensor).
-    fn objective(&self, p: &Prediction) -> Tensor {
+    fn objective(&self, ctx: &ObjectContext, p: &Prediction) -> Tensor {
         let k = p.stress.kind();
         match self.cfg.objective {
+            Objective::MeanResidualDeformation => {
+                residual_deformation(&ctx.object_positions.to_kind(k), &p.displacement)
+            }
             Objective::MeanDeformation => {
                 (p.displacement
                     .square()
@@ -973,7 +1032,7 @@ impl<'a> Planner<'a> {
                         stress: pred.stress.narrow(0, off, no),
                         displacement: pred.displacement.narrow(0, off, no),
                     };
-                    qs.push(self.objective(&p).double_value(&[]));
+                    qs.push(self.objective(ctx, &p).double_value(&[]));
                     off += no;
                 }
                 qs
@@ -1014,7 +1073,7 @@ impl<'a> Planner<'a> {
             match self.model.predict_reusing(&mut cache, &samples) {
                 Ok(preds) => {
                     for (&i, p) in chunk.iter().zip(&preds) {
-                        out[i] = Ok(tch::no_grad(|| self.objective(p).double_value(&[])));
+                        out[i] = Ok(tch::no_grad(|| self.objective(ctx, p).double_value(&[])));
                     }
                 }
                 Err(e) => panic!("a rebuilt grasp graph is well formed: {e}"),
@@ -1088,7 +1147,7 @@ impl<'a> Planner<'a> {
         let pred = self
             .model
             .predict(&g, &positions.to_kind(self.cfg.kind), &self.force(1));
-        let q_tensor = self.objective(&pred);
+        let q_tensor = self.objective(ctx, &pred);
         let q = q_tensor.double_value(&[]);
         Ok(Eval { q, q_tensor, xi })
     }
@@ -1414,6 +1473,10 @@ mod tests {
         let obj = cube(7, 0.006); // 3.6 cm cube
         let pose = cube_grasp([0.12, 0.07], [0.002, -0.001, 0.003]);
         for (objective, tau) in [
+            // (mean-residual-deformation: this untrained model's displacements are kilometres,
+            // no deformation of a 3.6 cm cube, so its fit takes the held-fixed fallback; the
+            // objective's own derivative is checked in
+            // `residual_deformation_is_q_res_and_its_gradient_is_exact`)
             (Objective::MeanDeformation, 1e-4),
             (Objective::MaxStress, 1e-4),
             (Objective::MeanStress, 0.0),
@@ -1505,7 +1568,7 @@ mod tests {
             let (g, pos) = planner.graph_at(&ctx, p).unwrap();
             let full = tch::no_grad(|| {
                 let pred = model.predict(&g, &pos.to_kind(Kind::Float), &planner.force(1));
-                planner.objective(&pred).double_value(&[])
+                planner.objective(&ctx, &pred).double_value(&[])
             });
             let q = *q.as_ref().unwrap();
             assert!((q - full).abs() <= 1e-5 * full.abs(), "{q} vs {full}");
@@ -1618,6 +1681,42 @@ mod tests {
             r.status
         );
         assert_eq!(r.pose, bad);
+    }
+
+    #[test]
+    fn residual_deformation_is_q_res_and_its_gradient_is_exact() {
+        let _rng = crate::test_rng();
+        let x: Vec<f64> = (0..60)
+            .map(|i| 0.03 * ((i as f64) * 0.731).sin() + 0.001 * (i % 7) as f64)
+            .collect();
+        let u: Vec<f64> = (0..60).map(|i| 1e-4 * ((i as f64) * 1.37).cos()).collect();
+        let xt = Tensor::from_slice(&x).reshape([20, 3]);
+        let ut = Tensor::from_slice(&u)
+            .reshape([20, 3])
+            .set_requires_grad(true);
+        let q = residual_deformation(&xt, &ut);
+        let rest: Vec<Point3<f64>> = x.chunks(3).map(|c| Point3::new(c[0], c[1], c[2])).collect();
+        let flat: Vec<f32> = u.iter().map(|&v| v as f32).collect();
+        let want = defgrasp_eval::rigid::residual_mean(&rest, &flat);
+        let got = q.double_value(&[]);
+        assert!((got - want).abs() <= 1e-5 * want, "{got} vs {want}");
+        q.backward();
+        let grad = ut.grad();
+        for i in [0usize, 7, 31, 59] {
+            let h = 1e-9;
+            let at = |d: f64| {
+                let mut v = u.clone();
+                v[i] += d;
+                residual_deformation(&xt, &Tensor::from_slice(&v).reshape([20, 3]))
+                    .double_value(&[])
+            };
+            let fd = (at(h) - at(-h)) / (2.0 * h);
+            let g = grad.view([-1]).double_value(&[i as i64]);
+            assert!(
+                (fd - g).abs() <= 1e-6 * g.abs().max(1e-3),
+                "component {i}: {g} vs {fd}"
+            );
+        }
     }
 
     #[test]

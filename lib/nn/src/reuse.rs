@@ -280,9 +280,10 @@ pub fn plan(rows: &[&GraphRow], blocks: usize, device: Device) -> Option<GraspPl
 
 impl GraspNet {
     /// Whether the object's latents can be shared by its grasps: the force must not be a node
-    /// feature.
+    /// feature, and no global latent may carry the grasp to every node.
     pub fn reuses_object(&self) -> bool {
         self.config.features.force_placement == ForcePlacement::ContactEdges
+            && !self.config.global_block
     }
 
     /// The latents of `row`'s object alone (one pass over its nodes and mesh edges).

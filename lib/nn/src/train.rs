@@ -27,6 +27,7 @@ use crate::normalize::Accumulators;
 pub const STATE_FILE: &str = "state.json";
 pub const HISTORY_FILE: &str = "history.parquet";
 pub const PLOT_FILE: &str = "loss.png";
+pub const LEARNING_PLOT_FILE: &str = "learning.png";
 
 /// Options of one training run.
 #[derive(Debug, Clone, PartialEq)]
@@ -40,6 +41,9 @@ pub struct TrainOptions {
     pub max_samples: Option<usize>,
     /// At most this many validation samples (a seeded random subset of the held-out split).
     pub max_val_samples: usize,
+    /// Samples of one graph (substeps of one ramp) taken together as one unit of a batch; with
+    /// the force at the decoder they share one processor pass. `batch_size` counts units.
+    pub substeps_per_graph: usize,
     pub seed: u64,
 }
 
@@ -52,6 +56,7 @@ impl Default for TrainOptions {
             batch_size: 1,
             max_samples: None,
             max_val_samples: 1000,
+            substeps_per_graph: 1,
             seed: 0,
         }
     }
@@ -70,6 +75,8 @@ pub struct Dataset {
     pub forces: Vec<Vec<f32>>,
     /// (n_substeps, No, 4) per row: `[stress (Pa), displacement (m)]`.
     pub targets: Vec<Tensor>,
+    /// (object id, Young's modulus bits) per row: the groups whose grasps are ranked.
+    pub groups: Vec<(String, u64)>,
 }
 
 impl Dataset {
@@ -79,8 +86,11 @@ impl Dataset {
             positions: vec![],
             forces: vec![],
             targets: vec![],
+            groups: vec![],
         };
         for r in rows {
+            d.groups
+                .push((r.object_id.clone(), r.youngs_modulus.to_bits()));
             d.graphs.push(GraphInput::from_row(r, device)?);
             d.positions.push(GraphInput::positions(r, device));
             d.forces.push(r.force.iter().map(|&f| f as f32).collect());
@@ -93,6 +103,37 @@ impl Dataset {
             d.targets.push(t.to_device(device));
         }
         Ok(d)
+    }
+
+    /// The batch of `units` (each unit: samples of one row) with each row's graph once: the
+    /// union of the units' graphs, positions, the graph of every sample, forces (S,) and targets
+    /// (each sample's object nodes, sample by sample), for [`GraspNet::forward_shared`].
+    pub fn batch_shared(
+        &self,
+        units: &[&[Sample]],
+    ) -> (GraphInput, Tensor, Vec<i64>, Tensor, Tensor) {
+        let parts: Vec<&GraphInput> = units.iter().map(|u| &self.graphs[u[0].0]).collect();
+        let g = GraphInput::union(&parts);
+        let pos = Tensor::cat(
+            &units
+                .iter()
+                .map(|u| &self.positions[u[0].0])
+                .collect::<Vec<_>>(),
+            0,
+        );
+        let mut graph_of = Vec::new();
+        let mut f = Vec::new();
+        let mut t = Vec::new();
+        for (j, u) in units.iter().enumerate() {
+            for &(r, s) in u.iter() {
+                assert_eq!(r, u[0].0, "a unit holds samples of one row");
+                graph_of.push(j as i64);
+                f.push(self.forces[r][s]);
+                t.push(self.targets[r].get(s as i64));
+            }
+        }
+        let force = Tensor::from_slice(&f).to_device(g.device());
+        (g, pos, graph_of, force, Tensor::cat(&t, 0))
     }
 
     /// The batch of `samples`: graph union, positions, forces and targets.
@@ -197,6 +238,9 @@ pub fn fit_normalizers(model: &mut GraspNet, data: &Dataset, samples: &[Sample])
             acc.node.add(&f.node, 1.0);
             acc.mesh_edge.add(&f.mesh_edge, 1.0);
             acc.contact_edge.add(&f.contact_edge, 1.0);
+            if let Some(v) = &f.decoder_force {
+                acc.force.add(&v.unsqueeze(1), 1.0);
+            }
             let t = data.targets[r].get(s as i64);
             let t = if model.config.log_stress {
                 Tensor::cat(
@@ -216,6 +260,44 @@ pub fn fit_normalizers(model: &mut GraspNet, data: &Dataset, samples: &[Sample])
     model.norms.mesh_edge.set(&acc.mesh_edge);
     model.norms.contact_edge.set(&acc.contact_edge);
     model.norms.output.set(&acc.output);
+    if let Some(n) = &mut model.norms.force {
+        n.set(&acc.force);
+    }
+}
+
+/// An epoch's samples in units of at most `k` samples of one row, in a seeded random order:
+/// the samples are shuffled, each row's samples (in that order) are cut into runs of `k`, and
+/// the runs are ordered by where their first sample fell. With `k = 1`, the shuffled samples.
+pub fn epoch_units(samples: &[Sample], k: usize, seed: u64, epoch: usize) -> Vec<Vec<Sample>> {
+    use std::collections::BTreeMap;
+    let mut order = samples.to_vec();
+    order.shuffle(&mut rng::stream(seed, &format!("epoch-{epoch}")));
+    let k = k.max(1);
+    if k == 1 {
+        return order.into_iter().map(|s| vec![s]).collect();
+    }
+    let mut open: BTreeMap<usize, usize> = BTreeMap::new();
+    let mut units: Vec<Vec<Sample>> = Vec::new();
+    for s in order {
+        match open.get(&s.0) {
+            Some(&u) if units[u].len() < k => units[u].push(s),
+            _ => {
+                open.insert(s.0, units.len());
+                units.push(vec![s]);
+            }
+        }
+    }
+    units
+}
+
+/// Units per epoch of [`epoch_units`] (the same for every epoch): Σ over rows of ⌈n_row / k⌉.
+pub fn units_per_epoch(samples: &[Sample], k: usize) -> usize {
+    use std::collections::BTreeMap;
+    let mut per_row: BTreeMap<usize, usize> = BTreeMap::new();
+    for s in samples {
+        *per_row.entry(s.0).or_default() += 1;
+    }
+    per_row.values().map(|n| n.div_ceil(k.max(1))).sum()
 }
 
 /// Where a run stands (`state.json`).
@@ -270,6 +352,11 @@ pub struct EpochRecord {
     pub val_samples: u32,
     /// Wall time of the epoch, s.
     pub seconds: f64,
+    /// Ranking of the validation rows' grasps at their last substep (the largest force): mean
+    /// over (object, modulus) groups of at least 3 grasps of the Kendall τ-b between predicted
+    /// and true Q_stress, and Q_def (NaN without such groups, or in histories written before).
+    pub val_tau_stress: f64,
+    pub val_tau_deformation: f64,
 }
 
 /// The `history` table: one row per epoch.
@@ -323,6 +410,18 @@ pub fn history_spec() -> TableSpec {
                 "s",
                 "wall time of the epoch, validation included",
             ),
+            c(
+                "val_tau_stress",
+                DataType::Float64,
+                "-",
+                "validation grasps ranked at their last substep: mean per-(object, modulus) Kendall tau of Q_stress (NaN without groups of 3)",
+            ),
+            c(
+                "val_tau_deformation",
+                DataType::Float64,
+                "-",
+                "the same for Q_def",
+            ),
         ],
     }
 }
@@ -344,6 +443,8 @@ pub fn history_to_batch(h: &[EpochRecord]) -> RecordBatch {
             col!(train_samples, build::u32s),
             col!(val_samples, build::u32s),
             col!(seconds, build::f64s),
+            col!(val_tau_stress, build::f64s),
+            col!(val_tau_deformation, build::f64s),
         ],
     )
     .expect("history columns match the history schema")
@@ -361,6 +462,10 @@ pub fn history_from_batch(b: &RecordBatch) -> Result<Vec<EpochRecord>, access::A
         access::u32s(b, "val_samples")?,
         access::f64s(b, "seconds")?,
     );
+    // histories written before the ranking columns have none
+    let nan = || vec![f64::NAN; epoch.len()];
+    let ts_tau = access::f64s(b, "val_tau_stress").unwrap_or_else(|_| nan());
+    let td_tau = access::f64s(b, "val_tau_deformation").unwrap_or_else(|_| nan());
     Ok((0..epoch.len())
         .map(|i| EpochRecord {
             epoch: epoch[i],
@@ -371,6 +476,8 @@ pub fn history_from_batch(b: &RecordBatch) -> Result<Vec<EpochRecord>, access::A
             train_samples: ts[i],
             val_samples: vs[i],
             seconds: sec[i],
+            val_tau_stress: ts_tau[i],
+            val_tau_deformation: td_tau[i],
         })
         .collect())
 }
@@ -431,6 +538,61 @@ pub fn evaluate_loss(model: &GraspNet, data: &Dataset, samples: &[Sample], batch
     })
 }
 
+/// How well `model` ranks grasps: for every row among `samples`, its largest substep there;
+/// per (object, modulus) group of at least 3 such rows, the Kendall τ-b between predicted and
+/// true Q_stress (mean vertex stress) and Q_def (mean displacement norm); the means over the
+/// groups where τ is defined: (τ_stress, τ_def), NaN without any.
+pub fn ranking_taus(model: &GraspNet, data: &Dataset, samples: &[Sample]) -> (f64, f64) {
+    use std::collections::BTreeMap;
+    let mut last: BTreeMap<usize, usize> = BTreeMap::new();
+    for &(r, s) in samples {
+        let e = last.entry(r).or_insert(s);
+        *e = (*e).max(s);
+    }
+    // (object, modulus) → (pred, true) Q_stress and Q_def per grasp
+    type Qs = Vec<[f64; 4]>;
+    let mut groups: BTreeMap<&(String, u64), Qs> = BTreeMap::new();
+    tch::no_grad(|| {
+        for (&r, &s) in &last {
+            let (g, pos, force, t) = data.batch(&[(r, s)]);
+            let p = model.predict(&g, &pos, &force);
+            let k = Kind::Double;
+            let norm_mean = |u: &Tensor| {
+                u.to_kind(k)
+                    .square()
+                    .sum_dim_intlist([1i64].as_slice(), false, k)
+                    .sqrt()
+                    .mean(k)
+                    .double_value(&[])
+            };
+            let q = [
+                p.stress.to_kind(k).mean(k).double_value(&[]),
+                t.narrow(1, 0, 1).to_kind(k).mean(k).double_value(&[]),
+                norm_mean(&p.displacement),
+                norm_mean(&t.narrow(1, 1, 3)),
+            ];
+            groups.entry(&data.groups[r]).or_default().push(q);
+        }
+    });
+    let mean_tau = |pred: usize, truth: usize| {
+        let taus: Vec<f64> = groups
+            .values()
+            .filter(|g| g.len() >= 3)
+            .map(|g| {
+                let col = |i: usize| g.iter().map(|q| q[i]).collect::<Vec<f64>>();
+                defgrasp_eval::kendall::kendall_tau_b(&col(pred), &col(truth))
+            })
+            .filter(|t| t.is_finite())
+            .collect();
+        if taus.is_empty() {
+            f64::NAN
+        } else {
+            taus.iter().sum::<f64>() / taus.len() as f64
+        }
+    };
+    (mean_tau(0, 1), mean_tau(2, 3))
+}
+
 /// Trains `model` in place from `state` up to `opts.epochs`, checkpointing into `dir` after
 /// every epoch; returns the whole history (`history` holds the epochs of earlier runs).
 #[allow(clippy::too_many_arguments)]
@@ -446,38 +608,48 @@ pub fn train(
     on_event: &mut dyn FnMut(Event),
 ) -> Result<Vec<EpochRecord>, NnError> {
     let b = opts.batch_size.max(1);
-    let steps_per_epoch = train_samples.len().div_ceil(b) as u64;
+    let k = opts.substeps_per_graph.max(1);
+    let steps_per_epoch = units_per_epoch(train_samples, k).div_ceil(b) as u64;
+    let shared = model.config.force_at_decoder();
     let total = steps_per_epoch * opts.epochs as u64;
     let mut opt = nn::Adam::default().build(&model.vs, opts.lr_start)?;
     tch::manual_seed(opts.seed as i64 ^ state.epochs_done as i64);
     for epoch in state.epochs_done + 1..=opts.epochs {
         let t0 = Instant::now();
-        let mut order = train_samples.to_vec();
-        order.shuffle(&mut rng::stream(opts.seed, &format!("epoch-{epoch}")));
+        let units = epoch_units(train_samples, k, opts.seed, epoch);
         on_event(Event::EpochStart {
             epoch,
             steps: steps_per_epoch as usize,
         });
         let (mut sum, mut nodes) = (0.0, 0.0);
         let mut lr = opts.lr_start;
-        for chunk in order.chunks(b) {
+        for chunk in units.chunks(b) {
             lr = learning_rate(opts.lr_start, opts.lr_end, state.steps_done, total);
             opt.set_lr(lr);
-            let (g, pos, force, t) = data.batch(chunk);
-            let loss = model.noisy_loss(&g, &pos, &force, &t);
+            let (loss, n) = if shared {
+                let refs: Vec<&[Sample]> = chunk.iter().map(Vec::as_slice).collect();
+                let (g, pos, graph_of, force, t) = data.batch_shared(&refs);
+                let n = t.size()[0] as f64;
+                (model.noisy_loss_shared(&g, &pos, &graph_of, &force, &t), n)
+            } else {
+                let flat: Vec<Sample> = chunk.iter().flatten().copied().collect();
+                let (g, pos, force, t) = data.batch(&flat);
+                let n = g.n_object() as f64;
+                (model.noisy_loss(&g, &pos, &force, &t), n)
+            };
             opt.backward_step(&loss);
             let l = loss.double_value(&[]);
-            let n = g.n_object() as f64;
             sum += l * n;
             nodes += n;
             state.steps_done += 1;
             on_event(Event::Step {
-                samples: chunk.len(),
+                samples: chunk.iter().map(Vec::len).sum(),
                 loss: l,
                 mean_loss: sum / nodes,
             });
         }
         let val_loss = evaluate_loss(model, data, val_samples, 4 * b);
+        let (val_tau_stress, val_tau_deformation) = ranking_taus(model, data, val_samples);
         state.epochs_done = epoch;
         state.seed = opts.seed;
         let rec = EpochRecord {
@@ -489,6 +661,8 @@ pub fn train(
             train_samples: train_samples.len() as u32,
             val_samples: val_samples.len() as u32,
             seconds: t0.elapsed().as_secs_f64(),
+            val_tau_stress,
+            val_tau_deformation,
         };
         history.push(rec);
         checkpoint(model, dir, &state, &history)?;
@@ -514,7 +688,32 @@ pub fn checkpoint(
     })?;
     let png = dir.join(PLOT_FILE);
     write_atomic(&png, |p| plot_history(history, p))?;
+    let png = dir.join(LEARNING_PLOT_FILE);
+    write_atomic(&png, |p| plot_learning_curve(history, p))?;
     state.save(dir)
+}
+
+/// Draws the learning curve as a PNG: the validation ranking τ (stress, deformation) against
+/// the training wall time so far (s), one point per epoch, so a user sees what more time buys.
+pub fn plot_learning_curve(history: &[EpochRecord], path: &Path) -> Result<(), NnError> {
+    let mut elapsed = 0.0;
+    let (mut ts, mut td) = (Vec::new(), Vec::new());
+    for r in history {
+        elapsed += r.seconds;
+        ts.push((elapsed, r.val_tau_stress));
+        td.push((elapsed, r.val_tau_deformation));
+    }
+    defgrasp_eval::plot::line_plot(
+        path,
+        "learning curve: ranking of held-out grasps at the largest force",
+        "training wall time (s)",
+        "mean per-object Kendall τ",
+        &[("τ stress", ts), ("τ deformation", td)],
+    )
+    .map_err(|e| NnError::File {
+        path: path.display().to_string(),
+        cause: format!("plotting: {e}"),
+    })
 }
 
 /// Draws the training and validation loss per epoch (log scale) as a PNG.
@@ -622,6 +821,8 @@ mod tests {
                 train_samples: 10,
                 val_samples: 5,
                 seconds: 0.5,
+                val_tau_stress: 0.1 * e as f64,
+                val_tau_deformation: f64::NAN,
             })
             .collect();
         let back = history_from_batch(&history_to_batch(&h)).unwrap();
@@ -632,6 +833,10 @@ mod tests {
         let png = dir.path().join("loss.png");
         plot_history(&h, &png).unwrap();
         assert!(std::fs::metadata(&png).unwrap().len() > 1000);
+        let curve = dir.path().join("learning.png");
+        plot_learning_curve(&h, &curve).unwrap();
+        assert!(std::fs::metadata(&curve).unwrap().len() > 1000);
+        assert!((back[2].val_tau_stress - 0.3).abs() < 1e-12);
     }
 
     #[test]
