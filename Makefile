@@ -28,6 +28,7 @@ help:
 	@echo "make build   build every stage binary in release mode (target/release/<stage>)"
 	@echo "make bench   run the benchmarks (bench-meshgen, bench-femsim, bench-nn, ...)"
 	@echo "make schemas regenerate schemas/ from the table specs in lib/core"
+	@echo "make study   Table I (grasp, modulus, object, real levels) and the planning check on the CPU model, under an hour on 2 cores (out/study)"
 
 setup:
 	@bash pipelines/setup.sh

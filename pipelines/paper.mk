@@ -11,7 +11,23 @@
 # PAPER_DEVICE=cuda). Every knob below can be overridden on the command line.
 PAPER ?= out/paper
 SCALE ?= laptop
-ifeq ($(SCALE),full)
+ifeq ($(SCALE),study)
+# `make study`: a mid-sized family on the CPU model, Table I and the planning check in under an
+# hour on 2 cores (README: "A one-hour study on two cores")
+PAPER_PER_FAMILY ?= 3
+PAPER_GRASPS ?= 20
+PAPER_VERTICES ?= 300
+PAPER_PRESET ?= cpu
+PAPER_EPOCHS ?= 3
+PAPER_TRAIN_FLAGS ?= --max-samples 12000 --max-val-samples 300 --substeps-per-graph 10 --batch-size 2 \
+  --lr-start 2e-3 --lr-end 1e-4
+PAPER_GRAPHIFY_FLAGS ?= --pad-spacing 0.005
+PAPER_MODULI ?= 5e4,1.58e5,5e5,1.58e6,5e6
+PAPER_SELECT ?= low:3,high:3,random:3
+PAPER_STEPS ?= 6
+PAPER_GROUPS ?= 3
+PAPER_GROUP_SIZE ?= 4
+else ifeq ($(SCALE),full)
 PAPER_PER_FAMILY ?= 10
 PAPER_GRASPS ?= 100
 PAPER_VERTICES ?= 1000
@@ -35,6 +51,7 @@ PAPER_GROUPS ?= 3
 PAPER_GROUP_SIZE ?= 4
 endif
 PAPER_DEVICE ?= auto
+PAPER_GRAPHIFY_FLAGS ?=
 # The default modulus of the reference simulator, and ten log-spaced moduli in 1e4..1e7 Pa.
 PAPER_E0 ?= 5e5
 PAPER_MODULI ?= 1e4,2.15e4,4.64e4,1e5,2.15e5,4.64e5,1e6,2.15e6,4.64e6,1e7
@@ -45,8 +62,13 @@ REAL_IDS := $(basename $(notdir $(TEST_MESHES)))
 P := $(PAPER)
 TRAIN_ARGS = --preset $(PAPER_PRESET) --epochs $(PAPER_EPOCHS) --device $(PAPER_DEVICE) --seed $(SEED) $(PAPER_TRAIN_FLAGS)
 
-.PHONY: paper paper-table1 paper-table2 paper-table3 paper-planning
+.PHONY: paper paper-table1 paper-table2 paper-table3 paper-planning study
 paper: paper-table1 paper-table2 paper-table3 paper-planning
+# Table I at the grasp, modulus, object and real-object levels and the planning check on the held-out
+# lemon, on the CPU model at a mid-sized scale (SCALE=study above), in out/study
+study: build
+	$(MAKE) paper-table1 paper-planning SCALE=study PAPER=out/study
+	@echo "study: Table I at out/study/table1.md, planning at out/study/planning/table.md"
 paper-table1: build $(P)/table1.md
 	@echo "paper: Table I at $(P)/table1.md"
 paper-table2: build $(P)/table2.md
@@ -95,11 +117,11 @@ comma := ,
 empty :=
 space := $(empty) $(empty)
 $(P)/graphs-family.parquet: $(P)/sims-e0/family.parquet $(BIN)/graphify
-	$(BIN)/graphify --objects $(P)/objects/family.parquet --grasps $(P)/grasps/family.parquet --sims $< --seed $(SEED) -o $@
+	$(BIN)/graphify --objects $(P)/objects/family.parquet --grasps $(P)/grasps/family.parquet --sims $< --seed $(SEED) $(PAPER_GRAPHIFY_FLAGS) -o $@
 $(P)/graphs-moduli.parquet: $(P)/sims-moduli/family.parquet $(BIN)/graphify
-	$(BIN)/graphify --objects $(P)/objects/family.parquet --grasps $(P)/grasps/family.parquet --sims $< --seed $(SEED) -o $@
+	$(BIN)/graphify --objects $(P)/objects/family.parquet --grasps $(P)/grasps/family.parquet --sims $< --seed $(SEED) $(PAPER_GRAPHIFY_FLAGS) -o $@
 $(P)/graphs-e0.parquet: $(SIMS_E0) $(BIN)/graphify
-	$(BIN)/graphify --objects $(P)/objects --grasps $(P)/grasps --sims $(P)/sims-e0 --seed $(SEED) \
+	$(BIN)/graphify --objects $(P)/objects --grasps $(P)/grasps --sims $(P)/sims-e0 --seed $(SEED) $(PAPER_GRAPHIFY_FLAGS) \
 	  --test-objects $(subst $(space),$(comma),$(REAL_IDS)) -o $@
 
 # One model per level: (graphs, split column).
@@ -115,8 +137,8 @@ $(eval $(call level,modulus,graphs-moduli.parquet,split_modulus,))
 $(eval $(call level,object,graphs-family.parquet,split_object,))
 $(eval $(call level,real,graphs-e0.parquet,split_object,))
 
-$(P)/table1.md: $(foreach l,grasp modulus object real,$(P)/$(l)/preds.parquet) $(P)/truth/.done $(BIN)/evaluate
-	$(BIN)/evaluate --truth $(P)/truth --objects $(P)/objects \
+$(P)/table1.md: $(foreach l,grasp modulus object real,$(P)/$(l)/preds.parquet) $(P)/truth/.done $(GRASPS) $(BIN)/evaluate
+	$(BIN)/evaluate --truth $(P)/truth --objects $(P)/objects --grasps $(P)/grasps \
 	  --preds $(P)/grasp/preds.parquet --level split_grasp \
 	  --preds $(P)/modulus/preds.parquet --level split_modulus \
 	  --preds $(P)/object/preds.parquet --level split_object \

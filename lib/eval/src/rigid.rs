@@ -100,17 +100,15 @@ mod tests {
     fn a_pure_strain_is_all_residual_and_a_turn_does_not_change_it() {
         let x = cloud();
         let c = x.iter().map(|p| p.coords).sum::<Vector3<f64>>() / x.len() as f64;
-        // a uniaxial squeeze along z about the centroid: symmetric, so no rotation fits it
+        // a uniaxial squeeze along z about the centroid: a rotation can take up only the part
+        // of it that the cloud's xz and yz spread turns into a shear, so most of it is residual
         let strain: Vec<Vector3<f64>> = x
             .iter()
             .map(|p| Vector3::new(0.0, 0.0, -0.05 * (p.z - c.z)))
             .collect();
-        let expected: f64 = strain.iter().map(|v| v.norm()).sum::<f64>() / x.len() as f64;
+        let all: f64 = strain.iter().map(|v| v.norm()).sum::<f64>() / x.len() as f64;
         let res = residual_mean(&x, &flat(&strain));
-        assert!(
-            (res - expected).abs() < 1e-3 * expected,
-            "{res} vs {expected}"
-        );
+        assert!(res <= all * (1.0 + 1e-6) && res > 0.8 * all, "{res} of {all}");
         // the same strain followed by a rigid turn and shift has the same residual
         let rot = Rotation3::from_axis_angle(&Vector3::x_axis(), 0.05);
         let t = Vector3::new(2e-3, 0.0, -1e-3);

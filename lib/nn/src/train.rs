@@ -538,17 +538,18 @@ pub fn evaluate_loss(model: &GraspNet, data: &Dataset, samples: &[Sample], batch
     })
 }
 
-/// How well `model` ranks grasps: for every row among `samples`, its largest substep there;
-/// per (object, modulus) group of at least 3 such rows, the Kendall τ-b between predicted and
-/// true Q_stress (mean vertex stress) and Q_def (mean displacement norm); the means over the
+/// How well `model` ranks grasps: every row among `samples` at one substep, the largest in
+/// `samples` (each row's last where its ramp is shorter), so the grasps of a group share the
+/// force; per (object, modulus) group of at least 3 such rows, the Kendall τ-b between predicted
+/// and true Q_stress (mean vertex stress) and Q_def (mean displacement norm); the means over the
 /// groups where τ is defined: (τ_stress, τ_def), NaN without any.
 pub fn ranking_taus(model: &GraspNet, data: &Dataset, samples: &[Sample]) -> (f64, f64) {
     use std::collections::BTreeMap;
-    let mut last: BTreeMap<usize, usize> = BTreeMap::new();
-    for &(r, s) in samples {
-        let e = last.entry(r).or_insert(s);
-        *e = (*e).max(s);
-    }
+    let top = samples.iter().map(|&(_, s)| s).max().unwrap_or(0);
+    let last: BTreeMap<usize, usize> = samples
+        .iter()
+        .map(|&(r, _)| (r, top.min(data.forces[r].len().saturating_sub(1))))
+        .collect();
     // (object, modulus) → (pred, true) Q_stress and Q_def per grasp
     type Qs = Vec<[f64; 4]>;
     let mut groups: BTreeMap<&(String, u64), Qs> = BTreeMap::new();
