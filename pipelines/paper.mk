@@ -107,9 +107,12 @@ $(P)/sims-moduli/family.parquet: $(P)/grasps/family.parquet $(BIN)/femsim
 	mkdir -p $(@D)
 	$(BIN)/femsim --objects $(P)/objects/family.parquet --grasps $< --youngs $(PAPER_MODULI) --resume -o $@
 SIMS_E0 := $(patsubst $(P)/grasps/%,$(P)/sims-e0/%,$(GRASPS))
+# where E0 is one of the moduli, the family's E0 rows are in the moduli run too (the same
+# simulations): the truth links them once
+TRUTH_E0 = $(if $(filter $(PAPER_E0),$(subst $(comma),$(space),$(PAPER_MODULI))),$(filter-out %/family.parquet,$(SIMS_E0)),$(SIMS_E0))
 $(P)/truth/.done: $(SIMS_E0) $(P)/sims-moduli/family.parquet
 	mkdir -p $(@D)
-	for f in $(SIMS_E0); do ln -sfn ../sims-e0/$$(basename $$f) $(@D)/e0-$$(basename $$f); done
+	for f in $(TRUTH_E0); do ln -sfn ../sims-e0/$$(basename $$f) $(@D)/e0-$$(basename $$f); done
 	ln -sfn ../sims-moduli/family.parquet $(@D)/moduli-family.parquet
 	touch $@
 

@@ -649,3 +649,72 @@ fn training_sets_pair_with_preds_in_table_two() {
         .status(2)
         .stderr_has("3 --train-objects lists for 2 --preds tables");
 }
+
+#[test]
+fn the_width_baseline_and_the_residual_deformation_are_scored_beside_the_model() {
+    use defgrasp_core::schema::grasps::{self, GraspRow};
+    let w = Workdir::new();
+    let d = data();
+    let preds: Vec<PredRow> = d.truth.iter().map(|t| pred_of(t, "test")).collect();
+    write(&w, &d, &preds);
+    // widths that order the grasps as their true Q does (k of `sim`), so the baseline ranks
+    // them perfectly, and then in reverse
+    let grasps_of = |sign: f64| -> Vec<GraspRow> {
+        [("cube-a", 6u32), ("cube-b", 6), ("cube-c", 2)]
+            .iter()
+            .flat_map(|&(obj, n)| {
+                (0..n).map(move |g| GraspRow {
+                    object_id: obj.into(),
+                    grasp_id: g,
+                    pose: [0.0; 16],
+                    width: sign * (1.0 + ((g * 7) % 5) as f64 + 0.1 * g as f64) * 0.01,
+                    finger_q: [0.0; 2],
+                    contacts: [0.0; 6],
+                    status: "ok".into(),
+                })
+            })
+            .collect()
+    };
+    for (name, sign, want) in [("up", 1.0, 1.0), ("down", -1.0, -1.0)] {
+        let file = format!("grasps-{name}.parquet");
+        write_table(
+            &Location::Path(w.path(&file)),
+            &grasps::to_batch(&grasps_of(sign)),
+        )
+        .unwrap();
+        let out = format!("m-{name}.parquet");
+        let mut args = BASE.to_vec();
+        args.extend([
+            "--grasps",
+            &file,
+            "-o",
+            &out,
+            "--markdown",
+            "t.md",
+            "--chamfer-samples",
+            "0",
+            "-q",
+        ]);
+        w.run("evaluate", &args).ok();
+        let rows = metric_rows(&w, &out);
+        let base = |m: &str| get(&rows, "split_grasp", "baseline_width", m).value;
+        assert!(
+            (base("kendall_tau_deformation") - want).abs() < 1e-9,
+            "{name}"
+        );
+        assert!((base("kendall_tau_stress") - want).abs() < 1e-9, "{name}");
+        // the model's own rows are unchanged by the baseline
+        let model = get(&rows, "split_grasp", "all", "kendall_tau_deformation").value;
+        assert!(close(model, 1.0));
+        let md = std::fs::read_to_string(w.path("t.md")).unwrap();
+        assert!(md.contains("↳ width baseline"), "{md}");
+    }
+    // Q_res of perfect predictions is the truth's (the same fields, the same fit): where it
+    // ranks the grasps at all (`sim`'s fields differ between grasps only by a translation, which
+    // the fit removes, up to rounding) it ranks them exactly
+    let rows = metric_rows(&w, "m-up.parquet");
+    for m in ["kendall_tau_residual", "kendall_tau_residual_pooled"] {
+        let r = get(&rows, "split_grasp", "all", m);
+        assert!(r.value.is_nan() || close(r.value, 1.0), "{m}: {r:?}");
+    }
+}

@@ -172,6 +172,7 @@ fn train_resume_and_predict() {
         "state.json",
         "history.parquet",
         "loss.png",
+        "learning.png",
         "provenance.json",
     ] {
         assert!(w.path("model").join(f).exists(), "model/{f} written");
@@ -441,4 +442,90 @@ fn substeps_restricts_the_samples_to_those_load_steps() {
     run("zero", "0..2")
         .status(2)
         .stderr_has("substeps are numbered from 1");
+}
+
+#[test]
+fn the_cpu_preset_shares_a_ramps_substeps_and_predicts_every_substep() {
+    let w = Workdir::new();
+    // 4 train rows of 3 substeps: with 2 substeps per unit, units of 2 and 1 per row, 2 per step
+    write_graphs(&w);
+    let r = w
+        .run(
+            "train",
+            &[
+                "-i",
+                "graphs.parquet",
+                "--model-dir",
+                "model",
+                "--epochs",
+                "2",
+                "--preset",
+                "cpu",
+                "--substeps-per-graph",
+                "2",
+                "--batch-size",
+                "2",
+                "-j",
+                "2",
+            ],
+        )
+        .ok();
+    assert!(
+        r.stderr()
+            .contains("train: epochs 1..2 on 12 samples (6 validation)"),
+        "{}",
+        r.stderr()
+    );
+    let cfg = std::fs::read_to_string(w.path("model/config.json")).unwrap();
+    assert!(
+        cfg.contains("\"global_block\": true") && cfg.contains("\"decoder\""),
+        "{cfg}"
+    );
+    w.run(
+        "predict",
+        &[
+            "--model-dir",
+            "model",
+            "-i",
+            "graphs.parquet",
+            "--split",
+            "test",
+            "-o",
+            "preds.parquet",
+        ],
+    )
+    .ok();
+    let t = read_table(
+        &Location::Path(w.path("preds.parquet")),
+        Some(&preds::spec()),
+    )
+    .unwrap();
+    let rows = t.rows(preds::from_batch).unwrap();
+    assert_eq!(rows.len(), 6, "2 test rows × 3 substeps");
+    assert!(
+        rows.iter()
+            .all(|p| p.stress.iter().all(|v| v.is_finite() && *v >= 0.0)
+                && p.displacement.iter().flatten().all(|v| v.is_finite()))
+    );
+    // the substeps of a ramp differ only in the force, which reaches the outputs at the decoder
+    let q = |p: &preds::PredRow| p.stress.iter().map(|&v| v as f64).sum::<f64>();
+    let (a, b) = (&rows[0], &rows[2]);
+    assert!(a.grasp_id == b.grasp_id && a.substep != b.substep);
+    assert!(
+        (q(a) - q(b)).abs() > 0.0,
+        "one ramp's substeps get different fields"
+    );
+    w.run(
+        "train",
+        &[
+            "-i",
+            "graphs.parquet",
+            "--model-dir",
+            "zero",
+            "--substeps-per-graph",
+            "0",
+        ],
+    )
+    .status(2)
+    .stderr_has("--substeps-per-graph");
 }

@@ -58,7 +58,8 @@ struct Args {
     #[arg(long)]
     bf16: bool,
     /// Keep gripper nodes that cannot reach the object within the network's blocks (they never
-    /// change the outputs; dropping them only saves time).
+    /// change the outputs; dropping them only saves time). Ignored for a model with the global
+    /// block (`--preset cpu`), which reads every node and was trained on pruned graphs.
     #[arg(long = "no-prune")]
     no_prune: bool,
     /// On the CPU, run full passes instead of computing each object's latents once and per

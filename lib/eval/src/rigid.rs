@@ -108,7 +108,10 @@ mod tests {
             .collect();
         let all: f64 = strain.iter().map(|v| v.norm()).sum::<f64>() / x.len() as f64;
         let res = residual_mean(&x, &flat(&strain));
-        assert!(res <= all * (1.0 + 1e-6) && res > 0.8 * all, "{res} of {all}");
+        assert!(
+            res <= all * (1.0 + 1e-6) && res > 0.8 * all,
+            "{res} of {all}"
+        );
         // the same strain followed by a rigid turn and shift has the same residual
         let rot = Rotation3::from_axis_angle(&Vector3::x_axis(), 0.05);
         let t = Vector3::new(2e-3, 0.0, -1e-3);

@@ -876,4 +876,30 @@ mod tests {
         assert_eq!(a, subset(&s, 10, 3, "k"));
         assert_ne!(a, subset(&s, 10, 4, "k"));
     }
+
+    #[test]
+    fn epoch_units_group_a_rows_substeps_and_keep_the_plain_order_at_one() {
+        // 7 rows × 23 substeps, shuffled
+        let s: Vec<Sample> = (0..7).flat_map(|r| (0..23).map(move |k| (r, k))).collect();
+        let one = epoch_units(&s, 1, 5, 2);
+        let mut plain = s.clone();
+        plain.shuffle(&mut rng::stream(5, "epoch-2"));
+        assert_eq!(
+            one.iter().map(|u| u[0]).collect::<Vec<_>>(),
+            plain,
+            "one sample per unit is the shuffled order the loop always used"
+        );
+        let units = epoch_units(&s, 10, 5, 2);
+        assert_eq!(units.len(), units_per_epoch(&s, 10));
+        assert_eq!(units.len(), 7 * 3, "23 substeps make units of 10, 10 and 3");
+        assert!(
+            units
+                .iter()
+                .all(|u| u.len() <= 10 && u.iter().all(|x| x.0 == u[0].0))
+        );
+        let mut all: Vec<Sample> = units.into_iter().flatten().collect();
+        all.sort_unstable();
+        assert_eq!(all, s, "every sample once");
+        assert_ne!(epoch_units(&s, 10, 5, 3), epoch_units(&s, 10, 5, 2));
+    }
 }
