@@ -64,7 +64,7 @@ bench-evaluate: setup
 # with the demo's graphs present (make demo), also the training throughput on them
 BENCH_NN_GRAPHS ?= out/demo/graphs.parquet
 bench-nn: setup
-	$(CARGO) bench -p defgrasp-nn --bench nn -- $(if $(wildcard $(BENCH_NN_GRAPHS)),--train-graphs $(BENCH_NN_GRAPHS)) $(BENCH_NN_ARGS)
+	$(CARGO) bench -p defgrasp-nn --bench nn -- $(if $(wildcard $(BENCH_NN_GRAPHS)),--train-graphs $(abspath $(BENCH_NN_GRAPHS))) $(BENCH_NN_ARGS)
 bench-refine: setup
 	$(CARGO) bench -p defgrasp-nn --bench refine
 

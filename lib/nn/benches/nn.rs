@@ -640,7 +640,6 @@ fn section_family(threads: usize, quick: bool, full: bool) {
     println!();
 }
 
-#[allow(unsafe_code)]
 /// Training throughput on real graphs (`--train-graphs PATH`, e.g. the demo's
 /// `out/demo/graphs.parquet`): samples (row, substep) per second of optimiser steps, forward,
 /// backward and Adam, over the rows' every substep, for the demo's former settings (`small`,
@@ -723,6 +722,7 @@ fn section_training(path: &str, device: Device, quick: bool, full: bool) {
     }
 }
 
+#[allow(unsafe_code)]
 fn main() {
     ensure_omp_passive();
     if std::env::var_os("THP_MEM_ALLOC_ENABLE").is_none() {
