@@ -352,9 +352,10 @@ pub struct EpochRecord {
     pub val_samples: u32,
     /// Wall time of the epoch, s.
     pub seconds: f64,
-    /// Ranking of the validation rows' grasps at their last substep (the largest force): mean
-    /// over (object, modulus) groups of at least 3 grasps of the Kendall τ-b between predicted
-    /// and true Q_stress, and Q_def (NaN without such groups, or in histories written before).
+    /// Ranking of the validation rows' grasps at one substep, the largest among the validation
+    /// samples ([`ranking_taus`]): mean over (object, modulus) groups of at least 3 grasps of the
+    /// Kendall τ-b between predicted and true Q_stress, and Q_def (NaN without such groups, or in
+    /// histories written before).
     pub val_tau_stress: f64,
     pub val_tau_deformation: f64,
 }
@@ -414,7 +415,7 @@ pub fn history_spec() -> TableSpec {
                 "val_tau_stress",
                 DataType::Float64,
                 "-",
-                "validation grasps ranked at their last substep: mean per-(object, modulus) Kendall tau of Q_stress (NaN without groups of 3)",
+                "validation grasps ranked at the largest validation substep: mean per-(object, modulus) Kendall tau of Q_stress (NaN without groups of 3)",
             ),
             c(
                 "val_tau_deformation",
