@@ -119,6 +119,31 @@ fn write_graphs(w: &Workdir) {
     .unwrap();
 }
 
+/// `predict` of the model in `model` on the test rows of `graphs.parquet` into `preds.parquet`.
+fn predict_test_split(w: &Workdir, model: &str) -> common::Run {
+    w.run(
+        "predict",
+        &[
+            "--model-dir",
+            model,
+            "-i",
+            "graphs.parquet",
+            "--split",
+            "test",
+            "-o",
+            "preds.parquet",
+        ],
+    )
+}
+
+/// The rows of a `preds` table in the work directory.
+fn read_preds(w: &Workdir, file: &str) -> Vec<preds::PredRow> {
+    read_table(&Location::Path(w.path(file)), Some(&preds::spec()))
+        .unwrap()
+        .rows(preds::from_batch)
+        .unwrap()
+}
+
 const FAST: &[&str] = &[
     "--preset",
     "small",
@@ -200,33 +225,13 @@ fn train_resume_and_predict() {
         3
     );
 
-    let r = w
-        .run(
-            "predict",
-            &[
-                "--model-dir",
-                "model",
-                "-i",
-                "graphs.parquet",
-                "--split",
-                "test",
-                "-o",
-                "preds.parquet",
-            ],
-        )
-        .ok();
+    let r = predict_test_split(&w, "model").ok();
     assert!(
         r.stderr().contains("2 rows → 6 predictions"),
         "{}",
         r.stderr()
     );
-    let p = read_table(
-        &Location::Path(w.path("preds.parquet")),
-        Some(&preds::spec()),
-    )
-    .unwrap()
-    .rows(preds::from_batch)
-    .unwrap();
+    let p = read_preds(&w, "preds.parquet");
     assert_eq!(p.len(), 6);
     for q in &p {
         assert_eq!(q.split, "test");
@@ -259,10 +264,7 @@ fn train_resume_and_predict() {
         )
         .ok();
     std::fs::write(w.path("preds.arrow"), &r.output.stdout).unwrap();
-    let s = read_table(&Location::Path(w.path("preds.arrow")), Some(&preds::spec()))
-        .unwrap()
-        .rows(preds::from_batch)
-        .unwrap();
+    let s = read_preds(&w, "preds.arrow");
     assert_eq!(s.len(), 6);
     for (a, b) in s.iter().zip(&p) {
         for (x, y) in a.stress.iter().zip(&b.stress) {
@@ -293,12 +295,7 @@ fn train_resume_and_predict() {
             ],
         )
         .ok();
-        by_threads.push(
-            read_table(&Location::Path(w.path(&out)), Some(&preds::spec()))
-                .unwrap()
-                .rows(preds::from_batch)
-                .unwrap(),
-        );
+        by_threads.push(read_preds(&w, &out));
     }
     assert_eq!(by_threads[0].len(), 18);
     assert_eq!(
@@ -481,26 +478,8 @@ fn the_cpu_preset_shares_a_ramps_substeps_and_predicts_every_substep() {
         cfg.contains("\"global_block\": true") && cfg.contains("\"decoder\""),
         "{cfg}"
     );
-    w.run(
-        "predict",
-        &[
-            "--model-dir",
-            "model",
-            "-i",
-            "graphs.parquet",
-            "--split",
-            "test",
-            "-o",
-            "preds.parquet",
-        ],
-    )
-    .ok();
-    let t = read_table(
-        &Location::Path(w.path("preds.parquet")),
-        Some(&preds::spec()),
-    )
-    .unwrap();
-    let rows = t.rows(preds::from_batch).unwrap();
+    predict_test_split(&w, "model").ok();
+    let rows = read_preds(&w, "preds.parquet");
     assert_eq!(rows.len(), 6, "2 test rows × 3 substeps");
     assert!(
         rows.iter()

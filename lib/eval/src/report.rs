@@ -266,7 +266,51 @@ fn pct(h: &PlannerHits) -> String {
     }
 }
 
-/// Tables I and II for the levels given, with the paper's values beside ours and the definitions
+/// One Table I row. `paper`: the model's row, with the paper's τ where it has them (`Some(None)`
+/// prints "–"); `None`: a baseline's row, without the paper's values and the MAE, which are the
+/// model's.
+fn table1_row(label: &str, level: &str, s: &Summary, paper: Option<Option<(f64, f64)>>) -> String {
+    let model = paper.is_some();
+    let paper_cell = |f: fn((f64, f64)) -> f64| match paper {
+        Some(p) => opt2(p.map(f)),
+        None => String::new(),
+    };
+    let mae = |c: &Counted| if model { f2(c.value) } else { String::new() };
+    let cells = [
+        label.to_string(),
+        format!("`{level}`"),
+        f2(s.tau_stress.value),
+        paper_cell(|p| p.0),
+        f2(s.tau_deformation.value),
+        paper_cell(|p| p.1),
+        f2(s.tau_residual.value),
+        format!("{} ({})", s.groups_ranked, s.groups - s.groups_ranked),
+        f2(s.tau_stress_pooled.value),
+        f2(s.tau_deformation_pooled.value),
+        f2(s.tau_residual_pooled.value),
+        s.tau_deformation_pooled.n.to_string(),
+        mae(&s.mae_deformation_mm),
+        mae(&s.mae_stress_kpa),
+        format!(
+            "{} / {}",
+            pct(&s.planner_stress),
+            pct(&s.planner_deformation)
+        ),
+    ];
+    // an empty cell is "| |", as Markdown tables are usually written
+    let mut row = String::new();
+    for c in cells {
+        row.push_str("| ");
+        if !c.is_empty() {
+            row.push_str(&c);
+            row.push(' ');
+        }
+    }
+    row.push_str("|\n");
+    row
+}
+
+/// Tables I and II for the levels given,/// Tables I and II for the levels given, with the paper's values beside ours and the definitions
 /// as captions.
 pub fn markdown(levels: &[LevelReport], opts: &Options) -> String {
     let mut md = String::from("# Evaluation\n\n");
@@ -274,44 +318,14 @@ pub fn markdown(levels: &[LevelReport], opts: &Options) -> String {
     md.push_str("| generalisation level | split | τ_s | τ_s paper | τ_d | τ_d paper | τ_r | groups ranked (skipped) | τ_s pooled | τ_d pooled | τ_r pooled | trajectories | deformation MAE (mm) | stress MAE (kPa) | planner hits σ / u (paper 88 %) |\n");
     md.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for l in levels {
-        let s = &l.all;
-        let paper = paper_taus(&l.level);
-        md.push_str(&format!(
-            "| {} | `{}` | {} | {} | {} | {} | {} | {} ({}) | {} | {} | {} | {} | {} | {} | {} / {} |\n",
-            level_label(&l.level),
-            l.level,
-            f2(s.tau_stress.value),
-            opt2(paper.map(|p| p.0)),
-            f2(s.tau_deformation.value),
-            opt2(paper.map(|p| p.1)),
-            f2(s.tau_residual.value),
-            s.groups_ranked,
-            s.groups - s.groups_ranked,
-            f2(s.tau_stress_pooled.value),
-            f2(s.tau_deformation_pooled.value),
-            f2(s.tau_residual_pooled.value),
-            s.tau_deformation_pooled.n,
-            f2(s.mae_deformation_mm.value),
-            f2(s.mae_stress_kpa.value),
-            pct(&s.planner_stress),
-            pct(&s.planner_deformation),
+        md.push_str(&table1_row(
+            &level_label(&l.level),
+            &l.level,
+            &l.all,
+            Some(paper_taus(&l.level)),
         ));
         if let Some(b) = &l.width_baseline {
-            md.push_str(&format!(
-                "| ↳ width baseline | `{}` | {} | | {} | | {} | {} ({}) | {} | {} | {} | {} | | | {} / {} |\n",
-                l.level,
-                f2(b.tau_stress.value),
-                f2(b.tau_deformation.value),
-                f2(b.tau_residual.value),
-                b.groups_ranked,
-                b.groups - b.groups_ranked,
-                f2(b.tau_stress_pooled.value),
-                f2(b.tau_deformation_pooled.value),
-                f2(b.tau_residual_pooled.value),
-                b.tau_deformation_pooled.n,
-                pct(&b.planner_stress),
-                pct(&b.planner_deformation),
-            ));
+            md.push_str(&table1_row("↳ width baseline", &l.level, b, None));
         }
     }
     md.push_str(&format!(

@@ -864,7 +864,8 @@ impl EncodeProcessDecode {
         let mut h = self.encode_node.forward(node);
         let mut em = self.encode_mesh_edge.forward(mesh_edge);
         let mut ec = self.encode_contact_edge.forward(contact_edge);
-        let global = self.encode_global.as_ref().map(|enc| {
+        // the global latent, its graph index and the object/gripper node weights of its means
+        let mut global = self.encode_global.as_ref().map(|enc| {
             let gi = idx
                 .graphs
                 .as_ref()
@@ -893,11 +894,8 @@ impl EncodeProcessDecode {
             );
             (enc.forward(&x), gi, obj, grip)
         });
-        let (mut u, gi) = match &global {
-            Some((u, gi, _, _)) => (Some(u.shallow_clone()), Some(gi)),
-            None => (None, None),
-        };
-        for s in &self.steps {
+        let last = self.steps.len().saturating_sub(1);
+        for (k, s) in self.steps.iter().enumerate() {
             let dm =
                 self.mlps[s.mesh_edge].forward_edges(&h, &em, idx.mesh_senders, idx.mesh_receivers);
             let dc = self.mlps[s.contact_edge].forward_edges(
@@ -910,13 +908,11 @@ impl EncodeProcessDecode {
             let _ = agg_m.index_add_(0, idx.mesh_receivers, &dm);
             let mut agg_c = h.zeros_like();
             let _ = agg_c.index_add_(0, idx.contact_receivers, &dc);
-            let dh = match (&u, gi) {
-                (Some(u), Some(gi)) => {
-                    let per_node = u.index_select(0, gi.node_graph);
-                    self.mlps[s.node].forward(&Tensor::cat(&[&h, &agg_m, &agg_c, &per_node], 1))
-                }
-                _ => self.mlps[s.node].forward(&Tensor::cat(&[&h, &agg_m, &agg_c], 1)),
-            };
+            let mut inputs = vec![h.shallow_clone(), agg_m, agg_c];
+            if let Some((u, gi, _, _)) = &global {
+                inputs.push(u.index_select(0, gi.node_graph));
+            }
+            let dh = self.mlps[s.node].forward(&Tensor::cat(&inputs, 1));
             // out of place: tch's `+=` is in place, which autograd cannot differentiate
             // through tensors it saved for the backward pass
             #[allow(clippy::assign_op_pattern)]
@@ -925,19 +921,17 @@ impl EncodeProcessDecode {
                 em = em + dm;
                 ec = ec + dc;
             }
-            let last = std::ptr::eq(s, self.steps.last().expect("a step"));
-            if let (false, Some(uk), Some((_, gi, obj, grip)), Some(k)) =
-                (last, &u, &global, s.global)
-            {
+            // no update after the last block: nothing reads it
+            if let (true, Some((u, gi, obj, grip)), Some(m)) = (k < last, &mut global, s.global) {
                 let x = Tensor::cat(
                     &[
-                        uk.shallow_clone(),
+                        u.shallow_clone(),
                         graph_mean(&h, gi.node_graph, Some(obj), gi.n_graphs),
                         graph_mean(&h, gi.node_graph, Some(grip), gi.n_graphs),
                     ],
                     1,
                 );
-                u = Some(uk + self.mlps[k].forward(&x));
+                *u = &*u + self.mlps[m].forward(&x);
             }
         }
         h

@@ -102,17 +102,8 @@ impl GraspNet {
     /// the features' kind whatever the network's (bfloat16 inference returns float32).
     pub fn forward_features(&self, g: &GraphInput, f: &Features) -> Tensor {
         let k = weight_kind(&self.net);
-        let node = self.norms.node.normalize(&f.node).to_kind(k);
-        let mesh = self.norms.mesh_edge.normalize(&f.mesh_edge).to_kind(k);
-        let contact = self
-            .norms
-            .contact_edge
-            .normalize(&f.contact_edge)
-            .to_kind(k);
-        let is_gripper = self.config.global_block.then(|| {
-            g.node_type
-                .eq(defgrasp_core::schema::graphs::NODE_GRIPPER as i64)
-        });
+        let (node, mesh, contact) = self.normalized_inputs(f, k);
+        let is_gripper = self.gripper_mask(g);
         let idx = self.edge_index(g, is_gripper.as_ref());
         // with the force at the decoder: each object node's graph's force value, normalised
         let extra = f.decoder_force.as_ref().map(|fg| {
@@ -129,6 +120,37 @@ impl GraspNet {
                 extra.as_ref(),
             )
             .to_kind(f.node.kind())
+    }
+
+    /// The normalised node, mesh-edge and contact-edge features in the network's kind `k`.
+    fn normalized_inputs(&self, f: &Features, k: Kind) -> (Tensor, Tensor, Tensor) {
+        (
+            self.norms.node.normalize(&f.node).to_kind(k),
+            self.norms.mesh_edge.normalize(&f.mesh_edge).to_kind(k),
+            self.norms
+                .contact_edge
+                .normalize(&f.contact_edge)
+                .to_kind(k),
+        )
+    }
+
+    /// (N,) bool, the gripper nodes of `g`: what the global block's means need (None without it).
+    fn gripper_mask(&self, g: &GraphInput) -> Option<Tensor> {
+        self.config.global_block.then(|| {
+            g.node_type
+                .eq(defgrasp_core::schema::graphs::NODE_GRIPPER as i64)
+        })
+    }
+
+    /// Gaussian noise of the configured std on the interior-node positions of `g` (zero
+    /// elsewhere), (N, 3) m.
+    fn interior_noise(&self, g: &GraphInput, positions: &Tensor) -> Tensor {
+        let interior = g
+            .node_type
+            .eq(defgrasp_core::schema::graphs::NODE_INTERIOR as i64)
+            .to_kind(positions.kind())
+            .unsqueeze(1);
+        positions.randn_like() * self.config.noise_std * interior
     }
 
     /// The decoder's normalised force input (n, 1) from force values (n,).
@@ -181,26 +203,13 @@ impl GraspNet {
         // the processor does not read the force: any value per graph gives the same features
         let f = self.features(g, positions, &g.contact_count.ones_like());
         let k = weight_kind(&self.net);
-        let node = self.norms.node.normalize(&f.node).to_kind(k);
-        let mesh = self.norms.mesh_edge.normalize(&f.mesh_edge).to_kind(k);
-        let contact = self
-            .norms
-            .contact_edge
-            .normalize(&f.contact_edge)
-            .to_kind(k);
-        let is_gripper = self.config.global_block.then(|| {
-            g.node_type
-                .eq(defgrasp_core::schema::graphs::NODE_GRIPPER as i64)
-        });
+        let (node, mesh, contact) = self.normalized_inputs(&f, k);
+        let is_gripper = self.gripper_mask(g);
         let idx = self.edge_index(g, is_gripper.as_ref());
         let h = self.net.latents(&node, &mesh, &contact, &idx);
         // object rows and force value of every sample's object nodes
-        let mut first = Vec::with_capacity(g.object_counts.len());
-        let mut at = 0i64;
-        for &n in &g.object_counts {
-            first.push(at);
-            at += n;
-        }
+        // F_g / |E^C| or F_g per sample, as `features::force_value` forms it per graph (the same
+        // division, so the plain path's values bit for bit)
         let force = force.to_kind(positions.kind()).to_device(dev);
         let value = if self.config.features.force_per_contact_edge {
             let counts = g
@@ -211,14 +220,15 @@ impl GraspNet {
         } else {
             force
         };
-        let mut rows = Vec::with_capacity(graph_of.len());
-        let mut per_row = Vec::with_capacity(graph_of.len());
-        for (s, &j) in graph_of.iter().enumerate() {
-            let (off, n) = (first[j as usize], g.object_counts[j as usize]);
-            rows.push(g.object_index.narrow(0, off, n));
-            per_row.push(value.narrow(0, s as i64, 1).expand([n], false));
-        }
-        let rows = Tensor::cat(&rows, 0);
+        let per_row: Vec<Tensor> = graph_of
+            .iter()
+            .enumerate()
+            .map(|(s, &j)| {
+                let n = g.object_counts[j as usize];
+                value.narrow(0, s as i64, 1).expand([n], false)
+            })
+            .collect();
+        let rows = sample_object_rows(g, graph_of);
         let extra = self.decoder_force(&Tensor::cat(&per_row, 0)).to_kind(k);
         self.net
             .decode(&h.index_select(0, &rows), Some(&extra))
@@ -240,26 +250,8 @@ impl GraspNet {
         let (positions, targets) = if self.config.noise_std == 0.0 {
             (positions.shallow_clone(), targets.shallow_clone())
         } else {
-            let interior = g
-                .node_type
-                .eq(defgrasp_core::schema::graphs::NODE_INTERIOR as i64)
-                .to_kind(positions.kind())
-                .unsqueeze(1);
-            let noise = positions.randn_like() * self.config.noise_std * interior;
-            let mut first = Vec::with_capacity(g.object_counts.len());
-            let mut at = 0i64;
-            for &n in &g.object_counts {
-                first.push(at);
-                at += n;
-            }
-            let rows: Vec<Tensor> = graph_of
-                .iter()
-                .map(|&j| {
-                    g.object_index
-                        .narrow(0, first[j as usize], g.object_counts[j as usize])
-                })
-                .collect();
-            let obj_noise = noise.index_select(0, &Tensor::cat(&rows, 0));
+            let noise = self.interior_noise(g, positions);
+            let obj_noise = noise.index_select(0, &sample_object_rows(g, graph_of));
             let t = Tensor::cat(
                 &[targets.narrow(1, 0, 1), targets.narrow(1, 1, 3) - obj_noise],
                 1,
@@ -345,12 +337,7 @@ impl GraspNet {
         if self.config.noise_std == 0.0 {
             return self.loss(g, positions, force, targets);
         }
-        let interior = g
-            .node_type
-            .eq(defgrasp_core::schema::graphs::NODE_INTERIOR as i64)
-            .to_kind(positions.kind())
-            .unsqueeze(1);
-        let noise = positions.randn_like() * self.config.noise_std * interior;
+        let noise = self.interior_noise(g, positions);
         let noisy = positions + &noise;
         let obj_noise = noise.index_select(0, &g.object_index);
         let targets = Tensor::cat(
@@ -425,6 +412,25 @@ pub fn read_config(dir: &Path) -> Result<ModelConfig, NnError> {
         .map_err(|e| file_err(&p, format!("'model': {e}")))?;
     cfg.validate().map_err(|e| file_err(&p, e))?;
     Ok(cfg)
+}
+
+/// The node rows of every sample's object nodes, sample by sample, sample s on graph
+/// `graph_of[s]` of the union `g` (each graph's object nodes in vertex order).
+fn sample_object_rows(g: &GraphInput, graph_of: &[i64]) -> Tensor {
+    let mut first = Vec::with_capacity(g.object_counts.len());
+    let mut at = 0i64;
+    for &n in &g.object_counts {
+        first.push(at);
+        at += n;
+    }
+    let rows: Vec<Tensor> = graph_of
+        .iter()
+        .map(|&j| {
+            g.object_index
+                .narrow(0, first[j as usize], g.object_counts[j as usize])
+        })
+        .collect();
+    Tensor::cat(&rows, 0)
 }
 
 /// Loss of normalised outputs against normalised targets, both (No, k).

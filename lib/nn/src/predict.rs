@@ -103,16 +103,10 @@ pub fn predict_rows(
                 let force = Tensor::from_slice(&f).to_device(device);
                 model.denormalize(&model.forward_shared(&g, &pos, &graph_of, &force))
             });
-            let mut off = 0i64;
-            for &(i, s) in &samples {
-                let (r, no) = (&group[i], g.object_counts[i]);
-                let one = crate::net::Prediction {
-                    stress: p.stress.narrow(0, off, no),
-                    displacement: p.displacement.narrow(0, off, no),
-                };
-                out.push(pred_row(r, r.substep[s], &one, &opts.split_column)?);
-                off += no;
-            }
+            let parts = samples
+                .iter()
+                .map(|&(i, s)| (&group[i], s, g.object_counts[i]));
+            push_pred_rows(&mut out, &p, parts, &opts.split_column)?;
             on_samples(samples.len());
             continue;
         }
@@ -129,20 +123,35 @@ pub fn predict_rows(
                 .collect();
             let p =
                 tch::no_grad(|| model.predict(&g, &pos, &Tensor::from_slice(&f).to_device(device)));
-            let mut off = 0i64;
-            for (&(i, s), &no) in chunk.iter().zip(&g.object_counts) {
-                let r = &group[i];
-                let one = crate::net::Prediction {
-                    stress: p.stress.narrow(0, off, no),
-                    displacement: p.displacement.narrow(0, off, no),
-                };
-                out.push(pred_row(r, r.substep[s], &one, &opts.split_column)?);
-                off += no;
-            }
+            let parts = chunk
+                .iter()
+                .zip(&g.object_counts)
+                .map(|(&(i, s), &no)| (&group[i], s, no));
+            push_pred_rows(&mut out, &p, parts, &opts.split_column)?;
             on_samples(chunk.len());
         }
     }
     Ok(out)
+}
+
+/// The `preds` rows of consecutive samples of one prediction: each part (row, substep index,
+/// object nodes) takes the next `object nodes` rows of `p`.
+fn push_pred_rows<'a>(
+    out: &mut Vec<PredRow>,
+    p: &crate::net::Prediction,
+    parts: impl Iterator<Item = (&'a GraphRow, usize, i64)>,
+    split_column: &str,
+) -> Result<(), NnError> {
+    let mut off = 0i64;
+    for (r, s, no) in parts {
+        let one = crate::net::Prediction {
+            stress: p.stress.narrow(0, off, no),
+            displacement: p.displacement.narrow(0, off, no),
+        };
+        out.push(pred_row(r, r.substep[s], &one, split_column)?);
+        off += no;
+    }
+    Ok(())
 }
 
 /// The `preds` row of one sample from its prediction.
