@@ -10,7 +10,20 @@
 //! `objective`, `force` (N), `youngs_modulus` (Pa), `q_pred_before`, `q_pred_after` (the
 //! objective's unit: m or Pa), `q_history` (List<Float64>: Q of the current pose at the start
 //! and after each step), `accepted` (List<Bool> per step), `refine_status` (`refined`,
-//! `unchanged`, `invalid_start: <reason>`).
+//! `unchanged`, `refused: <why>`, `invalid_start: <reason>`), `method` (`descend`, `svgd`),
+//! `mode` (the refined pose's cluster among its object's group, `--mode-radius`).
+//!
+//! `--method svgd` moves the selected grasps of each (object, group) jointly by Stein
+//! variational gradient descent (`defgrasp_nn::svgd`): `--steps` iterations, target
+//! exp(−Q/τ) with τ = `--svgd-temperature` × the group's mean |Q|, an RBF kernel on the grasp
+//! centre and rotation (ℓ = `--rotation-length`) with the median-heuristic bandwidth, so the
+//! grasps spread over several modes of Q instead of piling into one.
+//!
+//! A refinement whose predicted gain is below `--min-gain` is refused: the `after` row keeps
+//! the start's pose. By default `--min-gain` is the model's ranking resolution on its validation
+//! grasps (`val_resolution_*` in the model's `history.parquet`, last epoch): the predicted
+//! relative difference below which it ordered pairs of grasps of one object right less than
+//! 80 % of the time.
 //!
 //! Groups: `low` are the candidates with the lowest predicted Q and are refined downwards,
 //! `high` the highest and are refined upwards (the paper's planner), `random` are drawn from the
@@ -40,9 +53,10 @@ use defgrasp_grasp::gripper::Pose;
 use defgrasp_nn::device::DeviceChoice;
 use defgrasp_nn::net::{GraspNet, NnError};
 use defgrasp_nn::refine::{
-    Anneal, Group, ObjectContext, Objective, Planner, RefineConfig, RefineStatus, parse_select,
-    select,
+    Anneal, Group, ObjectContext, Objective, Planner, RefineConfig, RefineStatus, Refinement,
+    parse_select, select,
 };
+use defgrasp_nn::svgd::{SvgdConfig, cluster};
 use defgrasp_nn::workers::{run_on_workers, worker_count};
 
 const EXAMPLES: &str = "Examples:
@@ -51,6 +65,7 @@ const EXAMPLES: &str = "Examples:
   refine --model-dir model/ --objects o.parquet --grasps g.parquet --objective mean-deformation \\
          --select low:10,high:10,random:10 --steps 12 --seed 1 --device cuda -o refined.parquet
   refine ... --select random:20 --maximize --no-anneal -o up.parquet   # pure ascent of 20 random grasps
+  refine ... --select low:32 --method svgd --steps 50 -o modes.parquet  # 32 grasps spread over modes of low Q
   femsim --objects o.parquet --grasps refined.parquet -o sims-refined/  # ground truth of before and after";
 
 /// Plan grasps with a trained DefGraspNets model: rank every candidate by predicted Q
@@ -91,6 +106,17 @@ struct Args {
     /// Refinement iterations per selected grasp (0 = rank and select only).
     #[arg(long, value_name = "N", default_value_t = 12)]
     steps: usize,
+    /// descend: each grasp on its own (line search, annealing); svgd: the selected grasps of
+    /// each object and group moved jointly by Stein variational gradient descent.
+    #[arg(long, value_name = "METHOD", default_value = "descend")]
+    method: Method,
+    /// SVGD: temperature τ of the target exp(−Q/τ), as a fraction of the group's mean |Q|.
+    #[arg(long, value_name = "T", default_value_t = 0.1)]
+    svgd_temperature: f64,
+    /// Radius of the modes in the `mode` column: single-linkage clusters of a group's refined
+    /// poses, in metres of grasp-centre distance (rotations count ℓ per rad).
+    #[arg(long, value_name = "M", default_value_t = 0.005)]
+    mode_radius: f64,
     /// Length of the first line-search trial, in metres of pad motion (rotations count ℓ per rad).
     #[arg(long, value_name = "M", default_value_t = 0.005)]
     max_step: f64,
@@ -112,6 +138,11 @@ struct Args {
     /// No simulated annealing: pure descent (Q never gets worse).
     #[arg(long)]
     no_anneal: bool,
+    /// Smallest predicted relative gain of Q a refinement must reach to be returned (e.g. 0.1
+    /// for 10 %; 0 returns every refinement), or `model`: the model's ranking resolution on its
+    /// validation grasps, from its training history (0 when the history does not have it).
+    #[arg(long, value_name = "FRACTION|model", default_value = "model")]
+    min_gain: String,
     /// Temperature of the soft minimum of the first-contact gaps, in metres (0 = exact minimum).
     #[arg(long, value_name = "M", default_value_t = 1e-4)]
     gap_temperature: f64,
@@ -144,6 +175,21 @@ struct Args {
     /// Output `refined` table: .parquet or .arrow (written atomically), or - for an Arrow IPC stream on stdout.
     #[arg(short = 'o', long = "output", value_name = "PATH")]
     output: Location,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Method {
+    Descend,
+    Svgd,
+}
+
+impl Method {
+    fn name(self) -> &'static str {
+        match self {
+            Method::Descend => "descend",
+            Method::Svgd => "svgd",
+        }
+    }
 }
 
 /// A graph-building setting (metres) the model's training graphs were built with, as `train`
@@ -205,6 +251,25 @@ fn run(args: Args) -> anyhow::Result<()> {
         .pad_spacing
         .or_else(|| trained(defgrasp_graph::META_PAD_SPACING))
         .unwrap_or(defgrasp_grasp::gripper::PAD_MESH_SPACING);
+    let min_gain = match args.min_gain.as_str() {
+        "model" => {
+            let history = defgrasp_nn::train::load_history(&args.model_dir)
+                .map_err(|e| bad_input(format!("--model-dir: {e}")))?;
+            history.last().map_or(0.0, |r| {
+                let res = if args.objective.uses_stress() {
+                    r.val_resolution_stress
+                } else {
+                    r.val_resolution_deformation
+                };
+                if res.is_nan() { 0.0 } else { res }
+            })
+        }
+        x => x
+            .parse::<f64>()
+            .ok()
+            .filter(|g| *g >= 0.0)
+            .ok_or_else(|| bad_input(format!("--min-gain: '{x}' is not a fraction ≥ 0 or 'model'")))?,
+    };
     let cfg = RefineConfig {
         objective: args.objective,
         force: args.force,
@@ -222,6 +287,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             t_end: t1,
             perturbation: args.perturbation,
         }),
+        min_gain,
         batch_size: args.batch_size.max(1),
         ..RefineConfig::default()
     };
@@ -232,6 +298,21 @@ fn run(args: Args) -> anyhow::Result<()> {
     }
     Planner::new(&model, cfg.clone()).map_err(|e| bad_input(e.to_string()))?;
     drop(model);
+    let svgd_cfg = SvgdConfig {
+        iterations: args.steps,
+        max_step: args.max_step,
+        rotation_length: args.rotation_length,
+        temperature: args.svgd_temperature,
+        max_backtracks: args.max_backtracks,
+        mode_radius: args.mode_radius,
+        ..SvgdConfig::default()
+    };
+    if args.method == Method::Svgd {
+        svgd_cfg.check().map_err(bad_input)?;
+    }
+    if !(args.mode_radius >= 0.0 && args.mode_radius.is_finite()) {
+        return Err(bad_input("--mode-radius must be ≥ 0 m"));
+    }
 
     let mut prov = Provenance::new("refine", env!("CARGO_PKG_VERSION")).seed(args.seed);
     let t = io::read_table(&args.objects, Some(&objects::spec()))?;
@@ -343,34 +424,96 @@ fn run(args: Args) -> anyhow::Result<()> {
 
     let total = units.len();
     let pb = defgrasp_cli::progress(total as u64, "refine", quiet);
-    let results = pool.run(
-        total,
-        |i| units[i].0,
-        |planner, ctx, i| {
-            let (o, g, _, group) = units[i];
-            let obj = &object_rows[o];
-            let mut rrng = rng::stream_of(args.seed, &[&"refine", &obj.object_id, &g.grasp_id]);
-            let r = planner.refine(
-                ctx,
-                &Pose::from_row_major(&g.pose),
-                group.direction(args.maximize),
-                &mut rrng,
-            );
-            pb.inc(1);
-            r
-        },
-    )?;
+    let (results, svgd_passes): (Vec<Refinement>, usize) = match args.method {
+        Method::Descend => {
+            let r = pool.run(
+                total,
+                |i| units[i].0,
+                |planner, ctx, i| {
+                    let (o, g, _, group) = units[i];
+                    let obj = &object_rows[o];
+                    let mut rrng =
+                        rng::stream_of(args.seed, &[&"refine", &obj.object_id, &g.grasp_id]);
+                    let r = planner.refine(
+                        ctx,
+                        &Pose::from_row_major(&g.pose),
+                        group.direction(args.maximize),
+                        &mut rrng,
+                    );
+                    pb.inc(1);
+                    r
+                },
+            )?;
+            (r, 0)
+        }
+        Method::Svgd => {
+            // one particle set per (object, group), its members in unit order
+            let mut sets: Vec<Vec<usize>> = Vec::new();
+            let mut set_of: BTreeMap<(usize, Group), usize> = BTreeMap::new();
+            for (i, &(o, _, _, group)) in units.iter().enumerate() {
+                let k = *set_of.entry((o, group)).or_insert_with(|| {
+                    sets.push(Vec::new());
+                    sets.len() - 1
+                });
+                sets[k].push(i);
+            }
+            let runs = pool.run(
+                sets.len(),
+                |k| units[sets[k][0]].0,
+                |planner, ctx, k| {
+                    let group = units[sets[k][0]].3;
+                    let starts: Vec<Pose> = sets[k]
+                        .iter()
+                        .map(|&i| Pose::from_row_major(&units[i].1.pose))
+                        .collect();
+                    let (r, run) = planner.svgd_refine(
+                        ctx,
+                        &starts,
+                        group.direction(args.maximize),
+                        &svgd_cfg,
+                    );
+                    pb.inc(starts.len() as u64);
+                    (r, run.evaluations)
+                },
+            )?;
+            let mut slots: Vec<Option<Refinement>> = vec![None; total];
+            let mut passes = 0;
+            for (set, (refs, evals)) in sets.iter().zip(runs) {
+                passes += evals;
+                for (&i, r) in set.iter().zip(refs) {
+                    slots[i] = Some(r);
+                }
+            }
+            (slots.into_iter().map(|r| r.expect("every unit is in a set")).collect(), passes)
+        }
+    };
+    // modes: single-linkage clusters of each (object, group)'s refined poses
+    let mut mode = vec![0u32; total];
+    {
+        let mut members: BTreeMap<(usize, Group), Vec<usize>> = BTreeMap::new();
+        for (i, &(o, _, _, group)) in units.iter().enumerate() {
+            members.entry((o, group)).or_default().push(i);
+        }
+        for idx in members.values() {
+            let poses: Vec<Pose> = idx.iter().map(|&i| results[i].pose).collect();
+            for (&i, m) in idx.iter().zip(cluster(&poses, args.mode_radius, args.rotation_length)) {
+                mode[i] = m as u32;
+            }
+        }
+    }
 
     let mut rows = Vec::with_capacity(2 * total);
-    let (mut n_refined, mut n_unchanged, mut n_invalid, mut passes) =
+    let (mut n_refined, mut n_unchanged, mut n_refused, mut n_invalid) =
         (0usize, 0usize, 0usize, 0usize);
+    let mut passes = svgd_passes;
     let mut gains = Vec::new();
-    for (&(_, g, q_rank, group), r) in units.iter().zip(results) {
+    for (k, (&(_, g, q_rank, group), r)) in units.iter().zip(results).enumerate() {
         let dir = group.direction(args.maximize);
         passes += r.forward_passes;
         match r.status {
             RefineStatus::Refined => n_refined += 1,
             RefineStatus::Unchanged => n_unchanged += 1,
+            RefineStatus::Refused { .. } => n_refused += 1,
             RefineStatus::InvalidStart(_) => n_invalid += 1,
         }
         let q_after = if matches!(r.status, RefineStatus::InvalidStart(_)) {
@@ -410,6 +553,8 @@ fn run(args: Args) -> anyhow::Result<()> {
                 q_history: r.q_history.clone(),
                 accepted: r.accepted.clone(),
                 refine_status: r.status.describe(),
+                method: args.method.name().into(),
+                mode: mode[k],
             });
         }
     }
@@ -422,11 +567,21 @@ fn run(args: Args) -> anyhow::Result<()> {
     } else {
         100.0 * gains.iter().sum::<f64>() / gains.len() as f64
     };
+    let n_modes: std::collections::BTreeSet<(usize, Group, u32)> = units
+        .iter()
+        .zip(&mode)
+        .map(|(u, &m)| (u.0, u.3, m))
+        .collect();
     let mut line = format!(
-        "{} objects, {ranked} candidates ranked by predicted {} at {} N, {total} selected: {n_refined} refined, {n_unchanged} unchanged, {n_invalid} invalid starts; mean improvement of Q {mean_gain:+.1} %; {passes} forward passes in {:.1} s",
+        "{} objects, {ranked} candidates ranked by predicted {} at {} N, {total} selected ({}, {} steps, {} modes at {} mm): {n_refined} refined, {n_unchanged} unchanged, {n_refused} refused (predicted gain under {:.1} %), {n_invalid} invalid starts; mean improvement of Q {mean_gain:+.1} %; {passes} forward passes in {:.1} s",
         plans.len(),
         args.objective.name(),
         args.force,
+        args.method.name(),
+        args.steps,
+        n_modes.len(),
+        1e3 * args.mode_radius,
+        100.0 * min_gain,
         start.elapsed().as_secs_f64()
     );
     if !bad_objects.is_empty() {

@@ -50,7 +50,8 @@ struct Args {
     #[arg(long = "split-column", value_name = "NAME", default_value = "split_grasp", value_parser = ["split_grasp", "split_modulus", "split_object"])]
     split_column: String,
     /// Model: `paper` (latent 128, 15 blocks), `small` (latent 64, 5 blocks) or `cpu` (`small`
-    /// with a global latent, the force at the decoder and log stress: the CPU planning model).
+    /// with a global latent, the force at the decoder, log stress and a grasp-level loss: the CPU
+    /// planning model).
     #[arg(long, value_name = "NAME", default_value = "paper")]
     preset: Preset,
     /// JSON file of config fields replacing the preset's (ablations), e.g.
@@ -294,12 +295,14 @@ fn run(args: Args) -> anyhow::Result<()> {
             }
             Event::EpochEnd(r) => {
                 let line = format!(
-                    "epoch {:>3}: train loss {:.5}  validation loss {:.5}  validation τ stress {:.3} deformation {:.3}  ({:.1} s)",
+                    "epoch {:>3}: train loss {:.5}  validation loss {:.5}  validation τ stress {:.3} deformation {:.3}, resolution {:.0} % / {:.0} %  ({:.1} s)",
                     r.epoch,
                     r.train_loss,
                     r.val_loss,
                     r.val_tau_stress,
                     r.val_tau_deformation,
+                    100.0 * r.val_resolution_stress,
+                    100.0 * r.val_resolution_deformation,
                     r.seconds
                 );
                 if pb.is_hidden() {

@@ -10,6 +10,9 @@
 //! threads, and (what the `refine` binary does) one grasp per worker thread with one libtorch
 //! thread each, `DEFGRASP_BENCH_GRASPS` grasps per worker.
 //!
+//! `DEFGRASP_BENCH_PAD_SPACING` sets the pads' vertex spacing (m; default 2.5 mm, the graphs'
+//! default; 5 mm is the demo's), `DEFGRASP_BENCH_RANK_ONLY=1` times the ranking alone.
+//!
 //! Run: `cargo bench -p defgrasp-nn --bench refine` (set `RAYON_NUM_THREADS`/`OMP_NUM_THREADS`
 //! or taskset to fix the core count; the figure in the report used the machine's 2 cores).
 
@@ -35,11 +38,17 @@ fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(2);
+    let pad_spacing: f64 = std::env::var("DEFGRASP_BENCH_PAD_SPACING")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(defgrasp_grasp::gripper::PAD_MESH_SPACING);
+    let rank_only = std::env::var("DEFGRASP_BENCH_RANK_ONLY").is_ok_and(|v| v == "1");
     tch::manual_seed(0);
     let mut model = GraspNet::new(ModelConfig::preset(Preset::Paper), device).unwrap();
     let obj = cube(10, 0.005); // 1000 vertices, 4.5 cm
     let cfg = RefineConfig {
         objective: Objective::MeanDeformation,
+        pad_spacing,
         ..RefineConfig::default()
     };
     let ctx = ObjectContext::new(&obj, &cfg, device).unwrap();
@@ -101,10 +110,11 @@ fn main() {
         g.contact_senders.size()[0],
     );
     println!(
-        "refine benchmark: paper preset (latent {}, {} blocks), object {} vertices, graph {} nodes / {} directed mesh + {} contact edges ({:.1} GFLOP per forward), device {device:?}, {} libtorch threads",
+        "refine benchmark: paper preset (latent {}, {} blocks), object {} vertices, pads {:.1} mm apart, graph {} nodes / {} directed mesh + {} contact edges ({:.1} GFLOP per forward), device {device:?}, {} libtorch threads",
         model.config.latent,
         model.config.blocks,
         obj.vertices.len(),
+        1e3 * pad_spacing,
         g.n_nodes(),
         g.mesh_senders.size()[0],
         g.contact_senders.size()[0],
@@ -125,7 +135,7 @@ fn main() {
     let grad_s = t.elapsed().as_secs_f64();
 
     let mut rows = Vec::new();
-    for anneal in [true, false] {
+    for anneal in [true, false].into_iter().filter(|_| !rank_only) {
         let cfg = RefineConfig {
             anneal: if anneal { cfg.anneal } else { None },
             ..cfg.clone()
@@ -180,7 +190,7 @@ fn main() {
         rank_workers = Some(timed(&cfg, batches.len(), &|planner, ctx, k| {
             let _ = planner.evaluate(ctx, batches[k]);
         }));
-        for anneal in [true, false] {
+        for anneal in [true, false].into_iter().filter(|_| !rank_only) {
             let cfg = RefineConfig {
                 anneal: if anneal { cfg.anneal } else { None },
                 ..cfg.clone()

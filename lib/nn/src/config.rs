@@ -95,6 +95,12 @@ pub struct ModelConfig {
     /// Standard deviation of the Gaussian noise added to interior-node positions during training
     /// (m); the displacement target is corrected by the same amount.
     pub noise_std: f64,
+    /// Weight of the grasp-level term of the training loss: per sample, the squared error of
+    /// ln Q for Q_stress (mean vertex stress) and Q_def (mean displacement norm), predicted
+    /// against true (0: the paper's per-node loss alone). Rankings are of Q, which the per-node
+    /// loss reaches only through every node at once.
+    #[serde(default)]
+    pub q_loss_weight: f64,
     pub features: FeatureConfig,
 }
 
@@ -107,7 +113,8 @@ pub enum Preset {
     /// A CPU-sized model for tests and benchmarks: latent 64, 5 blocks, otherwise as `paper`.
     Small,
     /// The CPU model for planning: `small` with the global block, the force at the decoder
-    /// (a force ramp shares one processor pass) and log stress; the demo's and the study's model.
+    /// (a force ramp shares one processor pass), log stress and the grasp-level loss term (weight
+    /// 3); the demo's and the study's model.
     Cpu,
 }
 
@@ -138,6 +145,7 @@ impl ModelConfig {
                 heads: Heads::Both,
                 log_stress: false,
                 noise_std: 3e-6,
+                q_loss_weight: 0.0,
                 features: FeatureConfig {
                     force_placement: ForcePlacement::ContactEdges,
                     force_per_contact_edge: true,
@@ -154,6 +162,7 @@ impl ModelConfig {
                 ModelConfig {
                     global_block: true,
                     log_stress: true,
+                    q_loss_weight: 3.0,
                     features: FeatureConfig {
                         force_placement: ForcePlacement::Decoder,
                         ..small.features
@@ -206,6 +215,12 @@ impl ModelConfig {
             return Err(format!(
                 "mlp_hidden_layers must be at least 0, got {}",
                 self.mlp_hidden_layers
+            ));
+        }
+        if !(self.q_loss_weight >= 0.0 && self.q_loss_weight.is_finite()) {
+            return Err(format!(
+                "q_loss_weight must be a finite value ≥ 0, got {}",
+                self.q_loss_weight
             ));
         }
         if !(self.noise_std >= 0.0 && self.noise_std.is_finite()) {

@@ -11,6 +11,8 @@
 //! - [`net::GraspNet`]: the task model (features, normalisers, core, loss, decoding, save/load);
 //! - [`train`]: the training loop, its history table and loss plot; [`predict`]: `preds` rows;
 //! - [`reuse`]: inference that reuses the object's latents across its grasps (CPU prediction);
+//! - [`svgd`]: Stein variational gradient descent over grasp poses, particles that settle in
+//!   several modes of Q (the network's or any other gradient oracle's);
 //! - [`workers`]: units of work on worker threads with one libtorch thread each (CPU inference);
 //! - [`config`]: presets (`paper`, `small`) and the paper's ablation switches;
 //! - [`synthetic`]: box-shaped graphs with analytic targets for tests, demos and benchmarks.
@@ -38,6 +40,7 @@ pub mod normalize;
 pub mod predict;
 pub mod refine;
 pub mod reuse;
+pub mod svgd;
 pub mod synthetic;
 pub mod train;
 pub mod workers;

@@ -844,12 +844,12 @@ impl EncodeProcessDecode {
             node.update_nodes_in_place(&mut h, &agg_m, Some(&agg_c), &shift_h);
             shift_h = node.next_shift(&shift_h);
         }
-        return match output_nodes {
+        match output_nodes {
             Some(i) => self
                 .decoder
                 .forward_rows_shifted(&h.index_select(0, i), &shift_h),
             None => self.decoder.forward_rows_shifted(&h, &shift_h),
-        };
+        }
     }
 
     /// Node latents (N, latent) after the processor, on the autograd path (with the global

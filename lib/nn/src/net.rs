@@ -259,7 +259,51 @@ impl GraspNet {
             (positions + noise, t)
         };
         let out = self.forward_shared(g, &positions, graph_of, force);
-        loss_of(&out, &self.normalized_targets(&targets))
+        let counts: Vec<i64> = graph_of
+            .iter()
+            .map(|&j| g.object_counts[j as usize])
+            .collect();
+        self.loss_with_q(&out, &targets, &counts)
+    }
+
+    /// The per-node loss of normalised outputs against physical targets (rows: samples of
+    /// `counts` object nodes each, in order), plus the grasp-level term when configured
+    /// ([`crate::config::ModelConfig::q_loss_weight`]).
+    fn loss_with_q(&self, out: &Tensor, targets: &Tensor, counts: &[i64]) -> Tensor {
+        let node = loss_of(out, &self.normalized_targets(targets));
+        let w = self.config.q_loss_weight;
+        if w == 0.0 {
+            return node;
+        }
+        node + self.q_loss(out, targets, counts) * w
+    }
+
+    /// The grasp-level loss: mean over samples of (ln Q̂ − ln Q)², summed over the heads'
+    /// Q_stress (mean vertex stress, Pa, + 1 Pa) and Q_def (mean displacement norm, m, + 1 µm).
+    pub fn q_loss(&self, out: &Tensor, targets: &Tensor, counts: &[i64]) -> Tensor {
+        let k = out.kind();
+        let dev = out.device();
+        let n = counts.len() as i64;
+        let seg = Tensor::arange(n, (Kind::Int64, dev))
+            .repeat_interleave_self_tensor(&Tensor::from_slice(counts).to_device(dev), 0, None);
+        let size = Tensor::from_slice(counts).to_device(dev).to_kind(k);
+        let mean = |v: &Tensor| Tensor::zeros([n], (k, dev)).index_add(0, &seg, v) / &size;
+        let sq_log = |p: &Tensor, t: &Tensor, eps: f64| {
+            ((mean(p) + eps).log() - (mean(t) + eps).log())
+                .square()
+                .mean(k)
+        };
+        let pred = self.denormalize(out);
+        let targets = targets.to_kind(k);
+        let mut total = Tensor::zeros([], (k, dev));
+        if self.config.heads.has_stress() {
+            total += sq_log(&pred.stress, &targets.narrow(1, 0, 1).squeeze_dim(1), 1.0);
+        }
+        if self.config.heads.has_displacement() {
+            let norm = |u: &Tensor| (u.square().sum_dim_intlist([1i64].as_slice(), false, k) + 1e-24).sqrt();
+            total += sq_log(&norm(&pred.displacement), &norm(&targets.narrow(1, 1, 3)), 1e-6);
+        }
+        total
     }
 
     /// `[stress, dx, dy, dz]` targets (Pa, m; (No, 4)) as the network sees them: stress
@@ -321,7 +365,7 @@ impl GraspNet {
         targets: &Tensor,
     ) -> Tensor {
         let out = self.forward_normalized(g, positions, force);
-        loss_of(&out, &self.normalized_targets(targets))
+        self.loss_with_q(&out, targets, &g.object_counts)
     }
 
     /// The loss with the configured Gaussian noise on interior-node positions (m); the

@@ -688,3 +688,49 @@ fn the_cpu_preset_saves_and_loads() {
     assert_close("stress", &a.stress, &b.stress, 1e-6);
     assert_close("displacement", &a.displacement, &b.displacement, 1e-6);
 }
+
+#[test]
+fn the_grasp_level_loss_is_the_squared_log_error_of_each_samples_q() {
+    let _rng = crate::test_rng();
+    let rows = vec![box_graph(&BoxSpec::default(), 0)];
+    let m = model_with_stats(
+        ModelConfig {
+            q_loss_weight: 0.5,
+            ..cpu_config()
+        },
+        &rows,
+    );
+    // two samples of 3 and 2 object nodes: [stress (Pa), dx, dy, dz (m)]
+    let t = Tensor::from_slice(&[
+        100.0f32, 1e-3, 0.0, 0.0, //
+        300.0, 0.0, 2e-3, 0.0, //
+        200.0, 0.0, 0.0, 3e-3, //
+        50.0, 4e-3, 0.0, 0.0, //
+        150.0, 0.0, 0.0, 0.0,
+    ])
+    .reshape([5, 4]);
+    let counts = [3i64, 2];
+    // predicting the targets exactly: no grasp-level error
+    let exact = m.normalized_targets(&t);
+    assert!(m.q_loss(&exact, &t, &counts).double_value(&[]).abs() < 1e-6);
+    // the first sample at twice its stresses and three times its displacements
+    let scale = Tensor::from_slice(&[2.0f32, 3.0, 3.0, 3.0]);
+    let t2 = Tensor::cat(&[t.narrow(0, 0, 3) * &scale, t.narrow(0, 3, 2)], 0);
+    let got = m.q_loss(&m.normalized_targets(&t2), &t, &counts).double_value(&[]);
+    let ls = ((2.0 * 200.0 + 1.0) / (200.0 + 1.0f64)).ln();
+    let lu = ((3.0 * 2e-3 + 1e-6) / (2e-3 + 1e-6f64)).ln();
+    let want = (ls * ls + lu * lu) / 2.0;
+    assert!((got - want).abs() < 1e-4 * want, "{got} vs {want}");
+    // and the training loss adds it with its weight, on the shared and the plain path alike
+    let data = Dataset::new(&rows, Device::Cpu).unwrap();
+    let units: [&[crate::train::Sample]; 1] = [&[(0, 0), (0, 2)]];
+    let (g, pos, graph_of, force, tt) = data.batch_shared(&units);
+    let shared = m.noisy_loss_shared(&g, &pos, &graph_of, &force, &tt);
+    let (g1, pos1, force1, t1) = data.batch(&[(0, 0), (0, 2)]);
+    let plain = m.loss(&g1, &pos1, &force1, &t1);
+    assert_close("loss with the grasp-level term", &shared.detach(), &plain.detach(), 1e-5);
+    let out = tch::no_grad(|| m.forward_normalized(&g1, &pos1, &force1));
+    let node = loss_of(&out, &m.normalized_targets(&t1));
+    let q = m.q_loss(&out, &t1, &g1.object_counts);
+    assert_close("node + 0.5 q", &plain.detach(), &(node + q * 0.5), 1e-5);
+}

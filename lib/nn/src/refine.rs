@@ -55,6 +55,15 @@
 //! annealing a step is accepted only when the line search succeeds, so J never increases. The
 //! refined pose is the best valid pose visited.
 //!
+//! A network is trusted only as far as it can tell grasps apart: when the best pose's predicted
+//! gain over the start, |Q_after − Q_before| / ((|Q_after| + |Q_before|)/2), is below
+//! [`RefineConfig::min_gain`] the start is returned ([`RefineStatus::Refused`]). `refine` takes
+//! it from the model's training history: the ranking resolution of its validation grasps
+//! ([`crate::train::ranking_resolution`], the predicted difference below which it orders pairs
+//! of grasps of one object right less than 80 % of the time). A model that never orders its
+//! validation pairs that well refuses every refinement; one measured on seen objects is, on a new
+//! shape, trusted more than it has shown it deserves.
+//!
 //! A valid grasp ([`Planner::validate`]): the open pads and the palm do not intersect the object,
 //! the sampler's closing region ([`CLOSING_REGION_HALF`] at [`CLOSING_REGION_CENTER`], between
 //! the pads) touches it, [`defgrasp_grasp::first_contact`] succeeds (a vertex under each
@@ -130,10 +139,11 @@ impl Objective {
         }
     }
     pub fn unit(self) -> &'static str {
-        match self {
-            Objective::MeanDeformation | Objective::MeanResidualDeformation => "m",
-            _ => "Pa",
-        }
+        if self.uses_stress() { "Pa" } else { "m" }
+    }
+    /// Whether Q comes from the stress head (else from the displacement head).
+    pub fn uses_stress(self) -> bool {
+        matches!(self, Objective::MeanStress | Objective::MaxStress)
     }
 }
 
@@ -271,6 +281,11 @@ pub struct RefineConfig {
     pub max_backtracks: usize,
     /// Simulated annealing; `None` = pure descent (Q never gets worse).
     pub anneal: Option<Anneal>,
+    /// The smallest predicted relative gain ([`crate::train::relative_difference`] of Q before
+    /// and after) a refinement must reach to be returned; below it the start is returned with
+    /// [`RefineStatus::Refused`]. `refine` sets it to the model's validation ranking resolution
+    /// ([`crate::train::ranking_resolution`]); 0 returns every refinement.
+    pub min_gain: f64,
     /// Candidates per forward pass when ranking.
     pub batch_size: usize,
     /// Drop gripper nodes beyond the model's receptive field (no effect on the outputs).
@@ -296,6 +311,7 @@ impl Default for RefineConfig {
             backtrack: 0.5,
             max_backtracks: 8,
             anneal: Some(Anneal::default()),
+            min_gain: 0.0,
             batch_size: 8,
             prune: true,
             kind: Kind::Float,
@@ -758,6 +774,11 @@ pub enum RefineStatus {
     Refined,
     /// No step improved on the start (the start is returned).
     Unchanged,
+    /// The best pose found improves the predicted Q by less than the model can resolve
+    /// ([`RefineConfig::min_gain`]), or (SVGD) ends worse than its start: the start is returned.
+    /// `gain` is the predicted relative gain of the pose that was refused, negative when it is
+    /// worse (`q_history` keeps its path).
+    Refused { gain: f64, min_gain: f64 },
     /// The start is not a valid grasp (nothing was refined).
     InvalidStart(Invalid),
 }
@@ -767,6 +788,15 @@ impl RefineStatus {
         match self {
             RefineStatus::Refined => "refined".into(),
             RefineStatus::Unchanged => "unchanged".into(),
+            RefineStatus::Refused { gain, .. } if *gain < 0.0 => format!(
+                "refused: the predicted Q is {:.1} % worse than the start's",
+                -100.0 * gain
+            ),
+            RefineStatus::Refused { gain, min_gain } => format!(
+                "refused: predicted gain {:.1} % is within the model's resolution {:.1} %",
+                100.0 * gain,
+                100.0 * min_gain
+            ),
             RefineStatus::InvalidStart(e) => format!("invalid_start: {} ({e})", e.code()),
         }
     }
@@ -806,11 +836,10 @@ impl<'a> Planner<'a> {
     /// Checks that the model predicts what the objective needs.
     pub fn new(model: &'a GraspNet, cfg: RefineConfig) -> Result<Self, RefineError> {
         let heads = model.config.heads;
-        let ok = match cfg.objective {
-            Objective::MeanDeformation | Objective::MeanResidualDeformation => {
-                heads.has_displacement()
-            }
-            _ => heads.has_stress(),
+        let ok = if cfg.objective.uses_stress() {
+            heads.has_stress()
+        } else {
+            heads.has_displacement()
         };
         if !ok {
             return Err(RefineError::Config(format!(
@@ -1325,17 +1354,26 @@ impl<'a> Planner<'a> {
             history.push(sign * cur_j);
             accepted.push(accept);
         }
+        let gain = crate::train::relative_difference(history[0], sign * best_j);
+        let status = if best == *start {
+            RefineStatus::Unchanged
+        } else if gain.is_nan() || gain < cfg.min_gain {
+            best = *start;
+            best_j = sign * history[0];
+            RefineStatus::Refused {
+                gain,
+                min_gain: cfg.min_gain,
+            }
+        } else {
+            RefineStatus::Refined
+        };
         let finger_q = check_gripper(ctx, &best).expect("every accepted pose is valid");
         let contacts = nearest_contacts(ctx, &best);
         Refinement {
             direction,
             q_before: history[0],
             q_after: sign * best_j,
-            status: if best != *start {
-                RefineStatus::Refined
-            } else {
-                RefineStatus::Unchanged
-            },
+            status,
             pose: best,
             finger_q,
             contacts,
@@ -1623,6 +1661,31 @@ mod tests {
             assert!(s * r.q_after < s * r.q_before);
             planner.validate(&ctx, &r.pose).unwrap();
             assert!((r.q_after - r.q_history.last().unwrap()).abs() <= 1e-12 * r.q_after.abs());
+            assert_eq!(r.status, RefineStatus::Refined);
+            // the same refinement asked for a gain above the one it found is refused: the
+            // start comes back, with the path it took
+            let gain = crate::train::relative_difference(r.q_before, r.q_after);
+            let strict = Planner::new(
+                &model,
+                RefineConfig {
+                    min_gain: 1.01 * gain,
+                    ..cfg.clone()
+                },
+            )
+            .unwrap();
+            let refused = strict.refine(
+                &ctx,
+                &start,
+                direction,
+                &mut defgrasp_core::rng::stream(0, "descent"),
+            );
+            assert_eq!(refused.pose, start);
+            assert_eq!(refused.q_after, refused.q_before);
+            assert_eq!(refused.q_history, r.q_history);
+            match refused.status {
+                RefineStatus::Refused { gain: g, .. } => assert!((g - gain).abs() < 1e-12),
+                s => panic!("{objective:?}: {s:?}"),
+            }
         }
     }
 

@@ -353,11 +353,17 @@ pub struct EpochRecord {
     /// Wall time of the epoch, s.
     pub seconds: f64,
     /// Ranking of the validation rows' grasps at one substep, the largest among the validation
-    /// samples ([`ranking_taus`]): mean over (object, modulus) groups of at least 3 grasps of the
+    /// samples ([`ranking_check`]): mean over (object, modulus) groups of at least 3 grasps of the
     /// Kendall τ-b between predicted and true Q_stress, and Q_def (NaN without such groups, or in
     /// histories written before).
     pub val_tau_stress: f64,
     pub val_tau_deformation: f64,
+    /// The ranking resolution on the same groups ([`ranking_resolution`]): the smallest
+    /// predicted relative difference of two grasps' Q_stress (Q_def) beyond which the model orders
+    /// validation pairs correctly at least [`RESOLUTION_CONFIDENCE`] of the time (infinite when it
+    /// never does, NaN in histories written before).
+    pub val_resolution_stress: f64,
+    pub val_resolution_deformation: f64,
 }
 
 /// The `history` table: one row per epoch.
@@ -423,6 +429,18 @@ pub fn history_spec() -> TableSpec {
                 "-",
                 "the same for Q_def",
             ),
+            c(
+                "val_resolution_stress",
+                DataType::Float64,
+                "-",
+                "on the same groups, the smallest predicted relative difference of two grasps' Q_stress beyond which the model orders the pairs right at least 80 % of the time (inf: never)",
+            ),
+            c(
+                "val_resolution_deformation",
+                DataType::Float64,
+                "-",
+                "the same for Q_def",
+            ),
         ],
     }
 }
@@ -446,6 +464,8 @@ pub fn history_to_batch(h: &[EpochRecord]) -> RecordBatch {
             col!(seconds, build::f64s),
             col!(val_tau_stress, build::f64s),
             col!(val_tau_deformation, build::f64s),
+            col!(val_resolution_stress, build::f64s),
+            col!(val_resolution_deformation, build::f64s),
         ],
     )
     .expect("history columns match the history schema")
@@ -467,6 +487,8 @@ pub fn history_from_batch(b: &RecordBatch) -> Result<Vec<EpochRecord>, access::A
     let nan = || vec![f64::NAN; epoch.len()];
     let ts_tau = access::f64s(b, "val_tau_stress").unwrap_or_else(|_| nan());
     let td_tau = access::f64s(b, "val_tau_deformation").unwrap_or_else(|_| nan());
+    let rs = access::f64s(b, "val_resolution_stress").unwrap_or_else(|_| nan());
+    let rd = access::f64s(b, "val_resolution_deformation").unwrap_or_else(|_| nan());
     Ok((0..epoch.len())
         .map(|i| EpochRecord {
             epoch: epoch[i],
@@ -479,6 +501,8 @@ pub fn history_from_batch(b: &RecordBatch) -> Result<Vec<EpochRecord>, access::A
             seconds: sec[i],
             val_tau_stress: ts_tau[i],
             val_tau_deformation: td_tau[i],
+            val_resolution_stress: rs[i],
+            val_resolution_deformation: rd[i],
         })
         .collect())
 }
@@ -539,12 +563,24 @@ pub fn evaluate_loss(model: &GraspNet, data: &Dataset, samples: &[Sample], batch
     })
 }
 
+/// What the validation split says of the model's ranking ([`ranking_check`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RankingCheck {
+    /// Mean per-group Kendall τ-b of Q_stress and of Q_def (NaN without groups).
+    pub tau_stress: f64,
+    pub tau_deformation: f64,
+    /// [`ranking_resolution`] of Q_stress and of Q_def.
+    pub resolution_stress: f64,
+    pub resolution_deformation: f64,
+}
+
 /// How well `model` ranks grasps: every row among `samples` at one substep, the largest in
 /// `samples` (each row's last where its ramp is shorter), so the grasps of a group share the
 /// force; per (object, modulus) group of at least 3 such rows, the Kendall τ-b between predicted
-/// and true Q_stress (mean vertex stress) and Q_def (mean displacement norm); the means over the
-/// groups where τ is defined: (τ_stress, τ_def), NaN without any.
-pub fn ranking_taus(model: &GraspNet, data: &Dataset, samples: &[Sample]) -> (f64, f64) {
+/// and true Q_stress (mean vertex stress) and Q_def (mean displacement norm), and the means over the
+/// groups where τ is defined (NaN without any); over the pairs of every group, the
+/// [`ranking_resolution`] of each.
+pub fn ranking_check(model: &GraspNet, data: &Dataset, samples: &[Sample]) -> RankingCheck {
     use std::collections::BTreeMap;
     let top = samples.iter().map(|&(_, s)| s).max().unwrap_or(0);
     let last: BTreeMap<usize, usize> = samples
@@ -592,7 +628,71 @@ pub fn ranking_taus(model: &GraspNet, data: &Dataset, samples: &[Sample]) -> (f6
             taus.iter().sum::<f64>() / taus.len() as f64
         }
     };
-    (mean_tau(0, 1), mean_tau(2, 3))
+    let resolution = |pred: usize, truth: usize| {
+        let pairs: Vec<Vec<(f64, f64)>> = groups
+            .values()
+            .map(|g| g.iter().map(|q| (q[pred], q[truth])).collect())
+            .collect();
+        ranking_resolution(pairs.iter().map(Vec::as_slice))
+    };
+    RankingCheck {
+        tau_stress: mean_tau(0, 1),
+        tau_deformation: mean_tau(2, 3),
+        resolution_stress: resolution(0, 1),
+        resolution_deformation: resolution(2, 3),
+    }
+}
+
+/// The fraction of pairs a model must order right for [`ranking_resolution`].
+pub const RESOLUTION_CONFIDENCE: f64 = 0.8;
+
+/// Pairs [`ranking_resolution`] needs beyond its threshold.
+pub const RESOLUTION_MIN_PAIRS: usize = 10;
+
+/// The relative difference of two Q values, |a − b| / ((|a| + |b|)/2) (0 when both are 0).
+pub fn relative_difference(a: f64, b: f64) -> f64 {
+    let m = 0.5 * (a.abs() + b.abs());
+    if m > 0.0 { (a - b).abs() / m } else { 0.0 }
+}
+
+/// A model's ranking resolution from groups of (predicted, true) Q of grasps that share an object
+/// and force. Every pair of grasps within a group whose true Q differ is ordered right or wrong
+/// by the prediction; sorted by their predicted [`relative_difference`], widest first, the pairs
+/// are read in windows of W = max([`RESOLUTION_MIN_PAIRS`], pairs/10) neighbours. The resolution
+/// is the predicted difference of the widest pair of the first window that orders fewer than
+/// [`RESOLUTION_CONFIDENCE`] of its pairs right (the smallest difference of all when none does):
+/// two grasps the model predicts closer than this are within its noise, and a planner should
+/// not prefer one to the other on its word. Infinite when the widest window already fails or
+/// there are fewer than W pairs.
+pub fn ranking_resolution<'a>(groups: impl Iterator<Item = &'a [(f64, f64)]>) -> f64 {
+    let mut pairs: Vec<(f64, bool)> = Vec::new();
+    for g in groups {
+        for i in 0..g.len() {
+            for j in i + 1..g.len() {
+                let ((pa, ta), (pb, tb)) = (g[i], g[j]);
+                let finite = pa.is_finite() && pb.is_finite() && ta.is_finite() && tb.is_finite();
+                if ta == tb || !finite {
+                    continue;
+                }
+                pairs.push((relative_difference(pa, pb), (pa - pb) * (ta - tb) > 0.0));
+            }
+        }
+    }
+    pairs.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let w = RESOLUTION_MIN_PAIRS.max(pairs.len() / 10);
+    if pairs.len() < w {
+        return f64::INFINITY;
+    }
+    let mut right = pairs[..w].iter().filter(|p| p.1).count();
+    for k in 0..=pairs.len() - w {
+        if k > 0 {
+            right = right - pairs[k - 1].1 as usize + pairs[k + w - 1].1 as usize;
+        }
+        if (right as f64) < RESOLUTION_CONFIDENCE * w as f64 {
+            return if k == 0 { f64::INFINITY } else { pairs[k].0 };
+        }
+    }
+    pairs[pairs.len() - 1].0
 }
 
 /// Trains `model` in place from `state` up to `opts.epochs`, checkpointing into `dir` after
@@ -651,7 +751,7 @@ pub fn train(
             });
         }
         let val_loss = evaluate_loss(model, data, val_samples, 4 * b);
-        let (val_tau_stress, val_tau_deformation) = ranking_taus(model, data, val_samples);
+        let check = ranking_check(model, data, val_samples);
         state.epochs_done = epoch;
         state.seed = opts.seed;
         let rec = EpochRecord {
@@ -663,8 +763,10 @@ pub fn train(
             train_samples: train_samples.len() as u32,
             val_samples: val_samples.len() as u32,
             seconds: t0.elapsed().as_secs_f64(),
-            val_tau_stress,
-            val_tau_deformation,
+            val_tau_stress: check.tau_stress,
+            val_tau_deformation: check.tau_deformation,
+            val_resolution_stress: check.resolution_stress,
+            val_resolution_deformation: check.resolution_deformation,
         };
         history.push(rec);
         checkpoint(model, dir, &state, &history)?;
@@ -825,6 +927,8 @@ mod tests {
                 seconds: 0.5,
                 val_tau_stress: 0.1 * e as f64,
                 val_tau_deformation: f64::NAN,
+                val_resolution_stress: f64::INFINITY,
+                val_resolution_deformation: 0.25,
             })
             .collect();
         let back = history_from_batch(&history_to_batch(&h)).unwrap();
@@ -839,6 +943,36 @@ mod tests {
         plot_learning_curve(&h, &curve).unwrap();
         assert!(std::fs::metadata(&curve).unwrap().len() > 1000);
         assert!((back[2].val_tau_stress - 0.3).abs() < 1e-12);
+        assert!(back[2].val_resolution_stress.is_infinite());
+        assert_eq!(back[2].val_resolution_deformation, 0.25);
+    }
+
+    #[test]
+    fn ranking_resolution_is_the_gap_beyond_which_pairs_are_ordered_right() {
+        // one group: predicted Q = true Q except that the two closest grasps swap, so every pair
+        // is ordered right but (0.50, 0.51), predicted 2 % apart; 15 pairs in windows of 10,
+        // each at least 9 of 10 right: the resolution is the smallest gap, 0.02
+        let truth = [1.0, 2.0, 3.0, 4.0, 0.50, 0.51];
+        let pred = [1.0, 2.0, 3.0, 4.0, 0.51, 0.50];
+        let g: Vec<(f64, f64)> = pred.iter().copied().zip(truth).collect();
+        let r = ranking_resolution(std::iter::once(g.as_slice()));
+        assert!((r - relative_difference(0.51, 0.50)).abs() < 1e-12, "{r}");
+        // a model that orders every pair backwards never reaches 80 %
+        let back: Vec<(f64, f64)> = truth.iter().map(|&t| (-t, t)).collect();
+        assert!(ranking_resolution(std::iter::once(back.as_slice())).is_infinite());
+        // right only where the predicted gap is large (across two clusters, about 2/3 apart),
+        // wrong within them (under 1 %): the first failing window starts among the wide pairs
+        let mut g = Vec::new();
+        for i in 0..10 {
+            // wide pairs across two groups of values (right), close pairs within them (wrong)
+            g.push((1.0 + 0.001 * i as f64, 1.0 - 0.001 * i as f64));
+            g.push((2.0 + 0.001 * i as f64, 2.0 - 0.001 * i as f64));
+        }
+        let r = ranking_resolution(std::iter::once(g.as_slice()));
+        assert!(r > 0.3 && r < 0.7, "{r}");
+        // fewer than RESOLUTION_MIN_PAIRS pairs: no resolution
+        let few = [(1.0, 1.0), (2.0, 2.0), (3.0, 3.0)];
+        assert!(ranking_resolution(std::iter::once(few.as_slice())).is_infinite());
     }
 
     #[test]

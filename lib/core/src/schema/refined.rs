@@ -28,7 +28,9 @@ pub fn spec() -> TableSpec {
         col("q_pred_after", Float64, "objective's", "predicted Q at the refined pose (= q_pred_before when nothing better was found)"),
         col("q_history", list_of(Float64), "objective's", "predicted Q of the current pose at the start and after each refinement step (steps + 1 values)"),
         col("accepted", list_of(Boolean), "-", "per refinement step: whether its move was accepted"),
-        col("refine_status", Utf8, "-", "`refined`, `unchanged` (no better valid pose found), or `invalid_start: <reason>`"),
+        col("refine_status", Utf8, "-", "`refined`, `unchanged` (no better valid pose found), `refused: <why>` (a predicted gain within the model's resolution: the start is kept), or `invalid_start: <reason>`"),
+        col("method", Utf8, "-", "`descend` (each grasp on its own: line search, annealing) or `svgd` (the group's grasps moved jointly by Stein variational gradient descent)"),
+        col("mode", UInt32, "-", "mode of the `after` pose among its (object, group): single-linkage clusters of the group's refined poses at `refine --mode-radius`, numbered from 0 by first appearance (the same on both rows)"),
     ]);
     TableSpec {
         name: "refined",
@@ -53,6 +55,8 @@ pub struct RefinedRow {
     pub q_history: Vec<f64>,
     pub accepted: Vec<bool>,
     pub refine_status: String,
+    pub method: String,
+    pub mode: u32,
 }
 
 pub fn to_batch(rows: &[RefinedRow]) -> RecordBatch {
@@ -74,6 +78,8 @@ pub fn to_batch(rows: &[RefinedRow]) -> RecordBatch {
         build::list_f64(&rows.iter().map(|r| r.q_history.clone()).collect::<Vec<_>>()),
         build::list_bool(&rows.iter().map(|r| r.accepted.clone()).collect::<Vec<_>>()),
         s(&|r| &r.refine_status),
+        s(&|r| &r.method),
+        build::u32s(&rows.iter().map(|r| r.mode).collect::<Vec<_>>()),
     ]);
     RecordBatch::try_new(spec().schema(), cols).expect("refined columns match the refined schema")
 }
@@ -92,6 +98,8 @@ pub fn from_batch(b: &RecordBatch) -> Result<Vec<RefinedRow>, AccessError> {
     let hist = access::list_f64(b, "q_history")?;
     let acc = access::list_bool(b, "accepted")?;
     let status = access::strings(b, "refine_status")?;
+    let method = access::strings(b, "method")?;
+    let mode = access::u32s(b, "mode")?;
     Ok(g.into_iter()
         .enumerate()
         .map(|(i, grasp)| RefinedRow {
@@ -108,6 +116,8 @@ pub fn from_batch(b: &RecordBatch) -> Result<Vec<RefinedRow>, AccessError> {
             q_history: hist[i].clone(),
             accepted: acc[i].clone(),
             refine_status: status[i].clone(),
+            method: method[i].clone(),
+            mode: mode[i],
         })
         .collect())
 }
@@ -141,6 +151,8 @@ mod tests {
             q_history: vec![2.0, 1.8, 1.5],
             accepted: vec![true, true],
             refine_status: "refined".into(),
+            method: "svgd".into(),
+            mode: 2,
         };
         let b = to_batch(std::slice::from_ref(&row));
         assert_eq!(from_batch(&b).unwrap(), vec![row.clone()]);
