@@ -286,6 +286,73 @@ fn refines_selected_groups_before_and_after_deterministically() {
 }
 
 #[test]
+fn svgd_moves_a_group_jointly_and_refusal_keeps_the_starts() {
+    let w = Workdir::new();
+    setup(&w);
+    let model = model_dir();
+    let run = |out: &str, extra: &[&str]| -> String {
+        let mut a = vec![
+            "--model-dir",
+            &model,
+            "--objects",
+            "objects.parquet",
+            "--grasps",
+            "grasps.parquet",
+            "--objective",
+            "mean-deformation",
+            "--select",
+            "low:4",
+            "--steps",
+            "3",
+            "--device",
+            "cpu",
+            "-o",
+            out,
+        ];
+        a.extend_from_slice(extra);
+        w.run("refine", &a).ok().stderr().to_string()
+    };
+    let err = run("svgd.parquet", &["--method", "svgd", "--min-gain", "0"]);
+    assert!(err.contains("svgd, 3 steps"), "{err}");
+    let rows = read_refined(&w, "svgd.parquet");
+    assert_eq!(rows.len(), 8);
+    for pair in rows.chunks(2) {
+        let (b, a) = (&pair[0], &pair[1]);
+        assert_eq!((b.method.as_str(), a.method.as_str()), ("svgd", "svgd"));
+        assert_eq!(b.mode, a.mode);
+        assert!(a.mode < 4);
+        assert_eq!(a.q_history.len(), 4);
+        assert!(!a.refine_status.starts_with("invalid"), "{}", a.refine_status);
+        // a particle is returned only where its predicted Q improved
+        if a.refine_status == "refined" {
+            assert!(a.q_pred_after < a.q_pred_before);
+            assert_ne!(a.grasp.pose, b.grasp.pose);
+        } else {
+            assert_eq!(a.grasp.pose, b.grasp.pose, "{}", a.refine_status);
+        }
+    }
+    // the same at any thread count
+    for j in ["1", "2"] {
+        run("again.parquet", &["--method", "svgd", "--min-gain", "0", "-j", j]);
+        assert_eq!(read_refined(&w, "again.parquet"), rows, "-j {j}");
+    }
+    // a gain no refinement reaches: every start comes back, said to be refused
+    run("strict.parquet", &["--min-gain", "10"]);
+    let rows = read_refined(&w, "strict.parquet");
+    for pair in rows.chunks(2) {
+        let (b, a) = (&pair[0], &pair[1]);
+        assert_eq!(a.method, "descend");
+        assert_eq!(a.grasp.pose, b.grasp.pose);
+        assert_eq!(a.q_pred_after, a.q_pred_before);
+        assert!(
+            a.refine_status.starts_with("refused") || a.refine_status == "unchanged",
+            "{}",
+            a.refine_status
+        );
+    }
+}
+
+#[test]
 fn bad_inputs_exit_2_naming_the_problem() {
     let w = Workdir::new();
     setup(&w);
@@ -308,6 +375,12 @@ fn bad_inputs_exit_2_naming_the_problem() {
     let mut a = vec!["--model-dir", model.as_str(), "--select", "middle:3"];
     a.extend(base);
     w.run("refine", &a).status(2).stderr_has("--select");
+    let mut a = vec!["--model-dir", model.as_str(), "--min-gain", "some"];
+    a.extend(base);
+    w.run("refine", &a).status(2).stderr_has("--min-gain");
+    let mut a = vec!["--model-dir", model.as_str(), "--method", "svgd", "--svgd-temperature", "0"];
+    a.extend(base);
+    w.run("refine", &a).status(2).stderr_has("temperature");
     // a grasp of an object that is not in the objects table
     let mut g = grasps("cube", &[0.0]);
     g[0].object_id = "sphere".into();

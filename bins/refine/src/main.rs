@@ -423,6 +423,17 @@ fn run(args: Args) -> anyhow::Result<()> {
     }
 
     let total = units.len();
+    // the selected grasps of each (object, group), in unit order: an SVGD particle set, and
+    // the grasps whose refined poses are clustered into modes
+    let mut sets: Vec<Vec<usize>> = Vec::new();
+    let mut set_of: BTreeMap<(usize, Group), usize> = BTreeMap::new();
+    for (i, &(o, _, _, group)) in units.iter().enumerate() {
+        let k = *set_of.entry((o, group)).or_insert_with(|| {
+            sets.push(Vec::new());
+            sets.len() - 1
+        });
+        sets[k].push(i);
+    }
     let pb = defgrasp_cli::progress(total as u64, "refine", quiet);
     let (results, svgd_passes): (Vec<Refinement>, usize) = match args.method {
         Method::Descend => {
@@ -447,16 +458,6 @@ fn run(args: Args) -> anyhow::Result<()> {
             (r, 0)
         }
         Method::Svgd => {
-            // one particle set per (object, group), its members in unit order
-            let mut sets: Vec<Vec<usize>> = Vec::new();
-            let mut set_of: BTreeMap<(usize, Group), usize> = BTreeMap::new();
-            for (i, &(o, _, _, group)) in units.iter().enumerate() {
-                let k = *set_of.entry((o, group)).or_insert_with(|| {
-                    sets.push(Vec::new());
-                    sets.len() - 1
-                });
-                sets[k].push(i);
-            }
             let runs = pool.run(
                 sets.len(),
                 |k| units[sets[k][0]].0,
@@ -489,16 +490,10 @@ fn run(args: Args) -> anyhow::Result<()> {
     };
     // modes: single-linkage clusters of each (object, group)'s refined poses
     let mut mode = vec![0u32; total];
-    {
-        let mut members: BTreeMap<(usize, Group), Vec<usize>> = BTreeMap::new();
-        for (i, &(o, _, _, group)) in units.iter().enumerate() {
-            members.entry((o, group)).or_default().push(i);
-        }
-        for idx in members.values() {
-            let poses: Vec<Pose> = idx.iter().map(|&i| results[i].pose).collect();
-            for (&i, m) in idx.iter().zip(cluster(&poses, args.mode_radius, args.rotation_length)) {
-                mode[i] = m as u32;
-            }
+    for idx in &sets {
+        let poses: Vec<Pose> = idx.iter().map(|&i| results[i].pose).collect();
+        for (&i, m) in idx.iter().zip(cluster(&poses, args.mode_radius, args.rotation_length)) {
+            mode[i] = m as u32;
         }
     }
 
@@ -516,10 +511,11 @@ fn run(args: Args) -> anyhow::Result<()> {
             RefineStatus::Refused { .. } => n_refused += 1,
             RefineStatus::InvalidStart(_) => n_invalid += 1,
         }
-        let q_after = if matches!(r.status, RefineStatus::InvalidStart(_)) {
-            q_rank
-        } else {
+        // the start kept (unchanged, refused, invalid): its ranking value, as `q_pred_before`
+        let q_after = if r.status == RefineStatus::Refined {
             r.q_after
+        } else {
+            q_rank
         };
         if q_rank.is_finite() && q_after.is_finite() && q_rank != 0.0 {
             // improvement in the refinement's own direction
