@@ -312,8 +312,13 @@ fn svgd_moves_a_group_jointly_and_refusal_keeps_the_starts() {
         a.extend_from_slice(extra);
         w.run("refine", &a).ok().stderr().to_string()
     };
-    let err = run("svgd.parquet", &["--method", "svgd", "--min-gain", "0"]);
+    let err = run(
+        "svgd.parquet",
+        &["--method", "svgd", "--min-gain", "0", "--plot", "pictures"],
+    );
     assert!(err.contains("svgd, 3 steps"), "{err}");
+    let png = std::fs::read(w.path("pictures/cube.png")).unwrap();
+    assert!(png.starts_with(b"\x89PNG") && png.len() > 1000);
     let rows = read_refined(&w, "svgd.parquet");
     assert_eq!(rows.len(), 8);
     for pair in rows.chunks(2) {
@@ -322,7 +327,11 @@ fn svgd_moves_a_group_jointly_and_refusal_keeps_the_starts() {
         assert_eq!(b.mode, a.mode);
         assert!(a.mode < 4);
         assert_eq!(a.q_history.len(), 4);
-        assert!(!a.refine_status.starts_with("invalid"), "{}", a.refine_status);
+        assert!(
+            !a.refine_status.starts_with("invalid"),
+            "{}",
+            a.refine_status
+        );
         // a particle is returned only where its predicted Q improved
         if a.refine_status == "refined" {
             assert!(a.q_pred_after < a.q_pred_before);
@@ -333,7 +342,10 @@ fn svgd_moves_a_group_jointly_and_refusal_keeps_the_starts() {
     }
     // the same at any thread count
     for j in ["1", "2"] {
-        run("again.parquet", &["--method", "svgd", "--min-gain", "0", "-j", j]);
+        run(
+            "again.parquet",
+            &["--method", "svgd", "--min-gain", "0", "-j", j],
+        );
         assert_eq!(read_refined(&w, "again.parquet"), rows, "-j {j}");
     }
     // a gain no refinement reaches: every start comes back, said to be refused
@@ -378,7 +390,14 @@ fn bad_inputs_exit_2_naming_the_problem() {
     let mut a = vec!["--model-dir", model.as_str(), "--min-gain", "some"];
     a.extend(base);
     w.run("refine", &a).status(2).stderr_has("--min-gain");
-    let mut a = vec!["--model-dir", model.as_str(), "--method", "svgd", "--svgd-temperature", "0"];
+    let mut a = vec![
+        "--model-dir",
+        model.as_str(),
+        "--method",
+        "svgd",
+        "--svgd-temperature",
+        "0",
+    ];
     a.extend(base);
     w.run("refine", &a).status(2).stderr_has("temperature");
     // a grasp of an object that is not in the objects table

@@ -172,6 +172,11 @@ struct Args {
     threads: Option<i32>,
     #[command(flatten)]
     quiet: QuietArg,
+    /// Directory for one PNG per object: the selected grasps' contact pairs before (grey) and
+    /// after refinement (a colour per group), on the object seen along its smallest principal
+    /// axis.
+    #[arg(long, value_name = "DIR")]
+    plot: Option<std::path::PathBuf>,
     /// Output `refined` table: .parquet or .arrow (written atomically), or - for an Arrow IPC stream on stdout.
     #[arg(short = 'o', long = "output", value_name = "PATH")]
     output: Location,
@@ -264,11 +269,11 @@ fn run(args: Args) -> anyhow::Result<()> {
                 if res.is_nan() { 0.0 } else { res }
             })
         }
-        x => x
-            .parse::<f64>()
-            .ok()
-            .filter(|g| *g >= 0.0)
-            .ok_or_else(|| bad_input(format!("--min-gain: '{x}' is not a fraction ≥ 0 or 'model'")))?,
+        x => x.parse::<f64>().ok().filter(|g| *g >= 0.0).ok_or_else(|| {
+            bad_input(format!(
+                "--min-gain: '{x}' is not a fraction ≥ 0 or 'model'"
+            ))
+        })?,
     };
     let cfg = RefineConfig {
         objective: args.objective,
@@ -485,14 +490,23 @@ fn run(args: Args) -> anyhow::Result<()> {
                     slots[i] = Some(r);
                 }
             }
-            (slots.into_iter().map(|r| r.expect("every unit is in a set")).collect(), passes)
+            (
+                slots
+                    .into_iter()
+                    .map(|r| r.expect("every unit is in a set"))
+                    .collect(),
+                passes,
+            )
         }
     };
     // modes: single-linkage clusters of each (object, group)'s refined poses
     let mut mode = vec![0u32; total];
     for idx in &sets {
         let poses: Vec<Pose> = idx.iter().map(|&i| results[i].pose).collect();
-        for (&i, m) in idx.iter().zip(cluster(&poses, args.mode_radius, args.rotation_length)) {
+        for (&i, m) in idx
+            .iter()
+            .zip(cluster(&poses, args.mode_radius, args.rotation_length))
+        {
             mode[i] = m as u32;
         }
     }
@@ -558,6 +572,9 @@ fn run(args: Args) -> anyhow::Result<()> {
 
     let batch = io::with_metadata(refined::to_batch(&rows), prov.to_metadata());
     io::write_table(&args.output, &batch)?;
+    if let Some(dir) = &args.plot {
+        plot_grasps(dir, &plans, &object_rows, &rows, args.method.name())?;
+    }
     let mean_gain = if gains.is_empty() {
         f64::NAN
     } else {
@@ -588,6 +605,49 @@ fn run(args: Args) -> anyhow::Result<()> {
         ));
     }
     defgrasp_cli::summary("refine", quiet, line);
+    Ok(())
+}
+
+/// One PNG per planned object in `dir`: its selected grasps' contact pairs before and after.
+fn plot_grasps(
+    dir: &std::path::Path,
+    plans: &[(usize, Vec<&GraspRow>)],
+    objects: &[objects::ObjectRow],
+    rows: &[RefinedRow],
+    method: &str,
+) -> anyhow::Result<()> {
+    let pair = |c: &[f64; 6]| [[c[0], c[1], c[2]], [c[3], c[4], c[5]]];
+    for (o, _) in plans {
+        let obj = &objects[*o];
+        let mine = |stage: &str, group: Option<&str>| -> Vec<[[f64; 3]; 2]> {
+            rows.iter()
+                .filter(|r| r.grasp.object_id == obj.object_id && r.stage == stage)
+                .filter(|r| group.is_none_or(|g| r.group == g))
+                .filter(|r| r.grasp.contacts.iter().all(|x| x.is_finite()))
+                .map(|r| pair(&r.grasp.contacts))
+                .collect()
+        };
+        let mut sets = vec![("start".to_string(), mine("before", None))];
+        for g in ["low", "high", "random"] {
+            let after = mine("after", Some(g));
+            if !after.is_empty() {
+                sets.push((format!("{g}, {method}"), after));
+            }
+        }
+        let named: Vec<(&str, Vec<[[f64; 3]; 2]>)> =
+            sets.iter().map(|(n, v)| (n.as_str(), v.clone())).collect();
+        let path = dir.join(format!("{}.png", obj.object_id));
+        defgrasp_eval::plot::grasps_on_object(
+            &path,
+            &format!(
+                "{}: selected grasps before and after ({method})",
+                obj.object_id
+            ),
+            &obj.vertices,
+            &named,
+        )
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    }
     Ok(())
 }
 

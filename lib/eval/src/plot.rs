@@ -1,6 +1,7 @@
 //! PNG charts for reports: lines (loss curves), scatter (predicted vs true), box plots
-//! (refinement groups) and grouped bars (per-object scores), all drawn with `plotters` on its
-//! bitmap backend (text through the system fontconfig).
+//! (refinement groups), grouped bars (per-object scores) and grasps drawn on their object
+//! (contact pairs on the object's outline), all drawn with `plotters` on its bitmap backend
+//! (text through the system fontconfig).
 //!
 //! Every function writes one PNG of [`SIZE`] pixels, creating the parent directory; non-finite
 //! values are left out of the drawing rather than failing it.
@@ -220,6 +221,117 @@ pub fn scatter_plot(
                 .legend(move |(x, y)| Circle::new((x + 10, y), 4, c.filled()));
         }
         if !series.is_empty() {
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperLeft)
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .draw()?;
+        }
+        root.present()?;
+        Ok(())
+    })
+}
+
+/// The object's vertices (m) and named sets of grasps, each grasp its two contact points (m),
+/// seen along the object's smallest principal axis (the plane of its two largest, so an
+/// elongated object lies along x), in mm about the centroid: vertices as light grey dots, each
+/// grasp as a line between its contacts with a dot at each end, in its set's colour. The first
+/// set is drawn lightest (e.g. the starting grasps under the refined ones).
+pub fn grasps_on_object(
+    path: impl AsRef<Path>,
+    title: &str,
+    vertices: &[[f64; 3]],
+    sets: &[(&str, Vec<[[f64; 3]; 2]>)],
+) -> Result<(), PlotError> {
+    use nalgebra::{Matrix3, SymmetricEigen, Vector3};
+    let n = vertices.len().max(1) as f64;
+    let c: Vector3<f64> = vertices
+        .iter()
+        .map(|v| Vector3::from(*v))
+        .sum::<Vector3<f64>>()
+        / n;
+    let cov: Matrix3<f64> = vertices
+        .iter()
+        .map(|v| {
+            let d = Vector3::from(*v) - c;
+            d * d.transpose()
+        })
+        .sum::<Matrix3<f64>>()
+        / n;
+    let eig = SymmetricEigen::new(cov);
+    let mut order = [0usize, 1, 2];
+    order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+    let (ax, ay) = (
+        eig.eigenvectors.column(order[0]).into_owned(),
+        eig.eigenvectors.column(order[1]).into_owned(),
+    );
+    let proj = |v: &[f64; 3]| {
+        let d = Vector3::from(*v) - c;
+        (1e3 * d.dot(&ax), 1e3 * d.dot(&ay))
+    };
+    let obj: Vec<(f64, f64)> = vertices.iter().map(proj).collect();
+    let lines: Vec<Vec<[(f64, f64); 2]>> = sets
+        .iter()
+        .map(|(_, g)| g.iter().map(|p| [proj(&p[0]), proj(&p[1])]).collect())
+        .collect();
+    run(path.as_ref(), |p| {
+        let root = BitMapBackend::new(p, SIZE).into_drawing_area();
+        root.fill(&WHITE)?;
+        let all = obj
+            .iter()
+            .copied()
+            .chain(lines.iter().flatten().flat_map(|l| l.iter().copied()));
+        let pts: Vec<(f64, f64)> = all.filter(|q| q.0.is_finite() && q.1.is_finite()).collect();
+        let (x0, x1) = padded_range(pts.iter().map(|q| q.0));
+        let (y0, y1) = padded_range(pts.iter().map(|q| q.1));
+        // equal scales on both axes
+        let (w, h) = ((SIZE.0 - 96) as f64, (SIZE.1 - 104) as f64);
+        let span = ((x1 - x0) / w).max((y1 - y0) / h);
+        let (cx, cy) = (0.5 * (x0 + x1), 0.5 * (y0 + y1));
+        let (x0, x1, y0, y1) = (
+            cx - 0.5 * span * w,
+            cx + 0.5 * span * w,
+            cy - 0.5 * span * h,
+            cy + 0.5 * span * h,
+        );
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 24))
+            .margin(16)
+            .x_label_area_size(40)
+            .y_label_area_size(56)
+            .build_cartesian_2d(x0..x1, y0..y1)?;
+        chart
+            .configure_mesh()
+            .x_desc("first principal axis (mm)")
+            .y_desc("second (mm)")
+            .draw()?;
+        chart.draw_series(
+            obj.iter()
+                .map(|&q| Circle::new(q, 2, RGBColor(185, 185, 185).filled())),
+        )?;
+        for (i, ((name, _), ls)) in sets.iter().zip(&lines).enumerate() {
+            let c = if i == 0 {
+                RGBColor(150, 150, 150)
+            } else {
+                color(i - 1)
+            };
+            chart
+                .draw_series(
+                    ls.iter()
+                        .map(|l| PathElement::new(l.to_vec(), c.stroke_width(2))),
+                )?
+                .label(*name)
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
+                });
+            chart.draw_series(
+                ls.iter()
+                    .flat_map(|l| l.iter().copied())
+                    .map(|q| Circle::new(q, 3, c.filled())),
+            )?;
+        }
+        if !sets.is_empty() {
             chart
                 .configure_series_labels()
                 .position(SeriesLabelPosition::UpperLeft)
@@ -498,7 +610,26 @@ mod tests {
             &[("τ_s", vec![0.5, -0.2]), ("τ_d", vec![0.3, f64::NAN])],
         )
         .unwrap();
-        for f in ["line", "log", "scatter", "box", "bar"] {
+        // an elongated box of vertices along z: its long axis is drawn along x
+        let verts: Vec<[f64; 3]> = (0..200)
+            .map(|i| {
+                let t = i as f64 / 199.0;
+                [0.01 * (7.0 * t).sin(), 0.005 * (3.0 * t).cos(), 0.08 * t]
+            })
+            .collect();
+        let grasp = |z: f64| [[-0.01, 0.0, z], [0.01, 0.0, z]];
+        grasps_on_object(
+            d.join("grasps.png"),
+            "grasps",
+            &verts,
+            &[
+                ("start", vec![grasp(0.02)]),
+                ("mode 0", vec![grasp(0.03), grasp(0.031)]),
+                ("mode 1", vec![grasp(0.06)]),
+            ],
+        )
+        .unwrap();
+        for f in ["line", "log", "scatter", "box", "bar", "grasps"] {
             assert!(is_png(&d.join(format!("{f}.png"))), "{f}.png");
         }
         // box statistics as numpy / matplotlib compute them

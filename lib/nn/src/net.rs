@@ -284,8 +284,11 @@ impl GraspNet {
         let k = out.kind();
         let dev = out.device();
         let n = counts.len() as i64;
-        let seg = Tensor::arange(n, (Kind::Int64, dev))
-            .repeat_interleave_self_tensor(&Tensor::from_slice(counts).to_device(dev), 0, None);
+        let seg = Tensor::arange(n, (Kind::Int64, dev)).repeat_interleave_self_tensor(
+            &Tensor::from_slice(counts).to_device(dev),
+            0,
+            None,
+        );
         let size = Tensor::from_slice(counts).to_device(dev).to_kind(k);
         let mean = |v: &Tensor| Tensor::zeros([n], (k, dev)).index_add(0, &seg, v) / &size;
         let sq_log = |p: &Tensor, t: &Tensor, eps: f64| {
@@ -300,8 +303,14 @@ impl GraspNet {
             total += sq_log(&pred.stress, &targets.narrow(1, 0, 1).squeeze_dim(1), 1.0);
         }
         if self.config.heads.has_displacement() {
-            let norm = |u: &Tensor| (u.square().sum_dim_intlist([1i64].as_slice(), false, k) + 1e-24).sqrt();
-            total += sq_log(&norm(&pred.displacement), &norm(&targets.narrow(1, 1, 3)), 1e-6);
+            let norm = |u: &Tensor| {
+                (u.square().sum_dim_intlist([1i64].as_slice(), false, k) + 1e-24).sqrt()
+            };
+            total += sq_log(
+                &norm(&pred.displacement),
+                &norm(&targets.narrow(1, 1, 3)),
+                1e-6,
+            );
         }
         total
     }

@@ -716,7 +716,9 @@ fn the_grasp_level_loss_is_the_squared_log_error_of_each_samples_q() {
     // the first sample at twice its stresses and three times its displacements
     let scale = Tensor::from_slice(&[2.0f32, 3.0, 3.0, 3.0]);
     let t2 = Tensor::cat(&[t.narrow(0, 0, 3) * &scale, t.narrow(0, 3, 2)], 0);
-    let got = m.q_loss(&m.normalized_targets(&t2), &t, &counts).double_value(&[]);
+    let got = m
+        .q_loss(&m.normalized_targets(&t2), &t, &counts)
+        .double_value(&[]);
     let ls = ((2.0 * 200.0 + 1.0) / (200.0 + 1.0f64)).ln();
     let lu = ((3.0 * 2e-3 + 1e-6) / (2e-3 + 1e-6f64)).ln();
     let want = (ls * ls + lu * lu) / 2.0;
@@ -728,7 +730,12 @@ fn the_grasp_level_loss_is_the_squared_log_error_of_each_samples_q() {
     let shared = m.noisy_loss_shared(&g, &pos, &graph_of, &force, &tt);
     let (g1, pos1, force1, t1) = data.batch(&[(0, 0), (0, 2)]);
     let plain = m.loss(&g1, &pos1, &force1, &t1);
-    assert_close("loss with the grasp-level term", &shared.detach(), &plain.detach(), 1e-5);
+    assert_close(
+        "loss with the grasp-level term",
+        &shared.detach(),
+        &plain.detach(),
+        1e-5,
+    );
     let out = tch::no_grad(|| m.forward_normalized(&g1, &pos1, &force1));
     let node = loss_of(&out, &m.normalized_targets(&t1));
     let q = m.q_loss(&out, &t1, &g1.object_counts);
