@@ -99,6 +99,30 @@ fn every_shape_subcommand_writes_one_checked_row() {
     let r = &rows(&w, "e.parquet")[0];
     assert!((r.edge_length - 0.005).abs() < 1e-12 && r.volume_error < 1e-9);
     assert_eq!(r.vertices.len(), 9 * 9 * 9 + 8 * 8 * 8 + 6 * 64);
+    // a thin wall that the target cannot meet is said on stderr, with the count and the spacing
+    let cup = [
+        "shape",
+        "cup",
+        "--radius",
+        "0.03",
+        "--height",
+        "0.07",
+        "--wall",
+        "0.006",
+        "--target-vertices",
+        "1000",
+        "-o",
+        "thin.parquet",
+    ];
+    let run = w.run("meshgen", &cup).ok();
+    let n = rows(&w, "thin.parquet")[0].vertices.len();
+    assert!(n > 1100, "{n}");
+    let err = run.stderr();
+    assert!(
+        err.contains(&format!("has {n} vertices")) && err.contains("the target of 1000"),
+        "{err}"
+    );
+    assert!(err.contains("thin wall"), "{err}");
 }
 
 #[test]

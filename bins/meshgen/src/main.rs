@@ -278,6 +278,27 @@ fn write(common: &Common, rows: &[ObjectRow], prov: Provenance) -> anyhow::Resul
         common.output.output
     );
     summary("meshgen", common.quiet.quiet, line);
+    if common.edge_length.is_none() && !common.quiet.quiet {
+        for r in rows {
+            let ratio = r.vertices.len() as f64 / common.target_vertices as f64;
+            if ratio > 1.1 {
+                eprintln!(
+                    "meshgen: note: '{}' has {} vertices, {ratio:.1}× the target of {}: a thin wall needs two lattice cells across and the lattice is uniform, so the whole shape is meshed at the wall's spacing ({:.1} mm); a thicker wall gives fewer",
+                    r.object_id,
+                    r.vertices.len(),
+                    common.target_vertices,
+                    1e3 * r.edge_length
+                );
+            } else if ratio < 0.9 {
+                eprintln!(
+                    "meshgen: note: '{}' has {} vertices, {ratio:.2}× the target of {}",
+                    r.object_id,
+                    r.vertices.len(),
+                    common.target_vertices
+                );
+            }
+        }
+    }
     Ok(())
 }
 
