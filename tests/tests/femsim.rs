@@ -303,6 +303,72 @@ fn writes_a_stream_to_stdout_and_plates_work() {
 }
 
 #[test]
+fn a_frictionless_squeeze_of_a_ball_runs_to_the_full_force() {
+    // between frictionless plates the ball's drift along them is a free rigid motion, not a
+    // slip: every substep ends `ok` up to the full force
+    let w = Workdir::new();
+    w.run(
+        "meshgen",
+        &[
+            "shape",
+            "ellipsoid",
+            "--radii",
+            "0.025,0.025,0.025",
+            "--target-vertices",
+            "800",
+            "-q",
+            "-o",
+            "ball.parquet",
+        ],
+    )
+    .ok();
+    w.run(
+        "antipodal",
+        &[
+            "-i",
+            "ball.parquet",
+            "--count",
+            "2",
+            "--seed",
+            "0",
+            "-q",
+            "-o",
+            "g.parquet",
+        ],
+    )
+    .ok();
+    w.run(
+        "femsim",
+        &[
+            "--objects",
+            "ball.parquet",
+            "--grasps",
+            "g.parquet",
+            "--gripper",
+            "plates",
+            "--friction",
+            "0",
+            "--youngs",
+            "1e6",
+            "--substeps",
+            "10",
+            "-q",
+            "-o",
+            "s.parquet",
+        ],
+    )
+    .ok();
+    let rows = read_sims(&w, "s.parquet");
+    assert_eq!(rows.len(), 2 * 10);
+    assert!(
+        rows.iter().all(|r| r.status == "ok"),
+        "{:?}",
+        rows.iter().map(|r| &r.status).collect::<Vec<_>>()
+    );
+    assert!(rows.iter().any(|r| (r.force - 15.0).abs() < 1e-9));
+}
+
+#[test]
 fn unknown_object_is_bad_input() {
     let w = Workdir::new();
     setup(&w);

@@ -58,7 +58,11 @@ fn cpus_memory_and_time_per_task_are_options() {
         let mut a = vec!["--dry-run", "--shards", "2"];
         a.extend_from_slice(extra);
         a.extend(["o.parquet", "g.parquet", "/scratch/run"]);
-        Command::new("bash").arg(script()).args(&a).output().unwrap()
+        Command::new("bash")
+            .arg(script())
+            .args(&a)
+            .output()
+            .unwrap()
     };
     let out = run(&[
         "--cpus-per-task",
@@ -74,14 +78,22 @@ fn cpus_memory_and_time_per_task_are_options() {
     assert!(out.status.success(), "{stdout}");
     let lines: Vec<&str> = stdout.lines().collect();
     for (l, time) in [(lines[1], "00:30:00"), (lines[2], "00:10:00")] {
-        assert!(l.contains("--cpus-per-task 1") && l.contains("--mem 2G"), "{l}");
+        assert!(
+            l.contains("--cpus-per-task 1") && l.contains("--mem 2G"),
+            "{l}"
+        );
         assert!(l.contains(&format!("--time {time}")), "{l}");
     }
     // by default the CPUs fit this machine (at most 4)
     let out = run(&[]);
     let stdout = String::from_utf8_lossy(&out.stdout);
-    let n = std::thread::available_parallelism().map_or(1, |n| n.get()).min(4);
-    assert!(stdout.contains(&format!("--cpus-per-task {n} ")), "{stdout}");
+    let n = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(4);
+    assert!(
+        stdout.contains(&format!("--cpus-per-task {n} ")),
+        "{stdout}"
+    );
     // a bad count is refused
     let out = run(&["--cpus-per-task", "zero"]);
     assert_eq!(out.status.code(), Some(2));

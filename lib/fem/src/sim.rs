@@ -280,6 +280,9 @@ pub fn run_ramp(scene: &Scene, state: &mut State, loads: &[(f64, f64)]) -> Vec<S
     let mut prev = (0.0, 0.0);
     let mut stop: Option<Status> = None;
     let kappa0 = state.kappa;
+    // without friction the object's drift along the pads is a free rigid motion, not a grasp
+    // that slips out: only a frictional squeeze is stopped (and flagged) by the drift check
+    let frictional = scene.contact.mu > 0.0;
     for (k, &load) in loads.iter().enumerate() {
         let mut iters = 0;
         let mut status = Status::Ok;
@@ -287,7 +290,7 @@ pub fn run_ramp(scene: &Scene, state: &mut State, loads: &[(f64, f64)]) -> Vec<S
             status = st;
         } else {
             let kap = state.kappa;
-            let monitor = |x: &[f64]| slipped(scene, x, kap, 10.0);
+            let monitor = |x: &[f64]| frictional && slipped(scene, x, kap, 10.0);
             let before = state.iterations;
             if let Err((e, _)) = scene.advance(state, prev, load, &monitor) {
                 status = if e == SolveError::Slip {
@@ -308,7 +311,7 @@ pub fn run_ramp(scene: &Scene, state: &mut State, loads: &[(f64, f64)]) -> Vec<S
                     && state.x[3 * n] >= scene.s_max - scene.contact.dhat
                 {
                     status = Status::ForceNotReached;
-                } else if slipped(scene, &state.x, state.kappa, 1.0) {
+                } else if frictional && slipped(scene, &state.x, state.kappa, 1.0) {
                     status = Status::Slip;
                 }
                 // barrier stiffness update for the next step
