@@ -193,35 +193,38 @@ fn help_lists_flags_with_units_and_examples() {
     }
 }
 
+/// `refine` on the setup's tables: `select` refined 3 steps on the CPU towards low
+/// mean deformation, into `out`.
+fn three_steps_of<'a>(model: &'a str, select: &'a str, out: &'a str) -> Vec<&'a str> {
+    vec![
+        "--model-dir",
+        model,
+        "--objects",
+        "objects.parquet",
+        "--grasps",
+        "grasps.parquet",
+        "--objective",
+        "mean-deformation",
+        "--select",
+        select,
+        "--steps",
+        "3",
+        "--device",
+        "cpu",
+        "-o",
+        out,
+    ]
+}
+
 #[test]
 fn refines_selected_groups_before_and_after_deterministically() {
     let w = Workdir::new();
     setup(&w);
     let model = model_dir();
     let args = |out: &'static str| -> Vec<String> {
-        [
-            "--model-dir",
-            &model,
-            "--objects",
-            "objects.parquet",
-            "--grasps",
-            "grasps.parquet",
-            "--objective",
-            "mean-deformation",
-            "--select",
-            "low:2,high:2,random:1",
-            "--steps",
-            "3",
-            "--seed",
-            "5",
-            "--device",
-            "cpu",
-            "-o",
-            out,
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .collect()
+        let mut a = three_steps_of(&model, "low:2,high:2,random:1", out);
+        a.extend(["--seed", "5"]);
+        a.iter().map(|s| s.to_string()).collect()
     };
     let a: Vec<String> = args("refined.parquet");
     let r = w
@@ -291,24 +294,7 @@ fn svgd_moves_a_group_jointly_and_refusal_keeps_the_starts() {
     setup(&w);
     let model = model_dir();
     let run = |out: &str, extra: &[&str]| -> String {
-        let mut a = vec![
-            "--model-dir",
-            &model,
-            "--objects",
-            "objects.parquet",
-            "--grasps",
-            "grasps.parquet",
-            "--objective",
-            "mean-deformation",
-            "--select",
-            "low:4",
-            "--steps",
-            "3",
-            "--device",
-            "cpu",
-            "-o",
-            out,
-        ];
+        let mut a = three_steps_of(&model, "low:4", out);
         a.extend_from_slice(extra);
         w.run("refine", &a).ok().stderr().to_string()
     };

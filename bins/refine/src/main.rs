@@ -617,6 +617,7 @@ fn plot_grasps(
     method: &str,
 ) -> anyhow::Result<()> {
     let pair = |c: &[f64; 6]| [[c[0], c[1], c[2]], [c[3], c[4], c[5]]];
+    let labels = ["low", "high", "random"].map(|g| format!("{g}, {method}"));
     for (o, _) in plans {
         let obj = &objects[*o];
         let mine = |stage: &str, group: Option<&str>| -> Vec<[[f64; 3]; 2]> {
@@ -627,15 +628,13 @@ fn plot_grasps(
                 .map(|r| pair(&r.grasp.contacts))
                 .collect()
         };
-        let mut sets = vec![("start".to_string(), mine("before", None))];
-        for g in ["low", "high", "random"] {
+        let mut named = vec![("start", mine("before", None))];
+        for (g, label) in ["low", "high", "random"].iter().zip(&labels) {
             let after = mine("after", Some(g));
             if !after.is_empty() {
-                sets.push((format!("{g}, {method}"), after));
+                named.push((label.as_str(), after));
             }
         }
-        let named: Vec<(&str, Vec<[[f64; 3]; 2]>)> =
-            sets.iter().map(|(n, v)| (n.as_str(), v.clone())).collect();
         let path = dir.join(format!("{}.png", obj.object_id));
         defgrasp_eval::plot::grasps_on_object(
             &path,

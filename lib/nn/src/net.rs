@@ -284,12 +284,10 @@ impl GraspNet {
         let k = out.kind();
         let dev = out.device();
         let n = counts.len() as i64;
-        let seg = Tensor::arange(n, (Kind::Int64, dev)).repeat_interleave_self_tensor(
-            &Tensor::from_slice(counts).to_device(dev),
-            0,
-            None,
-        );
-        let size = Tensor::from_slice(counts).to_device(dev).to_kind(k);
+        let counts = Tensor::from_slice(counts).to_device(dev);
+        let seg =
+            Tensor::arange(n, (Kind::Int64, dev)).repeat_interleave_self_tensor(&counts, 0, None);
+        let size = counts.to_kind(k);
         let mean = |v: &Tensor| Tensor::zeros([n], (k, dev)).index_add(0, &seg, v) / &size;
         let sq_log = |p: &Tensor, t: &Tensor, eps: f64| {
             ((mean(p) + eps).log() - (mean(t) + eps).log())

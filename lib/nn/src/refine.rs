@@ -203,7 +203,8 @@ pub enum Direction {
 }
 
 impl Direction {
-    fn sign(self) -> f64 {
+    /// +1 when minimising, −1 when maximising: J = sign·Q is lowered either way.
+    pub fn sign(self) -> f64 {
         if self == Direction::Minimize {
             1.0
         } else {
@@ -1202,6 +1203,23 @@ impl<'a> Planner<'a> {
         })
     }
 
+    /// How a refinement that moved its grasp from predicted Q `q_before` to `q_after` ends:
+    /// [`RefineStatus::Refined`] when Q is better in `direction` by a relative gain of at least
+    /// [`RefineConfig::min_gain`], else [`RefineStatus::Refused`] (its gain negative when Q is
+    /// worse).
+    pub fn verdict(&self, direction: Direction, q_before: f64, q_after: f64) -> RefineStatus {
+        let gain = crate::train::relative_difference(q_before, q_after);
+        let better = direction.sign() * q_after < direction.sign() * q_before;
+        if better && gain >= self.cfg.min_gain {
+            RefineStatus::Refined
+        } else {
+            RefineStatus::Refused {
+                gain: if better { gain } else { -gain },
+                min_gain: self.cfg.min_gain,
+            }
+        }
+    }
+
     /// Refines one grasp from `start` in `direction`; `rng` drives the annealing.
     pub fn refine(
         &self,
@@ -1354,19 +1372,15 @@ impl<'a> Planner<'a> {
             history.push(sign * cur_j);
             accepted.push(accept);
         }
-        let gain = crate::train::relative_difference(history[0], sign * best_j);
         let status = if best == *start {
             RefineStatus::Unchanged
-        } else if gain.is_nan() || gain < cfg.min_gain {
+        } else {
+            self.verdict(direction, history[0], sign * best_j)
+        };
+        if matches!(status, RefineStatus::Refused { .. }) {
             best = *start;
             best_j = sign * history[0];
-            RefineStatus::Refused {
-                gain,
-                min_gain: cfg.min_gain,
-            }
-        } else {
-            RefineStatus::Refined
-        };
+        }
         let finger_q = check_gripper(ctx, &best).expect("every accepted pose is valid");
         let contacts = nearest_contacts(ctx, &best);
         Refinement {

@@ -203,7 +203,7 @@ impl SvgdResult {
     /// Per mode (in mode order), the particle with the best final Q in the run's direction
     /// (the lowest index among equals).
     pub fn best_per_mode(&self) -> Vec<usize> {
-        let s = sign(self.direction);
+        let s = self.direction.sign();
         let mut best: Vec<Option<usize>> = vec![None; self.n_modes];
         for (i, p) in self.particles.iter().enumerate() {
             if let Some(m) = p.mode {
@@ -217,13 +217,6 @@ impl SvgdResult {
             }
         }
         best.into_iter().flatten().collect()
-    }
-}
-
-fn sign(direction: Direction) -> f64 {
-    match direction {
-        Direction::Minimize => 1.0,
-        Direction::Maximize => -1.0,
     }
 }
 
@@ -445,7 +438,7 @@ where
     if let Err(e) = cfg.check() {
         panic!("invalid SVGD configuration: {e}");
     }
-    let s = sign(direction);
+    let s = direction.sign();
     let l = cfg.rotation_length;
     let mut calls = 0usize;
     let mut evaluations = 0usize;
@@ -617,7 +610,6 @@ impl Planner<'_> {
         cfg: &SvgdConfig,
     ) -> (Vec<Refinement>, SvgdResult) {
         let run = self.svgd(ctx, starts, direction, cfg);
-        let s = sign(direction);
         let out = run
             .particles
             .iter()
@@ -632,16 +624,7 @@ impl Planner<'_> {
                 } else if !p.moved || p.pose == p.start {
                     RefineStatus::Unchanged
                 } else {
-                    let gain = crate::train::relative_difference(p.q_before, p.q_after);
-                    let better = s * p.q_after < s * p.q_before;
-                    if better && gain >= self.cfg.min_gain {
-                        RefineStatus::Refined
-                    } else {
-                        RefineStatus::Refused {
-                            gain: if better { gain } else { -gain },
-                            min_gain: self.cfg.min_gain,
-                        }
-                    }
+                    self.verdict(direction, p.q_before, p.q_after)
                 };
                 let kept = matches!(status, RefineStatus::Refined);
                 let pose = if kept { p.pose } else { p.start };
