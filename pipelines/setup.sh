@@ -5,6 +5,8 @@
 #   - a Python virtual environment with torch==2.13.0 (the libtorch tch 0.26 expects) and numpy,
 #     at $VENV (default ~/.cache/defgrasp/venv, beside the build cache, shared by clones on this
 #     machine), linked from the project as .venv;
+#   - the readers the end-to-end tests open the outputs with, as users do: polars, pyarrow,
+#     duckdb and meshio (pinned below) in the same environment;
 #   - the project's `target` link to the build cache ($CARGO_TARGET_DIR).
 set -euo pipefail
 
@@ -42,7 +44,19 @@ if [ "$have" != "$TORCH_VERSION" ] || [ -z "$have_np" ]; then
   "$VENV/bin/pip" install --quiet "torch==$TORCH_VERSION" numpy
 fi
 
-# 3. Links from the project to the environment and the build cache.
+# 3. The readers users open the outputs with (tests/python/read_outputs.py checks them).
+READERS=(polars==2.2.0 pyarrow==26.0.1 duckdb==2.0.1 meshio==5.3.5)
+missing=()
+for r in "${READERS[@]}"; do
+  got=$("$VENV/bin/python" -c "import importlib.metadata as m; print(m.version('${r%%==*}'))" 2>/dev/null || true)
+  [ "$got" = "${r##*==}" ] || missing+=("$r")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  say "installing ${missing[*]} into $VENV"
+  "$VENV/bin/pip" install --quiet "${missing[@]}"
+fi
+
+# 4. Links from the project to the environment and the build cache.
 link() { # link NAME DEST: make NAME a symlink to DEST unless NAME is a real directory
   local name=$1 dest=$2
   if [ -L "$here/$name" ] || [ ! -e "$here/$name" ]; then
@@ -52,4 +66,4 @@ link() { # link NAME DEST: make NAME a symlink to DEST unless NAME is a real dir
 mkdir -p "$CARGO_TARGET_DIR"
 link .venv "$VENV"
 link target "$CARGO_TARGET_DIR"
-say "ok (torch $TORCH_VERSION in $VENV, build cache $CARGO_TARGET_DIR)"
+say "ok (torch $TORCH_VERSION and the readers ${READERS[*]} in $VENV, build cache $CARGO_TARGET_DIR)"

@@ -1,5 +1,6 @@
 //! The demo pipeline at a tiny scale, end to end: every stage runs through `make demo`, and the
-//! report exists with numeric Kendall τ values.
+//! report exists with numeric Kendall τ values, and every table and mesh it wrote reads in Polars,
+//! pyarrow, DuckDB and meshio (`tests/python/read_outputs.py`).
 
 mod common;
 
@@ -110,4 +111,22 @@ fn tiny_demo_pipeline_writes_a_report_with_numeric_taus() {
         report.contains("](model/loss.png)"),
         "the report shows the loss curve:\n{report}"
     );
+    // Every table and mesh written, read by the tools users open them in (installed by make setup)
+    let python = std::env::var_os("VIRTUAL_ENV")
+        .map(|v| std::path::PathBuf::from(v).join("bin").join("python"))
+        .unwrap_or_else(|| "python3".into());
+    let read = Command::new(&python)
+        .arg(root.join("tests").join("python").join("read_outputs.py"))
+        .arg(&demo)
+        .args(["--objects", "3", "--grasps", "8", "--substeps", "10", "--moduli", "1"])
+        .output()
+        .unwrap_or_else(|e| panic!("{} did not start ({e}): run make setup", python.display()));
+    let said = format!(
+        "{}{}",
+        String::from_utf8_lossy(&read.stdout),
+        String::from_utf8_lossy(&read.stderr)
+    );
+    assert!(read.status.success(), "reading the demo's outputs failed:\n{said}");
+    assert!(said.contains("stress_true = sims.parquet"), "no VTU checked:\n{said}");
+    eprintln!("{said}");
 }
