@@ -508,3 +508,103 @@ fn the_cpu_preset_shares_a_ramps_substeps_and_predicts_every_substep() {
     .status(2)
     .stderr_has("--substeps-per-graph");
 }
+
+/// Polls `model/state.json` until `ready` says yes of it (or `child` ends: then panics).
+fn wait_for_state(
+    w: &Workdir,
+    child: &mut std::process::Child,
+    ready: impl Fn(&serde_json::Value) -> bool,
+) -> serde_json::Value {
+    let p = w.path("model").join("state.json");
+    let t0 = std::time::Instant::now();
+    loop {
+        if let Some(v) = std::fs::read_to_string(&p)
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            && ready(&v)
+        {
+            return v;
+        }
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("train ended ({status}) before the state it was to be killed at");
+        }
+        assert!(t0.elapsed().as_secs() < 300, "no such state after 300 s");
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+}
+
+#[test]
+fn a_run_killed_mid_epoch_resumes_to_the_uninterrupted_model() {
+    let w = Workdir::new();
+    // 24 rows of 3 substeps: 48 training samples, one step each (about a second an epoch)
+    let rows: Vec<GraphRow> = (0..24)
+        .map(|k| row(k % 40, if k % 3 == 2 { "test" } else { "train" }))
+        .collect();
+    write_table(
+        &Location::Path(w.path("graphs.parquet")),
+        &graphs::to_batch(&rows),
+    )
+    .unwrap();
+    let args = |dir: &'static str, extra: &[&'static str]| {
+        let mut a = vec!["-i", "graphs.parquet", "--model-dir", dir, "--epochs", "3"];
+        a.extend_from_slice(FAST);
+        a.extend_from_slice(extra);
+        a
+    };
+    w.run("train", &args("whole", &[])).ok();
+
+    // checkpoint after every step; SIGKILL once the second epoch is under way
+    let killed = args("model", &["--checkpoint-every", "0"]);
+    let mut child = w.spawn("train", &killed);
+    let at = wait_for_state(&w, &mut child, |v| {
+        v["epochs_done"] == 1 && v["epoch_steps"].as_u64().is_some_and(|s| s >= 5)
+    });
+    child.kill().unwrap();
+    let status = child.wait().unwrap();
+    assert!(!status.success(), "train was killed, not finished: {status}");
+    let left = serde_json::from_str::<serde_json::Value>(
+        &std::fs::read_to_string(w.path("model/state.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(
+        left["epochs_done"] == 1 || left["epochs_done"] == 2,
+        "killed in epoch 2 or 3: {at} … {left}"
+    );
+    // what the kill left is a usable model (the last whole epoch's)
+    predict_test_split(&w, "model").ok();
+
+    let mut again = killed.clone();
+    again.push("--resume");
+    let r = w.run("train", &again).ok();
+    if left["epoch_steps"].as_u64() > Some(0) {
+        assert!(r.stderr().contains("resumed after step"), "{}", r.stderr());
+    }
+    for f in ["weights.safetensors", "normalizers.safetensors"] {
+        assert!(
+            std::fs::read(w.path("whole").join(f)).unwrap()
+                == std::fs::read(w.path("model").join(f)).unwrap(),
+            "{f}: the resumed run ends with other weights than the uninterrupted one"
+        );
+    }
+    let hist = |d: &str| {
+        read_table(&Location::Path(w.path(d).join("history.parquet")), None)
+            .unwrap()
+            .concat()
+    };
+    let (a, b) = (hist("whole"), hist("model"));
+    assert_eq!(a.num_rows(), 3);
+    assert_eq!(b.num_rows(), 3, "each epoch recorded once");
+    for col in ["epoch", "steps", "lr", "train_loss", "val_loss", "val_tau_stress"] {
+        assert_eq!(
+            a.column_by_name(col).unwrap().to_data(),
+            b.column_by_name(col).unwrap().to_data(),
+            "history column {col} differs"
+        );
+    }
+    let stray: Vec<String> = std::fs::read_dir(w.path("model"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with(".tmp-"))
+        .collect();
+    assert!(stray.is_empty(), "unfinished writes left behind: {stray:?}");
+}

@@ -95,9 +95,15 @@ struct Args {
     /// Device: auto (CUDA when present), cpu or cuda.
     #[arg(long, value_name = "DEV", default_value = "auto")]
     device: DeviceChoice,
-    /// Continue the run in --model-dir from its last checkpoint (Adam's moments restart at 0).
+    /// Continue the run in --model-dir from its last checkpoint, as the uninterrupted run would
+    /// have gone on (its resume.safetensors holds the weights, Adam's moments and the place in
+    /// the epoch). Pass the same options again, with --epochs as high as you want.
     #[arg(long)]
     resume: bool,
+    /// Within an epoch, also checkpoint when this many seconds have passed since the last
+    /// checkpoint, so that a killed run loses at most that much (0: after every step).
+    #[arg(long = "checkpoint-every", value_name = "SECONDS", default_value_t = 600.0)]
+    checkpoint_every: f64,
     #[command(flatten)]
     seed: SeedArg,
     #[command(flatten)]
@@ -125,6 +131,12 @@ fn run(args: Args) -> anyhow::Result<()> {
         return Err(bad_input(
             "--epochs, --batch-size, --max-samples and --substeps-per-graph must be at least 1",
         ));
+    }
+    if !(args.checkpoint_every >= 0.0) {
+        return Err(bad_input(format!(
+            "--checkpoint-every must be 0 or more seconds, got {}",
+            args.checkpoint_every
+        )));
     }
     for (name, lr) in [("--lr-start", args.lr_start), ("--lr-end", args.lr_end)] {
         if !(lr > 0.0 && lr.is_finite()) {
@@ -156,6 +168,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         max_val_samples: args.max_val_samples,
         substeps_per_graph: args.substeps_per_graph,
         seed: args.seed.seed,
+        checkpoint_seconds: args.checkpoint_every,
     };
     let mut all_train = train::samples_of(&rows, &args.split_column, "train");
     if let Some(ids) = &args.train_objects {
@@ -199,9 +212,29 @@ fn run(args: Args) -> anyhow::Result<()> {
     };
 
     tch::manual_seed(args.seed.seed as i64);
-    let (mut model, state, history) = if args.resume {
-        let model = GraspNet::load(dir, device)?;
-        let state = TrainState::load(dir)?;
+    let (mut model, state, adam, history) = if args.resume {
+        let mut model = GraspNet::load(dir, device)?;
+        // writes a killed run left unfinished
+        for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+            if e.file_name().to_string_lossy().starts_with(".tmp-") {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+        let (state, adam) = match train::load_resume(&mut model, dir)? {
+            Some(r) => (r.state, Some(r.adam)),
+            None => {
+                defgrasp_cli::summary(
+                    "train",
+                    quiet,
+                    format!(
+                        "'{}' has no {}: resuming from the last epoch's weights with Adam's moments at zero",
+                        dir.display(),
+                        train::RESUME_FILE
+                    ),
+                );
+                (TrainState::load(dir)?, None)
+            }
+        };
         if state.epochs_done >= opts.epochs {
             return Err(bad_input(format!(
                 "'{}' has {} epochs done already; ask for more with --epochs",
@@ -209,7 +242,10 @@ fn run(args: Args) -> anyhow::Result<()> {
                 state.epochs_done
             )));
         }
-        (model, state, train::load_history(dir)?)
+        // epochs a killed run recorded after its snapshot are done again
+        let mut history = train::load_history(dir)?;
+        history.retain(|r| (r.epoch as usize) <= state.epochs_done);
+        (model, state, adam, history)
     } else {
         if dir.join(train::STATE_FILE).exists() {
             return Err(bad_input(format!(
@@ -231,7 +267,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         let mut model = GraspNet::new(cfg, device)?;
         // statistics over the whole graphs, as predict and refine see them
         train::fit_normalizers(&mut model, &dataset(&rows)?, &train_samples);
-        (model, TrainState::default(), vec![])
+        (model, TrainState::default(), None, vec![])
     };
     // Forward and backward passes on graphs without the gripper nodes farther from every object
     // node than the network's receptive field (one edge per block): they cannot reach the object
@@ -268,8 +304,18 @@ fn run(args: Args) -> anyhow::Result<()> {
         &opts,
         dir,
         state,
+        adam.as_ref(),
         history,
         &mut |ev| match ev {
+            Event::Resumed { steps, samples } => {
+                pb.inc(samples as u64);
+                let line = format!("epoch {epoch_now}: resumed after step {steps} ({samples} samples)");
+                if pb.is_hidden() {
+                    defgrasp_cli::summary("train", quiet, line);
+                } else {
+                    pb.println(line);
+                }
+            }
             Event::EpochStart { epoch, .. } => {
                 epoch_now = epoch;
                 pb.set_prefix(format!("epoch {epoch}/{}", opts.epochs));

@@ -30,6 +30,7 @@
 //! It does not build graphs from meshes and grasps (that is `defgrasp-graph`), nor score
 //! predictions (`defgrasp-eval`).
 
+pub mod adam;
 pub mod config;
 pub mod device;
 pub mod features;

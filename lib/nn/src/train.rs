@@ -1,12 +1,16 @@
 //! Training: a data set of (row, substep) samples, the normaliser pre-pass, Adam with an
 //! exponential learning-rate decay from `lr_start` to `lr_end` over the whole run, validation
 //! after every epoch, and a checkpoint per epoch (model files, `state.json`, `history.parquet`,
-//! `loss.png`) from which `--resume` continues.
+//! `loss.png`) and, on long epochs, within one. Every checkpoint ends with `resume.safetensors`,
+//! one atomic snapshot of the weights, Adam's moments and the place in the epoch, from which
+//! `--resume` goes on exactly as the uninterrupted run would (each step draws its noise from a
+//! generator seeded by the run's seed and the step's number).
 //!
 //! Cost: every epoch is one forward and backward pass per training sample; a sample of a graph
 //! with N nodes and E directed edges costs about 2·latent²·(3L + 1)·(3E + N) flops forward
 //! (plus about twice that backward).
 
+use std::collections::HashMap;
 use std::path::Path;
 use std::time::Instant;
 
@@ -17,9 +21,9 @@ use defgrasp_core::schema::graphs::GraphRow;
 use defgrasp_core::schema::{ColumnSpec, TableSpec, access, build};
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
-use tch::nn::OptimizerConfig;
-use tch::{Device, Kind, Tensor, nn};
+use tch::{Device, Kind, Tensor};
 
+use crate::adam::Adam;
 use crate::graph::{GraphInput, targets};
 use crate::net::{GraspNet, NnError, write_atomic};
 use crate::normalize::Accumulators;
@@ -28,6 +32,8 @@ pub const STATE_FILE: &str = "state.json";
 pub const HISTORY_FILE: &str = "history.parquet";
 pub const PLOT_FILE: &str = "loss.png";
 pub const LEARNING_PLOT_FILE: &str = "learning.png";
+/// The snapshot `--resume` continues from: weights, Adam's state and [`TrainState`] in one file.
+pub const RESUME_FILE: &str = "resume.safetensors";
 
 /// Options of one training run.
 #[derive(Debug, Clone, PartialEq)]
@@ -45,6 +51,9 @@ pub struct TrainOptions {
     /// the force at the decoder they share one processor pass. `batch_size` counts units.
     pub substeps_per_graph: usize,
     pub seed: u64,
+    /// Within an epoch, checkpoint when this many seconds have passed since the last checkpoint
+    /// (0: after every step; infinite: at the epochs' ends only).
+    pub checkpoint_seconds: f64,
 }
 
 impl Default for TrainOptions {
@@ -58,6 +67,7 @@ impl Default for TrainOptions {
             max_val_samples: 1000,
             substeps_per_graph: 1,
             seed: 0,
+            checkpoint_seconds: 600.0,
         }
     }
 }
@@ -300,12 +310,22 @@ pub fn units_per_epoch(samples: &[Sample], k: usize) -> usize {
     per_row.values().map(|n| n.div_ceil(k.max(1))).sum()
 }
 
-/// Where a run stands (`state.json`).
+/// Where a run stands (`state.json`, and inside [`RESUME_FILE`]).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct TrainState {
     pub epochs_done: usize,
     pub steps_done: u64,
     pub seed: u64,
+    /// Steps done of the epoch in progress (epoch `epochs_done + 1`), 0 between epochs.
+    #[serde(default)]
+    pub epoch_steps: u64,
+    /// That epoch's running sum of loss × nodes, its nodes, and its seconds so far.
+    #[serde(default)]
+    pub epoch_loss_sum: f64,
+    #[serde(default)]
+    pub epoch_loss_nodes: f64,
+    #[serde(default)]
+    pub epoch_seconds: f64,
 }
 
 impl TrainState {
@@ -543,6 +563,8 @@ pub enum Event<'a> {
     },
     /// An epoch finished and was checkpointed.
     EpochEnd(&'a EpochRecord),
+    /// A resumed run skips the steps (and samples) of the epoch its snapshot had done.
+    Resumed { steps: usize, samples: usize },
 }
 
 /// Mean loss over `samples` without noise or gradients, `batch` samples per pass.
@@ -695,8 +717,15 @@ pub fn ranking_resolution<'a>(groups: impl Iterator<Item = &'a [(f64, f64)]>) ->
     pairs[pairs.len() - 1].0
 }
 
+/// The seed of the noise of optimiser step `step` (0-based over the run) of a run seeded `seed`.
+pub fn step_seed(seed: u64, step: u64) -> i64 {
+    (seed ^ step.wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15)) as i64
+}
+
 /// Trains `model` in place from `state` up to `opts.epochs`, checkpointing into `dir` after
-/// every epoch; returns the whole history (`history` holds the epochs of earlier runs).
+/// every epoch (and within one every `opts.checkpoint_seconds`); returns the whole history
+/// (`history` holds the epochs of earlier runs). `adam` is the optimiser state of the
+/// [`Resume`] the run continues, if any (Adam starts from zero moments without it).
 #[allow(clippy::too_many_arguments)]
 pub fn train(
     model: &mut GraspNet,
@@ -706,6 +735,7 @@ pub fn train(
     opts: &TrainOptions,
     dir: &Path,
     mut state: TrainState,
+    adam: Option<&HashMap<String, Tensor>>,
     mut history: Vec<EpochRecord>,
     on_event: &mut dyn FnMut(Event),
 ) -> Result<Vec<EpochRecord>, NnError> {
@@ -714,8 +744,14 @@ pub fn train(
     let steps_per_epoch = units_per_epoch(train_samples, k).div_ceil(b) as u64;
     let shared = model.config.force_at_decoder();
     let total = steps_per_epoch * opts.epochs as u64;
-    let mut opt = nn::Adam::default().build(&model.vs, opts.lr_start)?;
-    tch::manual_seed(opts.seed as i64 ^ state.epochs_done as i64);
+    let mut opt = Adam::new(&model.vs, opts.lr_start);
+    if let Some(saved) = adam {
+        opt.load_state(saved).map_err(|cause| NnError::File {
+            path: dir.join(RESUME_FILE).display().to_string(),
+            cause,
+        })?;
+    }
+    let mut last_checkpoint = Instant::now();
     for epoch in state.epochs_done + 1..=opts.epochs {
         let t0 = Instant::now();
         let units = epoch_units(train_samples, k, opts.seed, epoch);
@@ -723,11 +759,20 @@ pub fn train(
             epoch,
             steps: steps_per_epoch as usize,
         });
-        let (mut sum, mut nodes) = (0.0, 0.0);
-        let mut lr = opts.lr_start;
-        for chunk in units.chunks(b) {
-            lr = learning_rate(opts.lr_start, opts.lr_end, state.steps_done, total);
-            opt.set_lr(lr);
+        // a run resumed within this epoch skips the steps its snapshot had done
+        let skip = state.epoch_steps as usize;
+        if skip > 0 {
+            on_event(Event::Resumed {
+                steps: skip,
+                samples: units.chunks(b).take(skip).flatten().map(Vec::len).sum(),
+            });
+        }
+        let (mut sum, mut nodes) = (state.epoch_loss_sum, state.epoch_loss_nodes);
+        let seconds_before = state.epoch_seconds;
+        let n_chunks = units.len().div_ceil(b);
+        for (i, chunk) in units.chunks(b).enumerate().skip(skip) {
+            opt.lr = learning_rate(opts.lr_start, opts.lr_end, state.steps_done, total);
+            tch::manual_seed(step_seed(opts.seed, state.steps_done));
             let (loss, n) = if shared {
                 let refs: Vec<&[Sample]> = chunk.iter().map(Vec::as_slice).collect();
                 let (g, pos, graph_of, force, t) = data.batch_shared(&refs);
@@ -744,25 +789,44 @@ pub fn train(
             sum += l * n;
             nodes += n;
             state.steps_done += 1;
+            state.epoch_steps += 1;
             on_event(Event::Step {
                 samples: chunk.iter().map(Vec::len).sum(),
                 loss: l,
                 mean_loss: sum / nodes,
             });
+            let more = i + 1 < n_chunks;
+            if more && last_checkpoint.elapsed().as_secs_f64() >= opts.checkpoint_seconds {
+                state.epoch_loss_sum = sum;
+                state.epoch_loss_nodes = nodes;
+                state.epoch_seconds = seconds_before + t0.elapsed().as_secs_f64();
+                save_resume(model, &opt, &state, dir)?;
+                state.save(dir)?;
+                last_checkpoint = Instant::now();
+            }
         }
         let val_loss = evaluate_loss(model, data, val_samples, 4 * b);
         let check = ranking_check(model, data, val_samples);
         state.epochs_done = epoch;
         state.seed = opts.seed;
+        state.epoch_steps = 0;
+        state.epoch_loss_sum = 0.0;
+        state.epoch_loss_nodes = 0.0;
+        state.epoch_seconds = 0.0;
         let rec = EpochRecord {
             epoch: epoch as u32,
             steps: state.steps_done as u32,
-            lr,
+            lr: learning_rate(
+                opts.lr_start,
+                opts.lr_end,
+                state.steps_done.saturating_sub(1),
+                total,
+            ),
             train_loss: if nodes > 0.0 { sum / nodes } else { f64::NAN },
             val_loss,
             train_samples: train_samples.len() as u32,
             val_samples: val_samples.len() as u32,
-            seconds: t0.elapsed().as_secs_f64(),
+            seconds: seconds_before + t0.elapsed().as_secs_f64(),
             val_tau_stress: check.tau_stress,
             val_tau_deformation: check.tau_deformation,
             val_resolution_stress: check.resolution_stress,
@@ -770,9 +834,85 @@ pub fn train(
         };
         history.push(rec);
         checkpoint(model, dir, &state, &history)?;
+        save_resume(model, &opt, &state, dir)?;
+        last_checkpoint = Instant::now();
         on_event(Event::EpochEnd(history.last().expect("just pushed")));
     }
     Ok(history)
+}
+
+/// A run's snapshot read back from [`RESUME_FILE`]: where it stood and Adam's state.
+pub struct Resume {
+    pub state: TrainState,
+    pub adam: HashMap<String, Tensor>,
+}
+
+/// Writes [`RESUME_FILE`] atomically: the model's weights (`model.<name>`), Adam's state and
+/// `state` as JSON bytes (`run.state`).
+fn save_resume(
+    model: &GraspNet,
+    opt: &Adam,
+    state: &TrainState,
+    dir: &Path,
+) -> Result<(), NnError> {
+    let mut named: Vec<(String, Tensor)> = model
+        .vs
+        .variables()
+        .into_iter()
+        .map(|(k, t)| (format!("model.{k}"), t))
+        .collect();
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    named.extend(opt.state());
+    let json = serde_json::to_vec(state).expect("state serialises");
+    named.push(("run.state".into(), Tensor::from_slice(&json)));
+    write_atomic(&dir.join(RESUME_FILE), |p| {
+        Tensor::write_safetensors(&named, p).map_err(|e| NnError::File {
+            path: p.display().to_string(),
+            cause: e.to_string(),
+        })
+    })
+}
+
+/// Reads `dir`'s [`RESUME_FILE`], if there is one, into `model` (its weights) and returns the
+/// rest; `None` for a directory written before the file existed.
+pub fn load_resume(model: &mut GraspNet, dir: &Path) -> Result<Option<Resume>, NnError> {
+    let p = dir.join(RESUME_FILE);
+    if !p.exists() {
+        return Ok(None);
+    }
+    let bad = |cause: String| NnError::File {
+        path: p.display().to_string(),
+        cause,
+    };
+    let mut saved: HashMap<String, Tensor> = Tensor::read_safetensors(&p)
+        .map_err(|e| bad(e.to_string()))?
+        .into_iter()
+        .collect();
+    let json = saved
+        .remove("run.state")
+        .ok_or_else(|| bad("no run.state".into()))?;
+    let json: Vec<u8> = Vec::<u8>::try_from(&json).map_err(|e| bad(e.to_string()))?;
+    let state: TrainState = serde_json::from_slice(&json).map_err(|e| bad(e.to_string()))?;
+    tch::no_grad(|| -> Result<(), NnError> {
+        for (name, mut var) in model.vs.variables() {
+            let w = saved
+                .remove(&format!("model.{name}"))
+                .ok_or_else(|| bad(format!("no weights for '{name}'")))?;
+            if w.size() != var.size() {
+                return Err(bad(format!(
+                    "'{name}' has shape {:?}, the model {:?}",
+                    w.size(),
+                    var.size()
+                )));
+            }
+            var.copy_(&w.to_device(var.device()).to_kind(var.kind()));
+        }
+        Ok(())
+    })?;
+    Ok(Some(Resume {
+        state,
+        adam: saved,
+    }))
 }
 
 /// Writes the model, `state.json`, `history.parquet` and `loss.png` into `dir`.

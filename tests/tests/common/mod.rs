@@ -133,6 +133,22 @@ impl Workdir {
             .unwrap_or_else(|e| panic!("running {argv}: {e}"));
         Run { argv, output }
     }
+    /// Starts `stage args...` as [`Workdir::run`] would, without waiting (stdout and stderr
+    /// discarded), for tests that kill it.
+    pub fn spawn(&self, stage: &str, args: &[&str]) -> std::process::Child {
+        let mut cmd = Command::new(bin(stage));
+        cmd.args(args).current_dir(self.dir.path()).env_clear();
+        for k in ["PATH", "HOME"] {
+            if let Some(v) = std::env::var_os(k) {
+                cmd.env(k, v);
+            }
+        }
+        cmd.stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap_or_else(|e| panic!("starting {stage}: {e}"))
+    }
     /// Runs `a | b` (both with their args), returning b's result.
     pub fn pipe(&self, a: (&str, &[&str]), b: (&str, &[&str])) -> Run {
         let first = self.run(a.0, a.1).ok();

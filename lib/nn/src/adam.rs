@@ -1,0 +1,240 @@
+//! Adam (Kingma & Ba, 2015) with its moments in tensors this crate holds, so that a checkpoint
+//! can save them and a resumed run goes on exactly as an uninterrupted one (tch's `nn::Adam`
+//! keeps them inside libtorch, where nothing can read or restore them).
+//!
+//! The update is libtorch's `torch::optim::Adam` without weight decay or AMSGrad, with its
+//! defaults β₁ = 0.9, β₂ = 0.999, ε = 1e-8: per variable with a gradient g at its t-th step,
+//! m ← β₁m + (1−β₁)g, v ← β₂v + (1−β₂)g², and
+//! p ← p − lr/(1−β₁ᵗ) · m / (√v / √(1−β₂ᵗ) + ε).
+
+use std::collections::HashMap;
+
+use tch::{Kind, Tensor, nn};
+
+/// Adam over the trainable variables of one `VarStore`, in the order of their names.
+pub struct Adam {
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    vars: Vec<(String, Tensor)>,
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+    steps: Vec<i64>,
+}
+
+/// Prefixes of the tensors [`Adam::state`] names: first moment, second moment, step count.
+const M: &str = "adam.m.";
+const V: &str = "adam.v.";
+const T: &str = "adam.t.";
+
+impl Adam {
+    /// Adam at learning rate `lr` over the trainable variables of `vs`, moments at zero.
+    pub fn new(vs: &nn::VarStore, lr: f64) -> Self {
+        let mut vars: Vec<(String, Tensor)> = vs
+            .variables()
+            .into_iter()
+            .filter(|(_, t)| t.requires_grad())
+            .collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let zeros = |vars: &[(String, Tensor)]| {
+            vars.iter()
+                .map(|(_, t)| t.zeros_like().detach())
+                .collect::<Vec<_>>()
+        };
+        Adam {
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            m: zeros(&vars),
+            v: zeros(&vars),
+            steps: vec![0; vars.len()],
+            vars,
+        }
+    }
+
+    /// Zeroes the gradients, back-propagates `loss` and takes one step.
+    pub fn backward_step(&mut self, loss: &Tensor) {
+        for (_, p) in &mut self.vars {
+            p.zero_grad();
+        }
+        loss.backward();
+        self.step();
+    }
+
+    /// One step on the gradients the variables hold (a variable without one is left alone).
+    pub fn step(&mut self) {
+        let (b1, b2) = (self.beta1, self.beta2);
+        tch::no_grad(|| {
+            for (i, (_, p)) in self.vars.iter_mut().enumerate() {
+                let g = p.grad();
+                if !g.defined() {
+                    continue;
+                }
+                self.steps[i] += 1;
+                let t = self.steps[i] as i32;
+                let bc1 = 1.0 - b1.powi(t);
+                let bc2 = 1.0 - b2.powi(t);
+                let m = &mut self.m[i];
+                let _ = m.g_mul_scalar_(b1);
+                let _ = m.g_add_(&(&g * (1.0 - b1)));
+                let v = &mut self.v[i];
+                let _ = v.g_mul_scalar_(b2);
+                let _ = v.g_add_(&(&g * &g * (1.0 - b2)));
+                let denom = v.sqrt() / bc2.sqrt() + self.eps;
+                let _ = p.g_sub_(&(&*m / &denom * (self.lr / bc1)));
+            }
+        });
+    }
+
+    /// The moments and step counts as named tensors, for a checkpoint.
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        let mut out = Vec::with_capacity(3 * self.vars.len());
+        for (i, (name, _)) in self.vars.iter().enumerate() {
+            out.push((format!("{M}{name}"), self.m[i].shallow_clone()));
+            out.push((format!("{V}{name}"), self.v[i].shallow_clone()));
+            out.push((
+                format!("{T}{name}"),
+                Tensor::from_slice(&[self.steps[i]]).to_kind(Kind::Int64),
+            ));
+        }
+        out
+    }
+
+    /// Restores what [`Adam::state`] saved; every variable must be there with its shape.
+    pub fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
+        let device = self.vars.first().map(|(_, t)| t.device());
+        for (i, (name, p)) in self.vars.iter().enumerate() {
+            let get = |prefix: &str| {
+                saved
+                    .get(&format!("{prefix}{name}"))
+                    .ok_or_else(|| format!("no optimiser state for variable '{name}'"))
+            };
+            let (m, v, t) = (get(M)?, get(V)?, get(T)?);
+            if m.size() != p.size() || v.size() != p.size() {
+                return Err(format!(
+                    "optimiser state of '{name}' has shape {:?}, the variable {:?}",
+                    m.size(),
+                    p.size()
+                ));
+            }
+            let device = device.expect("a variable exists");
+            self.m[i] = m.to_device(device).to_kind(p.kind()).detach();
+            self.v[i] = v.to_device(device).to_kind(p.kind()).detach();
+            self.steps[i] = t.int64_value(&[0]);
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{Device, nn::Module, nn::OptimizerConfig};
+
+    fn net(vs: &nn::VarStore) -> impl Module + use<> {
+        let p = vs.root();
+        nn::seq()
+            .add(nn::linear(&p / "a", 3, 8, Default::default()))
+            .add_fn(|x| x.tanh())
+            .add(nn::linear(&p / "b", 8, 2, Default::default()))
+    }
+
+    fn loss(f: &impl Module, x: &Tensor, y: &Tensor) -> Tensor {
+        (f.forward(x) - y).square().mean(Kind::Float)
+    }
+
+    #[test]
+    fn steps_as_libtorchs_adam_does() {
+        tch::manual_seed(5);
+        let x = Tensor::randn([32, 3], (Kind::Float, Device::Cpu));
+        let y = Tensor::randn([32, 2], (Kind::Float, Device::Cpu));
+        let vs_a = nn::VarStore::new(Device::Cpu);
+        let f_a = net(&vs_a);
+        let mut vs_b = nn::VarStore::new(Device::Cpu);
+        let f_b = net(&vs_b);
+        vs_b.copy(&vs_a).unwrap();
+        let mut ours = Adam::new(&vs_a, 1e-2);
+        let mut theirs = nn::Adam::default().build(&vs_b, 1e-2).unwrap();
+        for step in 0..50 {
+            if step == 25 {
+                ours.lr = 3e-3;
+                theirs.set_lr(3e-3);
+            }
+            ours.backward_step(&loss(&f_a, &x, &y));
+            theirs.backward_step(&loss(&f_b, &x, &y));
+        }
+        let (a, b) = (vs_a.variables(), vs_b.variables());
+        for (name, ta) in &a {
+            let tb = &b[name];
+            let diff = (ta - tb).abs().max().double_value(&[]);
+            let scale = tb.abs().max().double_value(&[]);
+            assert!(diff <= 1e-5 * scale, "{name}: differs by {diff} (scale {scale})");
+        }
+    }
+
+    #[test]
+    fn a_restored_optimiser_continues_as_the_uninterrupted_one() {
+        tch::manual_seed(6);
+        let x = Tensor::randn([16, 3], (Kind::Float, Device::Cpu));
+        let y = Tensor::randn([16, 2], (Kind::Float, Device::Cpu));
+        let vs = nn::VarStore::new(Device::Cpu);
+        let f = net(&vs);
+        let mut start = nn::VarStore::new(Device::Cpu);
+        let _ = net(&start);
+        start.copy(&vs).unwrap();
+        // uninterrupted: 20 steps
+        let mut adam = Adam::new(&vs, 1e-2);
+        for _ in 0..20 {
+            adam.backward_step(&loss(&f, &x, &y));
+        }
+        // interrupted after 8 steps: a new model and optimiser from the saved weights and state
+        let mut vs2 = nn::VarStore::new(Device::Cpu);
+        let f2 = net(&vs2);
+        vs2.copy(&start).unwrap();
+        let mut first = Adam::new(&vs2, 1e-2);
+        for _ in 0..8 {
+            first.backward_step(&loss(&f2, &x, &y));
+        }
+        let saved: HashMap<String, Tensor> = first
+            .state()
+            .into_iter()
+            .map(|(k, t)| (k, t.copy()))
+            .collect();
+        let mut vs3 = nn::VarStore::new(Device::Cpu);
+        let f3 = net(&vs3);
+        vs3.copy(&vs2).unwrap();
+        let mut resumed = Adam::new(&vs3, 1e-2);
+        resumed.load_state(&saved).unwrap();
+        for _ in 8..20 {
+            resumed.backward_step(&loss(&f3, &x, &y));
+        }
+        for (name, t) in vs.variables() {
+            let r = &vs3.variables()[&name];
+            assert!(t.equal(r), "{name} differs after resuming");
+        }
+        // and a fresh optimiser (moments at zero) does not
+        let mut vs4 = nn::VarStore::new(Device::Cpu);
+        let f4 = net(&vs4);
+        vs4.copy(&vs2).unwrap();
+        let mut fresh = Adam::new(&vs4, 1e-2);
+        for _ in 8..20 {
+            fresh.backward_step(&loss(&f4, &x, &y));
+        }
+        assert!(
+            vs.variables()
+                .iter()
+                .any(|(n, t)| !t.equal(&vs4.variables()[n])),
+            "restarting the moments changes the result"
+        );
+        let mut bad = saved;
+        bad.remove(&format!("{M}a.weight"));
+        assert!(
+            Adam::new(&vs4, 1e-2)
+                .load_state(&bad)
+                .unwrap_err()
+                .contains("a.weight")
+        );
+    }
+}
