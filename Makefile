@@ -19,11 +19,12 @@ BIN := $(CARGO_TARGET_DIR)/release
 STAGES := meshgen antipodal femsim graphify train predict evaluate refine
 
 .PHONY: help setup build test test-unit test-e2e bench bench-meshgen bench-antipodal bench-femsim \
-        bench-graphify bench-nn bench-evaluate bench-refine schemas fmt demo
+        bench-graphify bench-nn bench-evaluate bench-refine schemas fmt demo test-slurm
 
 help:
 	@echo "make demo    run the whole pipeline on a small built-in configuration (out/demo/REPORT.md)"
 	@echo "make test    install what is missing, then run every test (unit, torch, end-to-end)"
+	@echo "make test-slurm  the Slurm recipe for real on a throwaway one-node cluster, checked against one process (root or sudo)"
 	@echo "make setup   install Debian packages and the torch $(or $(TORCH_VERSION),2.13.0) venv ($(VENV))"
 	@echo "make build   build every stage binary in release mode (target/release/<stage>)"
 	@echo "make bench   run the benchmarks (bench-meshgen, bench-femsim, bench-nn, ...)"
@@ -37,11 +38,19 @@ build: setup
 	$(CARGO) build --release --workspace --bins
 	$(CARGO) build --release -p refine --example planner_table
 
-# Every test of the workspace (torch crates included), then the end-to-end tests of the binaries.
+# Every test of the workspace (torch crates included), then the end-to-end tests of the binaries,
+# then (as root or with sudo) the Slurm recipe on a real one-node cluster.
 test: setup
 	$(CARGO) test --release --workspace --exclude defgrasp-e2e
 	$(CARGO) build --release --workspace --bins
 	$(CARGO) test --release -p defgrasp-e2e
+	@if [ "$$(id -u)" = 0 ] || sudo -n true 2>/dev/null; then BIN=$(BIN) bash pipelines/slurm/test-slurm.sh; \
+	else echo "test: the real Slurm test needs root or sudo: skipped (make test-slurm)"; fi
+
+# The Slurm recipe for real: a throwaway one-node cluster, 4 femsim shards and graphify, compared
+# with the single-process run (pipelines/slurm/test-slurm.sh; needs root or sudo).
+test-slurm: build
+	BIN=$(BIN) bash pipelines/slurm/test-slurm.sh
 
 schemas: setup
 	DEFGRASP_UPDATE_SCHEMAS=1 $(CARGO) test --release -p defgrasp-core --test schemas
