@@ -118,7 +118,16 @@ fn tiny_demo_pipeline_writes_a_report_with_numeric_taus() {
     let read = Command::new(&python)
         .arg(root.join("tests").join("python").join("read_outputs.py"))
         .arg(&demo)
-        .args(["--objects", "3", "--grasps", "8", "--substeps", "10", "--moduli", "1"])
+        .args([
+            "--objects",
+            "3",
+            "--grasps",
+            "8",
+            "--substeps",
+            "10",
+            "--moduli",
+            "1",
+        ])
         .output()
         .unwrap_or_else(|e| panic!("{} did not start ({e}): run make setup", python.display()));
     let said = format!(
@@ -126,7 +135,13 @@ fn tiny_demo_pipeline_writes_a_report_with_numeric_taus() {
         String::from_utf8_lossy(&read.stdout),
         String::from_utf8_lossy(&read.stderr)
     );
-    assert!(read.status.success(), "reading the demo's outputs failed:\n{said}");
-    assert!(said.contains("stress_true = sims.parquet"), "no VTU checked:\n{said}");
+    assert!(
+        read.status.success(),
+        "reading the demo's outputs failed:\n{said}"
+    );
+    assert!(
+        said.contains("stress_true = sims.parquet"),
+        "no VTU checked:\n{said}"
+    );
     eprintln!("{said}");
 }

@@ -421,3 +421,53 @@ fn wrong_table_is_bad_input_naming_the_column() {
     );
     assert!(!w.path("sims.parquet").exists());
 }
+
+#[test]
+fn the_stroke_end_is_force_not_reached_and_a_squeeze_past_a_side_face_runs_on() {
+    // two ramps of the demo (E = 5e4, 50 substeps) in tests/fixtures/stroke-and-stall:
+    // - prism3 grasp 0 leaves each finger 1.2 mm of stroke at first contact: the fingers reach
+    //   the end of their travel while both pads still press (once read as `lost_contact`);
+    // - cuboid grasp 4 squeezes a vertex of a side face (no pad-facing area) against a pad's
+    //   rounded edge: with no barrier weight it stopped every step there (`solver_failure` at
+    //   substep 28); every face now carries some weight, and the ramp reaches 15 N
+    let w = Workdir::new();
+    let fx = common::manifest_dir()
+        .join("fixtures")
+        .join("stroke-and-stall");
+    let arg = |f: &str| fx.join(f).display().to_string();
+    let (objects, grasps) = (arg("objects.parquet"), arg("grasps.parquet"));
+    w.run(
+        "femsim",
+        &[
+            "--objects",
+            &objects,
+            "--grasps",
+            &grasps,
+            "--youngs",
+            "5e4",
+            "--substeps",
+            "50",
+            "-q",
+            "-o",
+            "s.parquet",
+        ],
+    )
+    .ok();
+    let rows = read_sims(&w, "s.parquet");
+    let ramp = |id: &str| -> Vec<&str> {
+        rows.iter()
+            .filter(|r| r.object_id.starts_with(id))
+            .map(|r| r.status.as_str())
+            .collect()
+    };
+    let prism = ramp("prism3");
+    assert_eq!(prism.len(), 50);
+    assert_eq!(
+        prism.iter().find(|s| **s != "ok"),
+        Some(&"force_not_reached"),
+        "{prism:?}"
+    );
+    let cuboid = ramp("cuboid");
+    assert_eq!(cuboid.len(), 50);
+    assert!(cuboid.iter().all(|s| *s == "ok"), "{cuboid:?}");
+}

@@ -561,7 +561,10 @@ fn a_run_killed_mid_epoch_resumes_to_the_uninterrupted_model() {
     });
     child.kill().unwrap();
     let status = child.wait().unwrap();
-    assert!(!status.success(), "train was killed, not finished: {status}");
+    assert!(
+        !status.success(),
+        "train was killed, not finished: {status}"
+    );
     let left = serde_json::from_str::<serde_json::Value>(
         &std::fs::read_to_string(w.path("model/state.json")).unwrap(),
     )
@@ -594,7 +597,14 @@ fn a_run_killed_mid_epoch_resumes_to_the_uninterrupted_model() {
     let (a, b) = (hist("whole"), hist("model"));
     assert_eq!(a.num_rows(), 3);
     assert_eq!(b.num_rows(), 3, "each epoch recorded once");
-    for col in ["epoch", "steps", "lr", "train_loss", "val_loss", "val_tau_stress"] {
+    for col in [
+        "epoch",
+        "steps",
+        "lr",
+        "train_loss",
+        "val_loss",
+        "val_tau_stress",
+    ] {
         assert_eq!(
             a.column_by_name(col).unwrap().to_data(),
             b.column_by_name(col).unwrap().to_data(),

@@ -102,7 +102,11 @@ struct Args {
     resume: bool,
     /// Within an epoch, also checkpoint when this many seconds have passed since the last
     /// checkpoint, so that a killed run loses at most that much (0: after every step).
-    #[arg(long = "checkpoint-every", value_name = "SECONDS", default_value_t = 600.0)]
+    #[arg(
+        long = "checkpoint-every",
+        value_name = "SECONDS",
+        default_value_t = 600.0
+    )]
     checkpoint_every: f64,
     #[command(flatten)]
     seed: SeedArg,
@@ -309,7 +313,8 @@ fn run(args: Args) -> anyhow::Result<()> {
         &mut |ev| match ev {
             Event::Resumed { steps, samples } => {
                 pb.inc(samples as u64);
-                let line = format!("epoch {epoch_now}: resumed after step {steps} ({samples} samples)");
+                let line =
+                    format!("epoch {epoch_now}: resumed after step {steps} ({samples} samples)");
                 if pb.is_hidden() {
                     defgrasp_cli::summary("train", quiet, line);
                 } else {

@@ -468,6 +468,14 @@ pub struct ClosureLimit {
     pub dhat: f64,
 }
 
+impl ClosureLimit {
+    /// The force the end of the stroke carries at closure `s` (N, 0 while it is farther than
+    /// `dhat`): the part of the load the object does not.
+    pub fn force(&self, s: f64) -> f64 {
+        -self.kappa * barrier(self.s_max - s, self.dhat).1
+    }
+}
+
 impl Energy for ClosureLimit {
     fn value(&self, x: &[f64]) -> f64 {
         self.kappa * barrier(self.s_max - x[x.len() - 1], self.dhat).0

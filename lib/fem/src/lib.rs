@@ -117,7 +117,8 @@
 //!   strain energy (J), Newton iterations.
 //! - [`Status`] per row: `ok`, `inverted` (some J ≤ 0), `extreme_compression` (J < 0.2 or > 5),
 //!   and terminal flags after which the ramp stops and later rows repeat the last state:
-//!   `lost_contact`, `force_not_reached` (stroke limit), `slip` (λ-weighted mean tangential drift
+//!   `force_not_reached` (the fingers at the end of their stroke carry over 1 % of the load;
+//!   tested first), `lost_contact` (a pad under half its share), `slip` (λ-weighted mean tangential drift
 //!   of a pad's contact vertices since first contact > max(0.5 mm, 0.2 · patch diameter); with
 //!   μ > 0 only: between frictionless pads that drift is a free rigid motion of the object),
 //!   `solver_failure`, `no_contact`, `initial_penetration`, `bad_mesh`.

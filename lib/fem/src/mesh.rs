@@ -21,6 +21,10 @@ pub enum MeshError {
     NoSurface,
 }
 
+/// The least contact-pressure weight of a boundary face, as a fraction of its area
+/// ([`FemMesh::facing_area`]).
+pub const FACING_FLOOR: f64 = 0.01;
+
 /// Rest geometry and per-element constants.
 #[derive(Debug, Clone)]
 pub struct FemMesh {
@@ -182,15 +186,18 @@ impl FemMesh {
     }
 
     /// Lumped rest area of each surface vertex facing a pad that closes along `dir`:
-    /// `Σ_t A_t/3 · max(0, −n_t·dir)` over its boundary triangles (m², one per `surface` entry).
+    /// `Σ_t A_t/3 · max(FACING_FLOOR, −n_t·dir)` over its boundary triangles (m², one per `surface` entry).
     /// This is the contact-pressure weight: a pad's pressure acts on the area projected onto its
-    /// face, so faces beside a sharp edge add nothing.
+    /// face, so faces beside a sharp edge add little. Each face adds at least
+    /// [`FACING_FLOOR`] of its area: a vertex with no weight at all carries no barrier force,
+    /// yet still stops every step that would pass it through a pad, and a squeeze that wraps
+    /// the pad's rounded edge onto a side face stalls there.
     pub fn facing_area(&self, dir: &Vector3<f64>) -> Vec<f64> {
         let mut w = vec![0.0; self.surface.len()];
         for f in &self.faces {
             let p = f.map(|v| self.rest[v]);
             let an = (p[1] - p[0]).cross(&(p[2] - p[0])) / 2.0;
-            let c = (-an.dot(dir)).max(0.0) / 3.0;
+            let c = (-an.dot(dir)).max(FACING_FLOOR * an.norm()) / 3.0;
             for &v in f {
                 w[self.surface_index[v] as usize] += c;
             }

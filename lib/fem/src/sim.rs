@@ -305,7 +305,14 @@ pub fn run_ramp(scene: &Scene, state: &mut State, loads: &[(f64, f64)]) -> Vec<S
                 let b = scene.barrier(state.kappa);
                 let forces = b.pad_forces(&state.x);
                 let share = load.0 / scene.pads.len() as f64;
-                if forces.iter().any(|&f| f <= 0.0 || f < 0.5 * share) {
+                // the fingers at the end of their stroke carry part of the load themselves: the
+                // object is not losing contact, the gripper cannot close further
+                let at_stroke_end = scene
+                    .closure_limit()
+                    .is_some_and(|l| l.force(state.x[3 * n]) > 1e-2 * load.0);
+                if at_stroke_end {
+                    status = Status::ForceNotReached;
+                } else if forces.iter().any(|&f| f <= 0.0 || f < 0.5 * share) {
                     status = Status::LostContact;
                 } else if scene.s_max.is_finite()
                     && state.x[3 * n] >= scene.s_max - scene.contact.dhat

@@ -239,7 +239,7 @@ impl Scene<'_> {
         }
     }
 
-    fn closure_limit(&self) -> Option<ClosureLimit> {
+    pub(crate) fn closure_limit(&self) -> Option<ClosureLimit> {
         if self.s_max.is_finite() && !self.pads.is_empty() {
             // stiff enough to hold 10× the largest load at 10 % of its activation distance
             let dh = (0.1 * self.s_max.abs()).max(self.contact.dhat);

@@ -170,7 +170,10 @@ mod tests {
             let tb = &b[name];
             let diff = (ta - tb).abs().max().double_value(&[]);
             let scale = tb.abs().max().double_value(&[]);
-            assert!(diff <= 1e-5 * scale, "{name}: differs by {diff} (scale {scale})");
+            assert!(
+                diff <= 1e-5 * scale,
+                "{name}: differs by {diff} (scale {scale})"
+            );
         }
     }
 

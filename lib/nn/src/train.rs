@@ -909,10 +909,7 @@ pub fn load_resume(model: &mut GraspNet, dir: &Path) -> Result<Option<Resume>, N
         }
         Ok(())
     })?;
-    Ok(Some(Resume {
-        state,
-        adam: saved,
-    }))
+    Ok(Some(Resume { state, adam: saved }))
 }
 
 /// Writes the model, `state.json`, `history.parquet` and `loss.png` into `dir`.
