@@ -533,30 +533,14 @@ fn killed_with_its_table_unrenamed_graphify_leaves_no_output() {
     assert_eq!(names_with(dir.path(), ".g.parquet."), Vec::<String>::new());
 }
 
-/// Runs `sh -c script` in `dir` in a mount namespace of its own (`unshare`), where the script
-/// mounts a small tmpfs: a full disk without touching the machine's.
-pub fn in_own_mounts(dir: &Path, script: &str) -> Output {
-    let root = unsafe_is_root();
-    let mut cmd = Command::new("unshare");
-    if !root {
-        cmd.arg("--map-root-user");
-    }
-    cmd.args(["--mount", "sh", "-c", script])
+/// Runs `sh -c script` in `dir` in a user and mount namespace of its own (`unshare`, as root or
+/// not), where the script mounts a small tmpfs: a full disk without touching the machine's.
+fn in_own_mounts(dir: &Path, script: &str) -> Output {
+    Command::new("unshare")
+        .args(["--map-root-user", "--mount", "sh", "-c", script])
         .current_dir(dir)
         .output()
         .unwrap_or_else(|e| panic!("running unshare (util-linux): {e}"))
-}
-
-/// Whether this process runs as root (from /proc, without libc).
-fn unsafe_is_root() -> bool {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("Uid:"))
-                .and_then(|l| l.split_whitespace().nth(1).map(|u| u == "0"))
-        })
-        .unwrap_or(false)
 }
 
 #[test]

@@ -618,3 +618,95 @@ fn a_run_killed_mid_epoch_resumes_to_the_uninterrupted_model() {
         .collect();
     assert!(stray.is_empty(), "unfinished writes left behind: {stray:?}");
 }
+
+#[test]
+fn predict_killed_before_its_rename_or_on_a_full_disk_leaves_no_output() {
+    use std::io::BufRead;
+    let w = Workdir::new();
+    write_graphs(&w);
+    let mut args = vec!["-i", "graphs.parquet", "--model-dir", "model", "--epochs", "1"];
+    args.extend_from_slice(FAST);
+    w.run("train", &args).ok();
+    let predict = [
+        "--model-dir",
+        "model",
+        "-i",
+        "graphs.parquet",
+        "--split",
+        "test",
+        "-o",
+        "out/preds.parquet",
+    ];
+    std::fs::create_dir(w.path("out")).unwrap();
+
+    // SIGKILL with every prediction in the temporary file, before the rename
+    let mut child = std::process::Command::new(common::bin("predict"))
+        .args(predict)
+        .current_dir(w.dir.path())
+        .env(defgrasp_core::io::PAUSE_BEFORE_RENAME, "1")
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut err = std::io::BufReader::new(child.stderr.take().unwrap());
+    let mut said = String::new();
+    loop {
+        let mut line = String::new();
+        let n = err.read_line(&mut line).unwrap();
+        said.push_str(&line);
+        assert!(n > 0, "predict ended without pausing:\n{said}");
+        if line.contains("pausing before the rename") {
+            break;
+        }
+    }
+    child.kill().unwrap();
+    assert!(!child.wait().unwrap().success());
+    let names = || -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(w.path("out"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    };
+    let left = names();
+    assert_eq!(left.len(), 1, "{left:?}");
+    assert!(
+        left[0].starts_with(".preds.parquet.") && left[0].ends_with(".partial"),
+        "only the killed run's hidden temporary file: {left:?}"
+    );
+    // the next run writes the table and removes that file
+    w.run("predict", &predict).ok();
+    assert_eq!(names(), vec!["preds.parquet".to_string()]);
+    assert_eq!(read_preds(&w, "out/preds.parquet").len(), 6);
+    let size = std::fs::metadata(w.path("out/preds.parquet")).unwrap().len();
+    assert!(size > 4096, "a table larger than the full disk below: {size} bytes");
+
+    // a full disk: a tmpfs of one 4 KiB page in a mount namespace of the test's own
+    std::fs::remove_file(w.path("out/preds.parquet")).unwrap();
+    let argv = predict
+        .iter()
+        .map(|a| a.to_string())
+        .collect::<Vec<_>>()
+        .join(" ");
+    let script = format!(
+        "mount -t tmpfs -o size=4k tmpfs out || exit 99; {} {argv} -q; rc=$?; echo left: $(ls -A out); exit $rc",
+        common::bin("predict").display()
+    );
+    let out = std::process::Command::new("unshare")
+        .args(["--map-root-user", "--mount", "sh", "-c", &script])
+        .current_dir(w.dir.path())
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert_ne!(out.status.code(), Some(99), "could not mount a tmpfs: {stderr}");
+    assert!(!out.status.success(), "predict succeeded on a full disk: {stderr}");
+    assert!(
+        stderr.contains("out/preds.parquet") && stderr.contains("No space left on device"),
+        "the error names the file and the cause: {stderr}"
+    );
+    assert_eq!(stderr.trim().lines().count(), 1, "one line: {stderr}");
+    assert_eq!(stdout.trim(), "left:", "nothing left on the full disk: {stdout}");
+}

@@ -811,6 +811,41 @@ mod tests {
     }
 
     #[test]
+    fn a_writer_removes_the_partial_files_of_dead_writers_of_its_target() {
+        let dir = tempfile::tempdir().unwrap();
+        let put = |name: &str| std::fs::write(dir.path().join(name), b"junk").unwrap();
+        // pid 4194304 is above Linux's largest (2^22): never a live process
+        let dead = ".g.parquet.4194304.abc123.partial";
+        let mine = format!(".g.parquet.{}.def456.partial", std::process::id());
+        let other_table = ".h.parquet.4194304.abc123.partial";
+        let not_ours = ".g.parquet.notes";
+        for n in [dead, mine.as_str(), other_table, not_ours] {
+            put(n);
+        }
+        write_table(
+            &Location::Path(dir.path().join("g.parquet")),
+            &grasps::to_batch(&sample(3)),
+        )
+        .unwrap();
+        let mut left: Vec<String> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        left.sort();
+        let mut want = vec![
+            mine.clone(),
+            other_table.to_string(),
+            not_ours.to_string(),
+            "g.parquet".to_string(),
+        ];
+        if !Path::new("/proc/self").exists() {
+            want.push(dead.to_string()); // nothing is removed where /proc cannot tell
+        }
+        want.sort();
+        assert_eq!(left, want);
+    }
+
+    #[test]
     fn parquet_and_ipc_round_trip_with_metadata() {
         let dir = tempfile::tempdir().unwrap();
         let rows = sample(7);
