@@ -582,3 +582,30 @@ fn a_full_disk_is_a_clear_error_and_leaves_no_file() {
         "nothing left on the full disk: {stdout}"
     );
 }
+
+#[test]
+fn every_substep_keeps_the_last_and_every_kth_before_it() {
+    let dir = tempfile::tempdir().unwrap();
+    fixture(dir.path());
+    ok(dir.path(), &args(&["-o", "all.parquet"]));
+    ok(dir.path(), &args(&["-o", "thin.parquet", "--every-substep", "2"]));
+    let (all, thin) = (
+        rows(&dir.path().join("all.parquet")),
+        rows(&dir.path().join("thin.parquet")),
+    );
+    assert_eq!(all.len(), thin.len());
+    for (a, t) in all.iter().zip(&thin) {
+        assert_eq!(a.substep, vec![1, 2, 3, 4, 5]);
+        assert_eq!(t.substep, vec![1, 3, 5]);
+        for (j, &k) in [0usize, 2, 4].iter().enumerate() {
+            assert_eq!(t.force[j], a.force[k]);
+            assert_eq!(t.stress[j], a.stress[k]);
+            assert_eq!(t.displacement[j], a.displacement[k]);
+        }
+        assert_eq!(t.position, a.position, "the graph itself is the same");
+    }
+    let size = |f: &str| std::fs::metadata(dir.path().join(f)).unwrap().len();
+    assert!(size("thin.parquet") < size("all.parquet"));
+    let out = run(dir.path(), &args(&["-o", "x.parquet", "--every-substep", "0"]));
+    assert_eq!(out.status.code(), Some(2));
+}

@@ -57,6 +57,11 @@ struct Args {
     /// Vertex spacing of the finger-pad surface mesh, in metres (2.5 mm gives 792 vertices per pad).
     #[arg(long, value_name = "M", default_value_t = defgrasp_grasp::gripper::PAD_MESH_SPACING)]
     pad_spacing: f64,
+    /// Keep every K-th substep of each ramp, counted back from its last (so the full force
+    /// stays): a lighter table (the targets, about 16 bytes per vertex and substep, are most of
+    /// a row), for a planner's model or a large data set. 1 keeps them all.
+    #[arg(long = "every-substep", value_name = "K", default_value_t = 1)]
+    every_substep: u16,
     /// Comma-separated object ids forming the object-level test set, replacing the
     /// one-in-six-per-category draw.
     #[arg(long, value_name = "IDS", value_delimiter = ',')]
@@ -102,6 +107,9 @@ fn run(args: Args) -> anyhow::Result<()> {
         return Err(bad_input(
             "only one of --objects, --grasps, --sims can be - (stdin)",
         ));
+    }
+    if args.every_substep == 0 {
+        return Err(bad_input("--every-substep must be at least 1"));
     }
     if args
         .test_objects
@@ -209,6 +217,10 @@ fn run(args: Args) -> anyhow::Result<()> {
     let mut meta = prov.to_metadata();
     meta.insert(META_CONTACT_RADIUS.into(), args.contact_radius.to_string());
     meta.insert(META_PAD_SPACING.into(), args.pad_spacing.to_string());
+    meta.insert(
+        "defgrasp.graphify.every_substep".into(),
+        args.every_substep.to_string(),
+    );
     let schema = std::sync::Arc::new(graphs::spec().schema().as_ref().clone().with_metadata(meta));
     let mut writer = TableWriter::create(&args.output, schema)?;
     let bar = defgrasp_cli::progress(wanted.len() as u64, "graphify", quiet);
@@ -222,7 +234,10 @@ fn run(args: Args) -> anyhow::Result<()> {
         let n = chunk.len() as u64;
         let rows: Vec<graphs::GraphRow> = chunk
             .into_par_iter()
-            .map(|g| gf.row(g))
+            .map(|mut g| {
+                keep_every(&mut g, args.every_substep);
+                gf.row(g)
+            })
             .collect::<Result<_, _>>()
             .map_err(input_error)?;
         for r in &rows {
@@ -355,5 +370,12 @@ impl Stats {
         self.no_contact += r.contact_edges.is_empty() as usize;
         self.splits
             .add(&gf.splits.of(&r.object_id, r.grasp_id, r.youngs_modulus));
+    }
+}
+
+/// Keeps the substeps of `g` that are a multiple of `k` steps before its last one.
+fn keep_every(g: &mut defgrasp_graph::dataset::SimGroup, k: u16) {
+    if let Some(last) = g.sims.last().map(|r| r.substep) {
+        g.sims.retain(|r| (last - r.substep) % k == 0);
     }
 }
