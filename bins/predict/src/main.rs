@@ -27,7 +27,7 @@ const EXAMPLES: &str = "Examples:
   predict --model-dir model/ -i graphs.parquet -o preds.parquet
   predict --model-dir model/ -i graphs.parquet --split test -o preds-test.parquet
   predict --model-dir model/ -i graphs.parquet --split-column split_object --split test -o preds.parquet
-  predict --model-dir model/ -i graphs.parquet --bf16 -o preds.parquet   # fast CPU inference
+  predict --model-dir model/ -i graphs.parquet --bf16 -o preds.parquet   # fast CPU inference where the CPU has bfloat16 units (AMX)
   predict --model-dir model/ -i graphs/ --shard 2/8 -o preds/part-002.parquet";
 
 /// Predict per-vertex von Mises stress and displacement for every substep of every graph row
@@ -53,8 +53,9 @@ struct Args {
     /// Device: auto (CUDA when present), cpu or cuda.
     #[arg(long, value_name = "DEV", default_value = "auto")]
     device: DeviceChoice,
-    /// Run the network in bfloat16 (features, normalisers and outputs stay float32): several
-    /// times faster on CPUs with AMX/AVX-512, at an accuracy cost the benchmark reports.
+    /// Run the network in bfloat16 (features, normalisers and outputs stay float32): faster only
+    /// on CPUs with bfloat16 units (AVX-512 BF16, AMX), at an accuracy cost the benchmark
+    /// reports; without them (AVX2 only) libtorch emulates it and it is several times slower.
     #[arg(long)]
     bf16: bool,
     /// Keep gripper nodes that cannot reach the object within the network's blocks (they never

@@ -17,12 +17,13 @@ use std::sync::Arc;
 use arrow_array::RecordBatch;
 use arrow_ipc::reader::{FileReader, StreamReader};
 use arrow_ipc::writer::{FileWriter, StreamWriter};
-use arrow_schema::SchemaRef;
+use arrow_schema::{DataType, SchemaRef};
 use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_reader::{ArrowReaderMetadata, ParquetRecordBatchReaderBuilder};
 use parquet::basic::Compression;
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
+use parquet::schema::types::ColumnPath;
 use rayon::prelude::*;
 
 use crate::schema::TableSpec;
@@ -391,10 +392,22 @@ impl TableWriter {
                             .iter()
                             .map(|(k, v)| KeyValue::new(k.clone(), v.clone()))
                             .collect();
-                        let props = WriterProperties::builder()
+                        // Dictionary pages only for the text columns (ids, statuses, splits): the
+                        // float columns' values are nearly all distinct, and a dictionary made a
+                        // sims table about half again as large as its data
+                        let mut props = WriterProperties::builder()
                             .set_compression(Compression::SNAPPY)
-                            .set_key_value_metadata(if kv.is_empty() { None } else { Some(kv) })
-                            .build();
+                            .set_dictionary_enabled(false)
+                            .set_key_value_metadata(if kv.is_empty() { None } else { Some(kv) });
+                        for f in schema.fields() {
+                            if matches!(f.data_type(), DataType::Utf8 | DataType::LargeUtf8) {
+                                props = props.set_column_dictionary_enabled(
+                                    ColumnPath::from(f.name().as_str()),
+                                    true,
+                                );
+                            }
+                        }
+                        let props = props.build();
                         Sink::Parquet(
                             ArrowWriter::try_new(w, schema.clone(), Some(props))
                                 .map_err(|e| write_err(target, e))?,
