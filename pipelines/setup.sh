@@ -37,19 +37,32 @@ if [ ! -x "$VENV/bin/python" ]; then
   mkdir -p "$(dirname "$VENV")"
   "$py" -m venv "$VENV"
 fi
-have=$("$VENV/bin/python" -c 'import importlib.metadata as m; print(m.version("torch"))' 2>/dev/null || true)
-have_np=$("$VENV/bin/python" -c 'import importlib.metadata as m; print(m.version("numpy"))' 2>/dev/null || true)
-if [ "$have" != "$TORCH_VERSION" ] || [ -z "$have_np" ]; then
+READERS=(polars==2.2.0 pyarrow==26.0.1 duckdb==2.0.1 meshio==5.3.5)
+# installed versions, one Python start for all: "name version" lines ("-" when missing)
+version() {
+  sed -n "s/^$1 //p" <<<"$installed"
+}
+list_installed() {
+  installed=$("$VENV/bin/python" - torch numpy "${READERS[@]%%==*}" <<'PY' 2>/dev/null || true
+import importlib.metadata as m, sys
+for p in sys.argv[1:]:
+    try:
+        print(p, m.version(p))
+    except m.PackageNotFoundError:
+        print(p, "-")
+PY
+)
+}
+list_installed
+if [ "$(version torch)" != "$TORCH_VERSION" ] || [ "$(version numpy)" = "-" ] || [ -z "$(version numpy)" ]; then
   say "installing torch==$TORCH_VERSION and numpy into $VENV (about 5 GB with the CUDA runtime wheels)"
   "$VENV/bin/pip" install --quiet "torch==$TORCH_VERSION" numpy
 fi
 
 # 3. The readers users open the outputs with (tests/python/read_outputs.py checks them).
-READERS=(polars==2.2.0 pyarrow==26.0.1 duckdb==2.0.1 meshio==5.3.5)
 missing=()
 for r in "${READERS[@]}"; do
-  got=$("$VENV/bin/python" -c "import importlib.metadata as m; print(m.version('${r%%==*}'))" 2>/dev/null || true)
-  [ "$got" = "${r##*==}" ] || missing+=("$r")
+  [ "$(version "${r%%==*}")" = "${r##*==}" ] || missing+=("$r")
 done
 if [ ${#missing[@]} -gt 0 ]; then
   say "installing ${missing[*]} into $VENV"
