@@ -335,6 +335,8 @@ pub enum Invalid {
     TooWide { width: f64, max: f64 },
     #[error("finger {finger} has no contact edge within the contact radius")]
     NoContactEdges { finger: usize },
+    #[error("the network's Q or its gradient is not finite at this grasp")]
+    NonFiniteQ,
 }
 
 impl Invalid {
@@ -349,6 +351,7 @@ impl Invalid {
             Invalid::Contact(ContactError::OpenPadPenetrates { .. }) => "open_pad_penetrates",
             Invalid::TooWide { .. } => "too_wide",
             Invalid::NoContactEdges { .. } => "no_contact",
+            Invalid::NonFiniteQ => "non_finite_q",
         }
     }
 }

@@ -618,7 +618,8 @@ impl Planner<'_> {
                 let status = if !p.valid_start {
                     let e = match self.validate(ctx, &p.start) {
                         Err(e) => e,
-                        Ok(_) => crate::refine::Invalid::NoContactEdges { finger: 0 },
+                        // a valid grasp the network answers with a non-finite Q or gradient
+                        Ok(_) => crate::refine::Invalid::NonFiniteQ,
                     };
                     RefineStatus::InvalidStart(e)
                 } else if !p.moved || p.pose == p.start {
