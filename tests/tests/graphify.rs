@@ -588,7 +588,10 @@ fn every_substep_keeps_the_last_and_every_kth_before_it() {
     let dir = tempfile::tempdir().unwrap();
     fixture(dir.path());
     ok(dir.path(), &args(&["-o", "all.parquet"]));
-    ok(dir.path(), &args(&["-o", "thin.parquet", "--every-substep", "2"]));
+    ok(
+        dir.path(),
+        &args(&["-o", "thin.parquet", "--every-substep", "2"]),
+    );
     let (all, thin) = (
         rows(&dir.path().join("all.parquet")),
         rows(&dir.path().join("thin.parquet")),
@@ -606,6 +609,9 @@ fn every_substep_keeps_the_last_and_every_kth_before_it() {
     }
     let size = |f: &str| std::fs::metadata(dir.path().join(f)).unwrap().len();
     assert!(size("thin.parquet") < size("all.parquet"));
-    let out = run(dir.path(), &args(&["-o", "x.parquet", "--every-substep", "0"]));
+    let out = run(
+        dir.path(),
+        &args(&["-o", "x.parquet", "--every-substep", "0"]),
+    );
     assert_eq!(out.status.code(), Some(2));
 }

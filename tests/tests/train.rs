@@ -624,7 +624,14 @@ fn predict_killed_before_its_rename_or_on_a_full_disk_leaves_no_output() {
     use std::io::BufRead;
     let w = Workdir::new();
     write_graphs(&w);
-    let mut args = vec!["-i", "graphs.parquet", "--model-dir", "model", "--epochs", "1"];
+    let mut args = vec![
+        "-i",
+        "graphs.parquet",
+        "--model-dir",
+        "model",
+        "--epochs",
+        "1",
+    ];
     args.extend_from_slice(FAST);
     w.run("train", &args).ok();
     let predict = [
@@ -678,8 +685,13 @@ fn predict_killed_before_its_rename_or_on_a_full_disk_leaves_no_output() {
     w.run("predict", &predict).ok();
     assert_eq!(names(), vec!["preds.parquet".to_string()]);
     assert_eq!(read_preds(&w, "out/preds.parquet").len(), 6);
-    let size = std::fs::metadata(w.path("out/preds.parquet")).unwrap().len();
-    assert!(size > 4096, "a table larger than the full disk below: {size} bytes");
+    let size = std::fs::metadata(w.path("out/preds.parquet"))
+        .unwrap()
+        .len();
+    assert!(
+        size > 4096,
+        "a table larger than the full disk below: {size} bytes"
+    );
 
     // a full disk: a tmpfs of one 4 KiB page in a mount namespace of the test's own
     std::fs::remove_file(w.path("out/preds.parquet")).unwrap();
@@ -701,12 +713,23 @@ fn predict_killed_before_its_rename_or_on_a_full_disk_leaves_no_output() {
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr),
     );
-    assert_ne!(out.status.code(), Some(99), "could not mount a tmpfs: {stderr}");
-    assert!(!out.status.success(), "predict succeeded on a full disk: {stderr}");
+    assert_ne!(
+        out.status.code(),
+        Some(99),
+        "could not mount a tmpfs: {stderr}"
+    );
+    assert!(
+        !out.status.success(),
+        "predict succeeded on a full disk: {stderr}"
+    );
     assert!(
         stderr.contains("out/preds.parquet") && stderr.contains("No space left on device"),
         "the error names the file and the cause: {stderr}"
     );
     assert_eq!(stderr.trim().lines().count(), 1, "one line: {stderr}");
-    assert_eq!(stdout.trim(), "left:", "nothing left on the full disk: {stdout}");
+    assert_eq!(
+        stdout.trim(),
+        "left:",
+        "nothing left on the full disk: {stdout}"
+    );
 }
