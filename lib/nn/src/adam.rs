@@ -141,6 +141,14 @@ mod tests {
             .add(nn::linear(&p / "b", 8, 2, Default::default()))
     }
 
+    /// A new store holding a copy of `from`'s weights, and the network on it.
+    fn copy_of(from: &nn::VarStore) -> (nn::VarStore, impl Module + use<>) {
+        let mut vs = nn::VarStore::new(Device::Cpu);
+        let f = net(&vs);
+        vs.copy(from).unwrap();
+        (vs, f)
+    }
+
     fn loss(f: &impl Module, x: &Tensor, y: &Tensor) -> Tensor {
         (f.forward(x) - y).square().mean(Kind::Float)
     }
@@ -152,9 +160,7 @@ mod tests {
         let y = Tensor::randn([32, 2], (Kind::Float, Device::Cpu));
         let vs_a = nn::VarStore::new(Device::Cpu);
         let f_a = net(&vs_a);
-        let mut vs_b = nn::VarStore::new(Device::Cpu);
-        let f_b = net(&vs_b);
-        vs_b.copy(&vs_a).unwrap();
+        let (vs_b, f_b) = copy_of(&vs_a);
         let mut ours = Adam::new(&vs_a, 1e-2);
         let mut theirs = nn::Adam::default().build(&vs_b, 1e-2).unwrap();
         for step in 0..50 {
@@ -184,18 +190,14 @@ mod tests {
         let y = Tensor::randn([16, 2], (Kind::Float, Device::Cpu));
         let vs = nn::VarStore::new(Device::Cpu);
         let f = net(&vs);
-        let mut start = nn::VarStore::new(Device::Cpu);
-        let _ = net(&start);
-        start.copy(&vs).unwrap();
+        let (start, _) = copy_of(&vs);
         // uninterrupted: 20 steps
         let mut adam = Adam::new(&vs, 1e-2);
         for _ in 0..20 {
             adam.backward_step(&loss(&f, &x, &y));
         }
         // interrupted after 8 steps: a new model and optimiser from the saved weights and state
-        let mut vs2 = nn::VarStore::new(Device::Cpu);
-        let f2 = net(&vs2);
-        vs2.copy(&start).unwrap();
+        let (vs2, f2) = copy_of(&start);
         let mut first = Adam::new(&vs2, 1e-2);
         for _ in 0..8 {
             first.backward_step(&loss(&f2, &x, &y));
@@ -205,9 +207,7 @@ mod tests {
             .into_iter()
             .map(|(k, t)| (k, t.copy()))
             .collect();
-        let mut vs3 = nn::VarStore::new(Device::Cpu);
-        let f3 = net(&vs3);
-        vs3.copy(&vs2).unwrap();
+        let (vs3, f3) = copy_of(&vs2);
         let mut resumed = Adam::new(&vs3, 1e-2);
         resumed.load_state(&saved).unwrap();
         for _ in 8..20 {
@@ -218,9 +218,7 @@ mod tests {
             assert!(t.equal(r), "{name} differs after resuming");
         }
         // and a fresh optimiser (moments at zero) does not
-        let mut vs4 = nn::VarStore::new(Device::Cpu);
-        let f4 = net(&vs4);
-        vs4.copy(&vs2).unwrap();
+        let (vs4, f4) = copy_of(&vs2);
         let mut fresh = Adam::new(&vs4, 1e-2);
         for _ in 8..20 {
             fresh.backward_step(&loss(&f4, &x, &y));
