@@ -218,12 +218,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     tch::manual_seed(args.seed.seed as i64);
     let (mut model, state, adam, history) = if args.resume {
         let mut model = GraspNet::load(dir, device)?;
-        // writes a killed run left unfinished
-        for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
-            if e.file_name().to_string_lossy().starts_with(".tmp-") {
-                let _ = std::fs::remove_file(e.path());
-            }
-        }
+        defgrasp_nn::net::remove_unfinished_writes(dir);
         let (state, adam) = match train::load_resume(&mut model, dir)? {
             Some(r) => (r.state, Some(r.adam)),
             None => {

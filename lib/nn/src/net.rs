@@ -492,6 +492,18 @@ pub fn loss_of(out: &Tensor, targets: &Tensor) -> Tensor {
         .mean(out.kind())
 }
 
+/// Prefix of [`write_atomic`]'s temporary names (`.tmp-<pid>-<name>`).
+const TMP_PREFIX: &str = ".tmp-";
+
+/// Removes from `dir` the temporary files [`write_atomic`] left unfinished (a killed run's).
+pub fn remove_unfinished_writes(dir: &Path) {
+    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        if e.file_name().to_string_lossy().starts_with(TMP_PREFIX) {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+}
+
 /// Writes through `write` to a hidden temporary name beside `target` (same extension), then
 /// renames it over `target`.
 pub fn write_atomic(
@@ -502,7 +514,7 @@ pub fn write_atomic(
         .file_name()
         .and_then(|n| n.to_str())
         .unwrap_or("file");
-    let tmp: PathBuf = target.with_file_name(format!(".tmp-{}-{name}", std::process::id()));
+    let tmp: PathBuf = target.with_file_name(format!("{TMP_PREFIX}{}-{name}", std::process::id()));
     let r = write(&tmp);
     if r.is_err() {
         let _ = std::fs::remove_file(&tmp);
