@@ -1,6 +1,8 @@
 //! End-to-end tests of `graphify` on small hand-made tables (build the binary first:
 //! `cargo build --release -p graphify`).
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -480,46 +482,21 @@ fn bad_inputs_exit_2_naming_the_file() {
     assert!(!dir.path().join("x.parquet").exists());
 }
 
-/// The environment variable that stops a writer just before its rename (`defgrasp_core::io`).
-const PAUSE: &str = defgrasp_core::io::PAUSE_BEFORE_RENAME;
-
 /// The names in `dir` that start with `prefix`.
 fn names_with(dir: &Path, prefix: &str) -> Vec<String> {
-    let mut v: Vec<String> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+    common::names_in(dir)
+        .into_iter()
         .filter(|n| n.starts_with(prefix))
-        .collect();
-    v.sort();
-    v
+        .collect()
 }
 
 #[test]
 fn killed_with_its_table_unrenamed_graphify_leaves_no_output() {
-    use std::io::BufRead;
     let dir = tempfile::tempdir().unwrap();
     fixture(dir.path());
-    let mut child = Command::new(bin())
-        .current_dir(dir.path())
-        .args(args(&["-o", "g.parquet"]))
-        .env(PAUSE, "1")
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    // every row is in the temporary file when the hook speaks; SIGKILL then
-    let mut err = std::io::BufReader::new(child.stderr.take().unwrap());
-    let mut said = String::new();
-    loop {
-        let mut line = String::new();
-        let n = err.read_line(&mut line).unwrap();
-        said.push_str(&line);
-        assert!(n > 0, "graphify ended without pausing:\n{said}");
-        if line.contains("pausing before the rename") {
-            break;
-        }
-    }
-    child.kill().unwrap();
-    assert!(!child.wait().unwrap().success());
+    let mut cmd = Command::new(bin());
+    cmd.current_dir(dir.path()).args(args(&["-o", "g.parquet"]));
+    common::kill_at_rename_pause(cmd);
     assert!(
         !dir.path().join("g.parquet").exists(),
         "a killed graphify left g.parquet"
@@ -533,53 +510,17 @@ fn killed_with_its_table_unrenamed_graphify_leaves_no_output() {
     assert_eq!(names_with(dir.path(), ".g.parquet."), Vec::<String>::new());
 }
 
-/// Runs `sh -c script` in `dir` in a user and mount namespace of its own (`unshare`, as root or
-/// not), where the script mounts a small tmpfs: a full disk without touching the machine's.
-fn in_own_mounts(dir: &Path, script: &str) -> Output {
-    Command::new("unshare")
-        .args(["--map-root-user", "--mount", "sh", "-c", script])
-        .current_dir(dir)
-        .output()
-        .unwrap_or_else(|e| panic!("running unshare (util-linux): {e}"))
-}
-
 #[test]
 fn a_full_disk_is_a_clear_error_and_leaves_no_file() {
     let dir = tempfile::tempdir().unwrap();
     fixture(dir.path());
     std::fs::create_dir(dir.path().join("out")).unwrap();
-    let argv = args(&["-o", "out/g.parquet"]).join(" ");
-    let script = format!(
-        "mount -t tmpfs -o size=64k tmpfs out || exit 99; {} {argv}; rc=$?; echo left: $(ls -A out); exit $rc",
-        bin().display()
-    );
-    let out = in_own_mounts(dir.path(), &script);
-    let (stdout, stderr) = (
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr),
-    );
-    assert_ne!(
-        out.status.code(),
-        Some(99),
-        "could not mount a tmpfs: {stderr}"
-    );
-    assert!(
-        !out.status.success(),
-        "graphify succeeded on a full disk: {stderr}"
-    );
-    assert!(
-        stderr.contains("out/g.parquet") && stderr.contains("No space left on device"),
-        "the error names the file and the cause: {stderr}"
-    );
-    assert_eq!(
-        stderr.trim().lines().count(),
-        1,
-        "one line of error: {stderr}"
-    );
-    assert_eq!(
-        stdout.trim(),
-        "left:",
-        "nothing left on the full disk: {stdout}"
+    common::expect_full_disk(
+        dir.path(),
+        64,
+        "graphify",
+        &args(&["-o", "out/g.parquet"]),
+        "out/g.parquet",
     );
 }
 

@@ -621,7 +621,6 @@ fn a_run_killed_mid_epoch_resumes_to_the_uninterrupted_model() {
 
 #[test]
 fn predict_killed_before_its_rename_or_on_a_full_disk_leaves_no_output() {
-    use std::io::BufRead;
     let w = Workdir::new();
     write_graphs(&w);
     let mut args = vec![
@@ -647,34 +646,10 @@ fn predict_killed_before_its_rename_or_on_a_full_disk_leaves_no_output() {
     std::fs::create_dir(w.path("out")).unwrap();
 
     // SIGKILL with every prediction in the temporary file, before the rename
-    let mut child = std::process::Command::new(common::bin("predict"))
-        .args(predict)
-        .current_dir(w.dir.path())
-        .env(defgrasp_core::io::PAUSE_BEFORE_RENAME, "1")
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut err = std::io::BufReader::new(child.stderr.take().unwrap());
-    let mut said = String::new();
-    loop {
-        let mut line = String::new();
-        let n = err.read_line(&mut line).unwrap();
-        said.push_str(&line);
-        assert!(n > 0, "predict ended without pausing:\n{said}");
-        if line.contains("pausing before the rename") {
-            break;
-        }
-    }
-    child.kill().unwrap();
-    assert!(!child.wait().unwrap().success());
-    let names = || -> Vec<String> {
-        let mut v: Vec<String> = std::fs::read_dir(w.path("out"))
-            .unwrap()
-            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-            .collect();
-        v.sort();
-        v
-    };
+    let mut cmd = std::process::Command::new(common::bin("predict"));
+    cmd.args(predict).current_dir(w.dir.path());
+    common::kill_at_rename_pause(cmd);
+    let names = || common::names_in(&w.path("out"));
     let left = names();
     assert_eq!(left.len(), 1, "{left:?}");
     assert!(
@@ -695,41 +670,7 @@ fn predict_killed_before_its_rename_or_on_a_full_disk_leaves_no_output() {
 
     // a full disk: a tmpfs of one 4 KiB page in a mount namespace of the test's own
     std::fs::remove_file(w.path("out/preds.parquet")).unwrap();
-    let argv = predict
-        .iter()
-        .map(|a| a.to_string())
-        .collect::<Vec<_>>()
-        .join(" ");
-    let script = format!(
-        "mount -t tmpfs -o size=4k tmpfs out || exit 99; {} {argv} -q; rc=$?; echo left: $(ls -A out); exit $rc",
-        common::bin("predict").display()
-    );
-    let out = std::process::Command::new("unshare")
-        .args(["--map-root-user", "--mount", "sh", "-c", &script])
-        .current_dir(w.dir.path())
-        .output()
-        .unwrap();
-    let (stdout, stderr) = (
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr),
-    );
-    assert_ne!(
-        out.status.code(),
-        Some(99),
-        "could not mount a tmpfs: {stderr}"
-    );
-    assert!(
-        !out.status.success(),
-        "predict succeeded on a full disk: {stderr}"
-    );
-    assert!(
-        stderr.contains("out/preds.parquet") && stderr.contains("No space left on device"),
-        "the error names the file and the cause: {stderr}"
-    );
-    assert_eq!(stderr.trim().lines().count(), 1, "one line: {stderr}");
-    assert_eq!(
-        stdout.trim(),
-        "left:",
-        "nothing left on the full disk: {stdout}"
-    );
+    let mut quiet = predict.to_vec();
+    quiet.push("-q");
+    common::expect_full_disk(w.dir.path(), 4, "predict", &quiet, "out/preds.parquet");
 }

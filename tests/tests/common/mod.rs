@@ -166,3 +166,81 @@ impl Workdir {
         v
     }
 }
+
+/// The sorted names of the entries of `dir`.
+pub fn names_in(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    v.sort();
+    v
+}
+
+/// Runs `cmd` with the writers' pause-before-rename hook (`defgrasp_core::io`) and SIGKILLs it
+/// once it says its table is complete in the temporary file: the worst moment for a kill.
+pub fn kill_at_rename_pause(mut cmd: Command) {
+    use std::io::BufRead;
+    let mut child = cmd
+        .env(defgrasp_core::io::PAUSE_BEFORE_RENAME, "1")
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("starting {cmd:?}: {e}"));
+    let mut err = std::io::BufReader::new(child.stderr.take().unwrap());
+    let mut said = String::new();
+    loop {
+        let mut line = String::new();
+        let n = err.read_line(&mut line).unwrap();
+        said.push_str(&line);
+        assert!(n > 0, "{cmd:?} ended without pausing:\n{said}");
+        if line.contains("pausing before the rename") {
+            break;
+        }
+    }
+    child.kill().unwrap();
+    assert!(!child.wait().unwrap().success(), "{cmd:?} was killed");
+}
+
+/// Runs `stage args...` in `dir` writing `target` into `dir/out`, on which a tmpfs of `kib` KiB
+/// is mounted in a user and mount namespace of the test's own (`unshare`, as root or not): a
+/// full disk without touching the machine's. Asserts a failure with one line of error naming
+/// `target` and the cause, and nothing left in `out`.
+pub fn expect_full_disk(dir: &Path, kib: u32, stage: &str, args: &[&str], target: &str) {
+    let script = format!(
+        "mount -t tmpfs -o size={kib}k tmpfs out || exit 99; {} {}; rc=$?; echo left: $(ls -A out); exit $rc",
+        bin(stage).display(),
+        args.join(" ")
+    );
+    let out = Command::new("unshare")
+        .args(["--map-root-user", "--mount", "sh", "-c", &script])
+        .current_dir(dir)
+        .output()
+        .unwrap_or_else(|e| panic!("running unshare (util-linux): {e}"));
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert_ne!(
+        out.status.code(),
+        Some(99),
+        "could not mount a tmpfs: {stderr}"
+    );
+    assert!(
+        !out.status.success(),
+        "{stage} succeeded on a full disk: {stderr}"
+    );
+    assert!(
+        stderr.contains(target) && stderr.contains("No space left on device"),
+        "the error names the file and the cause: {stderr}"
+    );
+    assert_eq!(
+        stderr.trim().lines().count(),
+        1,
+        "one line of error: {stderr}"
+    );
+    assert_eq!(
+        stdout.trim(),
+        "left:",
+        "nothing left on the full disk: {stdout}"
+    );
+}
