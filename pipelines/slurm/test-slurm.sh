@@ -250,49 +250,39 @@ mkdir -p "$ref"
   -q -o "$ref/sims.parquet"
 "$BIN/graphify" --objects "$in/objects.parquet" --grasps "$in/grasps.parquet" \
   --sims "$ref/sims.parquet" -q -o "$ref/graphs.parquet"
-if cmp -s "$run/graphs.parquet" "$ref/graphs.parquet"; then
-  graphs_eq="byte-identical to the single-process table"
-else
-  [ -x "$VENV/bin/python" ] || die "graphs differ in bytes and $VENV/bin/python (polars) is missing: run 'make setup' or set VENV"
-  graphs_eq=$("$VENV/bin/python" - "$run/graphs.parquet" "$ref/graphs.parquet" graphs \
-    object_id,grasp_id,youngs_modulus <<'PY'
-import sys, polars as pl
-a_path, b_path, what, keys = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4].split(",")
-a, b = pl.read_parquet(a_path), pl.read_parquet(b_path)
+# same_rows WHAT A B KEYS: A (a table, or a directory of part-*.parquet shards, which must not
+# share a row) holds the rows of B, compared with polars after sorting by KEYS; prints how
+same_rows() {
+  "$VENV/bin/python" - "$@" <<'PY'
+import sys, glob, os, polars as pl
+what, a_path, b_path, keys = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4].split(",")
+parts = sorted(glob.glob(f"{a_path}/part-*.parquet")) if os.path.isdir(a_path) else [a_path]
+a = pl.concat([pl.read_parquet(p) for p in parts])
+b = pl.read_parquet(b_path)
 if a.schema != b.schema:
     sys.exit(f"{what}: schemas differ:\n{a.schema}\n{b.schema}")
 if a.height != b.height:
     sys.exit(f"{what}: {a.height} rows vs {b.height}")
-a, b = a.sort(keys), b.sort(keys)
-if not a.equals(b):
-    cols = [c for c in a.columns if not a.select(c).equals(b.select(c))]
-    sys.exit(f"{what}: contents differ in columns {cols}")
-print(f"equal in content to the single-process table ({a.height} rows, {a.width} columns, sorted by {','.join(keys)})")
-PY
-  ) || die "the Slurm graphs table differs from the single-process one"
-fi
-say "graphs: $graphs_eq"
-[ -x "$VENV/bin/python" ] || die "$VENV/bin/python (polars) is missing: run 'make setup' or set VENV"
-sims_eq=$("$VENV/bin/python" - "$run/sims" "$ref/sims.parquet" sims \
-  object_id,grasp_id,youngs_modulus,substep <<'PY'
-import sys, glob, polars as pl
-shards, one, what, keys = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4].split(",")
-parts = sorted(glob.glob(f"{shards}/part-*.parquet"))
-a = pl.concat([pl.read_parquet(p) for p in parts])
-b = pl.read_parquet(one)
-if a.schema != b.schema:
-    sys.exit(f"{what}: schemas differ:\n{a.schema}\n{b.schema}")
-if a.height != b.height:
-    sys.exit(f"{what}: {a.height} rows in the shards vs {b.height}")
-if a.select(keys).is_duplicated().any():
+if len(parts) > 1 and a.select(keys).is_duplicated().any():
     sys.exit(f"{what}: a row is in more than one shard")
 a, b = a.sort(keys), b.sort(keys)
 if not a.equals(b):
     cols = [c for c in a.columns if not a.select(c).equals(b.select(c))]
     sys.exit(f"{what}: contents differ in columns {cols}")
-print(f"the {len(parts)} shards equal the single-process table ({a.height} rows, sorted by {','.join(keys)})")
+source = f"the {len(parts)} shards equal" if len(parts) > 1 else "equal in content to"
+print(f"{source} the single-process table ({a.height} rows, {a.width} columns, sorted by {','.join(keys)})")
 PY
-) || die "the femsim shards differ from the single-process sims table"
+}
+[ -x "$VENV/bin/python" ] || die "$VENV/bin/python (polars) is missing: run 'make setup' or set VENV"
+if cmp -s "$run/graphs.parquet" "$ref/graphs.parquet"; then
+  graphs_eq="byte-identical to the single-process table"
+else
+  graphs_eq=$(same_rows graphs "$run/graphs.parquet" "$ref/graphs.parquet" \
+    object_id,grasp_id,youngs_modulus) || die "the Slurm graphs table differs from the single-process one"
+fi
+say "graphs: $graphs_eq"
+sims_eq=$(same_rows sims "$run/sims" "$ref/sims.parquet" object_id,grasp_id,youngs_modulus,substep) \
+  || die "the femsim shards differ from the single-process sims table"
 say "sims: $sims_eq"
 
 # 6. Summary.
