@@ -769,7 +769,6 @@ pub fn train(
         }
         let (mut sum, mut nodes) = (state.epoch_loss_sum, state.epoch_loss_nodes);
         let seconds_before = state.epoch_seconds;
-        let n_chunks = units.len().div_ceil(b);
         for (i, chunk) in units.chunks(b).enumerate().skip(skip) {
             opt.lr = learning_rate(opts.lr_start, opts.lr_end, state.steps_done, total);
             tch::manual_seed(step_seed(opts.seed, state.steps_done));
@@ -795,7 +794,7 @@ pub fn train(
                 loss: l,
                 mean_loss: sum / nodes,
             });
-            let more = i + 1 < n_chunks;
+            let more = (i as u64) + 1 < steps_per_epoch;
             if more && last_checkpoint.elapsed().as_secs_f64() >= opts.checkpoint_seconds {
                 state.epoch_loss_sum = sum;
                 state.epoch_loss_nodes = nodes;
