@@ -471,3 +471,109 @@ fn the_stroke_end_is_force_not_reached_and_a_squeeze_past_a_side_face_runs_on() 
     assert_eq!(cuboid.len(), 50);
     assert!(cuboid.iter().all(|s| *s == "ok"), "{cuboid:?}");
 }
+
+#[test]
+fn a_ball_graded_towards_its_contacts_follows_hertz_between_frictionless_plates() {
+    // Hertz: each pad's approach δ = (3F / (4 E* √R))^(2/3); a uniform 1000-vertex mesh is 15–20 %
+    // too stiff at small δ/R, one graded towards the two contacts is within 10 %
+    let (r, e, nu) = (0.025, 1e6, 0.3);
+    let w = Workdir::new();
+    let ball = |extra: &[&str], out: &str| {
+        let mut a = vec![
+            "shape",
+            "ellipsoid",
+            "--radii",
+            "0.025,0.025,0.025",
+            "--target-vertices",
+            "1000",
+            "-q",
+            "-o",
+            out,
+        ];
+        a.extend_from_slice(extra);
+        w.run("meshgen", &a).ok();
+    };
+    ball(&[], "coarse.parquet");
+    w.run(
+        "antipodal",
+        &["-i", "coarse.parquet", "--count", "1", "--seed", "0", "-q", "-o", "g.parquet"],
+    )
+    .ok();
+    let grasp: GraspRow = read_table(&Location::Path(w.path("g.parquet")), Some(&grasps::spec()))
+        .unwrap()
+        .rows(grasps::from_batch)
+        .unwrap()
+        .remove(0);
+    let at = |c: &[f64]| format!("--refine-at={},{},{}:0.0006", c[0], c[1], c[2]);
+    let (a, b) = (at(&grasp.contacts[..3]), at(&grasp.contacts[3..]));
+    ball(&[&a, &b], "ball.parquet");
+    let obj: ObjectRow = read_table(&Location::Path(w.path("ball.parquet")), Some(&objects::spec()))
+        .unwrap()
+        .rows(objects::from_batch)
+        .unwrap()
+        .remove(0);
+    assert!(obj.vertices.len() > 3000, "{} vertices: not graded", obj.vertices.len());
+    w.run(
+        "femsim",
+        &[
+            "--objects",
+            "ball.parquet",
+            "--grasps",
+            "g.parquet",
+            "--gripper",
+            "plates",
+            "--friction",
+            "0",
+            "--youngs",
+            "1e6",
+            "--substeps",
+            "10",
+            "-q",
+            "-o",
+            "s.parquet",
+        ],
+    )
+    .ok();
+    let mut rows = read_sims(&w, "s.parquet");
+    rows.sort_by_key(|s| s.substep);
+    assert_eq!(rows.len(), 10);
+    // the ball may turn freely between frictionless plates: measure its extents along the
+    // closing axis from the vertices' mean, not one vertex's displacement
+    let n = [grasp.pose[1], grasp.pose[5], grasp.pose[9]];
+    let extents = |x: &[[f64; 3]]| {
+        let along: Vec<f64> = x.iter().map(|p| p[0] * n[0] + p[1] * n[1] + p[2] * n[2]).collect();
+        let centre = along.iter().sum::<f64>() / along.len() as f64;
+        let (lo, hi) = along
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &a| (lo.min(a), hi.max(a)));
+        (hi - centre, centre - lo)
+    };
+    let (top0, bottom0) = extents(&obj.vertices);
+    assert!((0.5 * (top0 + bottom0) / r - 1.0).abs() < 0.01);
+    let e_star = e / (1.0 - nu * nu);
+    let mut compared = 0;
+    for s in &rows {
+        assert_eq!(s.status, "ok", "substep {}", s.substep);
+        let x: Vec<[f64; 3]> = obj
+            .vertices
+            .iter()
+            .zip(&s.displacement)
+            .map(|(p, u)| [0, 1, 2].map(|d| p[d] + u[d] as f64))
+            .collect();
+        let (top, bottom) = extents(&x);
+        let approach = 0.5 * ((top0 - top) + (bottom0 - bottom));
+        let force = 0.5 * (s.finger_force[0] + s.finger_force[1]);
+        let hertz = (3.0 * force / (4.0 * e_star * r.sqrt())).powf(2.0 / 3.0);
+        if approach / r <= 0.05 {
+            compared += 1;
+            let err = approach / hertz - 1.0;
+            assert!(
+                err.abs() < 0.10,
+                "substep {}: approach {approach:e} m against Hertz's {hertz:e} m ({:+.1} %)",
+                s.substep,
+                100.0 * err
+            );
+        }
+    }
+    assert!(compared >= 8, "only {compared} substeps at δ/R ≤ 5 %");
+}

@@ -525,3 +525,47 @@ fn groups_rank_objects_by_chamfer_distance_to_the_test_objects() {
     .stderr_has("no object 'pear'");
     assert!(!w.path("g.txt").exists());
 }
+
+#[test]
+fn refine_at_grades_the_mesh_towards_a_point_and_rejects_bad_points() {
+    let w = Workdir::new();
+    let ball = |extra: &[&str], out: &str| {
+        let mut a = vec![
+            "shape",
+            "ellipsoid",
+            "--radii",
+            "0.02,0.02,0.02",
+            "--target-vertices",
+            "500",
+            "-o",
+            out,
+        ];
+        a.extend_from_slice(extra);
+        w.run("meshgen", &a)
+    };
+    ball(&["-q"], "u.parquet").ok();
+    ball(&["--refine-at", "0,0,0.02:0.0008"], "g.parquet")
+        .ok()
+        .stderr_has("vertices");
+    let (u, g) = (&rows(&w, "u.parquet")[0], &rows(&w, "g.parquet")[0]);
+    assert_eq!(u.object_id, g.object_id);
+    // the extra vertices sit near the point
+    let near = |r: &ObjectRow| {
+        r.vertices
+            .iter()
+            .filter(|p| (p[0] * p[0] + p[1] * p[1] + (p[2] - 0.02) * (p[2] - 0.02)).sqrt() < 0.004)
+            .count()
+    };
+    assert!(g.vertices.len() > u.vertices.len());
+    assert!(near(g) > 5 * near(u), "{} against {}", near(g), near(u));
+    assert!(g.min_dihedral_deg > 15.0);
+    for bad in ["0,0:0.001", "0,0,0.02", "0,0,0.02:-1", "a,b,c:0.001"] {
+        ball(&["--refine-at", bad], "x.parquet")
+            .status(2)
+            .stderr_has("X,Y,Z:SIZE");
+    }
+    ball(&["--refine-at", "0,0,0.02:0.001", "--refine-grading", "0"], "x.parquet")
+        .status(2)
+        .stderr_has("grading");
+    assert!(!w.path("x.parquet").exists());
+}

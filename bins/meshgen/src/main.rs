@@ -15,13 +15,17 @@ use defgrasp_cli::{
 use defgrasp_core::schema::objects::{self, ObjectRow};
 use defgrasp_core::{Provenance, io};
 use defgrasp_geom::family::{DEFAULT_PER_FAMILY, FAMILIES, family};
-use defgrasp_geom::{MeshError, MeshOptions, Shape, export, mesh_file, mesh_shape};
+use defgrasp_geom::{
+    DEFAULT_GRADING, MeshError, MeshOptions, Refinement, Shape, export, mesh_file, mesh_shape,
+};
 use rayon::prelude::*;
 
 const AFTER_HELP: &str = "\
 Examples:
   meshgen shape cuboid --size 0.04,0.04,0.04 -o cube.parquet
   meshgen shape ellipsoid --radii 0.025,0.025,0.025 --target-vertices 3000 -o sphere.parquet
+  meshgen shape ellipsoid --radii 0.025,0.025,0.025 --refine-at 0,0,0.025:0.0005 \
+      --refine-at 0,0,-0.025:0.0005 -o ball.parquet      # graded towards two poles
   meshgen shape cylinder --radius 0.02 --height 0.08 --fillet 0.003 -o - | antipodal -i - -o grasps.parquet
   meshgen family -o objects.parquet                      # the default 60 training objects
   meshgen family --families cup,annulus --per-family 4 --seed 3 -o tubes.parquet
@@ -226,6 +230,15 @@ struct Common {
     /// Lattice edge length (m); overrides --target-vertices.
     #[arg(long, value_name = "H")]
     edge_length: Option<f64>,
+    /// Grade the mesh towards a point (x,y,z in metres, in the output's frame, which is centred
+    /// on the volume centroid) with edges of SIZE metres there, e.g. at the two contacts of a
+    /// grasp; repeatable. The lattice is still chosen by --target-vertices or --edge-length and
+    /// refined by longest-edge bisection, so the vertex count grows beyond the target.
+    #[arg(long, value_name = "X,Y,Z:SIZE", value_parser = parse_refinement)]
+    refine_at: Vec<Refinement>,
+    /// How fast the wanted edge length grows away from a --refine-at point (metres per metre).
+    #[arg(long, value_name = "G", default_value_t = DEFAULT_GRADING)]
+    refine_grading: f64,
     #[command(flatten)]
     output: OutputArg,
     #[command(flatten)]
@@ -237,7 +250,30 @@ impl Common {
         MeshOptions {
             target_vertices: self.target_vertices,
             edge_length: self.edge_length,
+            refine: self.refine_at.clone(),
+            grading: self.refine_grading,
         }
+    }
+}
+
+/// `X,Y,Z:SIZE`, e.g. `0,0,0.025:0.0005`.
+fn parse_refinement(s: &str) -> Result<Refinement, String> {
+    let err = || format!("'{s}' is not X,Y,Z:SIZE (metres), e.g. 0,0,0.025:0.0005");
+    let (point, size) = s.split_once(':').ok_or_else(err)?;
+    let xyz: Vec<f64> = point
+        .split(',')
+        .map(|v| v.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| err())?;
+    let size: f64 = size.trim().parse().map_err(|_| err())?;
+    match xyz[..] {
+        [x, y, z] if [x, y, z, size].iter().all(|v| v.is_finite()) && size > 0.0 => {
+            Ok(Refinement {
+                center: [x, y, z],
+                size,
+            })
+        }
+        _ => Err(err()),
     }
 }
 
@@ -278,7 +314,7 @@ fn write(common: &Common, rows: &[ObjectRow], prov: Provenance) -> anyhow::Resul
         common.output.output
     );
     summary("meshgen", common.quiet.quiet, line);
-    if common.edge_length.is_none() && !common.quiet.quiet {
+    if common.edge_length.is_none() && common.refine_at.is_empty() && !common.quiet.quiet {
         for r in rows {
             let ratio = r.vertices.len() as f64 / common.target_vertices as f64;
             if ratio > 1.1 {

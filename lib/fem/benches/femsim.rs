@@ -135,6 +135,7 @@ fn main() {
                 &MeshOptions {
                     target_vertices: n,
                     edge_length: None,
+                    ..Default::default()
                 },
             ) {
                 Ok(o) => o,

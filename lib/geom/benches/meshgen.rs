@@ -27,6 +27,7 @@ fn main() {
             let opts = MeshOptions {
                 target_vertices: target,
                 edge_length: None,
+                ..Default::default()
             };
             let mut times = Vec::new();
             let mut slowest = (0.0, String::new());

@@ -177,6 +177,7 @@ mod tests {
             &MeshOptions {
                 target_vertices: 200,
                 edge_length: None,
+                ..Default::default()
             },
         )
         .unwrap();

@@ -174,6 +174,7 @@ mod determinism_tests {
         let opts = MeshOptions {
             target_vertices: 400,
             edge_length: None,
+            ..Default::default()
         };
         for name in FAMILIES {
             let a: Vec<_> = family(name, 2, 11)

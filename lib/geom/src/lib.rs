@@ -23,11 +23,14 @@
 //! assert!(row.volume_error < 1e-9);
 //! ```
 //!
-//! It does not mesh with grading (uniform lattices only) and does not repair self-intersecting
-//! input beyond what the winding-number inside test tolerates.
+//! Meshes are uniform unless [`MeshOptions::refine`] names points to grade towards: the finished
+//! mesh is then refined there by conforming longest-edge bisection ([`grading`]), e.g. at the
+//! contacts of a Hertz validation. It does not repair self-intersecting input beyond what the
+//! winding-number inside test tolerates.
 
 pub mod export;
 pub mod family;
+pub mod grading;
 pub mod import;
 pub mod mesher;
 pub mod quality;
@@ -36,7 +39,8 @@ pub mod shape;
 pub mod stuffing;
 
 pub use export::{PointField, write_msh, write_vtu};
+pub use grading::Refinement;
 pub use import::{mesh_file, mesh_surface, read_surface};
-pub use mesher::{MeshError, MeshOptions, mesh_shape};
+pub use mesher::{DEFAULT_GRADING, MeshError, MeshOptions, mesh_shape};
 pub use sample::sample_surface;
 pub use shape::{Crease, Shape};

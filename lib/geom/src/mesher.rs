@@ -7,6 +7,7 @@ use parry3d_f64::math::Vector;
 use parry3d_f64::query::PointQuery;
 use parry3d_f64::shape::TriMesh;
 
+use crate::grading::{Refinement, Refiner};
 use crate::quality::{
     self, boundary_faces, check_surface, dihedral_range, mesh_volume, tet_components,
     tet_dihedral_range,
@@ -15,19 +16,29 @@ use crate::shape::{Crease, Shape};
 use crate::stuffing::{Implicit, Lattice, stuff};
 
 /// How finely to mesh.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct MeshOptions {
-    /// Number of vertices to aim for (met within ±10 % unless a thin wall needs more).
+    /// Number of vertices to aim for (met within ±10 % unless a thin wall needs more); it sets
+    /// the lattice, before any refinement.
     pub target_vertices: usize,
     /// Lattice edge length h (m); overrides `target_vertices` when set.
     pub edge_length: Option<f64>,
+    /// Points to grade the mesh towards (none: uniform).
+    pub refine: Vec<Refinement>,
+    /// Growth of the wanted edge length with distance from a refinement point (m per m).
+    pub grading: f64,
 }
+
+/// Default [`MeshOptions::grading`]: the edge length grows by 0.3 m per metre from a point.
+pub const DEFAULT_GRADING: f64 = 0.3;
 
 impl Default for MeshOptions {
     fn default() -> Self {
         MeshOptions {
             target_vertices: 1000,
             edge_length: None,
+            refine: Vec::new(),
+            grading: DEFAULT_GRADING,
         }
     }
 }
@@ -128,17 +139,7 @@ pub fn mesh_shape(shape: &Shape, opts: &MeshOptions) -> Result<ObjectRow, MeshEr
 
 /// Centres a built mesh on its volume centroid and packs it into an `objects` row.
 pub(crate) fn into_row(b: Built, object_id: String, category: String, params: String) -> ObjectRow {
-    let mut c = [0.0; 3];
-    let mut vol = 0.0;
-    for t in &b.tets {
-        let p = t.map(|v| b.vertices[v as usize]);
-        let v = quality::tet_volume(p[0], p[1], p[2], p[3]);
-        for d in 0..3 {
-            c[d] += v * (p[0][d] + p[1][d] + p[2][d] + p[3][d]) / 4.0;
-        }
-        vol += v;
-    }
-    let c = c.map(|x| x / vol);
+    let c = centroid(&b.vertices, &b.tets);
     let vertices = b
         .vertices
         .iter()
@@ -359,6 +360,119 @@ fn choose_lattice(dom: &Domain, opts: &MeshOptions, cap: f64) -> Result<Lattice,
 
 /// The mesh pipeline on a domain.
 pub(crate) fn mesh_domain(dom: &Domain, opts: &MeshOptions) -> Result<Built, MeshError> {
+    let b = mesh_uniform(dom, opts)?;
+    if opts.refine.is_empty() {
+        return Ok(b);
+    }
+    grade(dom, b, opts)
+}
+
+/// Refines a finished mesh towards `opts.refine` and re-measures it.
+fn grade(dom: &Domain, b: Built, opts: &MeshOptions) -> Result<Built, MeshError> {
+    if !(opts.grading.is_finite() && opts.grading > 0.0) {
+        return Err(MeshError::InvalidOptions(format!(
+            "the grading must be a positive number, got {}",
+            opts.grading
+        )));
+    }
+    if let Some(r) = opts
+        .refine
+        .iter()
+        .find(|r| !(r.size.is_finite() && r.size > 0.0) || r.center.iter().any(|x| !x.is_finite()))
+    {
+        return Err(MeshError::InvalidOptions(format!(
+            "a refinement needs a finite point and a positive size, got {:?} with size {}",
+            r.center, r.size
+        )));
+    }
+    // The points are in the output's frame, centred on the volume centroid.
+    let c = centroid(&b.vertices, &b.tets);
+    let refine: Vec<Refinement> = opts
+        .refine
+        .iter()
+        .map(|r| Refinement {
+            center: [0, 1, 2].map(|d| r.center[d] + c[d]),
+            size: r.size,
+        })
+        .collect();
+    let mut m = Refiner::new(dom, b.vertices, b.tets, b.faces);
+    let new = m
+        .refine(&refine, opts.grading, b.h, MAX_VERTICES)
+        .map_err(|e| match e {
+            MeshError::TooLarge { limit, .. } => MeshError::InvalidOptions(format!(
+                "the refinement grows the mesh past {limit} vertices; use a larger size or grading"
+            )),
+            e => e,
+        })?;
+    let adj = m.vertex_tets().to_vec();
+    let Refiner {
+        mut pos,
+        tets,
+        faces,
+        ..
+    } = m;
+    let mut is_surface = vec![false; pos.len()];
+    for f in &faces {
+        for &v in f {
+            is_surface[v as usize] = true;
+        }
+    }
+    // Boundary vertices stay where the bisection put them; new interior ones are smoothed.
+    let new: Vec<u32> = new.filter(|&v| !is_surface[v as usize]).collect();
+    smooth_some(
+        dom,
+        &mut pos,
+        &tets,
+        &faces,
+        &adj,
+        &is_surface,
+        &is_surface,
+        Some(&new),
+    );
+    let h = b.h;
+    let vol_min = tets
+        .iter()
+        .map(|t| quality::tet_volume_of(&pos, t))
+        .fold(f64::INFINITY, f64::min);
+    if vol_min <= 1e-12 * h.powi(3) {
+        return Err(MeshError::Topology(format!(
+            "refinement left a tet with non-positive volume {vol_min:e} m³"
+        )));
+    }
+    let volume = mesh_volume(&pos, &tets);
+    let (min_dihedral, max_dihedral) = dihedral_range(&pos, &tets);
+    let hausdorff = hausdorff(dom, &pos, &faces, h);
+    Ok(Built {
+        vertices: pos,
+        tets,
+        faces,
+        is_surface,
+        h,
+        volume,
+        min_dihedral,
+        max_dihedral,
+        volume_error: (volume - dom.volume).abs() / dom.volume,
+        hausdorff,
+    })
+}
+
+/// The volume centroid of a tet mesh.
+fn centroid(vertices: &[[f64; 3]], tets: &[[u32; 4]]) -> [f64; 3] {
+    let mut c = [0.0; 3];
+    let mut vol = 0.0;
+    for t in tets {
+        let p = t.map(|v| vertices[v as usize]);
+        let v = quality::tet_volume(p[0], p[1], p[2], p[3]);
+        for d in 0..3 {
+            c[d] += v * (p[0][d] + p[1][d] + p[2][d] + p[3][d]) / 4.0;
+        }
+        vol += v;
+    }
+    c.map(|x| x / vol)
+}
+
+/// The mesh pipeline on a uniform lattice.
+fn mesh_uniform(dom: &Domain, opts: &MeshOptions) -> Result<Built, MeshError> {
     // Thin walls need about two lattice cells across.
     let need = dom.min_wall.map(|t| t / WALL_CELLS);
     let mut lat = match (need, opts.edge_length) {

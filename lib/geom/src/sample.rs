@@ -49,6 +49,7 @@ mod tests {
             &MeshOptions {
                 target_vertices: 300,
                 edge_length: None,
+                ..Default::default()
             },
         )
         .unwrap();

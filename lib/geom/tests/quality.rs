@@ -98,6 +98,7 @@ fn run_family(name: &str) {
         let opts = MeshOptions {
             target_vertices: target,
             edge_length: None,
+            ..Default::default()
         };
         // seed 0 is the default set, 42 the one the pipelines use
         for seed in [0, 42] {
@@ -148,6 +149,7 @@ fn three_thousand_vertices_meet_the_targets_on_one_of_each() {
     let opts = MeshOptions {
         target_vertices: 3000,
         edge_length: None,
+        ..Default::default()
     };
     let mut bad = Vec::new();
     let mut report = Vec::new();

@@ -74,6 +74,7 @@ fn main() {
             &MeshOptions {
                 target_vertices: 1000,
                 edge_length: None,
+                ..Default::default()
             },
         ) {
             Ok(row) => objects.push(row),

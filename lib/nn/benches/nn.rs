@@ -532,6 +532,7 @@ fn family_rows(name: &str, n: usize, model: &GraspNet) -> Option<Vec<GraphRow>> 
     let opts = MeshOptions {
         target_vertices: 1000,
         edge_length: None,
+        ..Default::default()
     };
     let mut obj = mesh_shape(&shape, &opts).ok()?;
     obj.object_id = format!("{name}-0");
