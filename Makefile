@@ -36,7 +36,6 @@ setup:
 
 build: setup
 	$(CARGO) build --release --workspace --bins
-	$(CARGO) build --release -p refine --example planner_table
 
 # Every test of the workspace (torch crates included), then the end-to-end tests of the binaries,
 # then (as root or with sudo) the Slurm recipe on a real one-node cluster.

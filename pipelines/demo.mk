@@ -28,10 +28,8 @@ DEMO_REFINE_SELECT ?= low:3,high:3,random:3
 DEMO_REFINE_STEPS ?= 6
 DEMO_REFINE_E ?= 5e5
 
-# What `demo` builds first (empty to use binaries already built, as the end-to-end test does), and
-# how the planner table is made (an example of the refine package, built by `make build`).
+# What `demo` builds first (empty to use binaries already built, as the end-to-end test does).
 DEMO_BUILD ?= build
-PLANNER_TABLE ?= $(BIN)/examples/planner_table
 
 .PHONY: demo demo-clean
 demo: $(DEMO_BUILD) $(DEMO)/REPORT.md
@@ -101,9 +99,9 @@ $(DEMO)/refine/sims.parquet: $(DEMO)/refine/refined.parquet $(BIN)/femsim
 	  --substeps $(DEMO_SUBSTEPS) -o $@
 
 $(DEMO)/refine/table.md: $(DEMO)/refine/sims.parquet $(DEMO)/heldout/sims.parquet $(DEMO)/heldout/grasps.parquet
-	$(PLANNER_TABLE) $(DEMO)/heldout/sims.parquet \
-	  $(DEMO)/refine/refined.parquet $< mean-deformation $(DEMO)/refine/boxplot.png \
-	  $(DEMO)/heldout/grasps.parquet > $@.tmp && mv $@.tmp $@
+	$(BIN)/evaluate planning --truth $(DEMO)/heldout/sims.parquet \
+	  --refined $(DEMO)/refine/refined.parquet --refined-truth $< --objective mean-deformation \
+	  --grasps $(DEMO)/heldout/grasps.parquet --plot $(DEMO)/refine/boxplot.png > $@.tmp && mv $@.tmp $@
 
 $(DEMO)/REPORT.md: $(DEMO)/metrics.parquet $(DEMO)/fields/.done $(DEMO)/refine/table.md pipelines/report.sh
 	bash pipelines/report.sh $(DEMO) > $@.tmp && mv $@.tmp $@

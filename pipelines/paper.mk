@@ -200,6 +200,6 @@ $(P)/planning/refined.parquet: $(P)/real/model/config.json $(P)/grasps/real-$(PA
 $(P)/planning/sims.parquet: $(P)/planning/refined.parquet $(BIN)/femsim
 	$(BIN)/femsim --objects $(P)/objects/real-$(PAPER_PLAN_OBJECT).parquet --grasps $< --youngs $(PAPER_E0) -o $@
 $(P)/planning/table.md: $(P)/planning/sims.parquet $(P)/sims-e0/real-$(PAPER_PLAN_OBJECT).parquet
-	$(PLANNER_TABLE) $(P)/sims-e0/real-$(PAPER_PLAN_OBJECT).parquet \
-	  $(P)/planning/refined.parquet $< mean-deformation $(P)/planning/boxplot.png \
-	  $(P)/grasps/real-$(PAPER_PLAN_OBJECT).parquet > $@.tmp && mv $@.tmp $@
+	$(BIN)/evaluate planning --truth $(P)/sims-e0/real-$(PAPER_PLAN_OBJECT).parquet \
+	  --refined $(P)/planning/refined.parquet --refined-truth $< --objective mean-deformation \
+	  --grasps $(P)/grasps/real-$(PAPER_PLAN_OBJECT).parquet --plot $(P)/planning/boxplot.png > $@.tmp && mv $@.tmp $@

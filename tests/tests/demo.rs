@@ -23,12 +23,6 @@ fn tiny_demo_pipeline_writes_a_report_with_numeric_taus() {
     ] {
         common::bin(stage);
     }
-    let planner = bin.join("examples").join("planner_table");
-    assert!(
-        planner.exists(),
-        "{} not built (cargo test builds examples)",
-        planner.display()
-    );
     let dir = tempfile::tempdir().unwrap();
     let demo = dir.path().join("demo");
     let out = Command::new("make")
@@ -38,7 +32,6 @@ fn tiny_demo_pipeline_writes_a_report_with_numeric_taus() {
         .arg(format!("DEMO={}", demo.display()))
         .arg(format!("BIN={}", bin.display()))
         .arg("DEMO_BUILD=")
-        .arg(format!("PLANNER_TABLE={}", planner.display()))
         .args([
             "DEMO_FAMILIES=cuboid,ellipsoid,cylinder",
             "DEMO_PER_FAMILY=1",
@@ -110,6 +103,11 @@ fn tiny_demo_pipeline_writes_a_report_with_numeric_taus() {
     assert!(
         report.contains("](model/loss.png)"),
         "the report shows the loss curve:\n{report}"
+    );
+    // the planning check (`evaluate planning`) with its width baseline
+    assert!(
+        report.contains("planner metric: ") && report.contains("width baseline: "),
+        "no planning check in the report:\n{report}"
     );
     // Every table and mesh written, read by the tools users open them in (installed by make setup)
     let python = std::env::var_os("VIRTUAL_ENV")

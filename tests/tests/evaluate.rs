@@ -718,3 +718,32 @@ fn the_width_baseline_and_the_residual_deformation_are_scored_beside_the_model()
         assert!(r.value.is_nan() || close(r.value, 1.0), "{m}: {r:?}");
     }
 }
+
+#[test]
+fn planning_needs_its_inputs_and_names_a_bad_one() {
+    let w = Workdir::new();
+    let d = data();
+    write(&w, &d, &[]);
+    let base = [
+        "planning",
+        "--truth",
+        "sims.parquet",
+        "--refined",
+        "missing-refined.parquet",
+        "--refined-truth",
+        "sims.parquet",
+    ];
+    w.run("evaluate", &base)
+        .status(2)
+        .stderr_has("missing-refined.parquet");
+    let mut residual = base.to_vec();
+    residual.extend(["--objective", "mean-residual-deformation"]);
+    w.run("evaluate", &residual)
+        .status(2)
+        .stderr_has("needs --objects");
+    let mut bogus = base.to_vec();
+    bogus.extend(["--objective", "max-stress"]);
+    w.run("evaluate", &bogus).status(2).stderr_has("mean-stress");
+    let help = w.run("evaluate", &["planning", "--help"]).ok().stdout();
+    assert!(help.contains("width") && help.contains("--refined-truth"), "{help}");
+}

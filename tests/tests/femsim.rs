@@ -496,7 +496,17 @@ fn a_ball_graded_towards_its_contacts_follows_hertz_between_frictionless_plates(
     ball(&[], "coarse.parquet");
     w.run(
         "antipodal",
-        &["-i", "coarse.parquet", "--count", "1", "--seed", "0", "-q", "-o", "g.parquet"],
+        &[
+            "-i",
+            "coarse.parquet",
+            "--count",
+            "1",
+            "--seed",
+            "0",
+            "-q",
+            "-o",
+            "g.parquet",
+        ],
     )
     .ok();
     let grasp: GraspRow = read_table(&Location::Path(w.path("g.parquet")), Some(&grasps::spec()))
@@ -507,12 +517,19 @@ fn a_ball_graded_towards_its_contacts_follows_hertz_between_frictionless_plates(
     let at = |c: &[f64]| format!("--refine-at={},{},{}:0.0006", c[0], c[1], c[2]);
     let (a, b) = (at(&grasp.contacts[..3]), at(&grasp.contacts[3..]));
     ball(&[&a, &b], "ball.parquet");
-    let obj: ObjectRow = read_table(&Location::Path(w.path("ball.parquet")), Some(&objects::spec()))
-        .unwrap()
-        .rows(objects::from_batch)
-        .unwrap()
-        .remove(0);
-    assert!(obj.vertices.len() > 3000, "{} vertices: not graded", obj.vertices.len());
+    let obj: ObjectRow = read_table(
+        &Location::Path(w.path("ball.parquet")),
+        Some(&objects::spec()),
+    )
+    .unwrap()
+    .rows(objects::from_batch)
+    .unwrap()
+    .remove(0);
+    assert!(
+        obj.vertices.len() > 3000,
+        "{} vertices: not graded",
+        obj.vertices.len()
+    );
     w.run(
         "femsim",
         &[
@@ -541,11 +558,16 @@ fn a_ball_graded_towards_its_contacts_follows_hertz_between_frictionless_plates(
     // closing axis from the vertices' mean, not one vertex's displacement
     let n = [grasp.pose[1], grasp.pose[5], grasp.pose[9]];
     let extents = |x: &[[f64; 3]]| {
-        let along: Vec<f64> = x.iter().map(|p| p[0] * n[0] + p[1] * n[1] + p[2] * n[2]).collect();
+        let along: Vec<f64> = x
+            .iter()
+            .map(|p| p[0] * n[0] + p[1] * n[1] + p[2] * n[2])
+            .collect();
         let centre = along.iter().sum::<f64>() / along.len() as f64;
         let (lo, hi) = along
             .iter()
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &a| (lo.min(a), hi.max(a)));
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &a| {
+                (lo.min(a), hi.max(a))
+            });
         (hi - centre, centre - lo)
     };
     let (top0, bottom0) = extents(&obj.vertices);

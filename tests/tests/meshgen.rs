@@ -564,8 +564,11 @@ fn refine_at_grades_the_mesh_towards_a_point_and_rejects_bad_points() {
             .status(2)
             .stderr_has("X,Y,Z:SIZE");
     }
-    ball(&["--refine-at", "0,0,0.02:0.001", "--refine-grading", "0"], "x.parquet")
-        .status(2)
-        .stderr_has("grading");
+    ball(
+        &["--refine-at", "0,0,0.02:0.001", "--refine-grading", "0"],
+        "x.parquet",
+    )
+    .status(2)
+    .stderr_has("grading");
     assert!(!w.path("x.parquet").exists());
 }

@@ -13,6 +13,8 @@ use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+mod planning;
+
 use clap::Parser;
 use defgrasp_cli::anyhow::{self, Context};
 use defgrasp_cli::{OutputArg, QuietArg, SeedArg, ThreadsArg, bad_input};
@@ -39,7 +41,9 @@ Examples:
            -o metrics.parquet --markdown tables.md
   # unseen objects with an explicit training set for d_C
   evaluate --preds real.parquet --level split_real --train-objects cup-01,cup-02 \\
-           --truth sims.parquet --objects objects.parquet -o - | duckdb -c \"from read_parquet('/dev/stdin')\"";
+           --truth sims.parquet --objects objects.parquet -o - | duckdb -c \"from read_parquet('/dev/stdin')\"
+  # the grasp-planning check from femsim's truth (see evaluate planning --help)
+  evaluate planning --truth sims.parquet --refined refined.parquet --refined-truth refined-sims.parquet";
 
 fn long_help() -> String {
     format!(
@@ -143,6 +147,13 @@ struct Args {
 }
 
 fn main() -> ExitCode {
+    let mut argv: Vec<std::ffi::OsString> = std::env::args_os().collect();
+    if argv.get(1).is_some_and(|a| a == "planning") {
+        argv.remove(0);
+        return defgrasp_cli::run_main("evaluate planning", || {
+            planning::run(planning::PlanningArgs::parse_from(argv))
+        });
+    }
     defgrasp_cli::run_main("evaluate", || run(Args::parse()))
 }
 

@@ -10,6 +10,8 @@
 //! - [`table`]: grouping and aggregation into τ per group, pooled τ, MAE, planner hit rate;
 //! - [`rigid`]: the best rigid fit of a displacement field and the residual deformation Q_res;
 //! - [`planner`]: the planner metric (predicted extremes among the true extremes);
+//! - [`planning`]: the grasp-planning check from femsim's truth (`evaluate planning`): true Q
+//!   of the candidates and the refined groups, the planner metric, the width baseline;
 //! - [`report`]: `metrics` rows, Markdown Tables I and II, charts;
 //! - [`plot`]: small PNG chart functions (lines, scatter, box, bars) for any stage's reports.
 //!
@@ -27,6 +29,7 @@ pub mod fields;
 pub mod kdtree;
 pub mod kendall;
 pub mod planner;
+pub mod planning;
 pub mod plot;
 pub mod report;
 pub mod rigid;
