@@ -74,7 +74,7 @@ BENCH_NN_GRAPHS ?= out/demo/graphs.parquet
 bench-nn: setup
 	$(CARGO) bench -p defgrasp-nn --bench nn -- $(if $(wildcard $(BENCH_NN_GRAPHS)),--train-graphs $(abspath $(BENCH_NN_GRAPHS))) $(BENCH_NN_ARGS)
 bench-refine: setup
-	$(CARGO) bench -p defgrasp-nn --bench refine
+	$(CARGO) bench -p defgrasp-plan --bench refine
 
 -include pipelines/demo.mk
 -include pipelines/paper.mk

@@ -743,7 +743,12 @@ fn planning_needs_its_inputs_and_names_a_bad_one() {
         .stderr_has("needs --objects");
     let mut bogus = base.to_vec();
     bogus.extend(["--objective", "max-stress"]);
-    w.run("evaluate", &bogus).status(2).stderr_has("mean-stress");
+    w.run("evaluate", &bogus)
+        .status(2)
+        .stderr_has("mean-stress");
     let help = w.run("evaluate", &["planning", "--help"]).ok().stdout();
-    assert!(help.contains("width") && help.contains("--refined-truth"), "{help}");
+    assert!(
+        help.contains("width") && help.contains("--refined-truth"),
+        "{help}"
+    );
 }

@@ -14,7 +14,7 @@
 //! `mode` (the refined pose's cluster among its object's group, `--mode-radius`).
 //!
 //! `--method svgd` moves the selected grasps of each (object, group) jointly by Stein
-//! variational gradient descent (`defgrasp_nn::svgd`): `--steps` iterations, target
+//! variational gradient descent (`defgrasp_plan::svgd`): `--steps` iterations, target
 //! exp(−Q/τ) with τ = `--svgd-temperature` × the group's mean |Q|, an RBF kernel on the grasp
 //! centre and rotation (ℓ = `--rotation-length`) with the median-heuristic bandwidth, so the
 //! grasps spread over several modes of Q instead of piling into one.
@@ -29,7 +29,7 @@
 //! `high` the highest and are refined upwards (the paper's planner), `random` are drawn from the
 //! rest (seeded) and refined downwards, or upwards with `--maximize`. The algorithm (twist
 //! steps about the grasp centre, Armijo backtracking, simulated annealing, validity of every
-//! accepted pose) is documented in `defgrasp_nn::refine`.
+//! accepted pose) is documented in `defgrasp_plan::refine`.
 //!
 //! Cost grows with candidates × one forward pass (ranking, batched) plus selected × steps ×
 //! (one forward and backward pass + a forward pass per line-search trial; about twice that with
@@ -52,12 +52,12 @@ use defgrasp_grasp::contact::contact_width;
 use defgrasp_grasp::gripper::Pose;
 use defgrasp_nn::device::DeviceChoice;
 use defgrasp_nn::net::{GraspNet, NnError};
-use defgrasp_nn::refine::{
+use defgrasp_nn::workers::{run_on_workers, worker_count};
+use defgrasp_plan::refine::{
     Anneal, Group, ObjectContext, Objective, Planner, RefineConfig, RefineStatus, Refinement,
     parse_select, select,
 };
-use defgrasp_nn::svgd::{SvgdConfig, cluster};
-use defgrasp_nn::workers::{run_on_workers, worker_count};
+use defgrasp_plan::svgd::{SvgdConfig, cluster};
 
 const EXAMPLES: &str = "Examples:
   refine --model-dir model/ --objects objects.parquet --grasps grasps.parquet \\
@@ -533,7 +533,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         };
         if q_rank.is_finite() && q_after.is_finite() && q_rank != 0.0 {
             // improvement in the refinement's own direction
-            let s = if dir == defgrasp_nn::refine::Direction::Maximize {
+            let s = if dir == defgrasp_plan::refine::Direction::Maximize {
                 1.0
             } else {
                 -1.0

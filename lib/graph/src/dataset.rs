@@ -10,7 +10,9 @@ use defgrasp_core::schema::sims::SimRow;
 use defgrasp_grasp::gripper::{PAD_MESH_SPACING, PadMesh, Pose, pad_surface_mesh};
 
 use crate::GraphError;
-use crate::multigraph::{DEFAULT_CONTACT_RADIUS, GraspGraph, ObjectGraph, place_pads};
+use crate::multigraph::{
+    DEFAULT_CONTACT_RADIUS, GraspGraph, GraspState, Material, ObjectGraph, place_pads,
+};
 use crate::splits::{RowSplits, SplitItem, Splits};
 
 /// The status of a stable simulation row (and of a usable grasp).
@@ -319,40 +321,29 @@ pub fn graph_row(
     splits: RowSplits,
 ) -> Result<GraphRow, GraphError> {
     check_targets(&group, graph.n_object)?;
-    let (mut substep, mut force, mut stress, mut displacement) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut row = graph.row(
+        (&group.object_id, &object.category),
+        None,
+        GraspState {
+            grasp_id: group.grasp_id,
+            pose: grasp.pose,
+            finger_q: grasp.finger_q,
+        },
+        Material {
+            youngs_modulus: group.youngs_modulus,
+            poisson_ratio: group.poisson_ratio,
+        },
+    );
     for s in group.sims {
-        substep.push(s.substep);
-        force.push(s.force);
-        stress.push(s.stress);
-        displacement.push(s.displacement);
+        row.substep.push(s.substep);
+        row.force.push(s.force);
+        row.stress.push(s.stress);
+        row.displacement.push(s.displacement);
     }
-    Ok(GraphRow {
-        object_id: group.object_id,
-        category: object.category.clone(),
-        grasp_id: group.grasp_id,
-        youngs_modulus: group.youngs_modulus,
-        poisson_ratio: group.poisson_ratio,
-        pose: grasp.pose,
-        finger_q: grasp.finger_q,
-        n_object: graph.n_object as u32,
-        node_type: graph.node_type.clone(),
-        position: graph.positions.iter().map(|p| [p.x, p.y, p.z]).collect(),
-        direction: graph
-            .direction
-            .iter()
-            .map(|d| [d.x as f32, d.y as f32, d.z as f32])
-            .collect(),
-        mesh_edges: graph.mesh_edges.clone(),
-        contact_edges: graph.contact_edges.clone(),
-        substep,
-        force,
-        stress,
-        displacement,
-        split_grasp: splits.grasp.as_str().into(),
-        split_modulus: splits.modulus.as_str().into(),
-        split_object: splits.object.as_str().into(),
-    })
+    row.split_grasp = splits.grasp.as_str().into();
+    row.split_modulus = splits.modulus.as_str().into();
+    row.split_object = splits.object.as_str().into();
+    Ok(row)
 }
 
 /// The graph stage over whole input tables: lookups, the object halves of the graphs, the pad

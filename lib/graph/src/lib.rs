@@ -93,7 +93,8 @@ pub use dataset::{
 };
 pub use edges::{tet_edges, triangle_edges};
 pub use multigraph::{
-    DEFAULT_CONTACT_RADIUS, GraspGraph, ObjectGraph, PlacedPad, build_graph, place_pads,
+    DEFAULT_CONTACT_RADIUS, GraspGraph, GraspState, Material, ObjectGraph, PlacedPad, build_graph,
+    place_pads,
 };
 pub use splits::{RowSplits, Split, SplitCounts, Splits};
 

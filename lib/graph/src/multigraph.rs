@@ -5,7 +5,7 @@
 //! surface nodes) and is built once per object; [`ObjectGraph::with_pads`] adds the pads of one
 //! grasp. [`build_graph`] does both for a Franka grasp pose and first-contact finger closures.
 
-use defgrasp_core::schema::graphs::{NODE_GRIPPER, NODE_INTERIOR, NODE_SURFACE};
+use defgrasp_core::schema::graphs::{GraphRow, NODE_GRIPPER, NODE_INTERIOR, NODE_SURFACE};
 use defgrasp_core::schema::objects::ObjectRow;
 use defgrasp_grasp::gripper::{PadMesh, Pose, closing_direction, pad_triangles, place_pad};
 use nalgebra::{Point3, Vector3};
@@ -188,6 +188,88 @@ impl GraspGraph {
     pub fn n_nodes(&self) -> usize {
         self.positions.len()
     }
+
+    /// The `graphs` row of this graph without targets (no substeps, forces or fields, empty
+    /// splits): the object's id and category, the structure, the grasp's pose and closures, the
+    /// material. With `keep`, only
+    /// those nodes (in that order, the object's first) and the edges between them.
+    pub fn row(
+        &self,
+        (object_id, category): (&str, &str),
+        keep: Option<&[usize]>,
+        grasp: GraspState,
+        material: Material,
+    ) -> GraphRow {
+        let all: Vec<usize>;
+        let keep = match keep {
+            Some(k) => k,
+            None => {
+                all = (0..self.n_nodes()).collect();
+                &all
+            }
+        };
+        let edges = |edges: &[[u32; 2]]| -> Vec<[u32; 2]> {
+            if keep.len() == self.n_nodes() {
+                return edges.to_vec();
+            }
+            let mut index = vec![u32::MAX; self.n_nodes()];
+            for (k, &i) in keep.iter().enumerate() {
+                index[i] = k as u32;
+            }
+            edges
+                .iter()
+                .filter_map(|e| {
+                    let (a, b) = (index[e[0] as usize], index[e[1] as usize]);
+                    (a != u32::MAX && b != u32::MAX).then_some([a, b])
+                })
+                .collect()
+        };
+        GraphRow {
+            object_id: object_id.into(),
+            category: category.into(),
+            grasp_id: grasp.grasp_id,
+            youngs_modulus: material.youngs_modulus,
+            poisson_ratio: material.poisson_ratio,
+            pose: grasp.pose,
+            finger_q: grasp.finger_q,
+            n_object: self.n_object as u32,
+            node_type: keep.iter().map(|&i| self.node_type[i]).collect(),
+            position: keep
+                .iter()
+                .map(|&i| {
+                    let p = self.positions[i];
+                    [p.x, p.y, p.z]
+                })
+                .collect(),
+            direction: keep
+                .iter()
+                .map(|&i| {
+                    let d = self.direction[i];
+                    [d.x as f32, d.y as f32, d.z as f32]
+                })
+                .collect(),
+            mesh_edges: edges(&self.mesh_edges),
+            contact_edges: edges(&self.contact_edges),
+            ..GraphRow::default()
+        }
+    }
+}
+
+/// The grasp a graph row was built for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GraspState {
+    pub grasp_id: u32,
+    /// Row-major 4×4 hand pose in the object frame.
+    pub pose: [f64; 16],
+    /// Finger closures at first contact (m).
+    pub finger_q: [f64; 2],
+}
+
+/// The material of a graph row.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Material {
+    pub youngs_modulus: f64,
+    pub poisson_ratio: f64,
 }
 
 /// The graph of a Franka grasp: [`ObjectGraph::new`] then both pads of `pad` placed at `pose`

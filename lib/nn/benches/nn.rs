@@ -520,12 +520,12 @@ fn reuse_work(rows: &[GraphRow], blocks: usize) -> (f64, f64) {
 }
 
 /// Rows of `n` antipodal grasps (15 N) on the first object of a default family, meshed at about
-/// 1000 vertices, built as the planner builds them.
-fn family_rows(name: &str, n: usize, model: &GraspNet) -> Option<Vec<GraphRow>> {
+/// 1000 vertices, built as `graphify` builds them.
+fn family_rows(name: &str, n: usize) -> Option<Vec<GraphRow>> {
     use defgrasp_geom::{MeshOptions, mesh_shape};
-    use defgrasp_grasp::gripper::Pose;
+    use defgrasp_graph::{DEFAULT_CONTACT_RADIUS, GraspState, Material, build_graph};
+    use defgrasp_grasp::gripper::{PAD_MESH_SPACING, Pose, pad_surface_mesh};
     use defgrasp_grasp::sampler::{SamplerConfig, sample_grasps};
-    use defgrasp_nn::refine::{ObjectContext, Planner, RefineConfig};
     let shape = defgrasp_geom::family::family(name, 1, 42)?
         .into_iter()
         .next()?;
@@ -544,16 +544,27 @@ fn family_rows(name: &str, n: usize, model: &GraspNet) -> Option<Vec<GraphRow>> 
         },
         42,
     );
-    let cfg = RefineConfig::default();
-    let ctx = ObjectContext::new(&obj, &cfg, Device::Cpu).ok()?;
-    let planner = Planner::new(model, cfg).ok()?;
+    let pad = pad_surface_mesh(PAD_MESH_SPACING);
     let rows: Vec<GraphRow> = grasps
         .rows
         .iter()
         .filter(|g| g.status == "ok")
         .filter_map(|g| {
-            let mut r = planner.row_at(&ctx, &Pose::from_row_major(&g.pose)).ok()?;
-            r.grasp_id = g.grasp_id;
+            let pose = Pose::from_row_major(&g.pose);
+            let graph = build_graph(&obj, &pose, g.finger_q, &pad, DEFAULT_CONTACT_RADIUS).ok()?;
+            let mut r = graph.row(
+                (&obj.object_id, &obj.category),
+                None,
+                GraspState {
+                    grasp_id: g.grasp_id,
+                    pose: g.pose,
+                    finger_q: g.finger_q,
+                },
+                Material {
+                    youngs_modulus: 5e5,
+                    poisson_ratio: 0.3,
+                },
+            );
             r.substep = vec![50];
             r.force = vec![15.0];
             Some(r)
@@ -590,7 +601,7 @@ fn section_family(threads: usize, quick: bool, full: bool) {
     let families = std::env::var("DEFGRASP_BENCH_FAMILIES")
         .unwrap_or_else(|_| "cuboid,ellipsoid,cylinder,annulus,prism,cup".to_string());
     for name in families.split(',') {
-        let Some(rows) = family_rows(name, n_grasps, &m) else {
+        let Some(rows) = family_rows(name, n_grasps) else {
             println!("| {name} | meshing or sampling failed | | | | | | | | | | |");
             continue;
         };

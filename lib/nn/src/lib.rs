@@ -1,7 +1,7 @@
 //! # defgrasp-nn
 //!
-//! The DefGraspNets network (Huang et al., ICRA 2023, §III-C) in libtorch through `tch`; the
-//! only crate of the workspace that links libtorch.
+//! The DefGraspNets network (Huang et al., ICRA 2023, §III-C) in libtorch through `tch`. It and
+//! `defgrasp-plan`, which plans grasps through it, are the only library crates linking libtorch.
 //!
 //! - [`graph::GraphInput`]: a `graphs` row as tensors (directed edges, graph unions for batches);
 //! - [`features`]: node, mesh-edge and contact-edge features as tensor operations, one definition
@@ -10,9 +10,8 @@
 //! - [`model`]: the Encode-Process-Decode core (MeshGraphNets), builder functions over `nn::Path`;
 //! - [`net::GraspNet`]: the task model (features, normalisers, core, loss, decoding, save/load);
 //! - [`train`]: the training loop, its history table and loss plot; [`predict`]: `preds` rows;
-//! - [`reuse`]: inference that reuses the object's latents across its grasps (CPU prediction);
-//! - [`svgd`]: Stein variational gradient descent over grasp poses, particles that settle in
-//!   several modes of Q (the network's or any other gradient oracle's);
+//! - [`reuse`]: inference that reuses the object's latents across its grasps (CPU prediction,
+//!   and the planner's line-search trials);
 //! - [`workers`]: units of work on worker threads with one libtorch thread each (CPU inference);
 //! - [`config`]: presets (`paper`, `small`) and the paper's ablation switches;
 //! - [`synthetic`]: box-shaped graphs with analytic targets for tests, demos and benchmarks.
@@ -27,8 +26,8 @@
 //! assert_eq!(p.stress.size(), [row.n_object as i64]);
 //! ```
 //!
-//! It does not build graphs from meshes and grasps (that is `defgrasp-graph`), nor score
-//! predictions (`defgrasp-eval`).
+//! It does not build graphs from meshes and grasps (that is `defgrasp-graph`), plan grasps
+//! through the network (`defgrasp-plan`), nor score predictions (`defgrasp-eval`).
 
 pub mod adam;
 pub mod config;
@@ -39,9 +38,7 @@ pub mod model;
 pub mod net;
 pub mod normalize;
 pub mod predict;
-pub mod refine;
 pub mod reuse;
-pub mod svgd;
 pub mod synthetic;
 pub mod train;
 pub mod workers;

@@ -1133,10 +1133,10 @@ mod tests {
     /// history as the planner computes them, the invalid start left alone.
     #[test]
     fn svgd_with_the_network_keeps_grasps_valid() {
-        use crate::config::{ModelConfig, Preset};
-        use crate::net::GraspNet;
         use crate::refine::fixtures::{cube, cube_grasp};
         use crate::refine::{Objective, RefineConfig};
+        use defgrasp_nn::config::{ModelConfig, Preset};
+        use defgrasp_nn::net::GraspNet;
         use tch::{Device, Kind};
         let _rng = crate::test_rng();
         tch::manual_seed(7);

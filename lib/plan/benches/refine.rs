@@ -13,7 +13,7 @@
 //! `DEFGRASP_BENCH_PAD_SPACING` sets the pads' vertex spacing (m; default 2.5 mm, the graphs'
 //! default; 5 mm is the demo's), `DEFGRASP_BENCH_RANK_ONLY=1` times the ranking alone.
 //!
-//! Run: `cargo bench -p defgrasp-nn --bench refine` (set `RAYON_NUM_THREADS`/`OMP_NUM_THREADS`
+//! Run: `cargo bench -p defgrasp-plan --bench refine` (set `RAYON_NUM_THREADS`/`OMP_NUM_THREADS`
 //! or taskset to fix the core count; the figure in the report used the machine's 2 cores).
 
 use std::time::Instant;
@@ -21,9 +21,9 @@ use std::time::Instant;
 use defgrasp_nn::config::{ModelConfig, Preset};
 use defgrasp_nn::net::GraspNet;
 use defgrasp_nn::normalize::Accumulator;
-use defgrasp_nn::refine::fixtures::{cube, cube_grasp};
-use defgrasp_nn::refine::{Direction, ObjectContext, Objective, Planner, RefineConfig};
 use defgrasp_nn::workers::run_on_workers;
+use defgrasp_plan::refine::fixtures::{cube, cube_grasp};
+use defgrasp_plan::refine::{Direction, ObjectContext, Objective, Planner, RefineConfig};
 use tch::{Device, Kind, Tensor};
 
 fn main() {

@@ -59,7 +59,7 @@
 //! gain over the start, |Q_after − Q_before| / ((|Q_after| + |Q_before|)/2), is below
 //! [`RefineConfig::min_gain`] the start is returned ([`RefineStatus::Refused`]). `refine` takes
 //! it from the model's training history: the ranking resolution of its validation grasps
-//! ([`crate::train::ranking_resolution`], the predicted difference below which it orders pairs
+//! ([`defgrasp_nn::train::ranking_resolution`], the predicted difference below which it orders pairs
 //! of grasps of one object right less than 80 % of the time). A model that never orders its
 //! validation pairs that well refuses every refinement; one measured on seen objects is, on a new
 //! shape, trusted more than it has shown it deserves.
@@ -79,7 +79,9 @@ use std::cell::RefCell;
 use defgrasp_core::rng::{RngExt, StreamRng};
 use defgrasp_core::schema::graphs::GraphRow;
 use defgrasp_core::schema::objects::ObjectRow;
-use defgrasp_graph::{DEFAULT_CONTACT_RADIUS, GraspGraph, ObjectGraph, place_pads};
+use defgrasp_graph::{
+    DEFAULT_CONTACT_RADIUS, GraspGraph, GraspState, Material, ObjectGraph, place_pads,
+};
 use defgrasp_grasp::contact::{
     ContactError, FACE_CENTER_Z, contact_width, first_contact, under_contact_face,
 };
@@ -92,9 +94,9 @@ use defgrasp_grasp::surface::ObjectSurface;
 use nalgebra::{Matrix3, Point3, Rotation3, Vector3};
 use tch::{Device, Kind, Tensor};
 
-use crate::graph::GraphInput;
-use crate::net::{GraspNet, NnError, Prediction};
-use crate::reuse::ObjectCache;
+use defgrasp_nn::graph::GraphInput;
+use defgrasp_nn::net::{GraspNet, NnError, Prediction};
+use defgrasp_nn::reuse::ObjectCache;
 
 /// What the refinement optimises, from the predicted fields of the object vertices.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -260,6 +262,8 @@ pub struct RefineConfig {
     pub force: f64,
     /// Young's modulus of the object (Pa).
     pub youngs_modulus: f64,
+    /// Poisson's ratio of the object (the graphs' ν).
+    pub poisson_ratio: f64,
     /// p of the smooth maximum ([`Objective::MaxStress`]).
     pub smooth_max_p: f64,
     /// Temperature τ of the soft minimum of the first-contact gaps (m); 0 = exact minimum.
@@ -282,10 +286,10 @@ pub struct RefineConfig {
     pub max_backtracks: usize,
     /// Simulated annealing; `None` = pure descent (Q never gets worse).
     pub anneal: Option<Anneal>,
-    /// The smallest predicted relative gain ([`crate::train::relative_difference`] of Q before
+    /// The smallest predicted relative gain ([`defgrasp_nn::train::relative_difference`] of Q before
     /// and after) a refinement must reach to be returned; below it the start is returned with
     /// [`RefineStatus::Refused`]. `refine` sets it to the model's validation ranking resolution
-    /// ([`crate::train::ranking_resolution`]); 0 returns every refinement.
+    /// ([`defgrasp_nn::train::ranking_resolution`]); 0 returns every refinement.
     pub min_gain: f64,
     /// Candidates per forward pass when ranking.
     pub batch_size: usize,
@@ -301,6 +305,7 @@ impl Default for RefineConfig {
             objective: Objective::MeanDeformation,
             force: 15.0,
             youngs_modulus: 5e5,
+            poisson_ratio: 0.3,
             smooth_max_p: 20.0,
             gap_temperature: 1e-4,
             contact_radius: DEFAULT_CONTACT_RADIUS,
@@ -552,59 +557,6 @@ fn reachable(g: &GraspGraph, hops: Option<usize>) -> Vec<usize> {
         frontier = next;
     }
     (0..n).filter(|&i| seen[i]).collect()
-}
-
-/// The `graphs`-shaped row of the kept nodes (no targets), so [`GraphInput::from_row`] checks
-/// and indexes it exactly as for training.
-fn graph_row(
-    ctx: &ObjectContext,
-    g: &GraspGraph,
-    keep: &[usize],
-    pose: &Pose,
-    q: [f64; 2],
-    youngs_modulus: f64,
-) -> GraphRow {
-    let mut index = vec![u32::MAX; g.n_nodes()];
-    for (k, &i) in keep.iter().enumerate() {
-        index[i] = k as u32;
-    }
-    let remap = |edges: &[[u32; 2]]| -> Vec<[u32; 2]> {
-        edges
-            .iter()
-            .filter_map(|e| {
-                let (a, b) = (index[e[0] as usize], index[e[1] as usize]);
-                (a != u32::MAX && b != u32::MAX).then_some([a, b])
-            })
-            .collect()
-    };
-    GraphRow {
-        object_id: ctx.object_id.clone(),
-        category: ctx.category.clone(),
-        grasp_id: 0,
-        youngs_modulus,
-        poisson_ratio: 0.3,
-        pose: pose.to_row_major(),
-        finger_q: q,
-        n_object: g.n_object as u32,
-        node_type: keep.iter().map(|&i| g.node_type[i]).collect(),
-        position: keep
-            .iter()
-            .map(|&i| [g.positions[i].x, g.positions[i].y, g.positions[i].z])
-            .collect(),
-        direction: keep
-            .iter()
-            .map(|&i| {
-                [
-                    g.direction[i].x as f32,
-                    g.direction[i].y as f32,
-                    g.direction[i].z as f32,
-                ]
-            })
-            .collect(),
-        mesh_edges: remap(&g.mesh_edges),
-        contact_edges: remap(&g.contact_edges),
-        ..GraphRow::default()
-    }
 }
 
 /// The skew matrix of `w`.
@@ -929,7 +881,21 @@ impl<'a> Planner<'a> {
             }
         }
         let keep = reachable(&graph, self.hops());
-        let row = graph_row(ctx, &graph, &keep, pose, q, self.cfg.youngs_modulus);
+        // the `graphs`-shaped row of the kept nodes (no targets), so GraphInput::from_row checks
+        // and indexes it exactly as for training
+        let row = graph.row(
+            (&ctx.object_id, &ctx.category),
+            Some(&keep),
+            GraspState {
+                grasp_id: 0,
+                pose: pose.to_row_major(),
+                finger_q: q,
+            },
+            Material {
+                youngs_modulus: self.cfg.youngs_modulus,
+                poisson_ratio: self.cfg.poisson_ratio,
+            },
+        );
         Ok(BuiltRow {
             gaps,
             graph,
@@ -1078,7 +1044,7 @@ impl<'a> Planner<'a> {
     }
 
     /// [`Planner::evaluate`] on the CPU in float32: the same values (the planner's rows give
-    /// the same features), computed reusing the object's latents ([`crate::reuse`]), which are
+    /// the same features), computed reusing the object's latents ([`defgrasp_nn::reuse`]), which are
     /// kept in `ctx` for this model.
     fn evaluate_reusing(&self, ctx: &ObjectContext, poses: &[Pose]) -> Vec<Result<f64, Invalid>> {
         let built: Vec<Result<GraphRow, Invalid>> =
@@ -1090,7 +1056,7 @@ impl<'a> Planner<'a> {
         let ok: Vec<usize> = (0..poses.len()).filter(|&i| built[i].is_ok()).collect();
         let model_id = (
             self.model as *const GraspNet as usize,
-            crate::model::weight_kind(&self.model.net),
+            defgrasp_nn::model::weight_kind(&self.model.net),
         );
         let mut slot = ctx.latents.borrow_mut();
         if slot.as_ref().is_some_and(|(id, _)| *id != model_id) {
@@ -1211,7 +1177,7 @@ impl<'a> Planner<'a> {
     /// [`RefineConfig::min_gain`], else [`RefineStatus::Refused`] (its gain negative when Q is
     /// worse).
     pub fn verdict(&self, direction: Direction, q_before: f64, q_after: f64) -> RefineStatus {
-        let gain = crate::train::relative_difference(q_before, q_after);
+        let gain = defgrasp_nn::train::relative_difference(q_before, q_after);
         let better = direction.sign() * q_after < direction.sign() * q_before;
         if better && gain >= self.cfg.min_gain {
             RefineStatus::Refined
@@ -1455,7 +1421,7 @@ pub mod fixtures {
 mod tests {
     use super::fixtures::{cube, cube_grasp};
     use super::*;
-    use crate::config::{ModelConfig, Preset};
+    use defgrasp_nn::config::{ModelConfig, Preset};
 
     fn small_model(kind: Kind) -> GraspNet {
         tch::manual_seed(7);
@@ -1681,7 +1647,7 @@ mod tests {
             assert_eq!(r.status, RefineStatus::Refined);
             // the same refinement asked for a gain above the one it found is refused: the
             // start comes back, with the path it took
-            let gain = crate::train::relative_difference(r.q_before, r.q_after);
+            let gain = defgrasp_nn::train::relative_difference(r.q_before, r.q_after);
             let strict = Planner::new(
                 &model,
                 RefineConfig {

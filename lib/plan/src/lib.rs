@@ -1,0 +1,26 @@
+//! # defgrasp-plan
+//!
+//! Grasp planning through a trained network (DefGraspNets §V, §VII):
+//! - [`refine`]: the forward model Q(T) of a hand pose (the grasp graph rebuilt at T, every
+//!   gripper quantity differentiable in T), sample-and-rank ([`refine::Planner::evaluate`]),
+//!   the low/high/random selection, and gradient refinement of the 6D pose (Armijo line search,
+//!   simulated annealing, refusal within the model's resolution);
+//! - [`svgd`]: Stein variational gradient descent over a set of grasp poses, whose particles
+//!   settle in several modes of Q, and the single-linkage clustering of refined poses into modes.
+//!
+//! The network itself, its features and its training are `defgrasp-nn`; building graphs from
+//! meshes and grasps is `defgrasp-graph`; grasp validity and the gripper model are
+//! `defgrasp-grasp`.
+
+pub mod refine;
+pub mod svgd;
+
+/// Tests that seed or draw from libtorch's global generator hold this, so tests running in
+/// parallel threads cannot interleave their draws.
+#[cfg(test)]
+static TEST_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+#[cfg(test)]
+pub(crate) fn test_rng() -> std::sync::MutexGuard<'static, ()> {
+    TEST_RNG.lock().unwrap_or_else(|e| e.into_inner())
+}
