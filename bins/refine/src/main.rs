@@ -36,7 +36,6 @@
 //! annealing); each pass costs about 2·latent²·(3L + 1)·(3E + N) flops for a graph of N nodes
 //! and E directed edges.
 
-use std::collections::BTreeMap;
 use std::process::ExitCode;
 use std::time::Instant;
 
@@ -44,20 +43,15 @@ use clap::Parser;
 use defgrasp_cli::{QuietArg, anyhow, bad_input};
 use defgrasp_core::Provenance;
 use defgrasp_core::io::{self, Location};
-use defgrasp_core::rng;
-use defgrasp_core::schema::grasps::{self, GraspRow};
+use defgrasp_core::schema::grasps;
 use defgrasp_core::schema::objects;
-use defgrasp_core::schema::refined::{self, REFINED_ID_OFFSET, RefinedRow};
-use defgrasp_grasp::contact::contact_width;
-use defgrasp_grasp::gripper::Pose;
+use defgrasp_core::schema::refined::{self, RefinedRow};
 use defgrasp_nn::device::DeviceChoice;
-use defgrasp_nn::net::{GraspNet, NnError};
-use defgrasp_nn::workers::{run_on_workers, worker_count};
-use defgrasp_plan::refine::{
-    Anneal, Group, ObjectContext, Objective, Planner, RefineConfig, RefineStatus, Refinement,
-    parse_select, select,
-};
-use defgrasp_plan::svgd::{SvgdConfig, cluster};
+use defgrasp_nn::net::GraspNet;
+use defgrasp_nn::workers::worker_count;
+use defgrasp_plan::refine::{Anneal, Objective, Planner, RefineConfig, parse_select};
+use defgrasp_plan::session::{self, PlanError, Progress, Session};
+use defgrasp_plan::svgd::SvgdConfig;
 
 const EXAMPLES: &str = "Examples:
   refine --model-dir model/ --objects objects.parquet --grasps grasps.parquet \\
@@ -190,9 +184,15 @@ enum Method {
 
 impl Method {
     fn name(self) -> &'static str {
-        match self {
-            Method::Descend => "descend",
-            Method::Svgd => "svgd",
+        session::Method::from(self).name()
+    }
+}
+
+impl From<Method> for session::Method {
+    fn from(m: Method) -> Self {
+        match m {
+            Method::Descend => session::Method::Descend,
+            Method::Svgd => session::Method::Svgd,
         }
     }
 }
@@ -327,281 +327,67 @@ fn run(args: Args) -> anyhow::Result<()> {
     prov.input(&t);
     let grasp_rows = t.rows(grasps::from_batch)?;
 
-    let index: BTreeMap<&str, usize> = object_rows
-        .iter()
-        .enumerate()
-        .map(|(i, o)| (o.object_id.as_str(), i))
-        .collect();
-    // candidates per object, in input order of first appearance
-    let mut per_object: Vec<(usize, Vec<&GraspRow>)> = Vec::new();
-    let mut slot: BTreeMap<usize, usize> = BTreeMap::new();
-    for (r, g) in grasp_rows.iter().enumerate() {
-        if g.status != "ok" {
-            continue;
-        }
-        let Some(&o) = index.get(g.object_id.as_str()) else {
-            return Err(bad_input(format!(
-                "reading '{}': row {r}: object '{}' is not in '{}'",
-                args.grasps, g.object_id, args.objects
-            )));
-        };
-        if g.grasp_id >= REFINED_ID_OFFSET {
-            return Err(bad_input(format!(
-                "reading '{}': row {r}: grasp_id {} ≥ {REFINED_ID_OFFSET} (ids from 1000000 up name refined grasps)",
-                args.grasps, g.grasp_id
-            )));
-        }
-        if !g.pose.iter().all(|x| x.is_finite()) {
-            return Err(bad_input(format!(
-                "reading '{}': row {r}: column 'pose' is not finite",
-                args.grasps
-            )));
-        }
-        let k = *slot.entry(o).or_insert_with(|| {
-            per_object.push((o, Vec::new()));
-            per_object.len() - 1
-        });
-        per_object[k].1.push(g);
-    }
-
-    // on the CPU, ranking batches and refined grasps are shared out to worker threads, each
-    // with its own model and object contexts and one libtorch thread (libtorch models cannot be
-    // shared between threads, and splitting each small operation over threads gains little);
-    // per-grasp random streams make the output the same for any -j
-    let workers = worker_count(device, args.threads.map(|n| n as usize));
-    let pool = Workers {
-        workers,
+    let session = Session {
         model_dir: &args.model_dir,
         device,
-        cfg: &cfg,
-        objects: &object_rows,
+        workers: worker_count(device, args.threads.map(|n| n as usize)),
+        cfg,
+        svgd: svgd_cfg,
+        method: args.method.into(),
+        select: spec,
+        maximize: args.maximize,
+        mode_radius: args.mode_radius,
+        seed: args.seed,
     };
-
-    // rank and select, object by object
-    let mut bad_objects = Vec::new();
-    let mut plans: Vec<(usize, Vec<&GraspRow>)> = Vec::new();
-    for (o, cands) in &per_object {
-        match ObjectContext::new(&object_rows[*o], &cfg, device) {
-            Ok(_) => plans.push((*o, cands.clone())),
-            Err(e) => bad_objects.push(e.to_string()),
-        }
-    }
-    let batches: Vec<(usize, usize, usize)> = plans
-        .iter()
-        .flat_map(|(o, cands)| {
-            (0..cands.len())
-                .step_by(cfg.batch_size)
-                .map(move |k| (*o, k, cfg.batch_size.min(cands.len() - k)))
+    let pb = defgrasp_cli::progress(0, "refine", quiet);
+    let planned = session
+        .run(&object_rows, &grasp_rows, &|p| match p {
+            Progress::Selected(n) => pb.set_length(n),
+            Progress::Done(n) => pb.inc(n),
         })
-        .collect();
-    let slot_of: BTreeMap<usize, usize> = plans.iter().enumerate().map(|(k, p)| (p.0, k)).collect();
-    let batch_q = pool.run(
-        batches.len(),
-        |i| batches[i].0,
-        |planner, ctx, i| {
-            let (o, k, n) = batches[i];
-            let cands = &plans[slot_of[&o]].1;
-            let poses: Vec<Pose> = cands[k..k + n]
-                .iter()
-                .map(|g| Pose::from_row_major(&g.pose))
-                .collect();
-            (o, planner.evaluate(ctx, &poses))
-        },
-    )?;
-    let mut q_of: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
-    for (o, q) in batch_q {
-        q_of.entry(o)
-            .or_default()
-            .extend(q.into_iter().map(|r| r.unwrap_or(f64::NAN)));
-    }
-    let mut ranked = 0usize;
-    // every selected grasp, in output order: (object, grasp, predicted Q, group)
-    let mut units: Vec<(usize, &GraspRow, f64, Group)> = Vec::new();
-    for (o, cands) in &plans {
-        let obj = &object_rows[*o];
-        let q = &q_of[o];
-        ranked += q.iter().filter(|x| x.is_finite()).count();
-        let mut srng = rng::stream_of(args.seed, &[&"select", &obj.object_id]);
-        for (i, g) in select(q, &spec, &mut srng) {
-            units.push((*o, cands[i], q[i], g));
-        }
-    }
-
-    let total = units.len();
-    // the selected grasps of each (object, group), in unit order: an SVGD particle set, and
-    // the grasps whose refined poses are clustered into modes
-    let mut sets: Vec<Vec<usize>> = Vec::new();
-    let mut set_of: BTreeMap<(usize, Group), usize> = BTreeMap::new();
-    for (i, &(o, _, _, group)) in units.iter().enumerate() {
-        let k = *set_of.entry((o, group)).or_insert_with(|| {
-            sets.push(Vec::new());
-            sets.len() - 1
-        });
-        sets[k].push(i);
-    }
-    let pb = defgrasp_cli::progress(total as u64, "refine", quiet);
-    let (results, svgd_passes): (Vec<Refinement>, usize) = match args.method {
-        Method::Descend => {
-            let r = pool.run(
-                total,
-                |i| units[i].0,
-                |planner, ctx, i| {
-                    let (o, g, _, group) = units[i];
-                    let obj = &object_rows[o];
-                    let mut rrng =
-                        rng::stream_of(args.seed, &[&"refine", &obj.object_id, &g.grasp_id]);
-                    let r = planner.refine(
-                        ctx,
-                        &Pose::from_row_major(&g.pose),
-                        group.direction(args.maximize),
-                        &mut rrng,
-                    );
-                    pb.inc(1);
-                    r
-                },
-            )?;
-            (r, 0)
-        }
-        Method::Svgd => {
-            let runs = pool.run(
-                sets.len(),
-                |k| units[sets[k][0]].0,
-                |planner, ctx, k| {
-                    let group = units[sets[k][0]].3;
-                    let starts: Vec<Pose> = sets[k]
-                        .iter()
-                        .map(|&i| Pose::from_row_major(&units[i].1.pose))
-                        .collect();
-                    let (r, run) = planner.svgd_refine(
-                        ctx,
-                        &starts,
-                        group.direction(args.maximize),
-                        &svgd_cfg,
-                    );
-                    pb.inc(starts.len() as u64);
-                    (r, run.evaluations)
-                },
-            )?;
-            let mut slots: Vec<Option<Refinement>> = vec![None; total];
-            let mut passes = 0;
-            for (set, (refs, evals)) in sets.iter().zip(runs) {
-                passes += evals;
-                for (&i, r) in set.iter().zip(refs) {
-                    slots[i] = Some(r);
-                }
-            }
-            (
-                slots
-                    .into_iter()
-                    .map(|r| r.expect("every unit is in a set"))
-                    .collect(),
-                passes,
-            )
-        }
-    };
-    // modes: single-linkage clusters of each (object, group)'s refined poses
-    let mut mode = vec![0u32; total];
-    for idx in &sets {
-        let poses: Vec<Pose> = idx.iter().map(|&i| results[i].pose).collect();
-        for (&i, m) in idx
-            .iter()
-            .zip(cluster(&poses, args.mode_radius, args.rotation_length))
-        {
-            mode[i] = m as u32;
-        }
-    }
-
-    let mut rows = Vec::with_capacity(2 * total);
-    let (mut n_refined, mut n_unchanged, mut n_refused, mut n_invalid) =
-        (0usize, 0usize, 0usize, 0usize);
-    let mut passes = svgd_passes;
-    let mut gains = Vec::new();
-    for (k, (&(_, g, q_rank, group), r)) in units.iter().zip(results).enumerate() {
-        let dir = group.direction(args.maximize);
-        passes += r.forward_passes;
-        match r.status {
-            RefineStatus::Refined => n_refined += 1,
-            RefineStatus::Unchanged => n_unchanged += 1,
-            RefineStatus::Refused { .. } => n_refused += 1,
-            RefineStatus::InvalidStart(_) => n_invalid += 1,
-        }
-        // the start kept (unchanged, refused, invalid): its ranking value, as `q_pred_before`
-        let q_after = if r.status == RefineStatus::Refined {
-            r.q_after
-        } else {
-            q_rank
-        };
-        if q_rank.is_finite() && q_after.is_finite() && q_rank != 0.0 {
-            // improvement in the refinement's own direction
-            let s = if dir == defgrasp_plan::refine::Direction::Maximize {
-                1.0
-            } else {
-                -1.0
-            };
-            gains.push(s * (q_after - q_rank) / q_rank.abs());
-        }
-        let mut after = g.clone();
-        after.grasp_id = REFINED_ID_OFFSET + g.grasp_id;
-        if !matches!(r.status, RefineStatus::InvalidStart(_)) {
-            after.pose = r.pose.to_row_major();
-            after.finger_q = r.finger_q;
-            after.width = contact_width(&r.finger_q);
-            after.contacts = r.contacts;
-        }
-        for (stage, grasp) in [("before", g.clone()), ("after", after)] {
-            rows.push(RefinedRow {
-                grasp,
-                source_grasp_id: g.grasp_id,
-                group: group.name().into(),
-                stage: stage.into(),
-                direction: dir.name().into(),
-                objective: args.objective.name().into(),
-                force: args.force,
-                youngs_modulus: args.youngs_modulus,
-                q_pred_before: q_rank,
-                q_pred_after: q_after,
-                q_history: r.q_history.clone(),
-                accepted: r.accepted.clone(),
-                refine_status: r.status.describe(),
-                method: args.method.name().into(),
-                mode: mode[k],
-            });
-        }
-    }
+        .map_err(|e| match e {
+            PlanError::Model(e) => bad_input(format!("--model-dir: {e}")),
+            e => bad_input(format!("reading '{}': {e}", args.grasps)),
+        })?;
     pb.finish_and_clear();
 
-    let batch = io::with_metadata(refined::to_batch(&rows), prov.to_metadata());
+    let batch = io::with_metadata(refined::to_batch(&planned.rows), prov.to_metadata());
     io::write_table(&args.output, &batch)?;
     if let Some(dir) = &args.plot {
-        plot_grasps(dir, &plans, &object_rows, &rows, args.method.name())?;
+        plot_grasps(
+            dir,
+            &planned.objects,
+            &object_rows,
+            &planned.rows,
+            args.method.name(),
+        )?;
     }
-    let mean_gain = if gains.is_empty() {
-        f64::NAN
-    } else {
-        100.0 * gains.iter().sum::<f64>() / gains.len() as f64
-    };
-    let n_modes: std::collections::BTreeSet<(usize, Group, u32)> = units
-        .iter()
-        .zip(&mode)
-        .map(|(u, &m)| (u.0, u.3, m))
-        .collect();
+    let s = &planned.summary;
     let mut line = format!(
-        "{} objects, {ranked} candidates ranked by predicted {} at {} N, {total} selected ({}, {} steps, {} modes at {} mm): {n_refined} refined, {n_unchanged} unchanged, {n_refused} refused (predicted gain under {:.1} %), {n_invalid} invalid starts; mean improvement of Q {mean_gain:+.1} %; {passes} forward passes in {:.1} s",
-        plans.len(),
+        "{} objects, {} candidates ranked by predicted {} at {} N, {} selected ({}, {} steps, {} modes at {} mm): {} refined, {} unchanged, {} refused (predicted gain under {:.1} %), {} invalid starts; mean improvement of Q {:+.1} %; {} forward passes in {:.1} s",
+        s.objects,
+        s.ranked,
         args.objective.name(),
         args.force,
+        s.selected,
         args.method.name(),
         args.steps,
-        n_modes.len(),
+        s.modes,
         1e3 * args.mode_radius,
+        s.refined,
+        s.unchanged,
+        s.refused,
         100.0 * min_gain,
+        s.invalid,
+        s.mean_gain_percent,
+        s.forward_passes,
         start.elapsed().as_secs_f64()
     );
-    if !bad_objects.is_empty() {
+    if !s.skipped.is_empty() {
         line.push_str(&format!(
             "; {} objects skipped (first: {})",
-            bad_objects.len(),
-            bad_objects[0]
+            s.skipped.len(),
+            s.skipped[0]
         ));
     }
     defgrasp_cli::summary("refine", quiet, line);
@@ -611,15 +397,15 @@ fn run(args: Args) -> anyhow::Result<()> {
 /// One PNG per planned object in `dir`: its selected grasps' contact pairs before and after.
 fn plot_grasps(
     dir: &std::path::Path,
-    plans: &[(usize, Vec<&GraspRow>)],
+    planned: &[usize],
     objects: &[objects::ObjectRow],
     rows: &[RefinedRow],
     method: &str,
 ) -> anyhow::Result<()> {
     let pair = |c: &[f64; 6]| [[c[0], c[1], c[2]], [c[3], c[4], c[5]]];
     let labels = ["low", "high", "random"].map(|g| format!("{g}, {method}"));
-    for (o, _) in plans {
-        let obj = &objects[*o];
+    for &o in planned {
+        let obj = &objects[o];
         let mine = |stage: &str, group: Option<&str>| -> Vec<[[f64; 3]; 2]> {
             rows.iter()
                 .filter(|r| r.grasp.object_id == obj.object_id && r.stage == stage)
@@ -648,39 +434,4 @@ fn plot_grasps(
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     }
     Ok(())
-}
-
-/// Runs units of work on worker threads ([`run_on_workers`]), each with its own model (loaded
-/// from `model_dir`), lazily built object contexts, and one libtorch thread.
-struct Workers<'a> {
-    workers: usize,
-    model_dir: &'a std::path::Path,
-    device: tch::Device,
-    cfg: &'a RefineConfig,
-    objects: &'a [objects::ObjectRow],
-}
-
-impl Workers<'_> {
-    /// `work(planner, context, unit)` for every unit in `0..n`, with the context of the object
-    /// (an index into `objects`) `object_of(unit)`; results in unit order.
-    fn run<T: Send>(
-        &self,
-        n: usize,
-        object_of: impl Fn(usize) -> usize + Sync,
-        work: impl Fn(&Planner, &ObjectContext, usize) -> T + Sync,
-    ) -> anyhow::Result<Vec<T>> {
-        let init = || {
-            let model = GraspNet::load(self.model_dir, self.device)?;
-            Ok::<_, NnError>((model, BTreeMap::<usize, ObjectContext>::new()))
-        };
-        run_on_workers(self.workers, n, init, |(model, contexts), i| {
-            let o = object_of(i);
-            let ctx = contexts.entry(o).or_insert_with(|| {
-                ObjectContext::new(&self.objects[o], self.cfg, self.device).expect("checked before")
-            });
-            let planner = Planner::new(model, self.cfg.clone()).expect("checked before");
-            Ok(work(&planner, ctx, i))
-        })
-        .map_err(|e| bad_input(format!("--model-dir: {e}")))
-    }
 }

@@ -6,13 +6,16 @@
 //!   the low/high/random selection, and gradient refinement of the 6D pose (Armijo line search,
 //!   simulated annealing, refusal within the model's resolution);
 //! - [`svgd`]: Stein variational gradient descent over a set of grasp poses, whose particles
-//!   settle in several modes of Q, and the single-linkage clustering of refined poses into modes.
+//!   settle in several modes of Q, and the single-linkage clustering of refined poses into modes;
+//! - [`session`]: the whole procedure of `refine` over input tables (rank → select → refine →
+//!   cluster → `refined` rows), on worker threads.
 //!
 //! The network itself, its features and its training are `defgrasp-nn`; building graphs from
 //! meshes and grasps is `defgrasp-graph`; grasp validity and the gripper model are
 //! `defgrasp-grasp`.
 
 pub mod refine;
+pub mod session;
 pub mod svgd;
 
 /// Tests that seed or draw from libtorch's global generator hold this, so tests running in
