@@ -226,25 +226,11 @@ fn parse_pair(s: &str, flag: &str) -> anyhow::Result<(f64, f64)> {
     }
 }
 
-fn run(args: Args) -> anyhow::Result<()> {
-    let start = Instant::now();
-    if [&args.objects, &args.grasps]
-        .iter()
-        .filter(|l| ***l == Location::Stdio)
-        .count()
-        > 1
-    {
-        return Err(bad_input(
-            "only one of --objects, --grasps can be - (stdin)",
-        ));
-    }
-    if args.threads.is_some_and(|n| n < 1) {
-        return Err(bad_input("-j/--threads must be at least 1"));
-    }
-    let spec = parse_select(&args.select).map_err(|e| bad_input(format!("--select: {e}")))?;
+/// The planner's and SVGD's settings from the arguments, the model directory's training
+/// settings (contact radius, pad spacing) and its history (the ranking resolution behind
+/// `--min-gain model`), checked against the model.
+fn configs(args: &Args, device: tch::Device) -> anyhow::Result<(RefineConfig, SvgdConfig)> {
     let (t0, t1) = parse_pair(&args.anneal_temperature, "--anneal-temperature")?;
-    let device = args.device.resolve().map_err(bad_input)?;
-    let quiet = args.quiet.quiet;
     let model = GraspNet::load(&args.model_dir, device)
         .map_err(|e| bad_input(format!("--model-dir: {e}")))?;
     let trained = trained_graph_setting(&args.model_dir);
@@ -318,6 +304,29 @@ fn run(args: Args) -> anyhow::Result<()> {
     if !(args.mode_radius >= 0.0 && args.mode_radius.is_finite()) {
         return Err(bad_input("--mode-radius must be ≥ 0 m"));
     }
+    Ok((cfg, svgd_cfg))
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    let start = Instant::now();
+    if [&args.objects, &args.grasps]
+        .iter()
+        .filter(|l| ***l == Location::Stdio)
+        .count()
+        > 1
+    {
+        return Err(bad_input(
+            "only one of --objects, --grasps can be - (stdin)",
+        ));
+    }
+    if args.threads.is_some_and(|n| n < 1) {
+        return Err(bad_input("-j/--threads must be at least 1"));
+    }
+    let spec = parse_select(&args.select).map_err(|e| bad_input(format!("--select: {e}")))?;
+    let device = args.device.resolve().map_err(bad_input)?;
+    let quiet = args.quiet.quiet;
+    let (cfg, svgd_cfg) = configs(&args, device)?;
+    let min_gain = cfg.min_gain;
 
     let mut prov = Provenance::new("refine", env!("CARGO_PKG_VERSION")).seed(args.seed);
     let t = io::read_table(&args.objects, Some(&objects::spec()))?;
