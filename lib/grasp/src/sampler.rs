@@ -239,17 +239,38 @@ fn closing_region(pose: &Pose) -> RoundedBox {
     }
 }
 
-/// Checks one pose against the object; on success its first-contact finger positions.
-pub fn check_pose(surface: &ObjectSurface, pose: &Pose) -> Result<[f64; 2], Rejection> {
-    if (0..2).any(|f| surface.intersects(&pad_box(pose, f, 0.0))) {
-        return Err(Rejection::FingerCollision);
+/// Why the open gripper at a pose cannot grasp the object.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Misfit {
+    /// The open pad of this finger (0 or 1) intersects the object.
+    Finger(usize),
+    Palm,
+    /// The closing region between the pads does not touch the object.
+    ClosingRegionEmpty,
+}
+
+/// The open-gripper part of a valid grasp, the sampler's and the planner's: neither open pad
+/// nor the palm intersects the object, and the closing region between the pads touches it.
+pub fn check_open_gripper(surface: &ObjectSurface, pose: &Pose) -> Result<(), Misfit> {
+    if let Some(f) = (0..2).find(|&f| surface.intersects(&pad_box(pose, f, 0.0))) {
+        return Err(Misfit::Finger(f));
     }
     if surface.intersects(&palm_box(pose)) {
-        return Err(Rejection::PalmCollision);
+        return Err(Misfit::Palm);
     }
     if !surface.intersects(&closing_region(pose)) {
-        return Err(Rejection::ClosingRegionEmpty);
+        return Err(Misfit::ClosingRegionEmpty);
     }
+    Ok(())
+}
+
+/// Checks one pose against the object; on success its first-contact finger positions.
+pub fn check_pose(surface: &ObjectSurface, pose: &Pose) -> Result<[f64; 2], Rejection> {
+    check_open_gripper(surface, pose).map_err(|m| match m {
+        Misfit::Finger(_) => Rejection::FingerCollision,
+        Misfit::Palm => Rejection::PalmCollision,
+        Misfit::ClosingRegionEmpty => Rejection::ClosingRegionEmpty,
+    })?;
     first_contact(&surface.vertices, pose).map_err(Rejection::from_contact)
 }
 

@@ -260,36 +260,54 @@ pub fn targets(row: &GraphRow, substep_index: usize) -> Tensor {
     Tensor::from_slice(&v).reshape([no as i64, 4])
 }
 
-/// A row without the gripper nodes that cannot influence any object node's output: the network
-/// has a receptive field of `hops` edges (one per message-passing block), so a gripper node more
-/// than `hops` edges from every object node is dropped, with its edges. The object nodes and
-/// their order are unchanged, so the outputs are the same up to rounding.
-pub fn prune_unreachable(row: &GraphRow, hops: usize) -> GraphRow {
-    let n = row.node_type.len();
-    let no = row.n_object as usize;
-    let mut adj = vec![Vec::new(); n];
-    for e in row.mesh_edges.iter().chain(&row.contact_edges) {
+/// The nodes (in index order) at most `hops` edges from an object node (nodes `0..n_object`):
+/// those that can influence an object node's output through `hops` message-passing blocks.
+pub fn within_hops<'a>(
+    n_nodes: usize,
+    n_object: usize,
+    edges: impl Iterator<Item = &'a [u32; 2]>,
+    hops: usize,
+) -> Vec<usize> {
+    let mut adj = vec![Vec::new(); n_nodes];
+    for e in edges {
         adj[e[0] as usize].push(e[1] as usize);
         adj[e[1] as usize].push(e[0] as usize);
     }
-    let mut dist = vec![usize::MAX; n];
-    let mut frontier: Vec<usize> = (0..no).collect();
+    let mut seen = vec![false; n_nodes];
+    let mut frontier: Vec<usize> = (0..n_object).collect();
     for &i in &frontier {
-        dist[i] = 0;
+        seen[i] = true;
     }
-    for d in 1..=hops {
+    for _ in 0..hops {
+        if frontier.is_empty() {
+            break;
+        }
         let mut next = Vec::new();
         for &i in &frontier {
             for &j in &adj[i] {
-                if dist[j] == usize::MAX {
-                    dist[j] = d;
+                if !seen[j] {
+                    seen[j] = true;
                     next.push(j);
                 }
             }
         }
         frontier = next;
     }
-    let keep: Vec<usize> = (0..n).filter(|&i| dist[i] != usize::MAX).collect();
+    (0..n_nodes).filter(|&i| seen[i]).collect()
+}
+
+/// A row without the gripper nodes that cannot influence any object node's output: the network
+/// has a receptive field of `hops` edges (one per message-passing block), so a gripper node more
+/// than `hops` edges from every object node is dropped, with its edges. The object nodes and
+/// their order are unchanged, so the outputs are the same up to rounding.
+pub fn prune_unreachable(row: &GraphRow, hops: usize) -> GraphRow {
+    let n = row.node_type.len();
+    let keep = within_hops(
+        n,
+        row.n_object as usize,
+        row.mesh_edges.iter().chain(&row.contact_edges),
+        hops,
+    );
     if keep.len() == n {
         return row.clone();
     }

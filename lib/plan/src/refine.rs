@@ -64,11 +64,11 @@
 //! validation pairs that well refuses every refinement; one measured on seen objects is, on a new
 //! shape, trusted more than it has shown it deserves.
 //!
-//! A valid grasp ([`Planner::validate`]): the open pads and the palm do not intersect the object,
-//! the sampler's closing region ([`CLOSING_REGION_HALF`] at [`CLOSING_REGION_CENTER`], between
-//! the pads) touches it, [`defgrasp_grasp::first_contact`] succeeds (a vertex under each
-//! contact face, travel within 40 mm, no open pad penetrating), the width is at most
-//! [`MAX_GRASP_WIDTH`], and both pads have contact edges.
+//! A valid grasp ([`Planner::validate`]): the open pads and the palm do not intersect the object
+//! and the sampler's closing region between the pads touches it (the sampler's own check,
+//! [`defgrasp_grasp::sampler::check_open_gripper`]), [`defgrasp_grasp::first_contact`]
+//! succeeds (a vertex under each contact face, travel within 40 mm, no open pad penetrating), the
+//! width is at most [`MAX_GRASP_WIDTH`], and both pads have contact edges.
 //!
 //! Cost: ranking is one forward pass per candidate (batched); refinement is per step about one
 //! forward and backward pass plus one forward pass per line-search trial (two with annealing,
@@ -86,15 +86,15 @@ use defgrasp_grasp::contact::{
     ContactError, FACE_CENTER_Z, contact_width, first_contact, under_contact_face,
 };
 use defgrasp_grasp::gripper::{
-    CLOSING_REGION_CENTER, CLOSING_REGION_HALF, FIRST_CONTACT_SQUEEZE, MAX_GRASP_WIDTH,
-    PAD_INNER_OPEN, PAD_MESH_SPACING, PAD_THICKNESS, PadMesh, Pose, RoundedBox, finger_sign,
-    pad_box, pad_surface_mesh, pad_vertex_in_hand, palm_box,
+    FIRST_CONTACT_SQUEEZE, MAX_GRASP_WIDTH, PAD_INNER_OPEN, PAD_MESH_SPACING, PAD_THICKNESS,
+    PadMesh, Pose, finger_sign, pad_surface_mesh, pad_vertex_in_hand,
 };
+use defgrasp_grasp::sampler::{Misfit, check_open_gripper};
 use defgrasp_grasp::surface::ObjectSurface;
 use nalgebra::{Matrix3, Point3, Rotation3, Vector3};
 use tch::{Device, Kind, Tensor};
 
-use defgrasp_nn::graph::GraphInput;
+use defgrasp_nn::graph::{GraphInput, within_hops};
 use defgrasp_nn::net::{GraspNet, NnError, Prediction};
 use defgrasp_nn::reuse::ObjectCache;
 
@@ -448,24 +448,11 @@ impl ObjectContext {
 /// The open-gripper and first-contact part of [`Planner::validate`]: the exact first-contact
 /// closures.
 pub fn check_gripper(ctx: &ObjectContext, pose: &Pose) -> Result<[f64; 2], Invalid> {
-    for finger in 0..2 {
-        if ctx.surface.intersects(&pad_box(pose, finger, 0.0)) {
-            return Err(Invalid::FingerCollision { finger });
-        }
-    }
-    if ctx.surface.intersects(&palm_box(pose)) {
-        return Err(Invalid::PalmCollision);
-    }
-    // the sampler's closing region (between the pads) must touch the object
-    let region = RoundedBox {
-        center: pose.apply(&Point3::from(Vector3::from(CLOSING_REGION_CENTER))),
-        axes: pose.rotation,
-        half: Vector3::from(CLOSING_REGION_HALF),
-        radius: 0.0,
-    };
-    if !ctx.surface.intersects(&region) {
-        return Err(Invalid::ClosingRegionEmpty);
-    }
+    check_open_gripper(&ctx.surface, pose).map_err(|m| match m {
+        Misfit::Finger(finger) => Invalid::FingerCollision { finger },
+        Misfit::Palm => Invalid::PalmCollision,
+        Misfit::ClosingRegionEmpty => Invalid::ClosingRegionEmpty,
+    })?;
     let q = first_contact(&ctx.surface.vertices, pose)?;
     let width = contact_width(&q);
     if width > MAX_GRASP_WIDTH {
@@ -527,36 +514,15 @@ fn face_gaps(ctx: &ObjectContext, pose: &Pose) -> [(Vec<i64>, Vec<f64>); 2] {
 /// Nodes within `hops` of an object node over mesh and contact edges (all nodes for `None`),
 /// ascending: the object nodes, then the kept gripper nodes.
 fn reachable(g: &GraspGraph, hops: Option<usize>) -> Vec<usize> {
-    let n = g.n_nodes();
-    let Some(hops) = hops else {
-        return (0..n).collect();
-    };
-    let mut adj = vec![Vec::new(); n];
-    for e in g.mesh_edges.iter().chain(&g.contact_edges) {
-        adj[e[0] as usize].push(e[1] as usize);
-        adj[e[1] as usize].push(e[0] as usize);
+    match hops {
+        Some(hops) => within_hops(
+            g.n_nodes(),
+            g.n_object,
+            g.mesh_edges.iter().chain(&g.contact_edges),
+            hops,
+        ),
+        None => (0..g.n_nodes()).collect(),
     }
-    let mut seen = vec![false; n];
-    let mut frontier: Vec<usize> = (0..g.n_object).collect();
-    for &i in &frontier {
-        seen[i] = true;
-    }
-    for _ in 0..hops {
-        if frontier.is_empty() {
-            break;
-        }
-        let mut next = Vec::new();
-        for &i in &frontier {
-            for &j in &adj[i] {
-                if !seen[j] {
-                    seen[j] = true;
-                    next.push(j);
-                }
-            }
-        }
-        frontier = next;
-    }
-    (0..n).filter(|&i| seen[i]).collect()
 }
 
 /// The skew matrix of `w`.
