@@ -237,42 +237,6 @@ fn count_components(n: usize, tets: &[[usize; 4]]) -> usize {
         .count()
 }
 
-/// Boundary triangles of a tet mesh (faces used by exactly one tet), oriented outward.
-pub fn boundary_faces(vertices: &[[f64; 3]], tets: &[[u32; 4]]) -> Vec<[u32; 3]> {
-    use std::collections::HashMap;
-    let mut count: HashMap<[u32; 3], ([u32; 3], u32)> = HashMap::new();
-    for t in tets {
-        for (f, opp) in [
-            ([t[1], t[2], t[3]], t[0]),
-            ([t[0], t[2], t[3]], t[1]),
-            ([t[0], t[1], t[3]], t[2]),
-            ([t[0], t[1], t[2]], t[3]),
-        ] {
-            let mut key = f;
-            key.sort_unstable();
-            count
-                .entry(key)
-                .and_modify(|e| e.1 = u32::MAX)
-                .or_insert((f, opp));
-        }
-    }
-    let p = |i: u32| Vector3::from(vertices[i as usize]);
-    let mut out: Vec<[u32; 3]> = count
-        .into_values()
-        .filter(|(_, opp)| *opp != u32::MAX)
-        .map(|(f, opp)| {
-            let n = (p(f[1]) - p(f[0])).cross(&(p(f[2]) - p(f[0])));
-            if n.dot(&(p(opp) - p(f[0]))) > 0.0 {
-                [f[0], f[2], f[1]]
-            } else {
-                f
-            }
-        })
-        .collect();
-    out.sort_unstable();
-    out
-}
-
 /// An `objects` row from vertices and tets (tets re-oriented to positive volume, boundary
 /// extracted).
 pub fn object_from_tets(
@@ -293,7 +257,7 @@ pub fn object_from_tets(
         }
         volume += v.abs();
     }
-    let surface_faces = boundary_faces(&vertices, &tets);
+    let surface_faces = defgrasp_geom::quality::boundary_faces(&tets);
     let mut is_surface = vec![false; vertices.len()];
     for f in &surface_faces {
         for &v in f {
