@@ -138,7 +138,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     for (o, r) in objects.iter().zip(&results) {
         rejections.merge(&r.rejections);
         per_object.push(r.found);
-        if let Some(last) = r.rows.last().filter(|row| row.status != "ok") {
+        if let Some(last) = r.rows.last().filter(|row| !row.is_ok()) {
             short.push(format!("{}: {}", o.object_id, last.status));
         }
         out.extend(r.rows.iter().cloned());

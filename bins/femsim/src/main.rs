@@ -178,7 +178,7 @@ fn run(args: Args) -> Result<()> {
                 args.grasps, gr.object_id, args.objects
             )));
         };
-        if gr.status != "ok" {
+        if !gr.is_ok() {
             skipped += 1;
             continue;
         }

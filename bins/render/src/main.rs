@@ -82,7 +82,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         truth
             .iter()
             .filter(|r| {
-                r.status == "ok" && matches(&r.object_id, r.grasp_id, r.youngs_modulus, r.substep)
+                r.is_ok() && matches(&r.object_id, r.grasp_id, r.youngs_modulus, r.substep)
             })
             .map(|r| (r.object_id.clone(), r.grasp_id, r.youngs_modulus, r.substep))
             .fold(None, pick)

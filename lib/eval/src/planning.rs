@@ -96,9 +96,9 @@ pub fn final_q(
             last.insert(k, r);
         }
     }
-    let failed = last.values().filter(|r| r.status != "ok").count();
+    let failed = last.values().filter(|r| !r.is_ok()).count();
     let mut q = HashMap::new();
-    for (k, r) in last.into_iter().filter(|(_, r)| r.status == "ok") {
+    for (k, r) in last.into_iter().filter(|(_, r)| r.is_ok()) {
         let n = r.stress.len() as f64;
         let v = match objective {
             Objective::MeanStress => r.stress.iter().map(|&s| s as f64).sum::<f64>() / n,

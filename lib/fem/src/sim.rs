@@ -47,7 +47,7 @@ pub enum Status {
 impl Status {
     pub fn as_str(&self) -> &'static str {
         match self {
-            Status::Ok => "ok",
+            Status::Ok => defgrasp_core::schema::STATUS_OK,
             Status::Inverted => "inverted",
             Status::ExtremeCompression => "extreme_compression",
             Status::LostContact => "lost_contact",

@@ -109,7 +109,7 @@ fn tables(objects_path: &str, grasps_path: &str) {
         let mut first = true;
         for g in grs
             .iter()
-            .filter(|g| g.object_id == o.object_id && g.status == "ok")
+            .filter(|g| g.object_id == o.object_id && g.is_ok())
         {
             let graph = og.with_pads(
                 &place_pads(&pad, &Pose::from_row_major(&g.pose), g.finger_q),
@@ -152,7 +152,7 @@ fn tables(objects_path: &str, grasps_path: &str) {
             let mut rows = Vec::new();
             for g in grs
                 .iter()
-                .filter(|g| g.object_id == o.object_id && g.status == "ok")
+                .filter(|g| g.object_id == o.object_id && g.is_ok())
                 .take(per)
             {
                 let mut sims = noise_group(&o.object_id, g.grasp_id, o.vertices.len()).sims;

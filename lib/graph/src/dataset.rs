@@ -16,7 +16,7 @@ use crate::multigraph::{
 use crate::splits::{RowSplits, SplitItem, Splits};
 
 /// The status of a stable simulation row (and of a usable grasp).
-pub const STATUS_OK: &str = "ok";
+pub use defgrasp_core::schema::STATUS_OK;
 
 /// What the graph stage is configured with.
 #[derive(Debug, Clone, PartialEq)]

@@ -354,7 +354,7 @@ pub fn sample_surface(
                             width: contact_width(&q),
                             finger_q: q,
                             contacts: [p1.x, p1.y, p1.z, p2.x, p2.y, p2.z],
-                            status: "ok".into(),
+                            status: defgrasp_core::schema::STATUS_OK.into(),
                         });
                         result.found += 1;
                         if result.found == cfg.count {

@@ -548,7 +548,7 @@ fn family_rows(name: &str, n: usize) -> Option<Vec<GraphRow>> {
     let rows: Vec<GraphRow> = grasps
         .rows
         .iter()
-        .filter(|g| g.status == "ok")
+        .filter(|g| g.is_ok())
         .filter_map(|g| {
             let pose = Pose::from_row_major(&g.pose);
             let graph = build_graph(&obj, &pose, g.finger_q, &pad, DEFAULT_CONTACT_RADIUS).ok()?;

@@ -130,7 +130,7 @@ fn candidates<'g>(
     let mut per_object: Vec<(usize, Vec<&GraspRow>)> = Vec::new();
     let mut slot: BTreeMap<usize, usize> = BTreeMap::new();
     for (row, g) in grasps.iter().enumerate() {
-        if g.status != "ok" {
+        if !g.is_ok() {
             continue;
         }
         let Some(&o) = index.get(g.object_id.as_str()) else {

@@ -53,6 +53,13 @@ pub struct GraspRow {
     pub status: String,
 }
 
+impl GraspRow {
+    /// A grasp the sampler found (status [`super::STATUS_OK`]).
+    pub fn is_ok(&self) -> bool {
+        self.status == super::STATUS_OK
+    }
+}
+
 pub fn to_batch(rows: &[GraspRow]) -> RecordBatch {
     RecordBatch::try_new(
         spec().schema(),

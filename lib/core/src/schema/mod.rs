@@ -21,6 +21,10 @@ pub mod sims;
 use std::fmt;
 use std::sync::Arc;
 
+/// The `status` of a row that was processed (a grasp found, a ramp substep converged); any other
+/// value says why not.
+pub const STATUS_OK: &str = "ok";
+
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
 
 /// One column of a table: its name, Arrow type, unit and meaning (the meaning feeds `schemas/`).

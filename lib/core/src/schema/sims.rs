@@ -80,6 +80,13 @@ pub struct SimRow {
     pub status: String,
 }
 
+impl SimRow {
+    /// A substep that converged (status [`super::STATUS_OK`]).
+    pub fn is_ok(&self) -> bool {
+        self.status == super::STATUS_OK
+    }
+}
+
 pub fn to_batch(rows: &[SimRow]) -> RecordBatch {
     RecordBatch::try_new(
         spec().schema(),
