@@ -55,10 +55,6 @@ struct Args {
     /// Poisson ratio ν (−).
     #[arg(long, value_name = "NU", default_value_t = 0.3)]
     poisson: f64,
-    /// Density (kg/m³). No effect (the squeeze is quasi-static with zero gravity); kept for
-    /// the reference simulator's interface and recorded in the provenance command line.
-    #[arg(long, value_name = "KG_PER_M3", default_value_t = 1000.0)]
-    density: f64,
     /// Coulomb friction coefficient between pads and object (−, 0 allowed).
     #[arg(long, value_name = "MU", default_value_t = 0.7)]
     friction: f64,
@@ -69,8 +65,8 @@ struct Args {
     #[arg(long, value_name = "COUNT", default_value_t = 50)]
     substeps: usize,
     /// Pads: `franka` (filleted Franka finger pads) or `plates` (two infinite flat plates).
-    #[arg(long, value_name = "KIND", default_value = "franka", value_parser = ["franka", "plates"])]
-    gripper: String,
+    #[arg(long, value_name = "KIND", default_value = "franka")]
+    gripper: GripperArg,
     /// Skip ramps already written (in the parts directory or in an existing output).
     #[arg(long)]
     resume: bool,
@@ -83,6 +79,13 @@ struct Args {
     /// Output `sims` table: .parquet or .arrow (written atomically), or - for an Arrow IPC stream on stdout.
     #[arg(short = 'o', long = "output", value_name = "PATH")]
     output: Location,
+}
+
+/// `--gripper`: the pads [`Gripper`] names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum GripperArg {
+    Franka,
+    Plates,
 }
 
 fn main() -> ExitCode {
@@ -153,10 +156,9 @@ fn run(args: Args) -> Result<()> {
             "--friction must be ≥ 0, --max-force > 0 and --substeps ≥ 1",
         ));
     }
-    let gripper = if args.gripper == "plates" {
-        Gripper::Plates
-    } else {
-        Gripper::Franka
+    let gripper = match args.gripper {
+        GripperArg::Franka => Gripper::Franka,
+        GripperArg::Plates => Gripper::Plates,
     };
     let start = Instant::now();
     let otable = read_table(&args.objects, Some(&objects::spec()))?;
