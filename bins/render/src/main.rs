@@ -81,9 +81,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     let key = if preds.is_empty() {
         truth
             .iter()
-            .filter(|r| {
-                r.is_ok() && matches(&r.object_id, r.grasp_id, r.youngs_modulus, r.substep)
-            })
+            .filter(|r| r.is_ok() && matches(&r.object_id, r.grasp_id, r.youngs_modulus, r.substep))
             .map(|r| (r.object_id.clone(), r.grasp_id, r.youngs_modulus, r.substep))
             .fold(None, pick)
     } else {

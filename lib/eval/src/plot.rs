@@ -104,6 +104,9 @@ where
     Ok(())
 }
 
+/// Line series with at most this many points get a marker on each.
+const MARKED_POINTS: usize = 60;
+
 fn lines_on<Y>(
     path: &Path,
     title: &str,
@@ -136,6 +139,10 @@ where
             .draw_series(LineSeries::new(finite(pts), c.stroke_width(2)))?
             .label(*name)
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+        // markers where points are few (one per epoch), so a single point shows too
+        if pts.len() <= MARKED_POINTS {
+            chart.draw_series(finite(pts).map(|p| Circle::new(p, 3, c.filled())))?;
+        }
     }
     if series.len() > 1 || series.iter().any(|s| !s.0.is_empty()) {
         legend(&mut chart, SeriesLabelPosition::MiddleRight)?;
@@ -158,7 +165,9 @@ pub fn line_plot(
     })
 }
 
-/// Line chart with a log₁₀ y axis (loss curves); points with y ≤ 0 are left out.
+/// Line chart with a log₁₀ y axis (loss curves) spanning whole decades, so it always has
+/// labelled ticks (a curve within one decade would otherwise get none); points with y ≤ 0 are
+/// left out.
 pub fn line_plot_log_y(
     path: impl AsRef<Path>,
     title: &str,
@@ -179,7 +188,10 @@ pub fn line_plot_log_y(
             (a.min(v), b.max(v))
         });
         let (lo, hi) = if lo <= hi {
-            (lo / 1.5, hi * 1.5)
+            (
+                10f64.powf((lo / 1.2).log10().floor()),
+                10f64.powf((hi * 1.2).log10().ceil()),
+            )
         } else {
             (0.1, 1.0)
         };

@@ -958,11 +958,6 @@ pub fn plot_learning_curve(history: &[EpochRecord], path: &Path) -> Result<(), N
 
 /// Draws the training and validation loss per epoch (log scale) as a PNG.
 pub fn plot_history(history: &[EpochRecord], path: &Path) -> Result<(), NnError> {
-    use plotters::prelude::*;
-    let err = |e: &dyn std::fmt::Display| NnError::File {
-        path: path.display().to_string(),
-        cause: format!("plotting: {e}"),
-    };
     let series = |f: fn(&EpochRecord) -> f64| -> Vec<(f64, f64)> {
         history
             .iter()
@@ -970,68 +965,22 @@ pub fn plot_history(history: &[EpochRecord], path: &Path) -> Result<(), NnError>
             .filter(|(_, v)| v.is_finite() && *v > 0.0)
             .collect()
     };
-    let train = series(|r| r.train_loss);
+    let mut lines = vec![("train", series(|r| r.train_loss))];
     let val = series(|r| r.val_loss);
-    let all: Vec<f64> = train.iter().chain(&val).map(|p| p.1).collect();
-    let (lo, hi) = all
-        .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
-            (a.min(v), b.max(v))
-        });
-    // whole decades, so the log axis always has labelled ticks (a run whose losses stay
-    // within one decade would otherwise get none)
-    let (lo, hi) = if lo.is_finite() {
-        (
-            10f64.powf((lo / 1.2).log10().floor()),
-            10f64.powf((hi * 1.2).log10().ceil()),
-        )
-    } else {
-        (1e-3, 1.0)
-    };
-    let x_max = history.last().map_or(1.0, |r| r.epoch as f64).max(1.0);
-    // ".png" is what the bitmap backend keys the encoder on; the temporary name keeps it
-    let root = BitMapBackend::new(path, (800, 500)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(&e))?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption("training and validation loss", ("sans-serif", 22))
-        .margin(15)
-        .x_label_area_size(40)
-        .y_label_area_size(70)
-        .build_cartesian_2d(0.0..x_max + 0.5, (lo..hi).log_scale())
-        .map_err(|e| err(&e))?;
-    chart
-        .configure_mesh()
-        .x_desc("epoch")
-        .y_desc("loss (normalised MSE)")
-        .y_label_formatter(&|v| format!("{v:.1e}"))
-        .draw()
-        .map_err(|e| err(&e))?;
-    chart
-        .draw_series(LineSeries::new(train.clone(), BLUE.stroke_width(2)))
-        .map_err(|e| err(&e))?
-        .label("train")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
-    chart
-        .draw_series(train.iter().map(|&p| Circle::new(p, 3, BLUE.filled())))
-        .map_err(|e| err(&e))?;
     if !val.is_empty() {
-        chart
-            .draw_series(LineSeries::new(val.clone(), RED.stroke_width(2)))
-            .map_err(|e| err(&e))?
-            .label("validation")
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
-        chart
-            .draw_series(val.iter().map(|&p| Circle::new(p, 3, RED.filled())))
-            .map_err(|e| err(&e))?;
+        lines.push(("validation", val));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(|e| err(&e))?;
-    root.present().map_err(|e| err(&e))?;
-    Ok(())
+    defgrasp_eval::plot::line_plot_log_y(
+        path,
+        "training and validation loss",
+        "epoch",
+        "loss (normalised MSE)",
+        &lines,
+    )
+    .map_err(|e| NnError::File {
+        path: path.display().to_string(),
+        cause: format!("plotting: {e}"),
+    })
 }
 
 #[cfg(test)]
