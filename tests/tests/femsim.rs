@@ -302,6 +302,32 @@ fn writes_a_stream_to_stdout_and_plates_work() {
     );
 }
 
+/// femsim of `ball.parquet` under `g.parquet` between frictionless plates at E = 1e6 Pa, 10
+/// substeps, into `s.parquet` (the Hertz set-up).
+fn squeeze_between_frictionless_plates(w: &Workdir) {
+    w.run(
+        "femsim",
+        &[
+            "--objects",
+            "ball.parquet",
+            "--grasps",
+            "g.parquet",
+            "--gripper",
+            "plates",
+            "--friction",
+            "0",
+            "--youngs",
+            "1e6",
+            "--substeps",
+            "10",
+            "-q",
+            "-o",
+            "s.parquet",
+        ],
+    )
+    .ok();
+}
+
 #[test]
 fn a_frictionless_squeeze_of_a_ball_runs_to_the_full_force() {
     // between frictionless plates the ball's drift along them is a free rigid motion, not a
@@ -337,27 +363,7 @@ fn a_frictionless_squeeze_of_a_ball_runs_to_the_full_force() {
         ],
     )
     .ok();
-    w.run(
-        "femsim",
-        &[
-            "--objects",
-            "ball.parquet",
-            "--grasps",
-            "g.parquet",
-            "--gripper",
-            "plates",
-            "--friction",
-            "0",
-            "--youngs",
-            "1e6",
-            "--substeps",
-            "10",
-            "-q",
-            "-o",
-            "s.parquet",
-        ],
-    )
-    .ok();
+    squeeze_between_frictionless_plates(&w);
     let rows = read_sims(&w, "s.parquet");
     assert_eq!(rows.len(), 2 * 10);
     assert!(
@@ -530,27 +536,7 @@ fn a_ball_graded_towards_its_contacts_follows_hertz_between_frictionless_plates(
         "{} vertices: not graded",
         obj.vertices.len()
     );
-    w.run(
-        "femsim",
-        &[
-            "--objects",
-            "ball.parquet",
-            "--grasps",
-            "g.parquet",
-            "--gripper",
-            "plates",
-            "--friction",
-            "0",
-            "--youngs",
-            "1e6",
-            "--substeps",
-            "10",
-            "-q",
-            "-o",
-            "s.parquet",
-        ],
-    )
-    .ok();
+    squeeze_between_frictionless_plates(&w);
     let mut rows = read_sims(&w, "s.parquet");
     rows.sort_by_key(|s| s.substep);
     assert_eq!(rows.len(), 10);

@@ -430,15 +430,7 @@ fn grade(dom: &Domain, b: Built, opts: &MeshOptions) -> Result<Built, MeshError>
         Some(&new),
     );
     let h = b.h;
-    let vol_min = tets
-        .iter()
-        .map(|t| quality::tet_volume_of(&pos, t))
-        .fold(f64::INFINITY, f64::min);
-    if vol_min <= 1e-12 * h.powi(3) {
-        return Err(MeshError::Topology(format!(
-            "refinement left a tet with non-positive volume {vol_min:e} m³"
-        )));
-    }
+    check_positive(&pos, &tets, h, "refinement left a tet with")?;
     let volume = mesh_volume(&pos, &tets);
     let (min_dihedral, max_dihedral) = dihedral_range(&pos, &tets);
     let hausdorff = hausdorff(dom, &pos, &faces, h);
@@ -454,6 +446,25 @@ fn grade(dom: &Domain, b: Built, opts: &MeshOptions) -> Result<Built, MeshError>
         volume_error: (volume - dom.volume).abs() / dom.volume,
         hausdorff,
     })
+}
+
+/// Fails with `what` when a tet's volume is not positive (relative to the lattice cell h³).
+fn check_positive(
+    vertices: &[[f64; 3]],
+    tets: &[[u32; 4]],
+    h: f64,
+    what: &str,
+) -> Result<(), MeshError> {
+    let vol_min = tets
+        .iter()
+        .map(|t| quality::tet_volume_of(vertices, t))
+        .fold(f64::INFINITY, f64::min);
+    if vol_min <= 1e-12 * h.powi(3) {
+        return Err(MeshError::Topology(format!(
+            "{what} non-positive volume {vol_min:e} m³"
+        )));
+    }
+    Ok(())
 }
 
 /// The volume centroid of a tet mesh.
@@ -644,15 +655,7 @@ fn build(dom: &Domain, lat: &Lattice) -> Result<Built, MeshError> {
     }
 
     // Checks: positive tets, one component, closed outward manifold of the expected genus.
-    let vol_min = tets
-        .iter()
-        .map(|t| quality::tet_volume_of(&vertices, t))
-        .fold(f64::INFINITY, f64::min);
-    if vol_min <= 1e-12 * h.powi(3) {
-        return Err(MeshError::Topology(format!(
-            "a tet has non-positive volume {vol_min:e} m³"
-        )));
-    }
+    check_positive(&vertices, &tets, h, "a tet has")?;
     if ncomp > 1
         && size
             .iter()
