@@ -60,8 +60,7 @@
 //! - **Reversing friction contacts**: the exact Hessian of a sliding contact, `μλ/y (I − ûûᵀ)`
 //!   in the tangent plane, is flat along the slip, so the quadratic model cannot see the kink of
 //!   `‖ū‖` at the anchor: a Newton step that pulls a sliding vertex back overshoots it to the
-//!   other side (by 10–60 ε_u on the benchmark's cylinder), and the line search then shortens
-//!   the whole step to 1/8–1/16. For each contact that slides (‖ū‖ ≥ ε_u/2) and whose slip the
+//!   other side, and the line search then shortens the whole step. For each contact that slides (‖ū‖ ≥ ε_u/2) and whose slip the
 //!   step reverses, the missing radial curvature is added, which turns its model into the
 //!   majoriser `μλ f₁(y)/y · I` of the smoothed friction, and the step is recomputed. The
 //!   addition is a sum of rank-one terms, applied to the factor by the Sherman–Morrison–Woodbury
@@ -81,31 +80,14 @@
 //! - **Quasi-Newton steps**: an iteration first tries L-BFGS (8 secant pairs, Nocedal & Wright
 //!   Alg. 7.4) with the last factorised Newton matrix as its initial Hessian, kept while each
 //!   step cuts ‖g‖_∞ by 0.7 within 3 step lengths (1, ½, ¼) and no contact cuts it short;
-//!   otherwise the matrix is assembled and factorised afresh. A fresh factorisation costs about
-//!   ten quasi-Newton iterations; on the benchmark's 1000-vertex meshes 1 iteration in 5 to 1 in
-//!   14 factorises. A Newton step shorter than the displacement tolerance is
-//!   taken when it lowers ‖g‖_∞ (its energy change is below what the energy sum resolves).
+//!   otherwise the matrix is assembled and factorised afresh. A Newton step shorter than the
+//!   displacement tolerance is taken when it lowers ‖g‖_∞ (its energy change is below what the
+//!   energy sum resolves).
 //! - **Tolerances**: converged when ‖g‖_∞ ≤ 1e-5·F_max (N) on free DOFs and the step
 //!   ‖p‖_∞ ≤ 1e-6·(mean edge length) or the Newton decrement −gᵀp ≤ their product; ≤ 100
-//!   iterations per lagging pass. At contact onset each pad touches a floating object at
-//!   about one vertex, and a twist about the grasp axis is resisted only by the friction of
-//!   those few vertices: on the worst ramp below, the softest rigid mode of the Newton matrix
-//!   had 2e-6 to 7e-6 of its mean diagonal in the first substep, the next one 1e-2. A small
-//!   torque (from the mesh's asymmetry) turns the object along that mode, and how far depends
-//!   on where the solve stops. On 100
-//!   default-family ramps at E = 5e5 (`--shard 0/60`), 5 of the 97 `ok` ones ended more than
-//!   0.1 mm from a 1e-9·F_max reference; the median ramp agreed to 9e-6 mm. The 5 differ by
-//!   rigid turns of 0.06°–3.8° (at most 0.11 mm left after a best-fit rigid motion). Such a
-//!   turn moves the patch on the pad: the largest per-vertex stress difference at the last
-//!   substep is 13 % of the peak for the 3.8° ellipsoid and at most 1 % for the others. The
-//!   brief's 1e-6·F_max brings the median to 8e-7 mm but leaves the same 5 ramps (worst 2.17
-//!   against 2.23 mm), for 19 % more Newton iterations. At 1e-7·F_max four checked ramps came
-//!   within 0.13 mm of the reference, for about 1.5× the iterations. With the f32 factor
-//!   (Newton), the reversal correction and the early lagging stop (above), the median ramp is
-//!   7e-5 mm off (the early stop lags forces from a state 10·tol_force from equilibrium) and 7
-//!   ramps end beyond 0.1 mm, all rigid turns (0.12°–3.8°, at most 0.11 mm after a rigid fit; at
-//!   the last substep at most 5.8 % stress difference besides the same ellipsoid's 13 %), with
-//!   the same final status on all 100 and 2 % fewer Newton iterations than before them.
+//!   iterations per lagging pass. How far these tolerances leave a ramp from a tighter
+//!   reference (rigid turns of the floating object at contact onset), and what the solver's
+//!   shortcuts cost and save, is measured in `docs/femsim-solver.md`.
 //!
 //! # Outputs
 //! - Displacement u per vertex (m) from the pre-contact (rest) position.
@@ -126,8 +108,8 @@
 //! # Validation (unit tests in `validation.rs`)
 //! Finite-difference checks of every energy; rigid motions; patch test; frictionless uniaxial
 //! compression (small strain and exact finite-strain SNH); Hertz sphere and its mesh
-//! refinement (the force–approach curve within 10 % of Hertz on the 18 081-vertex quarter ball,
-//! +7.5 … +9.3 %); stick vs slip at 0.8× / 1.2× the friction limit; 1 vs 4 threads
+//! refinement (the force–approach curve within 10 % of Hertz on the 18 081-vertex quarter ball);
+//! stick vs slip at 0.8× / 1.2× the friction limit; 1 vs 4 threads
 //! bit-identical.
 //!
 //! # Not done

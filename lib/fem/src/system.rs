@@ -6,10 +6,9 @@
 //!
 //! The numeric factor is single precision by default ([`Precision::Mixed`]): it only serves as
 //! the Newton and quasi-Newton preconditioner, while energies, gradients, line searches and the
-//! convergence tests stay in f64, so a converged equilibrium meets the same f64 tolerances. An
-//! f32 factor takes about three quarters of the time of an f64 one at 1000 vertices (4.6 against
-//! 6.1 ms on the cylinder); a matrix whose f32
-//! factorisation meets a non-positive pivot (near-rigid modes held by a tiny shift) is factorised
+//! convergence tests stay in f64, so a converged equilibrium meets the same f64 tolerances, for
+//! a cheaper factorisation (`docs/femsim-solver.md`); a matrix whose f32 factorisation meets a
+//! non-positive pivot (near-rigid modes held by a tiny shift) is factorised
 //! again in f64 at the same shift, so the regularisation is never raised on account of f32.
 //!
 //! The fill-reducing ordering is METIS nested dissection of the vertex graph, each vertex's
