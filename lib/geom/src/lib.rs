@@ -10,7 +10,6 @@
 //! - [`import`]: OBJ/STL/PLY reading, welding, orientation repair, fast generalized winding
 //!   number inside test, [`mesh_file`];
 //! - [`export`]: VTU (with extra point fields, [`write_vtu`]) and Gmsh MSH 2.2;
-//! - [`sample_surface`]: area-uniform points on an object's boundary (Chamfer distances);
 //! - [`quality`]: volumes, dihedral angles, boundary extraction, manifold checks.
 //!
 //! Boundary vertices on curved patches sit about half a chord sagitta outside the true surface
@@ -34,7 +33,6 @@ pub mod grading;
 pub mod import;
 pub mod mesher;
 pub mod quality;
-pub mod sample;
 pub mod shape;
 pub mod stuffing;
 
@@ -42,5 +40,4 @@ pub use export::{PointField, write_msh, write_vtu};
 pub use grading::Refinement;
 pub use import::{mesh_file, mesh_surface, read_surface};
 pub use mesher::{DEFAULT_GRADING, MeshError, MeshOptions, mesh_shape};
-pub use sample::sample_surface;
 pub use shape::{Crease, Shape};
