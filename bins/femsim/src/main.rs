@@ -9,16 +9,16 @@
 //! atomically at the end, so an interrupted run loses only the ramps in flight; `--resume` skips
 //! ramps already in the parts directory or in an existing output.
 
-use std::collections::{BTreeMap, HashMap, HashSet};
-use std::path::{Path, PathBuf};
+use std::collections::{BTreeMap, HashMap};
 use std::process::ExitCode;
 use std::sync::{Arc, OnceLock, mpsc};
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::Parser;
 use defgrasp_cli::{QuietArg, ShardArg, ThreadsArg, bad_input};
-use defgrasp_core::io::{Location, Table, TableWriter, read_table, with_metadata};
+use defgrasp_core::io::{Location, read_table};
+use defgrasp_core::parts::PartWriter;
 use defgrasp_core::provenance::Provenance;
 use defgrasp_core::schema::{grasps, objects, sims};
 use defgrasp_fem::sim::{StepOutput, failed_ramp};
@@ -110,7 +110,7 @@ fn part_name(object_id: &str, grasp_id: u32, e: f64) -> String {
     for b in object_id.bytes() {
         h = (h ^ b as u64).wrapping_mul(0x100000001b3);
     }
-    format!("{h:016x}-{grasp_id}-{:016x}.arrow", e.to_bits())
+    format!("{h:016x}-{grasp_id}-{:016x}", e.to_bits())
 }
 
 fn to_rows(g: &grasps::GraspRow, params: &SimParams, steps: &[StepOutput]) -> Vec<sims::SimRow> {
@@ -201,66 +201,10 @@ fn run(args: Args) -> Result<()> {
         ..SimParams::new(args.youngs[y])
     };
 
-    // Output plumbing: parts directory for files, in-order streaming for stdout.
-    let parts: Option<PathBuf> = match &args.output {
-        Location::Path(p) => {
-            let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("sims");
-            Some(p.with_file_name(format!(".{name}.parts")))
-        }
-        Location::Stdio => None,
+    let key = |it: &Item| {
+        let g = &grs[it.grasp];
+        part_name(&g.object_id, g.grasp_id, args.youngs[it.youngs])
     };
-    let mut existing: Option<Table> = None;
-    let mut done: HashSet<String> = HashSet::new();
-    if let Some(dir) = &parts {
-        if dir.is_dir() && !args.resume {
-            std::fs::remove_dir_all(dir)
-                .with_context(|| format!("removing stale parts directory '{}'", dir.display()))?;
-        }
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("creating parts directory '{}'", dir.display()))?;
-        if args.resume {
-            for e in std::fs::read_dir(dir)? {
-                let name = e?.file_name().to_string_lossy().to_string();
-                if name.ends_with(".arrow") {
-                    done.insert(name);
-                }
-            }
-            if let Location::Path(p) = &args.output
-                && p.is_file()
-            {
-                let t = read_table(&args.output, Some(&sims::spec()))?;
-                for b in &t.batches {
-                    let ids = defgrasp_core::schema::access::strings(b, "object_id")?;
-                    let gid = defgrasp_core::schema::access::u32s(b, "grasp_id")?;
-                    let e = defgrasp_core::schema::access::f64s(b, "youngs_modulus")?;
-                    for i in 0..ids.len() {
-                        done.insert(format!("old:{}", part_name(&ids[i], gid[i], e[i])));
-                    }
-                }
-                existing = Some(t);
-            }
-        }
-    }
-    let todo: Vec<(usize, Item)> = items
-        .iter()
-        .copied()
-        .enumerate()
-        .filter(|(_, it)| {
-            let n = part_name(
-                &grs[it.grasp].object_id,
-                grs[it.grasp].grasp_id,
-                args.youngs[it.youngs],
-            );
-            !done.contains(&n) && !done.contains(&format!("old:{n}"))
-        })
-        .collect();
-    let resumed = items.len() - todo.len();
-
-    let meshes: Vec<OnceLock<MeshEntry>> = (0..objs.len()).map(|_| OnceLock::new()).collect();
-    let pb = defgrasp_cli::progress(todo.len() as u64, "femsim", args.quiet.quiet);
-    let (tx, rx) = mpsc::channel::<(usize, Vec<sims::SimRow>, Status)>();
-    let mut counts: BTreeMap<String, usize> = BTreeMap::new();
-    let mut write_err: Option<anyhow::Error> = None;
     let mut prov = Provenance::new("femsim", env!("CARGO_PKG_VERSION"));
     prov.input(&otable);
     prov.input(&gtable);
@@ -271,10 +215,29 @@ fn run(args: Args) -> Result<()> {
             .clone()
             .with_metadata(prov.to_metadata()),
     );
-    let mut stream = match &parts {
-        None => Some(TableWriter::create(&args.output, schema.clone())?),
-        Some(_) => None,
-    };
+    // a part per ramp beside a file output (resumable), in-order streaming to stdout
+    let mut out = PartWriter::open(&args.output, &sims::spec(), schema, args.resume, |b| {
+        let ids = defgrasp_core::schema::access::strings(b, "object_id")?;
+        let gid = defgrasp_core::schema::access::u32s(b, "grasp_id")?;
+        let e = defgrasp_core::schema::access::f64s(b, "youngs_modulus")?;
+        Ok((0..ids.len())
+            .map(|i| part_name(&ids[i], gid[i], e[i]))
+            .collect())
+    })?;
+    let todo: Vec<(usize, Item)> = items
+        .iter()
+        .copied()
+        .enumerate()
+        .filter(|(_, it)| !out.is_done(&key(it)))
+        .collect();
+    let resumed = items.len() - todo.len();
+    out.stream_order(todo.iter().map(|(k, _)| *k).collect());
+
+    let meshes: Vec<OnceLock<MeshEntry>> = (0..objs.len()).map(|_| OnceLock::new()).collect();
+    let pb = defgrasp_cli::progress(todo.len() as u64, "femsim", args.quiet.quiet);
+    let (tx, rx) = mpsc::channel::<(usize, Vec<sims::SimRow>, Status)>();
+    let mut counts: BTreeMap<String, usize> = BTreeMap::new();
+    let mut write_err: Option<anyhow::Error> = None;
     std::thread::scope(|scope| {
         let todo = &todo;
         let meshes = &meshes;
@@ -306,45 +269,13 @@ fn run(args: Args) -> Result<()> {
                 let _ = tx.send((k, to_rows(g, &params, &steps), status));
             });
         });
-        // in-order buffer for streaming output
-        let mut pending: BTreeMap<usize, Vec<sims::SimRow>> = BTreeMap::new();
-        let order: Vec<usize> = todo.iter().map(|(k, _)| *k).collect();
-        let mut next = 0usize;
         for (k, rows, status) in rx {
             *counts.entry(status.as_str().to_string()).or_default() += 1;
             pb.inc(1);
-            if write_err.is_some() {
-                continue;
-            }
-            let res: Result<()> = (|| {
-                match &parts {
-                    Some(dir) => {
-                        let it = items[k];
-                        let name = part_name(
-                            &grs[it.grasp].object_id,
-                            grs[it.grasp].grasp_id,
-                            args.youngs[it.youngs],
-                        );
-                        defgrasp_core::io::write_table(
-                            &Location::Path(dir.join(name)),
-                            &sims::to_batch(&rows),
-                        )?;
-                    }
-                    None => {
-                        pending.insert(k, rows);
-                        while next < order.len() {
-                            let Some(r) = pending.remove(&order[next]) else {
-                                break;
-                            };
-                            stream.as_mut().unwrap().write(&sims::to_batch(&r))?;
-                            next += 1;
-                        }
-                    }
-                }
-                Ok(())
-            })();
-            if let Err(e) = res {
-                write_err = Some(e);
+            if write_err.is_none()
+                && let Err(e) = out.write(k, &key(&items[k]), sims::to_batch(&rows))
+            {
+                write_err = Some(e.into());
             }
         }
     });
@@ -352,42 +283,7 @@ fn run(args: Args) -> Result<()> {
     if let Some(e) = write_err {
         return Err(e);
     }
-    let mut rows_out = 0usize;
-    match (&parts, stream) {
-        (Some(dir), _) => {
-            // merge: an existing output first (resume), then every ramp in input order
-            let mut w = TableWriter::create(&args.output, schema.clone())?;
-            if let Some(t) = &existing {
-                for b in &t.batches {
-                    rows_out += b.num_rows();
-                    w.write(b)?;
-                }
-            }
-            for it in &items {
-                let name = part_name(
-                    &grs[it.grasp].object_id,
-                    grs[it.grasp].grasp_id,
-                    args.youngs[it.youngs],
-                );
-                let path = dir.join(&name);
-                // a part whose rows are already in the existing output is not copied twice
-                if path.is_file() && !done.contains(&format!("old:{name}")) {
-                    let t = read_table(&Location::Path(path), Some(&sims::spec()))?;
-                    for b in &t.batches {
-                        rows_out += b.num_rows();
-                        w.write(&with_metadata(b.clone(), prov.to_metadata()))?;
-                    }
-                }
-            }
-            w.finish()?;
-            remove_parts(dir);
-        }
-        (None, Some(w)) => {
-            rows_out = todo.len() * args.substeps;
-            w.finish()?;
-        }
-        (None, None) => unreachable!(),
-    }
+    let rows_out = out.finish(items.iter().map(key))?;
     let secs = start.elapsed().as_secs_f64();
     let by_status: Vec<String> = counts.iter().map(|(k, v)| format!("{k} {v}")).collect();
     defgrasp_cli::summary(
@@ -407,8 +303,4 @@ fn run(args: Args) -> Result<()> {
         ),
     );
     Ok(())
-}
-
-fn remove_parts(dir: &Path) {
-    let _ = std::fs::remove_dir_all(dir);
 }

@@ -22,6 +22,7 @@
 //! It does no geometry, physics or learning, and has no command-line code.
 
 pub mod io;
+pub mod parts;
 pub mod provenance;
 pub mod rng;
 pub mod schema;
