@@ -11,7 +11,7 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::process::ExitCode;
-use std::sync::{Arc, OnceLock, mpsc};
+use std::sync::{Arc, mpsc};
 use std::time::Instant;
 
 use anyhow::Result;
@@ -21,9 +21,8 @@ use defgrasp_core::io::{Location, read_table};
 use defgrasp_core::parts::PartWriter;
 use defgrasp_core::provenance::Provenance;
 use defgrasp_core::schema::{grasps, objects, sims};
-use defgrasp_fem::sim::{StepOutput, failed_ramp};
-use defgrasp_fem::{FemMesh, Gripper, LinearSystem, SimParams, Status, simulate_grasp};
-use defgrasp_grasp::gripper::Pose;
+use defgrasp_fem::ramps::Ramps;
+use defgrasp_fem::{Gripper, SimParams, Status};
 use rayon::prelude::*;
 
 #[derive(Parser, Debug)]
@@ -92,9 +91,6 @@ fn main() -> ExitCode {
     defgrasp_cli::run_main("femsim", || run(Args::parse()))
 }
 
-/// A prepared mesh (shared by every ramp on it) or why it cannot be simulated.
-type MeshEntry = Result<Arc<(FemMesh, LinearSystem)>, String>;
-
 /// One ramp to run: grasp row, modulus index.
 #[derive(Clone, Copy)]
 struct Item {
@@ -113,30 +109,8 @@ fn part_name(object_id: &str, grasp_id: u32, e: f64) -> String {
     format!("{h:016x}-{grasp_id}-{:016x}", e.to_bits())
 }
 
-fn to_rows(g: &grasps::GraspRow, params: &SimParams, steps: &[StepOutput]) -> Vec<sims::SimRow> {
-    steps
-        .iter()
-        .map(|s| sims::SimRow {
-            object_id: g.object_id.clone(),
-            grasp_id: g.grasp_id,
-            youngs_modulus: params.youngs,
-            poisson_ratio: params.poisson,
-            substep: s.substep as u16,
-            force: s.force,
-            stress: s.stress.iter().map(|&v| v as f32).collect(),
-            displacement: s.displacement.iter().map(|d| d.map(|v| v as f32)).collect(),
-            finger_disp: s.finger_disp,
-            finger_force: s.finger_force,
-            strain_energy: s.strain_energy,
-            newton_iters: s.newton_iters as u32,
-            status: s.status.as_str().to_string(),
-        })
-        .collect()
-}
-
-fn run(args: Args) -> Result<()> {
-    args.threads.init()?;
-    faer::set_global_parallelism(faer::Par::Seq);
+/// The numeric arguments' ranges.
+fn check(args: &Args) -> Result<()> {
     if args.youngs.is_empty() || args.youngs.iter().any(|&e| !(e > 0.0 && e.is_finite())) {
         return Err(bad_input(
             "--youngs: every modulus must be a positive number of pascals",
@@ -156,15 +130,16 @@ fn run(args: Args) -> Result<()> {
             "--friction must be ≥ 0, --max-force > 0 and --substeps ≥ 1",
         ));
     }
-    let gripper = match args.gripper {
-        GripperArg::Franka => Gripper::Franka,
-        GripperArg::Plates => Gripper::Plates,
-    };
-    let start = Instant::now();
-    let otable = read_table(&args.objects, Some(&objects::spec()))?;
-    let gtable = read_table(&args.grasps, Some(&grasps::spec()))?;
-    let objs = otable.rows(objects::from_batch)?;
-    let grs = gtable.rows(grasps::from_batch)?;
+    Ok(())
+}
+
+/// The ramps of this shard's `ok` grasps at every modulus, in input order, and how many grasps
+/// were skipped as not `ok`.
+fn ramps_to_run(
+    args: &Args,
+    objs: &[objects::ObjectRow],
+    grs: &[grasps::GraspRow],
+) -> Result<(Vec<Item>, usize)> {
     let by_id: HashMap<&str, usize> = objs
         .iter()
         .enumerate()
@@ -192,6 +167,23 @@ fn run(args: Args) -> Result<()> {
             });
         }
     }
+    Ok((items, skipped))
+}
+
+fn run(args: Args) -> Result<()> {
+    args.threads.init()?;
+    faer::set_global_parallelism(faer::Par::Seq);
+    check(&args)?;
+    let gripper = match args.gripper {
+        GripperArg::Franka => Gripper::Franka,
+        GripperArg::Plates => Gripper::Plates,
+    };
+    let start = Instant::now();
+    let otable = read_table(&args.objects, Some(&objects::spec()))?;
+    let gtable = read_table(&args.grasps, Some(&grasps::spec()))?;
+    let objs = otable.rows(objects::from_batch)?;
+    let grs = gtable.rows(grasps::from_batch)?;
+    let (items, skipped) = ramps_to_run(&args, &objs, &grs)?;
     let params_for = |y: usize| SimParams {
         poisson: args.poisson,
         friction: args.friction,
@@ -233,40 +225,20 @@ fn run(args: Args) -> Result<()> {
     let resumed = items.len() - todo.len();
     out.stream_order(todo.iter().map(|(k, _)| *k).collect());
 
-    let meshes: Vec<OnceLock<MeshEntry>> = (0..objs.len()).map(|_| OnceLock::new()).collect();
+    let ramps = Ramps::new(&objs);
     let pb = defgrasp_cli::progress(todo.len() as u64, "femsim", args.quiet.quiet);
     let (tx, rx) = mpsc::channel::<(usize, Vec<sims::SimRow>, Status)>();
     let mut counts: BTreeMap<String, usize> = BTreeMap::new();
     let mut write_err: Option<anyhow::Error> = None;
     std::thread::scope(|scope| {
         let todo = &todo;
-        let meshes = &meshes;
-        let objs = &objs;
+        let ramps = &ramps;
         let grs = &grs;
         let params_for = &params_for;
         scope.spawn(move || {
             todo.par_iter().for_each_with(tx, |tx, &(k, it)| {
-                let params = params_for(it.youngs);
-                let entry = meshes[it.object].get_or_init(|| {
-                    FemMesh::new(&objs[it.object])
-                        .map(|m| {
-                            let sys = LinearSystem::new(&m, &[]);
-                            Arc::new((m, sys))
-                        })
-                        .map_err(|e| e.to_string())
-                });
-                let g = &grs[it.grasp];
-                let nv = objs[it.object].vertices.len();
-                let steps = match entry {
-                    // a panic inside one ramp is that ramp's failure, not the run's
-                    Ok(ms) => std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                        simulate_grasp(&ms.0, &ms.1, &Pose::from_row_major(&g.pose), &params)
-                    }))
-                    .unwrap_or_else(|_| failed_ramp(nv, &params, Status::SolverFailure)),
-                    Err(_) => failed_ramp(nv, &params, Status::BadMesh),
-                };
-                let status = steps.last().map_or(Status::Ok, |s| s.status);
-                let _ = tx.send((k, to_rows(g, &params, &steps), status));
+                let (rows, status) = ramps.run(it.object, &grs[it.grasp], &params_for(it.youngs));
+                let _ = tx.send((k, rows, status));
             });
         });
         for (k, rows, status) in rx {

@@ -121,6 +121,7 @@ pub mod elastic;
 pub mod energy;
 pub mod material;
 pub mod mesh;
+pub mod ramps;
 pub mod sim;
 pub mod solver;
 pub mod system;
