@@ -356,6 +356,10 @@ fn run(args: Args) -> anyhow::Result<()> {
         })
         .map_err(|e| match e {
             PlanError::Model(e) => bad_input(format!("--model-dir: {e}")),
+            PlanError::UnknownObject { row, object_id } => bad_input(format!(
+                "reading '{}': row {row}: object '{object_id}' is not in '{}'",
+                args.grasps, args.objects
+            )),
             e => bad_input(format!("reading '{}': {e}", args.grasps)),
         })?;
     pb.finish_and_clear();

@@ -136,7 +136,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             "--epochs, --batch-size, --max-samples and --substeps-per-graph must be at least 1",
         ));
     }
-    if !(args.checkpoint_every >= 0.0) {
+    if args.checkpoint_every.is_nan() || args.checkpoint_every < 0.0 {
         return Err(bad_input(format!(
             "--checkpoint-every must be 0 or more seconds, got {}",
             args.checkpoint_every

@@ -360,15 +360,16 @@ fn choose_lattice(dom: &Domain, opts: &MeshOptions, cap: f64) -> Result<Lattice,
 
 /// The mesh pipeline on a domain.
 pub(crate) fn mesh_domain(dom: &Domain, opts: &MeshOptions) -> Result<Built, MeshError> {
-    let b = mesh_uniform(dom, opts)?;
     if opts.refine.is_empty() {
-        return Ok(b);
+        return mesh_uniform(dom, opts);
     }
+    check_refinement(opts)?;
+    let b = mesh_uniform(dom, opts)?;
     grade(dom, b, opts)
 }
 
-/// Refines a finished mesh towards `opts.refine` and re-measures it.
-fn grade(dom: &Domain, b: Built, opts: &MeshOptions) -> Result<Built, MeshError> {
+/// A positive grading and finite points with positive sizes.
+fn check_refinement(opts: &MeshOptions) -> Result<(), MeshError> {
     if !(opts.grading.is_finite() && opts.grading > 0.0) {
         return Err(MeshError::InvalidOptions(format!(
             "the grading must be a positive number, got {}",
@@ -385,6 +386,11 @@ fn grade(dom: &Domain, b: Built, opts: &MeshOptions) -> Result<Built, MeshError>
             r.center, r.size
         )));
     }
+    Ok(())
+}
+
+/// Refines a finished mesh towards `opts.refine` and re-measures it.
+fn grade(dom: &Domain, b: Built, opts: &MeshOptions) -> Result<Built, MeshError> {
     // The points are in the output's frame, centred on the volume centroid.
     let c = centroid(&b.vertices, &b.tets);
     let refine: Vec<Refinement> = opts
