@@ -21,12 +21,13 @@ use defgrasp_cli::{OutputArg, QuietArg, SeedArg, ThreadsArg, bad_input};
 use defgrasp_core::Provenance;
 use defgrasp_core::io::{self, IoError, Location, Table};
 use defgrasp_core::schema::access::AccessError;
+use defgrasp_core::schema::keys::sample_keys;
 use defgrasp_core::schema::objects::{self, ObjectRow};
 use defgrasp_core::schema::{grasps, metrics, preds, sims};
 use defgrasp_eval::chamfer::{self, NearestTrain};
 use defgrasp_eval::fields::FieldColumns;
 use defgrasp_eval::report::{self, LevelReport};
-use defgrasp_eval::score::{PredBatch, batch_keys};
+use defgrasp_eval::score::PredBatch;
 use defgrasp_eval::table::Options;
 use defgrasp_eval::{DEFINITIONS, SampleScore, Scorer};
 
@@ -358,7 +359,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         Some(&sims::spec()),
         Some(&columns),
         |b| -> anyhow::Result<()> {
-            let keys = batch_keys(&b).map_err(truth_err)?;
+            let keys = sample_keys(&b).map_err(truth_err)?;
             let fields = FieldColumns::from_batch(&b).map_err(truth_err)?;
             for k in &keys {
                 if !truth_objects.contains(&k.object_id) {

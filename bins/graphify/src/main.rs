@@ -22,10 +22,11 @@ use clap::Parser;
 use defgrasp_cli::{QuietArg, SeedArg, ShardArg, ThreadsArg, anyhow, bad_input};
 use defgrasp_core::Provenance;
 use defgrasp_core::io::{self, Location, TableWriter};
-use defgrasp_core::schema::{access, graphs, grasps, objects, sims};
+use defgrasp_core::schema::keys::sim_keys;
+use defgrasp_core::schema::{graphs, grasps, objects, sims};
 use defgrasp_graph::{
     Assembler, Config, GraphError, Graphify, META_CONTACT_RADIUS, META_PAD_SPACING,
-    SIM_KEY_COLUMNS, SimGroup, SimKey, SplitCounts, group_sims, summarize,
+    SIM_KEY_COLUMNS, SimGroup, SplitCounts, group_sims, summarize,
 };
 use rayon::prelude::*;
 
@@ -175,22 +176,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             Some(&sims::spec()),
             Some(&SIM_KEY_COLUMNS),
             |b| {
-                let ids = access::strings(&b, "object_id").map_err(sims_error)?;
-                let gid = access::u32s(&b, "grasp_id").map_err(sims_error)?;
-                let e = access::f64s(&b, "youngs_modulus").map_err(sims_error)?;
-                let nu = access::f64s(&b, "poisson_ratio").map_err(sims_error)?;
-                let sub = access::u16s(&b, "substep").map_err(sims_error)?;
-                let st = access::strings(&b, "status").map_err(sims_error)?;
-                for (i, (object_id, status)) in ids.into_iter().zip(st).enumerate() {
-                    keys.push(SimKey {
-                        object_id,
-                        grasp_id: gid[i],
-                        youngs_modulus: e[i],
-                        poisson_ratio: nu[i],
-                        substep: sub[i],
-                        status,
-                    });
-                }
+                keys.extend(sim_keys(&b).map_err(sims_error)?);
                 anyhow::Ok(())
             },
         )?;

@@ -10,6 +10,7 @@ use std::time::Instant;
 
 use defgrasp_core::io::{IoError, Location, stream_batches, write_table};
 use defgrasp_core::rng::{RngExt, stream};
+use defgrasp_core::schema::keys::sample_keys;
 use defgrasp_core::schema::objects::ObjectRow;
 use defgrasp_core::schema::preds::{self, PredRow};
 use defgrasp_core::schema::sims::{self, SimRow};
@@ -18,7 +19,7 @@ use defgrasp_eval::chamfer::{self, Cloud};
 use defgrasp_eval::fields::FieldColumns;
 use defgrasp_eval::kendall::{kendall_counts_naive, kendall_tau_b};
 use defgrasp_eval::report::LevelReport;
-use defgrasp_eval::score::{PredBatch, STRESS_MASK_PA, batch_keys};
+use defgrasp_eval::score::{PredBatch, STRESS_MASK_PA};
 use defgrasp_eval::table::Options;
 
 fn env_usize(k: &str, default: usize) -> usize {
@@ -209,7 +210,7 @@ fn main() {
         |b| -> Result<(), IoError> {
             scorer
                 .add_truth_fields(
-                    &batch_keys(&b).unwrap(),
+                    &sample_keys(&b).unwrap(),
                     &FieldColumns::from_batch(&b).unwrap(),
                 )
                 .unwrap();

@@ -13,10 +13,11 @@
 //! Every failure names the object, grasp, modulus and substep of the offending sample.
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::fmt;
 
 use arrow_array::RecordBatch;
 use defgrasp_core::schema::access::{self, AccessError};
+pub use defgrasp_core::schema::keys::SampleKey;
+use defgrasp_core::schema::keys::sample_keys;
 use defgrasp_core::schema::preds::PredRow;
 use defgrasp_core::schema::sims::SimRow;
 use rayon::prelude::*;
@@ -28,51 +29,6 @@ use nalgebra::Point3;
 
 /// The authors' "under stress" threshold for the pooled stress τ, Pa.
 pub const STRESS_MASK_PA: f64 = 500.0;
-
-/// Join key of `preds` and `sims`. The modulus is kept as its IEEE-754 bits: moduli are positive,
-/// so the bits order like the values, and keys written by one stage and read by another match
-/// exactly or not at all (no tolerance is applied).
-#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash)]
-pub struct SampleKey {
-    pub object_id: String,
-    pub grasp_id: u32,
-    pub modulus_bits: u64,
-    pub substep: u16,
-}
-
-impl SampleKey {
-    pub fn new(object_id: &str, grasp_id: u32, youngs_modulus: f64, substep: u16) -> Self {
-        SampleKey {
-            object_id: object_id.to_string(),
-            grasp_id,
-            modulus_bits: youngs_modulus.to_bits(),
-            substep,
-        }
-    }
-    pub fn of_pred(r: &PredRow) -> Self {
-        Self::new(&r.object_id, r.grasp_id, r.youngs_modulus, r.substep)
-    }
-    pub fn of_sim(r: &SimRow) -> Self {
-        Self::new(&r.object_id, r.grasp_id, r.youngs_modulus, r.substep)
-    }
-    /// Young's modulus, Pa.
-    pub fn youngs_modulus(&self) -> f64 {
-        f64::from_bits(self.modulus_bits)
-    }
-}
-
-impl fmt::Display for SampleKey {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(
-            f,
-            "object '{}' grasp {} (E = {:e} Pa, substep {})",
-            self.object_id,
-            self.grasp_id,
-            self.youngs_modulus(),
-            self.substep
-        )
-    }
-}
 
 /// One sample reduced to what the metrics need. Stress in Pa, displacement in m.
 #[derive(Debug, Clone, PartialEq)]
@@ -247,24 +203,6 @@ pub fn score_fields(
     })
 }
 
-/// The join keys of a batch of `preds` or `sims` rows.
-pub fn batch_keys(batch: &RecordBatch) -> Result<Vec<SampleKey>, AccessError> {
-    let ids = access::strings(batch, "object_id")?;
-    let g = access::u32s(batch, "grasp_id")?;
-    let e = access::f64s(batch, "youngs_modulus")?;
-    let s = access::u16s(batch, "substep")?;
-    Ok(ids
-        .into_iter()
-        .enumerate()
-        .map(|(i, object_id)| SampleKey {
-            object_id,
-            grasp_id: g[i],
-            modulus_bits: e[i].to_bits(),
-            substep: s[i],
-        })
-        .collect())
-}
-
 /// A batch of predictions as the scorer stores them: keys, `split` values and fields in place.
 pub struct PredBatch {
     pub keys: Vec<SampleKey>,
@@ -276,7 +214,7 @@ impl PredBatch {
     /// Reads a `preds` record batch without copying its fields.
     pub fn from_batch(batch: &RecordBatch) -> Result<Self, AccessError> {
         Ok(PredBatch {
-            keys: batch_keys(batch)?,
+            keys: sample_keys(batch)?,
             splits: access::strings(batch, "split")?,
             fields: FieldColumns::from_batch(batch)?,
         })
@@ -387,7 +325,7 @@ impl Scorer {
 
     /// [`Scorer::add_truth`] for a `sims` record batch, read in place.
     pub fn add_truth_batch(&mut self, batch: &RecordBatch) -> Result<(), EvalError> {
-        let keys = batch_keys(batch)?;
+        let keys = sample_keys(batch)?;
         self.add_truth_fields(&keys, &FieldColumns::from_batch(batch)?)
     }
 

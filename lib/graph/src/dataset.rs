@@ -79,27 +79,7 @@ impl SimGroup {
     }
 }
 
-/// The key columns of one `sims` row (no targets): enough to plan the whole table in a first
-/// pass that decodes only these columns.
-#[derive(Debug, Clone, PartialEq)]
-pub struct SimKey {
-    pub object_id: String,
-    pub grasp_id: u32,
-    pub youngs_modulus: f64,
-    pub poisson_ratio: f64,
-    pub substep: u16,
-    pub status: String,
-}
-
-/// The `sims` columns a [`SimKey`] is read from.
-pub const SIM_KEY_COLUMNS: [&str; 6] = [
-    "object_id",
-    "grasp_id",
-    "youngs_modulus",
-    "poisson_ratio",
-    "substep",
-    "status",
-];
+pub use defgrasp_core::schema::keys::{SIM_KEY_COLUMNS, SimKey};
 
 /// One (object, grasp, modulus, ratio) of `sims` without its targets.
 #[derive(Debug, Clone, PartialEq)]

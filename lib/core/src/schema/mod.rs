@@ -12,6 +12,7 @@ pub mod access;
 pub mod build;
 pub mod graphs;
 pub mod grasps;
+pub mod keys;
 pub mod metrics;
 pub mod objects;
 pub mod preds;
