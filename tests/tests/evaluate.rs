@@ -752,3 +752,41 @@ fn planning_needs_its_inputs_and_names_a_bad_one() {
         "{help}"
     );
 }
+
+#[test]
+fn the_level_defaults_to_the_split_column_predict_recorded() {
+    let w = Workdir::new();
+    let d = data();
+    let preds: Vec<PredRow> = d.truth.iter().map(|t| pred_of(t, "test")).collect();
+    write(&w, &d, &preds);
+    let meta = [(
+        preds::META_SPLIT_COLUMN.to_string(),
+        "split_modulus".to_string(),
+    )]
+    .into();
+    write_table(
+        &Location::Path(w.path("preds.parquet")),
+        &defgrasp_core::io::with_metadata(preds::to_batch(&preds), meta),
+    )
+    .unwrap();
+    let args = [
+        "--preds",
+        "preds.parquet",
+        "--truth",
+        "sims.parquet",
+        "--objects",
+        "objects.parquet",
+        "--chamfer-samples",
+        "0",
+        "-q",
+        "-o",
+        "m.parquet",
+    ];
+    w.run("evaluate", &args).ok();
+    let rows = metric_rows(&w, "m.parquet");
+    assert!(
+        rows.iter().all(|r| r.split == "split_modulus"),
+        "{:?}",
+        rows.iter().map(|r| &r.split).collect::<std::collections::BTreeSet<_>>()
+    );
+}

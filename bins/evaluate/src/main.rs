@@ -72,7 +72,7 @@ struct Args {
 
     /// The level each --preds was made for, paired in order: a split column (`split_grasp`,
     /// `split_modulus`, `split_object`; `grasp`, `modulus`, `object` for short) or any name
-    /// (e.g. `split_real`). Default: the `--split-column` recorded in the preds' provenance, else `split_grasp`.
+    /// (e.g. `split_real`). Default: the `--split-column` predict recorded in the preds' metadata, else `split_grasp`.
     #[arg(long, value_name = "NAME")]
     level: Vec<String>,
 
@@ -158,19 +158,9 @@ fn main() -> ExitCode {
     defgrasp_cli::run_main("evaluate", || run(Args::parse()))
 }
 
-/// The level recorded by `predict` in the table's metadata or command line.
-fn level_from_provenance(t: &Table) -> Option<String> {
-    if let Some(l) = t.metadata.get("defgrasp.split_column") {
-        return Some(l.clone());
-    }
-    let cmd = Provenance::from_metadata(&t.metadata)?.command;
-    cmd.iter().enumerate().find_map(|(i, a)| {
-        if a == "--split-column" {
-            cmd.get(i + 1).cloned()
-        } else {
-            a.strip_prefix("--split-column=").map(String::from)
-        }
-    })
+/// The level `predict` recorded in the table's metadata.
+fn recorded_level(t: &Table) -> Option<String> {
+    t.metadata.get(preds::META_SPLIT_COLUMN).cloned()
 }
 
 /// One predictions table being scored.
@@ -305,7 +295,7 @@ fn run(args: Args) -> anyhow::Result<()> {
                 .level
                 .get(i)
                 .cloned()
-                .or_else(|| level_from_provenance(&table))
+                .or_else(|| recorded_level(&table))
                 .unwrap_or_else(|| "split_grasp".into()),
         );
         if let Some(other) = levels.iter().find(|l| l.name == name) {

@@ -154,7 +154,9 @@ fn run(args: Args) -> anyhow::Result<()> {
     })?;
     pb.finish_and_clear();
 
-    let batch = io::with_metadata(preds::to_batch(&out), prov.to_metadata());
+    let mut meta = prov.to_metadata();
+    meta.insert(preds::META_SPLIT_COLUMN.into(), args.split_column.clone());
+    let batch = io::with_metadata(preds::to_batch(&out), meta);
     io::write_table(&args.output.output, &batch)?;
     let secs = start.elapsed().as_secs_f64();
     defgrasp_cli::summary(

@@ -6,6 +6,10 @@ use arrow_schema::DataType::{Float32, Float64, UInt16, UInt32, Utf8};
 use super::access::{self, AccessError};
 use super::{TableSpec, build, col, fixed_of, list_of};
 
+/// The metadata key naming the split column (generalisation level) the predictions were made
+/// for, as `predict --split-column` chose it.
+pub const META_SPLIT_COLUMN: &str = "defgrasp.split_column";
+
 pub fn spec() -> TableSpec {
     TableSpec {
         name: "preds",
