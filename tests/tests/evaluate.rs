@@ -787,6 +787,8 @@ fn the_level_defaults_to_the_split_column_predict_recorded() {
     assert!(
         rows.iter().all(|r| r.split == "split_modulus"),
         "{:?}",
-        rows.iter().map(|r| &r.split).collect::<std::collections::BTreeSet<_>>()
+        rows.iter()
+            .map(|r| &r.split)
+            .collect::<std::collections::BTreeSet<_>>()
     );
 }
