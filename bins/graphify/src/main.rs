@@ -22,10 +22,11 @@ use clap::Parser;
 use defgrasp_cli::{QuietArg, SeedArg, ShardArg, ThreadsArg, anyhow, bad_input};
 use defgrasp_core::Provenance;
 use defgrasp_core::io::{self, Location, TableWriter};
+use defgrasp_core::schema::access::AccessError;
 use defgrasp_core::schema::keys::sim_keys;
 use defgrasp_core::schema::{graphs, grasps, objects, sims};
 use defgrasp_graph::{
-    Assembler, Config, GraphError, Graphify, META_CONTACT_RADIUS, META_PAD_SPACING,
+    Assembler, Config, GraphError, Graphify, GroupInfo, META_CONTACT_RADIUS, META_PAD_SPACING,
     SIM_KEY_COLUMNS, SimGroup, SplitCounts, group_sims, summarize,
 };
 use rayon::prelude::*;
@@ -97,6 +98,97 @@ fn main() -> ExitCode {
     defgrasp_cli::run_main("graphify", || run(Args::parse()))
 }
 
+/// Groups in a `sims` table, planned from its key columns (first pass), so that the targets are
+/// decoded only once, in the second pass, and held only until their group is complete. Stdin
+/// cannot be read twice: it is read whole, and its groups are returned with the plan. Also the
+/// table's row count.
+fn plan_sims(
+    args: &Args,
+    prov: &mut Provenance,
+    input_error: &dyn Fn(GraphError) -> anyhow::Error,
+    sims_error: &dyn Fn(AccessError) -> anyhow::Error,
+) -> anyhow::Result<(Vec<GroupInfo>, Option<Vec<SimGroup>>, usize)> {
+    let n_sim_rows;
+    let (infos, in_memory) = if args.sims == Location::Stdio {
+        let mut rows = Vec::new();
+        let t = io::stream_batches(&args.sims, Some(&sims::spec()), None, |b| {
+            rows.extend(sims::from_batch(&b).map_err(sims_error)?);
+            anyhow::Ok(())
+        })?;
+        prov.input(&t);
+        n_sim_rows = rows.len();
+        let groups = group_sims(rows).map_err(input_error)?;
+        (
+            groups.iter().map(SimGroup::info).collect::<Vec<_>>(),
+            Some(groups),
+        )
+    } else {
+        let mut keys = Vec::new();
+        let t = io::stream_batches(
+            &args.sims,
+            Some(&sims::spec()),
+            Some(&SIM_KEY_COLUMNS),
+            |b| {
+                keys.extend(sim_keys(&b).map_err(sims_error)?);
+                anyhow::Ok(())
+            },
+        )?;
+        prov.input(&t);
+        n_sim_rows = keys.len();
+        (summarize(keys).map_err(input_error)?, None)
+    };
+    Ok((infos, in_memory, n_sim_rows))
+}
+
+/// The summary line: rows, exclusions, graph sizes, splits, output size and time.
+fn summary_line(
+    args: &Args,
+    stats: &Stats,
+    gf: &Graphify,
+    excluded: &BTreeMap<String, usize>,
+    n_sim_rows: usize,
+    start: Instant,
+) -> String {
+    let n_excluded: usize = excluded.values().sum();
+    let reasons = if excluded.is_empty() {
+        String::new()
+    } else {
+        format!(
+            ": {}",
+            excluded
+                .iter()
+                .map(|(r, n)| format!("{n} {r}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        )
+    };
+    let size = match &args.output {
+        Location::Path(p) => std::fs::metadata(p)
+            .map(|m| format!(", {:.1} MB", m.len() as f64 / 1e6))
+            .unwrap_or_default(),
+        Location::Stdio => String::new(),
+    };
+    let per = |x: usize| {
+        if stats.rows == 0 {
+            0.0
+        } else {
+            x as f64 / stats.rows as f64
+        }
+    };
+    format!(
+        "{} rows from {n_sim_rows} sims rows, {n_excluded} excluded{reasons}; per graph mean {:.0} nodes, {:.0} mesh edges, {:.1} contact edges; {} graphs without contact edges; split rows train/test: {}; split items train/test: {}; wrote {}{size} in {:.1} s",
+        stats.rows,
+        per(stats.nodes),
+        per(stats.mesh_edges),
+        per(stats.contact_edges),
+        stats.no_contact,
+        stats.splits,
+        gf.splits,
+        args.output.display(),
+        start.elapsed().as_secs_f64()
+    )
+}
+
 fn run(args: Args) -> anyhow::Result<()> {
     let start = Instant::now();
     args.threads.init()?;
@@ -152,38 +244,8 @@ fn run(args: Args) -> anyhow::Result<()> {
         })
     };
 
-    // Plan from the key columns (first pass), so that the targets are only decoded once, in the
-    // second pass, and held only until their group is complete. Stdin cannot be read twice: it
-    // is read whole.
-    let n_sim_rows;
-    let (infos, mut in_memory) = if args.sims == Location::Stdio {
-        let mut rows = Vec::new();
-        let t = io::stream_batches(&args.sims, Some(&sims::spec()), None, |b| {
-            rows.extend(sims::from_batch(&b).map_err(sims_error)?);
-            anyhow::Ok(())
-        })?;
-        prov.input(&t);
-        n_sim_rows = rows.len();
-        let groups = group_sims(rows).map_err(input_error)?;
-        (
-            groups.iter().map(SimGroup::info).collect::<Vec<_>>(),
-            Some(groups),
-        )
-    } else {
-        let mut keys = Vec::new();
-        let t = io::stream_batches(
-            &args.sims,
-            Some(&sims::spec()),
-            Some(&SIM_KEY_COLUMNS),
-            |b| {
-                keys.extend(sim_keys(&b).map_err(sims_error)?);
-                anyhow::Ok(())
-            },
-        )?;
-        prov.input(&t);
-        n_sim_rows = keys.len();
-        (summarize(keys).map_err(input_error)?, None)
-    };
+    let (infos, mut in_memory, n_sim_rows) =
+        plan_sims(&args, &mut prov, &input_error, &sims_error)?;
     let config = Config {
         contact_radius: args.contact_radius,
         pad_spacing: args.pad_spacing,
@@ -292,48 +354,8 @@ fn run(args: Args) -> anyhow::Result<()> {
     bar.finish_and_clear();
     writer.finish()?;
 
-    let n_excluded: usize = excluded.values().sum();
-    let reasons = if excluded.is_empty() {
-        String::new()
-    } else {
-        format!(
-            ": {}",
-            excluded
-                .iter()
-                .map(|(r, n)| format!("{n} {r}"))
-                .collect::<Vec<_>>()
-                .join(", ")
-        )
-    };
-    let size = match &args.output {
-        Location::Path(p) => std::fs::metadata(p)
-            .map(|m| format!(", {:.1} MB", m.len() as f64 / 1e6))
-            .unwrap_or_default(),
-        Location::Stdio => String::new(),
-    };
-    let per = |x: usize| {
-        if stats.rows == 0 {
-            0.0
-        } else {
-            x as f64 / stats.rows as f64
-        }
-    };
-    defgrasp_cli::summary(
-        "graphify",
-        quiet,
-        format!(
-            "{} rows from {n_sim_rows} sims rows, {n_excluded} excluded{reasons}; per graph mean {:.0} nodes, {:.0} mesh edges, {:.1} contact edges; {} graphs without contact edges; split rows train/test: {}; split items train/test: {}; wrote {}{size} in {:.1} s",
-            stats.rows,
-            per(stats.nodes),
-            per(stats.mesh_edges),
-            per(stats.contact_edges),
-            stats.no_contact,
-            stats.splits,
-            gf.splits,
-            args.output.display(),
-            start.elapsed().as_secs_f64()
-        ),
-    );
+    let line = summary_line(&args, &stats, &gf, &excluded, n_sim_rows, start);
+    defgrasp_cli::summary("graphify", quiet, line);
     Ok(())
 }
 
