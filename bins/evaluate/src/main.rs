@@ -173,8 +173,8 @@ struct Level {
     scores: Vec<SampleScore>,
 }
 
-fn run(args: Args) -> anyhow::Result<()> {
-    args.threads.init()?;
+/// The arguments' consistency.
+fn check(args: &Args) -> anyhow::Result<()> {
     if args.level.len() > args.preds.len() {
         return Err(bad_input(format!(
             "{} --level values for {} --preds tables: give at most one level per table",
@@ -197,198 +197,103 @@ fn run(args: Args) -> anyhow::Result<()> {
             "refusing to write binary Arrow data to a terminal: pass -o metrics.parquet, or pipe the output",
         ));
     }
-    let opts = Options {
-        min_grasps: args.min_grasps,
-        planner_k: args.planner_k,
-        planner_m: args.planner_top,
-    };
-    let mut prov = Provenance::new("evaluate", env!("CARGO_PKG_VERSION")).seed(args.seed.seed);
+    Ok(())
+}
 
-    let objects_table = io::read_table(&args.objects, Some(&objects::spec()))?;
-    prov.input(&objects_table);
-    let object_rows = objects_table.rows(objects::from_batch)?;
-    drop(objects_table);
-    let objects: BTreeMap<&str, &ObjectRow> = object_rows
-        .iter()
-        .map(|o| (o.object_id.as_str(), o))
-        .collect();
-    if let Some(id) = args
-        .train_objects
-        .iter()
-        .flat_map(|list| list.split(','))
-        .find(|id| !id.is_empty() && !objects.contains_key(id))
-    {
-        return Err(bad_input(format!(
-            "--train-objects: object '{id}' is not in the objects table '{}'",
-            args.objects
-        )));
+/// Reads one `--preds` table (the `i`-th) into a scorer: its rows of the chosen split, checked
+/// against the objects, and the level it was made for.
+fn read_level(
+    args: &Args,
+    i: usize,
+    loc: &Location,
+    object_rows: &[ObjectRow],
+    objects: &BTreeMap<&str, &ObjectRow>,
+    prov: &mut Provenance,
+) -> anyhow::Result<Level> {
+    let mut scorer = Scorer::empty(args.stress_mask);
+    for o in object_rows {
+        scorer.add_rest_positions(&o.object_id, &o.vertices);
     }
-
-    let widths: Option<BTreeMap<(String, u32), f64>> = match &args.grasps {
-        None => None,
-        Some(loc) => {
-            let t = io::read_table(loc, Some(&grasps::spec()))?;
-            prov.input(&t);
-            Some(
-                t.rows(grasps::from_batch)?
-                    .into_iter()
-                    .map(|g| ((g.object_id, g.grasp_id), g.width))
-                    .collect(),
-            )
-        }
-    };
-    let mut levels: Vec<Level> = Vec::new();
-    for (i, loc) in args.preds.iter().enumerate() {
-        let mut scorer = Scorer::empty(args.stress_mask);
-        for o in &object_rows {
-            scorer.add_rest_positions(&o.object_id, &o.vertices);
-        }
-        let mut train_rows_objects = BTreeSet::new();
-        let mut splits_seen = BTreeSet::new();
-        let read_err = |e: AccessError| IoError::Read {
-            path: loc.display(),
-            cause: e.to_string(),
-        };
-        let table = io::stream_batches(
-            loc,
-            Some(&preds::spec()),
-            None,
-            |b| -> anyhow::Result<()> {
-                let batch = PredBatch::from_batch(&b).map_err(read_err)?;
-                let mut keep = vec![false; batch.len()];
-                for (row, (key, split)) in batch.keys.iter().zip(&batch.splits).enumerate() {
-                    if !splits_seen.contains(split) {
-                        splits_seen.insert(split.clone());
-                    }
-                    if split == "train" && !train_rows_objects.contains(&key.object_id) {
-                        train_rows_objects.insert(key.object_id.clone());
-                    }
-                    if args.split != "all" && *split != args.split {
-                        continue;
-                    }
-                    let Some(o) = objects.get(key.object_id.as_str()) else {
-                        return Err(bad_input(format!(
-                            "'{loc}': {key}: the object is not in the objects table '{}'",
-                            args.objects
-                        )));
-                    };
-                    let f = batch.fields.get(row);
-                    if f.stress.len() != o.vertices.len() || f.n_displacements() != o.vertices.len()
-                    {
-                        return Err(bad_input(format!(
-                            "'{loc}': {key}: vertex counts differ: {} stresses and {} displacements for an object of {} vertices",
-                            f.stress.len(),
-                            f.n_displacements(),
-                            o.vertices.len()
-                        )));
-                    }
-                    keep[row] = true;
-                }
-                scorer
-                    .add_preds(batch, |row| keep[row])
-                    .map_err(|e| bad_input(format!("'{loc}': {e}")))
-            },
-        )?;
-        prov.input(&table);
-        let name = report::canonical_level(
-            &args
-                .level
-                .get(i)
-                .cloned()
-                .or_else(|| recorded_level(&table))
-                .unwrap_or_else(|| "split_grasp".into()),
-        );
-        if let Some(other) = levels.iter().find(|l| l.name == name) {
-            return Err(bad_input(format!(
-                "level '{name}' given twice (for '{}' and '{loc}'): name each --preds with its own --level",
-                other.source
-            )));
-        }
-        if scorer.pending() == 0 {
-            let seen: Vec<_> = splits_seen.into_iter().collect();
-            let seen = if seen.is_empty() {
-                "none, it is empty".into()
-            } else {
-                seen.join(", ")
-            };
-            return Err(bad_input(format!(
-                "'{loc}': no preds rows with split '{}' (the table's split values: {seen})",
-                args.split
-            )));
-        }
-        levels.push(Level {
-            name,
-            source: loc.clone(),
-            scorer: Some(scorer),
-            train_rows_objects,
-            scores: Vec::new(),
-        });
-    }
-
-    // Stream the truth against every level, reading only the columns scoring needs.
-    let total: usize = levels
-        .iter()
-        .map(|l| l.scorer.as_ref().map_or(0, Scorer::pending))
-        .sum();
-    let pb = defgrasp_cli::progress(total as u64, "scoring", args.quiet.quiet);
-    let mut truth_objects = BTreeSet::new();
-    let columns = [
-        "object_id",
-        "grasp_id",
-        "youngs_modulus",
-        "substep",
-        "stress",
-        "displacement",
-    ];
-    let truth_err = |e: AccessError| IoError::Read {
-        path: args.truth.display(),
+    let mut train_rows_objects = BTreeSet::new();
+    let mut splits_seen = BTreeSet::new();
+    let read_err = |e: AccessError| IoError::Read {
+        path: loc.display(),
         cause: e.to_string(),
     };
-    let truth = io::stream_batches(
-        &args.truth,
-        Some(&sims::spec()),
-        Some(&columns),
-        |b| -> anyhow::Result<()> {
-            let keys = sample_keys(&b).map_err(truth_err)?;
-            let fields = FieldColumns::from_batch(&b).map_err(truth_err)?;
-            for k in &keys {
-                if !truth_objects.contains(&k.object_id) {
-                    truth_objects.insert(k.object_id.clone());
-                }
+    let table = io::stream_batches(loc, Some(&preds::spec()), None, |b| -> anyhow::Result<()> {
+        let batch = PredBatch::from_batch(&b).map_err(read_err)?;
+        let mut keep = vec![false; batch.len()];
+        for (row, (key, split)) in batch.keys.iter().zip(&batch.splits).enumerate() {
+            if !splits_seen.contains(split) {
+                splits_seen.insert(split.clone());
             }
-            for l in &mut levels {
-                let scorer = l.scorer.as_mut().expect("scorer until finished");
-                scorer.add_truth_fields(&keys, &fields).map_err(|e| {
-                    bad_input(format!(
-                        "scoring '{}' against '{}': {e}",
-                        l.source, args.truth
-                    ))
-                })?;
+            if split == "train" && !train_rows_objects.contains(&key.object_id) {
+                train_rows_objects.insert(key.object_id.clone());
             }
-            let pending: usize = levels
-                .iter()
-                .map(|l| l.scorer.as_ref().map_or(0, Scorer::pending))
-                .sum();
-            pb.set_position((total - pending) as u64);
-            Ok(())
-        },
-    )?;
-    prov.input(&truth);
-    pb.finish_and_clear();
-    for l in &mut levels {
-        l.scores = l
-            .scorer
-            .take()
-            .expect("scorer until finished")
-            .finish()
-            .map_err(|e| {
-                bad_input(format!(
-                    "scoring '{}' against '{}': {e}",
-                    l.source, args.truth
-                ))
-            })?;
+            if args.split != "all" && *split != args.split {
+                continue;
+            }
+            let Some(o) = objects.get(key.object_id.as_str()) else {
+                return Err(bad_input(format!(
+                    "'{loc}': {key}: the object is not in the objects table '{}'",
+                    args.objects
+                )));
+            };
+            let f = batch.fields.get(row);
+            if f.stress.len() != o.vertices.len() || f.n_displacements() != o.vertices.len() {
+                return Err(bad_input(format!(
+                    "'{loc}': {key}: vertex counts differ: {} stresses and {} displacements for an object of {} vertices",
+                    f.stress.len(),
+                    f.n_displacements(),
+                    o.vertices.len()
+                )));
+            }
+            keep[row] = true;
+        }
+        scorer
+            .add_preds(batch, |row| keep[row])
+            .map_err(|e| bad_input(format!("'{loc}': {e}")))
+    })?;
+    prov.input(&table);
+    let name = report::canonical_level(
+        &args
+            .level
+            .get(i)
+            .cloned()
+            .or_else(|| recorded_level(&table))
+            .unwrap_or_else(|| "split_grasp".into()),
+    );
+    if scorer.pending() == 0 {
+        let seen: Vec<_> = splits_seen.into_iter().collect();
+        let seen = if seen.is_empty() {
+            "none, it is empty".into()
+        } else {
+            seen.join(", ")
+        };
+        return Err(bad_input(format!(
+            "'{loc}': no preds rows with split '{}' (the table's split values: {seen})",
+            args.split
+        )));
     }
+    Ok(Level {
+        name,
+        source: loc.clone(),
+        scorer: Some(scorer),
+        train_rows_objects,
+        scores: Vec::new(),
+    })
+}
 
+/// Each level's report: τ, MAE, the width baseline and the Chamfer distance of its test objects
+/// to its training objects (given, the preds' `train` rows' objects, or the truth's).
+fn level_reports(
+    args: &Args,
+    levels: &[Level],
+    objects: &BTreeMap<&str, &ObjectRow>,
+    truth_objects: &BTreeSet<String>,
+    widths: Option<&BTreeMap<(String, u32), f64>>,
+    opts: &Options,
+) -> Vec<LevelReport> {
     let mut reports = Vec::new();
     for (li, l) in levels.iter().enumerate() {
         let test_ids: BTreeSet<&str> = l.scores.iter().map(|s| s.key.object_id.as_str()).collect();
@@ -434,13 +339,177 @@ fn run(args: Args) -> anyhow::Result<()> {
         } else {
             args.chamfer_samples
         };
-        let mut r = LevelReport::new(&l.name, &l.scores, &opts, &near, samples);
-        if let Some(w) = &widths {
-            r = r.with_width_baseline(&l.scores, w, &opts);
+        let mut r = LevelReport::new(&l.name, &l.scores, opts, &near, samples);
+        if let Some(w) = widths {
+            r = r.with_width_baseline(&l.scores, w, opts);
         }
         r.train_objects = train_ids;
         reports.push(r);
     }
+    reports
+}
+
+/// Streams the truth against every level, reading only the columns scoring needs, and
+/// finishes the levels' scores; returns the truth's objects.
+fn score_truth(
+    args: &Args,
+    levels: &mut [Level],
+    prov: &mut Provenance,
+) -> anyhow::Result<BTreeSet<String>> {
+    // Stream the truth against every level, reading only the columns scoring needs.
+    let total: usize = levels
+        .iter()
+        .map(|l| l.scorer.as_ref().map_or(0, Scorer::pending))
+        .sum();
+    let pb = defgrasp_cli::progress(total as u64, "scoring", args.quiet.quiet);
+    let mut truth_objects = BTreeSet::new();
+    let columns = [
+        "object_id",
+        "grasp_id",
+        "youngs_modulus",
+        "substep",
+        "stress",
+        "displacement",
+    ];
+    let truth_err = |e: AccessError| IoError::Read {
+        path: args.truth.display(),
+        cause: e.to_string(),
+    };
+    let truth = io::stream_batches(
+        &args.truth,
+        Some(&sims::spec()),
+        Some(&columns),
+        |b| -> anyhow::Result<()> {
+            let keys = sample_keys(&b).map_err(truth_err)?;
+            let fields = FieldColumns::from_batch(&b).map_err(truth_err)?;
+            for k in &keys {
+                if !truth_objects.contains(&k.object_id) {
+                    truth_objects.insert(k.object_id.clone());
+                }
+            }
+            for l in levels.iter_mut() {
+                let scorer = l.scorer.as_mut().expect("scorer until finished");
+                scorer.add_truth_fields(&keys, &fields).map_err(|e| {
+                    bad_input(format!(
+                        "scoring '{}' against '{}': {e}",
+                        l.source, args.truth
+                    ))
+                })?;
+            }
+            let pending: usize = levels
+                .iter()
+                .map(|l| l.scorer.as_ref().map_or(0, Scorer::pending))
+                .sum();
+            pb.set_position((total - pending) as u64);
+            Ok(())
+        },
+    )?;
+    prov.input(&truth);
+    pb.finish_and_clear();
+    for l in levels.iter_mut() {
+        l.scores = l
+            .scorer
+            .take()
+            .expect("scorer until finished")
+            .finish()
+            .map_err(|e| {
+                bad_input(format!(
+                    "scoring '{}' against '{}': {e}",
+                    l.source, args.truth
+                ))
+            })?;
+    }
+    Ok(truth_objects)
+}
+
+/// A level's summary line: samples, groups, τ beside the paper's, MAE, rows written.
+fn summary_line(r: &LevelReport, args: &Args) -> String {
+    let s = &r.all;
+    let paper = report::paper_taus(&r.level).map_or(String::new(), |(ps, pd)| {
+        format!(" (paper {ps:.2} / {pd:.2})")
+    });
+    format!(
+        "{}: {} samples, {} groups ranked ({} skipped): τ_s {:.3} / τ_d {:.3}{paper}; pooled {:.3} / {:.3}; MAE {:.3} mm, {:.3} kPa; {} metrics rows → {}",
+        r.level,
+        s.samples,
+        s.groups_ranked,
+        s.groups - s.groups_ranked,
+        s.tau_stress.value,
+        s.tau_deformation.value,
+        s.tau_stress_pooled.value,
+        s.tau_deformation_pooled.value,
+        s.mae_deformation_mm.value,
+        s.mae_stress_kpa.value,
+        r.metric_rows().len(),
+        args.output.output
+    )
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    args.threads.init()?;
+    check(&args)?;
+    let opts = Options {
+        min_grasps: args.min_grasps,
+        planner_k: args.planner_k,
+        planner_m: args.planner_top,
+    };
+    let mut prov = Provenance::new("evaluate", env!("CARGO_PKG_VERSION")).seed(args.seed.seed);
+
+    let objects_table = io::read_table(&args.objects, Some(&objects::spec()))?;
+    prov.input(&objects_table);
+    let object_rows = objects_table.rows(objects::from_batch)?;
+    drop(objects_table);
+    let objects: BTreeMap<&str, &ObjectRow> = object_rows
+        .iter()
+        .map(|o| (o.object_id.as_str(), o))
+        .collect();
+    if let Some(id) = args
+        .train_objects
+        .iter()
+        .flat_map(|list| list.split(','))
+        .find(|id| !id.is_empty() && !objects.contains_key(id))
+    {
+        return Err(bad_input(format!(
+            "--train-objects: object '{id}' is not in the objects table '{}'",
+            args.objects
+        )));
+    }
+
+    let widths: Option<BTreeMap<(String, u32), f64>> = match &args.grasps {
+        None => None,
+        Some(loc) => {
+            let t = io::read_table(loc, Some(&grasps::spec()))?;
+            prov.input(&t);
+            Some(
+                t.rows(grasps::from_batch)?
+                    .into_iter()
+                    .map(|g| ((g.object_id, g.grasp_id), g.width))
+                    .collect(),
+            )
+        }
+    };
+    let mut levels: Vec<Level> = Vec::new();
+    for (i, loc) in args.preds.iter().enumerate() {
+        let level = read_level(&args, i, loc, &object_rows, &objects, &mut prov)?;
+        if let Some(other) = levels.iter().find(|l| l.name == level.name) {
+            return Err(bad_input(format!(
+                "level '{}' given twice (for '{}' and '{loc}'): name each --preds with its own --level",
+                level.name, other.source
+            )));
+        }
+        levels.push(level);
+    }
+
+    let truth_objects = score_truth(&args, &mut levels, &mut prov)?;
+
+    let reports = level_reports(
+        &args,
+        &levels,
+        &objects,
+        &truth_objects,
+        widths.as_ref(),
+        &opts,
+    );
 
     if let Some(dir) = &args.plots {
         for (r, l) in reports.iter().zip(&levels) {
@@ -458,29 +527,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     )?;
 
     for r in &reports {
-        let s = &r.all;
-        let paper = report::paper_taus(&r.level).map_or(String::new(), |(ps, pd)| {
-            format!(" (paper {ps:.2} / {pd:.2})")
-        });
-        defgrasp_cli::summary(
-            "evaluate",
-            args.quiet.quiet,
-            format!(
-                "{}: {} samples, {} groups ranked ({} skipped): τ_s {:.3} / τ_d {:.3}{paper}; pooled {:.3} / {:.3}; MAE {:.3} mm, {:.3} kPa; {} metrics rows → {}",
-                r.level,
-                s.samples,
-                s.groups_ranked,
-                s.groups - s.groups_ranked,
-                s.tau_stress.value,
-                s.tau_deformation.value,
-                s.tau_stress_pooled.value,
-                s.tau_deformation_pooled.value,
-                s.mae_deformation_mm.value,
-                s.mae_stress_kpa.value,
-                r.metric_rows().len(),
-                args.output.output
-            ),
-        );
+        defgrasp_cli::summary("evaluate", args.quiet.quiet, summary_line(r, &args));
     }
     Ok(())
 }
