@@ -11,11 +11,13 @@
 //! Cost grows with epochs × training samples × graph size (nodes + directed edges) × latent² ×
 //! blocks: with the paper preset about 100 GFLOP per sample of a 1000-vertex object.
 
+use std::collections::HashMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 
 use clap::Parser;
+use defgrasp_cli::indicatif::ProgressBar;
 use defgrasp_cli::{InputArg, QuietArg, SeedArg, ThreadsArg, anyhow, bad_input};
 use defgrasp_core::Provenance;
 use defgrasp_core::io;
@@ -121,12 +123,8 @@ fn main() -> ExitCode {
     defgrasp_cli::run_main("train", || run(Args::parse()))
 }
 
-fn run(args: Args) -> anyhow::Result<()> {
-    let start = Instant::now();
-    args.threads.init()?;
-    if let Some(n) = args.threads.threads {
-        tch::set_num_threads(n as i32);
-    }
+/// The arguments' ranges.
+fn check(args: &Args) -> anyhow::Result<()> {
     if args.epochs == 0
         || args.batch_size == 0
         || args.max_samples == Some(0)
@@ -149,6 +147,193 @@ fn run(args: Args) -> anyhow::Result<()> {
             )));
         }
     }
+    Ok(())
+}
+
+/// The training and validation samples (row, substep) of the split, the objects and substeps
+/// asked for, subsampled (seeded) to --max-samples and --max-val-samples.
+fn samples(
+    args: &Args,
+    rows: &[graphs::GraphRow],
+    opts: &TrainOptions,
+) -> anyhow::Result<(Vec<train::Sample>, Vec<train::Sample>)> {
+    let mut all_train = train::samples_of(rows, &args.split_column, "train");
+    if let Some(ids) = &args.train_objects {
+        for id in ids {
+            if !all_train.iter().any(|&(i, _)| &rows[i].object_id == id) {
+                return Err(bad_input(format!(
+                    "reading '{}': column object_id: no row of '{id}' (from --train-objects) has {} = 'train'",
+                    args.input.input, args.split_column
+                )));
+            }
+        }
+        all_train.retain(|&(i, _)| ids.contains(&rows[i].object_id));
+    }
+    let mut all_val = train::samples_of(rows, &args.split_column, "test");
+    if let Some(range) = args.substeps {
+        all_train.retain(|&(_, s)| range.contains(s));
+        all_val.retain(|&(_, s)| range.contains(s));
+    }
+    if all_train.is_empty() {
+        return Err(bad_input(format!(
+            "reading '{}': no row has {} = 'train' (with at least one substep{})",
+            args.input.input,
+            args.split_column,
+            if args.substeps.is_some() {
+                " in --substeps"
+            } else {
+                ""
+            }
+        )));
+    }
+    let train_samples = train::subset(
+        &all_train,
+        opts.max_samples.unwrap_or(usize::MAX),
+        opts.seed,
+        "train-subset",
+    );
+    let val_samples = train::subset(&all_val, opts.max_val_samples, opts.seed, "val-subset");
+    Ok((train_samples, val_samples))
+}
+
+/// A model, its place in training, Adam's state (when saved) and the history so far.
+type Resumed = (
+    GraspNet,
+    TrainState,
+    Option<HashMap<String, tch::Tensor>>,
+    Vec<train::EpochRecord>,
+);
+
+/// A model, its place in training, Adam's state and the history, from a model directory
+/// (`--resume`).
+fn resume(args: &Args, device: tch::Device, opts: &TrainOptions) -> anyhow::Result<Resumed> {
+    let (dir, quiet) = (&args.model_dir, args.quiet.quiet);
+    let mut model = GraspNet::load(dir, device)?;
+    defgrasp_nn::net::remove_unfinished_writes(dir);
+    let (state, adam) = match train::load_resume(&mut model, dir)? {
+        Some(r) => (r.state, Some(r.adam)),
+        None => {
+            defgrasp_cli::summary(
+                "train",
+                quiet,
+                format!(
+                    "'{}' has no {}: resuming from the last epoch's weights with Adam's moments at zero",
+                    dir.display(),
+                    train::RESUME_FILE
+                ),
+            );
+            (TrainState::load(dir)?, None)
+        }
+    };
+    if state.epochs_done >= opts.epochs {
+        return Err(bad_input(format!(
+            "'{}' has {} epochs done already; ask for more with --epochs",
+            dir.display(),
+            state.epochs_done
+        )));
+    }
+    // epochs a killed run recorded after its snapshot are done again
+    let mut history = train::load_history(dir)?;
+    history.retain(|r| (r.epoch as usize) <= state.epochs_done);
+    Ok((model, state, adam, history))
+}
+
+/// A new model of the preset (with the --config overrides) in a directory that holds none.
+fn fresh(args: &Args, device: tch::Device) -> anyhow::Result<GraspNet> {
+    let dir = &args.model_dir;
+    if dir.join(train::STATE_FILE).exists() {
+        return Err(bad_input(format!(
+            "'{}' already holds a trained model: pass --resume to continue it, or another --model-dir",
+            dir.display()
+        )));
+    }
+    let cfg = match &args.config {
+        None => ModelConfig::preset(args.preset),
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .map_err(|e| bad_input(format!("reading '{}': {e}", p.display())))?;
+            let v: serde_json::Value = serde_json::from_str(&text)
+                .map_err(|e| bad_input(format!("reading '{}': {e}", p.display())))?;
+            with_overrides(args.preset, &v)
+                .map_err(|e| bad_input(format!("reading '{}': {e}", p.display())))?
+        }
+    };
+    Ok(GraspNet::new(cfg, device)?)
+}
+
+/// The progress of a run as it goes: the bar's count, prefix and message, a line per epoch, and
+/// off a terminal (where the bar is hidden) a line a minute instead, for logs of batch jobs.
+fn reporter<'a>(
+    pb: &'a ProgressBar,
+    quiet: bool,
+    epochs: usize,
+    remaining: u64,
+    first_epoch: usize,
+    start: Instant,
+) -> impl FnMut(Event) + 'a {
+    let mut last_line = Instant::now();
+    let (mut done, mut epoch_now) = (0u64, first_epoch);
+    move |ev| match ev {
+        Event::Resumed { steps, samples } => {
+            pb.inc(samples as u64);
+            let line = format!("epoch {epoch_now}: resumed after step {steps} ({samples} samples)");
+            if pb.is_hidden() {
+                defgrasp_cli::summary("train", quiet, line);
+            } else {
+                pb.println(line);
+            }
+        }
+        Event::EpochStart { epoch, .. } => {
+            epoch_now = epoch;
+            pb.set_prefix(format!("epoch {epoch}/{}", epochs));
+        }
+        Event::Step {
+            samples, mean_loss, ..
+        } => {
+            pb.inc(samples as u64);
+            done += samples as u64;
+            pb.set_message(format!("loss {mean_loss:.4}"));
+            if pb.is_hidden() && last_line.elapsed().as_secs() >= 60 {
+                last_line = Instant::now();
+                let rate = done as f64 / start.elapsed().as_secs_f64();
+                let eta = (remaining - done) as f64 / rate.max(1e-9);
+                defgrasp_cli::summary(
+                    "train",
+                    quiet,
+                    format!(
+                        "epoch {epoch_now}: {done}/{remaining} samples, loss {mean_loss:.4}, {rate:.2} samples/s, ETA {eta:.0} s"
+                    ),
+                );
+            }
+        }
+        Event::EpochEnd(r) => {
+            let line = format!(
+                "epoch {:>3}: train loss {:.5}  validation loss {:.5}  validation τ stress {:.3} deformation {:.3}, resolution {:.0} % / {:.0} %  ({:.1} s)",
+                r.epoch,
+                r.train_loss,
+                r.val_loss,
+                r.val_tau_stress,
+                r.val_tau_deformation,
+                100.0 * r.val_resolution_stress,
+                100.0 * r.val_resolution_deformation,
+                r.seconds
+            );
+            if pb.is_hidden() {
+                defgrasp_cli::summary("train", quiet, line);
+            } else {
+                pb.println(line);
+            }
+        }
+    }
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    let start = Instant::now();
+    args.threads.init()?;
+    if let Some(n) = args.threads.threads {
+        tch::set_num_threads(n as i32);
+    }
+    check(&args)?;
     let device = args.device.resolve().map_err(bad_input)?;
     let quiet = args.quiet.quiet;
     let dir = &args.model_dir;
@@ -174,42 +359,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         seed: args.seed.seed,
         checkpoint_seconds: args.checkpoint_every,
     };
-    let mut all_train = train::samples_of(&rows, &args.split_column, "train");
-    if let Some(ids) = &args.train_objects {
-        for id in ids {
-            if !all_train.iter().any(|&(i, _)| &rows[i].object_id == id) {
-                return Err(bad_input(format!(
-                    "reading '{}': column object_id: no row of '{id}' (from --train-objects) has {} = 'train'",
-                    args.input.input, args.split_column
-                )));
-            }
-        }
-        all_train.retain(|&(i, _)| ids.contains(&rows[i].object_id));
-    }
-    let mut all_val = train::samples_of(&rows, &args.split_column, "test");
-    if let Some(range) = args.substeps {
-        all_train.retain(|&(_, s)| range.contains(s));
-        all_val.retain(|&(_, s)| range.contains(s));
-    }
-    if all_train.is_empty() {
-        return Err(bad_input(format!(
-            "reading '{}': no row has {} = 'train' (with at least one substep{})",
-            args.input.input,
-            args.split_column,
-            if args.substeps.is_some() {
-                " in --substeps"
-            } else {
-                ""
-            }
-        )));
-    }
-    let train_samples = train::subset(
-        &all_train,
-        opts.max_samples.unwrap_or(usize::MAX),
-        opts.seed,
-        "train-subset",
-    );
-    let val_samples = train::subset(&all_val, opts.max_val_samples, opts.seed, "val-subset");
+    let (train_samples, val_samples) = samples(&args, &rows, &opts)?;
     let dataset = |rows: &[graphs::GraphRow]| {
         Dataset::new(rows, device)
             .map_err(|e| bad_input(format!("reading '{}': {e}", args.input.input)))
@@ -217,57 +367,15 @@ fn run(args: Args) -> anyhow::Result<()> {
 
     tch::manual_seed(args.seed.seed as i64);
     let (mut model, state, adam, history) = if args.resume {
-        let mut model = GraspNet::load(dir, device)?;
-        defgrasp_nn::net::remove_unfinished_writes(dir);
-        let (state, adam) = match train::load_resume(&mut model, dir)? {
-            Some(r) => (r.state, Some(r.adam)),
-            None => {
-                defgrasp_cli::summary(
-                    "train",
-                    quiet,
-                    format!(
-                        "'{}' has no {}: resuming from the last epoch's weights with Adam's moments at zero",
-                        dir.display(),
-                        train::RESUME_FILE
-                    ),
-                );
-                (TrainState::load(dir)?, None)
-            }
-        };
-        if state.epochs_done >= opts.epochs {
-            return Err(bad_input(format!(
-                "'{}' has {} epochs done already; ask for more with --epochs",
-                dir.display(),
-                state.epochs_done
-            )));
-        }
-        // epochs a killed run recorded after its snapshot are done again
-        let mut history = train::load_history(dir)?;
-        history.retain(|r| (r.epoch as usize) <= state.epochs_done);
-        (model, state, adam, history)
+        resume(&args, device, &opts)?
     } else {
-        if dir.join(train::STATE_FILE).exists() {
-            return Err(bad_input(format!(
-                "'{}' already holds a trained model: pass --resume to continue it, or another --model-dir",
-                dir.display()
-            )));
-        }
-        let cfg = match &args.config {
-            None => ModelConfig::preset(args.preset),
-            Some(p) => {
-                let text = std::fs::read_to_string(p)
-                    .map_err(|e| bad_input(format!("reading '{}': {e}", p.display())))?;
-                let v: serde_json::Value = serde_json::from_str(&text)
-                    .map_err(|e| bad_input(format!("reading '{}': {e}", p.display())))?;
-                with_overrides(args.preset, &v)
-                    .map_err(|e| bad_input(format!("reading '{}': {e}", p.display())))?
-            }
-        };
-        let mut model = GraspNet::new(cfg, device)?;
-        // statistics over the whole graphs, as predict and refine see them
-        train::fit_normalizers(&mut model, &dataset(&rows)?, &train_samples);
+        let model = fresh(&args, device)?;
         (model, TrainState::default(), None, vec![])
     };
+    if !args.resume {
+        // statistics over the whole graphs, as predict and refine see them
+        train::fit_normalizers(&mut model, &dataset(&rows)?, &train_samples);
+    }
     // Forward and backward passes on graphs without the gripper nodes farther from every object
     // node than the network's receptive field (one edge per block): they cannot reach the object
     // outputs the loss is taken over, so the losses and gradients are the same, at less cost.
@@ -292,9 +400,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     let remaining = (opts.epochs - state.epochs_done) as u64 * train_samples.len() as u64;
     let pb = defgrasp_cli::progress(remaining, "samples", quiet);
     let first_epoch = state.epochs_done + 1;
-    // off a terminal the bar is hidden: a line a minute instead, for logs of batch jobs
-    let mut last_line = Instant::now();
-    let (mut done, mut epoch_now) = (0u64, first_epoch);
+    let mut report = reporter(&pb, quiet, opts.epochs, remaining, first_epoch, start);
     let history = train::train(
         &mut model,
         &data,
@@ -305,59 +411,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         state,
         adam.as_ref(),
         history,
-        &mut |ev| match ev {
-            Event::Resumed { steps, samples } => {
-                pb.inc(samples as u64);
-                let line =
-                    format!("epoch {epoch_now}: resumed after step {steps} ({samples} samples)");
-                if pb.is_hidden() {
-                    defgrasp_cli::summary("train", quiet, line);
-                } else {
-                    pb.println(line);
-                }
-            }
-            Event::EpochStart { epoch, .. } => {
-                epoch_now = epoch;
-                pb.set_prefix(format!("epoch {epoch}/{}", opts.epochs));
-            }
-            Event::Step {
-                samples, mean_loss, ..
-            } => {
-                pb.inc(samples as u64);
-                done += samples as u64;
-                pb.set_message(format!("loss {mean_loss:.4}"));
-                if pb.is_hidden() && last_line.elapsed().as_secs() >= 60 {
-                    last_line = Instant::now();
-                    let rate = done as f64 / start.elapsed().as_secs_f64();
-                    let eta = (remaining - done) as f64 / rate.max(1e-9);
-                    defgrasp_cli::summary(
-                        "train",
-                        quiet,
-                        format!(
-                            "epoch {epoch_now}: {done}/{remaining} samples, loss {mean_loss:.4}, {rate:.2} samples/s, ETA {eta:.0} s"
-                        ),
-                    );
-                }
-            }
-            Event::EpochEnd(r) => {
-                let line = format!(
-                    "epoch {:>3}: train loss {:.5}  validation loss {:.5}  validation τ stress {:.3} deformation {:.3}, resolution {:.0} % / {:.0} %  ({:.1} s)",
-                    r.epoch,
-                    r.train_loss,
-                    r.val_loss,
-                    r.val_tau_stress,
-                    r.val_tau_deformation,
-                    100.0 * r.val_resolution_stress,
-                    100.0 * r.val_resolution_deformation,
-                    r.seconds
-                );
-                if pb.is_hidden() {
-                    defgrasp_cli::summary("train", quiet, line);
-                } else {
-                    pb.println(line);
-                }
-            }
-        },
+        &mut report,
     )?;
     pb.finish_and_clear();
     let last = history.last().expect("at least one epoch ran");
