@@ -12,7 +12,9 @@ use anyhow::Context;
 use clap::Parser;
 use defgrasp_cli::bad_input;
 use defgrasp_core::io::{Location, read_rows};
-use defgrasp_core::schema::{objects, preds, sims};
+use defgrasp_core::schema::objects::{self, ObjectRow};
+use defgrasp_core::schema::preds::{self, PredRow};
+use defgrasp_core::schema::sims::{self, SimRow};
 use defgrasp_geom::export::{PointField, write_vtu};
 use defgrasp_render::{Panel, View, render_panels};
 
@@ -64,76 +66,16 @@ fn main() -> ExitCode {
     defgrasp_cli::run_main("render", || run(Args::parse()))
 }
 
-fn run(args: Args) -> anyhow::Result<()> {
-    let objects = read_rows(&args.objects, &objects::spec(), objects::from_batch)?;
-    let truth = read_rows(&args.truth, &sims::spec(), sims::from_batch)?;
-    let preds = match &args.preds {
-        Some(p) => read_rows(p, &preds::spec(), preds::from_batch)?,
-        None => Vec::new(),
-    };
-    let matches = |o: &str, g: u32, e: f64, s: u16| {
-        args.object.as_deref().is_none_or(|x| x == o)
-            && args.grasp.is_none_or(|x| x == g)
-            && args.youngs.is_none_or(|x| (x - e).abs() <= 1e-9 * x.abs())
-            && args.substep.is_none_or(|x| x == s)
-    };
-    // The sample: predicted rows choose it when present, else simulated ones; latest substep wins.
-    let key = if preds.is_empty() {
-        truth
-            .iter()
-            .filter(|r| r.is_ok() && matches(&r.object_id, r.grasp_id, r.youngs_modulus, r.substep))
-            .map(|r| (r.object_id.clone(), r.grasp_id, r.youngs_modulus, r.substep))
-            .fold(None, pick)
-    } else {
-        preds
-            .iter()
-            .filter(|r| matches(&r.object_id, r.grasp_id, r.youngs_modulus, r.substep))
-            .map(|r| (r.object_id.clone(), r.grasp_id, r.youngs_modulus, r.substep))
-            .fold(None, pick)
-    };
-    let (oid, gid, e, sub) = key.ok_or_else(|| {
-        bad_input("no simulated (or predicted) sample matches --object/--grasp/--youngs/--substep")
-    })?;
-    let obj = objects
-        .iter()
-        .find(|o| o.object_id == oid)
-        .ok_or_else(|| bad_input(format!("reading '{}': no object '{oid}'", args.objects)))?;
-    let t = truth
-        .iter()
-        .find(|r| {
-            r.object_id == oid && r.grasp_id == gid && r.youngs_modulus == e && r.substep == sub
-        })
-        .ok_or_else(|| {
-            bad_input(format!(
-                "reading '{}': no simulation of object '{oid}' grasp {gid} E {e} substep {sub}",
-                args.truth
-            ))
-        })?;
-    let n = obj.vertices.len();
-    if t.stress.len() != n {
-        return Err(bad_input(format!(
-            "reading '{}': object '{oid}' grasp {gid}: {} stresses for {n} vertices",
-            args.truth,
-            t.stress.len()
-        )));
-    }
-    let p = preds.iter().find(|r| {
-        r.object_id == oid && r.grasp_id == gid && r.youngs_modulus == e && r.substep == sub
-    });
-    if let Some(p) = p
-        && (p.stress.len() != n || p.displacement.len() != n)
-    {
-        return Err(bad_input(format!(
-            "reading preds: object '{oid}' grasp {gid}: {} values for {n} vertices",
-            p.stress.len()
-        )));
-    }
-    std::fs::create_dir_all(&args.out_dir)
-        .with_context(|| format!("creating '{}'", args.out_dir.display()))?;
-    let stem = format!(
-        "{}-g{gid}-E{e:.0e}-s{sub}",
-        defgrasp_geom::export::file_stem(&oid)
-    );
+/// The true field (and, with a prediction, the predicted one and the error) of stress and of
+/// deformation on the deformed object, one PNG per field.
+fn draw_fields(
+    args: &Args,
+    obj: &ObjectRow,
+    t: &SimRow,
+    p: Option<&PredRow>,
+    stem: &str,
+) -> anyhow::Result<()> {
+    let (oid, gid, e, sub) = (&t.object_id, t.grasp_id, t.youngs_modulus, t.substep);
     let deformed = |u: &[[f32; 3]]| -> Vec<[f64; 3]> {
         obj.vertices
             .iter()
@@ -221,6 +163,12 @@ fn run(args: Args) -> anyhow::Result<()> {
         let png = args.out_dir.join(format!("{stem}-{field}.png"));
         render_panels(&png, &title, &panels, &view)?;
     }
+    Ok(())
+}
+
+/// The VTU point fields: true stress and displacement, and with a prediction the predicted ones
+/// and their errors.
+fn vtu_fields(t: &SimRow, p: Option<&PredRow>) -> Vec<(&'static str, PointField)> {
     let to64 = |u: &[[f32; 3]]| {
         u.iter()
             .map(|d| d.map(|c| c as f64))
@@ -266,6 +214,81 @@ fn run(args: Args) -> anyhow::Result<()> {
             ),
         ));
     }
+    fields
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    let objects = read_rows(&args.objects, &objects::spec(), objects::from_batch)?;
+    let truth = read_rows(&args.truth, &sims::spec(), sims::from_batch)?;
+    let preds = match &args.preds {
+        Some(p) => read_rows(p, &preds::spec(), preds::from_batch)?,
+        None => Vec::new(),
+    };
+    let matches = |o: &str, g: u32, e: f64, s: u16| {
+        args.object.as_deref().is_none_or(|x| x == o)
+            && args.grasp.is_none_or(|x| x == g)
+            && args.youngs.is_none_or(|x| (x - e).abs() <= 1e-9 * x.abs())
+            && args.substep.is_none_or(|x| x == s)
+    };
+    // The sample: predicted rows choose it when present, else simulated ones; latest substep wins.
+    let key = if preds.is_empty() {
+        truth
+            .iter()
+            .filter(|r| r.is_ok() && matches(&r.object_id, r.grasp_id, r.youngs_modulus, r.substep))
+            .map(|r| (r.object_id.clone(), r.grasp_id, r.youngs_modulus, r.substep))
+            .fold(None, pick)
+    } else {
+        preds
+            .iter()
+            .filter(|r| matches(&r.object_id, r.grasp_id, r.youngs_modulus, r.substep))
+            .map(|r| (r.object_id.clone(), r.grasp_id, r.youngs_modulus, r.substep))
+            .fold(None, pick)
+    };
+    let (oid, gid, e, sub) = key.ok_or_else(|| {
+        bad_input("no simulated (or predicted) sample matches --object/--grasp/--youngs/--substep")
+    })?;
+    let obj = objects
+        .iter()
+        .find(|o| o.object_id == oid)
+        .ok_or_else(|| bad_input(format!("reading '{}': no object '{oid}'", args.objects)))?;
+    let t = truth
+        .iter()
+        .find(|r| {
+            r.object_id == oid && r.grasp_id == gid && r.youngs_modulus == e && r.substep == sub
+        })
+        .ok_or_else(|| {
+            bad_input(format!(
+                "reading '{}': no simulation of object '{oid}' grasp {gid} E {e} substep {sub}",
+                args.truth
+            ))
+        })?;
+    let n = obj.vertices.len();
+    if t.stress.len() != n {
+        return Err(bad_input(format!(
+            "reading '{}': object '{oid}' grasp {gid}: {} stresses for {n} vertices",
+            args.truth,
+            t.stress.len()
+        )));
+    }
+    let p = preds.iter().find(|r| {
+        r.object_id == oid && r.grasp_id == gid && r.youngs_modulus == e && r.substep == sub
+    });
+    if let Some(p) = p
+        && (p.stress.len() != n || p.displacement.len() != n)
+    {
+        return Err(bad_input(format!(
+            "reading preds: object '{oid}' grasp {gid}: {} values for {n} vertices",
+            p.stress.len()
+        )));
+    }
+    std::fs::create_dir_all(&args.out_dir)
+        .with_context(|| format!("creating '{}'", args.out_dir.display()))?;
+    let stem = format!(
+        "{}-g{gid}-E{e:.0e}-s{sub}",
+        defgrasp_geom::export::file_stem(&oid)
+    );
+    draw_fields(&args, obj, t, p, &stem)?;
+    let fields = vtu_fields(t, p);
     let vtu = args.out_dir.join(format!("{stem}.vtu"));
     write_vtu(&vtu, obj, &fields).with_context(|| format!("writing '{}'", vtu.display()))?;
     defgrasp_cli::summary(
