@@ -302,6 +302,26 @@ fn writes_a_stream_to_stdout_and_plates_work() {
     );
 }
 
+/// `count` antipodal grasps (seed 0) of the objects in `input`, into `g.parquet`.
+fn antipodal_grasps(w: &Workdir, input: &str, count: usize) {
+    let count = count.to_string();
+    w.run(
+        "antipodal",
+        &[
+            "-i",
+            input,
+            "--count",
+            &count,
+            "--seed",
+            "0",
+            "-q",
+            "-o",
+            "g.parquet",
+        ],
+    )
+    .ok();
+}
+
 /// femsim of `ball.parquet` under `g.parquet` between frictionless plates at E = 1e6 Pa, 10
 /// substeps, into `s.parquet` (the Hertz set-up).
 fn squeeze_between_frictionless_plates(w: &Workdir) {
@@ -348,21 +368,7 @@ fn a_frictionless_squeeze_of_a_ball_runs_to_the_full_force() {
         ],
     )
     .ok();
-    w.run(
-        "antipodal",
-        &[
-            "-i",
-            "ball.parquet",
-            "--count",
-            "2",
-            "--seed",
-            "0",
-            "-q",
-            "-o",
-            "g.parquet",
-        ],
-    )
-    .ok();
+    antipodal_grasps(&w, "ball.parquet", 2);
     squeeze_between_frictionless_plates(&w);
     let rows = read_sims(&w, "s.parquet");
     assert_eq!(rows.len(), 2 * 10);
@@ -500,21 +506,7 @@ fn a_ball_graded_towards_its_contacts_follows_hertz_between_frictionless_plates(
         w.run("meshgen", &a).ok();
     };
     ball(&[], "coarse.parquet");
-    w.run(
-        "antipodal",
-        &[
-            "-i",
-            "coarse.parquet",
-            "--count",
-            "1",
-            "--seed",
-            "0",
-            "-q",
-            "-o",
-            "g.parquet",
-        ],
-    )
-    .ok();
+    antipodal_grasps(&w, "coarse.parquet", 1);
     let grasp: GraspRow = read_table(&Location::Path(w.path("g.parquet")), Some(&grasps::spec()))
         .unwrap()
         .rows(grasps::from_batch)

@@ -42,6 +42,32 @@ fn longer(x: (f64, u32, u32), y: (f64, u32, u32)) -> bool {
     x.0 > y.0 || (x.0 == y.0 && (x.1, x.2) > (y.1, y.2))
 }
 
+/// Bisects the `cells` (tets or triangles) listed in `around`, which all hold edge (a, b), at the
+/// new vertex `m`: each cell keeps a and gets m for b, its new twin has m for a and keeps b;
+/// `incident` (cells around each vertex) follows.
+fn bisect<const N: usize>(
+    cells: &mut Vec<[u32; N]>,
+    incident: &mut [Vec<u32>],
+    around: &[u32],
+    (a, b): (u32, u32),
+    m: u32,
+) {
+    for &c in around {
+        let old = cells[c as usize];
+        let twin = cells.len() as u32;
+        cells[c as usize] = old.map(|v| if v == b { m } else { v });
+        cells.push(old.map(|v| if v == a { m } else { v }));
+        incident[b as usize].retain(|&x| x != c);
+        incident[b as usize].push(twin);
+        for &v in &old {
+            if v != a && v != b {
+                incident[v as usize].push(twin);
+            }
+        }
+        incident[m as usize].extend([c, twin]);
+    }
+}
+
 /// The mesh being refined, with the incidences a split needs.
 pub(crate) struct Refiner<'a> {
     dom: &'a Domain<'a>,
@@ -49,7 +75,7 @@ pub(crate) struct Refiner<'a> {
     pub tets: Vec<[u32; 4]>,
     pub faces: Vec<[u32; 3]>,
     /// Tets and boundary faces around each vertex.
-    vtets: Vec<Vec<u32>>,
+    pub vtets: Vec<Vec<u32>>,
     vfaces: Vec<Vec<u32>>,
 }
 
@@ -80,10 +106,6 @@ impl<'a> Refiner<'a> {
             vtets,
             vfaces,
         }
-    }
-
-    pub fn vertex_tets(&self) -> &[Vec<u32>] {
-        &self.vtets
     }
 
     fn around(&self, a: u32, b: u32) -> Vec<u32> {
@@ -156,35 +178,8 @@ impl<'a> Refiner<'a> {
         self.pos.push(mid);
         self.vtets.push(Vec::new());
         self.vfaces.push(Vec::new());
-        for &t in around {
-            let old = self.tets[t as usize];
-            let new_t = self.tets.len() as u32;
-            // The tet keeps a and gets m for b; its twin has m for a and keeps b.
-            self.tets[t as usize] = old.map(|v| if v == b { m } else { v });
-            self.tets.push(old.map(|v| if v == a { m } else { v }));
-            self.vtets[b as usize].retain(|&x| x != t);
-            self.vtets[b as usize].push(new_t);
-            for &v in &old {
-                if v != a && v != b {
-                    self.vtets[v as usize].push(new_t);
-                }
-            }
-            self.vtets[m as usize].extend([t, new_t]);
-        }
-        for &f in &on_faces {
-            let old = self.faces[f as usize];
-            let new_f = self.faces.len() as u32;
-            self.faces[f as usize] = old.map(|v| if v == b { m } else { v });
-            self.faces.push(old.map(|v| if v == a { m } else { v }));
-            self.vfaces[b as usize].retain(|&x| x != f);
-            self.vfaces[b as usize].push(new_f);
-            for &v in &old {
-                if v != a && v != b {
-                    self.vfaces[v as usize].push(new_f);
-                }
-            }
-            self.vfaces[m as usize].extend([f, new_f]);
-        }
+        bisect(&mut self.tets, &mut self.vtets, around, (a, b), m);
+        bisect(&mut self.faces, &mut self.vfaces, &on_faces, (a, b), m);
         // A boundary midpoint goes onto the true surface, offset as far as its edge's ends are
         // off it (the mesher sets curved-surface vertices slightly outside to keep the volume),
         // unless that would invert a tet.

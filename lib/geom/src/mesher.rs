@@ -410,19 +410,14 @@ fn grade(dom: &Domain, b: Built, opts: &MeshOptions) -> Result<Built, MeshError>
             )),
             e => e,
         })?;
-    let adj = m.vertex_tets().to_vec();
     let Refiner {
         mut pos,
         tets,
         faces,
+        vtets: adj,
         ..
     } = m;
-    let mut is_surface = vec![false; pos.len()];
-    for f in &faces {
-        for &v in f {
-            is_surface[v as usize] = true;
-        }
-    }
+    let is_surface = surface_flags(pos.len(), &faces);
     // Boundary vertices stay where the bisection put them; new interior ones are smoothed.
     let new: Vec<u32> = new.filter(|&v| !is_surface[v as usize]).collect();
     smooth_some(
@@ -435,13 +430,36 @@ fn grade(dom: &Domain, b: Built, opts: &MeshOptions) -> Result<Built, MeshError>
         &is_surface,
         Some(&new),
     );
-    let h = b.h;
-    check_positive(&pos, &tets, h, "refinement left a tet with")?;
-    let volume = mesh_volume(&pos, &tets);
-    let (min_dihedral, max_dihedral) = dihedral_range(&pos, &tets);
-    let hausdorff = hausdorff(dom, &pos, &faces, h);
-    Ok(Built {
-        vertices: pos,
+    check_positive(&pos, &tets, b.h, "refinement left a tet with")?;
+    Ok(measured(dom, pos, tets, faces, is_surface, b.h))
+}
+
+/// Whether each of `n` vertices is on one of the boundary `faces`.
+fn surface_flags(n: usize, faces: &[[u32; 3]]) -> Vec<bool> {
+    let mut is_surface = vec![false; n];
+    for f in faces {
+        for &v in f {
+            is_surface[v as usize] = true;
+        }
+    }
+    is_surface
+}
+
+/// A finished mesh with its quality report: volume and its error, dihedral range, Hausdorff
+/// distance to the true surface.
+fn measured(
+    dom: &Domain,
+    vertices: Vec<[f64; 3]>,
+    tets: Vec<[u32; 4]>,
+    faces: Vec<[u32; 3]>,
+    is_surface: Vec<bool>,
+    h: f64,
+) -> Built {
+    let volume = mesh_volume(&vertices, &tets);
+    let (min_dihedral, max_dihedral) = dihedral_range(&vertices, &tets);
+    let hausdorff = hausdorff(dom, &vertices, &faces, h);
+    Built {
+        vertices,
         tets,
         faces,
         is_surface,
@@ -451,7 +469,7 @@ fn grade(dom: &Domain, b: Built, opts: &MeshOptions) -> Result<Built, MeshError>
         max_dihedral,
         volume_error: (volume - dom.volume).abs() / dom.volume,
         hausdorff,
-    })
+    }
 }
 
 /// Fails with `what` when a tet's volume is not positive (relative to the lattice cell h³).
@@ -598,12 +616,7 @@ fn build(dom: &Domain, lat: &Lattice) -> Result<Built, MeshError> {
         }));
     }
     let mut faces = boundary_faces(&tets);
-    let mut is_surface = vec![false; vertices.len()];
-    for f in &faces {
-        for &v in f {
-            is_surface[v as usize] = true;
-        }
-    }
+    let mut is_surface = surface_flags(vertices.len(), &faces);
     let mut adj = vertex_tets(vertices.len(), &tets);
     let mut fixed = vec![false; vertices.len()];
     smooth(dom, &mut vertices, &tets, &faces, &adj, &is_surface, &fixed);
@@ -686,22 +699,7 @@ fn build(dom: &Domain, lat: &Lattice) -> Result<Built, MeshError> {
             check.euler
         )));
     }
-    let volume = mesh_volume(&vertices, &tets);
-    let (min_dihedral, max_dihedral) = dihedral_range(&vertices, &tets);
-    let volume_error = (volume - dom.volume).abs() / dom.volume;
-    let hausdorff = hausdorff(dom, &vertices, &faces, h);
-    Ok(Built {
-        vertices,
-        tets,
-        faces,
-        is_surface,
-        h,
-        volume,
-        min_dihedral,
-        max_dihedral,
-        volume_error,
-        hausdorff,
-    })
+    Ok(measured(dom, vertices, tets, faces, is_surface, h))
 }
 
 pub(crate) fn vertex_tets(nv: usize, tets: &[[u32; 4]]) -> Vec<Vec<u32>> {

@@ -208,14 +208,18 @@ impl GraspGraph {
                 &all
             }
         };
-        let edges = |edges: &[[u32; 2]]| -> Vec<[u32; 2]> {
-            if keep.len() == self.n_nodes() {
-                return edges.to_vec();
-            }
+        // new index of each kept node (u32::MAX: dropped), once for both edge sets
+        let index: Option<Vec<u32>> = (keep.len() != self.n_nodes()).then(|| {
             let mut index = vec![u32::MAX; self.n_nodes()];
             for (k, &i) in keep.iter().enumerate() {
                 index[i] = k as u32;
             }
+            index
+        });
+        let edges = |edges: &[[u32; 2]]| -> Vec<[u32; 2]> {
+            let Some(index) = &index else {
+                return edges.to_vec();
+            };
             edges
                 .iter()
                 .filter_map(|e| {
