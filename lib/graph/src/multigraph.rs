@@ -5,7 +5,9 @@
 //! surface nodes) and is built once per object; [`ObjectGraph::with_pads`] adds the pads of one
 //! grasp. [`build_graph`] does both for a Franka grasp pose and first-contact finger closures.
 
-use defgrasp_core::schema::graphs::{GraphRow, NODE_GRIPPER, NODE_INTERIOR, NODE_SURFACE};
+use defgrasp_core::schema::graphs::{
+    GraphRow, KeptNodes, NODE_GRIPPER, NODE_INTERIOR, NODE_SURFACE,
+};
 use defgrasp_core::schema::objects::ObjectRow;
 use defgrasp_grasp::gripper::{PadMesh, Pose, closing_direction, pad_triangles, place_pad};
 use nalgebra::{Point3, Vector3};
@@ -208,25 +210,10 @@ impl GraspGraph {
                 &all
             }
         };
-        // new index of each kept node (u32::MAX: dropped), once for both edge sets
-        let index: Option<Vec<u32>> = (keep.len() != self.n_nodes()).then(|| {
-            let mut index = vec![u32::MAX; self.n_nodes()];
-            for (k, &i) in keep.iter().enumerate() {
-                index[i] = k as u32;
-            }
-            index
-        });
-        let edges = |edges: &[[u32; 2]]| -> Vec<[u32; 2]> {
-            let Some(index) = &index else {
-                return edges.to_vec();
-            };
-            edges
-                .iter()
-                .filter_map(|e| {
-                    let (a, b) = (index[e[0] as usize], index[e[1] as usize]);
-                    (a != u32::MAX && b != u32::MAX).then_some([a, b])
-                })
-                .collect()
+        let kept = (keep.len() != self.n_nodes()).then(|| KeptNodes::new(self.n_nodes(), keep));
+        let edges = |edges: &[[u32; 2]]| match &kept {
+            Some(kept) => kept.edges(edges),
+            None => edges.to_vec(),
         };
         GraphRow {
             object_id: object_id.into(),

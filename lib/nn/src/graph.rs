@@ -4,7 +4,9 @@
 //! Edges are directed here: every undirected pair (i, j) of the table becomes i → j and j → i.
 //! Edge e carries a message from `senders[e]` to `receivers[e]`.
 
-use defgrasp_core::schema::graphs::{GraphRow, NODE_GRIPPER, NODE_INTERIOR, NODE_SURFACE};
+use defgrasp_core::schema::graphs::{
+    GraphRow, KeptNodes, NODE_GRIPPER, NODE_INTERIOR, NODE_SURFACE,
+};
 use tch::{Device, Kind, Tensor};
 
 /// A graph (or a disjoint union of graphs) on one device. Positions are kept apart (see
@@ -311,25 +313,13 @@ pub fn prune_unreachable(row: &GraphRow, hops: usize) -> GraphRow {
     if keep.len() == n {
         return row.clone();
     }
-    let mut new_index = vec![u32::MAX; n];
-    for (k, &i) in keep.iter().enumerate() {
-        new_index[i] = k as u32;
-    }
-    let remap = |edges: &[[u32; 2]]| -> Vec<[u32; 2]> {
-        edges
-            .iter()
-            .filter_map(|e| {
-                let (a, b) = (new_index[e[0] as usize], new_index[e[1] as usize]);
-                (a != u32::MAX && b != u32::MAX).then_some([a, b])
-            })
-            .collect()
-    };
+    let kept = KeptNodes::new(n, &keep);
     GraphRow {
         node_type: keep.iter().map(|&i| row.node_type[i]).collect(),
         position: keep.iter().map(|&i| row.position[i]).collect(),
         direction: keep.iter().map(|&i| row.direction[i]).collect(),
-        mesh_edges: remap(&row.mesh_edges),
-        contact_edges: remap(&row.contact_edges),
+        mesh_edges: kept.edges(&row.mesh_edges),
+        contact_edges: kept.edges(&row.contact_edges),
         ..row.clone()
     }
 }

@@ -166,6 +166,35 @@ impl GraphRow {
     }
 }
 
+/// The new numbering of a graph's nodes when only some are kept (in the order listed), for
+/// renumbering its edges.
+pub struct KeptNodes {
+    /// New index of each old node, `u32::MAX` for a dropped one.
+    index: Vec<u32>,
+}
+
+impl KeptNodes {
+    /// `keep`: the kept nodes of `n_nodes`, in their new order.
+    pub fn new(n_nodes: usize, keep: &[usize]) -> Self {
+        let mut index = vec![u32::MAX; n_nodes];
+        for (k, &i) in keep.iter().enumerate() {
+            index[i] = k as u32;
+        }
+        KeptNodes { index }
+    }
+
+    /// The edges between kept nodes, renumbered, in their order.
+    pub fn edges(&self, edges: &[[u32; 2]]) -> Vec<[u32; 2]> {
+        edges
+            .iter()
+            .filter_map(|e| {
+                let (a, b) = (self.index[e[0] as usize], self.index[e[1] as usize]);
+                (a != u32::MAX && b != u32::MAX).then_some([a, b])
+            })
+            .collect()
+    }
+}
+
 pub fn to_batch(rows: &[GraphRow]) -> RecordBatch {
     macro_rules! c {
         ($f:ident, $b:path) => {
