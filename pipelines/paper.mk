@@ -152,8 +152,8 @@ $(P)/table1.md: $(foreach l,grasp modulus object real,$(P)/$(l)/preds.parquet) $
 # nearest PAPER_GROUP_SIZE, then the next, ...; `all` is their union); one model per group on the
 # unseen-real-object split, trained on that group's objects only, scored on the test shapes.
 TABLE2_SETS := $(foreach g,$(shell seq 1 $(PAPER_GROUPS)),group$(g)) all
-$(P)/groups.txt: $(OBJECTS) $(BIN)/meshgen
-	$(BIN)/meshgen groups -i $(P)/objects --test-objects $(subst $(space),$(comma),$(REAL_IDS)) \
+$(P)/groups.txt: $(OBJECTS) $(BIN)/evaluate
+	$(BIN)/evaluate groups -i $(P)/objects --test-objects $(subst $(space),$(comma),$(REAL_IDS)) \
 	  --groups $(PAPER_GROUPS) --size $(PAPER_GROUP_SIZE) --seed $(SEED) -o $@
 define group
 $(P)/table2/$(1)/model/config.json: $(P)/graphs-e0.parquet $(P)/groups.txt $(BIN)/train

@@ -4,7 +4,7 @@
 mod common;
 
 use common::Workdir;
-use defgrasp_core::io::{Location, read_table, write_table};
+use defgrasp_core::io::{Location, read_rows, read_table, write_table};
 use defgrasp_core::schema::metrics::{self, MetricRow};
 use defgrasp_core::schema::objects::{self, ObjectRow};
 use defgrasp_core::schema::preds::{self, PredRow};
@@ -791,4 +791,104 @@ fn the_level_defaults_to_the_split_column_predict_recorded() {
             .map(|r| &r.split)
             .collect::<std::collections::BTreeSet<_>>()
     );
+}
+
+#[test]
+fn evaluate_groups_rank_objects_by_chamfer_distance_to_the_test_objects() {
+    let w = Workdir::new();
+    // a 4 cm test cube; candidates at growing distance from it in shape
+    let shapes: [(&str, &[&str]); 5] = [
+        ("test", &["cuboid", "--size", "0.04,0.04,0.04"]),
+        ("near", &["cuboid", "--size", "0.042,0.04,0.04"]),
+        ("mid", &["cuboid", "--size", "0.05,0.04,0.04"]),
+        ("far", &["cuboid", "--size", "0.08,0.04,0.04"]),
+        ("farther", &["cuboid", "--size", "0.11,0.04,0.04"]),
+    ];
+    std::fs::create_dir(w.path("objects")).unwrap();
+    for (id, args) in shapes {
+        let mut a = vec!["shape"];
+        a.extend_from_slice(args);
+        let out = format!("objects/{id}.parquet");
+        a.extend(["--target-vertices", "200", "-o", &out]);
+        w.run("meshgen", &a).ok();
+    }
+    let ids: Vec<String> = read_rows(
+        &Location::Path(w.path("objects")),
+        &objects::spec(),
+        objects::from_batch,
+    )
+    .unwrap()
+    .iter()
+    .map(|r| r.object_id.clone())
+    .collect();
+    let id = |size: &str| {
+        ids.iter()
+            .find(|i| i.contains(size))
+            .unwrap_or_else(|| panic!("{size} in {ids:?}"))
+            .clone()
+    };
+    let test = id("0.040x0.040x0.040");
+    let out = w
+        .run(
+            "evaluate",
+            &[
+                "groups",
+                "-i",
+                "objects",
+                "--test-objects",
+                &test,
+                "--groups",
+                "2",
+                "--size",
+                "2",
+                "--samples",
+                "2000",
+            ],
+        )
+        .ok()
+        .stdout();
+    let expect = format!(
+        "group1 {},{}\ngroup2 {},{}\nall {},{},{},{}\n",
+        id("0.042x"),
+        id("0.050x"),
+        id("0.080x"),
+        id("0.110x"),
+        id("0.042x"),
+        id("0.050x"),
+        id("0.080x"),
+        id("0.110x")
+    );
+    assert_eq!(out, expect);
+    // too few objects, an unknown test id: exit 2 with the reason, no file
+    w.run(
+        "evaluate",
+        &[
+            "groups",
+            "-i",
+            "objects",
+            "--test-objects",
+            &test,
+            "--size",
+            "5",
+            "-o",
+            "g.txt",
+        ],
+    )
+    .status(2)
+    .stderr_has("fewer than 3 group(s) of 5");
+    w.run(
+        "evaluate",
+        &[
+            "groups",
+            "-i",
+            "objects",
+            "--test-objects",
+            "pear",
+            "-o",
+            "g.txt",
+        ],
+    )
+    .status(2)
+    .stderr_has("no object 'pear'");
+    assert!(!w.path("g.txt").exists());
 }

@@ -72,9 +72,7 @@ fn main() -> ExitCode {
     defgrasp_cli::run_main("antipodal", || run(Args::parse()))
 }
 
-fn run(args: Args) -> anyhow::Result<()> {
-    let start = Instant::now();
-    args.threads.init()?;
+fn check(args: &Args) -> anyhow::Result<()> {
     if args.count == 0 {
         return Err(bad_input("--count must be at least 1"));
     }
@@ -97,6 +95,46 @@ fn run(args: Args) -> anyhow::Result<()> {
             args.grasp_depth
         )));
     }
+    Ok(())
+}
+
+/// The summary line: objects, grasps found per object, shortfalls, rejections, time.
+fn summary_line(
+    args: &Args,
+    objects: usize,
+    per_object: &[usize],
+    short: usize,
+    rejections: &Rejections,
+    start: Instant,
+) -> String {
+    let found: usize = per_object.iter().sum();
+    let mut sorted = per_object.to_vec();
+    sorted.sort_unstable();
+    let spread = if sorted.is_empty() {
+        "none".to_string()
+    } else {
+        format!(
+            "min {}, median {}, max {}",
+            sorted[0],
+            sorted[sorted.len() / 2],
+            sorted[sorted.len() - 1]
+        )
+    };
+    format!(
+        "{} objects → {found} grasps (per object: {spread}; {} short of {}); rejected: {}; {:.2} s → {}",
+        objects,
+        short,
+        args.count,
+        rejections.describe(),
+        start.elapsed().as_secs_f64(),
+        args.output.output
+    )
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    let start = Instant::now();
+    args.threads.init()?;
+    check(&args)?;
     let quiet = args.quiet.quiet;
     let mut prov = Provenance::new("antipodal", env!("CARGO_PKG_VERSION")).seed(args.seed.seed);
     let table = io::read_table(&args.input.input, Some(&objects::spec()))?;
@@ -149,30 +187,16 @@ fn run(args: Args) -> anyhow::Result<()> {
     for line in &short {
         defgrasp_cli::summary("antipodal", quiet, line);
     }
-    let found: usize = per_object.iter().sum();
-    let mut sorted = per_object.clone();
-    sorted.sort_unstable();
-    let spread = if sorted.is_empty() {
-        "none".to_string()
-    } else {
-        format!(
-            "min {}, median {}, max {}",
-            sorted[0],
-            sorted[sorted.len() / 2],
-            sorted[sorted.len() - 1]
-        )
-    };
     defgrasp_cli::summary(
         "antipodal",
         quiet,
-        format!(
-            "{} objects → {found} grasps (per object: {spread}; {} short of {}); rejected: {}; {:.2} s → {}",
+        summary_line(
+            &args,
             objects.len(),
+            &per_object,
             short.len(),
-            args.count,
-            rejections.describe(),
-            start.elapsed().as_secs_f64(),
-            args.output.output
+            &rejections,
+            start,
         ),
     );
     Ok(())

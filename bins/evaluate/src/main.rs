@@ -13,6 +13,7 @@ use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+mod groups;
 mod planning;
 
 use clap::Parser;
@@ -44,7 +45,9 @@ Examples:
   evaluate --preds real.parquet --level split_real --train-objects cup-01,cup-02 \\
            --truth sims.parquet --objects objects.parquet -o - | duckdb -c \"from read_parquet('/dev/stdin')\"
   # the grasp-planning check from femsim's truth (see evaluate planning --help)
-  evaluate planning --truth sims.parquet --refined refined.parquet --refined-truth refined-sims.parquet";
+  evaluate planning --truth sims.parquet --refined refined.parquet --refined-truth refined-sims.parquet
+  # Table II's training groups by Chamfer distance to the test objects (see evaluate groups --help)
+  evaluate groups -i objects/ --test-objects lemon,strawberry --groups 3 --size 5 -o groups.txt";
 
 fn long_help() -> String {
     format!(
@@ -153,6 +156,12 @@ fn main() -> ExitCode {
         argv.remove(0);
         return defgrasp_cli::run_main("evaluate planning", || {
             planning::run(planning::PlanningArgs::parse_from(argv))
+        });
+    }
+    if argv.get(1).is_some_and(|a| a == "groups") {
+        argv.remove(0);
+        return defgrasp_cli::run_main("evaluate groups", || {
+            groups::run(groups::GroupsArgs::parse_from(argv))
         });
     }
     defgrasp_cli::run_main("evaluate", || run(Args::parse()))

@@ -170,6 +170,68 @@ fn ramps_to_run(
     Ok((items, skipped))
 }
 
+/// The output: a part per ramp beside a file (resumable), in-order streaming to stdout.
+fn open_output(args: &Args, prov: &Provenance) -> Result<PartWriter> {
+    let schema = Arc::new(
+        sims::spec()
+            .schema()
+            .as_ref()
+            .clone()
+            .with_metadata(prov.to_metadata()),
+    );
+    Ok(PartWriter::open(
+        &args.output,
+        &sims::spec(),
+        schema,
+        args.resume,
+        |b| {
+            let ids = defgrasp_core::schema::access::strings(b, "object_id")?;
+            let gid = defgrasp_core::schema::access::u32s(b, "grasp_id")?;
+            let e = defgrasp_core::schema::access::f64s(b, "youngs_modulus")?;
+            Ok((0..ids.len())
+                .map(|i| part_name(&ids[i], gid[i], e[i]))
+                .collect())
+        },
+    )?)
+}
+
+/// Runs the ramps `todo` (index into the items, item) on the rayon pool and writes each as it
+/// finishes, under the part name `key`; returns the count of each final status.
+fn simulate(
+    todo: &[(usize, Item)],
+    run_one: &(dyn Fn(&Item) -> (Vec<sims::SimRow>, Status) + Sync),
+    key: &dyn Fn(usize) -> String,
+    out: &mut PartWriter,
+    quiet: bool,
+) -> Result<BTreeMap<String, usize>> {
+    let pb = defgrasp_cli::progress(todo.len() as u64, "femsim", quiet);
+    let (tx, rx) = mpsc::channel::<(usize, Vec<sims::SimRow>, Status)>();
+    let mut counts: BTreeMap<String, usize> = BTreeMap::new();
+    let mut write_err: Option<anyhow::Error> = None;
+    std::thread::scope(|scope| {
+        scope.spawn(move || {
+            todo.par_iter().for_each_with(tx, |tx, (k, it)| {
+                let (rows, status) = run_one(it);
+                let _ = tx.send((*k, rows, status));
+            });
+        });
+        for (k, rows, status) in rx {
+            *counts.entry(status.as_str().to_string()).or_default() += 1;
+            pb.inc(1);
+            if write_err.is_none()
+                && let Err(e) = out.write(k, &key(k), sims::to_batch(&rows))
+            {
+                write_err = Some(e.into());
+            }
+        }
+    });
+    pb.finish_and_clear();
+    match write_err {
+        Some(e) => Err(e),
+        None => Ok(counts),
+    }
+}
+
 fn run(args: Args) -> Result<()> {
     args.threads.init()?;
     faer::set_global_parallelism(faer::Par::Seq);
@@ -192,7 +254,6 @@ fn run(args: Args) -> Result<()> {
         gripper,
         ..SimParams::new(args.youngs[y])
     };
-
     let key = |it: &Item| {
         let g = &grs[it.grasp];
         part_name(&g.object_id, g.grasp_id, args.youngs[it.youngs])
@@ -200,22 +261,7 @@ fn run(args: Args) -> Result<()> {
     let mut prov = Provenance::new("femsim", env!("CARGO_PKG_VERSION"));
     prov.input(&otable);
     prov.input(&gtable);
-    let schema = Arc::new(
-        sims::spec()
-            .schema()
-            .as_ref()
-            .clone()
-            .with_metadata(prov.to_metadata()),
-    );
-    // a part per ramp beside a file output (resumable), in-order streaming to stdout
-    let mut out = PartWriter::open(&args.output, &sims::spec(), schema, args.resume, |b| {
-        let ids = defgrasp_core::schema::access::strings(b, "object_id")?;
-        let gid = defgrasp_core::schema::access::u32s(b, "grasp_id")?;
-        let e = defgrasp_core::schema::access::f64s(b, "youngs_modulus")?;
-        Ok((0..ids.len())
-            .map(|i| part_name(&ids[i], gid[i], e[i]))
-            .collect())
-    })?;
+    let mut out = open_output(&args, &prov)?;
     let todo: Vec<(usize, Item)> = items
         .iter()
         .copied()
@@ -226,35 +272,14 @@ fn run(args: Args) -> Result<()> {
     out.stream_order(todo.iter().map(|(k, _)| *k).collect());
 
     let ramps = Ramps::new(&objs);
-    let pb = defgrasp_cli::progress(todo.len() as u64, "femsim", args.quiet.quiet);
-    let (tx, rx) = mpsc::channel::<(usize, Vec<sims::SimRow>, Status)>();
-    let mut counts: BTreeMap<String, usize> = BTreeMap::new();
-    let mut write_err: Option<anyhow::Error> = None;
-    std::thread::scope(|scope| {
-        let todo = &todo;
-        let ramps = &ramps;
-        let grs = &grs;
-        let params_for = &params_for;
-        scope.spawn(move || {
-            todo.par_iter().for_each_with(tx, |tx, &(k, it)| {
-                let (rows, status) = ramps.run(it.object, &grs[it.grasp], &params_for(it.youngs));
-                let _ = tx.send((k, rows, status));
-            });
-        });
-        for (k, rows, status) in rx {
-            *counts.entry(status.as_str().to_string()).or_default() += 1;
-            pb.inc(1);
-            if write_err.is_none()
-                && let Err(e) = out.write(k, &key(&items[k]), sims::to_batch(&rows))
-            {
-                write_err = Some(e.into());
-            }
-        }
-    });
-    pb.finish_and_clear();
-    if let Some(e) = write_err {
-        return Err(e);
-    }
+    let run_one = |it: &Item| ramps.run(it.object, &grs[it.grasp], &params_for(it.youngs));
+    let counts = simulate(
+        &todo,
+        &run_one,
+        &|k| key(&items[k]),
+        &mut out,
+        args.quiet.quiet,
+    )?;
     let rows_out = out.finish(items.iter().map(key))?;
     let secs = start.elapsed().as_secs_f64();
     let by_status: Vec<String> = counts.iter().map(|(k, v)| format!("{k} {v}")).collect();

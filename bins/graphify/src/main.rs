@@ -105,19 +105,17 @@ fn main() -> ExitCode {
 fn plan_sims(
     args: &Args,
     prov: &mut Provenance,
-    input_error: &dyn Fn(GraphError) -> anyhow::Error,
-    sims_error: &dyn Fn(AccessError) -> anyhow::Error,
 ) -> anyhow::Result<(Vec<GroupInfo>, Option<Vec<SimGroup>>, usize)> {
     let n_sim_rows;
     let (infos, in_memory) = if args.sims == Location::Stdio {
         let mut rows = Vec::new();
         let t = io::stream_batches(&args.sims, Some(&sims::spec()), None, |b| {
-            rows.extend(sims::from_batch(&b).map_err(sims_error)?);
+            rows.extend(sims::from_batch(&b).map_err(|e| sims_error(args, e))?);
             anyhow::Ok(())
         })?;
         prov.input(&t);
         n_sim_rows = rows.len();
-        let groups = group_sims(rows).map_err(input_error)?;
+        let groups = group_sims(rows).map_err(|e| input_error(args, e))?;
         (
             groups.iter().map(SimGroup::info).collect::<Vec<_>>(),
             Some(groups),
@@ -129,15 +127,143 @@ fn plan_sims(
             Some(&sims::spec()),
             Some(&SIM_KEY_COLUMNS),
             |b| {
-                keys.extend(sim_keys(&b).map_err(sims_error)?);
+                keys.extend(sim_keys(&b).map_err(|e| sims_error(args, e))?);
                 anyhow::Ok(())
             },
         )?;
         prov.input(&t);
         n_sim_rows = keys.len();
-        (summarize(keys).map_err(input_error)?, None)
+        (summarize(keys).map_err(|e| input_error(args, e))?, None)
     };
     Ok((infos, in_memory, n_sim_rows))
+}
+
+/// Hands every wanted group, complete, to `f`: from memory (stdin), or streamed from the second
+/// pass over `sims`, each group as soon as its last substep has arrived.
+fn each_group(
+    args: &Args,
+    in_memory: Option<Vec<SimGroup>>,
+    wanted: &[GroupInfo],
+    mut f: impl FnMut(SimGroup) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    if let Some(groups) = in_memory {
+        let key = |o: &str, g: u32, e: f64, nu: f64| (o.to_string(), g, e.to_bits(), nu.to_bits());
+        let keep: std::collections::HashSet<_> = wanted
+            .iter()
+            .map(|g| key(&g.object_id, g.grasp_id, g.youngs_modulus, g.poisson_ratio))
+            .collect();
+        return groups
+            .into_iter()
+            .filter(|g| {
+                keep.contains(&key(
+                    &g.object_id,
+                    g.grasp_id,
+                    g.youngs_modulus,
+                    g.poisson_ratio,
+                ))
+            })
+            .try_for_each(f);
+    }
+    let mut asm = Assembler::new(wanted);
+    io::stream_batches(&args.sims, Some(&sims::spec()), None, |b| {
+        for row in sims::from_batch(&b).map_err(|e| sims_error(args, e))? {
+            if let Some(g) = asm.push(row) {
+                f(g)?;
+            }
+        }
+        anyhow::Ok(())
+    })?;
+    if asm.incomplete() > 0 {
+        return Err(bad_input(format!(
+            "reading '{}': {} (grasp, modulus) groups were incomplete on the second pass: did the table change while graphify ran?",
+            args.sims.display(),
+            asm.incomplete()
+        )));
+    }
+    Ok(())
+}
+
+/// Complete groups waiting to be built and written as one row group: at most [`CHUNK`] of them
+/// or [`CHUNK_BYTES`] of targets.
+#[derive(Default)]
+struct Chunk {
+    groups: Vec<SimGroup>,
+    bytes: usize,
+}
+
+impl Chunk {
+    /// Adds a group; returns the chunk's groups when it is full.
+    fn push(&mut self, g: SimGroup) -> Option<Vec<SimGroup>> {
+        self.bytes += target_bytes(&g);
+        self.groups.push(g);
+        (self.groups.len() >= CHUNK || self.bytes >= CHUNK_BYTES).then(|| self.take())
+    }
+    fn take(&mut self) -> Vec<SimGroup> {
+        self.bytes = 0;
+        std::mem::take(&mut self.groups)
+    }
+}
+
+/// A graph-building error as a bad-input error naming the table it comes from.
+fn input_error(args: &Args, e: GraphError) -> anyhow::Error {
+    let path = match &e {
+        GraphError::Mesh { .. }
+        | GraphError::Duplicate {
+            table: "objects", ..
+        } => Some(&args.objects),
+        GraphError::Duplicate { .. } => Some(&args.grasps),
+        GraphError::UnknownTestObject { .. } | GraphError::Config(_) => None,
+        _ => Some(&args.sims),
+    };
+    match path {
+        Some(p) => bad_input(format!("reading '{}': {e}", p.display())),
+        None => bad_input(e.to_string()),
+    }
+}
+
+/// A `sims` decoding error, naming the table.
+fn sims_error(args: &Args, e: AccessError) -> anyhow::Error {
+    anyhow::Error::from(io::IoError::Read {
+        path: args.sims.display(),
+        cause: e.to_string(),
+    })
+}
+
+fn check_args(args: &Args) -> anyhow::Result<()> {
+    let stdin_inputs = [&args.objects, &args.grasps, &args.sims]
+        .iter()
+        .filter(|l| ***l == Location::Stdio)
+        .count();
+    if stdin_inputs > 1 {
+        return Err(bad_input(
+            "only one of --objects, --grasps, --sims can be - (stdin)",
+        ));
+    }
+    if args.every_substep == 0 {
+        return Err(bad_input("--every-substep must be at least 1"));
+    }
+    if args
+        .test_objects
+        .iter()
+        .flatten()
+        .any(|s| s.trim().is_empty())
+    {
+        return Err(bad_input("--test-objects: empty object id in the list"));
+    }
+    Ok(())
+}
+
+/// The output table, its schema carrying the provenance and graphify's settings as metadata.
+fn create_writer(args: &Args, prov: &Provenance) -> anyhow::Result<TableWriter> {
+    let mut meta = prov.to_metadata();
+    meta.insert(META_CONTACT_RADIUS.into(), args.contact_radius.to_string());
+    meta.insert(META_PAD_SPACING.into(), args.pad_spacing.to_string());
+    meta.insert(
+        "defgrasp.graphify.every_substep".into(),
+        args.every_substep.to_string(),
+    );
+    let schema = std::sync::Arc::new(graphs::spec().schema().as_ref().clone().with_metadata(meta));
+    Ok(TableWriter::create(&args.output, schema)?)
 }
 
 /// The summary line: rows, exclusions, graph sizes, splits, output size and time.
@@ -192,26 +318,7 @@ fn summary_line(
 fn run(args: Args) -> anyhow::Result<()> {
     let start = Instant::now();
     args.threads.init()?;
-    let stdin_inputs = [&args.objects, &args.grasps, &args.sims]
-        .iter()
-        .filter(|l| ***l == Location::Stdio)
-        .count();
-    if stdin_inputs > 1 {
-        return Err(bad_input(
-            "only one of --objects, --grasps, --sims can be - (stdin)",
-        ));
-    }
-    if args.every_substep == 0 {
-        return Err(bad_input("--every-substep must be at least 1"));
-    }
-    if args
-        .test_objects
-        .iter()
-        .flatten()
-        .any(|s| s.trim().is_empty())
-    {
-        return Err(bad_input("--test-objects: empty object id in the list"));
-    }
+    check_args(&args)?;
     let quiet = args.quiet.quiet;
     let mut prov = Provenance::new("graphify", env!("CARGO_PKG_VERSION")).seed(args.seed.seed);
 
@@ -221,38 +328,15 @@ fn run(args: Args) -> anyhow::Result<()> {
     let t = io::read_table(&args.grasps, Some(&grasps::spec()))?;
     prov.input(&t);
     let grasp_rows = t.rows(grasps::from_batch)?;
-
-    let input_error = |e: GraphError| {
-        let path = match &e {
-            GraphError::Mesh { .. }
-            | GraphError::Duplicate {
-                table: "objects", ..
-            } => Some(&args.objects),
-            GraphError::Duplicate { .. } => Some(&args.grasps),
-            GraphError::UnknownTestObject { .. } | GraphError::Config(_) => None,
-            _ => Some(&args.sims),
-        };
-        match path {
-            Some(p) => bad_input(format!("reading '{}': {e}", p.display())),
-            None => bad_input(e.to_string()),
-        }
-    };
-    let sims_error = |e: defgrasp_core::schema::access::AccessError| {
-        anyhow::Error::from(io::IoError::Read {
-            path: args.sims.display(),
-            cause: e.to_string(),
-        })
-    };
-
-    let (infos, mut in_memory, n_sim_rows) =
-        plan_sims(&args, &mut prov, &input_error, &sims_error)?;
+    let (infos, in_memory, n_sim_rows) = plan_sims(&args, &mut prov)?;
     let config = Config {
         contact_radius: args.contact_radius,
         pad_spacing: args.pad_spacing,
         seed: args.seed.seed,
         test_objects: args.test_objects.clone(),
     };
-    let gf = Graphify::new(object_rows, grasp_rows, &infos, config).map_err(input_error)?;
+    let gf = Graphify::new(object_rows, grasp_rows, &infos, config)
+        .map_err(|e| input_error(&args, e))?;
     let mut excluded: BTreeMap<String, usize> = BTreeMap::new();
     let mut wanted = Vec::new();
     for info in args.shard.shard.select(infos) {
@@ -262,23 +346,14 @@ fn run(args: Args) -> anyhow::Result<()> {
         }
     }
 
-    let mut meta = prov.to_metadata();
-    meta.insert(META_CONTACT_RADIUS.into(), args.contact_radius.to_string());
-    meta.insert(META_PAD_SPACING.into(), args.pad_spacing.to_string());
-    meta.insert(
-        "defgrasp.graphify.every_substep".into(),
-        args.every_substep.to_string(),
-    );
-    let schema = std::sync::Arc::new(graphs::spec().schema().as_ref().clone().with_metadata(meta));
-    let mut writer = TableWriter::create(&args.output, schema)?;
+    let mut writer = create_writer(&args, &prov)?;
     let bar = defgrasp_cli::progress(wanted.len() as u64, "graphify", quiet);
     let mut stats = Stats::default();
     // builds a chunk of complete groups in parallel and writes it as one row group
-    let mut flush = |ready: &mut Vec<SimGroup>| -> anyhow::Result<()> {
-        if ready.is_empty() {
+    let mut flush = |chunk: Vec<SimGroup>| -> anyhow::Result<()> {
+        if chunk.is_empty() {
             return Ok(());
         }
-        let chunk = std::mem::take(ready);
         let n = chunk.len() as u64;
         let rows: Vec<graphs::GraphRow> = chunk
             .into_par_iter()
@@ -287,7 +362,7 @@ fn run(args: Args) -> anyhow::Result<()> {
                 gf.row(g)
             })
             .collect::<Result<_, _>>()
-            .map_err(input_error)?;
+            .map_err(|e| input_error(&args, e))?;
         for r in &rows {
             stats.add(r, &gf);
         }
@@ -295,62 +370,12 @@ fn run(args: Args) -> anyhow::Result<()> {
         bar.inc(n);
         Ok(())
     };
-    let mut ready = Vec::with_capacity(CHUNK);
-    let mut ready_bytes = 0usize;
-    match in_memory.take() {
-        Some(groups) => {
-            let keep: std::collections::HashSet<_> = wanted
-                .iter()
-                .map(|g| {
-                    (
-                        g.object_id.clone(),
-                        g.grasp_id,
-                        g.youngs_modulus.to_bits(),
-                        g.poisson_ratio.to_bits(),
-                    )
-                })
-                .collect();
-            for g in groups {
-                if keep.contains(&(
-                    g.object_id.clone(),
-                    g.grasp_id,
-                    g.youngs_modulus.to_bits(),
-                    g.poisson_ratio.to_bits(),
-                )) {
-                    ready_bytes += target_bytes(&g);
-                    ready.push(g);
-                    if ready.len() >= CHUNK || ready_bytes >= CHUNK_BYTES {
-                        flush(&mut ready)?;
-                        ready_bytes = 0;
-                    }
-                }
-            }
-        }
-        None => {
-            let mut asm = Assembler::new(&wanted);
-            io::stream_batches(&args.sims, Some(&sims::spec()), None, |b| {
-                for row in sims::from_batch(&b).map_err(sims_error)? {
-                    if let Some(g) = asm.push(row) {
-                        ready_bytes += target_bytes(&g);
-                        ready.push(g);
-                        if ready.len() >= CHUNK || ready_bytes >= CHUNK_BYTES {
-                            flush(&mut ready)?;
-                            ready_bytes = 0;
-                        }
-                    }
-                }
-                anyhow::Ok(())
-            })?;
-            if asm.incomplete() > 0 {
-                return Err(bad_input(format!(
-                    "reading '{}': {} (grasp, modulus) groups were incomplete on the second pass: did the table change while graphify ran?",
-                    args.sims.display(),
-                    asm.incomplete()
-                )));
-            }
-        }
-    }
-    flush(&mut ready)?;
+    let mut chunk = Chunk::default();
+    each_group(&args, in_memory, &wanted, |g| match chunk.push(g) {
+        Some(full) => flush(full),
+        None => Ok(()),
+    })?;
+    flush(chunk.take())?;
     bar.finish_and_clear();
     writer.finish()?;
 

@@ -4,7 +4,7 @@
 //! writes one VTU or MSH file per object. Meshing cost grows with the vertex count (linearly) and,
 //! for imports, with log(triangles) per inside/outside query.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::{Args as ClapArgs, Parser, Subcommand, ValueEnum};
@@ -30,8 +30,7 @@ Examples:
   meshgen family -o objects.parquet                      # the default 60 training objects
   meshgen family --families cup,annulus --per-family 4 --seed 3 -o tubes.parquet
   meshgen import scan.stl --scale 0.001 --id pear -o pear.parquet
-  meshgen export -i objects.parquet --format vtu --dir meshes/
-  meshgen groups -i objects/ --test-objects lemon,strawberry --groups 3 --size 5 -o groups.txt";
+  meshgen export -i objects.parquet --format vtu --dir meshes/";
 
 /// Primitive families and imported scans → quality tetrahedral meshes (isosurface stuffing on a
 /// body-centred cubic lattice). All lengths in metres; every object is centred on its centroid.
@@ -82,40 +81,6 @@ enum Cmd {
         id: Option<String>,
         #[command(flatten)]
         common: Common,
-    },
-    /// Training groups for unseen test objects by Chamfer distance (the paper's Table II): the
-    /// other objects are ranked by their mean Chamfer distance d_C to the test objects; group 1
-    /// takes the nearest --size, group 2 the next, and so on. Prints one line per group,
-    /// `groupK id,id,...`, then `all` with every grouped object; d_C per group goes to stderr.
-    Groups {
-        #[command(flatten)]
-        input: InputArg,
-        /// Test object ids (comma-separated); they are never grouped.
-        #[arg(
-            long = "test-objects",
-            value_name = "IDS",
-            value_delimiter = ',',
-            required = true
-        )]
-        test_objects: Vec<String>,
-        /// Number of groups.
-        #[arg(long, value_name = "N", default_value_t = 3)]
-        groups: usize,
-        /// Objects per group.
-        #[arg(long, value_name = "N", default_value_t = 5)]
-        size: usize,
-        /// Surface samples per object for d_C (count).
-        #[arg(long, value_name = "N", default_value_t = 10_000)]
-        samples: usize,
-        /// Text file to write the groups to (written atomically), or - for stdout.
-        #[arg(short = 'o', long = "output", value_name = "PATH", default_value = "-")]
-        output: PathBuf,
-        #[command(flatten)]
-        seed: SeedArg,
-        #[command(flatten)]
-        threads: ThreadsArg,
-        #[command(flatten)]
-        quiet: QuietArg,
     },
     /// Write each object of an objects table as a mesh file (VTU with a per-vertex is_surface
     /// flag, or Gmsh MSH 2.2) named <object_id>.<format>.
@@ -447,29 +412,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             common,
         } => {
             threads.init()?;
-            let mut shapes = Vec::new();
-            for name in &families {
-                let name = name.trim();
-                let list = family(name, per_family, seed.seed).ok_or_else(|| {
-                    bad_input(format!(
-                        "unknown family '{name}' (known: {})",
-                        FAMILIES.join(", ")
-                    ))
-                })?;
-                shapes.extend(list);
-            }
-            let pb = progress(shapes.len() as u64, "meshgen", common.quiet.quiet);
-            let opts = common.options();
-            let rows: Vec<Result<ObjectRow, anyhow::Error>> = shapes
-                .par_iter()
-                .map(|s| {
-                    let r = mesh_shape(s, &opts).map_err(|e| mesh_err(&s.id(), e));
-                    pb.inc(1);
-                    r
-                })
-                .collect();
-            pb.finish_and_clear();
-            let rows = rows.into_iter().collect::<Result<Vec<_>, _>>()?;
+            let rows = mesh_families(&families, per_family, seed.seed, &common)?;
             write(&common, &rows, prov.seed(seed.seed))
         }
         Cmd::Import {
@@ -482,135 +425,67 @@ fn run(args: Args) -> anyhow::Result<()> {
                 .map_err(|e| mesh_err("import", e))?;
             write(&common, &[row], prov)
         }
-        Cmd::Groups {
-            input,
-            test_objects,
-            groups,
-            size,
-            samples,
-            output,
-            seed,
-            threads,
-            quiet,
-        } => {
-            threads.init()?;
-            if groups == 0 || size == 0 || samples == 0 {
-                return Err(bad_input(
-                    "--groups, --size and --samples must be at least 1",
-                ));
-            }
-            let rows = io::read_rows(&input.input, &objects::spec(), objects::from_batch)?;
-            let text = chamfer_groups(&rows, &test_objects, groups, size, samples, seed.seed)
-                .map_err(|e| bad_input(format!("reading '{}': {e}", input.input)))?;
-            let mut lines = String::new();
-            for (name, ids, mean) in &text {
-                lines.push_str(&format!("{name} {}\n", ids.join(",")));
-                summary(
-                    "meshgen",
-                    quiet.quiet,
-                    format!(
-                        "{name}: {} object(s), mean d_C to the test objects {:.2} mm",
-                        ids.len(),
-                        mean * 1e3
-                    ),
-                );
-            }
-            if output.as_os_str() == "-" {
-                print!("{lines}");
-            } else {
-                defgrasp_cli::write_text_atomically(&output, &lines)
-                    .with_context(|| format!("writing '{}'", output.display()))?;
-            }
-            Ok(())
-        }
         Cmd::Export {
             input,
             format,
             dir,
             quiet,
-        } => {
-            let rows = io::read_rows(&input.input, &objects::spec(), objects::from_batch)?;
-            std::fs::create_dir_all(&dir)
-                .with_context(|| format!("creating '{}'", dir.display()))?;
-            let ext = match format {
-                Format::Vtu => "vtu",
-                Format::Msh => "msh",
-            };
-            for r in &rows {
-                let path = dir.join(format!("{}.{ext}", export::file_stem(&r.object_id)));
-                match format {
-                    Format::Vtu => export::write_vtu(&path, r, &[]),
-                    Format::Msh => export::write_msh(&path, r),
-                }
-                .with_context(|| format!("writing '{}'", path.display()))?;
-            }
-            summary(
-                "meshgen",
-                quiet.quiet,
-                format!("{} {ext} file(s) → {}", rows.len(), dir.display()),
-            );
-            Ok(())
-        }
+        } => export_meshes(&input, format, &dir, quiet.quiet),
     }
 }
 
-/// The groups of `meshgen groups`: (name, ids, mean d_C (m) of the group's objects to the test
-/// objects), the groups first and then `all`.
-fn chamfer_groups(
-    rows: &[ObjectRow],
-    test_ids: &[String],
-    groups: usize,
-    size: usize,
-    samples: usize,
+/// The meshes of `per_family` shapes of each family, meshed in parallel.
+fn mesh_families(
+    families: &[String],
+    per_family: usize,
     seed: u64,
-) -> Result<Vec<(String, Vec<String>, f64)>, String> {
-    use defgrasp_eval::chamfer::Cloud;
-    let mut test = Vec::new();
-    for id in test_ids {
-        let row = rows
-            .iter()
-            .find(|r| &r.object_id == id)
-            .ok_or_else(|| format!("column object_id: no object '{id}' (from --test-objects)"))?;
-        test.push(row);
+    common: &Common,
+) -> anyhow::Result<Vec<ObjectRow>> {
+    let mut shapes = Vec::new();
+    for name in families {
+        let name = name.trim();
+        let list = family(name, per_family, seed).ok_or_else(|| {
+            bad_input(format!(
+                "unknown family '{name}' (known: {})",
+                FAMILIES.join(", ")
+            ))
+        })?;
+        shapes.extend(list);
     }
-    let others: Vec<&ObjectRow> = rows
-        .iter()
-        .filter(|r| !test_ids.contains(&r.object_id))
-        .collect();
-    if others.len() < groups * size {
-        return Err(format!(
-            "{} object(s) besides the test objects, fewer than {groups} group(s) of {size}",
-            others.len()
-        ));
-    }
-    let test_clouds: Vec<Cloud> = test
+    let pb = progress(shapes.len() as u64, "meshgen", common.quiet.quiet);
+    let opts = common.options();
+    let rows: Vec<Result<ObjectRow, anyhow::Error>> = shapes
         .par_iter()
-        .map(|o| Cloud::new(o, samples, seed))
-        .collect();
-    let mut ranked: Vec<(f64, String)> = others
-        .par_iter()
-        .map(|o| {
-            let c = Cloud::new(o, samples, seed);
-            let mean = test_clouds.iter().map(|t| t.chamfer(&c).sum()).sum::<f64>()
-                / test_clouds.len() as f64;
-            (mean, o.object_id.clone())
+        .map(|s| {
+            let r = mesh_shape(s, &opts).map_err(|e| mesh_err(&s.id(), e));
+            pb.inc(1);
+            r
         })
         .collect();
-    ranked.sort_by(|a, b| a.0.total_cmp(&b.0).then_with(|| a.1.cmp(&b.1)));
-    let mut out = Vec::new();
-    for g in 0..groups {
-        let part = &ranked[g * size..(g + 1) * size];
-        out.push((
-            format!("group{}", g + 1),
-            part.iter().map(|(_, id)| id.clone()).collect(),
-            part.iter().map(|(d, _)| d).sum::<f64>() / size as f64,
-        ));
+    pb.finish_and_clear();
+    rows.into_iter().collect()
+}
+
+/// `meshgen export`: one mesh file per object.
+fn export_meshes(input: &InputArg, format: Format, dir: &Path, quiet: bool) -> anyhow::Result<()> {
+    let rows = io::read_rows(&input.input, &objects::spec(), objects::from_batch)?;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating '{}'", dir.display()))?;
+    let ext = match format {
+        Format::Vtu => "vtu",
+        Format::Msh => "msh",
+    };
+    for r in &rows {
+        let path = dir.join(format!("{}.{ext}", export::file_stem(&r.object_id)));
+        match format {
+            Format::Vtu => export::write_vtu(&path, r, &[]),
+            Format::Msh => export::write_msh(&path, r),
+        }
+        .with_context(|| format!("writing '{}'", path.display()))?;
     }
-    let all = &ranked[..groups * size];
-    out.push((
-        "all".to_string(),
-        all.iter().map(|(_, id)| id.clone()).collect(),
-        all.iter().map(|(d, _)| d).sum::<f64>() / all.len() as f64,
-    ));
-    Ok(out)
+    summary(
+        "meshgen",
+        quiet,
+        format!("{} {ext} file(s) → {}", rows.len(), dir.display()),
+    );
+    Ok(())
 }

@@ -12,7 +12,7 @@
 //! blocks: with the paper preset about 100 GFLOP per sample of a 1000-vertex object.
 
 use std::collections::HashMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
@@ -74,7 +74,7 @@ struct Args {
     #[arg(long = "batch-size", value_name = "N", default_value_t = 1)]
     batch_size: usize,
     /// Train only on these objects' `train` rows (comma-separated ids), e.g. one of the
-    /// `meshgen groups` training groups.
+    /// `evaluate groups` training groups.
     #[arg(long = "train-objects", value_name = "IDS", value_delimiter = ',')]
     train_objects: Option<Vec<String>>,
     /// Train on at most N samples (a seeded random subset of the training split).
@@ -327,6 +327,40 @@ fn reporter<'a>(
     }
 }
 
+fn options(args: &Args) -> TrainOptions {
+    TrainOptions {
+        epochs: args.epochs,
+        lr_start: args.lr_start,
+        lr_end: args.lr_end,
+        batch_size: args.batch_size,
+        max_samples: args.max_samples,
+        max_val_samples: args.max_val_samples,
+        substeps_per_graph: args.substeps_per_graph,
+        seed: args.seed.seed,
+        checkpoint_seconds: args.checkpoint_every,
+    }
+}
+
+/// Writes `provenance.json` into the model directory: this run's provenance and the input
+/// graphs' build settings (pad spacing, contact radius), so that `refine` rebuilds graphs as
+/// this model was trained on.
+fn write_provenance(
+    dir: &Path,
+    prov: &Provenance,
+    graphs_metadata: &HashMap<String, String>,
+) -> anyhow::Result<()> {
+    let mut meta = prov.to_metadata();
+    meta.extend(
+        graphs_metadata
+            .iter()
+            .filter(|(k, _)| k.starts_with("defgrasp.graphify."))
+            .map(|(k, v)| (k.clone(), v.clone())),
+    );
+    let prov_json = serde_json::to_string_pretty(&meta)?;
+    std::fs::write(dir.join("provenance.json"), prov_json)
+        .map_err(|e| anyhow::anyhow!("writing '{}': {e}", dir.join("provenance.json").display()))
+}
+
 fn run(args: Args) -> anyhow::Result<()> {
     let start = Instant::now();
     args.threads.init()?;
@@ -341,24 +375,8 @@ fn run(args: Args) -> anyhow::Result<()> {
     let mut prov = Provenance::new("train", env!("CARGO_PKG_VERSION")).seed(args.seed.seed);
     let table = io::read_table(&args.input.input, Some(&graphs::spec()))?;
     prov.input(&table);
-    let graph_settings: Vec<(String, String)> = table
-        .metadata
-        .iter()
-        .filter(|(k, _)| k.starts_with("defgrasp.graphify."))
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
     let rows = table.rows(graphs::from_batch)?;
-    let opts = TrainOptions {
-        epochs: args.epochs,
-        lr_start: args.lr_start,
-        lr_end: args.lr_end,
-        batch_size: args.batch_size,
-        max_samples: args.max_samples,
-        max_val_samples: args.max_val_samples,
-        substeps_per_graph: args.substeps_per_graph,
-        seed: args.seed.seed,
-        checkpoint_seconds: args.checkpoint_every,
-    };
+    let opts = options(&args);
     let (train_samples, val_samples) = samples(&args, &rows, &opts)?;
     let dataset = |rows: &[graphs::GraphRow]| {
         Dataset::new(rows, device)
@@ -389,13 +407,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     drop(rows);
     std::fs::create_dir_all(dir)
         .map_err(|e| anyhow::anyhow!("creating '{}': {e}", dir.display()))?;
-    // the graphs' build settings (pad spacing, contact radius), so that `refine` rebuilds
-    // graphs as this model was trained on
-    let mut meta = prov.to_metadata();
-    meta.extend(graph_settings);
-    let prov_json = serde_json::to_string_pretty(&meta)?;
-    std::fs::write(dir.join("provenance.json"), prov_json)
-        .map_err(|e| anyhow::anyhow!("writing '{}': {e}", dir.join("provenance.json").display()))?;
+    write_provenance(dir, &prov, &table.metadata)?;
 
     let remaining = (opts.epochs - state.epochs_done) as u64 * train_samples.len() as u64;
     let pb = defgrasp_cli::progress(remaining, "samples", quiet);

@@ -127,35 +127,22 @@ impl Table {
     }
 }
 
-/// Reads a whole table and, when `spec` is given, checks its schema first.
+/// Reads a whole table and, when `spec` is given, checks its schema first: [`stream_batches`]
+/// with every batch kept.
 pub fn read_table(location: &Location, spec: Option<&TableSpec>) -> Result<Table, IoError> {
-    let name = location.display();
-    let (schema, batches) = match location {
-        Location::Stdio => {
-            let stdin = std::io::stdin();
-            if stdin.is_terminal() {
-                return Err(IoError::read(
-                    "-",
-                    "standard input is a terminal; pipe an Arrow IPC stream into it or pass a file",
-                ));
-            }
-            let reader = StreamReader::try_new(BufReader::new(stdin.lock()), None)
-                .map_err(|e| IoError::read("-", format!("not an Arrow IPC stream ({e})")))?;
-            collect(&name, reader.schema(), reader)?
-        }
-        Location::Path(p) if p.is_dir() => read_dir(p, spec)?,
-        Location::Path(p) => read_file(p, spec)?,
-    };
-    if let Some(spec) = spec {
-        spec.check(&schema).map_err(|e| IoError::read(&name, e))?;
-    }
-    let metadata = schema.metadata().clone();
-    Ok(Table {
-        source: location.clone(),
-        schema,
-        batches,
-        metadata: metadata.into(),
-    })
+    let mut batches = Vec::new();
+    let mut table = stream_batches(location, spec, None, |b| {
+        batches.push(b);
+        Ok::<(), IoError>(())
+    })?;
+    // Batches carry the table's fields and no metadata (the metadata of a directory's shards may
+    // differ; the table's is in `Table::metadata`), so that they can go to any writer.
+    let fields = Arc::new(arrow_schema::Schema::new(table.schema.fields().clone()));
+    table.batches = batches
+        .into_iter()
+        .map(|b| RecordBatch::try_new(fields.clone(), b.columns().to_vec()).expect("same fields"))
+        .collect();
+    Ok(table)
 }
 
 /// Reads a table and converts it to typed rows.
@@ -165,70 +152,6 @@ pub fn read_rows<T>(
     from_batch: impl Fn(&RecordBatch) -> Result<Vec<T>, AccessError>,
 ) -> Result<Vec<T>, IoError> {
     read_table(location, Some(spec))?.rows(from_batch)
-}
-
-fn collect<I>(
-    name: &str,
-    schema: SchemaRef,
-    reader: I,
-) -> Result<(SchemaRef, Vec<RecordBatch>), IoError>
-where
-    I: Iterator<Item = Result<RecordBatch, arrow_schema::ArrowError>>,
-{
-    let batches = reader
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| IoError::read(name, format!("truncated or corrupt data ({e})")))?;
-    Ok((schema, batches))
-}
-
-fn read_file(p: &Path, spec: Option<&TableSpec>) -> Result<(SchemaRef, Vec<RecordBatch>), IoError> {
-    let name = p.display().to_string();
-    let file = File::open(p).map_err(|e| IoError::read(&name, e))?;
-    let len = file.metadata().map_err(|e| IoError::read(&name, e))?.len();
-    if len == 0 {
-        return Err(IoError::read(&name, "file is empty (0 bytes)"));
-    }
-    match Format::of(p) {
-        Some(Format::Parquet) => {
-            let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| {
-                IoError::read(
-                    &name,
-                    format!("not a valid Parquet file: truncated or corrupt ({e})"),
-                )
-            })?;
-            let schema = builder.schema().clone();
-            // Check before decoding, so a wrong file fails fast with the column named.
-            if let Some(spec) = spec {
-                spec.check(&schema).map_err(|e| IoError::read(&name, e))?;
-            }
-            let reader = builder
-                .with_batch_size(8192)
-                .build()
-                .map_err(|e| IoError::read(&name, e))?;
-            collect(&name, schema, reader)
-        }
-        Some(Format::Ipc) => match FileReader::try_new(BufReader::new(file), None) {
-            Ok(reader) => {
-                let schema = reader.schema();
-                collect(&name, schema, reader)
-            }
-            Err(_) => {
-                let file = File::open(p).map_err(|e| IoError::read(&name, e))?;
-                let reader = StreamReader::try_new(BufReader::new(file), None).map_err(|e| {
-                    IoError::read(
-                        &name,
-                        format!("not a valid Arrow IPC file: truncated or corrupt ({e})"),
-                    )
-                })?;
-                let schema = reader.schema();
-                collect(&name, schema, reader)
-            }
-        },
-        None => Err(IoError::read(
-            &name,
-            "unknown table format: use a .parquet or .arrow file, a directory of .parquet shards, or - for stdin",
-        )),
-    }
 }
 
 /// The table files of a shard directory, in name order (hidden and temporary files skipped).
@@ -247,44 +170,6 @@ pub fn shard_files(dir: &Path) -> Result<Vec<PathBuf>, IoError> {
         .collect();
     files.sort();
     Ok(files)
-}
-
-fn read_dir(
-    dir: &Path,
-    spec: Option<&TableSpec>,
-) -> Result<(SchemaRef, Vec<RecordBatch>), IoError> {
-    let name = dir.display().to_string();
-    let files = shard_files(dir)?;
-    if files.is_empty() {
-        return Err(IoError::read(
-            &name,
-            "directory holds no .parquet or .arrow shards",
-        ));
-    }
-    let mut schema: Option<SchemaRef> = None;
-    let mut batches = Vec::new();
-    for f in files {
-        let (s, b) = read_file(&f, spec)?;
-        match &schema {
-            None => schema = Some(s),
-            Some(first) => {
-                if first.fields() != s.fields() {
-                    return Err(IoError::read(
-                        &f.display().to_string(),
-                        format!("shard's columns differ from the first shard of '{name}'"),
-                    ));
-                }
-            }
-        }
-        batches.extend(b);
-    }
-    let schema = schema.expect("at least one shard");
-    // Batches must carry the common schema (metadata may differ between shards).
-    let batches = batches
-        .into_iter()
-        .map(|b| b.with_schema(schema.clone()).expect("same fields"))
-        .collect();
-    Ok((schema, batches))
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -262,6 +262,72 @@ pub fn sampling_floor(object: &ObjectRow, samples: usize, seed: u64) -> f64 {
     .sum()
 }
 
+/// One training group of [`groups_by_distance`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct DistanceGroup {
+    /// `group1`, `group2`, …, or `all`.
+    pub name: String,
+    pub object_ids: Vec<String>,
+    /// Mean over the group's objects of their mean d_C to the test objects (m).
+    pub mean_distance: f64,
+}
+
+/// Training groups for unseen test objects by Chamfer distance (the paper's Table II): the
+/// objects other than `test_ids` ranked by their mean d_C (on `samples` surface points each) to
+/// the test objects; group 1 takes the nearest `size`, group 2 the next, and so on, then `all`
+/// is their union. The message of an error names the column.
+pub fn groups_by_distance(
+    rows: &[ObjectRow],
+    test_ids: &[String],
+    groups: usize,
+    size: usize,
+    samples: usize,
+    seed: u64,
+) -> Result<Vec<DistanceGroup>, String> {
+    let mut test = Vec::new();
+    for id in test_ids {
+        let row = rows
+            .iter()
+            .find(|r| &r.object_id == id)
+            .ok_or_else(|| format!("column object_id: no object '{id}' (from --test-objects)"))?;
+        test.push(row);
+    }
+    let others: Vec<&ObjectRow> = rows
+        .iter()
+        .filter(|r| !test_ids.contains(&r.object_id))
+        .collect();
+    if others.len() < groups * size {
+        return Err(format!(
+            "{} object(s) besides the test objects, fewer than {groups} group(s) of {size}",
+            others.len()
+        ));
+    }
+    let test_clouds: Vec<Cloud> = test
+        .par_iter()
+        .map(|o| Cloud::new(o, samples, seed))
+        .collect();
+    let mut ranked: Vec<(f64, String)> = others
+        .par_iter()
+        .map(|o| {
+            let c = Cloud::new(o, samples, seed);
+            let mean = test_clouds.iter().map(|t| t.chamfer(&c).sum()).sum::<f64>()
+                / test_clouds.len() as f64;
+            (mean, o.object_id.clone())
+        })
+        .collect();
+    ranked.sort_by(|a, b| a.0.total_cmp(&b.0).then_with(|| a.1.cmp(&b.1)));
+    let group = |name: String, part: &[(f64, String)]| DistanceGroup {
+        name,
+        object_ids: part.iter().map(|(_, id)| id.clone()).collect(),
+        mean_distance: part.iter().map(|(d, _)| d).sum::<f64>() / part.len() as f64,
+    };
+    let mut out: Vec<DistanceGroup> = (0..groups)
+        .map(|g| group(format!("group{}", g + 1), &ranked[g * size..(g + 1) * size]))
+        .collect();
+    out.push(group("all".into(), &ranked[..groups * size]));
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

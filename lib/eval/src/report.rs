@@ -402,7 +402,7 @@ pub fn markdown(levels: &[LevelReport], opts: &Options) -> String {
 }
 
 /// The paper's layout of Table II when every level scores the same test objects (one model per
-/// training set, e.g. the `meshgen groups` groups): a row per level, five columns per test object.
+/// training set, e.g. the `evaluate groups` groups): a row per level, five columns per test object.
 fn table2_by_training_set(levels: &[LevelReport]) -> String {
     let scored: Vec<&LevelReport> = levels.iter().filter(|l| !l.objects.is_empty()).collect();
     if scored.len() < 2 {
