@@ -8,7 +8,7 @@ use defgrasp_core::io::{Location, read_rows, read_table, write_table};
 use defgrasp_core::schema::metrics::{self, MetricRow};
 use defgrasp_core::schema::objects::{self, ObjectRow};
 use defgrasp_core::schema::preds::{self, PredRow};
-use defgrasp_core::schema::sims::{self, SimRow};
+use defgrasp_core::schema::sims::{self, SimRow, SimStatus};
 
 /// A cube of side `size` centred at the origin: 8 vertices, 6 tets, 12 boundary triangles.
 fn cube(id: &str, size: f64) -> ObjectRow {
@@ -72,7 +72,7 @@ fn sim(obj: &str, g: u32, e: f64, s: u16) -> SimRow {
         finger_force: [0.15 * s as f64; 2],
         strain_energy: 1e-3,
         newton_iters: 3,
-        status: "ok".into(),
+        status: SimStatus::Ok,
     }
 }
 

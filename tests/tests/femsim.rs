@@ -9,7 +9,7 @@ use common::Workdir;
 use defgrasp_core::io::{Location, read_table, write_table};
 use defgrasp_core::schema::grasps::{self, GraspRow};
 use defgrasp_core::schema::objects::{self, ObjectRow};
-use defgrasp_core::schema::sims::{self, SimRow};
+use defgrasp_core::schema::sims::{self, SimRow, SimStatus};
 
 /// A box of edge `l` (m) with `n` nodes per axis, each grid cell split into 6 tets.
 fn box_object(id: &str, l: f64, n: usize) -> ObjectRow {
@@ -210,11 +210,11 @@ fn squeezes_grasps_and_flags_misses() {
     for r in &rows {
         assert_eq!(r.stress.len(), 64);
         if r.grasp_id == 0 {
-            assert_eq!(r.status, "ok", "{r:?}");
+            assert_eq!(r.status, SimStatus::Ok, "{r:?}");
             assert!((r.finger_force[0] - r.force / 2.0).abs() <= 0.02 * r.force);
             assert!(r.newton_iters > 0 && r.strain_energy > 0.0);
         } else {
-            assert_eq!(r.status, "no_contact");
+            assert_eq!(r.status, SimStatus::NoContact);
         }
     }
     // softer material deforms more at the same force
@@ -296,7 +296,7 @@ fn writes_a_stream_to_stdout_and_plates_work() {
     assert_eq!(rows.len(), 2 * 5);
     // infinite plates reach the object even from the side pose
     assert!(
-        rows.iter().all(|r| r.status == "ok"),
+        rows.iter().all(|r| r.status == SimStatus::Ok),
         "{:?}",
         rows.iter().map(|r| &r.status).collect::<Vec<_>>()
     );
@@ -373,7 +373,7 @@ fn a_frictionless_squeeze_of_a_ball_runs_to_the_full_force() {
     let rows = read_sims(&w, "s.parquet");
     assert_eq!(rows.len(), 2 * 10);
     assert!(
-        rows.iter().all(|r| r.status == "ok"),
+        rows.iter().all(|r| r.status == SimStatus::Ok),
         "{:?}",
         rows.iter().map(|r| &r.status).collect::<Vec<_>>()
     );
@@ -553,7 +553,7 @@ fn a_ball_graded_towards_its_contacts_follows_hertz_between_frictionless_plates(
     let e_star = e / (1.0 - nu * nu);
     let mut compared = 0;
     for s in &rows {
-        assert_eq!(s.status, "ok", "substep {}", s.substep);
+        assert_eq!(s.status, SimStatus::Ok, "substep {}", s.substep);
         let x: Vec<[f64; 3]> = obj
             .vertices
             .iter()

@@ -10,7 +10,7 @@ use defgrasp_core::io::{Location, read_table, write_table};
 use defgrasp_core::schema::graphs::{self, GraphRow};
 use defgrasp_core::schema::grasps::{self, GraspRow};
 use defgrasp_core::schema::objects::{self, ObjectRow};
-use defgrasp_core::schema::sims::{self, SimRow};
+use defgrasp_core::schema::sims::{self, SimRow, SimStatus};
 
 fn bin() -> PathBuf {
     let exe = std::env::current_exe().unwrap();
@@ -130,7 +130,7 @@ fn ramp(
     e: f64,
     n_vertices: usize,
     n_substeps: u16,
-    status: &str,
+    status: SimStatus,
 ) -> Vec<SimRow> {
     (1..=n_substeps)
         .map(|s| SimRow {
@@ -151,9 +151,9 @@ fn ramp(
             strain_energy: 0.0,
             newton_iters: 1,
             status: if s == n_substeps {
-                status.into()
+                status
             } else {
-                "ok".into()
+                SimStatus::Ok
             },
         })
         .collect()
@@ -175,9 +175,9 @@ fn fixture(dir: &Path) {
             gr.push(grasp(&o.object_id, g, half, g % 2 == 1, "ok"));
             for e in [5e5, 5e6] {
                 let status = if o.object_id == "c0" && g == 3 && e == 5e6 {
-                    "slip"
+                    SimStatus::Slip
                 } else {
-                    "ok"
+                    SimStatus::Ok
                 };
                 sm.extend(ramp(&o.object_id, g, e, o.vertices.len(), 5, status));
             }

@@ -73,7 +73,7 @@ fn rows(samples: usize, n_vertices: usize) -> (Vec<PredRow>, Vec<SimRow>) {
                     finger_force: [7.5 * f as f64; 2],
                     strain_energy: 0.0,
                     newton_iters: 3,
-                    status: "ok".into(),
+                    status: defgrasp_core::schema::sims::SimStatus::Ok,
                 });
             }
         }

@@ -319,7 +319,7 @@ mod tests {
             finger_force: [0.0; 2],
             strain_energy: 0.0,
             newton_iters: 1,
-            status: status.into(),
+            status: status.parse().unwrap(),
         }
     }
 

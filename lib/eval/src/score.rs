@@ -417,7 +417,7 @@ mod tests {
             finger_force: [0.0; 2],
             strain_energy: 0.0,
             newton_iters: 1,
-            status: "ok".into(),
+            status: defgrasp_core::schema::sims::SimStatus::Ok,
         }
     }
 

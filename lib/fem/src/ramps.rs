@@ -75,7 +75,7 @@ pub fn sim_rows(g: &GraspRow, params: &SimParams, steps: &[StepOutput]) -> Vec<S
             finger_force: s.finger_force,
             strain_energy: s.strain_energy,
             newton_iters: s.newton_iters as u32,
-            status: s.status.as_str().to_string(),
+            status: s.status,
         })
         .collect()
 }

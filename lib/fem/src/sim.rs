@@ -20,54 +20,8 @@ pub enum Gripper {
     Plates,
 }
 
-/// Per-row stability flag.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub enum Status {
-    Ok,
-    /// Stress unreliable: some J ≤ 0.
-    Inverted,
-    /// J < 0.2 or J > 5 somewhere.
-    ExtremeCompression,
-    /// A pad has no vertex within d̂, or carries < half its share of the force.
-    LostContact,
-    /// The closure limit (finger stroke) is active.
-    ForceNotReached,
-    /// The object slides out between the pads.
-    Slip,
-    /// Load-step bisection exhausted.
-    SolverFailure,
-    /// A pad misses the object over its whole stroke.
-    NoContact,
-    /// The object overlaps a fully-open pad.
-    InitialPenetration,
-    /// The mesh cannot be simulated (inverted, disconnected, …).
-    BadMesh,
-}
-
-impl Status {
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            Status::Ok => defgrasp_core::schema::STATUS_OK,
-            Status::Inverted => "inverted",
-            Status::ExtremeCompression => "extreme_compression",
-            Status::LostContact => "lost_contact",
-            Status::ForceNotReached => "force_not_reached",
-            Status::Slip => "slip",
-            Status::SolverFailure => "solver_failure",
-            Status::NoContact => "no_contact",
-            Status::InitialPenetration => "initial_penetration",
-            Status::BadMesh => "bad_mesh",
-        }
-    }
-
-    /// Whether the ramp stops at this flag.
-    pub fn is_terminal(&self) -> bool {
-        !matches!(
-            self,
-            Status::Ok | Status::Inverted | Status::ExtremeCompression
-        )
-    }
-}
+/// Per-row stability flag: the `sims` table's status.
+pub use defgrasp_core::schema::sims::SimStatus as Status;
 
 /// Parameters of one ramp.
 #[derive(Debug, Clone, Copy, PartialEq)]

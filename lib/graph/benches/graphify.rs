@@ -19,6 +19,7 @@ use defgrasp_core::io::{Location, write_table};
 use defgrasp_core::rng::{RngExt, stream};
 use defgrasp_core::schema::graphs;
 use defgrasp_core::schema::grasps::GraspRow;
+use defgrasp_core::schema::sims::SimStatus;
 use defgrasp_graph::splits::{RowSplits, Split};
 use defgrasp_graph::synthetic::{lattice_object, ramp_sims};
 use defgrasp_graph::{
@@ -157,7 +158,7 @@ fn tables(objects_path: &str, grasps_path: &str) {
             {
                 let mut sims = noise_group(&o.object_id, g.grasp_id, o.vertices.len()).sims;
                 if g.grasp_id % 7 == 3 {
-                    sims.last_mut().unwrap().status = "slip".into();
+                    sims.last_mut().unwrap().status = SimStatus::Slip;
                 }
                 rows.extend(sims);
             }

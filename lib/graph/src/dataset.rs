@@ -6,7 +6,7 @@ use std::collections::HashMap;
 use defgrasp_core::schema::graphs::GraphRow;
 use defgrasp_core::schema::grasps::GraspRow;
 use defgrasp_core::schema::objects::ObjectRow;
-use defgrasp_core::schema::sims::SimRow;
+use defgrasp_core::schema::sims::{SimRow, SimStatus};
 use defgrasp_grasp::gripper::{PAD_MESH_SPACING, PadMesh, Pose, pad_surface_mesh};
 
 use crate::GraphError;
@@ -57,11 +57,11 @@ pub struct SimGroup {
 impl SimGroup {
     /// The status of the first substep that is not `ok`, if any: such a grasp is unstable and
     /// its row is excluded.
-    pub fn unstable_status(&self) -> Option<&str> {
+    pub fn unstable_status(&self) -> Option<SimStatus> {
         self.sims
             .iter()
-            .map(|s| s.status.as_str())
-            .find(|s| *s != STATUS_OK)
+            .map(|s| s.status)
+            .find(|s| *s != SimStatus::Ok)
     }
 }
 
@@ -74,7 +74,7 @@ impl SimGroup {
             youngs_modulus: self.youngs_modulus,
             poisson_ratio: self.poisson_ratio,
             substeps: self.sims.iter().map(|s| s.substep).collect(),
-            unstable: self.unstable_status().map(str::to_string),
+            unstable: self.unstable_status(),
         }
     }
 }
@@ -91,7 +91,7 @@ pub struct GroupInfo {
     /// Ascending, each once.
     pub substeps: Vec<u16>,
     /// The first status other than `ok` in substep order, if any.
-    pub unstable: Option<String>,
+    pub unstable: Option<SimStatus>,
 }
 
 type GroupKey = (String, u32, u64, u64);
@@ -121,7 +121,7 @@ fn group_order(a: (&str, u32, f64, f64), b: (&str, u32, f64, f64)) -> std::cmp::
 /// Groups key rows like [`group_sims`] groups full rows (same order, same checks).
 pub fn summarize(keys: impl IntoIterator<Item = SimKey>) -> Result<Vec<GroupInfo>, GraphError> {
     let mut index: HashMap<GroupKey, usize> = HashMap::new();
-    let mut groups: Vec<(GroupInfo, Vec<(u16, String)>)> = Vec::new();
+    let mut groups: Vec<(GroupInfo, Vec<(u16, SimStatus)>)> = Vec::new();
     for k in keys {
         let at = *index
             .entry(group_key(
@@ -157,11 +157,7 @@ pub fn summarize(keys: impl IntoIterator<Item = SimKey>) -> Result<Vec<GroupInfo
                 substep: w[0].0,
             });
         }
-        info.unstable = steps
-            .iter()
-            .map(|s| &s.1)
-            .find(|s| *s != STATUS_OK)
-            .cloned();
+        info.unstable = steps.iter().map(|s| s.1).find(|s| *s != SimStatus::Ok);
         info.substeps = steps.into_iter().map(|s| s.0).collect();
         out.push(info);
     }
@@ -489,5 +485,5 @@ fn exclusion(grasp: &GraspRow, group: &GroupInfo) -> Option<String> {
     if grasp.status != STATUS_OK {
         return Some(format!("grasp:{}", grasp.status));
     }
-    group.unstable.clone()
+    group.unstable.map(|s| s.as_str().to_string())
 }

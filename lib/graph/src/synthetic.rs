@@ -2,7 +2,7 @@
 //! stage (no meshing or FEM needed).
 
 use defgrasp_core::schema::objects::ObjectRow;
-use defgrasp_core::schema::sims::SimRow;
+use defgrasp_core::schema::sims::{SimRow, SimStatus};
 
 /// A cube lattice of `n³` vertices with spacing `h` (m), centred at the origin, each cell split
 /// into 6 positively oriented tets (Kuhn subdivision). Boundary lattice vertices are surface
@@ -100,7 +100,7 @@ pub fn ramp_sims(
             finger_force: [7.5 * s as f64 / n_substeps as f64; 2],
             strain_energy: 1e-4 * s as f64,
             newton_iters: 3,
-            status: "ok".into(),
+            status: SimStatus::Ok,
         })
         .collect()
 }

@@ -6,7 +6,7 @@ use std::collections::{BTreeSet, HashSet};
 use defgrasp_core::schema::graphs::{NODE_GRIPPER, NODE_INTERIOR, NODE_SURFACE};
 use defgrasp_core::schema::grasps::GraspRow;
 use defgrasp_core::schema::objects::ObjectRow;
-use defgrasp_core::schema::sims::SimRow;
+use defgrasp_core::schema::sims::{SimRow, SimStatus};
 use nalgebra::{Matrix3, Point3, Vector3};
 
 use crate::splits::SplitCounts;
@@ -314,7 +314,7 @@ fn dataset(n_grasps: u32) -> (Vec<ObjectRow>, Vec<GraspRow>, Vec<SimRow>) {
             for e in [5e4, 5e5, 5e6] {
                 let mut s = ramp_sims(id, g, e, 5, 4);
                 if g == 1 && e == 5e6 {
-                    s[1].status = "slip".into();
+                    s[1].status = SimStatus::Slip;
                 }
                 sims.extend(s);
             }
@@ -335,7 +335,7 @@ fn unstable_rows_are_excluded_with_their_reason() {
         match gf.exclusion(&g.info()) {
             Some(r) => *reasons.entry(r).or_default() += 1,
             None => {
-                assert!(g.sims.iter().all(|s| s.status == "ok"));
+                assert!(g.sims.iter().all(|s| s.status == SimStatus::Ok));
                 kept += 1;
             }
         }
@@ -468,7 +468,7 @@ fn the_key_pass_and_the_streamed_pass_agree_with_grouping_in_memory() {
     assert!(
         planned
             .iter()
-            .filter(|g| g.unstable.as_deref() == Some("slip"))
+            .filter(|g| g.unstable == Some(SimStatus::Slip))
             .count()
             == 8
     );

@@ -8,7 +8,7 @@ use arrow_array::RecordBatch;
 
 use super::access::{self, AccessError};
 use super::preds::PredRow;
-use super::sims::SimRow;
+use super::sims::{SimRow, SimStatus, statuses};
 
 /// Join key of `preds` and `sims`. The modulus is kept as its IEEE-754 bits: moduli are positive,
 /// so the bits order like the values, and keys written by one stage and read by another match
@@ -82,7 +82,7 @@ pub struct SimKey {
     pub youngs_modulus: f64,
     pub poisson_ratio: f64,
     pub substep: u16,
-    pub status: String,
+    pub status: SimStatus,
 }
 
 /// The `sims` columns a [`SimKey`] is read from.
@@ -102,7 +102,7 @@ pub fn sim_keys(batch: &RecordBatch) -> Result<Vec<SimKey>, AccessError> {
     let e = access::f64s(batch, "youngs_modulus")?;
     let nu = access::f64s(batch, "poisson_ratio")?;
     let sub = access::u16s(batch, "substep")?;
-    let st = access::strings(batch, "status")?;
+    let st = statuses(batch)?;
     Ok(ids
         .into_iter()
         .zip(st)

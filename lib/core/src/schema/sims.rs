@@ -63,6 +63,106 @@ pub fn spec() -> TableSpec {
     }
 }
 
+/// The `status` of a `sims` row: whether the substep converged, and if not, why.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum SimStatus {
+    Ok,
+    /// Stress unreliable: some J ≤ 0.
+    Inverted,
+    /// J < 0.2 or J > 5 somewhere.
+    ExtremeCompression,
+    /// A pad has no vertex within d̂, or carries < half its share of the force.
+    LostContact,
+    /// The closure limit (finger stroke) is active.
+    ForceNotReached,
+    /// The object slides out between the pads.
+    Slip,
+    /// Load-step bisection exhausted.
+    SolverFailure,
+    /// A pad misses the object over its whole stroke.
+    NoContact,
+    /// The object overlaps a fully-open pad.
+    InitialPenetration,
+    /// The mesh cannot be simulated (inverted, disconnected, …).
+    BadMesh,
+}
+
+impl SimStatus {
+    /// Every status, in the order of the enum.
+    pub const ALL: [SimStatus; 10] = [
+        SimStatus::Ok,
+        SimStatus::Inverted,
+        SimStatus::ExtremeCompression,
+        SimStatus::LostContact,
+        SimStatus::ForceNotReached,
+        SimStatus::Slip,
+        SimStatus::SolverFailure,
+        SimStatus::NoContact,
+        SimStatus::InitialPenetration,
+        SimStatus::BadMesh,
+    ];
+
+    /// The value in the `status` column.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            SimStatus::Ok => super::STATUS_OK,
+            SimStatus::Inverted => "inverted",
+            SimStatus::ExtremeCompression => "extreme_compression",
+            SimStatus::LostContact => "lost_contact",
+            SimStatus::ForceNotReached => "force_not_reached",
+            SimStatus::Slip => "slip",
+            SimStatus::SolverFailure => "solver_failure",
+            SimStatus::NoContact => "no_contact",
+            SimStatus::InitialPenetration => "initial_penetration",
+            SimStatus::BadMesh => "bad_mesh",
+        }
+    }
+
+    /// Whether a ramp stops at this flag (all but `ok`, `inverted`, `extreme_compression`).
+    pub fn is_terminal(&self) -> bool {
+        !matches!(
+            self,
+            SimStatus::Ok | SimStatus::Inverted | SimStatus::ExtremeCompression
+        )
+    }
+}
+
+impl std::fmt::Display for SimStatus {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for SimStatus {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        SimStatus::ALL
+            .into_iter()
+            .find(|st| st.as_str() == s)
+            .ok_or_else(|| {
+                format!(
+                    "'{s}' is not a status (one of {})",
+                    SimStatus::ALL.map(|st| st.as_str()).join(", ")
+                )
+            })
+    }
+}
+
+/// The `status` column of a `sims` batch, parsed; an unknown value names its row.
+pub fn statuses(b: &RecordBatch) -> Result<Vec<SimStatus>, AccessError> {
+    access::strings(b, "status")?
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            s.parse().map_err(|what| AccessError {
+                column: "status".into(),
+                row: Some(i),
+                what,
+            })
+        })
+        .collect()
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct SimRow {
     pub object_id: String,
@@ -77,13 +177,13 @@ pub struct SimRow {
     pub finger_force: [f64; 2],
     pub strain_energy: f64,
     pub newton_iters: u32,
-    pub status: String,
+    pub status: SimStatus,
 }
 
 impl SimRow {
-    /// A substep that converged (status [`super::STATUS_OK`]).
+    /// A substep that converged (status `ok`).
     pub fn is_ok(&self) -> bool {
-        self.status == super::STATUS_OK
+        self.status == SimStatus::Ok
     }
 }
 
@@ -132,7 +232,7 @@ pub fn from_batch(b: &RecordBatch) -> Result<Vec<SimRow>, AccessError> {
     let ff = access::fixed_f64::<2>(b, "finger_force")?;
     let se = access::f64s(b, "strain_energy")?;
     let it = access::u32s(b, "newton_iters")?;
-    let st = access::strings(b, "status")?;
+    let st = statuses(b)?;
     let mut rows = Vec::with_capacity(ids.len());
     for (i, (object_id, (stress, displacement))) in ids
         .into_iter()
@@ -164,8 +264,48 @@ pub fn from_batch(b: &RecordBatch) -> Result<Vec<SimRow>, AccessError> {
             finger_force: ff[i],
             strain_energy: se[i],
             newton_iters: it[i],
-            status: st[i].clone(),
+            status: st[i],
         });
     }
     Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn statuses_round_trip_and_an_unknown_one_names_its_row() {
+        for st in SimStatus::ALL {
+            assert_eq!(st.as_str().parse::<SimStatus>(), Ok(st));
+        }
+        let row = |status| SimRow {
+            object_id: "a".into(),
+            grasp_id: 0,
+            youngs_modulus: 5e5,
+            poisson_ratio: 0.3,
+            substep: 1,
+            force: 1.0,
+            stress: vec![1.0],
+            displacement: vec![[0.0; 3]],
+            finger_disp: [0.0; 2],
+            finger_force: [0.5; 2],
+            strain_energy: 0.0,
+            newton_iters: 1,
+            status,
+        };
+        let rows = vec![row(SimStatus::Ok), row(SimStatus::Slip)];
+        let b = to_batch(&rows);
+        assert_eq!(from_batch(&b).unwrap(), rows);
+        // the same table with a status no stage writes
+        let mut cols = b.columns().to_vec();
+        let at = b.schema().index_of("status").unwrap();
+        cols[at] = build::strings(&["ok", "melted"]);
+        let bad = RecordBatch::try_new(b.schema(), cols).unwrap();
+        let e = from_batch(&bad).unwrap_err().to_string();
+        assert!(
+            e.starts_with("column 'status' row 1: 'melted' is not a status (one of ok, inverted"),
+            "{e}"
+        );
+    }
 }
