@@ -10,44 +10,10 @@ use defgrasp_core::schema::objects::{self, ObjectRow};
 use defgrasp_core::schema::preds::{self, PredRow};
 use defgrasp_core::schema::sims::{self, SimRow, SimStatus};
 
-/// A cube of side `size` centred at the origin: 8 vertices, 6 tets, 12 boundary triangles.
+/// A cube of side `size` centred at the origin: one lattice cell, 8 vertices, 6 tets, 12
+/// boundary triangles.
 fn cube(id: &str, size: f64) -> ObjectRow {
-    let vertices: Vec<[f64; 3]> = (0..8u32)
-        .map(|i| {
-            [(i & 1) as f64, ((i >> 1) & 1) as f64, ((i >> 2) & 1) as f64].map(|c| (c - 0.5) * size)
-        })
-        .collect();
-    let q = |a: u32, b: u32, c: u32, d: u32| [[a, b, c], [a, c, d]];
-    ObjectRow {
-        object_id: id.into(),
-        category: "cuboid".into(),
-        params: format!("{{\"size\": {size}}}"),
-        vertices,
-        tets: vec![
-            [0, 1, 3, 7],
-            [0, 3, 2, 7],
-            [0, 2, 6, 7],
-            [0, 6, 4, 7],
-            [0, 4, 5, 7],
-            [0, 5, 1, 7],
-        ],
-        surface_faces: [
-            q(0, 2, 3, 1),
-            q(4, 5, 7, 6),
-            q(0, 1, 5, 4),
-            q(2, 6, 7, 3),
-            q(0, 4, 6, 2),
-            q(1, 3, 7, 5),
-        ]
-        .concat(),
-        is_surface: vec![true; 8],
-        volume: size.powi(3),
-        min_dihedral_deg: 45.0,
-        max_dihedral_deg: 90.0,
-        volume_error: 0.0,
-        hausdorff: 0.0,
-        edge_length: size,
-    }
+    defgrasp_testkit::lattice::cube_object(id, 2, size)
 }
 
 /// Truth fields of one sample: grasp g's stress and deformation grow with the substep and with a

@@ -3,115 +3,15 @@
 
 mod common;
 
-use std::collections::HashMap;
-
 use common::Workdir;
 use defgrasp_core::io::{Location, read_table, write_table};
 use defgrasp_core::schema::grasps::{self, GraspRow};
 use defgrasp_core::schema::objects::{self, ObjectRow};
 use defgrasp_core::schema::sims::{self, SimRow, SimStatus};
 
-/// A box of edge `l` (m) with `n` nodes per axis, each grid cell split into 6 tets.
+/// The lattice box of edge `l` (m) with `n` nodes per axis.
 fn box_object(id: &str, l: f64, n: usize) -> ObjectRow {
-    let idx = |i: usize, j: usize, k: usize| ((k * n + j) * n + i) as u32;
-    let mut vertices = Vec::new();
-    for k in 0..n {
-        for j in 0..n {
-            for i in 0..n {
-                let c = |a: usize| l * (a as f64 / (n - 1) as f64 - 0.5);
-                vertices.push([c(i), c(j), c(k)]);
-            }
-        }
-    }
-    let p = |v: u32| vertices[v as usize];
-    let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
-    let cross = |a: [f64; 3], b: [f64; 3]| {
-        [
-            a[1] * b[2] - a[2] * b[1],
-            a[2] * b[0] - a[0] * b[2],
-            a[0] * b[1] - a[1] * b[0],
-        ]
-    };
-    let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
-    let mut tets = Vec::new();
-    for k in 0..n - 1 {
-        for j in 0..n - 1 {
-            for i in 0..n - 1 {
-                let c = |a, b, d| idx(i + a, j + b, k + d);
-                for [a, b] in [
-                    [c(1, 0, 0), c(1, 1, 0)],
-                    [c(1, 0, 0), c(1, 0, 1)],
-                    [c(0, 1, 0), c(1, 1, 0)],
-                    [c(0, 1, 0), c(0, 1, 1)],
-                    [c(0, 0, 1), c(1, 0, 1)],
-                    [c(0, 0, 1), c(0, 1, 1)],
-                ] {
-                    let mut t = [c(0, 0, 0), a, b, c(1, 1, 1)];
-                    if dot(
-                        cross(sub(p(t[1]), p(t[0])), sub(p(t[2]), p(t[0]))),
-                        sub(p(t[3]), p(t[0])),
-                    ) < 0.0
-                    {
-                        t.swap(2, 3);
-                    }
-                    tets.push(t);
-                }
-            }
-        }
-    }
-    let mut count: HashMap<[u32; 3], ([u32; 3], u32)> = HashMap::new();
-    for t in &tets {
-        for (f, o) in [
-            ([t[1], t[2], t[3]], t[0]),
-            ([t[0], t[2], t[3]], t[1]),
-            ([t[0], t[1], t[3]], t[2]),
-            ([t[0], t[1], t[2]], t[3]),
-        ] {
-            let mut key = f;
-            key.sort();
-            count
-                .entry(key)
-                .and_modify(|e| e.1 = u32::MAX)
-                .or_insert((f, o));
-        }
-    }
-    let mut surface_faces: Vec<[u32; 3]> = count
-        .into_values()
-        .filter(|(_, o)| *o != u32::MAX)
-        .map(|(f, o)| {
-            if dot(
-                cross(sub(p(f[1]), p(f[0])), sub(p(f[2]), p(f[0]))),
-                sub(p(o), p(f[0])),
-            ) > 0.0
-            {
-                [f[0], f[2], f[1]]
-            } else {
-                f
-            }
-        })
-        .collect();
-    surface_faces.sort();
-    let mut is_surface = vec![false; vertices.len()];
-    for f in &surface_faces {
-        for &v in f {
-            is_surface[v as usize] = true;
-        }
-    }
-    ObjectRow {
-        object_id: id.into(),
-        category: "cuboid".into(),
-        params: "{}".into(),
-        vertices,
-        tets,
-        surface_faces,
-        is_surface,
-        volume: l * l * l,
-        min_dihedral_deg: 45.0,
-        max_dihedral_deg: 90.0,
-        volume_error: 0.0,
-        hausdorff: 0.0,
-        edge_length: l / (n - 1) as f64,
-    }
+    defgrasp_testkit::lattice::box_object(id, [l; 3], [n; 3])
 }
 
 fn grasp(object: &str, id: u32, t: [f64; 3], status: &str) -> GraspRow {

@@ -45,57 +45,11 @@ fn ok(dir: &Path, args: &[&str]) -> String {
     String::from_utf8(out.stderr).unwrap()
 }
 
-/// A cube lattice of n³ vertices, spacing h, centred at the origin, 6 tets per cell.
+/// The lattice cube of n³ vertices, spacing h, centred at the origin, filed under `category`.
 fn cube(id: &str, category: &str, n: usize, h: f64) -> ObjectRow {
-    let c = (n - 1) as f64 * h / 2.0;
-    let idx = |i: usize, j: usize, k: usize| ((i * n + j) * n + k) as u32;
-    let (mut vertices, mut is_surface, mut tets) = (vec![], vec![], vec![]);
-    for i in 0..n {
-        for j in 0..n {
-            for k in 0..n {
-                vertices.push([i as f64 * h - c, j as f64 * h - c, k as f64 * h - c]);
-                is_surface.push([i, j, k].iter().any(|&a| a == 0 || a == n - 1));
-            }
-        }
-    }
-    for i in 0..n - 1 {
-        for j in 0..n - 1 {
-            for k in 0..n - 1 {
-                for p in [
-                    [0, 1, 2],
-                    [0, 2, 1],
-                    [1, 0, 2],
-                    [1, 2, 0],
-                    [2, 0, 1],
-                    [2, 1, 0],
-                ] {
-                    let mut at = [i, j, k];
-                    let mut t = [idx(i, j, k); 4];
-                    for (s, &axis) in p.iter().enumerate() {
-                        at[axis] += 1;
-                        t[s + 1] = idx(at[0], at[1], at[2]);
-                    }
-                    tets.push(t);
-                }
-            }
-        }
-    }
-    let side = (n - 1) as f64 * h;
-    ObjectRow {
-        object_id: id.into(),
-        category: category.into(),
-        params: "{}".into(),
-        vertices,
-        tets,
-        surface_faces: vec![],
-        is_surface,
-        volume: side.powi(3),
-        min_dihedral_deg: 45.0,
-        max_dihedral_deg: 90.0,
-        volume_error: 0.0,
-        hausdorff: 0.0,
-        edge_length: h,
-    }
+    let mut o = defgrasp_testkit::lattice::cube_object(id, n, h);
+    o.category = category.into();
+    o
 }
 
 /// A grasp of a cube of half size `half` from above (approach −z, closing along the object y),

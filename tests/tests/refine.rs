@@ -4,12 +4,10 @@
 
 mod common;
 
-use std::collections::HashMap;
-
 use common::Workdir;
 use defgrasp_core::io::{Location, read_table, write_table};
 use defgrasp_core::schema::grasps::{self, GraspRow};
-use defgrasp_core::schema::objects::{self, ObjectRow};
+use defgrasp_core::schema::objects;
 use defgrasp_core::schema::refined::{self, REFINED_ID_OFFSET, RefinedRow};
 
 fn model_dir() -> String {
@@ -17,102 +15,6 @@ fn model_dir() -> String {
         .join("../lib/nn/reference/fixtures/per_block_layernorm")
         .display()
         .to_string()
-}
-
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-fn det(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> f64 {
-    a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
-        + a[2] * (b[0] * c[1] - b[1] * c[0])
-}
-
-/// A cube of n³ lattice vertices, spacing h (m), 6 positive tets per cell, outward boundary.
-fn cube(id: &str, n: usize, h: f64) -> ObjectRow {
-    let c = (n - 1) as f64 * h / 2.0;
-    let idx = |i: usize, j: usize, k: usize| ((i * n + j) * n + k) as u32;
-    let mut vertices = Vec::new();
-    for i in 0..n {
-        for j in 0..n {
-            for k in 0..n {
-                vertices.push([i as f64 * h - c, j as f64 * h - c, k as f64 * h - c]);
-            }
-        }
-    }
-    let mut tets = Vec::new();
-    for i in 0..n - 1 {
-        for j in 0..n - 1 {
-            for k in 0..n - 1 {
-                for p in [
-                    [0, 1, 2],
-                    [0, 2, 1],
-                    [1, 0, 2],
-                    [1, 2, 0],
-                    [2, 0, 1],
-                    [2, 1, 0],
-                ] {
-                    let mut at = [i, j, k];
-                    let mut t = [idx(i, j, k); 4];
-                    for (s, axis) in p.into_iter().enumerate() {
-                        at[axis] += 1;
-                        t[s + 1] = idx(at[0], at[1], at[2]);
-                    }
-                    let v = |q: u32| vertices[q as usize];
-                    if det(
-                        sub(v(t[1]), v(t[0])),
-                        sub(v(t[2]), v(t[0])),
-                        sub(v(t[3]), v(t[0])),
-                    ) < 0.0
-                    {
-                        t.swap(2, 3);
-                    }
-                    tets.push(t);
-                }
-            }
-        }
-    }
-    // boundary faces: faces of one tet only, wound outward (for a positive tet)
-    let mut count: HashMap<[u32; 3], (u32, [u32; 3])> = HashMap::new();
-    for t in &tets {
-        for f in [
-            [t[0], t[2], t[1]],
-            [t[0], t[1], t[3]],
-            [t[0], t[3], t[2]],
-            [t[1], t[2], t[3]],
-        ] {
-            let mut key = f;
-            key.sort_unstable();
-            count.entry(key).and_modify(|e| e.0 += 1).or_insert((1, f));
-        }
-    }
-    let mut surface_faces: Vec<[u32; 3]> = count
-        .into_values()
-        .filter(|e| e.0 == 1)
-        .map(|e| e.1)
-        .collect();
-    surface_faces.sort_unstable();
-    let mut is_surface = vec![false; vertices.len()];
-    for f in &surface_faces {
-        for &v in f {
-            is_surface[v as usize] = true;
-        }
-    }
-    let side = 2.0 * c;
-    ObjectRow {
-        object_id: id.into(),
-        category: "cuboid".into(),
-        params: "{}".into(),
-        vertices,
-        tets,
-        surface_faces,
-        is_surface,
-        volume: side * side * side,
-        min_dihedral_deg: 45.0,
-        max_dihedral_deg: 90.0,
-        volume_error: 0.0,
-        hausdorff: 0.0,
-        edge_length: h,
-    }
 }
 
 /// Grasps approaching the cube from +z, the closing axis turned by `angles` (rad) about z, the
@@ -146,7 +48,7 @@ fn grasps(id: &str, angles: &[f64]) -> Vec<GraspRow> {
 fn setup(w: &Workdir) {
     write_table(
         &Location::parse(w.path("objects.parquet").to_str().unwrap()),
-        &objects::to_batch(&[cube("cube", 7, 0.006)]),
+        &objects::to_batch(&[defgrasp_testkit::lattice::cube_object("cube", 7, 0.006)]),
     )
     .unwrap();
     let angles: Vec<f64> = (0..8).map(|k| 0.15 * k as f64).collect();

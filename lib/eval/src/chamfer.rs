@@ -387,50 +387,14 @@ mod tests {
         }
     }
 
-    /// A unit cube as a surface mesh (12 outward triangles) with one tet fan for the centroid.
+    /// A cube of edge `size` with its corner 000 at `shift`: one lattice cell (12 outward
+    /// triangles, 6 tets).
     fn cube(id: &str, size: f64, shift: [f64; 3]) -> ObjectRow {
-        let mut vertices = Vec::new();
-        for i in 0..8u32 {
-            vertices.push([
-                (i & 1) as f64 * size + shift[0],
-                ((i >> 1) & 1) as f64 * size + shift[1],
-                ((i >> 2) & 1) as f64 * size + shift[2],
-            ]);
+        let mut o = defgrasp_testkit::lattice::cube_object(id, 2, size);
+        for v in &mut o.vertices {
+            *v = std::array::from_fn(|a| v[a] + size / 2.0 + shift[a]);
         }
-        let q = |a: u32, b: u32, c: u32, d: u32| [[a, b, c], [a, c, d]];
-        let surface_faces: Vec<[u32; 3]> = [
-            q(0, 2, 3, 1),
-            q(4, 5, 7, 6),
-            q(0, 1, 5, 4),
-            q(2, 6, 7, 3),
-            q(0, 4, 6, 2),
-            q(1, 3, 7, 5),
-        ]
-        .concat();
-        // six tets around the diagonal 0–7 fill the cube
-        let tets = vec![
-            [0, 1, 3, 7],
-            [0, 3, 2, 7],
-            [0, 2, 6, 7],
-            [0, 6, 4, 7],
-            [0, 4, 5, 7],
-            [0, 5, 1, 7],
-        ];
-        ObjectRow {
-            object_id: id.into(),
-            category: "cuboid".into(),
-            params: "{}".into(),
-            vertices,
-            tets,
-            surface_faces,
-            is_surface: vec![true; 8],
-            volume: size.powi(3),
-            min_dihedral_deg: 0.0,
-            max_dihedral_deg: 0.0,
-            volume_error: 0.0,
-            hausdorff: 0.0,
-            edge_length: size,
-        }
+        o
     }
 
     #[test]

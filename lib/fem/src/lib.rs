@@ -24,9 +24,10 @@
 //! - [`simulate_grasp`]: one grasp pose → `substeps` [`StepOutput`]s with a [`Status`] each.
 //!
 //! ```no_run
-//! use defgrasp_fem::{FemMesh, LinearSystem, SimParams, simulate_grasp, mesh::box_mesh};
+//! use defgrasp_fem::{FemMesh, LinearSystem, SimParams, simulate_grasp};
 //! use defgrasp_grasp::gripper::Pose;
-//! let mesh = FemMesh::new(&box_mesh([0.04; 3], [8, 8, 8])).unwrap();
+//! let cube = defgrasp_testkit::lattice::box_object("cube", [0.04; 3], [8, 8, 8]);
+//! let mesh = FemMesh::new(&cube).unwrap();
 //! let system = LinearSystem::new(&mesh, &[]);          // once per mesh
 //! let mut pose = Pose::identity();
 //! pose.translation.z = -0.085;                          // object between the Franka pads

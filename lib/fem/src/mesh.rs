@@ -237,152 +237,14 @@ fn count_components(n: usize, tets: &[[usize; 4]]) -> usize {
         .count()
 }
 
-/// An `objects` row from vertices and tets (tets re-oriented to positive volume, boundary
-/// extracted).
-pub fn object_from_tets(
-    id: &str,
-    category: &str,
-    vertices: Vec<[f64; 3]>,
-    mut tets: Vec<[u32; 4]>,
-) -> ObjectRow {
-    let p = |i: u32| Vector3::from(vertices[i as usize]);
-    let mut volume = 0.0;
-    for t in tets.iter_mut() {
-        let v = (p(t[1]) - p(t[0]))
-            .cross(&(p(t[2]) - p(t[0])))
-            .dot(&(p(t[3]) - p(t[0])))
-            / 6.0;
-        if v < 0.0 {
-            t.swap(2, 3);
-        }
-        volume += v.abs();
-    }
-    let surface_faces = defgrasp_geom::quality::boundary_faces(&tets);
-    let mut is_surface = vec![false; vertices.len()];
-    for f in &surface_faces {
-        for &v in f {
-            is_surface[v as usize] = true;
-        }
-    }
-    ObjectRow {
-        object_id: id.into(),
-        category: category.into(),
-        params: "{}".into(),
-        vertices,
-        tets,
-        surface_faces,
-        is_surface,
-        volume,
-        min_dihedral_deg: 0.0,
-        max_dihedral_deg: 0.0,
-        volume_error: 0.0,
-        hausdorff: 0.0,
-        edge_length: 0.0,
-    }
-}
-
-/// Tets of a structured `nx × ny × nz`-node grid (each cell split into 6 tets around its main
-/// diagonal, conforming across cells). `node(i, j, k)` indexes the vertices.
-fn grid_tets(nx: usize, ny: usize, nz: usize) -> Vec<[u32; 4]> {
-    let id = |i: usize, j: usize, k: usize| ((k * ny + j) * nx + i) as u32;
-    let mut tets = Vec::new();
-    for k in 0..nz - 1 {
-        for j in 0..ny - 1 {
-            for i in 0..nx - 1 {
-                let c = |a: usize, b: usize, d: usize| id(i + a, j + b, k + d);
-                let (v0, v7) = (c(0, 0, 0), c(1, 1, 1));
-                // the 6 monotone lattice paths from corner 000 to 111
-                let paths = [
-                    [c(1, 0, 0), c(1, 1, 0)],
-                    [c(1, 0, 0), c(1, 0, 1)],
-                    [c(0, 1, 0), c(1, 1, 0)],
-                    [c(0, 1, 0), c(0, 1, 1)],
-                    [c(0, 0, 1), c(1, 0, 1)],
-                    [c(0, 0, 1), c(0, 1, 1)],
-                ];
-                for [a, b] in paths {
-                    tets.push([v0, a, b, v7]);
-                }
-            }
-        }
-    }
-    tets
-}
-
-/// A box `[−lx/2, lx/2] × [−ly/2, ly/2] × [−lz/2, lz/2]` (m) with `n = (nx, ny, nz)` nodes per axis.
-pub fn box_mesh(l: [f64; 3], n: [usize; 3]) -> ObjectRow {
-    let mut v = Vec::with_capacity(n[0] * n[1] * n[2]);
-    for k in 0..n[2] {
-        for j in 0..n[1] {
-            for i in 0..n[0] {
-                let t = |a: usize, m: usize, len: f64| len * (a as f64 / (m - 1) as f64 - 0.5);
-                v.push([t(i, n[0], l[0]), t(j, n[1], l[1]), t(k, n[2], l[2])]);
-            }
-        }
-    }
-    let mut obj = object_from_tets(
-        &format!("box-{}x{}x{}", n[0], n[1], n[2]),
-        "cuboid",
-        v,
-        grid_tets(n[0], n[1], n[2]),
-    );
-    obj.params = format!("{{\"size\":[{},{},{}]}}", l[0], l[1], l[2]);
-    obj
-}
-
-/// A ball of radius `r` (m) mapped from an `n³`-node cube grid. `grading` ∈ [0, 1) clusters the
-/// grid towards the poles ±y (0 = uniform): the cube coordinate t ∈ [−1, 1] along x and z is
-/// mapped by t ↦ (1−g) t + g t³ and along y by t ↦ sign(t)(1 − ((1−g)(1−|t|) + g(1−|t|)³)).
-pub fn ball_mesh(r: f64, n: usize, grading: f64) -> ObjectRow {
-    ball_grid(r, n, grading, false)
-}
-
-/// The quarter `x ≥ 0, z ≥ 0` of [`ball_mesh`] (`n` odd), for problems symmetric about both cut
-/// planes (loads along y): with rollers on the cut planes it carries a quarter of the full ball's
-/// load, at the full ball's resolution for a quarter of its degrees of freedom.
-pub fn ball_quarter_mesh(r: f64, n: usize, grading: f64) -> ObjectRow {
-    assert!(n % 2 == 1, "the cut planes must be grid planes");
-    ball_grid(r, n, grading, true)
-}
-
-fn ball_grid(r: f64, n: usize, grading: f64, quarter: bool) -> ObjectRow {
-    assert!(n >= 3);
-    let g = grading;
-    let across = |t: f64| (1.0 - g) * t + g * t * t * t;
-    let towards_poles = |t: f64| {
-        let s = 1.0 - t.abs();
-        t.signum() * (1.0 - ((1.0 - g) * s + g * s * s * s))
-    };
-    let lo = if quarter { (n - 1) / 2 } else { 0 };
-    let m = n - lo;
-    let mut v = Vec::with_capacity(m * n * m);
-    for k in lo..n {
-        for j in 0..n {
-            for i in lo..n {
-                let c = |a: usize| 2.0 * a as f64 / (n - 1) as f64 - 1.0;
-                let (x, y, z) = (across(c(i)), towards_poles(c(j)), across(c(k)));
-                // cube → ball (maps each cube face onto the sphere)
-                let (x2, y2, z2) = (x * x, y * y, z * z);
-                let px = x * (1.0 - y2 / 2.0 - z2 / 2.0 + y2 * z2 / 3.0).sqrt();
-                let py = y * (1.0 - z2 / 2.0 - x2 / 2.0 + z2 * x2 / 3.0).sqrt();
-                let pz = z * (1.0 - x2 / 2.0 - y2 / 2.0 + x2 * y2 / 3.0).sqrt();
-                v.push([r * px, r * py, r * pz]);
-            }
-        }
-    }
-    let name = if quarter { "ball-quarter" } else { "ball" };
-    let mut obj = object_from_tets(&format!("{name}-{n}"), "ellipsoid", v, grid_tets(m, n, m));
-    obj.params = format!("{{\"radii\":[{r},{r},{r}]}}");
-    obj
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use defgrasp_testkit::lattice::{ball_object, box_object};
 
     #[test]
     fn box_mesh_is_valid_and_has_the_right_volume() {
-        let obj = box_mesh([0.04, 0.02, 0.03], [5, 4, 3]);
+        let obj = box_object("box", [0.04, 0.02, 0.03], [5, 4, 3]);
         let m = FemMesh::new(&obj).unwrap();
         assert!((m.total_volume() - 0.04 * 0.02 * 0.03).abs() < 1e-15);
         let area: f64 = m.surface_area.iter().sum();
@@ -400,7 +262,7 @@ mod tests {
 
     #[test]
     fn ball_mesh_is_valid_and_round() {
-        let obj = ball_mesh(0.025, 9, 0.3);
+        let obj = ball_object(0.025, 9, 0.3);
         let m = FemMesh::new(&obj).unwrap();
         let exact = 4.0 / 3.0 * std::f64::consts::PI * 0.025f64.powi(3);
         assert!((m.total_volume() - exact).abs() < 0.05 * exact);
@@ -411,13 +273,13 @@ mod tests {
 
     #[test]
     fn rejects_bad_meshes() {
-        let mut obj = box_mesh([0.01; 3], [2, 2, 2]);
+        let mut obj = box_object("box", [0.01; 3], [2, 2, 2]);
         obj.tets[0].swap(0, 1);
         assert!(matches!(
             FemMesh::new(&obj),
             Err(MeshError::Inverted { tet: 0, .. })
         ));
-        let mut two = box_mesh([0.01; 3], [2, 2, 2]);
+        let mut two = box_object("box", [0.01; 3], [2, 2, 2]);
         let n = two.vertices.len() as u32;
         let extra: Vec<[f64; 3]> = two
             .vertices

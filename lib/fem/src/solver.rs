@@ -1064,12 +1064,12 @@ impl Scene<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mesh::box_mesh;
+    use defgrasp_testkit::lattice::box_object;
 
     /// A small box mesh and its system with f64 factors (the tests compare with dense
     /// algebra to round-off).
     fn small_box() -> (FemMesh, LinearSystem) {
-        let mesh = FemMesh::new(&box_mesh([0.03, 0.02, 0.04], [3, 3, 4])).unwrap();
+        let mesh = FemMesh::new(&box_object("box", [0.03, 0.02, 0.04], [3, 3, 4])).unwrap();
         let mut system = LinearSystem::new(&mesh, &[]);
         system.precision = crate::system::Precision::Double;
         (mesh, system)

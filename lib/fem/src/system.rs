@@ -526,7 +526,7 @@ mod tests {
     use crate::elastic::Elastic;
     use crate::energy::Energy;
     use crate::material::Snh;
-    use crate::mesh::box_mesh;
+    use defgrasp_testkit::lattice::box_object;
 
     /// The elastic energy of `mesh`, its rest state and a right-hand side.
     fn problem(mesh: &FemMesh) -> (Elastic<'_>, Vec<f64>, Vec<f64>) {
@@ -542,7 +542,7 @@ mod tests {
     /// Both orderings factor the same matrix: equal solutions, and nested dissection fills less.
     #[test]
     fn orderings_give_the_same_solution() {
-        let mesh = FemMesh::new(&box_mesh([0.04, 0.03, 0.05], [7, 6, 8])).unwrap();
+        let mesh = FemMesh::new(&box_object("box", [0.04, 0.03, 0.05], [7, 6, 8])).unwrap();
         let (elastic, u, rhs) = problem(&mesh);
         let mut solutions = Vec::new();
         let mut sizes = Vec::new();
@@ -573,7 +573,7 @@ mod tests {
     /// resolution) is factorised in f64 with the same shift, giving the f64 solution exactly.
     #[test]
     fn mixed_precision_solves_to_single_accuracy_and_falls_back_to_double() {
-        let mesh = FemMesh::new(&box_mesh([0.04, 0.03, 0.05], [5, 4, 6])).unwrap();
+        let mesh = FemMesh::new(&box_object("box", [0.04, 0.03, 0.05], [5, 4, 6])).unwrap();
         let (elastic, u, rhs) = problem(&mesh);
         let mut sys = LinearSystem::new(&mesh, &[]);
         assert_eq!(sys.precision, Precision::Mixed);

@@ -13,13 +13,14 @@ use crate::contact::{
 use crate::elastic::Elastic;
 use crate::energy::{Energy, finite_difference_check};
 use crate::material::Snh;
-use crate::mesh::{FemMesh, ball_mesh, ball_quarter_mesh, box_mesh};
+use crate::mesh::FemMesh;
 use crate::sim::{
     Gripper, SimParams, Status, StepOutput, first_contact, open_pads, run_ramp, simulate_grasp,
     stress_field,
 };
 use crate::solver::{Scene, Settings, State, pad_weights};
 use crate::system::LinearSystem;
+use defgrasp_testkit::lattice::{ball_object, ball_quarter_object, box_object};
 
 fn seq() {
     faer::set_global_parallelism(faer::Par::Seq);
@@ -54,7 +55,7 @@ fn assert_fd(e: &dyn Energy, x: &[f64], h: f64, what: &str) {
 
 #[test]
 fn fd_elastic() {
-    let mesh = FemMesh::new(&box_mesh([0.02, 0.03, 0.025], [3, 2, 2])).unwrap();
+    let mesh = FemMesh::new(&box_object("box", [0.02, 0.03, 0.025], [3, 2, 2])).unwrap();
     let el = Elastic {
         mesh: &mesh,
         material: Snh::from_youngs(1e5, 0.3),
@@ -100,7 +101,7 @@ fn contact_setup(mesh: &FemMesh) -> Vec<Pad> {
 
 #[test]
 fn fd_barrier_flat_and_fillet() {
-    let mesh = FemMesh::new(&box_mesh([0.02, 0.02, 0.02], [4, 4, 4])).unwrap();
+    let mesh = FemMesh::new(&box_object("box", [0.02, 0.02, 0.02], [4, 4, 4])).unwrap();
     let pads = contact_setup(&mesh);
     let dhat = 1e-3;
     let w: Vec<Vec<f64>> = pads.iter().map(|_| mesh.surface_area.clone()).collect();
@@ -129,7 +130,7 @@ fn fd_barrier_flat_and_fillet() {
 /// equals it inside the core box, on the flat faces' normal lines and on planes.
 #[test]
 fn pad_distance_lower_bound_never_exceeds_the_distance() {
-    let mesh = FemMesh::new(&box_mesh([0.02, 0.02, 0.02], [2, 2, 2])).unwrap();
+    let mesh = FemMesh::new(&box_object("box", [0.02, 0.02, 0.02], [2, 2, 2])).unwrap();
     let pads = contact_setup(&mesh);
     let PadShape::Rounded(rb) = pads[1].shape else {
         unreachable!()
@@ -168,7 +169,7 @@ fn anchored(mesh: &FemMesh, i: usize, lambda: f64, tangent: Matrix3x2<f64>) -> F
 
 /// A 2 cm cube and a flat pad 0.5 mm below it, closing along +y.
 fn cube_on_plate() -> (FemMesh, Vec<Pad>) {
-    let mesh = FemMesh::new(&box_mesh([0.02, 0.02, 0.02], [3, 3, 3])).unwrap();
+    let mesh = FemMesh::new(&box_object("box", [0.02, 0.02, 0.02], [3, 3, 3])).unwrap();
     let pads = vec![Pad {
         shape: PadShape::Plane {
             point: Point3::new(0.0, -0.0105, 0.0),
@@ -295,7 +296,7 @@ fn friction_reversals_majorise_the_contacts_a_step_pulls_back() {
 
 #[test]
 fn fd_closure_limit_and_work() {
-    let mesh = FemMesh::new(&box_mesh([0.01; 3], [2, 2, 2])).unwrap();
+    let mesh = FemMesh::new(&box_object("box", [0.01; 3], [2, 2, 2])).unwrap();
     let lim = ClosureLimit {
         s_max: 0.01,
         kappa: 1e4,
@@ -318,7 +319,7 @@ fn fd_closure_limit_and_work() {
 
 #[test]
 fn rigid_motion_gives_zero_energy_force_and_stress() {
-    let obj = ball_mesh(0.03, 5, 0.0);
+    let obj = ball_object(0.03, 5, 0.0);
     let mesh = FemMesh::new(&obj).unwrap();
     let e = 1e6;
     let mat = Snh::from_youngs(e, 0.3);
@@ -357,7 +358,7 @@ fn rigid_motion_gives_zero_energy_force_and_stress() {
 #[test]
 fn patch_test_affine_field_is_reproduced() {
     seq();
-    let mut obj = box_mesh([0.03, 0.03, 0.03], [5, 5, 5]);
+    let mut obj = box_object("box", [0.03, 0.03, 0.03], [5, 5, 5]);
     let mut rng = stream(9, "patch");
     for (v, surf) in obj.vertices.iter_mut().zip(&obj.is_surface) {
         if !surf {
@@ -549,7 +550,7 @@ fn face_mean(
 #[test]
 fn uniaxial_compression_small_strain() {
     let l = 0.04;
-    let mesh = FemMesh::new(&box_mesh([l; 3], [7, 7, 7])).unwrap();
+    let mesh = FemMesh::new(&box_object("box", [l; 3], [7, 7, 7])).unwrap();
     let (e, nu) = (1e7, 0.3);
     let run = plates(&mesh, e, nu, 30.0, 4, 1e-5);
     let last = run.steps.last().unwrap();
@@ -597,7 +598,7 @@ fn uniaxial_compression_small_strain() {
 #[test]
 fn uniaxial_compression_finite_strain_matches_exact_snh() {
     let l = 0.04;
-    let mesh = FemMesh::new(&box_mesh([l; 3], [5, 5, 5])).unwrap();
+    let mesh = FemMesh::new(&box_object("box", [l; 3], [5, 5, 5])).unwrap();
     let (e, nu) = (1e5, 0.3);
     let run = plates(&mesh, e, nu, 34.4, 10, 2e-5);
     let last = run.steps.last().unwrap();
@@ -634,7 +635,7 @@ fn uniaxial_compression_finite_strain_matches_exact_snh() {
 fn hertz_errors(n: usize, grading: f64) -> Vec<(f64, f64)> {
     let r = 0.025;
     let (e, nu) = (1e7, 0.3);
-    let mesh = FemMesh::new(&ball_quarter_mesh(r, n, grading)).unwrap();
+    let mesh = FemMesh::new(&ball_quarter_object(r, n, grading)).unwrap();
     let mut fixed = vec![false; 3 * mesh.n_vertices()];
     for i in 0..mesh.n_vertices() {
         let p = mesh.rest[i];
@@ -714,7 +715,7 @@ fn hertz_sphere_between_plates_within_ten_percent() {
     }
 }
 
-/// Grading of the Hertz meshes towards the contact poles (see [`ball_mesh`]).
+/// Grading of the Hertz meshes towards the contact poles (see `defgrasp_testkit::lattice::ball_object`).
 const HERTZ_GRADING: f64 = 0.5;
 
 /// Cube squeezed by rough plates (μ = 0.5, total 10 N), then a uniform body load W along x
@@ -722,7 +723,7 @@ const HERTZ_GRADING: f64 = 0.5;
 fn stick_slip(ratio: f64) -> (Vec<StepOutput>, FemMesh) {
     seq();
     let l = 0.02;
-    let mesh = FemMesh::new(&box_mesh([l; 3], [5, 5, 5])).unwrap();
+    let mesh = FemMesh::new(&box_object("box", [l; 3], [5, 5, 5])).unwrap();
     let system = LinearSystem::new(&mesh, &[]);
     let (e, mu, fg) = (1e6, 0.5, 10.0);
     let dhat = 1e-5;
@@ -799,7 +800,7 @@ fn friction_slips_above_the_limit() {
 
 fn franka_box_run(threads: usize) -> Vec<StepOutput> {
     seq();
-    let mesh = FemMesh::new(&box_mesh([0.04, 0.04, 0.04], [5, 5, 5])).unwrap();
+    let mesh = FemMesh::new(&box_object("box", [0.04, 0.04, 0.04], [5, 5, 5])).unwrap();
     let system = LinearSystem::new(&mesh, &[]);
     let mut pose = Pose::identity();
     pose.translation = Vector3::new(0.002, 0.0, -0.085);
@@ -866,7 +867,7 @@ fn hertz_grading_study() {
 #[test]
 fn stiff_plate_compression_converges_for_any_load_increment() {
     let l = 0.04;
-    let mesh = FemMesh::new(&box_mesh([l; 3], [7, 7, 7])).unwrap();
+    let mesh = FemMesh::new(&box_object("box", [l; 3], [7, 7, 7])).unwrap();
     for n in [2, 3, 5, 6, 8] {
         let run = plates(&mesh, 1e7, 0.3, 30.0, n, 1e-5);
         let last = run.steps.last().unwrap();

@@ -21,13 +21,14 @@ use defgrasp_core::schema::graphs;
 use defgrasp_core::schema::grasps::GraspRow;
 use defgrasp_core::schema::sims::SimStatus;
 use defgrasp_graph::splits::{RowSplits, Split};
-use defgrasp_graph::synthetic::{lattice_object, ramp_sims};
 use defgrasp_graph::{
     DEFAULT_CONTACT_RADIUS, ObjectGraph, contact_edges, graph_row, group_sims, place_pads,
 };
 use defgrasp_grasp::gripper::{
     FIRST_CONTACT_SQUEEZE, PAD_INNER_OPEN, PAD_MESH_SPACING, Pose, pad_surface_mesh,
 };
+use defgrasp_testkit::lattice::cube_object;
+use defgrasp_testkit::sims::ramp_sims;
 use nalgebra::{Matrix3, Rotation3, Vector3};
 
 const SUBSTEPS: u16 = 50;
@@ -220,7 +221,7 @@ fn tables(objects_path: &str, grasps_path: &str) {
 
 fn synthetic_cube() {
     let h = 0.005;
-    let obj = lattice_object("cube", 10, h);
+    let obj = cube_object("cube", 10, h);
     let half = 4.5 * h;
     let pad = pad_surface_mesh(PAD_MESH_SPACING);
     let eps = DEFAULT_CONTACT_RADIUS;

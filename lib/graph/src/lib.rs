@@ -23,9 +23,9 @@
 //! structures by the network crate, in one place shared by training, prediction and refinement.
 //!
 //! ```
-//! use defgrasp_graph::{ObjectGraph, PlacedPad, synthetic};
+//! use defgrasp_graph::{ObjectGraph, PlacedPad};
 //! use nalgebra::{Point3, Vector3};
-//! let cube = synthetic::lattice_object("cube", 3, 0.01); // 27 vertices, 2 cm cube
+//! let cube = defgrasp_testkit::lattice::cube_object("cube", 3, 0.01); // 27 vertices, 2 cm cube
 //! let og = ObjectGraph::new(&cube, 0.005).unwrap();
 //! // one triangle 2 mm beside the cube's +x face (x = 0.01), closing along −x
 //! let pad = PlacedPad {
@@ -81,7 +81,6 @@ pub mod dataset;
 pub mod edges;
 pub mod multigraph;
 pub mod splits;
-pub mod synthetic;
 
 #[cfg(test)]
 mod two_tet_tests;

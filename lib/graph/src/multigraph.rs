@@ -283,7 +283,7 @@ mod tests {
 
     /// A cube lattice of `n³` vertices, spacing `h`, centred at the origin, 6 tets per cell.
     pub(crate) fn lattice(n: usize, h: f64) -> ObjectRow {
-        crate::synthetic::lattice_object("lattice", n, h)
+        defgrasp_testkit::lattice::cube_object("lattice", n, h)
     }
 
     #[test]

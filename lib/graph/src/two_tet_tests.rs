@@ -10,8 +10,8 @@ use defgrasp_core::schema::sims::{SimRow, SimStatus};
 use nalgebra::{Matrix3, Point3, Vector3};
 
 use crate::splits::SplitCounts;
-use crate::synthetic::ramp_sims;
 use crate::*;
+use defgrasp_testkit::sims::ramp_sims;
 
 /// Two tets sharing the face (1, 2, 3). Vertex 0 is flagged interior so that the flag's mapping
 /// and the surface-only contact rule are both visible (the geometry alone would make every

@@ -39,8 +39,8 @@ use defgrasp_nn::config::{ModelConfig, Preset};
 use defgrasp_nn::graph::{GraphInput, prune_unreachable};
 use defgrasp_nn::net::GraspNet;
 use defgrasp_nn::predict::{PredictOptions, predict_rows_parallel};
-use defgrasp_nn::synthetic::{BoxSpec, box_graph};
 use defgrasp_nn::train::{Dataset, fit_normalizers};
+use defgrasp_testkit::graphs::{BoxSpec, box_graph};
 use tch::nn::OptimizerConfig;
 use tch::{Device, Kind, Tensor, nn};
 

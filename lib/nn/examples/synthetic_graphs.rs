@@ -19,10 +19,10 @@ fn main() {
         .map_or(10, |s| s.parse().expect("SUBSTEPS is a number"));
     let mut rows = Vec::new();
     for e in [2e5, 5e5, 1e6] {
-        let mut spec = defgrasp_nn::synthetic::BoxSpec::with_vertices(vertices);
+        let mut spec = defgrasp_testkit::graphs::BoxSpec::with_vertices(vertices);
         spec.modulus = e;
         spec.substeps = substeps;
-        rows.extend((0..grasps).map(|k| defgrasp_nn::synthetic::box_graph(&spec, k)));
+        rows.extend((0..grasps).map(|k| defgrasp_testkit::graphs::box_graph(&spec, k)));
     }
     let batch = defgrasp_core::schema::graphs::to_batch(&rows);
     defgrasp_core::io::write_table(&defgrasp_core::Location::parse(out), &batch)

@@ -13,12 +13,14 @@
 //! - [`reuse`]: inference that reuses the object's latents across its grasps (CPU prediction,
 //!   and the planner's line-search trials);
 //! - [`workers`]: units of work on worker threads with one libtorch thread each (CPU inference);
-//! - [`config`]: presets (`paper`, `small`) and the paper's ablation switches;
-//! - [`synthetic`]: box-shaped graphs with analytic targets for tests, demos and benchmarks.
+//! - [`config`]: presets (`paper`, `small`) and the paper's ablation switches.
+//!
+//! Its tests and benchmarks take their graphs from `defgrasp-testkit` (box-shaped graphs with
+//! analytic targets).
 //!
 //! ```no_run
 //! use defgrasp_nn::{config::{ModelConfig, Preset}, graph::GraphInput, net::GraspNet};
-//! let row = defgrasp_nn::synthetic::box_graph(&defgrasp_nn::synthetic::BoxSpec::default(), 0);
+//! let row = defgrasp_testkit::graphs::box_graph(&defgrasp_testkit::graphs::BoxSpec::default(), 0);
 //! let model = GraspNet::new(ModelConfig::preset(Preset::Small), tch::Device::Cpu).unwrap();
 //! let g = GraphInput::from_row(&row, tch::Device::Cpu).unwrap();
 //! let pos = GraphInput::positions(&row, tch::Device::Cpu);
@@ -39,7 +41,6 @@ pub mod net;
 pub mod normalize;
 pub mod predict;
 pub mod reuse;
-pub mod synthetic;
 pub mod train;
 pub mod workers;
 

@@ -9,8 +9,8 @@ use tch::{Device, Kind, Tensor, nn};
 
 use super::*;
 use crate::config::{ModelConfig, Preset};
-use crate::synthetic::{BoxSpec, box_graph};
 use crate::train::{Dataset, fit_normalizers};
+use defgrasp_testkit::graphs::{BoxSpec, box_graph};
 
 fn small_config() -> ModelConfig {
     ModelConfig {

@@ -225,7 +225,7 @@ mod tests {
 
     use super::*;
     use crate::config::{ModelConfig, Preset};
-    use crate::synthetic::{BoxSpec, box_graph};
+    use defgrasp_testkit::graphs::{BoxSpec, box_graph};
 
     fn model_dir() -> tempfile::TempDir {
         let _rng = crate::test_rng();

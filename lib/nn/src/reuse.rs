@@ -422,7 +422,7 @@ impl GraspNet {
 mod tests {
     use super::*;
     use crate::config::{ModelConfig, Preset};
-    use crate::synthetic::{BoxSpec, box_graph};
+    use defgrasp_testkit::graphs::{BoxSpec, box_graph};
 
     fn max_rel(a: &Tensor, b: &Tensor) -> f64 {
         let scale = b.abs().max().double_value(&[]).max(1e-30);

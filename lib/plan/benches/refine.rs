@@ -22,8 +22,9 @@ use defgrasp_nn::config::{ModelConfig, Preset};
 use defgrasp_nn::net::GraspNet;
 use defgrasp_nn::normalize::Accumulator;
 use defgrasp_nn::workers::run_on_workers;
-use defgrasp_plan::refine::fixtures::{cube, cube_grasp};
 use defgrasp_plan::refine::{Direction, ObjectContext, Objective, Planner, RefineConfig};
+use defgrasp_testkit::grasps::cube_grasp;
+use defgrasp_testkit::lattice::cube_object;
 use tch::{Device, Kind, Tensor};
 
 fn main() {
@@ -45,7 +46,7 @@ fn main() {
     let rank_only = std::env::var("DEFGRASP_BENCH_RANK_ONLY").is_ok_and(|v| v == "1");
     tch::manual_seed(0);
     let mut model = GraspNet::new(ModelConfig::preset(Preset::Paper), device).unwrap();
-    let obj = cube(10, 0.005); // 1000 vertices, 4.5 cm
+    let obj = cube_object("cube-10", 10, 0.005); // 1000 vertices, 4.5 cm
     let cfg = RefineConfig {
         objective: Objective::MeanDeformation,
         pad_spacing,

@@ -27,3 +27,14 @@ static TEST_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
 pub(crate) fn test_rng() -> std::sync::MutexGuard<'static, ()> {
     TEST_RNG.lock().unwrap_or_else(|e| e.into_inner())
 }
+
+/// The lattice cube of the tests, with its id, and a grasp of it.
+#[cfg(test)]
+pub(crate) mod test_fixtures {
+    pub use defgrasp_testkit::grasps::cube_grasp;
+
+    /// A cube of `n³` lattice vertices with spacing `h` (m), id `cube-<n>`.
+    pub fn cube(n: usize, h: f64) -> defgrasp_core::schema::objects::ObjectRow {
+        defgrasp_testkit::lattice::cube_object(&format!("cube-{n}"), n, h)
+    }
+}

@@ -1354,39 +1354,10 @@ pub fn nearest_contacts(ctx: &ObjectContext, pose: &Pose) -> [f64; 6] {
     [p1.x, p1.y, p1.z, p2.x, p2.y, p2.z]
 }
 
-/// Test fixtures shared with the benchmark: a lattice cube with a surface, and a grasp of it.
-pub mod fixtures {
-    use defgrasp_core::schema::objects::ObjectRow;
-    use defgrasp_grasp::contact::FACE_CENTER_Z;
-    use defgrasp_grasp::gripper::Pose;
-    use nalgebra::{Matrix3, Rotation3, Vector3};
-
-    /// A cube of `n³` lattice vertices with spacing `h` (m), 6 tets per cell, with its outward
-    /// boundary triangles (so collision queries work).
-    pub fn cube(n: usize, h: f64) -> ObjectRow {
-        let mut o = defgrasp_graph::synthetic::lattice_object(&format!("cube-{n}"), n, h);
-        o.surface_faces = defgrasp_geom::quality::boundary_faces(&o.tets);
-        o
-    }
-
-    /// A hand approaching the cube from +z with the pads' contact-face centres near the cube's
-    /// centre, closing along the object's y axis, turned by `tilt` (rad, about the hand's x
-    /// and z axes) and shifted by `shift` (m, object frame).
-    pub fn cube_grasp(tilt: [f64; 2], shift: [f64; 3]) -> Pose {
-        let base = Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0));
-        let r = base * Rotation3::from_euler_angles(tilt[0], 0.0, tilt[1]).into_inner();
-        let centre = Vector3::from(shift);
-        Pose {
-            rotation: r,
-            translation: centre - r * Vector3::new(0.0, 0.0, FACE_CENTER_Z),
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
-    use super::fixtures::{cube, cube_grasp};
     use super::*;
+    use crate::test_fixtures::{cube, cube_grasp};
     use defgrasp_nn::config::{ModelConfig, Preset};
 
     fn small_model(kind: Kind) -> GraspNet {

@@ -1133,8 +1133,8 @@ mod tests {
     /// history as the planner computes them, the invalid start left alone.
     #[test]
     fn svgd_with_the_network_keeps_grasps_valid() {
-        use crate::refine::fixtures::{cube, cube_grasp};
         use crate::refine::{Objective, RefineConfig};
+        use crate::test_fixtures::{cube, cube_grasp};
         use defgrasp_nn::config::{ModelConfig, Preset};
         use defgrasp_nn::net::GraspNet;
         use tch::{Device, Kind};

@@ -1,7 +1,7 @@
-//! Synthetic `graphs` rows for tests, demos and benchmarks: a box meshed as a regular tet grid
-//! (6 tets per cell), squeezed along its y axis by the project's two Franka pad meshes
-//! (`defgrasp_grasp::gripper`), with smooth analytic targets that grow with the force. The
-//! targets are not physics; they give the network something learnable of the right shape.
+//! Synthetic `graphs` rows for tests and benchmarks: a lattice box (see [`crate::lattice`]),
+//! squeezed along its y axis by the project's two Franka pad meshes (`defgrasp_grasp::gripper`),
+//! with smooth analytic targets that grow with the force. The targets are not physics; they give
+//! the network something learnable of the right shape.
 
 use defgrasp_core::schema::graphs::{GraphRow, NODE_GRIPPER, NODE_INTERIOR, NODE_SURFACE};
 use defgrasp_grasp::gripper;
@@ -62,55 +62,23 @@ impl BoxSpec {
     }
 }
 
+/// The lattice box's nodes (positions, surface or interior) and its undirected tet edges.
 fn box_mesh(spec: &BoxSpec) -> (Vec<[f64; 3]>, Vec<u8>, Vec<[u32; 2]>) {
-    let [nx, ny, nz] = spec.n;
-    let id = |i: usize, j: usize, k: usize| ((i * ny + j) * nz + k) as u32;
-    let mut pos = Vec::new();
-    let mut ty = Vec::new();
-    for i in 0..nx {
-        for j in 0..ny {
-            for k in 0..nz {
-                let c = |t: usize, n: usize, l: f64| l * (t as f64 / (n - 1) as f64 - 0.5);
-                pos.push([
-                    c(i, nx, spec.size[0]),
-                    c(j, ny, spec.size[1]),
-                    c(k, nz, spec.size[2]),
-                ]);
-                let surf = i == 0 || j == 0 || k == 0 || i == nx - 1 || j == ny - 1 || k == nz - 1;
-                ty.push(if surf { NODE_SURFACE } else { NODE_INTERIOR });
-            }
-        }
-    }
+    let o = crate::lattice::box_object("box", spec.size, spec.n);
+    let ty = o
+        .is_surface
+        .iter()
+        .map(|&s| if s { NODE_SURFACE } else { NODE_INTERIOR })
+        .collect();
     let mut edges = std::collections::BTreeSet::new();
-    let perms = [
-        [0, 1, 2],
-        [0, 2, 1],
-        [1, 0, 2],
-        [1, 2, 0],
-        [2, 0, 1],
-        [2, 1, 0],
-    ];
-    for i in 0..nx - 1 {
-        for j in 0..ny - 1 {
-            for k in 0..nz - 1 {
-                for p in perms {
-                    // Kuhn path 000 → 111 along the axes in order p: one tet per permutation
-                    let mut c = [i, j, k];
-                    let mut tet = vec![id(c[0], c[1], c[2])];
-                    for axis in p {
-                        c[axis] += 1;
-                        tet.push(id(c[0], c[1], c[2]));
-                    }
-                    for a in 0..4 {
-                        for b in a + 1..4 {
-                            edges.insert([tet[a].min(tet[b]), tet[a].max(tet[b])]);
-                        }
-                    }
-                }
+    for t in &o.tets {
+        for a in 0..4 {
+            for b in a + 1..4 {
+                edges.insert([t[a].min(t[b]), t[a].max(t[b])]);
             }
         }
     }
-    (pos, ty, edges.into_iter().collect())
+    (o.vertices, ty, edges.into_iter().collect())
 }
 
 /// The hand pose of grasp `k`: closing along the box's y axis, rotated about it and shifted in
