@@ -6,11 +6,11 @@ use std::time::Instant;
 use defgrasp_core::schema::objects::ObjectRow;
 use defgrasp_geom::family::{DEFAULT_PER_FAMILY, FAMILIES, family};
 use defgrasp_geom::{MeshOptions, Shape, mesh_shape};
-use defgrasp_grasp::fixtures::{box_object, ellipsoid_object};
 use defgrasp_grasp::gripper::{
     PAD_INNER_OPEN, PAD_MESH_SPACING, Pose, pad_box, pad_surface_mesh, signed_volume,
 };
 use defgrasp_grasp::{Rejection, SamplerConfig, sample_grasps, sample_objects};
+use defgrasp_testkit::surfaces::{box_object, ellipsoid_object};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);

@@ -268,7 +268,7 @@ pub fn pad_surface_mesh(spacing: f64) -> PadMesh {
 /// The closed surface of the box lattice `grids[0] × grids[1] × grids[2]` (each axis's sorted
 /// coordinates), its points moved by `map`, with outward triangles (for a `map` that keeps the
 /// box's orientation). Lattice points shared by faces are one vertex, so the surface is closed.
-pub(crate) fn lattice_surface(
+pub fn lattice_surface(
     grids: &[Vec<f64>; 3],
     map: impl Fn(&Vector3<f64>) -> Point3<f64>,
 ) -> (Vec<Point3<f64>>, Vec<[u32; 3]>) {

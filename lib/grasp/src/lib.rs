@@ -7,8 +7,7 @@
 //!   [`gripper::place_pad`]); the palm box;
 //! - [`contact`]: first-contact finger positions ([`contact::first_contact`], the paper's p_g);
 //! - [`surface`]: an object's boundary for ray casts and collision tests (parry3d);
-//! - [`sampler`]: the antipodal sampler ([`sampler::sample_grasps`]) writing `grasps` rows;
-//! - [`fixtures`]: analytic surface meshes (boxes, ellipsoids) as `objects` rows for tests.
+//! - [`sampler`]: the antipodal sampler ([`sampler::sample_grasps`]) writing `grasps` rows.
 //!
 //! ```
 //! use defgrasp_grasp::gripper::{pad_surface_mesh, place_pad, Pose, PAD_MESH_SPACING};
@@ -20,7 +19,6 @@
 //! It does no physics: the squeeze itself is `femsim`'s.
 
 pub mod contact;
-pub mod fixtures;
 pub mod gripper;
 pub mod sampler;
 pub mod surface;

@@ -4,12 +4,12 @@
 use defgrasp_core::schema::grasps::GraspRow;
 use defgrasp_core::schema::objects::ObjectRow;
 use defgrasp_grasp::contact::under_contact_face;
-use defgrasp_grasp::fixtures::{box_object, ellipsoid_object};
 use defgrasp_grasp::gripper::{
     FIRST_CONTACT_SQUEEZE, PAD_INNER_OPEN, PAD_MESH_SPACING, Pose, finger_sign, inner_face_y,
     pad_surface_mesh, place_pad,
 };
 use defgrasp_grasp::{Rejection, SamplerConfig, sample_grasps, sample_objects};
+use defgrasp_testkit::surfaces::{box_object, ellipsoid_object};
 use nalgebra::{Matrix3, Point3, Vector3};
 
 /// Distance from `p` to triangle `abc` (Ericson, Real-Time Collision Detection §5.1.5).

@@ -8,6 +8,7 @@
 //! - [`graphs`]: `graphs` rows of a lattice box squeezed by the Franka pads, with smooth analytic
 //!   targets that grow with the force.
 //! - [`grasps`]: a hand pose grasping the lattice cube.
+//! - [`surfaces`]: analytic surface meshes (boxes, ellipsoids) for the grasp sampler.
 //!
 //! ```
 //! let cube = defgrasp_testkit::lattice::cube_object("cube", 3, 0.01); // 27 vertices, 2 cm cube
@@ -18,3 +19,4 @@ pub mod graphs;
 pub mod grasps;
 pub mod lattice;
 pub mod sims;
+pub mod surfaces;

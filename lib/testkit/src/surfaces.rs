@@ -1,4 +1,4 @@
-//! Small analytic surface meshes as `objects` rows, for tests and benchmarks.
+//! Small analytic surface meshes as `objects` rows, for the sampler's tests and benchmarks.
 //!
 //! Surface only: `tets` is empty, every vertex is a surface vertex, `volume` is the enclosed
 //! volume. Objects from `meshgen` carry real tetrahedral meshes; these exist so the sampler can be
@@ -7,7 +7,7 @@
 use defgrasp_core::schema::objects::ObjectRow;
 use nalgebra::{Point3, Vector3};
 
-use crate::gripper::{lattice_surface, signed_volume};
+use defgrasp_grasp::gripper::{lattice_surface, signed_volume};
 
 fn even(lo: f64, hi: f64, n: usize) -> Vec<f64> {
     (0..=n)
