@@ -426,7 +426,7 @@ impl Scene<'_> {
         // quasi-Newton steps (the cached factor) until one fails to contract ‖g‖ by QN_RATE
         let mut quasi = cache.is_some();
         let mut last_qn_ginf: Option<f64> = None;
-        let (mut best_ginf, mut stalled) = (f64::INFINITY, 0usize);
+        let mut stall = Stall::default();
         let mut secants = Secants::default();
         // the point and gradient a step was taken from, for its secant pair
         let mut from: Option<(Vec<f64>, Vec<f64>)> = None;
@@ -460,15 +460,8 @@ impl Scene<'_> {
                 state.iterations -= 1;
                 return Ok(iters - 1);
             }
-            // stagnation at round-off: three iterations without a 10 % decrease, near tolerance
-            if ginf < 0.9 * best_ginf {
-                best_ginf = ginf;
-                stalled = 0;
-            } else {
-                stalled += 1;
-                if stalled >= 3 && ginf <= 100.0 * set.tol_force {
-                    return Ok(iters);
-                }
+            if stall.at_round_off(ginf, set.tol_force) {
+                return Ok(iters);
             }
             if let Some(prev) = last_qn_ginf
                 && ginf > QN_RATE * prev
@@ -505,30 +498,7 @@ impl Scene<'_> {
             // assemble and factor (projecting on demand)
             let x = &state.x;
             state.factorizations += 1;
-            let (factor, asm) = loop {
-                let mut asm = self.system.new_assembly();
-                for t in &terms {
-                    t.hessian(x, project, &mut asm);
-                }
-                let mean = self.system.mean_diagonal(&asm.values).abs().max(1e-300);
-                let mut shift = 1e-8 * mean;
-                let mut got = None;
-                while shift <= 1e-2 * mean {
-                    match self.system.factor(&asm.values, shift) {
-                        Ok(f) => {
-                            got = Some(f);
-                            break;
-                        }
-                        Err(_) if !project => break,
-                        Err(_) => shift *= 10.0,
-                    }
-                }
-                match got {
-                    Some(f) => break (f, asm),
-                    None if !project => project = true,
-                    None => return Err(SolveError::Factor),
-                }
-            };
+            let (factor, asm) = self.assemble_and_factor(&terms, x, &mut project)?;
             let (mut p, z) = self.newton_direction(&factor, &asm.k_us, asm.k_ss, &g, x, &barrier);
             let correction = self.reversal_correction(contacts, &factor, &asm, &z, x, &p);
             if let Some(c) = &correction {
@@ -553,28 +523,8 @@ impl Scene<'_> {
             {
                 return Ok(iters);
             }
-            // A step below the displacement tolerance changes the energy by less than its
-            // evaluation resolves (−gᵀp ~ 1e-17 J in a stiff contact mode), so Armijo cannot
-            // judge it; the full Newton step is taken if it reduces the residual.
-            let (mut accepted, mut alpha, mut amax) = (None, 1.0, 1.0);
-            if pinf <= set.tol_disp {
-                let xn: Vec<f64> = x.iter().zip(&p).map(|(a, b)| a + b).collect();
-                let mut gn = vec![0.0; n + 1];
-                self.free_gradient(&terms, &xn, &mut gn);
-                let gninf = inf_norm(&gn);
-                if debug() {
-                    eprintln!("    tiny step {pinf:.3e}: residual {ginf:.3e} -> {gninf:.3e}");
-                }
-                if gninf < ginf {
-                    accepted = Some((xn, None));
-                }
-            }
-            if accepted.is_none() {
-                let found;
-                (found, alpha, amax) =
-                    self.line_search(x, &p, gp, &terms, &barrier, &limit, 30, 0.0, &mut bases);
-                accepted = found.map(|(xn, b)| (xn, Some(b)));
-            }
+            let (accepted, alpha, amax) =
+                self.take_step(x, &p, gp, ginf, &terms, &barrier, &limit, &mut bases);
             match accepted {
                 Some((xn, next)) => {
                     state.x = xn;
@@ -633,6 +583,76 @@ impl Scene<'_> {
         if self.pads.is_empty() {
             g[n] = 0.0;
         }
+    }
+
+    /// Assembles the Hessian of `terms` at `x` and factors it, with a diagonal shift of up to
+    /// 1e-2 of its mean diagonal once the element Hessians are projected to PSD; a factorisation
+    /// that fails unprojected switches `project` on and tries again.
+    fn assemble_and_factor(
+        &self,
+        terms: &[Box<dyn Energy + '_>],
+        x: &[f64],
+        project: &mut bool,
+    ) -> Result<(crate::system::Factor, crate::system::Assembly<'_>), SolveError> {
+        loop {
+            let mut asm = self.system.new_assembly();
+            for t in terms {
+                t.hessian(x, *project, &mut asm);
+            }
+            let mean = self.system.mean_diagonal(&asm.values).abs().max(1e-300);
+            let mut shift = 1e-8 * mean;
+            let mut got = None;
+            while shift <= 1e-2 * mean {
+                match self.system.factor(&asm.values, shift) {
+                    Ok(f) => {
+                        got = Some(f);
+                        break;
+                    }
+                    Err(_) if !*project => break,
+                    Err(_) => shift *= 10.0,
+                }
+            }
+            match got {
+                Some(f) => return Ok((f, asm)),
+                None if !*project => *project = true,
+                None => return Err(SolveError::Factor),
+            }
+        }
+    }
+
+    /// The point a Newton step `p` from `x` reaches (with the line search's bases there, when
+    /// it ran), the step length and the largest admissible one. A step below the displacement
+    /// tolerance changes the energy by less than its evaluation resolves (−gᵀp ~ 1e-17 J in a
+    /// stiff contact mode), so Armijo cannot judge it; the full step is taken if it reduces the
+    /// residual `ginf`.
+    #[allow(clippy::too_many_arguments)]
+    fn take_step(
+        &self,
+        x: &[f64],
+        p: &[f64],
+        gp: f64,
+        ginf: f64,
+        terms: &[Box<dyn Energy + '_>],
+        barrier: &Barrier,
+        limit: &Option<ClosureLimit>,
+        bases: &mut Option<Bases>,
+    ) -> (Option<(Vec<f64>, Option<Bases>)>, f64, f64) {
+        let pinf = inf_norm(p);
+        if pinf <= self.settings.tol_disp {
+            let xn: Vec<f64> = x.iter().zip(p).map(|(a, b)| a + b).collect();
+            let mut gn = vec![0.0; self.system.n + 1];
+            self.free_gradient(terms, &xn, &mut gn);
+            let gninf = inf_norm(&gn);
+            if debug() {
+                eprintln!("    tiny step {pinf:.3e}: residual {ginf:.3e} -> {gninf:.3e}");
+            }
+            if gninf < ginf {
+                return (Some((xn, None)), 1.0, 1.0);
+            }
+        }
+        let (found, alpha, amax) =
+            self.line_search(x, p, gp, terms, barrier, limit, 30, 0.0, bases);
+        (found.map(|(xn, b)| (xn, Some(b))), alpha, amax)
     }
 
     /// The Newton direction from a factor of `K_uu` and the finger coupling, with s eliminated
@@ -1057,6 +1077,37 @@ impl Scene<'_> {
                     .map_err(|(e, i)| (e, i + a))?;
                 Ok(a + b)
             }
+        }
+    }
+}
+
+/// Stagnation at round-off: three Newton iterations in a row without a 10 % decrease of the
+/// residual, near tolerance.
+#[derive(Debug)]
+struct Stall {
+    best: f64,
+    stalled: usize,
+}
+
+impl Default for Stall {
+    fn default() -> Self {
+        Stall {
+            best: f64::INFINITY,
+            stalled: 0,
+        }
+    }
+}
+
+impl Stall {
+    /// Records the residual `ginf`; whether the iteration has stalled within 100 × `tol_force`.
+    fn at_round_off(&mut self, ginf: f64, tol_force: f64) -> bool {
+        if ginf < 0.9 * self.best {
+            self.best = ginf;
+            self.stalled = 0;
+            false
+        } else {
+            self.stalled += 1;
+            self.stalled >= 3 && ginf <= 100.0 * tol_force
         }
     }
 }
