@@ -38,6 +38,13 @@ pub fn canonical_level(name: &str) -> String {
     }
 }
 
+/// Whether a level's test rows are of objects that training saw (the unseen-grasp and
+/// unseen-modulus levels: their Chamfer distance to the training objects is zero), rather than
+/// of held-out objects.
+pub fn tests_seen_objects(level: &str) -> bool {
+    matches!(canonical_level(level).as_str(), "split_grasp" | "split_modulus")
+}
+
 /// What a level tests, in the paper's words where it has them.
 pub fn level_label(level: &str) -> String {
     PAPER_TABLE_I
@@ -566,6 +573,16 @@ pub fn write_plots(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn levels_of_seen_objects_are_the_grasp_and_modulus_ones_by_any_name() {
+        for l in ["split_grasp", "grasp", "moduli", "split_modulus"] {
+            assert!(tests_seen_objects(l), "{l}");
+        }
+        for l in ["split_object", "objects", "split_real", "table2"] {
+            assert!(!tests_seen_objects(l), "{l}");
+        }
+    }
 
     #[test]
     fn levels_and_paper_values() {
