@@ -614,7 +614,7 @@ fn a_run_killed_mid_epoch_resumes_to_the_uninterrupted_model() {
     let stray: Vec<String> = std::fs::read_dir(w.path("model"))
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .filter(|n| n.starts_with(".tmp-"))
+        .filter(|n| n.starts_with('.') && n.contains(".partial"))
         .collect();
     assert!(stray.is_empty(), "unfinished writes left behind: {stray:?}");
 }

@@ -320,9 +320,7 @@ fn level_reports(
             None if !l.train_rows_objects.is_empty() => {
                 l.train_rows_objects.iter().cloned().collect()
             }
-            None if report::tests_seen_objects(&l.name) => {
-                truth_objects.iter().cloned().collect()
-            }
+            None if report::tests_seen_objects(&l.name) => truth_objects.iter().cloned().collect(),
             None => truth_objects
                 .iter()
                 .filter(|id| !test_ids.contains(id.as_str()))

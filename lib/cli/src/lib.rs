@@ -163,17 +163,10 @@ pub fn summary(stage: &str, quiet: bool, line: impl std::fmt::Display) {
     }
 }
 
-/// Writes a text file (a Markdown report, a list for Makefiles) through a hidden
-/// `.<name>.partial` file beside it, renamed when complete, as the tables are written.
+/// Writes a text file (a Markdown report, a list for Makefiles) atomically, as the tables are
+/// written ([`defgrasp_core::atomic`]).
 pub fn write_text_atomically(path: &std::path::Path, text: &str) -> std::io::Result<()> {
-    let dir = path
-        .parent()
-        .filter(|d| !d.as_os_str().is_empty())
-        .unwrap_or(std::path::Path::new("."));
-    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("out");
-    let tmp = dir.join(format!(".{name}.partial"));
-    std::fs::write(&tmp, text)?;
-    std::fs::rename(&tmp, path)
+    defgrasp_core::atomic::write_atomically(path, |p| std::fs::write(p, text))
 }
 
 /// The environment libtorch binaries run best with, each applied only where the user has not set it:

@@ -3,10 +3,8 @@
 //!
 //! A location is a path whose extension picks the format (`.parquet`, `.arrow`/`.ipc`), `-` for an
 //! Arrow IPC *stream* on stdin/stdout (so stages pipe), or (for reading) a directory of shards.
-//! Writes go to a hidden temporary file beside the target that is renamed over it only when the
-//! table is complete: an error, a panic or a `kill -9` never leaves a partial file at the target.
-//! The temporary file is named `.<target name>.<pid>.<random>.partial`; one that a killed process
-//! left behind is removed by the next writer of the same target.
+//! Writes to a path are atomic ([`crate::atomic`]): a hidden temporary file beside the target,
+//! renamed over it only when the table is complete.
 
 use std::collections::HashMap;
 use std::fs::File;
@@ -261,13 +259,8 @@ impl TableWriter {
                         format!("directory '{}' does not exist", dir.display()),
                     ));
                 }
-                let stem = p.file_name().and_then(|n| n.to_str()).unwrap_or("table");
-                remove_stale_partials(&dir, stem);
-                let tmp = tempfile::Builder::new()
-                    .prefix(&format!(".{stem}.{}.", std::process::id()))
-                    .suffix(".partial")
-                    .tempfile_in(&dir)
-                    .map_err(|e| IoError::write(&name, e))?;
+                let tmp =
+                    crate::atomic::temp_beside(p, false).map_err(|e| IoError::write(&name, e))?;
                 let (file, tmp_path) = tmp.into_parts();
                 let w = BufWriter::new(file);
                 let sink = match format {
@@ -364,62 +357,13 @@ impl TableWriter {
             }
         }
         if let (Some(tmp), Location::Path(p)) = (self.tmp.take(), &target) {
-            if std::env::var_os(PAUSE_BEFORE_RENAME).is_some() {
-                // a crash test's hook: the whole table is in the temporary file, not yet at the target
-                eprintln!(
-                    "{PAUSE_BEFORE_RENAME}: '{}' written, pausing before the rename",
-                    tmp.display()
-                );
-                loop {
-                    std::thread::sleep(std::time::Duration::from_secs(1));
-                }
-            }
-            // Temporary files are created 0600; a finished table gets the usual 0644 (less umask
-            // is not knowable without libc, and tables are not secrets).
-            #[cfg(unix)]
-            {
-                use std::os::unix::fs::PermissionsExt;
-                std::fs::set_permissions(&tmp, std::fs::Permissions::from_mode(0o644))
-                    .map_err(|e| write_err(&target, e))?;
-            }
-            tmp.persist(p).map_err(|e| write_err(&target, e.error))?;
+            crate::atomic::persist(tmp, p).map_err(|e| write_err(&target, e))?;
         }
         Ok(())
     }
 }
 
-/// With this environment variable set, a writer stops for good just before it renames its
-/// finished temporary file over the target: the worst moment for a `kill -9`, which the crash
-/// tests use to show that nothing appears at the target.
-pub const PAUSE_BEFORE_RENAME: &str = "DEFGRASP_PAUSE_BEFORE_RENAME";
-
-/// Removes `.<stem>.<pid>.*.partial` files in `dir` whose process no longer runs (Linux, where
-/// `/proc` tells; elsewhere nothing is removed).
-fn remove_stale_partials(dir: &Path, stem: &str) {
-    if !Path::new("/proc/self").exists() {
-        return;
-    }
-    let prefix = format!(".{stem}.");
-    let Ok(entries) = std::fs::read_dir(dir) else {
-        return;
-    };
-    for e in entries.flatten() {
-        let name = e.file_name();
-        let Some(name) = name.to_str() else { continue };
-        let Some(rest) = name
-            .strip_prefix(&prefix)
-            .and_then(|r| r.strip_suffix(".partial"))
-        else {
-            continue;
-        };
-        let Some(pid) = rest.split('.').next().and_then(|p| p.parse::<u32>().ok()) else {
-            continue;
-        };
-        if pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists() {
-            let _ = std::fs::remove_file(e.path());
-        }
-    }
-}
+pub use crate::atomic::PAUSE_BEFORE_RENAME;
 
 /// Writes one batch as a complete table (atomically, for paths).
 pub fn write_table(target: &Location, batch: &RecordBatch) -> Result<(), IoError> {

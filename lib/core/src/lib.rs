@@ -21,6 +21,7 @@
 //!
 //! It does no geometry, physics or learning, and has no command-line code.
 
+pub mod atomic;
 pub mod io;
 pub mod parts;
 pub mod provenance;

@@ -42,7 +42,10 @@ pub fn canonical_level(name: &str) -> String {
 /// unseen-modulus levels: their Chamfer distance to the training objects is zero), rather than
 /// of held-out objects.
 pub fn tests_seen_objects(level: &str) -> bool {
-    matches!(canonical_level(level).as_str(), "split_grasp" | "split_modulus")
+    matches!(
+        canonical_level(level).as_str(),
+        "split_grasp" | "split_modulus"
+    )
 }
 
 /// What a level tests, in the paper's words where it has them.

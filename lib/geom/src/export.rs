@@ -4,7 +4,7 @@
 //! physical group 2).
 
 use std::fmt::Write as _;
-use std::io::Write as _;
+
 use std::path::Path;
 
 use defgrasp_core::schema::objects::ObjectRow;
@@ -28,14 +28,7 @@ impl PointField {
 }
 
 fn write_atomic(path: &Path, text: &str) -> std::io::Result<()> {
-    let tmp = path.with_extension(format!(
-        "{}.tmp",
-        path.extension().and_then(|e| e.to_str()).unwrap_or("out")
-    ));
-    let mut f = std::fs::File::create(&tmp)?;
-    f.write_all(text.as_bytes())?;
-    f.sync_all()?;
-    std::fs::rename(&tmp, path)
+    defgrasp_core::atomic::write_atomically(path, |p| std::fs::write(p, text))
 }
 
 /// The VTU document for one object with extra point fields.

@@ -5,7 +5,7 @@
 //! network, names as in [`crate::model`]) and `normalizers.safetensors` (`node.mean`,
 //! `node.std`, `mesh_edge.*`, `contact_edge.*`, `output.*`); `train` adds its history and state.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use tch::{Device, Kind, Tensor, nn};
 
@@ -492,33 +492,20 @@ pub fn loss_of(out: &Tensor, targets: &Tensor) -> Tensor {
         .mean(out.kind())
 }
 
-/// Prefix of [`write_atomic`]'s temporary names (`.tmp-<pid>-<name>`).
-const TMP_PREFIX: &str = ".tmp-";
-
-/// Removes from `dir` the temporary files [`write_atomic`] left unfinished (a killed run's).
+/// Removes from `dir` the temporary files of writes a killed run left unfinished.
 pub fn remove_unfinished_writes(dir: &Path) {
-    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
-        if e.file_name().to_string_lossy().starts_with(TMP_PREFIX) {
-            let _ = std::fs::remove_file(e.path());
-        }
-    }
+    defgrasp_core::atomic::remove_stale_partials(dir, None);
 }
 
-/// Writes through `write` to a hidden temporary name beside `target` (same extension), then
-/// renames it over `target`.
+/// Writes `target` through `write`, atomically: `write` writes a hidden temporary file beside
+/// it (same extension), which is renamed over `target` when complete ([`defgrasp_core::atomic`]).
 pub fn write_atomic(
     target: &Path,
     write: impl FnOnce(&Path) -> Result<(), NnError>,
 ) -> Result<(), NnError> {
-    let name = target
-        .file_name()
-        .and_then(|n| n.to_str())
-        .unwrap_or("file");
-    let tmp: PathBuf = target.with_file_name(format!("{TMP_PREFIX}{}-{name}", std::process::id()));
-    let r = write(&tmp);
-    if r.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-        return r;
-    }
-    std::fs::rename(&tmp, target).map_err(|e| file_err(target, e))
+    let tmp = defgrasp_core::atomic::temp_beside(target, true)
+        .map_err(|e| file_err(target, e))?
+        .into_temp_path();
+    write(&tmp)?;
+    defgrasp_core::atomic::persist(tmp, target).map_err(|e| file_err(target, e))
 }

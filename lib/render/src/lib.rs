@@ -259,53 +259,61 @@ pub fn render_panels(
     let (header, footer) = (34u32, 8u32);
     let total_w = (pw + bar_w) * panels.len().max(1) as u32;
     let total_h = header + 22 + ph + footer;
-    let root = BitMapBackend::new(path, (total_w, total_h)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| werr(e.to_string()))?;
-    root.draw(&Text::new(
-        title.to_string(),
-        (10, 8),
-        ("sans-serif", 20).into_font(),
-    ))
-    .map_err(|e| werr(e.to_string()))?;
-    for (i, (panel, img)) in panels.iter().zip(&images).enumerate() {
-        let x0 = i as i32 * (pw + bar_w) as i32;
-        let y0 = (header + 22) as i32;
+    // drawn into a hidden temporary file beside the target, renamed over it when complete
+    let tmp = defgrasp_core::atomic::temp_beside(path, true)
+        .map_err(|e| werr(e.to_string()))?
+        .into_temp_path();
+    let draw = |path: &Path| -> Result<(), RenderError> {
+        let root = BitMapBackend::new(path, (total_w, total_h)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| werr(e.to_string()))?;
         root.draw(&Text::new(
-            panel.title.clone(),
-            (x0 + 10, header as i32),
-            ("sans-serif", 16).into_font(),
+            title.to_string(),
+            (10, 8),
+            ("sans-serif", 20).into_font(),
         ))
         .map_err(|e| werr(e.to_string()))?;
-        for y in 0..img.height {
-            for x in 0..img.width {
-                if let Some([r, g, b]) = img.pixels[(y * img.width + x) as usize] {
-                    root.draw_pixel((x0 + x as i32, y0 + y as i32), &RGBColor(r, g, b))
-                        .map_err(|e| werr(e.to_string()))?;
-                }
-            }
-        }
-        // colour bar
-        let (vlo, vhi) = panel.value_range();
-        let bx = x0 + pw as i32 + 8;
-        let (by0, by1) = (y0 + 10, y0 + ph as i32 - 10);
-        for y in by0..=by1 {
-            let t = 1.0 - (y - by0) as f64 / (by1 - by0) as f64;
-            let c = ViridisRGB.get_color(t as f32);
-            root.draw(&Rectangle::new([(bx, y), (bx + 14, y + 1)], c.filled()))
-                .map_err(|e| werr(e.to_string()))?;
-        }
-        for (t, y) in [(1.0, by0), (0.5, (by0 + by1) / 2), (0.0, by1)] {
-            let v = vlo + t * (vhi - vlo);
+        for (i, (panel, img)) in panels.iter().zip(&images).enumerate() {
+            let x0 = i as i32 * (pw + bar_w) as i32;
+            let y0 = (header + 22) as i32;
             root.draw(&Text::new(
-                format_value(v),
-                (bx + 18, y - 6),
-                ("sans-serif", 12).into_font(),
+                panel.title.clone(),
+                (x0 + 10, header as i32),
+                ("sans-serif", 16).into_font(),
             ))
             .map_err(|e| werr(e.to_string()))?;
+            for y in 0..img.height {
+                for x in 0..img.width {
+                    if let Some([r, g, b]) = img.pixels[(y * img.width + x) as usize] {
+                        root.draw_pixel((x0 + x as i32, y0 + y as i32), &RGBColor(r, g, b))
+                            .map_err(|e| werr(e.to_string()))?;
+                    }
+                }
+            }
+            // colour bar
+            let (vlo, vhi) = panel.value_range();
+            let bx = x0 + pw as i32 + 8;
+            let (by0, by1) = (y0 + 10, y0 + ph as i32 - 10);
+            for y in by0..=by1 {
+                let t = 1.0 - (y - by0) as f64 / (by1 - by0) as f64;
+                let c = ViridisRGB.get_color(t as f32);
+                root.draw(&Rectangle::new([(bx, y), (bx + 14, y + 1)], c.filled()))
+                    .map_err(|e| werr(e.to_string()))?;
+            }
+            for (t, y) in [(1.0, by0), (0.5, (by0 + by1) / 2), (0.0, by1)] {
+                let v = vlo + t * (vhi - vlo);
+                root.draw(&Text::new(
+                    format_value(v),
+                    (bx + 18, y - 6),
+                    ("sans-serif", 12).into_font(),
+                ))
+                .map_err(|e| werr(e.to_string()))?;
+            }
         }
-    }
-    root.present().map_err(|e| werr(e.to_string()))?;
-    Ok(())
+        root.present().map_err(|e| werr(e.to_string()))?;
+        Ok(())
+    };
+    draw(&tmp)?;
+    defgrasp_core::atomic::persist(tmp, path).map_err(|e| werr(e.to_string()))
 }
 
 fn format_value(v: f64) -> String {
