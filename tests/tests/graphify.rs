@@ -78,6 +78,7 @@ fn grasp(id: &str, grasp_id: u32, half: f64, turn: bool, status: &str) -> GraspR
     }
 }
 
+/// A ramp of `defgrasp_testkit::sims::ramp_sims` whose last substep has `status`.
 fn ramp(
     id: &str,
     grasp_id: u32,
@@ -86,31 +87,9 @@ fn ramp(
     n_substeps: u16,
     status: SimStatus,
 ) -> Vec<SimRow> {
-    (1..=n_substeps)
-        .map(|s| SimRow {
-            object_id: id.into(),
-            grasp_id,
-            youngs_modulus: e,
-            poisson_ratio: 0.3,
-            substep: s,
-            force: 15.0 * s as f64 / n_substeps as f64,
-            stress: (0..n_vertices)
-                .map(|v| 1000.0 * s as f32 + v as f32)
-                .collect(),
-            displacement: (0..n_vertices)
-                .map(|v| [s as f32 * 1e-6, v as f32 * 1e-6, grasp_id as f32])
-                .collect(),
-            finger_disp: [0.0; 2],
-            finger_force: [0.0; 2],
-            strain_energy: 0.0,
-            newton_iters: 1,
-            status: if s == n_substeps {
-                status
-            } else {
-                SimStatus::Ok
-            },
-        })
-        .collect()
+    let mut rows = defgrasp_testkit::sims::ramp_sims(id, grasp_id, e, n_vertices, n_substeps);
+    rows.last_mut().expect("at least one substep").status = status;
+    rows
 }
 
 /// objects.parquet, grasps.parquet and sims/ (two shards): 3 cubes in 2 categories, 4 grasps
