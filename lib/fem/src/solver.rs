@@ -636,7 +636,7 @@ impl Scene<'_> {
         barrier: &Barrier,
         limit: &Option<ClosureLimit>,
         bases: &mut Option<Bases>,
-    ) -> (Option<(Vec<f64>, Option<Bases>)>, f64, f64) {
+    ) -> (Option<Accepted>, f64, f64) {
         let pinf = inf_norm(p);
         if pinf <= self.settings.tol_disp {
             let xn: Vec<f64> = x.iter().zip(p).map(|(a, b)| a + b).collect();
@@ -1080,6 +1080,9 @@ impl Scene<'_> {
         }
     }
 }
+
+/// The point a step reached, with the line search's bases there when it ran.
+type Accepted = (Vec<f64>, Option<Bases>);
 
 /// Stagnation at round-off: three Newton iterations in a row without a 10 % decrease of the
 /// residual, near tolerance.

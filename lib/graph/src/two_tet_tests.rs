@@ -461,7 +461,7 @@ fn the_key_pass_and_the_streamed_pass_agree_with_grouping_in_memory() {
         youngs_modulus: s.youngs_modulus,
         poisson_ratio: s.poisson_ratio,
         substep: s.substep,
-        status: s.status.clone(),
+        status: s.status,
     });
     let planned = summarize(keys).unwrap();
     assert_eq!(planned, infos(&groups));
