@@ -236,6 +236,24 @@ fn svgd_moves_a_group_jointly_and_refusal_keeps_the_starts() {
         );
         assert_eq!(read_refined(&w, "again.parquet"), rows, "-j {j}");
     }
+    // Langevin dynamics on the same sets: its own method name, seeded noise (the same table at
+    // any thread count, another with another seed), poses other than SVGD's
+    let langevin = |out: &str, extra: &[&str]| {
+        let mut a = vec!["--method", "langevin", "--min-gain", "0"];
+        a.extend_from_slice(extra);
+        run(out, &a);
+        read_refined(&w, out)
+    };
+    let lv = langevin("langevin.parquet", &["-j", "1"]);
+    assert_eq!(lv.len(), 8);
+    assert!(lv.iter().all(|r| r.method == "langevin"));
+    assert_eq!(langevin("langevin2.parquet", &["-j", "2"]), lv);
+    assert_ne!(langevin("langevin3.parquet", &["--seed", "5"]), lv);
+    assert!(
+        lv.iter()
+            .zip(&rows)
+            .any(|(l, s)| l.grasp.pose != s.grasp.pose)
+    );
     // a gain no refinement reaches: every start comes back, said to be refused
     run("strict.parquet", &["--min-gain", "10"]);
     let rows = read_refined(&w, "strict.parquet");

@@ -10,14 +10,16 @@
 //! `objective`, `force` (N), `youngs_modulus` (Pa), `q_pred_before`, `q_pred_after` (the
 //! objective's unit: m or Pa), `q_history` (List<Float64>: Q of the current pose at the start
 //! and after each step), `accepted` (List<Bool> per step), `refine_status` (`refined`,
-//! `unchanged`, `refused: <why>`, `invalid_start: <reason>`), `method` (`descend`, `svgd`),
+//! `unchanged`, `refused: <why>`, `invalid_start: <reason>`), `method` (`descend`, `svgd`, `langevin`),
 //! `mode` (the refined pose's cluster among its object's group, `--mode-radius`).
 //!
 //! `--method svgd` moves the selected grasps of each (object, group) jointly by Stein
 //! variational gradient descent (`defgrasp_plan::svgd`): `--steps` iterations, target
 //! exp(−Q/τ) with τ = `--svgd-temperature` × the group's mean |Q|, an RBF kernel on the grasp
 //! centre and rotation (ℓ = `--rotation-length`) with the median-heuristic bandwidth, so the
-//! grasps spread over several modes of Q instead of piling into one.
+//! grasps spread over several modes of Q instead of piling into one. `--method langevin` moves
+//! the same particle sets towards the same target by Langevin dynamics, each particle on its own
+//! with seeded Gaussian noise (no kernel): the comparison the repulsion is judged against.
 //!
 //! A refinement whose predicted gain is below `--min-gain` is refused: the `after` row keeps
 //! the start's pose. By default `--min-gain` is the model's ranking resolution on its validation
@@ -101,10 +103,12 @@ struct Args {
     #[arg(long, value_name = "N", default_value_t = 12)]
     steps: usize,
     /// descend: each grasp on its own (line search, annealing); svgd: the selected grasps of
-    /// each object and group moved jointly by Stein variational gradient descent.
+    /// each object and group moved jointly by Stein variational gradient descent; langevin: the
+    /// same particle sets moved each on its own by Langevin dynamics (seeded noise), to compare.
     #[arg(long, value_name = "METHOD", default_value = "descend")]
     method: Method,
-    /// SVGD: temperature τ of the target exp(−Q/τ), as a fraction of the group's mean |Q|.
+    /// SVGD and Langevin: temperature τ of the target exp(−Q/τ), as a fraction of the group's
+    /// mean |Q|.
     #[arg(long, value_name = "T", default_value_t = 0.1)]
     svgd_temperature: f64,
     /// Radius of the modes in the `mode` column: single-linkage clusters of a group's refined
@@ -180,6 +184,7 @@ struct Args {
 enum Method {
     Descend,
     Svgd,
+    Langevin,
 }
 
 impl Method {
@@ -193,6 +198,7 @@ impl From<Method> for session::Method {
         match m {
             Method::Descend => session::Method::Descend,
             Method::Svgd => session::Method::Svgd,
+            Method::Langevin => session::Method::Langevin,
         }
     }
 }
@@ -298,7 +304,7 @@ fn configs(args: &Args, device: tch::Device) -> anyhow::Result<(RefineConfig, Sv
         mode_radius: args.mode_radius,
         ..SvgdConfig::default()
     };
-    if args.method == Method::Svgd {
+    if matches!(args.method, Method::Svgd | Method::Langevin) {
         svgd_cfg.check().map_err(bad_input)?;
     }
     if !(args.mode_radius >= 0.0 && args.mode_radius.is_finite()) {

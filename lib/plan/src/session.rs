@@ -1,6 +1,7 @@
 //! The whole planning procedure of `refine` over input tables: candidates grouped by object,
 //! ranked by predicted Q, selected (low / high / random groups), refined one by one
-//! ([`Method::Descend`]) or as one SVGD particle set per object and group ([`Method::Svgd`]),
+//! ([`Method::Descend`]) or as one particle set per object and group, by SVGD
+//! ([`Method::Svgd`]) or Langevin dynamics ([`Method::Langevin`]),
 //! clustered into modes, and written as `refined` rows (a `before` and an `after` row per
 //! selected grasp).
 //!
@@ -12,7 +13,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
-use defgrasp_core::rng;
+use defgrasp_core::rng::{self, RngExt};
 use defgrasp_core::schema::grasps::GraspRow;
 use defgrasp_core::schema::objects::ObjectRow;
 use defgrasp_core::schema::refined::{REFINED_ID_OFFSET, RefinedRow};
@@ -25,7 +26,7 @@ use tch::Device;
 use crate::refine::{
     Direction, Group, ObjectContext, Planner, RefineConfig, RefineStatus, Refinement, select,
 };
-use crate::svgd::{SvgdConfig, cluster};
+use crate::svgd::{Dynamics, SvgdConfig, cluster};
 
 /// How the selected grasps move.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -34,6 +35,9 @@ pub enum Method {
     Descend,
     /// The grasps of each (object, group) jointly, by Stein variational gradient descent.
     Svgd,
+    /// The grasps of each (object, group) as a particle set moved by Langevin dynamics (each
+    /// on its own, with seeded noise), for comparison with SVGD.
+    Langevin,
 }
 
 impl Method {
@@ -41,6 +45,7 @@ impl Method {
         match self {
             Method::Descend => "descend",
             Method::Svgd => "svgd",
+            Method::Langevin => "langevin",
         }
     }
 }
@@ -261,7 +266,7 @@ impl Session<'_> {
                 )?;
                 (r, 0)
             }
-            Method::Svgd => {
+            Method::Svgd | Method::Langevin => {
                 let runs = pool.run(
                     sets.len(),
                     |k| units[sets[k][0]].0,
@@ -271,12 +276,19 @@ impl Session<'_> {
                             .iter()
                             .map(|&i| Pose::from_row_major(&units[i].1.pose))
                             .collect();
-                        let (r, run) = planner.svgd_refine(
-                            ctx,
-                            &starts,
-                            group.direction(self.maximize),
-                            &self.svgd,
-                        );
+                        let mut cfg = self.svgd.clone();
+                        if self.method == Method::Langevin {
+                            // the set's noise streams, from the seed, the object and the group
+                            let obj = &objects[units[sets[k][0]].0];
+                            let seed = rng::stream_of(
+                                self.seed,
+                                &[&"langevin", &obj.object_id, &group.name()],
+                            )
+                            .random::<u64>();
+                            cfg.dynamics = Dynamics::Langevin { seed };
+                        }
+                        let (r, run) =
+                            planner.svgd_refine(ctx, &starts, group.direction(self.maximize), &cfg);
                         progress(Progress::Done(starts.len() as u64));
                         (r, run.evaluations)
                     },

@@ -59,6 +59,18 @@
 //! gradient statistics (Adagrad) are kept: the cap and the overshoot test keep steps bounded
 //! and let the particles settle.
 //!
+//! ## Langevin dynamics
+//! For comparison, [`Dynamics::Langevin`] moves each particle on its own towards the same
+//! target by unadjusted Langevin dynamics in the same metric:
+//!
+//! x_i ← apply_twist(x_i, ε·M⁻¹∇log p(x_i) + √(2ε)·M^(−1/2)·z_i), z_i ~ N(0, I₆),
+//!
+//! whose stationary density tends to p as ε → 0 (no kernel, no repulsion: the particles spread
+//! only through the noise and the temperature). ε is one step size for all particles, set at
+//! the first iteration as for SVGD and then fixed (the adaptive per-particle rule would bias the
+//! sampling); the drift alone is capped at `max_step`, and an invalid trial is halved as in
+//! SVGD. Each particle draws its noise from its own seeded stream.
+//!
 //! ## Validity
 //! The target is zero outside valid grasps, a hard barrier: a particle whose moved pose is
 //! invalid (the oracle answers `None`) retries the step halved, up to `max_backtracks` times;
@@ -74,6 +86,7 @@
 //! [`Planner::svgd`] uses the network. Everything is sequential and in a fixed order: a run is
 //! reproducible bit for bit.
 
+use defgrasp_core::rng::{RngExt, StreamRng, stream};
 use defgrasp_grasp::contact::FACE_CENTER_Z;
 use defgrasp_grasp::gripper::Pose;
 use nalgebra::{DMatrix, Matrix3, Vector3};
@@ -92,6 +105,17 @@ pub const STEP_GROWTH: f64 = 1.2;
 /// An oracle's answer for one pose: Q and ∂Q/∂ξ in the pose's grasp-centre frame (as
 /// [`crate::refine::Gradient`]), or `None` for an invalid grasp.
 pub type Answer = Option<(f64, [f64; 6])>;
+
+/// How the particles move.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Dynamics {
+    /// Jointly, by the SVGD update (kernel-weighted drive plus repulsion).
+    #[default]
+    Svgd,
+    /// Each on its own, by unadjusted Langevin dynamics (module docs), its Gaussian noise drawn
+    /// from the stream `seed` of each particle.
+    Langevin { seed: u64 },
+}
 
 /// Everything SVGD is configured with (module docs).
 #[derive(Debug, Clone, PartialEq)]
@@ -114,6 +138,8 @@ pub struct SvgdConfig {
     pub max_backtracks: usize,
     /// Single-linkage radius of the modes (m, in the distance d).
     pub mode_radius: f64,
+    /// SVGD, or Langevin dynamics for comparison.
+    pub dynamics: Dynamics,
 }
 
 impl Default for SvgdConfig {
@@ -127,6 +153,7 @@ impl Default for SvgdConfig {
             bandwidth: None,
             max_backtracks: 4,
             mode_radius: 0.005,
+            dynamics: Dynamics::Svgd,
         }
     }
 }
@@ -421,6 +448,21 @@ fn finite(e: Answer) -> Answer {
     e.filter(|(q, g)| q.is_finite() && g.iter().all(|x| x.is_finite()))
 }
 
+/// Six independent standard normal draws (Box–Muller).
+fn normals6(rng: &mut StreamRng) -> [f64; 6] {
+    let mut z = [0.0; 6];
+    for pair in z.chunks_mut(2) {
+        // u1 in (0, 1], so that its logarithm is finite
+        let u1 = 1.0 - rng.random::<f64>();
+        let u2: f64 = rng.random();
+        let r = (-2.0 * u1.ln()).sqrt();
+        let t = 2.0 * std::f64::consts::PI * u2;
+        pair[0] = r * t.cos();
+        pair[1] = r * t.sin();
+    }
+    z
+}
+
 /// Runs SVGD from `starts` (module docs). `oracle` answers, for each pose of its argument,
 /// Q and ∂Q/∂ξ (in the pose's grasp-centre frame), or `None` for an invalid grasp.
 ///
@@ -491,11 +533,27 @@ where
     // per-particle step sizes (set at the first iteration with a direction) and last directions
     let mut eps: Vec<f64> = vec![cfg.step_size.unwrap_or(f64::NAN); active.len()];
     let mut last: Vec<Option<[f64; 6]>> = vec![None; active.len()];
+    let mut noise: Vec<StreamRng> = match cfg.dynamics {
+        Dynamics::Svgd => Vec::new(),
+        Dynamics::Langevin { seed } => (0..active.len())
+            .map(|k| stream(seed, &format!("langevin-{k}")))
+            .collect(),
+    };
     if !active.is_empty() {
         for _ in 0..cfg.iterations {
-            let h = cfg.bandwidth.unwrap_or_else(|| median_bandwidth(&poses, l));
+            let h = match cfg.dynamics {
+                Dynamics::Svgd => cfg.bandwidth.unwrap_or_else(|| median_bandwidth(&poses, l)),
+                Dynamics::Langevin { .. } => f64::NAN, // no kernel
+            };
             let glp: Vec<[f64; 6]> = grads.iter().map(|g| g.map(|x| -s * x / tau)).collect();
-            let phi = directions(&poses, &glp, h, l);
+            let phi = match cfg.dynamics {
+                Dynamics::Svgd => directions(&poses, &glp, h, l),
+                // M⁻¹∇log p at each particle, in its own frame
+                Dynamics::Langevin { .. } => glp
+                    .iter()
+                    .map(|g| std::array::from_fn(|a| g[a] / if a < 3 { l * l } else { 1.0 }))
+                    .collect(),
+            };
             let norms: Vec<f64> = phi.iter().map(|f| metric_norm(f, l)).collect();
             let longest = norms.iter().copied().fold(0.0, f64::max);
             if eps.iter().any(|e| e.is_nan()) && longest > 0.0 && longest.is_finite() {
@@ -505,6 +563,20 @@ where
             // trial steps; invalid ones are halved and retried
             let mut pending: Vec<(usize, [f64; 6])> = Vec::new();
             for k in 0..phi.len() {
+                if let Some(rng) = noise.get_mut(k) {
+                    if !(norms[k].is_finite() && eps[k] > 0.0) {
+                        continue;
+                    }
+                    // Langevin: the fixed ε, the drift capped, the noise √(2ε)·M^(−1/2)·z
+                    let cut = (cfg.max_step / (eps[k] * norms[k])).min(1.0);
+                    let z = normals6(rng);
+                    let sd = (2.0 * eps[k]).sqrt();
+                    let xi: [f64; 6] = std::array::from_fn(|a| {
+                        eps[k] * cut * phi[k][a] + sd * z[a] / if a < 3 { l } else { 1.0 }
+                    });
+                    pending.push((k, xi));
+                    continue;
+                }
                 if !(norms[k] > 0.0 && norms[k].is_finite() && eps[k] > 0.0) {
                     continue;
                 }
@@ -1028,6 +1100,111 @@ mod tests {
             assert_eq!(best.len(), 2);
             assert_ne!(wells[best[0]], wells[best[1]]);
         }
+    }
+
+    /// Langevin dynamics from the same one-sided starts: the noise carries particles over the
+    /// ridge into the other well (where descent never goes), each particle on its own; a seed
+    /// gives the same run bit for bit, another seed another run.
+    #[test]
+    fn svgd_langevin_crosses_the_ridge_and_is_seeded() {
+        let f = TwoWells::new();
+        let cfg = |seed| SvgdConfig {
+            iterations: 300,
+            temperature: 0.1,
+            step_size: Some(5e-7),
+            dynamics: Dynamics::Langevin { seed },
+            ..SvgdConfig::default()
+        };
+        let starts = f.starts();
+        assert!(starts.iter().all(|p| (grasp_centre(p) - f.c0).x > 0.0));
+        for seed in 0..4 {
+            let r = run_svgd(&starts, Direction::Minimize, &cfg(seed), f.oracle());
+            let xs: Vec<f64> = r
+                .particles
+                .iter()
+                .map(|p| (grasp_centre(&p.pose) - f.c0).x)
+                .collect();
+            eprintln!(
+                "seed {seed}: x (mm) {:.1?}, modes {}",
+                xs.iter().map(|x| x * 1e3).collect::<Vec<_>>(),
+                r.n_modes
+            );
+            let (minus, plus) = (
+                xs.iter().filter(|&&x| x < 0.0).count(),
+                xs.iter().filter(|&&x| x > 0.0).count(),
+            );
+            assert!(
+                minus >= 2 && plus >= 2,
+                "seed {seed}: {minus} at −x, {plus} at +x"
+            );
+            assert!(r.n_modes >= 2, "seed {seed}");
+            assert!(r.particles.iter().all(|p| p.moved));
+            let again = run_svgd(&starts, Direction::Minimize, &cfg(seed), f.oracle());
+            assert_eq!(format!("{r:?}"), format!("{again:?}"), "seed {seed}");
+            let other = run_svgd(&starts, Direction::Minimize, &cfg(seed + 10), f.oracle());
+            assert_ne!(r.particles[0].pose, other.particles[0].pose, "seed {seed}");
+        }
+    }
+
+    /// Langevin dynamics samples the target: in a quadratic well Q = 1 + k|p − c|²/a² + 20|ψ|²,
+    /// p(T) ∝ exp(−Q/τ) is Gaussian in the grasp centre with variance τa²/(2k) per axis; 200
+    /// particles started at the centre spread to it (the small fixed ε biases it by ~3 %).
+    #[test]
+    fn svgd_langevin_samples_a_quadratic_well_at_its_variance() {
+        let (c0, r0, a, k) = (
+            Vector3::new(0.01, 0.0, 0.1),
+            rot([0.2, 0.1, -0.3]),
+            0.01,
+            10.0,
+        );
+        let oracle = |poses: &[Pose]| -> Vec<Answer> {
+            poses
+                .iter()
+                .map(|p| {
+                    let d = grasp_centre(p) - c0;
+                    let psi = so3_log(&(r0.transpose() * p.rotation));
+                    let q = 1.0 + k * d.norm_squared() / (a * a) + 20.0 * psi.norm_squared();
+                    let dv = p.rotation.transpose() * (d * (2.0 * k / (a * a)));
+                    let dw = psi * 40.0;
+                    Some((q, [dw.x, dw.y, dw.z, dv.x, dv.y, dv.z]))
+                })
+                .collect()
+        };
+        let starts = vec![pose_at(c0, r0); 200];
+        let cfg = SvgdConfig {
+            iterations: 400,
+            temperature: 0.1, // τ = 0.1 (Q = 1 at the starts)
+            step_size: Some(2.5e-8),
+            dynamics: Dynamics::Langevin { seed: 3 },
+            ..SvgdConfig::default()
+        };
+        let r = run_svgd(&starts, Direction::Minimize, &cfg, oracle);
+        let want = 0.1 * a * a / (2.0 * k);
+        for axis in 0..3 {
+            let x: Vec<f64> = r
+                .particles
+                .iter()
+                .map(|p| (grasp_centre(&p.pose) - c0)[axis])
+                .collect();
+            let mean = x.iter().sum::<f64>() / x.len() as f64;
+            let var = x.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (x.len() - 1) as f64;
+            eprintln!(
+                "axis {axis}: mean {:.3} mm, variance / target {:.3}",
+                mean * 1e3,
+                var / want
+            );
+            // 200 samples: the variance's standard error is 10 %
+            assert!(
+                (var / want - 1.0).abs() < 0.3,
+                "axis {axis}: {}",
+                var / want
+            );
+            assert!(
+                mean.abs() < 4.0 * (want / 200.0).sqrt(),
+                "axis {axis}: mean {mean}"
+            );
+        }
+        assert!(r.bandwidth.iter().all(|h| h.is_nan()), "no kernel");
     }
 
     #[test]

@@ -29,7 +29,7 @@ pub fn spec() -> TableSpec {
         col("q_history", list_of(Float64), "objective's", "predicted Q of the current pose at the start and after each refinement step (steps + 1 values)"),
         col("accepted", list_of(Boolean), "-", "per refinement step: whether its move was accepted"),
         col("refine_status", Utf8, "-", "`refined`, `unchanged` (no better valid pose found), `refused: <why>` (a predicted gain within the model's resolution: the start is kept), or `invalid_start: <reason>`"),
-        col("method", Utf8, "-", "`descend` (each grasp on its own: line search, annealing) or `svgd` (the group's grasps moved jointly by Stein variational gradient descent)"),
+        col("method", Utf8, "-", "`descend` (each grasp on its own: line search, annealing) `svgd` (the group's grasps moved jointly by Stein variational gradient descent) or `langevin` (the group's grasps moved each on its own by Langevin dynamics with seeded noise)"),
         col("mode", UInt32, "-", "mode of the `after` pose among its (object, group): single-linkage clusters of the group's refined poses at `refine --mode-radius`, numbered from 0 by first appearance (the same on both rows)"),
     ]);
     TableSpec {
