@@ -213,7 +213,7 @@ pub struct SvgdResult {
     pub particles: Vec<Particle>,
     /// The absolute temperature τ (objective units; NaN without a valid start).
     pub temperature: f64,
-    /// Kernel bandwidth h of every iteration (m²).
+    /// Kernel bandwidth h of every iteration (m²; NaN for Langevin dynamics, which has no kernel).
     pub bandwidth: Vec<f64>,
     /// The largest move of a particle in every iteration (m, in the step metric; 0 where no
     /// particle moved).
