@@ -166,7 +166,7 @@ pub fn summary(stage: &str, quiet: bool, line: impl std::fmt::Display) {
 /// Writes a text file (a Markdown report, a list for Makefiles) atomically, as the tables are
 /// written ([`defgrasp_core::atomic`]).
 pub fn write_text_atomically(path: &std::path::Path, text: &str) -> std::io::Result<()> {
-    defgrasp_core::atomic::write_atomically(path, |p| std::fs::write(p, text))
+    defgrasp_core::atomic::write_atomically(path, |p| std::fs::write(p, text), |e| e)
 }
 
 /// The environment libtorch binaries run best with, each applied only where the user has not set it:

@@ -25,7 +25,7 @@ pub fn parent_dir(target: &Path) -> PathBuf {
 
 /// A new, empty hidden temporary file beside `target` (see the module docs), after removing the
 /// stale ones of the same target; with `keep_extension`, its name ends in the target's extension.
-pub fn temp_beside(target: &Path, keep_extension: bool) -> io::Result<NamedTempFile> {
+pub(crate) fn temp_beside(target: &Path, keep_extension: bool) -> io::Result<NamedTempFile> {
     let dir = parent_dir(target);
     let name = target.file_name().and_then(|n| n.to_str()).unwrap_or("out");
     remove_stale_partials(&dir, Some(name));
@@ -41,7 +41,7 @@ pub fn temp_beside(target: &Path, keep_extension: bool) -> io::Result<NamedTempF
 
 /// Moves a finished temporary file over `target`, with the usual 0644 permissions (temporary
 /// files are created 0600; the umask is not knowable without libc, and outputs are not secrets).
-pub fn persist(tmp: TempPath, target: &Path) -> io::Result<()> {
+pub(crate) fn persist(tmp: TempPath, target: &Path) -> io::Result<()> {
     if std::env::var_os(PAUSE_BEFORE_RENAME).is_some() {
         eprintln!(
             "{PAUSE_BEFORE_RENAME}: '{}' written, pausing before the rename",
@@ -61,14 +61,16 @@ pub fn persist(tmp: TempPath, target: &Path) -> io::Result<()> {
 
 /// Writes `target` atomically: `write` writes the file at the path it is given (a hidden
 /// temporary file beside `target`, with its extension); the file is renamed over `target` when
-/// `write` succeeds and removed when it fails or panics.
-pub fn write_atomically<E: From<io::Error>>(
+/// `write` succeeds and removed when it fails or panics. `io_err` turns a failure to create or
+/// rename the temporary file into the caller's error (which names the target its own way).
+pub fn write_atomically<E>(
     target: &Path,
     write: impl FnOnce(&Path) -> Result<(), E>,
+    io_err: impl Fn(io::Error) -> E,
 ) -> Result<(), E> {
-    let tmp = temp_beside(target, true)?.into_temp_path();
+    let tmp = temp_beside(target, true).map_err(&io_err)?.into_temp_path();
     write(&tmp)?;
-    Ok(persist(tmp, target)?)
+    persist(tmp, target).map_err(io_err)
 }
 
 /// Removes the temporary files in `dir` (of the target named `name`, or of any target) whose
@@ -142,14 +144,18 @@ mod tests {
     fn a_failed_write_leaves_nothing_and_a_good_one_the_target_alone() {
         let dir = tempfile::tempdir().unwrap();
         let target = dir.path().join("report.md");
-        let r: Result<(), io::Error> = write_atomically(&target, |p| {
-            assert_eq!(p.extension().unwrap(), "md");
-            std::fs::write(p, "half")?;
-            Err(io::Error::other("disk full"))
-        });
+        let r = write_atomically(
+            &target,
+            |p| {
+                assert_eq!(p.extension().unwrap(), "md");
+                std::fs::write(p, "half")?;
+                Err(io::Error::other("disk full"))
+            },
+            |e| e,
+        );
         assert!(r.is_err());
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
-        write_atomically(&target, |p| std::fs::write(p, "whole")).unwrap();
+        write_atomically(&target, |p| std::fs::write(p, "whole"), |e| e).unwrap();
         let names: Vec<_> = std::fs::read_dir(dir.path())
             .unwrap()
             .map(|e| e.unwrap().file_name())
@@ -159,7 +165,7 @@ mod tests {
         // a dead process's partial file of this target goes at the next write
         let stale = dir.path().join(".report.md.4194304.zz.partial.md");
         std::fs::write(&stale, "x").unwrap();
-        write_atomically(&target, |p| std::fs::write(p, "again")).unwrap();
+        write_atomically(&target, |p| std::fs::write(p, "again"), |e| e).unwrap();
         assert!(!stale.exists());
     }
 }

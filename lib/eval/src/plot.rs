@@ -41,11 +41,11 @@ fn run(path: &Path, draw: impl FnOnce(&Path) -> DrawResult) -> Result<(), PlotEr
         std::fs::create_dir_all(dir).map_err(|e| err(e.to_string()))?;
     }
     // drawn into a hidden temporary file beside the target, renamed over it when complete
-    let tmp = defgrasp_core::atomic::temp_beside(path, true)
-        .map_err(|e| err(e.to_string()))?
-        .into_temp_path();
-    draw(&tmp).map_err(|e| err(e.to_string()))?;
-    defgrasp_core::atomic::persist(tmp, path).map_err(|e| err(e.to_string()))
+    defgrasp_core::atomic::write_atomically(
+        path,
+        |p| draw(p).map_err(|e| err(e.to_string())),
+        |e| err(e.to_string()),
+    )
 }
 
 /// Finite (min, max) of the values, padded by 5 % (a unit span around a single value);

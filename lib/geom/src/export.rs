@@ -28,7 +28,7 @@ impl PointField {
 }
 
 fn write_atomic(path: &Path, text: &str) -> std::io::Result<()> {
-    defgrasp_core::atomic::write_atomically(path, |p| std::fs::write(p, text))
+    defgrasp_core::atomic::write_atomically(path, |p| std::fs::write(p, text), |e| e)
 }
 
 /// The VTU document for one object with extra point fields.

@@ -503,9 +503,5 @@ pub fn write_atomic(
     target: &Path,
     write: impl FnOnce(&Path) -> Result<(), NnError>,
 ) -> Result<(), NnError> {
-    let tmp = defgrasp_core::atomic::temp_beside(target, true)
-        .map_err(|e| file_err(target, e))?
-        .into_temp_path();
-    write(&tmp)?;
-    defgrasp_core::atomic::persist(tmp, target).map_err(|e| file_err(target, e))
+    defgrasp_core::atomic::write_atomically(target, write, |e| file_err(target, e))
 }

@@ -260,9 +260,6 @@ pub fn render_panels(
     let total_w = (pw + bar_w) * panels.len().max(1) as u32;
     let total_h = header + 22 + ph + footer;
     // drawn into a hidden temporary file beside the target, renamed over it when complete
-    let tmp = defgrasp_core::atomic::temp_beside(path, true)
-        .map_err(|e| werr(e.to_string()))?
-        .into_temp_path();
     let draw = |path: &Path| -> Result<(), RenderError> {
         let root = BitMapBackend::new(path, (total_w, total_h)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| werr(e.to_string()))?;
@@ -312,8 +309,7 @@ pub fn render_panels(
         root.present().map_err(|e| werr(e.to_string()))?;
         Ok(())
     };
-    draw(&tmp)?;
-    defgrasp_core::atomic::persist(tmp, path).map_err(|e| werr(e.to_string()))
+    defgrasp_core::atomic::write_atomically(path, draw, |e| werr(e.to_string()))
 }
 
 fn format_value(v: f64) -> String {
