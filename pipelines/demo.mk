@@ -19,7 +19,8 @@ DEMO_EPOCHS ?= 6
 DEMO_MAX_SAMPLES ?= 6000
 DEMO_MAX_VAL_SAMPLES ?= 300
 DEMO_SUBSTEPS_PER_GRAPH ?= 10
-DEMO_BATCH ?= 2
+# 4 units per step: with the cpu preset's grasp-contrast term, 4 grasps of one object compared
+DEMO_BATCH ?= 4
 DEMO_LR ?= 2e-3
 # Refinement on a shape outside the training categories, checked in femsim.
 DEMO_HELDOUT ?= datasets/shapes/lemon.obj
@@ -31,9 +32,19 @@ DEMO_REFINE_E ?= 5e5
 # What `demo` builds first (empty to use binaries already built, as the end-to-end test does).
 DEMO_BUILD ?= build
 
-.PHONY: demo demo-clean
+.PHONY: demo demo-clean demo-fresh
 demo: $(DEMO_BUILD) $(DEMO)/REPORT.md
 	@echo "demo: report at $(DEMO)/REPORT.md"
+
+# `make demo-fresh` (after `make demo`): Table I of the demo's model on new grasps of the demo's
+# objects (DEMO_FRESH_GRASPS per object, another seed, femsim at DEMO_FRESH_SUBSTEPS), none seen
+# in training or in choosing the model: with 4 test grasps per object and modulus the demo's own
+# per-group τ moves by ±0.1 from run to run, with 40 it is a firmer figure. About 3 min.
+DEMO_FRESH_GRASPS ?= 40
+DEMO_FRESH_SEED ?= 7
+DEMO_FRESH_SUBSTEPS ?= 10
+demo-fresh: $(DEMO_BUILD) $(DEMO)/fresh/tables.md
+	@echo "demo-fresh: Table I at $(DEMO)/fresh/tables.md"
 
 demo-clean:
 	rm -rf $(DEMO)
@@ -102,6 +113,27 @@ $(DEMO)/refine/table.md: $(DEMO)/refine/sims.parquet $(DEMO)/heldout/sims.parque
 	$(BIN)/evaluate planning --truth $(DEMO)/heldout/sims.parquet \
 	  --refined $(DEMO)/refine/refined.parquet --refined-truth $< --objective mean-deformation \
 	  --grasps $(DEMO)/heldout/grasps.parquet --plot $(DEMO)/refine/boxplot.png > $@.tmp && mv $@.tmp $@
+
+$(DEMO)/fresh/grasps.parquet: $(DEMO)/objects.parquet $(BIN)/antipodal
+	mkdir -p $(@D)
+	$(BIN)/antipodal -i $< --count $(DEMO_FRESH_GRASPS) --seed $(DEMO_FRESH_SEED) -o $@
+
+$(DEMO)/fresh/sims.parquet: $(DEMO)/fresh/grasps.parquet $(BIN)/femsim
+	$(BIN)/femsim --objects $(DEMO)/objects.parquet --grasps $< --youngs $(DEMO_YOUNGS) \
+	  --substeps $(DEMO_FRESH_SUBSTEPS) -o $@
+
+$(DEMO)/fresh/graphs.parquet: $(DEMO)/fresh/sims.parquet $(BIN)/graphify
+	$(BIN)/graphify --objects $(DEMO)/objects.parquet --grasps $(DEMO)/fresh/grasps.parquet \
+	  --sims $< --pad-spacing $(DEMO_PAD_SPACING) --seed $(SEED) -o $@
+
+$(DEMO)/fresh/preds.parquet: $(DEMO)/model/config.json $(DEMO)/fresh/graphs.parquet $(BIN)/predict
+	$(BIN)/predict --model-dir $(DEMO)/model -i $(DEMO)/fresh/graphs.parquet -o $@
+
+# every fresh grasp is unseen: all rows are scored, whatever graphify's split says
+$(DEMO)/fresh/tables.md: $(DEMO)/fresh/preds.parquet $(DEMO)/fresh/sims.parquet $(BIN)/evaluate
+	$(BIN)/evaluate --split all --preds $< --truth $(DEMO)/fresh/sims.parquet \
+	  --objects $(DEMO)/objects.parquet --grasps $(DEMO)/fresh/grasps.parquet \
+	  -o $(DEMO)/fresh/metrics.parquet --markdown $@
 
 $(DEMO)/REPORT.md: $(DEMO)/metrics.parquet $(DEMO)/fields/.done $(DEMO)/refine/table.md pipelines/report.sh
 	bash pipelines/report.sh $(DEMO) > $@.tmp && mv $@.tmp $@

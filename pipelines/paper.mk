@@ -19,7 +19,7 @@ PAPER_GRASPS ?= 20
 PAPER_VERTICES ?= 300
 PAPER_PRESET ?= cpu
 PAPER_EPOCHS ?= 3
-PAPER_TRAIN_FLAGS ?= --max-samples 12000 --max-val-samples 300 --substeps-per-graph 10 --batch-size 2 \
+PAPER_TRAIN_FLAGS ?= --max-samples 12000 --max-val-samples 300 --substeps-per-graph 10 --batch-size 4 \
   --lr-start 2e-3 --lr-end 1e-4
 PAPER_GRAPHIFY_FLAGS ?= --pad-spacing 0.005
 PAPER_MODULI ?= 5e4,1.58e5,5e5,1.58e6,5e6

@@ -475,7 +475,10 @@ fn the_cpu_preset_shares_a_ramps_substeps_and_predicts_every_substep() {
     );
     let cfg = std::fs::read_to_string(w.path("model/config.json")).unwrap();
     assert!(
-        cfg.contains("\"global_block\": true") && cfg.contains("\"decoder\""),
+        cfg.contains("\"global_block\": true")
+            && cfg.contains("\"decoder\"")
+            && cfg.contains("\"grasp_descriptors\": true")
+            && cfg.contains("\"rank_loss_weight\": 3.0"),
         "{cfg}"
     );
     predict_test_split(&w, "model").ok();
@@ -507,6 +510,19 @@ fn the_cpu_preset_shares_a_ramps_substeps_and_predicts_every_substep() {
     )
     .status(2)
     .stderr_has("--substeps-per-graph");
+    w.run(
+        "train",
+        &[
+            "-i",
+            "graphs.parquet",
+            "--model-dir",
+            "zero",
+            "--grasps-per-set",
+            "0",
+        ],
+    )
+    .status(2)
+    .stderr_has("--grasps-per-set");
 }
 
 /// Polls `model/state.json` until `ready` says yes of it (or `child` ends: then panics).

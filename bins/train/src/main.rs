@@ -70,9 +70,18 @@ struct Args {
     /// Learning rate of the last step.
     #[arg(long = "lr-end", value_name = "LR", default_value_t = 1e-6)]
     lr_end: f64,
-    /// Samples per optimiser step (joined into one graph).
+    /// Samples per optimiser step (joined into one graph); with --substeps-per-graph, units.
+    /// A model with the grasp-contrast term (`--preset cpu`, or the config's
+    /// `rank_loss_weight` above 0) fills each step with sets of grasps of one object and modulus
+    /// at the same substeps (--grasps-per-set), and --max-samples keeps an object's grasps at a
+    /// substep together.
     #[arg(long = "batch-size", value_name = "N", default_value_t = 1)]
     batch_size: usize,
+    /// With the grasp-contrast term: units (grasps) per set of one object, modulus and substeps;
+    /// the default, the batch size, makes each step compare the grasps of one object, and fewer
+    /// put several objects in a step.
+    #[arg(long = "grasps-per-set", value_name = "N")]
+    grasps_per_set: Option<usize>,
     /// Train only on these objects' `train` rows (comma-separated ids), e.g. one of the
     /// `evaluate groups` training groups.
     #[arg(long = "train-objects", value_name = "IDS", value_delimiter = ',')]
@@ -129,9 +138,10 @@ fn check(args: &Args) -> anyhow::Result<()> {
         || args.batch_size == 0
         || args.max_samples == Some(0)
         || args.substeps_per_graph == 0
+        || args.grasps_per_set == Some(0)
     {
         return Err(bad_input(
-            "--epochs, --batch-size, --max-samples and --substeps-per-graph must be at least 1",
+            "--epochs, --batch-size, --max-samples, --substeps-per-graph and --grasps-per-set must be at least 1",
         ));
     }
     if args.checkpoint_every.is_nan() || args.checkpoint_every < 0.0 {
@@ -151,11 +161,14 @@ fn check(args: &Args) -> anyhow::Result<()> {
 }
 
 /// The training and validation samples (row, substep) of the split, the objects and substeps
-/// asked for, subsampled (seeded) to --max-samples and --max-val-samples.
+/// asked for, subsampled (seeded) to --max-samples and --max-val-samples; `by_group`: the
+/// training subset keeps the grasps of an object and modulus at one substep together (for the
+/// grasp-contrast term).
 fn samples(
     args: &Args,
     rows: &[graphs::GraphRow],
     opts: &TrainOptions,
+    by_group: bool,
 ) -> anyhow::Result<(Vec<train::Sample>, Vec<train::Sample>)> {
     let mut all_train = train::samples_of(rows, &args.split_column, "train");
     if let Some(ids) = &args.train_objects {
@@ -186,12 +199,16 @@ fn samples(
             }
         )));
     }
-    let train_samples = train::subset(
-        &all_train,
-        opts.max_samples.unwrap_or(usize::MAX),
-        opts.seed,
-        "train-subset",
-    );
+    let n = opts.max_samples.unwrap_or(usize::MAX);
+    let train_samples = if by_group {
+        let groups: Vec<(String, u64)> = rows
+            .iter()
+            .map(|r| (r.object_id.clone(), r.youngs_modulus.to_bits()))
+            .collect();
+        train::subset_by_group(&all_train, n, &groups, opts.seed, "train-subset")
+    } else {
+        train::subset(&all_train, n, opts.seed, "train-subset")
+    };
     let val_samples = train::subset(&all_val, opts.max_val_samples, opts.seed, "val-subset");
     Ok((train_samples, val_samples))
 }
@@ -336,6 +353,7 @@ fn options(args: &Args) -> TrainOptions {
         max_samples: args.max_samples,
         max_val_samples: args.max_val_samples,
         substeps_per_graph: args.substeps_per_graph,
+        grasps_per_set: args.grasps_per_set,
         seed: args.seed.seed,
         checkpoint_seconds: args.checkpoint_every,
     }
@@ -377,7 +395,6 @@ fn run(args: Args) -> anyhow::Result<()> {
     prov.input(&table);
     let rows = table.rows(graphs::from_batch)?;
     let opts = options(&args);
-    let (train_samples, val_samples) = samples(&args, &rows, &opts)?;
     let dataset = |rows: &[graphs::GraphRow]| {
         Dataset::new(rows, device)
             .map_err(|e| bad_input(format!("reading '{}': {e}", args.input.input)))
@@ -390,6 +407,8 @@ fn run(args: Args) -> anyhow::Result<()> {
         let model = fresh(&args, device)?;
         (model, TrainState::default(), None, vec![])
     };
+    let by_group = model.config.rank_loss_weight > 0.0;
+    let (train_samples, val_samples) = samples(&args, &rows, &opts, by_group)?;
     if !args.resume {
         // statistics over the whole graphs, as predict and refine see them
         train::fit_normalizers(&mut model, &dataset(&rows)?, &train_samples);

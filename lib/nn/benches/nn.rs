@@ -655,13 +655,16 @@ fn section_family(threads: usize, quick: bool, full: bool) {
 /// Training throughput on real graphs (`--train-graphs PATH`, e.g. the demo's
 /// `out/demo/graphs.parquet`): samples (row, substep) per second of optimiser steps, forward,
 /// backward and Adam, over the rows' every substep, for the demo's former settings (`small`,
-/// one sample per step), `small` with 8 samples per step, and the `cpu` preset as the demo now
-/// trains (10 substeps of a ramp per unit sharing one processor pass, 2 units per step); with
-/// `--full` also the paper preset, one sample per step. Graphs pruned as `train` prunes them.
+/// one sample per step), `small` with 8 samples per step, the `cpu` preset as the demo trained
+/// before its grasp descriptors and grasp-contrast term (10 substeps of a ramp per unit sharing
+/// one processor pass, 2 units per step) and as it trains now (4 units per step, each step's
+/// units grasps of one object and modulus at the same substeps, the contrast term over them);
+/// with `--full` also the paper preset, one sample per step. Graphs pruned as `train` prunes
+/// them.
 fn section_training(path: &str, device: Device, quick: bool, full: bool) {
     use defgrasp_core::io::{Location, read_rows};
     use defgrasp_core::schema::graphs;
-    use defgrasp_nn::train::{Sample, epoch_units};
+    use defgrasp_nn::train::{Sample, contrast_scales, contrast_sets, epoch_batches};
     let rows: Vec<GraphRow> =
         read_rows(&Location::parse(path), &graphs::spec(), graphs::from_batch)
             .unwrap_or_else(|e| panic!("--train-graphs: {e}"));
@@ -674,27 +677,50 @@ fn section_training(path: &str, device: Device, quick: bool, full: bool) {
         rows.len()
     );
     let budget = if quick { 8.0 } else { 30.0 };
-    let mut cases: Vec<(&str, Preset, usize, usize)> = vec![
+    // the cpu preset as it was before its grasp descriptors and grasp-contrast term
+    let cpu_before = {
+        let mut c = ModelConfig::preset(Preset::Cpu);
+        c.rank_loss_weight = 0.0;
+        c.features.grasp_descriptors = false;
+        c
+    };
+    let mut cases: Vec<(&str, ModelConfig, usize, usize)> = vec![
         (
             "small, 1 sample per step (the demo before)",
-            Preset::Small,
+            ModelConfig::preset(Preset::Small),
             1,
             1,
         ),
-        ("small, 8 samples per step", Preset::Small, 8, 1),
         (
-            "cpu, 2 units of 10 substeps per step (the demo now)",
-            Preset::Cpu,
+            "small, 8 samples per step",
+            ModelConfig::preset(Preset::Small),
+            8,
+            1,
+        ),
+        (
+            "cpu without descriptors and contrast, 2 units of 10 substeps per step",
+            cpu_before,
             2,
+            10,
+        ),
+        (
+            "cpu, 4 units of 10 substeps of one object per step (the demo now)",
+            ModelConfig::preset(Preset::Cpu),
+            4,
             10,
         ),
     ];
     if full {
-        cases.push(("paper, 1 sample per step", Preset::Paper, 1, 1));
+        cases.push((
+            "paper, 1 sample per step",
+            ModelConfig::preset(Preset::Paper),
+            1,
+            1,
+        ));
     }
-    for (name, preset, batch, k) in cases {
+    for (name, cfg, batch, k) in cases {
         tch::manual_seed(0);
-        let mut m = GraspNet::new(ModelConfig::preset(preset), device).unwrap();
+        let mut m = GraspNet::new(cfg, device).unwrap();
         let hops = m.config.blocks as usize;
         let pruned: Vec<GraphRow> = rows.iter().map(|r| prune_unreachable(r, hops)).collect();
         let data = Dataset::new(&pruned, device).unwrap();
@@ -703,19 +729,23 @@ fn section_training(path: &str, device: Device, quick: bool, full: bool) {
             .collect();
         fit_normalizers(&mut m, &data, &samples[..samples.len().min(2000)]);
         let mut opt = nn::Adam::default().build(&m.vs, 1e-4).unwrap();
-        let units = epoch_units(&samples, k, 0, 1);
+        let contrast = m.config.rank_loss_weight > 0.0;
+        let groups = contrast.then_some((data.groups.as_slice(), batch));
+        let batches = epoch_batches(&samples, k, batch, groups, 0, 1);
+        let scales = contrast_scales(&data, &samples, m.config.heads);
         let shared = m.config.force_at_decoder();
         let (mut done, mut steps) = (0usize, 0usize);
         let t0 = Instant::now();
-        for chunk in units.chunks(batch) {
+        for chunk in &batches {
+            let sets = contrast.then(|| contrast_sets(&data, chunk, &scales));
             let loss = if shared {
                 let refs: Vec<&[Sample]> = chunk.iter().map(Vec::as_slice).collect();
                 let (g, pos, graph_of, force, t) = data.batch_shared(&refs);
-                m.noisy_loss_shared(&g, &pos, &graph_of, &force, &t)
+                m.noisy_loss_shared(&g, &pos, &graph_of, &force, &t, sets.as_ref())
             } else {
                 let flat: Vec<Sample> = chunk.iter().flatten().copied().collect();
                 let (g, pos, force, t) = data.batch(&flat);
-                m.noisy_loss(&g, &pos, &force, &t)
+                m.noisy_loss(&g, &pos, &force, &t, sets.as_ref())
             };
             opt.backward_step(&loss);
             let _ = loss.double_value(&[]);

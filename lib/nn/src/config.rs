@@ -57,6 +57,15 @@ pub struct FeatureConfig {
     pub force_per_contact_edge: bool,
     /// Young's modulus on object mesh edges as log10(E / Pa) instead of E in Pa.
     pub log_modulus: bool,
+    /// Grasp descriptors in the global block's input (needs `global_block`): per graph, the
+    /// pads' opening, the object's spread along and across the closing direction and its
+    /// fourth moment along it, the grasp centre's offset from the object's centroid along and
+    /// across it, the pads' mean distance from the centroid along it and ln(1 + |E^C|) (see
+    /// [`crate::features::grasp_descriptors`]). A network of a few blocks trained on a few
+    /// grasps per object does not learn these from the nodes' means; they are where a grasp
+    /// sits on the object, the quantities that rank grasps within one object.
+    #[serde(default)]
+    pub grasp_descriptors: bool,
 }
 
 /// The full model configuration.
@@ -101,6 +110,16 @@ pub struct ModelConfig {
     /// loss reaches only through every node at once.
     #[serde(default)]
     pub q_loss_weight: f64,
+    /// Weight of the grasp-contrast term: among the samples of a batch that share an object, a
+    /// modulus and a force (the grasps a planner ranks against each other), the squared error of
+    /// each sample's ln Q less the set's mean, predicted against true, for Q_stress and Q_def,
+    /// each divided by the training data's mean variance of that ln Q within such sets
+    /// ([`crate::train::contrast_scales`]) (0: off). Within one object and force the grasps' Q
+    /// differ by a few per cent, which the per-node and grasp-level terms, dominated by the
+    /// spread between objects, moduli and forces, leave unlearned. `train` fills its batches with
+    /// grasps of one object and modulus at the same substeps when this is on.
+    #[serde(default)]
+    pub rank_loss_weight: f64,
     pub features: FeatureConfig,
 }
 
@@ -112,9 +131,10 @@ pub enum Preset {
     Paper,
     /// A CPU-sized model for tests and benchmarks: latent 64, 5 blocks, otherwise as `paper`.
     Small,
-    /// The CPU model for planning: `small` with the global block, the force at the decoder
-    /// (a force ramp shares one processor pass), log stress and the grasp-level loss term (weight
-    /// 3); the demo's and the study's model.
+    /// The CPU model for planning: `small` with the global block fed the grasp descriptors, the
+    /// force at the decoder (a force ramp shares one processor pass), log stress, the grasp-level
+    /// loss term (weight 3) and the grasp-contrast term (weight 3); the demo's and the study's
+    /// model.
     Cpu,
 }
 
@@ -146,10 +166,12 @@ impl ModelConfig {
                 log_stress: false,
                 noise_std: 3e-6,
                 q_loss_weight: 0.0,
+                rank_loss_weight: 0.0,
                 features: FeatureConfig {
                     force_placement: ForcePlacement::ContactEdges,
                     force_per_contact_edge: true,
                     log_modulus: false,
+                    grasp_descriptors: false,
                 },
             },
             Preset::Small => ModelConfig {
@@ -163,8 +185,10 @@ impl ModelConfig {
                     global_block: true,
                     log_stress: true,
                     q_loss_weight: 3.0,
+                    rank_loss_weight: 3.0,
                     features: FeatureConfig {
                         force_placement: ForcePlacement::Decoder,
+                        grasp_descriptors: true,
                         ..small.features
                     },
                     ..small
@@ -186,9 +210,20 @@ impl ModelConfig {
         4 + i64::from(self.features.force_placement == ForcePlacement::ContactEdges)
     }
     /// Width of the global block's input: the means of the object's and the gripper's node
-    /// features, of the mesh-edge and of the contact-edge features.
+    /// features, of the mesh-edge and of the contact-edge features [, the grasp descriptors].
     pub fn global_features(&self) -> i64 {
-        2 * self.node_features() + self.mesh_edge_features() + self.contact_edge_features()
+        2 * self.node_features()
+            + self.mesh_edge_features()
+            + self.contact_edge_features()
+            + self.descriptor_features()
+    }
+    /// Width of the grasp descriptors (0 without them).
+    pub fn descriptor_features(&self) -> i64 {
+        if self.features.grasp_descriptors {
+            crate::features::DESCRIPTORS
+        } else {
+            0
+        }
     }
     /// Width of the decoder input: the latent [, the force].
     pub fn decoder_inputs(&self) -> i64 {
@@ -221,6 +256,15 @@ impl ModelConfig {
             return Err(format!(
                 "q_loss_weight must be a finite value ≥ 0, got {}",
                 self.q_loss_weight
+            ));
+        }
+        if self.features.grasp_descriptors && !self.global_block {
+            return Err("features.grasp_descriptors needs global_block".into());
+        }
+        if !(self.rank_loss_weight >= 0.0 && self.rank_loss_weight.is_finite()) {
+            return Err(format!(
+                "rank_loss_weight must be a finite value ≥ 0, got {}",
+                self.rank_loss_weight
             ));
         }
         if !(self.noise_std >= 0.0 && self.noise_std.is_finite()) {

@@ -190,6 +190,9 @@ pub struct GraphIndex<'a> {
     /// (N,) bool: gripper nodes.
     pub is_gripper: &'a Tensor,
     pub n_graphs: i64,
+    /// (n_graphs, k) normalised grasp descriptors, read by the global encoder (with
+    /// [`crate::config::FeatureConfig::grasp_descriptors`]).
+    pub descriptors: Option<&'a Tensor>,
 }
 
 /// Per-graph means of the rows of `x` ((n, d)) selected by `weight` ((n,) of 0/1, or all),
@@ -287,7 +290,7 @@ pub fn encode_process_decode(
         encode_global: cfg.global_block.then(|| {
             mlp(
                 &enc / "global",
-                2 * d_node + d_mesh + d_contact,
+                2 * d_node + d_mesh + d_contact + cfg.descriptor_features(),
                 l,
                 hl,
                 l,
@@ -408,23 +411,24 @@ impl EncodeProcessDecode {
             let mean = |x: &Tensor, graph: &Tensor, w: Option<&Tensor>| {
                 graph_mean(x, graph, w, gi.n_graphs)
             };
-            let x = Tensor::cat(
-                &[
-                    mean(node, gi.node_graph, Some(&obj)),
-                    mean(node, gi.node_graph, Some(&grip)),
-                    mean(
-                        mesh_edge,
-                        &gi.node_graph.index_select(0, idx.mesh_receivers),
-                        None,
-                    ),
-                    mean(
-                        contact_edge,
-                        &gi.node_graph.index_select(0, idx.contact_receivers),
-                        None,
-                    ),
-                ],
-                1,
-            );
+            let mut parts = vec![
+                mean(node, gi.node_graph, Some(&obj)),
+                mean(node, gi.node_graph, Some(&grip)),
+                mean(
+                    mesh_edge,
+                    &gi.node_graph.index_select(0, idx.mesh_receivers),
+                    None,
+                ),
+                mean(
+                    contact_edge,
+                    &gi.node_graph.index_select(0, idx.contact_receivers),
+                    None,
+                ),
+            ];
+            if let Some(d) = gi.descriptors {
+                parts.push(d.shallow_clone());
+            }
+            let x = Tensor::cat(&parts, 1);
             (enc.forward(&x), gi, obj, grip)
         });
         let last = self.steps.len().saturating_sub(1);

@@ -73,7 +73,14 @@ impl GraspNet {
             config.contact_edge_features(),
         );
         let net = encode_process_decode(vs.root(), &config, dn, dm, dc);
-        let norms = Normalizers::with_force(device, dn, dm, dc, config.force_at_decoder());
+        let norms = Normalizers::with_extras(
+            device,
+            dn,
+            dm,
+            dc,
+            config.force_at_decoder(),
+            config.descriptor_features(),
+        );
         Ok(GraspNet {
             config,
             vs,
@@ -104,7 +111,8 @@ impl GraspNet {
         let k = weight_kind(&self.net);
         let (node, mesh, contact) = self.normalized_inputs(f, k);
         let is_gripper = self.gripper_mask(g);
-        let idx = self.edge_index(g, is_gripper.as_ref());
+        let descriptors = self.normalized_descriptors(f, k);
+        let idx = self.edge_index(g, is_gripper.as_ref(), descriptors.as_ref());
         // with the force at the decoder: each object node's graph's force value, normalised
         let extra = f.decoder_force.as_ref().map(|fg| {
             let graph = g.node_graph.index_select(0, &g.object_index);
@@ -132,6 +140,16 @@ impl GraspNet {
                 .normalize(&f.contact_edge)
                 .to_kind(k),
         )
+    }
+
+    /// The normalised grasp descriptors (G, 8) in the network's kind `k`, where the model has them.
+    fn normalized_descriptors(&self, f: &Features, k: Kind) -> Option<Tensor> {
+        let norm = self.norms.descriptor.as_ref()?;
+        let d = f
+            .descriptors
+            .as_ref()
+            .expect("a model with grasp descriptors computes them");
+        Some(norm.normalize(d).to_kind(k))
     }
 
     /// (N,) bool, the gripper nodes of `g`: what the global block's means need (None without it).
@@ -164,7 +182,12 @@ impl GraspNet {
     }
 
     /// The edge and graph index of `g` for the network.
-    fn edge_index<'a>(&self, g: &'a GraphInput, is_gripper: Option<&'a Tensor>) -> EdgeIndex<'a> {
+    fn edge_index<'a>(
+        &self,
+        g: &'a GraphInput,
+        is_gripper: Option<&'a Tensor>,
+        descriptors: Option<&'a Tensor>,
+    ) -> EdgeIndex<'a> {
         EdgeIndex {
             mesh_senders: &g.mesh_senders,
             mesh_receivers: &g.mesh_receivers,
@@ -174,6 +197,7 @@ impl GraspNet {
                 node_graph: &g.node_graph,
                 is_gripper,
                 n_graphs: g.n_graphs(),
+                descriptors,
             }),
         }
     }
@@ -205,7 +229,8 @@ impl GraspNet {
         let k = weight_kind(&self.net);
         let (node, mesh, contact) = self.normalized_inputs(&f, k);
         let is_gripper = self.gripper_mask(g);
-        let idx = self.edge_index(g, is_gripper.as_ref());
+        let descriptors = self.normalized_descriptors(&f, k);
+        let idx = self.edge_index(g, is_gripper.as_ref(), descriptors.as_ref());
         let h = self.net.latents(&node, &mesh, &contact, &idx);
         // object rows and force value of every sample's object nodes
         // F_g / |E^C| or F_g per sample, as `features::force_value` forms it per graph (the same
@@ -238,7 +263,7 @@ impl GraspNet {
     /// The training loss of [`GraspNet::forward_shared`] samples against their targets (rows as
     /// its output), with the configured noise on interior-node positions (one draw per graph,
     /// shared by its samples; the displacement targets are reduced by it, as in
-    /// [`GraspNet::noisy_loss`]).
+    /// [`GraspNet::noisy_loss`]); `sets` groups the samples for the grasp-contrast term.
     pub fn noisy_loss_shared(
         &self,
         g: &GraphInput,
@@ -246,6 +271,7 @@ impl GraspNet {
         graph_of: &[i64],
         force: &Tensor,
         targets: &Tensor,
+        sets: Option<&ContrastSets>,
     ) -> Tensor {
         let (positions, targets) = if self.config.noise_std == 0.0 {
             (positions.shallow_clone(), targets.shallow_clone())
@@ -263,24 +289,42 @@ impl GraspNet {
             .iter()
             .map(|&j| g.object_counts[j as usize])
             .collect();
-        self.loss_with_q(&out, &targets, &counts)
+        self.loss_with_q(&out, &targets, &counts, sets)
     }
 
     /// The per-node loss of normalised outputs against physical targets (rows: samples of
-    /// `counts` object nodes each, in order), plus the grasp-level term when configured
-    /// ([`crate::config::ModelConfig::q_loss_weight`]).
-    fn loss_with_q(&self, out: &Tensor, targets: &Tensor, counts: &[i64]) -> Tensor {
+    /// `counts` object nodes each, in order), plus the grasp-level term and the grasp-contrast
+    /// term over `sets` when configured ([`crate::config::ModelConfig::q_loss_weight`],
+    /// [`crate::config::ModelConfig::rank_loss_weight`]).
+    fn loss_with_q(
+        &self,
+        out: &Tensor,
+        targets: &Tensor,
+        counts: &[i64],
+        sets: Option<&ContrastSets>,
+    ) -> Tensor {
         let node = loss_of(out, &self.normalized_targets(targets));
-        let w = self.config.q_loss_weight;
-        if w == 0.0 {
+        let (wq, wr) = (self.config.q_loss_weight, self.config.rank_loss_weight);
+        let sets = sets.filter(|s| wr > 0.0 && s.pairs_exist());
+        if wq == 0.0 && sets.is_none() {
             return node;
         }
-        node + self.q_loss(out, targets, counts) * w
+        let logs = self.log_q(out, targets, counts);
+        // out of place, as autograd records every term
+        let with_q = if wq > 0.0 {
+            node + q_loss_of(&logs) * wq
+        } else {
+            node
+        };
+        match sets {
+            Some(sets) => with_q + sets.contrast_loss(&logs) * wr,
+            None => with_q,
+        }
     }
 
-    /// The grasp-level loss: mean over samples of (ln Q̂ − ln Q)², summed over the heads'
-    /// Q_stress (mean vertex stress, Pa, + 1 Pa) and Q_def (mean displacement norm, m, + 1 µm).
-    pub fn q_loss(&self, out: &Tensor, targets: &Tensor, counts: &[i64]) -> Tensor {
+    /// Per sample, (predicted, true) ln Q of each of the heads' Q_stress (mean vertex stress, Pa,
+    /// + 1 Pa) and Q_def (mean displacement norm, m, + 1 µm); rows as for [`GraspNet::q_loss`].
+    fn log_q(&self, out: &Tensor, targets: &Tensor, counts: &[i64]) -> Vec<(Tensor, Tensor)> {
         let k = out.kind();
         let dev = out.device();
         let n = counts.len() as i64;
@@ -289,28 +333,49 @@ impl GraspNet {
             Tensor::arange(n, (Kind::Int64, dev)).repeat_interleave_self_tensor(&counts, 0, None);
         let size = counts.to_kind(k);
         let mean = |v: &Tensor| Tensor::zeros([n], (k, dev)).index_add(0, &seg, v) / &size;
-        let sq_log = |p: &Tensor, t: &Tensor, eps: f64| {
-            ((mean(p) + eps).log() - (mean(t) + eps).log())
-                .square()
-                .mean(k)
-        };
+        let log_mean =
+            |p: &Tensor, t: &Tensor, eps: f64| ((mean(p) + eps).log(), (mean(t) + eps).log());
         let pred = self.denormalize(out);
         let targets = targets.to_kind(k);
-        let mut total = Tensor::zeros([], (k, dev));
+        let mut logs = Vec::new();
         if self.config.heads.has_stress() {
-            total += sq_log(&pred.stress, &targets.narrow(1, 0, 1).squeeze_dim(1), 1.0);
+            logs.push(log_mean(
+                &pred.stress,
+                &targets.narrow(1, 0, 1).squeeze_dim(1),
+                1.0,
+            ));
         }
         if self.config.heads.has_displacement() {
             let norm = |u: &Tensor| {
                 (u.square().sum_dim_intlist([1i64].as_slice(), false, k) + 1e-24).sqrt()
             };
-            total += sq_log(
+            logs.push(log_mean(
                 &norm(&pred.displacement),
                 &norm(&targets.narrow(1, 1, 3)),
                 1e-6,
-            );
+            ));
         }
-        total
+        logs
+    }
+
+    /// The grasp-level loss: mean over samples of (ln Q̂ − ln Q)², summed over the heads'
+    /// Q_stress (mean vertex stress, Pa, + 1 Pa) and Q_def (mean displacement norm, m, + 1 µm).
+    pub fn q_loss(&self, out: &Tensor, targets: &Tensor, counts: &[i64]) -> Tensor {
+        q_loss_of(&self.log_q(out, targets, counts))
+    }
+
+    /// The grasp-contrast loss of [`crate::config::ModelConfig::rank_loss_weight`]: over the
+    /// samples in `sets` of at least two, the mean of ((ln Q̂ − mean of the set's ln Q̂) −
+    /// (ln Q − mean of the set's ln Q))², each head's divided by its scale in `sets`, summed
+    /// over the heads' Q; 0 when no set has two samples.
+    pub fn contrast_loss(
+        &self,
+        out: &Tensor,
+        targets: &Tensor,
+        counts: &[i64],
+        sets: &ContrastSets,
+    ) -> Tensor {
+        sets.contrast_loss(&self.log_q(out, targets, counts))
     }
 
     /// `[stress, dx, dy, dz]` targets (Pa, m; (No, 4)) as the network sees them: stress
@@ -371,22 +436,35 @@ impl GraspNet {
         force: &Tensor,
         targets: &Tensor,
     ) -> Tensor {
+        self.loss_in_sets(g, positions, force, targets, None)
+    }
+
+    fn loss_in_sets(
+        &self,
+        g: &GraphInput,
+        positions: &Tensor,
+        force: &Tensor,
+        targets: &Tensor,
+        sets: Option<&ContrastSets>,
+    ) -> Tensor {
         let out = self.forward_normalized(g, positions, force);
-        self.loss_with_q(&out, targets, &g.object_counts)
+        self.loss_with_q(&out, targets, &g.object_counts, sets)
     }
 
     /// The loss with the configured Gaussian noise on interior-node positions (m); the
     /// displacement targets are reduced by the same noise, so the network learns to undo it
-    /// (the authors' `noise_on_adjacent_step`).
+    /// (the authors' `noise_on_adjacent_step`); `sets` groups the samples (one per graph of `g`)
+    /// for the grasp-contrast term.
     pub fn noisy_loss(
         &self,
         g: &GraphInput,
         positions: &Tensor,
         force: &Tensor,
         targets: &Tensor,
+        sets: Option<&ContrastSets>,
     ) -> Tensor {
         if self.config.noise_std == 0.0 {
-            return self.loss(g, positions, force, targets);
+            return self.loss_in_sets(g, positions, force, targets, sets);
         }
         let noise = self.interior_noise(g, positions);
         let noisy = positions + &noise;
@@ -395,7 +473,7 @@ impl GraspNet {
             &[targets.narrow(1, 0, 1), targets.narrow(1, 1, 3) - obj_noise],
             1,
         );
-        self.loss(g, &noisy, force, &targets)
+        self.loss_in_sets(g, &noisy, force, &targets, sets)
     }
 
     /// Converts the network (not the normalisers) to `kind` for inference, e.g. `Kind::BFloat16`.
@@ -482,6 +560,98 @@ fn sample_object_rows(g: &GraphInput, graph_of: &[i64]) -> Tensor {
         })
         .collect();
     Tensor::cat(&rows, 0)
+}
+
+/// Σ over heads of the mean over samples of (ln Q̂ − ln Q)².
+fn q_loss_of(logs: &[(Tensor, Tensor)]) -> Tensor {
+    let mut total: Option<Tensor> = None;
+    for (p, t) in logs {
+        let term = (p - t).square().mean(p.kind());
+        total = Some(match total {
+            Some(s) => s + term,
+            None => term,
+        });
+    }
+    total.expect("a model has at least one head")
+}
+
+/// Which samples of a batch a planner would rank against each other (same object, modulus and
+/// force): the sets of the grasp-contrast term ([`GraspNet::contrast_loss`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ContrastSets {
+    /// Per sample, its set (0-based, dense).
+    set_of: Vec<i64>,
+    /// Samples per set.
+    sizes: Vec<i64>,
+    /// Per head's Q (in the order of the model's heads: stress, then deformation), the divisor of
+    /// its term: the mean within-set variance of its true ln Q over the training data makes the
+    /// term the fraction of that variance left unexplained (1 when not set).
+    scales: Vec<f64>,
+}
+
+impl ContrastSets {
+    /// Sets from one key per sample: samples with equal keys form a set.
+    pub fn from_keys<K: Ord + Clone>(keys: &[K]) -> Self {
+        let mut ids: std::collections::BTreeMap<K, i64> = std::collections::BTreeMap::new();
+        let mut sizes = Vec::new();
+        let set_of = keys
+            .iter()
+            .map(|k| {
+                let next = ids.len() as i64;
+                let id = *ids.entry(k.clone()).or_insert(next);
+                if id == next {
+                    sizes.push(0);
+                }
+                sizes[id as usize] += 1;
+                id
+            })
+            .collect();
+        ContrastSets {
+            set_of,
+            sizes,
+            scales: vec![],
+        }
+    }
+
+    /// The same sets with each head's term divided by `scales[head]` (see the field's docs).
+    pub fn with_scales(mut self, scales: &[f64]) -> Self {
+        self.scales = scales.to_vec();
+        self
+    }
+
+    /// Samples in sets of at least two.
+    pub fn paired_samples(&self) -> i64 {
+        self.sizes.iter().filter(|&&n| n >= 2).sum()
+    }
+
+    /// Whether some set has two samples.
+    pub fn pairs_exist(&self) -> bool {
+        self.paired_samples() > 0
+    }
+
+    fn contrast_loss(&self, logs: &[(Tensor, Tensor)]) -> Tensor {
+        let (p0, _) = &logs[0];
+        let (k, dev) = (p0.kind(), p0.device());
+        let paired = self.paired_samples();
+        if paired == 0 {
+            return Tensor::zeros([], (k, dev));
+        }
+        let m = self.sizes.len() as i64;
+        let set_of = Tensor::from_slice(&self.set_of).to_device(dev);
+        let size = Tensor::from_slice(&self.sizes).to_device(dev).to_kind(k);
+        let centred = |v: &Tensor| {
+            let mean = Tensor::zeros([m], (k, dev)).index_add(0, &set_of, v) / &size;
+            v - mean.index_select(0, &set_of)
+        };
+        // a set of one sample is centred to 0 on both sides and adds nothing
+        logs.iter()
+            .enumerate()
+            .map(|(head, (p, t))| {
+                let scale = self.scales.get(head).copied().unwrap_or(1.0);
+                (centred(p) - centred(t)).square().sum(k) / (paired as f64 * scale)
+            })
+            .fold(Tensor::zeros([], (k, dev)), |total, term| total + term)
+    }
 }
 
 /// Loss of normalised outputs against normalised targets, both (No, k).

@@ -597,17 +597,30 @@ fn substeps_sharing_one_processor_pass_give_the_plain_losses_and_gradients() {
         box_graph(&BoxSpec::default(), 1),
     ];
     let m = model_with_stats(cpu_config(), &rows);
+    // PyTorch's default init without the zero-initialised residuals compounds through the
+    // blocks (outputs of about 1500 normalised units here, whose log stress overflows float32):
+    // halve every weight, so the comparison runs where the losses and gradients are finite,
+    // with every weight still taking part
+    tch::no_grad(|| {
+        for mut v in m.vs.trainable_variables() {
+            let _ = v.f_mul_scalar_(0.5).unwrap();
+        }
+    });
     let data = Dataset::new(&rows, Device::Cpu).unwrap();
     let units: [&[crate::train::Sample]; 2] = [&[(0, 0), (0, 2), (0, 3)], &[(1, 1), (1, 0)]];
     let (g, pos, graph_of, force, t) = data.batch_shared(&units);
     assert_eq!(graph_of, [0, 0, 0, 1, 1]);
-    let shared = m.noisy_loss_shared(&g, &pos, &graph_of, &force, &t);
+    let shared = m.noisy_loss_shared(&g, &pos, &graph_of, &force, &t, None);
     // the plain path: every sample's graph in the union, the force a per-graph input
     let flat: Vec<crate::train::Sample> = units.iter().flat_map(|u| u.iter().copied()).collect();
     let (g1, pos1, force1, t1) = data.batch(&flat);
     let plain = m.loss(&g1, &pos1, &force1, &t1);
     assert_close("loss", &shared.detach(), &plain.detach(), 1e-5);
     let (gs, gp) = (gradients(&m, &shared), gradients(&m, &plain));
+    assert!(
+        shared.double_value(&[]).is_finite(),
+        "a finite loss to compare"
+    );
     assert_eq!(gs.len(), gp.len());
     for (i, (a, b)) in gs.iter().zip(&gp).enumerate() {
         assert_close(&format!("gradient {i}"), a, b, 1e-4);
@@ -658,10 +671,16 @@ fn the_global_latent_reaches_every_object_node() {
         let moved = tch::no_grad(|| m.forward_normalized(&g, &(&pos + shift), &f));
         max_abs(&(moved - base))
     };
-    let one_block = |global: bool| ModelConfig {
-        blocks: 1,
-        global_block: global,
-        ..cpu_config()
+    // without the grasp descriptors, which would carry the pad's move to the global latent
+    // directly
+    let one_block = |global: bool| {
+        let mut c = ModelConfig {
+            blocks: 1,
+            global_block: global,
+            ..cpu_config()
+        };
+        c.features.grasp_descriptors = false;
+        c
     };
     assert_eq!(
         moved_output(one_block(false)),
@@ -727,7 +746,7 @@ fn the_grasp_level_loss_is_the_squared_log_error_of_each_samples_q() {
     let data = Dataset::new(&rows, Device::Cpu).unwrap();
     let units: [&[crate::train::Sample]; 1] = [&[(0, 0), (0, 2)]];
     let (g, pos, graph_of, force, tt) = data.batch_shared(&units);
-    let shared = m.noisy_loss_shared(&g, &pos, &graph_of, &force, &tt);
+    let shared = m.noisy_loss_shared(&g, &pos, &graph_of, &force, &tt, None);
     let (g1, pos1, force1, t1) = data.batch(&[(0, 0), (0, 2)]);
     let plain = m.loss(&g1, &pos1, &force1, &t1);
     assert_close(
@@ -740,4 +759,81 @@ fn the_grasp_level_loss_is_the_squared_log_error_of_each_samples_q() {
     let node = loss_of(&out, &m.normalized_targets(&t1));
     let q = m.q_loss(&out, &t1, &g1.object_counts);
     assert_close("node + 0.5 q", &plain.detach(), &(node + q * 0.5), 1e-5);
+}
+
+#[test]
+fn contrast_sets_join_equal_keys_in_order_of_first_sight() {
+    let sets = ContrastSets::from_keys(&["a", "b", "a", "c", "b"]);
+    assert_eq!(sets, ContrastSets::from_keys(&[2, 0, 2, 1, 0]));
+    // a, b in sets of two, c alone
+    assert_eq!(sets.paired_samples(), 4);
+    assert!(!ContrastSets::from_keys(&[1, 2, 3]).pairs_exist());
+}
+
+#[test]
+fn the_grasp_contrast_loss_sees_differences_within_a_set_and_not_its_level() {
+    let _rng = crate::test_rng();
+    let rows = vec![box_graph(&BoxSpec::default(), 0)];
+    let m = model_with_stats(
+        ModelConfig {
+            rank_loss_weight: 2.0,
+            noise_std: 0.0,
+            ..cpu_config()
+        },
+        &rows,
+    );
+    // four samples of 2 object nodes each: [stress (Pa), dx, dy, dz (m)]; samples 0 and 1 form
+    // one set, 2 and 3 another
+    let t = Tensor::from_slice(&[
+        100.0f32, 1e-3, 0.0, 0.0, //
+        300.0, 0.0, 2e-3, 0.0, //
+        200.0, 0.0, 0.0, 3e-3, //
+        50.0, 4e-3, 0.0, 0.0, //
+        150.0, 0.0, 1e-3, 0.0, //
+        250.0, 2e-3, 0.0, 0.0, //
+        400.0, 0.0, 0.0, 1e-3, //
+        100.0, 0.0, 5e-3, 0.0,
+    ])
+    .reshape([8, 4]);
+    let counts = [2i64; 4];
+    let sets = ContrastSets::from_keys(&[0, 0, 1, 1]);
+    let loss = |pred: &Tensor| {
+        m.contrast_loss(&m.normalized_targets(pred), &t, &counts, &sets)
+            .double_value(&[])
+    };
+    assert!(loss(&t).abs() < 1e-9);
+    // a whole set twice as stressed and thrice displaced: ln Q moves by a constant within it
+    // (up to the +1 Pa and +1 µm of ln Q), which the grasp-level term sees and this one does not
+    let scale = Tensor::from_slice(&[2.0f32, 3.0, 3.0, 3.0]);
+    let level = Tensor::cat(&[t.narrow(0, 0, 4) * &scale, t.narrow(0, 4, 4)], 0);
+    let q = m
+        .q_loss(&m.normalized_targets(&level), &t, &counts)
+        .double_value(&[]);
+    assert!(loss(&level) < 1e-4 * q, "{} vs {q}", loss(&level));
+    // one grasp of the first set scaled: its ln Q moves by ls (lu), centred ±ls/2 in its set of
+    // two, so the set's squares sum to (ls² + lu²)/2, over the four paired samples
+    let one = Tensor::cat(&[t.narrow(0, 0, 2) * &scale, t.narrow(0, 2, 6)], 0);
+    let ls = ((2.0 * 200.0 + 1.0) / (200.0 + 1.0f64)).ln();
+    let lu = ((3.0 * 1.5e-3 + 1e-6) / (1.5e-3 + 1e-6f64)).ln();
+    let want = (ls * ls + lu * lu) / 8.0;
+    let got = loss(&one);
+    assert!((got - want).abs() < 1e-4 * want, "{got} vs {want}");
+    // the training loss adds it with its weight; with every sample alone in its set, nothing
+    let data = Dataset::new(&rows, Device::Cpu).unwrap();
+    let (g, pos, force, tt) = data.batch(&[(0, 0), (0, 2)]);
+    let pair = ContrastSets::from_keys(&[0, 0]);
+    let alone = ContrastSets::from_keys(&[0, 1]);
+    let with = tch::no_grad(|| m.noisy_loss(&g, &pos, &force, &tt, Some(&pair)));
+    let without = tch::no_grad(|| m.noisy_loss(&g, &pos, &force, &tt, Some(&alone)));
+    let plain = tch::no_grad(|| m.loss(&g, &pos, &force, &tt));
+    let out = tch::no_grad(|| m.forward_normalized(&g, &pos, &force));
+    let c = m.contrast_loss(&out, &tt, &g.object_counts, &pair);
+    assert_close("without a pair", &without, &plain, 1e-6);
+    assert_close("node + 2 contrast", &with, &(plain + c * 2.0), 1e-5);
+    // the shared path lists the same samples in the same order: the same loss with the term
+    let units: [&[crate::train::Sample]; 1] = [&[(0, 0), (0, 2)]];
+    let (g2, pos2, graph_of, force2, t2) = data.batch_shared(&units);
+    let shared =
+        tch::no_grad(|| m.noisy_loss_shared(&g2, &pos2, &graph_of, &force2, &t2, Some(&pair)));
+    assert_close("shared path with the term", &shared, &with, 1e-5);
 }

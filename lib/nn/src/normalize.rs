@@ -88,7 +88,16 @@ impl Normalizer {
     }
     /// Sets the statistics from an accumulator.
     pub fn set(&mut self, acc: &Accumulator) {
+        self.set_with_floor(acc, STD_FLOOR);
+    }
+
+    /// [`Normalizer::set`] with each std floored at `floor` instead of [`STD_FLOOR`]: for inputs
+    /// whose units give a smallest meaningful spread (a length below 0.1 mm on a mesh of
+    /// millimetres), so that a feature constant over the training data, which then varies at
+    /// inference, is not divided by 1e-8.
+    pub fn set_with_floor(&mut self, acc: &Accumulator, floor: f64) {
         let (m, s) = acc.stats();
+        let s: Vec<f64> = s.iter().map(|&v| v.max(floor)).collect();
         let m: Vec<f32> = m.iter().map(|&v| v as f32).collect();
         let s: Vec<f32> = s.iter().map(|&v| v as f32).collect();
         tch::no_grad(|| {
@@ -112,6 +121,8 @@ pub struct Normalizers {
     pub output: Normalizer,
     /// The decoder's force input (with the force at the decoder only).
     pub force: Option<Normalizer>,
+    /// The grasp descriptors of the global block (with them only).
+    pub descriptor: Option<Normalizer>,
 }
 
 impl Normalizers {
@@ -127,6 +138,19 @@ impl Normalizers {
         contact_edge: i64,
         force: bool,
     ) -> Self {
+        Self::with_extras(device, node, mesh_edge, contact_edge, force, 0)
+    }
+
+    /// [`Normalizers::with_force`], with a normaliser of `descriptors` grasp descriptors when
+    /// that is above 0.
+    pub fn with_extras(
+        device: Device,
+        node: i64,
+        mesh_edge: i64,
+        contact_edge: i64,
+        force: bool,
+        descriptors: i64,
+    ) -> Self {
         let vs = nn::VarStore::new(device);
         let r = vs.root();
         Normalizers {
@@ -135,6 +159,7 @@ impl Normalizers {
             contact_edge: Normalizer::new(&r / "contact_edge", contact_edge),
             output: Normalizer::new(&r / "output", 4),
             force: force.then(|| Normalizer::new(&r / "force", 1)),
+            descriptor: (descriptors > 0).then(|| Normalizer::new(&r / "descriptor", descriptors)),
             vs,
         }
     }
@@ -149,6 +174,8 @@ pub struct Accumulators {
     pub output: Accumulator,
     /// The decoder's force input, one value per sample.
     pub force: Accumulator,
+    /// The grasp descriptors, one row per sample.
+    pub descriptor: Accumulator,
 }
 
 impl Accumulators {
@@ -159,6 +186,7 @@ impl Accumulators {
             contact_edge: Accumulator::new(contact_edge),
             output: Accumulator::new(4),
             force: Accumulator::new(1),
+            descriptor: Accumulator::new(crate::features::DESCRIPTORS),
         }
     }
 }

@@ -50,6 +50,9 @@ pub struct TrainOptions {
     /// Samples of one graph (substeps of one ramp) taken together as one unit of a batch; with
     /// the force at the decoder they share one processor pass. `batch_size` counts units.
     pub substeps_per_graph: usize,
+    /// With the grasp-contrast term: units per set of grasps of one object, modulus and
+    /// substeps (the batch size when None: each step compares grasps of one object).
+    pub grasps_per_set: Option<usize>,
     pub seed: u64,
     /// Within an epoch, checkpoint when this many seconds have passed since the last checkpoint
     /// (0: after every step; infinite: at the epochs' ends only).
@@ -66,6 +69,7 @@ impl Default for TrainOptions {
             max_samples: None,
             max_val_samples: 1000,
             substeps_per_graph: 1,
+            grasps_per_set: None,
             seed: 0,
             checkpoint_seconds: 600.0,
         }
@@ -231,6 +235,10 @@ pub fn subset(samples: &[Sample], n: usize, seed: u64, key: &str) -> Vec<Sample>
     s
 }
 
+/// The floor of the grasp descriptors' std (m, and ln of a count): 0.1 mm, a tenth of the finest
+/// mesh spacing in use.
+pub const DESCRIPTOR_STD_FLOOR: f64 = 1e-4;
+
 /// The normaliser pre-pass: statistics of every input and output over `samples` (outputs over
 /// object nodes only, as the loss sees them).
 pub fn fit_normalizers(model: &mut GraspNet, data: &Dataset, samples: &[Sample]) {
@@ -250,6 +258,9 @@ pub fn fit_normalizers(model: &mut GraspNet, data: &Dataset, samples: &[Sample])
             acc.contact_edge.add(&f.contact_edge, 1.0);
             if let Some(v) = &f.decoder_force {
                 acc.force.add(&v.unsqueeze(1), 1.0);
+            }
+            if let Some(v) = &f.descriptors {
+                acc.descriptor.add(v, 1.0);
             }
             let t = data.targets[r].get(s as i64);
             let t = if model.config.log_stress {
@@ -272,6 +283,9 @@ pub fn fit_normalizers(model: &mut GraspNet, data: &Dataset, samples: &[Sample])
     model.norms.output.set(&acc.output);
     if let Some(n) = &mut model.norms.force {
         n.set(&acc.force);
+    }
+    if let Some(n) = &mut model.norms.descriptor {
+        n.set_with_floor(&acc.descriptor, DESCRIPTOR_STD_FLOOR);
     }
 }
 
@@ -308,6 +322,185 @@ pub fn units_per_epoch(samples: &[Sample], k: usize) -> usize {
         *per_row.entry(s.0).or_default() += 1;
     }
     per_row.values().map(|n| n.div_ceil(k.max(1))).sum()
+}
+
+/// One optimiser step's units (each unit: samples of one row).
+pub type Batch = Vec<Vec<Sample>>;
+
+/// A set of the grasp-contrast term: a row's (object, modulus) and a substep.
+type SetKey<'a> = (&'a (String, u64), usize);
+
+/// An epoch's batches of at most `b` units of at most `k` samples of one row. Plain
+/// ([`epoch_units`] cut into runs of `b`), or, with `groups` (the (object, modulus) of every row),
+/// in sets for the grasp-contrast term, `groups` with the units per set: each group's substeps
+/// are shuffled and cut into slots of `k`, every row's samples in a slot form a unit, and each
+/// slot's units (shuffled) are cut into sets (grasps of one object and modulus at the same
+/// substeps); the sets of all groups are shuffled and packed in that order into batches of up
+/// to `b` units. With sets of `b` a step compares the grasps of one object (a group's last,
+/// smaller sets may share a step); with smaller sets a step holds several objects. Either way every sample is in one unit, and the order depends on the seed
+/// and the epoch only.
+pub fn epoch_batches(
+    samples: &[Sample],
+    k: usize,
+    b: usize,
+    groups: Option<(&[(String, u64)], usize)>,
+    seed: u64,
+    epoch: usize,
+) -> Vec<Batch> {
+    use std::collections::{BTreeMap, BTreeSet};
+    let (k, b) = (k.max(1), b.max(1));
+    let Some((groups, set_size)) = groups else {
+        return epoch_units(samples, k, seed, epoch)
+            .chunks(b)
+            .map(<[Vec<Sample>]>::to_vec)
+            .collect();
+    };
+    let set_size = set_size.clamp(1, b);
+    // group → row → its samples' substeps
+    let mut by_group: BTreeMap<&(String, u64), BTreeMap<usize, BTreeSet<usize>>> = BTreeMap::new();
+    for &(r, s) in samples {
+        by_group
+            .entry(&groups[r])
+            .or_default()
+            .entry(r)
+            .or_default()
+            .insert(s);
+    }
+    let mut sets: Vec<Batch> = Vec::new();
+    for (g, rows) in by_group {
+        let mut steps: Vec<usize> = rows
+            .values()
+            .flatten()
+            .copied()
+            .collect::<BTreeSet<_>>()
+            .into_iter()
+            .collect();
+        let key = format!("epoch-{epoch}-group-{}-{}", g.0, g.1);
+        let mut rng = rng::stream(seed, &key);
+        steps.shuffle(&mut rng);
+        for slot in steps.chunks(k) {
+            let mut units: Vec<Vec<Sample>> = rows
+                .iter()
+                .map(|(&r, have)| {
+                    slot.iter()
+                        .filter(|s| have.contains(s))
+                        .map(|&s| (r, s))
+                        .collect::<Vec<_>>()
+                })
+                .filter(|u| !u.is_empty())
+                .collect();
+            units.shuffle(&mut rng);
+            sets.extend(units.chunks(set_size).map(<[Vec<Sample>]>::to_vec));
+        }
+    }
+    sets.shuffle(&mut rng::stream(seed, &format!("epoch-{epoch}-sets")));
+    // a batch takes the next set while it has room; two sets of one group in a batch are at other
+    // substeps, or, from one slot, one larger set of the contrast term (object, modulus, substep)
+    let mut batches: Vec<Batch> = Vec::new();
+    for set in sets {
+        match batches.last_mut() {
+            Some(last) if last.len() + set.len() <= b => last.extend(set),
+            _ => batches.push(set),
+        }
+    }
+    batches
+}
+
+/// A seeded random subset of at most `n` samples that keeps the samples of a group (the
+/// (object, modulus) of every row, `groups`) at one substep together: whole (group, substep)
+/// sets are taken in a seeded order, each that still fits in `n`, so the grasps a batch of
+/// [`epoch_batches`] compares share their substeps. All of them, in order, when there are at
+/// most `n`.
+pub fn subset_by_group(
+    samples: &[Sample],
+    n: usize,
+    groups: &[(String, u64)],
+    seed: u64,
+    key: &str,
+) -> Vec<Sample> {
+    use std::collections::BTreeMap;
+    if samples.len() <= n {
+        return samples.to_vec();
+    }
+    let mut sets: BTreeMap<SetKey, Vec<Sample>> = BTreeMap::new();
+    for &(r, s) in samples {
+        sets.entry((&groups[r], s)).or_default().push((r, s));
+    }
+    let mut sets: Vec<Vec<Sample>> = sets.into_values().collect();
+    sets.shuffle(&mut rng::stream(seed, key));
+    let mut out = Vec::new();
+    for set in sets {
+        if out.len() + set.len() > n {
+            continue;
+        }
+        out.extend(set);
+    }
+    out.sort_unstable();
+    out
+}
+
+/// The grasp-contrast sets of a batch's samples, in the order [`Dataset::batch_shared`] lists
+/// them (unit by unit): samples of one (object, modulus) and substep form a set; each head's
+/// term divided by its entry of `scales` ([`contrast_scales`]).
+pub fn contrast_sets(
+    data: &Dataset,
+    units: &[Vec<Sample>],
+    scales: &[f64],
+) -> crate::net::ContrastSets {
+    let keys: Vec<SetKey> = units
+        .iter()
+        .flatten()
+        .map(|&(r, s)| (&data.groups[r], s))
+        .collect();
+    crate::net::ContrastSets::from_keys(&keys).with_scales(scales)
+}
+
+/// The divisors of the grasp-contrast term, one per head of `heads` (stress, then deformation):
+/// over the (object, modulus, substep) sets of at least two of `samples`, the mean variance of
+/// the true ln Q_stress (mean vertex stress + 1 Pa) and ln Q_def (mean displacement norm + 1 µm),
+/// as [`GraspNet::contrast_loss`] forms them; 1 where no set has two samples. Within one object
+/// and force, ln Q_def varies about twenty times as much as ln Q_stress (the floating object's
+/// rigid motion), so unscaled the stress term would be lost beside it.
+pub fn contrast_scales(
+    data: &Dataset,
+    samples: &[Sample],
+    heads: crate::config::Heads,
+) -> Vec<f64> {
+    use std::collections::BTreeMap;
+    let mut sets: BTreeMap<SetKey, Vec<[f64; 2]>> = BTreeMap::new();
+    for &(r, s) in samples {
+        let t = data.targets[r].get(s as i64).to_kind(Kind::Double);
+        let qs = t.narrow(1, 0, 1).mean(Kind::Double).double_value(&[]);
+        let qd =
+            (t.narrow(1, 1, 3)
+                .square()
+                .sum_dim_intlist([1i64].as_slice(), false, Kind::Double)
+                + 1e-24)
+                .sqrt()
+                .mean(Kind::Double)
+                .double_value(&[]);
+        sets.entry((&data.groups[r], s))
+            .or_default()
+            .push([(qs + 1.0).ln(), (qd + 1e-6).ln()]);
+    }
+    let mut scale = [0.0f64; 2];
+    let mut n = 0usize;
+    for v in sets.values().filter(|v| v.len() >= 2) {
+        for (h, sc) in scale.iter_mut().enumerate() {
+            let m = v.iter().map(|q| q[h]).sum::<f64>() / v.len() as f64;
+            *sc += v.iter().map(|q| (q[h] - m).powi(2)).sum::<f64>() / v.len() as f64;
+        }
+        n += 1;
+    }
+    let scale = scale.map(|x| if n > 0 && x > 0.0 { x / n as f64 } else { 1.0 });
+    let mut out = Vec::new();
+    if heads.has_stress() {
+        out.push(scale[0]);
+    }
+    if heads.has_displacement() {
+        out.push(scale[1]);
+    }
+    out
 }
 
 /// Where a run stands (`state.json`, and inside [`RESUME_FILE`]).
@@ -741,9 +934,17 @@ pub fn train(
 ) -> Result<Vec<EpochRecord>, NnError> {
     let b = opts.batch_size.max(1);
     let k = opts.substeps_per_graph.max(1);
-    let steps_per_epoch = units_per_epoch(train_samples, k).div_ceil(b) as u64;
     let shared = model.config.force_at_decoder();
-    let total = steps_per_epoch * opts.epochs as u64;
+    // the grasp-contrast term compares grasps of one object, modulus and substep in a batch
+    let contrast = model.config.rank_loss_weight > 0.0;
+    let groups = contrast.then_some((data.groups.as_slice(), opts.grasps_per_set.unwrap_or(b)));
+    let batches_of = |epoch: usize| epoch_batches(train_samples, k, b, groups, opts.seed, epoch);
+    let scales = if contrast {
+        contrast_scales(data, train_samples, model.config.heads)
+    } else {
+        vec![]
+    };
+    let total: u64 = (1..=opts.epochs).map(|e| batches_of(e).len() as u64).sum();
     let mut opt = Adam::new(&model.vs, opts.lr_start);
     if let Some(saved) = adam {
         opt.load_state(saved).map_err(|cause| NnError::File {
@@ -754,7 +955,8 @@ pub fn train(
     let mut last_checkpoint = Instant::now();
     for epoch in state.epochs_done + 1..=opts.epochs {
         let t0 = Instant::now();
-        let units = epoch_units(train_samples, k, opts.seed, epoch);
+        let batches = batches_of(epoch);
+        let steps_per_epoch = batches.len() as u64;
         on_event(Event::EpochStart {
             epoch,
             steps: steps_per_epoch as usize,
@@ -764,24 +966,26 @@ pub fn train(
         if skip > 0 {
             on_event(Event::Resumed {
                 steps: skip,
-                samples: units.chunks(b).take(skip).flatten().map(Vec::len).sum(),
+                samples: batches.iter().take(skip).flatten().map(Vec::len).sum(),
             });
         }
         let (mut sum, mut nodes) = (state.epoch_loss_sum, state.epoch_loss_nodes);
         let seconds_before = state.epoch_seconds;
-        for (i, chunk) in units.chunks(b).enumerate().skip(skip) {
+        for (i, chunk) in batches.iter().enumerate().skip(skip) {
             opt.lr = learning_rate(opts.lr_start, opts.lr_end, state.steps_done, total);
             tch::manual_seed(step_seed(opts.seed, state.steps_done));
+            let sets = contrast.then(|| contrast_sets(data, chunk, &scales));
             let (loss, n) = if shared {
                 let refs: Vec<&[Sample]> = chunk.iter().map(Vec::as_slice).collect();
                 let (g, pos, graph_of, force, t) = data.batch_shared(&refs);
                 let n = t.size()[0] as f64;
-                (model.noisy_loss_shared(&g, &pos, &graph_of, &force, &t), n)
+                let loss = model.noisy_loss_shared(&g, &pos, &graph_of, &force, &t, sets.as_ref());
+                (loss, n)
             } else {
                 let flat: Vec<Sample> = chunk.iter().flatten().copied().collect();
                 let (g, pos, force, t) = data.batch(&flat);
                 let n = g.n_object() as f64;
-                (model.noisy_loss(&g, &pos, &force, &t), n)
+                (model.noisy_loss(&g, &pos, &force, &t, sets.as_ref()), n)
             };
             opt.backward_step(&loss);
             let l = loss.double_value(&[]);
@@ -1121,5 +1325,135 @@ mod tests {
         all.sort_unstable();
         assert_eq!(all, s, "every sample once");
         assert_ne!(epoch_units(&s, 10, 5, 3), epoch_units(&s, 10, 5, 2));
+    }
+
+    #[test]
+    fn group_batches_hold_sets_of_one_object_and_modulus_at_shared_substeps() {
+        // rows 0-4 one group, 5-7 another; 20 substeps each but row 2, whose ramp stopped at 12
+        let groups: Vec<(String, u64)> = (0..8)
+            .map(|r| (if r < 5 { "a" } else { "b" }.to_string(), 7))
+            .collect();
+        let s: Vec<Sample> = (0..8)
+            .flat_map(|r| (0..if r == 2 { 12 } else { 20 }).map(move |k| (r, k)))
+            .collect();
+        let steps = |u: &Vec<Sample>| {
+            u.iter()
+                .map(|x| x.1)
+                .collect::<std::collections::BTreeSet<_>>()
+        };
+        for (b, set) in [(2, 2), (4, 4), (4, 2)] {
+            let batches = epoch_batches(&s, 4, b, Some((&groups, set)), 9, 1);
+            let mut all: Vec<Sample> = batches.iter().flatten().flatten().copied().collect();
+            all.sort_unstable();
+            assert_eq!(all, s, "every sample once");
+            let mut paired = 0;
+            for batch in &batches {
+                assert!(batch.len() <= b && batch.iter().all(|u| !u.is_empty() && u.len() <= 4));
+                assert!(
+                    batch.iter().all(|u| u.iter().all(|x| x.0 == u[0].0)),
+                    "a unit is one row"
+                );
+                for g in ["a", "b"] {
+                    let of: Vec<&Vec<Sample>> =
+                        batch.iter().filter(|u| groups[u[0].0].0 == g).collect();
+                    // two units of a group in a batch are of one set, at the same substeps
+                    // (row 2 at those of them it has), or of two, at other substeps
+                    for (i, u) in of.iter().enumerate() {
+                        for v in &of[i + 1..] {
+                            let (a, c) = (steps(u), steps(v));
+                            let same = a.is_subset(&c) || c.is_subset(&a);
+                            assert!(same || a.is_disjoint(&c), "{a:?} and {c:?}");
+                            paired += usize::from(same);
+                        }
+                    }
+                }
+            }
+            assert!(paired > 0);
+            assert_eq!(batches, epoch_batches(&s, 4, b, Some((&groups, set)), 9, 1));
+            assert_ne!(batches, epoch_batches(&s, 4, b, Some((&groups, set)), 9, 2));
+            if set == b {
+                // sets of the batch size: most steps compare the grasps of one group (only the
+                // groups' remainders share a step)
+                let single = batches
+                    .iter()
+                    .filter(|p| p.iter().all(|u| groups[u[0].0] == groups[p[0][0].0]))
+                    .count();
+                assert!(2 * single > batches.len(), "{single} of {}", batches.len());
+            }
+        }
+        // sets of 2 in batches of 4: some step holds both groups
+        let mixed = epoch_batches(&s, 4, 4, Some((&groups, 2)), 9, 1);
+        assert!(
+            mixed
+                .iter()
+                .any(|p| p.iter().any(|u| groups[u[0].0] != groups[p[0][0].0]))
+        );
+        // without groups: the plain units in runs of the batch size
+        let plain = epoch_batches(&s, 4, 2, None, 9, 1);
+        let units = epoch_units(&s, 4, 9, 1);
+        assert_eq!(plain.concat(), units);
+        assert!(plain.iter().all(|b| b.len() <= 2));
+    }
+
+    #[test]
+    fn group_subsets_keep_a_groups_grasps_at_a_substep_together() {
+        let groups: Vec<(String, u64)> = (0..6).map(|r| (format!("o{}", r % 2), 1)).collect();
+        let s: Vec<Sample> = (0..6).flat_map(|r| (0..10).map(move |k| (r, k))).collect();
+        assert_eq!(subset_by_group(&s, 100, &groups, 0, "k"), s);
+        let a = subset_by_group(&s, 20, &groups, 3, "k");
+        // sets of 3 rows: 6 whole sets fit in 20
+        assert_eq!(a.len(), 18);
+        for &(r, k) in &a {
+            let mates = (0..6).filter(|q| q % 2 == r % 2);
+            assert!(mates.into_iter().all(|q| a.contains(&(q, k))));
+        }
+        assert_eq!(a, subset_by_group(&s, 20, &groups, 3, "k"));
+        assert_ne!(a, subset_by_group(&s, 20, &groups, 4, "k"));
+    }
+
+    #[test]
+    fn contrast_scales_are_the_mean_within_set_variance_of_ln_q() {
+        use crate::config::Heads;
+        use defgrasp_testkit::graphs::{BoxSpec, box_graph};
+        let spec = BoxSpec::default();
+        let rows: Vec<GraphRow> = (0..3).map(|k| box_graph(&spec, k)).collect();
+        let data = Dataset::new(&rows, Device::Cpu).unwrap();
+        let samples: Vec<Sample> = (0..3).flat_map(|r| [(r, 0), (r, 1)]).collect();
+        let got = contrast_scales(&data, &samples, Heads::Both);
+        // by hand, from the rows: two sets (substeps 1 and 2) of three grasps
+        let ln_q = |r: &GraphRow, s: usize| {
+            let n = r.stress[s].len() as f64;
+            let qs = r.stress[s].iter().map(|&x| f64::from(x)).sum::<f64>() / n;
+            let qd = r.displacement[s]
+                .iter()
+                .map(|u| u.iter().map(|&x| f64::from(x).powi(2)).sum::<f64>().sqrt())
+                .sum::<f64>()
+                / n;
+            [(qs + 1.0).ln(), (qd + 1e-6).ln()]
+        };
+        let mut want = [0.0; 2];
+        for s in 0..2 {
+            let q: Vec<[f64; 2]> = rows.iter().map(|r| ln_q(r, s)).collect();
+            for h in 0..2 {
+                let m = q.iter().map(|v| v[h]).sum::<f64>() / 3.0;
+                want[h] += q.iter().map(|v| (v[h] - m).powi(2)).sum::<f64>() / 3.0 / 2.0;
+            }
+        }
+        for h in 0..2 {
+            assert!(want[h] > 0.0);
+            assert!(
+                (got[h] - want[h]).abs() < 1e-6 * want[h],
+                "{got:?} vs {want:?}"
+            );
+        }
+        assert_eq!(
+            contrast_scales(&data, &samples, Heads::StressOnly),
+            vec![got[0]]
+        );
+        // no set of two: nothing to scale by
+        assert_eq!(
+            contrast_scales(&data, &[(0, 0), (1, 1)], Heads::Both),
+            vec![1.0, 1.0]
+        );
     }
 }
