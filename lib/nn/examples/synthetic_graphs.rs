@@ -1,5 +1,5 @@
 //! Writes a synthetic `graphs` table (box objects squeezed by the Franka pads, analytic targets;
-//! see `defgrasp_nn::synthetic`) for demos of `train` and `predict` without the physics stages.
+//! see `defgrasp_testkit::graphs`) for demos of `train` and `predict` without the physics stages.
 //!
 //! `cargo run --release -p defgrasp-nn --example synthetic_graphs -- OUT.parquet [GRASPS] [VERTICES] [SUBSTEPS]`
 

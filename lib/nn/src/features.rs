@@ -54,7 +54,6 @@ pub const DESCRIPTORS: i64 = 8;
 /// added).
 pub fn grasp_descriptors(g: &GraphInput, positions: &Tensor) -> Tensor {
     let kind = positions.kind();
-    let dev = positions.device();
     let n_graphs = g.n_graphs();
     let grip = g
         .node_type
@@ -63,15 +62,7 @@ pub fn grasp_descriptors(g: &GraphInput, positions: &Tensor) -> Tensor {
     let obj = grip.ones_like() - &grip;
     let graph = &g.node_graph;
     // per-graph mean of the rows of x ((N, k)) weighted by w ((N,))
-    let mean = |x: &Tensor, w: &Tensor| {
-        let sums = Tensor::zeros([n_graphs, x.size()[1]], (kind, dev)).index_add(
-            0,
-            graph,
-            &(x * w.unsqueeze(1)),
-        );
-        let counts = Tensor::zeros([n_graphs], (kind, dev)).index_add(0, graph, w);
-        sums / counts.clamp_min(1.0).unsqueeze(1)
-    };
+    let mean = |x: &Tensor, w: &Tensor| crate::model::graph_mean(x, graph, Some(w), n_graphs);
     // the quadratic forms below can round to just under 0
     let root = |x: &Tensor| (x.relu() + 1e-20).sqrt();
     let dir = g.direction.to_kind(kind);

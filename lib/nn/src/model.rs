@@ -197,7 +197,12 @@ pub struct GraphIndex<'a> {
 
 /// Per-graph means of the rows of `x` ((n, d)) selected by `weight` ((n,) of 0/1, or all),
 /// `graph` ((n,) int64) giving each row's graph: (n_graphs, d); 0 for a graph without rows.
-fn graph_mean(x: &Tensor, graph: &Tensor, weight: Option<&Tensor>, n_graphs: i64) -> Tensor {
+pub(crate) fn graph_mean(
+    x: &Tensor,
+    graph: &Tensor,
+    weight: Option<&Tensor>,
+    n_graphs: i64,
+) -> Tensor {
     let (kind, device) = (x.kind(), x.device());
     let w = match weight {
         Some(w) => w.to_kind(kind),
