@@ -497,32 +497,14 @@ fn the_cpu_preset_shares_a_ramps_substeps_and_predicts_every_substep() {
         (q(a) - q(b)).abs() > 0.0,
         "one ramp's substeps get different fields"
     );
-    w.run(
-        "train",
-        &[
-            "-i",
-            "graphs.parquet",
-            "--model-dir",
-            "zero",
-            "--substeps-per-graph",
-            "0",
-        ],
-    )
-    .status(2)
-    .stderr_has("--substeps-per-graph");
-    w.run(
-        "train",
-        &[
-            "-i",
-            "graphs.parquet",
-            "--model-dir",
-            "zero",
-            "--grasps-per-set",
-            "0",
-        ],
-    )
-    .status(2)
-    .stderr_has("--grasps-per-set");
+    for flag in ["--substeps-per-graph", "--grasps-per-set"] {
+        w.run(
+            "train",
+            &["-i", "graphs.parquet", "--model-dir", "zero", flag, "0"],
+        )
+        .status(2)
+        .stderr_has(flag);
+    }
 }
 
 /// Polls `model/state.json` until `ready` says yes of it (or `child` ends: then panics).

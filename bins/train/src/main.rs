@@ -201,10 +201,7 @@ fn samples(
     }
     let n = opts.max_samples.unwrap_or(usize::MAX);
     let train_samples = if by_group {
-        let groups: Vec<(String, u64)> = rows
-            .iter()
-            .map(|r| (r.object_id.clone(), r.youngs_modulus.to_bits()))
-            .collect();
+        let groups: Vec<(String, u64)> = rows.iter().map(train::ranking_group).collect();
         train::subset_by_group(&all_train, n, &groups, opts.seed, "train-subset")
     } else {
         train::subset(&all_train, n, opts.seed, "train-subset")

@@ -23,6 +23,13 @@ pub const CONFIG_FILE: &str = "config.json";
 pub const WEIGHTS_FILE: &str = "weights.safetensors";
 pub const NORMALIZERS_FILE: &str = "normalizers.safetensors";
 
+/// What ln Q adds to Q_stress (Pa) and Q_def (m) before the logarithm, in the grasp-level and
+/// grasp-contrast terms and in [`crate::train::contrast_scales`].
+pub const LN_Q_STRESS_OFFSET: f64 = 1.0;
+pub const LN_Q_DEF_OFFSET: f64 = 1e-6;
+/// What a displacement norm adds under its square root (m²), so its gradient stays finite at 0.
+pub const NORM_SQ_FLOOR: f64 = 1e-24;
+
 #[derive(Debug, thiserror::Error)]
 pub enum NnError {
     #[error("'{path}': {cause}")]
@@ -342,17 +349,17 @@ impl GraspNet {
             logs.push(log_mean(
                 &pred.stress,
                 &targets.narrow(1, 0, 1).squeeze_dim(1),
-                1.0,
+                LN_Q_STRESS_OFFSET,
             ));
         }
         if self.config.heads.has_displacement() {
             let norm = |u: &Tensor| {
-                (u.square().sum_dim_intlist([1i64].as_slice(), false, k) + 1e-24).sqrt()
+                (u.square().sum_dim_intlist([1i64].as_slice(), false, k) + NORM_SQ_FLOOR).sqrt()
             };
             logs.push(log_mean(
                 &norm(&pred.displacement),
                 &norm(&targets.narrow(1, 1, 3)),
-                1e-6,
+                LN_Q_DEF_OFFSET,
             ));
         }
         logs
@@ -564,15 +571,10 @@ fn sample_object_rows(g: &GraphInput, graph_of: &[i64]) -> Tensor {
 
 /// Σ over heads of the mean over samples of (ln Q̂ − ln Q)².
 fn q_loss_of(logs: &[(Tensor, Tensor)]) -> Tensor {
-    let mut total: Option<Tensor> = None;
-    for (p, t) in logs {
-        let term = (p - t).square().mean(p.kind());
-        total = Some(match total {
-            Some(s) => s + term,
-            None => term,
-        });
-    }
-    total.expect("a model has at least one head")
+    logs.iter()
+        .map(|(p, t)| (p - t).square().mean(p.kind()))
+        .reduce(|total, term| total + term)
+        .expect("a model has at least one head")
 }
 
 /// Which samples of a batch a planner would rank against each other (same object, modulus and

@@ -127,22 +127,11 @@ pub struct Normalizers {
 
 impl Normalizers {
     pub fn new(device: Device, node: i64, mesh_edge: i64, contact_edge: i64) -> Self {
-        Self::with_force(device, node, mesh_edge, contact_edge, false)
+        Self::with_extras(device, node, mesh_edge, contact_edge, false, 0)
     }
 
-    /// [`Normalizers::new`], with a normaliser of the decoder's force input when `force`.
-    pub fn with_force(
-        device: Device,
-        node: i64,
-        mesh_edge: i64,
-        contact_edge: i64,
-        force: bool,
-    ) -> Self {
-        Self::with_extras(device, node, mesh_edge, contact_edge, force, 0)
-    }
-
-    /// [`Normalizers::with_force`], with a normaliser of `descriptors` grasp descriptors when
-    /// that is above 0.
+    /// [`Normalizers::new`], with a normaliser of the decoder's force input when `force` and one
+    /// of `descriptors` grasp descriptors when that is above 0.
     pub fn with_extras(
         device: Device,
         node: i64,

@@ -76,6 +76,12 @@ impl Default for TrainOptions {
     }
 }
 
+/// The group whose grasps are ranked against each other that a row belongs to: its object id
+/// and Young's modulus (bits).
+pub fn ranking_group(row: &GraphRow) -> (String, u64) {
+    (row.object_id.clone(), row.youngs_modulus.to_bits())
+}
+
 /// One (row, substep) training sample.
 pub type Sample = (usize, usize);
 
@@ -103,8 +109,7 @@ impl Dataset {
             groups: vec![],
         };
         for r in rows {
-            d.groups
-                .push((r.object_id.clone(), r.youngs_modulus.to_bits()));
+            d.groups.push(ranking_group(r));
             d.graphs.push(GraphInput::from_row(r, device)?);
             d.positions.push(GraphInput::positions(r, device));
             d.forces.push(r.force.iter().map(|&f| f as f32).collect());
@@ -314,16 +319,6 @@ pub fn epoch_units(samples: &[Sample], k: usize, seed: u64, epoch: usize) -> Vec
     units
 }
 
-/// Units per epoch of [`epoch_units`] (the same for every epoch): Σ over rows of ⌈n_row / k⌉.
-pub fn units_per_epoch(samples: &[Sample], k: usize) -> usize {
-    use std::collections::BTreeMap;
-    let mut per_row: BTreeMap<usize, usize> = BTreeMap::new();
-    for s in samples {
-        *per_row.entry(s.0).or_default() += 1;
-    }
-    per_row.values().map(|n| n.div_ceil(k.max(1))).sum()
-}
-
 /// One optimiser step's units (each unit: samples of one row).
 pub type Batch = Vec<Vec<Sample>>;
 
@@ -475,13 +470,14 @@ pub fn contrast_scales(
             (t.narrow(1, 1, 3)
                 .square()
                 .sum_dim_intlist([1i64].as_slice(), false, Kind::Double)
-                + 1e-24)
+                + crate::net::NORM_SQ_FLOOR)
                 .sqrt()
                 .mean(Kind::Double)
                 .double_value(&[]);
-        sets.entry((&data.groups[r], s))
-            .or_default()
-            .push([(qs + 1.0).ln(), (qd + 1e-6).ln()]);
+        sets.entry((&data.groups[r], s)).or_default().push([
+            (qs + crate::net::LN_Q_STRESS_OFFSET).ln(),
+            (qd + crate::net::LN_Q_DEF_OFFSET).ln(),
+        ]);
     }
     let mut scale = [0.0f64; 2];
     let mut n = 0usize;
@@ -1314,7 +1310,6 @@ mod tests {
             "one sample per unit is the shuffled order the loop always used"
         );
         let units = epoch_units(&s, 10, 5, 2);
-        assert_eq!(units.len(), units_per_epoch(&s, 10));
         assert_eq!(units.len(), 7 * 3, "23 substeps make units of 10, 10 and 3");
         assert!(
             units
