@@ -19,7 +19,7 @@ BIN := $(CARGO_TARGET_DIR)/release
 STAGES := meshgen antipodal femsim graphify train predict evaluate refine
 
 .PHONY: help setup build test test-unit test-e2e bench bench-meshgen bench-antipodal bench-femsim \
-        bench-graphify bench-nn bench-evaluate bench-refine schemas fmt demo test-slurm
+        bench-graphify bench-nn bench-evaluate bench-refine profile-train schemas fmt demo test-slurm
 
 help:
 	@echo "make demo    run the whole pipeline on a small built-in configuration (out/demo/REPORT.md)"
@@ -29,6 +29,7 @@ help:
 	@echo "make setup   install Debian packages and the torch $(or $(TORCH_VERSION),2.13.0) venv ($(VENV))"
 	@echo "make build   build every stage binary in release mode (target/release/<stage>)"
 	@echo "make bench   run the benchmarks (bench-meshgen, bench-femsim, bench-nn, ...)"
+	@echo "make profile-train  after make demo: where one training epoch's CPU time goes, by perf (linux-perf)"
 	@echo "make schemas regenerate schemas/ from the table specs in lib/core"
 	@echo "make study   Table I (grasp, modulus, object, real levels) and the planning check on the CPU model, under an hour on 2 cores (out/study)"
 
@@ -76,6 +77,17 @@ bench-nn: setup
 	$(CARGO) bench -p defgrasp-nn --bench nn -- $(if $(wildcard $(BENCH_NN_GRAPHS)),--train-graphs $(abspath $(BENCH_NN_GRAPHS))) $(BENCH_NN_ARGS)
 bench-refine: setup
 	$(CARGO) bench -p defgrasp-plan --bench refine
+
+# Where training time goes (perf's software clock, self time summed by kind of work): one epoch
+# of 3000 samples on the demo's graphs as the demo trains; PROFILE_TRAIN_ARGS replaces train's
+# arguments after the graphs and model folder (keep PROFILE_SAMPLES in step with them).
+PROFILE_SAMPLES ?= 3000
+PROFILE_TRAIN_ARGS ?= --split-column split_grasp --preset cpu --epochs 1 --max-samples $(PROFILE_SAMPLES) \
+  --max-val-samples 50 --substeps-per-graph 10 --batch-size 4 --lr-start 2e-3 --lr-end 1e-4 --seed 0 -q
+profile-train: build
+	rm -rf $(DEMO)/profile-model
+	python3 pipelines/profile_train.py --samples $(PROFILE_SAMPLES) -- $(BIN)/train -i $(BENCH_NN_GRAPHS) \
+	  --model-dir $(DEMO)/profile-model $(PROFILE_TRAIN_ARGS)
 
 -include pipelines/demo.mk
 -include pipelines/paper.mk
