@@ -72,28 +72,30 @@ def main() -> int:
         print("profile_train: 'perf' not found (Debian's linux-perf)", file=sys.stderr)
         return 2
     wall = time.monotonic() - t0
-    if rec.returncode != 0:
-        print(f"profile_train: the command exited with {rec.returncode}", file=sys.stderr)
-        return rec.returncode
-    rep = subprocess.run(
-        ["perf", "report", "-i", data, "--stdio", "--no-children", "--sort", "dso,sym",
-         "--percent-limit", "0"],
-        capture_output=True, text=True, check=True,
-    ).stdout
-    if not a.keep:
-        os.unlink(data)
-    m = re.search(r"# Samples: (\d+)([KM]?)", rep)
-    n = int(m.group(1)) * {"": 1, "K": 1000, "M": 1000000}[m.group(2)] if m else 0
-    cpu_s = n / RATE_HZ
+    try:
+        if rec.returncode != 0:
+            print(f"profile_train: perf record or the command exited with {rec.returncode}",
+                  file=sys.stderr)
+            return rec.returncode
+        rep = subprocess.run(
+            ["perf", "report", "-i", data, "--stdio", "-n", "--no-children", "--sort", "dso,sym",
+             "--percent-limit", "0"],
+            capture_output=True, text=True, check=True,
+        ).stdout
+    finally:
+        if not a.keep and os.path.exists(data):
+            os.unlink(data)
+    # rows: "  34.78%   12028  libtorch_cpu.so  [.] symbol"
     share = {}
     for line in rep.splitlines():
-        row = re.match(r"\s*([\d.]+)%\s+(\S+)\s+(.*)", line)
+        row = re.match(r"\s*[\d.]+%\s+(\d+)\s+(\S+)\s+(.*)", line)
         if not row:
             continue
         what = f"{row.group(2)} {row.group(3)}"
         name = next((b for b, rx in BUCKETS if re.search(rx, what)), "other")
-        share[name] = share.get(name, 0.0) + float(row.group(1))
-    total = sum(share.values()) or 1.0
+        share[name] = share.get(name, 0) + int(row.group(1))
+    total = sum(share.values()) or 1
+    cpu_s = total / RATE_HZ
     per = f" over {a.samples} samples" if a.samples else ""
     print(f"wall {wall:.1f} s, about {cpu_s:.1f} CPU s{per}")
     head = "| where | share | CPU s |" + (" CPU ms per sample |" if a.samples else "")
