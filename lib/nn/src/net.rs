@@ -333,36 +333,18 @@ impl GraspNet {
     /// + 1 Pa) and Q_def (mean displacement norm, m, + 1 µm); rows as for [`GraspNet::q_loss`].
     fn log_q(&self, out: &Tensor, targets: &Tensor, counts: &[i64]) -> Vec<(Tensor, Tensor)> {
         let k = out.kind();
-        let dev = out.device();
-        let n = counts.len() as i64;
-        let counts = Tensor::from_slice(counts).to_device(dev);
-        let seg =
-            Tensor::arange(n, (Kind::Int64, dev)).repeat_interleave_self_tensor(&counts, 0, None);
-        let size = counts.to_kind(k);
-        let mean = |v: &Tensor| Tensor::zeros([n], (k, dev)).index_add(0, &seg, v) / &size;
-        let log_mean =
-            |p: &Tensor, t: &Tensor, eps: f64| ((mean(p) + eps).log(), (mean(t) + eps).log());
+        let mean = SegmentMean::new(counts, k, out.device());
+        let heads = self.config.heads;
         let pred = self.denormalize(out);
         let targets = targets.to_kind(k);
-        let mut logs = Vec::new();
-        if self.config.heads.has_stress() {
-            logs.push(log_mean(
-                &pred.stress,
-                &targets.narrow(1, 0, 1).squeeze_dim(1),
-                LN_Q_STRESS_OFFSET,
-            ));
-        }
-        if self.config.heads.has_displacement() {
-            let norm = |u: &Tensor| {
-                (u.square().sum_dim_intlist([1i64].as_slice(), false, k) + NORM_SQ_FLOOR).sqrt()
-            };
-            logs.push(log_mean(
-                &norm(&pred.displacement),
-                &norm(&targets.narrow(1, 1, 3)),
-                LN_Q_DEF_OFFSET,
-            ));
-        }
-        logs
+        let pred = ln_q(&mean, &pred.stress, &pred.displacement, heads);
+        let truth = ln_q(
+            &mean,
+            &targets.narrow(1, 0, 1).squeeze_dim(1),
+            &targets.narrow(1, 1, 3),
+            heads,
+        );
+        pred.into_iter().zip(truth).collect()
     }
 
     /// The grasp-level loss: mean over samples of (ln Q̂ − ln Q)², summed over the heads'
@@ -567,6 +549,54 @@ fn sample_object_rows(g: &GraphInput, graph_of: &[i64]) -> Tensor {
         })
         .collect();
     Tensor::cat(&rows, 0)
+}
+
+/// The mean over each run of `counts` consecutive rows (one run per sample).
+pub(crate) struct SegmentMean {
+    seg: Tensor,
+    size: Tensor,
+    n: i64,
+}
+
+impl SegmentMean {
+    pub(crate) fn new(counts: &[i64], kind: Kind, device: Device) -> Self {
+        let n = counts.len() as i64;
+        let counts = Tensor::from_slice(counts).to_device(device);
+        let seg = Tensor::arange(n, (Kind::Int64, device))
+            .repeat_interleave_self_tensor(&counts, 0, None);
+        let size = counts.to_kind(kind);
+        Self { seg, size, n }
+    }
+
+    fn of(&self, v: &Tensor) -> Tensor {
+        Tensor::zeros([self.n], (v.kind(), v.device())).index_add(0, &self.seg, v) / &self.size
+    }
+}
+
+/// Per sample, ln Q of each of `heads` (stress, then deformation) from object-node fields
+/// (`stress` (N,) Pa, `displacement` (N, 3) m): ln(mean σ + [`LN_Q_STRESS_OFFSET`]) and
+/// ln(mean ‖u‖ + [`LN_Q_DEF_OFFSET`]), the norm floored by [`NORM_SQ_FLOOR`]; a head's field is
+/// not read when the model lacks it.
+pub(crate) fn ln_q(
+    mean: &SegmentMean,
+    stress: &Tensor,
+    displacement: &Tensor,
+    heads: Heads,
+) -> Vec<Tensor> {
+    let mut logs = Vec::new();
+    if heads.has_stress() {
+        logs.push((mean.of(stress) + LN_Q_STRESS_OFFSET).log());
+    }
+    if heads.has_displacement() {
+        let k = displacement.kind();
+        let norm = (displacement
+            .square()
+            .sum_dim_intlist([1i64].as_slice(), false, k)
+            + NORM_SQ_FLOOR)
+            .sqrt();
+        logs.push((mean.of(&norm) + LN_Q_DEF_OFFSET).log());
+    }
+    logs
 }
 
 /// Σ over heads of the mean over samples of (ln Q̂ − ln Q)².

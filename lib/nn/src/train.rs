@@ -332,8 +332,8 @@ type SetKey<'a> = (&'a (String, u64), usize);
 /// slot's units (shuffled) are cut into sets (grasps of one object and modulus at the same
 /// substeps); the sets of all groups are shuffled and packed in that order into batches of up
 /// to `b` units. With sets of `b` a step compares the grasps of one object (a group's last,
-/// smaller sets may share a step); with smaller sets a step holds several objects. Either way every sample is in one unit, and the order depends on the seed
-/// and the epoch only.
+/// smaller sets may share a step); with smaller sets a step holds several objects. Either way
+/// every sample is in one unit, and the order depends on the seed and the epoch only.
 pub fn epoch_batches(
     samples: &[Sample],
     k: usize,
@@ -462,24 +462,21 @@ pub fn contrast_scales(
     heads: crate::config::Heads,
 ) -> Vec<f64> {
     use std::collections::BTreeMap;
-    let mut sets: BTreeMap<SetKey, Vec<[f64; 2]>> = BTreeMap::new();
+    let mut sets: BTreeMap<SetKey, Vec<Vec<f64>>> = BTreeMap::new();
     for &(r, s) in samples {
         let t = data.targets[r].get(s as i64).to_kind(Kind::Double);
-        let qs = t.narrow(1, 0, 1).mean(Kind::Double).double_value(&[]);
-        let qd =
-            (t.narrow(1, 1, 3)
-                .square()
-                .sum_dim_intlist([1i64].as_slice(), false, Kind::Double)
-                + crate::net::NORM_SQ_FLOOR)
-                .sqrt()
-                .mean(Kind::Double)
-                .double_value(&[]);
-        sets.entry((&data.groups[r], s)).or_default().push([
-            (qs + crate::net::LN_Q_STRESS_OFFSET).ln(),
-            (qd + crate::net::LN_Q_DEF_OFFSET).ln(),
-        ]);
+        let mean = crate::net::SegmentMean::new(&[t.size()[0]], Kind::Double, t.device());
+        let logs = crate::net::ln_q(
+            &mean,
+            &t.narrow(1, 0, 1).squeeze_dim(1),
+            &t.narrow(1, 1, 3),
+            heads,
+        );
+        sets.entry((&data.groups[r], s))
+            .or_default()
+            .push(logs.iter().map(|l| l.double_value(&[0])).collect());
     }
-    let mut scale = [0.0f64; 2];
+    let mut scale = vec![0.0f64; heads.has_stress() as usize + heads.has_displacement() as usize];
     let mut n = 0usize;
     for v in sets.values().filter(|v| v.len() >= 2) {
         for (h, sc) in scale.iter_mut().enumerate() {
@@ -488,15 +485,10 @@ pub fn contrast_scales(
         }
         n += 1;
     }
-    let scale = scale.map(|x| if n > 0 && x > 0.0 { x / n as f64 } else { 1.0 });
-    let mut out = Vec::new();
-    if heads.has_stress() {
-        out.push(scale[0]);
-    }
-    if heads.has_displacement() {
-        out.push(scale[1]);
-    }
-    out
+    scale
+        .into_iter()
+        .map(|x| if n > 0 && x > 0.0 { x / n as f64 } else { 1.0 })
+        .collect()
 }
 
 /// Where a run stands (`state.json`, and inside [`RESUME_FILE`]).
