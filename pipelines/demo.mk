@@ -6,12 +6,15 @@ SEED ?= 0
 DEMO_FAMILIES ?= cuboid,cylinder,ellipsoid,annulus,prism,cup
 DEMO_PER_FAMILY ?= 2
 DEMO_VERTICES ?= 300
-# 40 grasps per object leave about 8 test grasps (20 %) per object and modulus to rank, and 32
-# per object to learn from (on make demo-fresh's grasps, per-group tau: 20 grasps and 6 epochs
-# 0.38 / 0.42, 40 and 6 epochs 0.43 / 0.45, 40 and 4 epochs 0.42 / 0.43 in the 20-grasp training time)
-DEMO_GRASPS ?= 40
+# 80 grasps per object at 10 substeps cost femsim less than 40 at 50, leave about 16 test grasps
+# (20 %) per object and modulus to rank and 64 per object to learn from (on make demo-fresh's
+# grasps, per-group tau: 40 grasps at 50 substeps 0.43 / 0.40, 80 at 10 0.45 / 0.47, in the same
+# training)
+DEMO_GRASPS ?= 80
 DEMO_YOUNGS ?= 5e4,5e5
-DEMO_SUBSTEPS ?= 50
+# the force ramp to 15 N in 10 substeps (50 in the paper): training takes 10 substeps of a ramp
+# per processor pass, and more grasps buy more than finer ramps of the same grasps
+DEMO_SUBSTEPS ?= 10
 # pad vertices 5 mm apart, about the object's own spacing at 300 vertices (2.5 mm gives the
 # pads three times the object's nodes)
 DEMO_PAD_SPACING ?= 0.005

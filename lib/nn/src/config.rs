@@ -110,6 +110,16 @@ pub struct ModelConfig {
     /// loss reaches only through every node at once.
     #[serde(default)]
     pub q_loss_weight: f64,
+    /// Weight of the loaded-region term: per sample, the squared error of ln(Q + 1 Pa) for Q the
+    /// mean stress over the vertices whose true stress exceeds [`ModelConfig::stress_mask_pa`],
+    /// predicted against true, over the samples that have such a vertex (0: off). It is the
+    /// quantity the authors' code ranks for the pooled τ_s: the stress of the region under and
+    /// between the pads, which the mean over all vertices dilutes with the unloaded bulk.
+    #[serde(default)]
+    pub masked_q_loss_weight: f64,
+    /// The threshold of the loaded-region term (Pa; the authors' evaluation mask, 500 Pa).
+    #[serde(default = "default_stress_mask_pa")]
+    pub stress_mask_pa: f64,
     /// Weight of the grasp-contrast term: among the samples of a batch that share an object, a
     /// modulus and a force (the grasps a planner ranks against each other), the squared error of
     /// each sample's ln Q less the set's mean, predicted against true, for Q_stress and Q_def,
@@ -123,6 +133,11 @@ pub struct ModelConfig {
     pub features: FeatureConfig,
 }
 
+/// The authors' evaluation mask: vertices whose true stress exceeds 500 Pa.
+fn default_stress_mask_pa() -> f64 {
+    500.0
+}
+
 /// Named configurations.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -133,8 +148,8 @@ pub enum Preset {
     Small,
     /// The CPU model for planning: `small` with the global block fed the grasp descriptors, the
     /// force at the decoder (a force ramp shares one processor pass), log stress, the grasp-level
-    /// loss term (weight 3) and the grasp-contrast term (weight 3); the demo's and the study's
-    /// model.
+    /// loss term (weight 3), the loaded-region term (weight 9) and the grasp-contrast term
+    /// (weight 3); the demo's and the study's model.
     Cpu,
 }
 
@@ -166,6 +181,8 @@ impl ModelConfig {
                 log_stress: false,
                 noise_std: 3e-6,
                 q_loss_weight: 0.0,
+                masked_q_loss_weight: 0.0,
+                stress_mask_pa: default_stress_mask_pa(),
                 rank_loss_weight: 0.0,
                 features: FeatureConfig {
                     force_placement: ForcePlacement::ContactEdges,
@@ -185,6 +202,7 @@ impl ModelConfig {
                     global_block: true,
                     log_stress: true,
                     q_loss_weight: 3.0,
+                    masked_q_loss_weight: 9.0,
                     rank_loss_weight: 3.0,
                     features: FeatureConfig {
                         force_placement: ForcePlacement::Decoder,
@@ -256,6 +274,18 @@ impl ModelConfig {
             return Err(format!(
                 "q_loss_weight must be a finite value ≥ 0, got {}",
                 self.q_loss_weight
+            ));
+        }
+        if !(self.masked_q_loss_weight >= 0.0 && self.masked_q_loss_weight.is_finite()) {
+            return Err(format!(
+                "masked_q_loss_weight must be a finite value ≥ 0, got {}",
+                self.masked_q_loss_weight
+            ));
+        }
+        if !(self.stress_mask_pa >= 0.0 && self.stress_mask_pa.is_finite()) {
+            return Err(format!(
+                "stress_mask_pa must be a finite value ≥ 0, got {}",
+                self.stress_mask_pa
             ));
         }
         if self.features.grasp_descriptors && !self.global_block {

@@ -300,8 +300,10 @@ impl GraspNet {
     }
 
     /// The per-node loss of normalised outputs against physical targets (rows: samples of
-    /// `counts` object nodes each, in order), plus the grasp-level term and the grasp-contrast
-    /// term over `sets` when configured ([`crate::config::ModelConfig::q_loss_weight`],
+    /// `counts` object nodes each, in order), plus the grasp-level term, the loaded-region term
+    /// and the grasp-contrast term over `sets` when configured
+    /// ([`crate::config::ModelConfig::q_loss_weight`],
+    /// [`crate::config::ModelConfig::masked_q_loss_weight`],
     /// [`crate::config::ModelConfig::rank_loss_weight`]).
     fn loss_with_q(
         &self,
@@ -310,22 +312,23 @@ impl GraspNet {
         counts: &[i64],
         sets: Option<&ContrastSets>,
     ) -> Tensor {
-        let node = loss_of(out, &self.normalized_targets(targets));
+        // out of place, as autograd records every term
+        let mut loss = loss_of(out, &self.normalized_targets(targets));
+        if let Some(masked) = self.masked_stress_q_loss(out, targets, counts) {
+            loss = loss + masked * self.config.masked_q_loss_weight;
+        }
         let (wq, wr) = (self.config.q_loss_weight, self.config.rank_loss_weight);
         let sets = sets.filter(|s| wr > 0.0 && s.pairs_exist());
         if wq == 0.0 && sets.is_none() {
-            return node;
+            return loss;
         }
         let logs = self.log_q(out, targets, counts);
-        // out of place, as autograd records every term
-        let with_q = if wq > 0.0 {
-            node + q_loss_of(&logs) * wq
-        } else {
-            node
-        };
+        if wq > 0.0 {
+            loss = loss + q_loss_of(&logs) * wq;
+        }
         match sets {
-            Some(sets) => with_q + sets.contrast_loss(&logs) * wr,
-            None => with_q,
+            Some(sets) => loss + sets.contrast_loss(&logs) * wr,
+            None => loss,
         }
     }
 
@@ -345,6 +348,34 @@ impl GraspNet {
             heads,
         );
         pred.into_iter().zip(truth).collect()
+    }
+
+    /// The loaded-region term of [`crate::config::ModelConfig::masked_q_loss_weight`], unweighted:
+    /// over the samples with a vertex whose true stress exceeds
+    /// [`crate::config::ModelConfig::stress_mask_pa`], the mean of (ln(Q̂ + 1 Pa) − ln(Q + 1 Pa))²,
+    /// Q the mean stress over those vertices (0 when no sample has one); `None` when the model
+    /// has no such term.
+    pub fn masked_stress_q_loss(
+        &self,
+        out: &Tensor,
+        targets: &Tensor,
+        counts: &[i64],
+    ) -> Option<Tensor> {
+        if self.config.masked_q_loss_weight == 0.0 || !self.config.heads.has_stress() {
+            return None;
+        }
+        let threshold = self.config.stress_mask_pa;
+        let k = out.kind();
+        let sum = SegmentMean::new(counts, k, out.device());
+        let truth = targets.narrow(1, 0, 1).squeeze_dim(1).to_kind(k);
+        let mask = truth.gt(threshold).to_kind(k);
+        let n = sum.sum(&mask);
+        let has = n.gt(0.0).to_kind(k);
+        let n = n.clamp_min(1.0);
+        let ln_masked = |s: &Tensor| (sum.sum(&(s * &mask)) / &n + LN_Q_STRESS_OFFSET).log();
+        let pred = self.denormalize(out).stress;
+        let err = (ln_masked(&pred) - ln_masked(&truth)).square() * &has;
+        Some(err.sum(k) / has.sum(k).clamp_min(1.0))
     }
 
     /// The grasp-level loss: mean over samples of (ln Q̂ − ln Q)², summed over the heads'
@@ -569,7 +600,12 @@ impl SegmentMean {
     }
 
     fn of(&self, v: &Tensor) -> Tensor {
-        Tensor::zeros([self.n], (v.kind(), v.device())).index_add(0, &self.seg, v) / &self.size
+        self.sum(v) / &self.size
+    }
+
+    /// The sum over each run (rows of `v` in runs of the counts).
+    fn sum(&self, v: &Tensor) -> Tensor {
+        Tensor::zeros([self.n], (v.kind(), v.device())).index_add(0, &self.seg, v)
     }
 }
 

@@ -715,6 +715,7 @@ fn the_grasp_level_loss_is_the_squared_log_error_of_each_samples_q() {
     let m = model_with_stats(
         ModelConfig {
             q_loss_weight: 0.5,
+            masked_q_loss_weight: 0.0,
             ..cpu_config()
         },
         &rows,
@@ -759,6 +760,83 @@ fn the_grasp_level_loss_is_the_squared_log_error_of_each_samples_q() {
     let node = loss_of(&out, &m.normalized_targets(&t1));
     let q = m.q_loss(&out, &t1, &g1.object_counts);
     assert_close("node + 0.5 q", &plain.detach(), &(node + q * 0.5), 1e-5);
+}
+
+#[test]
+fn the_masked_stress_term_compares_the_mean_over_truly_stressed_vertices() {
+    let _rng = crate::test_rng();
+    let rows = vec![box_graph(&BoxSpec::default(), 0)];
+    let m = model_with_stats(
+        ModelConfig {
+            q_loss_weight: 0.5,
+            masked_q_loss_weight: 2.0,
+            stress_mask_pa: 500.0,
+            ..cpu_config()
+        },
+        &rows,
+    );
+    // three samples of 3, 2 and 2 object nodes: [stress (Pa), dx, dy, dz (m)]; the last has no
+    // vertex above 500 Pa
+    let t = Tensor::from_slice(&[
+        100.0f32, 1e-3, 0.0, 0.0, //
+        900.0, 0.0, 2e-3, 0.0, //
+        600.0, 0.0, 0.0, 3e-3, //
+        2000.0, 4e-3, 0.0, 0.0, //
+        150.0, 0.0, 0.0, 0.0, //
+        400.0, 0.0, 0.0, 0.0, //
+        20.0, 0.0, 1e-3, 0.0,
+    ])
+    .reshape([7, 4]);
+    let counts = [3i64, 2, 2];
+    let masked = |pred: &Tensor| {
+        m.masked_stress_q_loss(&m.normalized_targets(pred), &t, &counts)
+            .expect("the term is on")
+            .double_value(&[])
+    };
+    assert!(masked(&t).abs() < 1e-6);
+    // predicted stresses: the first sample's masked vertices at 1200 and 600 Pa (mean 900
+    // against 750), its unmasked one anywhere; the second's at 1000 against 2000; the third's
+    // stresses count for nothing
+    let pred = Tensor::from_slice(&[
+        5000.0f32, 1e-3, 0.0, 0.0, //
+        1200.0, 0.0, 2e-3, 0.0, //
+        600.0, 0.0, 0.0, 3e-3, //
+        1000.0, 4e-3, 0.0, 0.0, //
+        150.0, 0.0, 0.0, 0.0, //
+        9000.0, 0.0, 0.0, 0.0, //
+        3000.0, 0.0, 1e-3, 0.0,
+    ])
+    .reshape([7, 4]);
+    let a = (901.0f64 / 751.0).ln();
+    let b = (1001.0f64 / 2001.0).ln();
+    let want = (a * a + b * b) / 2.0;
+    let got = masked(&pred);
+    assert!((got - want).abs() < 1e-3 * want, "{got} vs {want}");
+    // the training loss adds it with its weight beside the grasp-level term
+    let out = m.normalized_targets(&pred);
+    let node = loss_of(&out, &m.normalized_targets(&t));
+    let q = m.q_loss(&out, &t, &counts).double_value(&[]);
+    let total = m.loss_with_q(&out, &t, &counts, None).double_value(&[]);
+    let want = node.double_value(&[]) + 0.5 * q + 2.0 * got;
+    assert!((total - want).abs() < 1e-5 * want, "{total} vs {want}");
+    // at weight 0, or without the stress head, there is no term
+    let off = |heads| {
+        model_with_stats(
+            ModelConfig {
+                masked_q_loss_weight: if heads == Heads::Both { 0.0 } else { 2.0 },
+                heads,
+                ..cpu_config()
+            },
+            &rows,
+        )
+    };
+    assert!(off(Heads::Both).masked_stress_q_loss(&out, &t, &counts).is_none());
+    let out3 = out.narrow(1, 1, 3);
+    assert!(
+        off(Heads::DisplacementOnly)
+            .masked_stress_q_loss(&out3, &t, &counts)
+            .is_none()
+    );
 }
 
 #[test]
