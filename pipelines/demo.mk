@@ -6,10 +6,10 @@ SEED ?= 0
 DEMO_FAMILIES ?= cuboid,cylinder,ellipsoid,annulus,prism,cup
 DEMO_PER_FAMILY ?= 2
 DEMO_VERTICES ?= 300
-# 80 grasps per object at 10 substeps cost femsim less than 40 at 50, leave about 16 test grasps
-# (20 %) per object and modulus to rank and 64 per object to learn from (on make demo-fresh's
-# grasps, per-group tau: 40 grasps at 50 substeps 0.43 / 0.40, 80 at 10 0.45 / 0.47, in the same
-# training)
+# 80 grasps per object at 10 substeps cost femsim less than 40 at 50 (2.4 min, not 3.5), leave
+# about 16 test grasps (20 %) per object and modulus to rank and 64 per object to learn from (on
+# make demo-fresh's grasps, per-group tau: 40 grasps at 50 substeps 0.43 / 0.40, 80 at 10
+# 0.45 / 0.47, in the same training)
 DEMO_GRASPS ?= 80
 DEMO_YOUNGS ?= 5e4,5e5
 # the force ramp to 15 N in 10 substeps (50 in the paper): training takes 10 substeps of a ramp

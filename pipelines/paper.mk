@@ -15,7 +15,10 @@ ifeq ($(SCALE),study)
 # `make study`: a mid-sized family on the CPU model, Table I and the planning check in under an
 # hour on 2 cores (README: "A one-hour study on two cores")
 PAPER_PER_FAMILY ?= 3
-PAPER_GRASPS ?= 20
+# 60 grasps per object with force ramps of 10 substeps (as the demo: more grasps buy more than
+# finer ramps of the same grasps, and a ramp of 10 costs femsim less than half one of 50)
+PAPER_GRASPS ?= 60
+PAPER_FEMSIM_FLAGS ?= --substeps 10
 PAPER_VERTICES ?= 300
 PAPER_PRESET ?= cpu
 PAPER_EPOCHS ?= 3
@@ -52,6 +55,7 @@ PAPER_GROUP_SIZE ?= 4
 endif
 PAPER_DEVICE ?= auto
 PAPER_GRAPHIFY_FLAGS ?=
+PAPER_FEMSIM_FLAGS ?=
 # The default modulus of the reference simulator, and ten log-spaced moduli in 1e4..1e7 Pa.
 PAPER_E0 ?= 5e5
 PAPER_MODULI ?= 1e4,2.15e4,4.64e4,1e5,2.15e5,4.64e5,1e6,2.15e6,4.64e6,1e7
@@ -99,13 +103,13 @@ GRASPS := $(patsubst $(P)/objects/%,$(P)/grasps/%,$(OBJECTS))
 # shard directory; $(P)/truth links every shard, the ground truth that evaluate reads.
 $(P)/sims-e0/family.parquet: $(P)/grasps/family.parquet $(BIN)/femsim
 	mkdir -p $(@D)
-	$(BIN)/femsim --objects $(P)/objects/family.parquet --grasps $< --youngs $(PAPER_E0) --resume -o $@
+	$(BIN)/femsim --objects $(P)/objects/family.parquet --grasps $< --youngs $(PAPER_E0) $(PAPER_FEMSIM_FLAGS) --resume -o $@
 $(P)/sims-e0/real-%.parquet: $(P)/grasps/real-%.parquet $(BIN)/femsim
 	mkdir -p $(@D)
-	$(BIN)/femsim --objects $(P)/objects/real-$*.parquet --grasps $< --youngs $(PAPER_E0) --resume -o $@
+	$(BIN)/femsim --objects $(P)/objects/real-$*.parquet --grasps $< --youngs $(PAPER_E0) $(PAPER_FEMSIM_FLAGS) --resume -o $@
 $(P)/sims-moduli/family.parquet: $(P)/grasps/family.parquet $(BIN)/femsim
 	mkdir -p $(@D)
-	$(BIN)/femsim --objects $(P)/objects/family.parquet --grasps $< --youngs $(PAPER_MODULI) --resume -o $@
+	$(BIN)/femsim --objects $(P)/objects/family.parquet --grasps $< --youngs $(PAPER_MODULI) $(PAPER_FEMSIM_FLAGS) --resume -o $@
 SIMS_E0 := $(patsubst $(P)/grasps/%,$(P)/sims-e0/%,$(GRASPS))
 # where E0 is one of the moduli, the family's E0 rows are in the moduli run too (the same
 # simulations): the truth links them once
@@ -198,7 +202,7 @@ $(P)/planning/refined.parquet: $(P)/real/model/config.json $(P)/grasps/real-$(PA
 	  --grasps $(P)/grasps/real-$(PAPER_PLAN_OBJECT).parquet --youngs-modulus $(PAPER_E0) \
 	  --objective mean-deformation --select $(PAPER_SELECT) --steps $(PAPER_STEPS) --seed $(SEED) -o $@
 $(P)/planning/sims.parquet: $(P)/planning/refined.parquet $(BIN)/femsim
-	$(BIN)/femsim --objects $(P)/objects/real-$(PAPER_PLAN_OBJECT).parquet --grasps $< --youngs $(PAPER_E0) -o $@
+	$(BIN)/femsim --objects $(P)/objects/real-$(PAPER_PLAN_OBJECT).parquet --grasps $< --youngs $(PAPER_E0) $(PAPER_FEMSIM_FLAGS) -o $@
 $(P)/planning/table.md: $(P)/planning/sims.parquet $(P)/sims-e0/real-$(PAPER_PLAN_OBJECT).parquet
 	$(BIN)/evaluate planning --truth $(P)/sims-e0/real-$(PAPER_PLAN_OBJECT).parquet \
 	  --refined $(P)/planning/refined.parquet --refined-truth $< --objective mean-deformation \

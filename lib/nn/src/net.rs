@@ -313,19 +313,22 @@ impl GraspNet {
         sets: Option<&ContrastSets>,
     ) -> Tensor {
         // out of place, as autograd records every term
-        let mut loss = loss_of(out, &self.normalized_targets(targets));
-        if let Some(masked) = self.masked_stress_q_loss(out, targets, counts) {
-            loss = loss + masked * self.config.masked_q_loss_weight;
-        }
+        let node = loss_of(out, &self.normalized_targets(targets));
+        let loss = match self.masked_stress_q_loss(out, targets, counts) {
+            Some(masked) => node + masked * self.config.masked_q_loss_weight,
+            None => node,
+        };
         let (wq, wr) = (self.config.q_loss_weight, self.config.rank_loss_weight);
         let sets = sets.filter(|s| wr > 0.0 && s.pairs_exist());
         if wq == 0.0 && sets.is_none() {
             return loss;
         }
         let logs = self.log_q(out, targets, counts);
-        if wq > 0.0 {
-            loss = loss + q_loss_of(&logs) * wq;
-        }
+        let loss = if wq > 0.0 {
+            loss + q_loss_of(&logs) * wq
+        } else {
+            loss
+        };
         match sets {
             Some(sets) => loss + sets.contrast_loss(&logs) * wr,
             None => loss,

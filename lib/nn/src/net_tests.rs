@@ -830,7 +830,11 @@ fn the_masked_stress_term_compares_the_mean_over_truly_stressed_vertices() {
             &rows,
         )
     };
-    assert!(off(Heads::Both).masked_stress_q_loss(&out, &t, &counts).is_none());
+    assert!(
+        off(Heads::Both)
+            .masked_stress_q_loss(&out, &t, &counts)
+            .is_none()
+    );
     let out3 = out.narrow(1, 1, 3);
     assert!(
         off(Heads::DisplacementOnly)
