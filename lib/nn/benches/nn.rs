@@ -656,9 +656,10 @@ fn section_family(threads: usize, quick: bool, full: bool) {
 /// `out/demo/graphs.parquet`): samples (row, substep) per second of optimiser steps, forward,
 /// backward and Adam, over the rows' every substep, for the demo's former settings (`small`,
 /// one sample per step), `small` with 8 samples per step, the `cpu` preset as the demo trained
-/// before its grasp descriptors and grasp-contrast term (10 substeps of a ramp per unit sharing
-/// one processor pass, 2 units per step) and as it trains now (4 units per step, each step's
-/// units grasps of one object and modulus at the same substeps, the contrast term over them);
+/// before its grasp descriptors, grasp-contrast and loaded-region terms (10 substeps of a ramp
+/// per unit sharing one processor pass, 2 units per step) and as it trains now (4 units per
+/// step, each step's units grasps of one object and modulus at the same substeps, the contrast
+/// term over them);
 /// with `--full` also the paper preset, one sample per step. Graphs pruned as `train` prunes
 /// them.
 fn section_training(path: &str, device: Device, quick: bool, full: bool) {
@@ -677,10 +678,12 @@ fn section_training(path: &str, device: Device, quick: bool, full: bool) {
         rows.len()
     );
     let budget = if quick { 8.0 } else { 30.0 };
-    // the cpu preset as it was before its grasp descriptors and grasp-contrast term
+    // the cpu preset as it was before its grasp descriptors, grasp-contrast and loaded-region
+    // terms
     let cpu_before = {
         let mut c = ModelConfig::preset(Preset::Cpu);
         c.rank_loss_weight = 0.0;
+        c.masked_q_loss_weight = 0.0;
         c.features.grasp_descriptors = false;
         c
     };
@@ -698,7 +701,7 @@ fn section_training(path: &str, device: Device, quick: bool, full: bool) {
             1,
         ),
         (
-            "cpu without descriptors and contrast, 2 units of 10 substeps per step",
+            "cpu without descriptors, contrast and loaded-region terms, 2 units of 10 substeps per step",
             cpu_before,
             2,
             10,
