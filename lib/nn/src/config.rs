@@ -133,6 +133,17 @@ pub struct ModelConfig {
     pub features: FeatureConfig,
 }
 
+/// `Err` naming the field unless `value` is finite and ≥ 0 (`unit` follows the 0 in the message).
+fn finite_non_negative(name: &str, value: f64, unit: &str) -> Result<(), String> {
+    if value >= 0.0 && value.is_finite() {
+        Ok(())
+    } else {
+        Err(format!(
+            "{name} must be a finite value ≥ 0{unit}, got {value}"
+        ))
+    }
+}
+
 /// The authors' evaluation mask: vertices whose true stress exceeds 500 Pa.
 fn default_stress_mask_pa() -> f64 {
     500.0
@@ -270,39 +281,14 @@ impl ModelConfig {
                 self.mlp_hidden_layers
             ));
         }
-        if !(self.q_loss_weight >= 0.0 && self.q_loss_weight.is_finite()) {
-            return Err(format!(
-                "q_loss_weight must be a finite value ≥ 0, got {}",
-                self.q_loss_weight
-            ));
-        }
-        if !(self.masked_q_loss_weight >= 0.0 && self.masked_q_loss_weight.is_finite()) {
-            return Err(format!(
-                "masked_q_loss_weight must be a finite value ≥ 0, got {}",
-                self.masked_q_loss_weight
-            ));
-        }
-        if !(self.stress_mask_pa >= 0.0 && self.stress_mask_pa.is_finite()) {
-            return Err(format!(
-                "stress_mask_pa must be a finite value ≥ 0, got {}",
-                self.stress_mask_pa
-            ));
-        }
+        finite_non_negative("q_loss_weight", self.q_loss_weight, "")?;
+        finite_non_negative("masked_q_loss_weight", self.masked_q_loss_weight, "")?;
+        finite_non_negative("stress_mask_pa", self.stress_mask_pa, "")?;
         if self.features.grasp_descriptors && !self.global_block {
             return Err("features.grasp_descriptors needs global_block".into());
         }
-        if !(self.rank_loss_weight >= 0.0 && self.rank_loss_weight.is_finite()) {
-            return Err(format!(
-                "rank_loss_weight must be a finite value ≥ 0, got {}",
-                self.rank_loss_weight
-            ));
-        }
-        if !(self.noise_std >= 0.0 && self.noise_std.is_finite()) {
-            return Err(format!(
-                "noise_std must be a finite value ≥ 0 m, got {}",
-                self.noise_std
-            ));
-        }
+        finite_non_negative("rank_loss_weight", self.rank_loss_weight, "")?;
+        finite_non_negative("noise_std", self.noise_std, " m")?;
         Ok(())
     }
 }
