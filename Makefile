@@ -82,7 +82,8 @@ bench-refine: setup
 # of 3000 samples on the demo's graphs as the demo trains; PROFILE_TRAIN_ARGS replaces train's
 # arguments after the graphs and model folder (keep PROFILE_SAMPLES in step with them).
 PROFILE_SAMPLES ?= 3000
-PROFILE_TRAIN_ARGS ?= --split-column split_grasp --preset cpu --epochs 1 --max-samples $(PROFILE_SAMPLES) \
+PROFILE_TRAIN_ARGS ?= --split-column split_grasp --preset cpu $(if $(DEMO_CONFIG),--config $(DEMO_CONFIG)) \
+  --epochs 1 --max-samples $(PROFILE_SAMPLES) \
   --max-val-samples 50 --substeps-per-graph 10 --batch-size 4 --lr-start 2e-3 --lr-end 1e-4 --seed 0 -q
 profile-train: build
 	rm -rf $(DEMO)/profile-model

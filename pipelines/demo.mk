@@ -20,7 +20,12 @@ DEMO_SUBSTEPS ?= 10
 DEMO_PAD_SPACING ?= 0.005
 # the CPU model: global latent, force at the decoder (10 substeps of a ramp share one pass)
 DEMO_PRESET ?= cpu
-DEMO_EPOCHS ?= 4
+# config fields over the preset's (empty for the preset as is): of the pads only the nodes with
+# a contact edge (368 nodes per graph instead of 641; the same ranking at 4 epochs on make
+# demo-fresh's grasps, training steps 1.8x as fast in make bench-nn), and the time spent on 6
+# epochs instead of 4 (per-group tau there 0.45 / 0.48 at 4 epochs, 0.50 / 0.47 at 6)
+DEMO_CONFIG ?= pipelines/demo-model.json
+DEMO_EPOCHS ?= 6
 DEMO_MAX_SAMPLES ?= 6000
 DEMO_MAX_VAL_SAMPLES ?= 300
 DEMO_SUBSTEPS_PER_GRAPH ?= 10
@@ -72,9 +77,10 @@ $(DEMO)/graphs.parquet: $(DEMO)/objects.parquet $(DEMO)/grasps.parquet $(DEMO)/s
 	$(BIN)/graphify --objects $(DEMO)/objects.parquet --grasps $(DEMO)/grasps.parquet \
 	  --sims $(DEMO)/sims.parquet --pad-spacing $(DEMO_PAD_SPACING) --seed $(SEED) -o $@
 
-$(DEMO)/model/config.json: $(DEMO)/graphs.parquet $(BIN)/train
+$(DEMO)/model/config.json: $(DEMO)/graphs.parquet $(BIN)/train $(DEMO_CONFIG)
 	rm -rf $(DEMO)/model
 	$(BIN)/train -i $< --model-dir $(DEMO)/model --split-column split_grasp --preset $(DEMO_PRESET) \
+	  $(if $(DEMO_CONFIG),--config $(DEMO_CONFIG)) \
 	  --epochs $(DEMO_EPOCHS) --max-samples $(DEMO_MAX_SAMPLES) --max-val-samples $(DEMO_MAX_VAL_SAMPLES) \
 	  --substeps-per-graph $(DEMO_SUBSTEPS_PER_GRAPH) --batch-size $(DEMO_BATCH) \
 	  --lr-start $(DEMO_LR) --lr-end 1e-4 --seed $(SEED)

@@ -60,7 +60,8 @@ struct Args {
     bf16: bool,
     /// Keep gripper nodes that cannot reach the object within the network's blocks (they never
     /// change the outputs; dropping them only saves time). Ignored for a model with the global
-    /// block (`--preset cpu`), which reads every node and was trained on pruned graphs.
+    /// block (`--preset cpu`), which reads every node and was trained on pruned graphs, or with
+    /// `gripper_hops` in its config (it sees only the gripper nodes within them).
     #[arg(long = "no-prune")]
     no_prune: bool,
     /// On the CPU, run full passes instead of computing each object's latents once and per

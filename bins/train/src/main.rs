@@ -412,8 +412,9 @@ fn run(args: Args) -> anyhow::Result<()> {
     }
     // Forward and backward passes on graphs without the gripper nodes farther from every object
     // node than the network's receptive field (one edge per block): they cannot reach the object
-    // outputs the loss is taken over, so the losses and gradients are the same, at less cost.
-    let hops = model.config.blocks as usize;
+    // outputs the loss is taken over, so the losses and gradients are the same, at less cost
+    // (or, with gripper_hops, without those farther than that: part of the model's input).
+    let hops = model.config.gripper_reach();
     let data = dataset(
         &rows
             .iter()

@@ -301,7 +301,7 @@ fn infer_workers(
     device: Device,
 ) -> (f64, Fields) {
     let (batch, hops, reuse) = (run.batch, run.hops, run.reuse);
-    let blocks = GraspNet::load(dir, Device::Cpu).map_or(0, |m| m.config.blocks as usize);
+    let blocks = GraspNet::load(dir, Device::Cpu).map_or(0, |m| m.config.gripper_reach());
     let t0 = Instant::now();
     // within the network's reach `predict` keeps the same nodes itself (pruning, or the reuse
     // plan), so only the approximate variants are pruned here
@@ -388,7 +388,7 @@ fn section_inference(device: Device, threads: usize, quick: bool, full: bool) {
     let pruned_nodes: f64 = rows
         .iter()
         .map(|r| {
-            prune_unreachable(r, m.config.blocks as usize)
+            prune_unreachable(r, m.config.gripper_reach())
                 .node_type
                 .len() as f64
         })
@@ -412,7 +412,7 @@ fn section_inference(device: Device, threads: usize, quick: bool, full: bool) {
             .sum::<f64>()
             / rows.len() as f64
     };
-    let l = m.config.blocks as usize;
+    let l = m.config.gripper_reach();
     println!(
         "nodes per graph: {full_nodes:.0}; within {l} hops of the object (kept, exact): {pruned_nodes:.0}; within 4 hops: {:.0}; within 2 hops: {:.0}",
         hops(4),
@@ -657,9 +657,9 @@ fn section_family(threads: usize, quick: bool, full: bool) {
 /// backward and Adam, over the rows' every substep, for the demo's former settings (`small`,
 /// one sample per step), `small` with 8 samples per step, the `cpu` preset as the demo trained
 /// before its grasp descriptors, grasp-contrast and loaded-region terms (10 substeps of a ramp
-/// per unit sharing one processor pass, 2 units per step) and as it trains now (4 units per
+/// per unit sharing one processor pass, 2 units per step), as the study trains it (4 units per
 /// step, each step's units grasps of one object and modulus at the same substeps, the contrast
-/// term over them);
+/// term over them) and as the demo does (the same with `gripper_hops` 1);
 /// with `--full` also the paper preset, one sample per step. Graphs pruned as `train` prunes
 /// them.
 fn section_training(path: &str, device: Device, quick: bool, full: bool) {
@@ -687,6 +687,11 @@ fn section_training(path: &str, device: Device, quick: bool, full: bool) {
         c.features.grasp_descriptors = false;
         c
     };
+    // the cpu preset as the demo trains it: of the pads only the nodes with a contact edge
+    let cpu_near = ModelConfig {
+        gripper_hops: Some(1),
+        ..ModelConfig::preset(Preset::Cpu)
+    };
     let mut cases: Vec<(&str, ModelConfig, usize, usize)> = vec![
         (
             "small, 1 sample per step (the demo before)",
@@ -707,8 +712,14 @@ fn section_training(path: &str, device: Device, quick: bool, full: bool) {
             10,
         ),
         (
-            "cpu, 4 units of 10 substeps of one object per step (the demo now)",
+            "cpu, 4 units of 10 substeps of one object per step (the study)",
             ModelConfig::preset(Preset::Cpu),
+            4,
+            10,
+        ),
+        (
+            "cpu with gripper_hops 1, 4 units of 10 substeps of one object per step (the demo now)",
+            cpu_near,
             4,
             10,
         ),
@@ -724,7 +735,7 @@ fn section_training(path: &str, device: Device, quick: bool, full: bool) {
     for (name, cfg, batch, k) in cases {
         tch::manual_seed(0);
         let mut m = GraspNet::new(cfg, device).unwrap();
-        let hops = m.config.blocks as usize;
+        let hops = m.config.gripper_reach();
         let pruned: Vec<GraphRow> = rows.iter().map(|r| prune_unreachable(r, hops)).collect();
         let data = Dataset::new(&pruned, device).unwrap();
         let samples: Vec<Sample> = (0..pruned.len())

@@ -130,6 +130,14 @@ pub struct ModelConfig {
     /// grasps of one object and modulus at the same substeps when this is on.
     #[serde(default)]
     pub rank_loss_weight: f64,
+    /// The gripper nodes the network sees: those at most this many edges (mesh and contact)
+    /// from an object node, with the edges among them (`None`: the number of blocks, every
+    /// gripper node that can reach an object output, so nothing is lost). 1 keeps the pad nodes
+    /// with a contact edge and the mesh edges between them: the pads are rigid and their
+    /// placement reaches the object through the contact edges, while the rest of the pad meshes
+    /// (on the demo's graphs 43 % of the nodes and 36 % of the mesh edges) costs every block.
+    #[serde(default)]
+    pub gripper_hops: Option<i64>,
     pub features: FeatureConfig,
 }
 
@@ -160,7 +168,7 @@ pub enum Preset {
     /// The CPU model for planning: `small` with the global block fed the grasp descriptors, the
     /// force at the decoder (a force ramp shares one processor pass), log stress, the grasp-level
     /// loss term (weight 3), the loaded-region term (weight 9) and the grasp-contrast term
-    /// (weight 3); the demo's and the study's model.
+    /// (weight 3); the demo's (with `gripper_hops` 1) and the study's model.
     Cpu,
 }
 
@@ -195,6 +203,7 @@ impl ModelConfig {
                 masked_q_loss_weight: 0.0,
                 stress_mask_pa: default_stress_mask_pa(),
                 rank_loss_weight: 0.0,
+                gripper_hops: None,
                 features: FeatureConfig {
                     force_placement: ForcePlacement::ContactEdges,
                     force_per_contact_edge: true,
@@ -266,6 +275,17 @@ impl ModelConfig {
     pub fn outputs(&self) -> i64 {
         self.heads.columns().len() as i64
     }
+    /// The hops within which gripper nodes are kept ([`ModelConfig::gripper_hops`], else the
+    /// number of blocks).
+    pub fn gripper_reach(&self) -> usize {
+        self.gripper_hops.unwrap_or(self.blocks).max(0) as usize
+    }
+    /// Whether pruning the gripper nodes is part of the model's input, so every path must prune
+    /// as training did: with the global block every gripper node reaches the outputs, and with
+    /// [`ModelConfig::gripper_hops`] the kept nodes are fewer than those that could.
+    pub fn prunes_input(&self) -> bool {
+        self.global_block || self.gripper_hops.is_some()
+    }
 
     /// Checks the sizes; the message names the field.
     pub fn validate(&self) -> Result<(), String> {
@@ -289,6 +309,11 @@ impl ModelConfig {
         }
         finite_non_negative("rank_loss_weight", self.rank_loss_weight, "")?;
         finite_non_negative("noise_std", self.noise_std, " m")?;
+        if let Some(h) = self.gripper_hops
+            && h < 1
+        {
+            return Err(format!("gripper_hops must be at least 1, got {h}"));
+        }
         Ok(())
     }
 }
@@ -318,6 +343,25 @@ mod tests {
             ),
             (9, 5, 5)
         );
+    }
+
+    #[test]
+    fn gripper_hops_default_to_the_blocks_and_must_be_positive() {
+        let mut c = ModelConfig::preset(Preset::Small);
+        assert_eq!((c.gripper_hops, c.gripper_reach()), (None, 5));
+        assert!(!c.prunes_input());
+        c.gripper_hops = Some(1);
+        assert_eq!(c.gripper_reach(), 1);
+        assert!(c.prunes_input());
+        c.validate().unwrap();
+        c.gripper_hops = Some(0);
+        let e = c.validate().unwrap_err();
+        assert!(e.contains("gripper_hops"), "{e}");
+        // a config.json written before the field reads as None
+        let mut v = serde_json::to_value(ModelConfig::preset(Preset::Small)).unwrap();
+        v.as_object_mut().unwrap().remove("gripper_hops");
+        let old: ModelConfig = serde_json::from_value(v).unwrap();
+        assert_eq!(old.gripper_hops, None);
     }
 }
 

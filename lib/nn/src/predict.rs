@@ -72,10 +72,11 @@ pub fn predict_rows(
     for group in rows.chunks(b) {
         let mut inputs = Vec::with_capacity(group.len());
         for r in group {
-            // with the global block every gripper node reaches the outputs, and the model was
-            // trained on graphs pruned at its number of blocks: pruning is part of its input
-            let r = if opts.prune || model.config.global_block {
-                prune_unreachable(r, model.config.blocks as usize)
+            // with the global block every gripper node reaches the outputs (and with
+            // gripper_hops fewer are kept), and the model was trained on graphs pruned as
+            // here: pruning is part of its input
+            let r = if opts.prune || model.config.prunes_input() {
+                prune_unreachable(r, model.config.gripper_reach())
             } else {
                 r.clone()
             };
@@ -314,6 +315,32 @@ mod tests {
                 assert!((s - t).abs() <= 1e-5 * scale.max(1e-30), "{s} vs {t}");
             }
         }
+    }
+
+    #[test]
+    fn a_model_with_gripper_hops_sees_only_the_gripper_nodes_within_them() {
+        let dir = model_dir();
+        let rows = rows();
+        let plain = GraspNet::load(dir.path(), tch::Device::Cpu).unwrap();
+        let mut near = GraspNet::load(dir.path(), tch::Device::Cpu).unwrap();
+        near.config.gripper_hops = Some(1);
+        let run = |m: &GraspNet, rows: &[GraphRow], prune: bool| {
+            let opts = PredictOptions {
+                batch_size: 2,
+                prune,
+                reuse: false,
+                ..Default::default()
+            };
+            predict_rows(m, rows, &opts, &mut |_| {}).unwrap()
+        };
+        // pruning is part of its input: asked for or not, and as on rows pruned beforehand
+        let pruned: Vec<GraphRow> = rows.iter().map(|r| prune_unreachable(r, 1)).collect();
+        assert!(pruned[0].node_type.len() < prune_unreachable(&rows[0], 3).node_type.len());
+        let expected = run(&plain, &pruned, false);
+        assert_eq!(run(&near, &rows, false), expected);
+        assert_eq!(run(&near, &rows, true), expected);
+        // the same weights seeing the gripper nodes within their 3 blocks predict otherwise
+        assert_ne!(run(&plain, &rows, true), expected);
     }
 
     #[test]

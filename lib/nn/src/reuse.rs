@@ -283,7 +283,7 @@ impl GraspNet {
     /// feature, and no global latent may carry the grasp to every node.
     pub fn reuses_object(&self) -> bool {
         self.config.features.force_placement == ForcePlacement::ContactEdges
-            && !self.config.global_block
+            && !self.config.prunes_input()
     }
 
     /// The latents of `row`'s object alone (one pass over its nodes and mesh edges).

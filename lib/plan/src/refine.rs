@@ -21,7 +21,8 @@
 //! - Q from the predicted fields at total grasp force `force` (N), by [`Objective`].
 //!
 //! Gripper nodes more than L hops (the model's message-passing blocks) from every object node
-//! are dropped: they cannot change any object output.
+//! are dropped: they cannot change any object output (with the model's `gripper_hops`, those
+//! farther than that: the model was trained without them).
 //!
 //! ## Steps
 //! A step is a twist ξ = (ω, v) ∈ se(3), ω a rotation vector (rad), v a translation (m), both in
@@ -802,9 +803,10 @@ impl<'a> Planner<'a> {
     }
 
     fn hops(&self) -> Option<usize> {
-        // with the global block, pruning is part of the model's input (train prunes)
-        (self.cfg.prune || self.model.config.global_block)
-            .then_some(self.model.config.blocks.max(0) as usize)
+        // with the global block or gripper_hops, pruning is part of the model's input (train
+        // prunes)
+        (self.cfg.prune || self.model.config.prunes_input())
+            .then_some(self.model.config.gripper_reach())
     }
 
     /// Whether `pose` is a valid grasp (module docs); on success the exact first-contact closures.
