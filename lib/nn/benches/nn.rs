@@ -301,11 +301,11 @@ fn infer_workers(
     device: Device,
 ) -> (f64, Fields) {
     let (batch, hops, reuse) = (run.batch, run.hops, run.reuse);
-    let blocks = GraspNet::load(dir, Device::Cpu).map_or(0, |m| m.config.gripper_reach());
+    let reach = GraspNet::load(dir, Device::Cpu).map_or(0, |m| m.config.gripper_reach());
     let t0 = Instant::now();
     // within the network's reach `predict` keeps the same nodes itself (pruning, or the reuse
     // plan), so only the approximate variants are pruned here
-    let pruned: std::borrow::Cow<[GraphRow]> = if hops >= blocks {
+    let pruned: std::borrow::Cow<[GraphRow]> = if hops >= reach {
         rows.into()
     } else {
         rows.iter()

@@ -286,6 +286,12 @@ impl ModelConfig {
     pub fn prunes_input(&self) -> bool {
         self.global_block || self.gripper_hops.is_some()
     }
+    /// The hops within which a path (predict, refine) keeps gripper nodes: the model's reach
+    /// when pruning is `requested` or part of its input ([`ModelConfig::prunes_input`]), `None`
+    /// to keep every node.
+    pub fn kept_gripper_hops(&self, requested: bool) -> Option<usize> {
+        (requested || self.prunes_input()).then(|| self.gripper_reach())
+    }
 
     /// Checks the sizes; the message names the field.
     pub fn validate(&self) -> Result<(), String> {
@@ -350,9 +356,17 @@ mod tests {
         let mut c = ModelConfig::preset(Preset::Small);
         assert_eq!((c.gripper_hops, c.gripper_reach()), (None, 5));
         assert!(!c.prunes_input());
+        assert_eq!(
+            (c.kept_gripper_hops(false), c.kept_gripper_hops(true)),
+            (None, Some(5))
+        );
         c.gripper_hops = Some(1);
         assert_eq!(c.gripper_reach(), 1);
         assert!(c.prunes_input());
+        assert_eq!(
+            (c.kept_gripper_hops(false), c.kept_gripper_hops(true)),
+            (Some(1), Some(1))
+        );
         c.validate().unwrap();
         c.gripper_hops = Some(0);
         let e = c.validate().unwrap_err();

@@ -75,10 +75,9 @@ pub fn predict_rows(
             // with the global block every gripper node reaches the outputs (and with
             // gripper_hops fewer are kept), and the model was trained on graphs pruned as
             // here: pruning is part of its input
-            let r = if opts.prune || model.config.prunes_input() {
-                prune_unreachable(r, model.config.gripper_reach())
-            } else {
-                r.clone()
+            let r = match model.config.kept_gripper_hops(opts.prune) {
+                Some(hops) => prune_unreachable(r, hops),
+                None => r.clone(),
             };
             inputs.push((
                 GraphInput::from_row(&r, device)?,

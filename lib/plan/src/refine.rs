@@ -805,8 +805,7 @@ impl<'a> Planner<'a> {
     fn hops(&self) -> Option<usize> {
         // with the global block or gripper_hops, pruning is part of the model's input (train
         // prunes)
-        (self.cfg.prune || self.model.config.prunes_input())
-            .then_some(self.model.config.gripper_reach())
+        self.model.config.kept_gripper_hops(self.cfg.prune)
     }
 
     /// Whether `pose` is a valid grasp (module docs); on success the exact first-contact closures.
