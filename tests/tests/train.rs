@@ -497,6 +497,34 @@ fn the_cpu_preset_shares_a_ramps_substeps_and_predicts_every_substep() {
         (q(a) - q(b)).abs() > 0.0,
         "one ramp's substeps get different fields"
     );
+    // each step's pass split between two threads, or its halves one after the other on one
+    // thread: the same model
+    w.run(
+        "train",
+        &[
+            "-i",
+            "graphs.parquet",
+            "--model-dir",
+            "model-j1",
+            "--epochs",
+            "2",
+            "--preset",
+            "cpu",
+            "--substeps-per-graph",
+            "2",
+            "--batch-size",
+            "2",
+            "-j",
+            "1",
+        ],
+    )
+    .ok();
+    predict_test_split(&w, "model-j1").ok();
+    assert_eq!(
+        read_preds(&w, "preds.parquet"),
+        rows,
+        "-j 1 and -j 2 train the same model"
+    );
     for flag in ["--substeps-per-graph", "--grasps-per-set"] {
         w.run(
             "train",

@@ -119,6 +119,10 @@ struct Args {
         default_value_t = 600.0
     )]
     checkpoint_every: f64,
+    /// On the CPU, with the force at the decoder: run each step's encoder and processor pass on
+    /// the whole batch with libtorch's threads, instead of its two halves on two threads.
+    #[arg(long = "no-split")]
+    no_split: bool,
     #[command(flatten)]
     seed: SeedArg,
     #[command(flatten)]
@@ -353,6 +357,7 @@ fn options(args: &Args) -> TrainOptions {
         grasps_per_set: args.grasps_per_set,
         seed: args.seed.seed,
         checkpoint_seconds: args.checkpoint_every,
+        split: !args.no_split,
     }
 }
 

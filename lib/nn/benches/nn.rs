@@ -19,7 +19,9 @@
 //!    with the fraction of a full pass's edge and node updates the reuse runs.
 //!
 //! 0. With `--train-graphs PATH` (a `graphs` table, e.g. the demo's): training throughput in
-//!    samples per second for the demo's former and present settings (`--train-only`: only this).
+//!    samples per second for the demo's former and present settings, the present ones with each
+//!    step's pass on one union and split between two threads as `train` runs it on the CPU
+//!    (`--train-only`: only this).
 //!
 //! Arguments (after `--`): `--threads N` (default 2), `--device cpu|cuda`, `--quick` (fewer
 //! repetitions and grasps), `--full` (also one stream with 5 grasps per pass in float32 and 5
@@ -39,6 +41,7 @@ use defgrasp_nn::config::{ModelConfig, Preset};
 use defgrasp_nn::graph::{GraphInput, prune_unreachable};
 use defgrasp_nn::net::GraspNet;
 use defgrasp_nn::predict::{PredictOptions, predict_rows_parallel};
+use defgrasp_nn::split::SplitStep;
 use defgrasp_nn::train::{Dataset, fit_normalizers};
 use defgrasp_testkit::graphs::{BoxSpec, box_graph};
 use tch::nn::OptimizerConfig;
@@ -659,10 +662,12 @@ fn section_family(threads: usize, quick: bool, full: bool) {
 /// before its grasp descriptors, grasp-contrast and loaded-region terms (10 substeps of a ramp
 /// per unit sharing one processor pass, 2 units per step), as the study trains it (4 units per
 /// step, each step's units grasps of one object and modulus at the same substeps, the contrast
-/// term over them) and as the demo does (the same with `gripper_hops` 1);
+/// term over them) and as the demo does (the same with `gripper_hops` 1), these two also with
+/// each step's pass split between two threads as `train` runs them on the CPU
+/// (`defgrasp_nn::split`; the rest on one union over `threads` libtorch threads);
 /// with `--full` also the paper preset, one sample per step. Graphs pruned as `train` prunes
 /// them.
-fn section_training(path: &str, device: Device, quick: bool, full: bool) {
+fn section_training(path: &str, device: Device, threads: usize, quick: bool, full: bool) {
     use defgrasp_core::io::{Location, read_rows};
     use defgrasp_core::schema::graphs;
     use defgrasp_nn::train::{Sample, contrast_scales, contrast_sets, epoch_batches};
@@ -692,47 +697,70 @@ fn section_training(path: &str, device: Device, quick: bool, full: bool) {
         gripper_hops: Some(1),
         ..ModelConfig::preset(Preset::Cpu)
     };
-    let mut cases: Vec<(&str, ModelConfig, usize, usize)> = vec![
+    let split = device == Device::Cpu;
+    let mut cases: Vec<(&str, ModelConfig, usize, usize, bool)> = vec![
         (
             "small, 1 sample per step (the demo before)",
             ModelConfig::preset(Preset::Small),
             1,
             1,
+            false,
         ),
         (
             "small, 8 samples per step",
             ModelConfig::preset(Preset::Small),
             8,
             1,
+            false,
         ),
         (
             "cpu without descriptors, contrast and loaded-region terms, 2 units of 10 substeps per step",
             cpu_before,
             2,
             10,
+            false,
         ),
         (
-            "cpu, 4 units of 10 substeps of one object per step (the study)",
+            "cpu, 4 units of 10 substeps of one object per step, one union",
             ModelConfig::preset(Preset::Cpu),
             4,
             10,
+            false,
         ),
         (
-            "cpu with gripper_hops 1, 4 units of 10 substeps of one object per step (the demo now)",
+            "cpu with gripper_hops 1, 4 units of 10 substeps of one object per step, one union",
+            cpu_near.clone(),
+            4,
+            10,
+            false,
+        ),
+    ];
+    if split {
+        cases.push((
+            "cpu, as above, split between two threads (the study)",
+            ModelConfig::preset(Preset::Cpu),
+            4,
+            10,
+            true,
+        ));
+        cases.push((
+            "cpu with gripper_hops 1, as above, split between two threads (the demo)",
             cpu_near,
             4,
             10,
-        ),
-    ];
+            true,
+        ));
+    }
     if full {
         cases.push((
             "paper, 1 sample per step",
             ModelConfig::preset(Preset::Paper),
             1,
             1,
+            false,
         ));
     }
-    for (name, cfg, batch, k) in cases {
+    for (name, cfg, batch, k, split) in cases {
         tch::manual_seed(0);
         let mut m = GraspNet::new(cfg, device).unwrap();
         let hops = m.config.gripper_reach();
@@ -743,6 +771,16 @@ fn section_training(path: &str, device: Device, quick: bool, full: bool) {
             .collect();
         fit_normalizers(&mut m, &data, &samples[..samples.len().min(2000)]);
         let mut opt = nn::Adam::default().build(&m.vs, 1e-4).unwrap();
+        // the split step and its Adam, as `train` runs them
+        let mut split_step = split.then(|| {
+            (
+                SplitStep::new(&m, threads),
+                defgrasp_nn::adam::Adam::new(&m.vs, 1e-4),
+            )
+        });
+        if split {
+            tch::set_num_threads((threads / 2).max(1) as i32);
+        }
         let contrast = m.config.rank_loss_weight > 0.0;
         let groups = contrast.then_some((data.groups.as_slice(), batch));
         let batches = epoch_batches(&samples, k, batch, groups, 0, 1);
@@ -752,6 +790,17 @@ fn section_training(path: &str, device: Device, quick: bool, full: bool) {
         let t0 = Instant::now();
         for chunk in &batches {
             let sets = contrast.then(|| contrast_sets(&data, chunk, &scales));
+            if let Some((step, adam)) = split_step.as_mut().filter(|_| chunk.len() >= 2) {
+                let refs: Vec<&[Sample]> = chunk.iter().map(Vec::as_slice).collect();
+                let (loss, _) = step.step(&m, &data, &refs, sets.as_ref(), adam);
+                let _ = loss.double_value(&[]);
+                done += chunk.iter().map(Vec::len).sum::<usize>();
+                steps += 1;
+                if t0.elapsed().as_secs_f64() > budget {
+                    break;
+                }
+                continue;
+            }
             let loss = if shared {
                 let refs: Vec<&[Sample]> = chunk.iter().map(Vec::as_slice).collect();
                 let (g, pos, graph_of, force, t) = data.batch_shared(&refs);
@@ -771,6 +820,7 @@ fn section_training(path: &str, device: Device, quick: bool, full: bool) {
         }
         sync(device);
         let secs = t0.elapsed().as_secs_f64();
+        tch::set_num_threads(threads as i32);
         println!(
             "{name}: {:.1} samples/s ({done} samples in {steps} steps, {secs:.1} s)",
             done as f64 / secs
@@ -803,7 +853,7 @@ fn main() {
     let t0 = Instant::now();
     let full = args.iter().any(|a| a == "--full");
     if let Some(path) = arg("--train-graphs") {
-        section_training(&path, device, quick, full);
+        section_training(&path, device, threads, quick, full);
         if args.iter().any(|a| a == "--train-only") {
             println!("bench time {:.0} s", t0.elapsed().as_secs_f64());
             return;

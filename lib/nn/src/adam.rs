@@ -56,11 +56,16 @@ impl Adam {
 
     /// Zeroes the gradients, back-propagates `loss` and takes one step.
     pub fn backward_step(&mut self, loss: &Tensor) {
+        self.zero_grad();
+        loss.backward();
+        self.step();
+    }
+
+    /// Zeroes the gradients the variables hold.
+    pub fn zero_grad(&mut self) {
         for (_, p) in &mut self.vars {
             p.zero_grad();
         }
-        loss.backward();
-        self.step();
     }
 
     /// One step on the gradients the variables hold (a variable without one is left alone).

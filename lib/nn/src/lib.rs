@@ -41,6 +41,7 @@ pub mod net;
 pub mod normalize;
 pub mod predict;
 pub mod reuse;
+pub mod split;
 pub mod train;
 pub mod workers;
 

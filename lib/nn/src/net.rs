@@ -230,7 +230,15 @@ impl GraspNet {
             force.size()[0],
             "one force per sample"
         );
-        let dev = positions.device();
+        let h = self.shared_latents(g, positions);
+        self.decode_shared(g, &h, graph_of, force, positions.kind())
+    }
+
+    /// The node latents of `g` (a union of graphs) at `positions` after the encoder and the
+    /// processor, for a model with the force at the decoder: the pass that
+    /// [`GraspNet::forward_shared`]'s samples share. Each graph's latents depend on that graph
+    /// alone, so the latents of a union are its graphs' latents, stacked.
+    pub fn shared_latents(&self, g: &GraphInput, positions: &Tensor) -> Tensor {
         // the processor does not read the force: any value per graph gives the same features
         let f = self.features(g, positions, &g.contact_count.ones_like());
         let k = weight_kind(&self.net);
@@ -238,11 +246,25 @@ impl GraspNet {
         let is_gripper = self.gripper_mask(g);
         let descriptors = self.normalized_descriptors(&f, k);
         let idx = self.edge_index(g, is_gripper.as_ref(), descriptors.as_ref());
-        let h = self.net.latents(&node, &mesh, &contact, &idx);
+        self.net.latents(&node, &mesh, &contact, &idx)
+    }
+
+    /// [`GraspNet::forward_shared`]'s outputs (in kind `out`) from the node latents `h` of `g`
+    /// ([`GraspNet::shared_latents`]): each sample's decoder pass over its graph's object nodes.
+    pub fn decode_shared(
+        &self,
+        g: &GraphInput,
+        h: &Tensor,
+        graph_of: &[i64],
+        force: &Tensor,
+        out: Kind,
+    ) -> Tensor {
+        let dev = h.device();
+        let k = weight_kind(&self.net);
         // object rows and force value of every sample's object nodes
         // F_g / |E^C| or F_g per sample, as `features::force_value` forms it per graph (the same
         // division, so the plain path's values bit for bit)
-        let force = force.to_kind(positions.kind()).to_device(dev);
+        let force = force.to_kind(out).to_device(dev);
         let value = if self.config.features.force_per_contact_edge {
             let counts = g
                 .contact_count
@@ -264,7 +286,7 @@ impl GraspNet {
         let extra = self.decoder_force(&Tensor::cat(&per_row, 0)).to_kind(k);
         self.net
             .decode(&h.index_select(0, &rows), Some(&extra))
-            .to_kind(f.node.kind())
+            .to_kind(out)
     }
 
     /// The training loss of [`GraspNet::forward_shared`] samples against their targets (rows as
@@ -280,23 +302,47 @@ impl GraspNet {
         targets: &Tensor,
         sets: Option<&ContrastSets>,
     ) -> Tensor {
-        let (positions, targets) = if self.config.noise_std == 0.0 {
-            (positions.shallow_clone(), targets.shallow_clone())
-        } else {
-            let noise = self.interior_noise(g, positions);
-            let obj_noise = noise.index_select(0, &sample_object_rows(g, graph_of));
-            let t = Tensor::cat(
-                &[targets.narrow(1, 0, 1), targets.narrow(1, 1, 3) - obj_noise],
-                1,
-            );
-            (positions + noise, t)
-        };
+        let (positions, targets) = self.shared_noise(g, positions, graph_of, targets);
         let out = self.forward_shared(g, &positions, graph_of, force);
+        self.shared_loss(g, &out, graph_of, &targets, sets)
+    }
+
+    /// The positions and targets of [`GraspNet::noisy_loss_shared`]: the configured noise on
+    /// the interior-node positions of `g` (one draw per graph), and the displacement targets
+    /// reduced by it (unchanged without noise).
+    pub fn shared_noise(
+        &self,
+        g: &GraphInput,
+        positions: &Tensor,
+        graph_of: &[i64],
+        targets: &Tensor,
+    ) -> (Tensor, Tensor) {
+        if self.config.noise_std == 0.0 {
+            return (positions.shallow_clone(), targets.shallow_clone());
+        }
+        let noise = self.interior_noise(g, positions);
+        let obj_noise = noise.index_select(0, &sample_object_rows(g, graph_of));
+        let t = Tensor::cat(
+            &[targets.narrow(1, 0, 1), targets.narrow(1, 1, 3) - obj_noise],
+            1,
+        );
+        (positions + noise, t)
+    }
+
+    /// The training loss of outputs `out` of [`GraspNet::forward_shared`] against `targets`.
+    pub fn shared_loss(
+        &self,
+        g: &GraphInput,
+        out: &Tensor,
+        graph_of: &[i64],
+        targets: &Tensor,
+        sets: Option<&ContrastSets>,
+    ) -> Tensor {
         let counts: Vec<i64> = graph_of
             .iter()
             .map(|&j| g.object_counts[j as usize])
             .collect();
-        self.loss_with_q(&out, &targets, &counts, sets)
+        self.loss_with_q(out, targets, &counts, sets)
     }
 
     /// The per-node loss of normalised outputs against physical targets (rows: samples of

@@ -636,6 +636,69 @@ fn substeps_sharing_one_processor_pass_give_the_plain_losses_and_gradients() {
 }
 
 #[test]
+fn a_step_split_between_two_threads_gives_the_plain_loss_and_gradients() {
+    let _rng = crate::test_rng();
+    let rows: Vec<GraphRow> = (0..3).map(|i| box_graph(&BoxSpec::default(), i)).collect();
+    // with the noise on interior nodes and the grasp-contrast term, so that every part of the
+    // plain step's loss is split
+    let cfg = ModelConfig {
+        noise_std: 2e-4,
+        ..cpu_config()
+    };
+    let m = model_with_stats(cfg, &rows);
+    // as in the shared-substeps test: halved weights keep the losses finite
+    tch::no_grad(|| {
+        for mut v in m.vs.trainable_variables() {
+            let _ = v.f_mul_scalar_(0.5).unwrap();
+        }
+    });
+    let data = Dataset::new(&rows, Device::Cpu).unwrap();
+    let units: [&[crate::train::Sample]; 3] = [&[(0, 0), (0, 2)], &[(1, 2)], &[(2, 0), (2, 2)]];
+    let keys: Vec<usize> = units.iter().flat_map(|u| u.iter().map(|s| s.1)).collect();
+    let sets = ContrastSets::from_keys(&keys);
+    assert!(sets.pairs_exist());
+    // the plain step: one union, one pass
+    tch::manual_seed(11);
+    let (g, pos, graph_of, force, t) = data.batch_shared(&units);
+    let plain = m.noisy_loss_shared(&g, &pos, &graph_of, &force, &t, Some(&sets));
+    let gp = gradients(&m, &plain);
+    let mut by_threads = Vec::new();
+    for threads in [1, 2] {
+        // Adam at a zero learning rate leaves the weights, and the gradients it stepped on
+        let mut opt = crate::adam::Adam::new(&m.vs, 0.0);
+        let mut split = crate::split::SplitStep::new(&m, threads);
+        tch::manual_seed(11);
+        let (loss, n) = split.step(&m, &data, &units, Some(&sets), &mut opt);
+        assert_eq!(n, t.size()[0] as f64);
+        assert_close("loss", &loss, &plain.detach(), 1e-5);
+        let gs: Vec<Tensor> =
+            m.vs.trainable_variables()
+                .iter()
+                .map(|v| {
+                    let c = v.grad().copy();
+                    let _ = v.grad().zero_();
+                    c
+                })
+                .collect();
+        assert_eq!(gs.len(), gp.len());
+        for (i, (a, b)) in gs.iter().zip(&gp).enumerate() {
+            assert_close(&format!("gradient {i} on {threads} thread(s)"), a, b, 1e-4);
+        }
+        by_threads.push((loss, gs));
+    }
+    assert!(
+        gp.iter().map(max_abs).sum::<f64>() > 0.0,
+        "gradients flowed"
+    );
+    // the halves are the same on one thread or two: the same bits
+    let ((l1, g1), (l2, g2)) = (&by_threads[0], &by_threads[1]);
+    assert_eq!(l1.double_value(&[]), l2.double_value(&[]));
+    for (a, b) in g1.iter().zip(g2) {
+        assert!(a.equal(b), "one thread and two give the same gradients");
+    }
+}
+
+#[test]
 fn the_global_latent_reaches_every_object_node() {
     let _rng = crate::test_rng();
     let row = box_graph(&BoxSpec::default(), 1);

@@ -27,6 +27,7 @@ use crate::adam::Adam;
 use crate::graph::{GraphInput, targets};
 use crate::net::{GraspNet, NnError, write_atomic};
 use crate::normalize::Accumulators;
+use crate::split::SplitStep;
 
 pub const STATE_FILE: &str = "state.json";
 pub const HISTORY_FILE: &str = "history.parquet";
@@ -57,6 +58,9 @@ pub struct TrainOptions {
     /// Within an epoch, checkpoint when this many seconds have passed since the last checkpoint
     /// (0: after every step; infinite: at the epochs' ends only).
     pub checkpoint_seconds: f64,
+    /// On the CPU, with the force at the decoder: each step's encoder and processor pass split
+    /// between two threads ([`crate::split`]; the same halves on one thread).
+    pub split: bool,
 }
 
 impl Default for TrainOptions {
@@ -72,6 +76,7 @@ impl Default for TrainOptions {
             grasps_per_set: None,
             seed: 0,
             checkpoint_seconds: 600.0,
+            split: true,
         }
     }
 }
@@ -940,6 +945,12 @@ pub fn train(
             cause,
         })?;
     }
+    // on the CPU, the shared pass split between two threads (see `split`), whatever the
+    // thread count, each with half of libtorch's threads; all of them for validation
+    let threads = tch::get_num_threads().max(1) as usize;
+    let mut split = (shared && opts.split && model.device() == Device::Cpu)
+        .then(|| SplitStep::new(model, threads));
+    let per_half = (threads / 2).max(1) as i32;
     let mut last_checkpoint = Instant::now();
     for epoch in state.epochs_done + 1..=opts.epochs {
         let t0 = Instant::now();
@@ -959,11 +970,17 @@ pub fn train(
         }
         let (mut sum, mut nodes) = (state.epoch_loss_sum, state.epoch_loss_nodes);
         let seconds_before = state.epoch_seconds;
+        if split.is_some() {
+            tch::set_num_threads(per_half);
+        }
         for (i, chunk) in batches.iter().enumerate().skip(skip) {
             opt.lr = learning_rate(opts.lr_start, opts.lr_end, state.steps_done, total);
             tch::manual_seed(step_seed(opts.seed, state.steps_done));
             let sets = contrast.then(|| contrast_sets(data, chunk, &scales));
-            let (loss, n) = if shared {
+            let (loss, n) = if let Some(split) = split.as_mut().filter(|_| chunk.len() >= 2) {
+                let refs: Vec<&[Sample]> = chunk.iter().map(Vec::as_slice).collect();
+                split.step(model, data, &refs, sets.as_ref(), &mut opt)
+            } else if shared {
                 let refs: Vec<&[Sample]> = chunk.iter().map(Vec::as_slice).collect();
                 let (g, pos, graph_of, force, t) = data.batch_shared(&refs);
                 let n = t.size()[0] as f64;
@@ -975,7 +992,9 @@ pub fn train(
                 let n = g.n_object() as f64;
                 (model.noisy_loss(&g, &pos, &force, &t, sets.as_ref()), n)
             };
-            opt.backward_step(&loss);
+            if split.is_none() || chunk.len() < 2 {
+                opt.backward_step(&loss);
+            }
             let l = loss.double_value(&[]);
             sum += l * n;
             nodes += n;
@@ -996,6 +1015,7 @@ pub fn train(
                 last_checkpoint = Instant::now();
             }
         }
+        tch::set_num_threads(threads as i32);
         let val_loss = evaluate_loss(model, data, val_samples, 4 * b);
         let check = ranking_check(model, data, val_samples);
         state.epochs_done = epoch;
