@@ -8,10 +8,10 @@
 //! calling thread stacks the two halves' latents, decodes every sample and forms the loss
 //! exactly as [`GraspNet::noisy_loss_shared`] does, back-propagates it to the latents, and both
 //! threads back-propagate their half at once. The replica's gradients are added to the model's
-//! and Adam takes its step. Each thread runs one libtorch thread: on a 2-core machine a pass is
-//! a long chain of small operations, and splitting each over libtorch's threads spends much of
-//! the time waking and joining them (the split runs the demo's epochs about 1.6× faster than two
-//! intra-op threads on one union).
+//! and Adam takes its step. Each thread runs half of libtorch's threads (one on a 2-core
+//! machine): a pass is a long chain of small operations, and splitting each over libtorch's
+//! threads spends much of the time waking and joining them (the split runs the demo's epochs
+//! 1.3–1.6× faster than two intra-op threads on one union).
 //!
 //! The halves are the same whatever the number of threads (without a second core the helper's
 //! half runs on the calling thread, after the first), so a run gives the same weights on one
