@@ -119,8 +119,8 @@ struct Args {
         default_value_t = 600.0
     )]
     checkpoint_every: f64,
-    /// On the CPU, with the force at the decoder: run each step's encoder and processor pass on
-    /// the whole batch with libtorch's threads, instead of its two halves on two threads.
+    /// On the CPU: run each step's encoder and processor pass on the whole batch with
+    /// libtorch's threads, instead of its two halves on two threads.
     #[arg(long = "no-split")]
     no_split: bool,
     #[command(flatten)]

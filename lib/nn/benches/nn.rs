@@ -662,8 +662,9 @@ fn section_family(threads: usize, quick: bool, full: bool) {
 /// before its grasp descriptors, grasp-contrast and loaded-region terms (10 substeps of a ramp
 /// per unit sharing one processor pass, 2 units per step), as the study trains it (4 units per
 /// step, each step's units grasps of one object and modulus at the same substeps, the contrast
-/// term over them) and as the demo does (the same with `gripper_hops` 1), these two also with
-/// each step's pass split between two threads as `train` runs them on the CPU
+/// term over them) and as the demo does (the same with `gripper_hops` 1), these two and `small`
+/// at 8 per step also with each step's pass split between two threads as `train` runs them on
+/// the CPU
 /// (`defgrasp_nn::split`; the rest on one union over `threads` libtorch threads);
 /// with `--full` also the paper preset, one sample per step. Graphs pruned as `train` prunes
 /// them.
@@ -737,6 +738,13 @@ fn section_training(path: &str, device: Device, threads: usize, quick: bool, ful
     ];
     if split {
         cases.push((
+            "small, 8 samples per step, split between two threads",
+            ModelConfig::preset(Preset::Small),
+            8,
+            1,
+            true,
+        ));
+        cases.push((
             "cpu, as above, split between two threads (the study)",
             ModelConfig::preset(Preset::Cpu),
             4,
@@ -790,9 +798,19 @@ fn section_training(path: &str, device: Device, threads: usize, quick: bool, ful
         let t0 = Instant::now();
         for chunk in &batches {
             let sets = contrast.then(|| contrast_sets(&data, chunk, &scales));
-            if let Some((step, adam)) = split_step.as_mut().filter(|_| chunk.len() >= 2) {
-                let refs: Vec<&[Sample]> = chunk.iter().map(Vec::as_slice).collect();
-                let (loss, _) = step.step(&m, &data, &refs, sets.as_ref(), adam);
+            let graphs = if shared {
+                chunk.len()
+            } else {
+                chunk.iter().map(Vec::len).sum()
+            };
+            if let Some((step, adam)) = split_step.as_mut().filter(|_| graphs >= 2) {
+                let (loss, _) = if shared {
+                    let refs: Vec<&[Sample]> = chunk.iter().map(Vec::as_slice).collect();
+                    step.step(&m, &data, &refs, sets.as_ref(), adam)
+                } else {
+                    let flat: Vec<Sample> = chunk.iter().flatten().copied().collect();
+                    step.step_plain(&m, &data, &flat, sets.as_ref(), adam)
+                };
                 let _ = loss.double_value(&[]);
                 done += chunk.iter().map(Vec::len).sum::<usize>();
                 steps += 1;

@@ -240,7 +240,14 @@ impl GraspNet {
     /// alone, so the latents of a union are its graphs' latents, stacked.
     pub fn shared_latents(&self, g: &GraphInput, positions: &Tensor) -> Tensor {
         // the processor does not read the force: any value per graph gives the same features
-        let f = self.features(g, positions, &g.contact_count.ones_like());
+        self.latents_at(g, positions, &g.contact_count.ones_like())
+    }
+
+    /// The node latents of `g` at `positions` under the total force `force` ((G,) N) of each
+    /// graph, after the encoder and the processor, on the autograd path: what
+    /// [`GraspNet::forward_normalized`] decodes. Each graph's latents depend on that graph alone.
+    pub fn latents_at(&self, g: &GraphInput, positions: &Tensor, force: &Tensor) -> Tensor {
+        let f = self.features(g, positions, force);
         let k = weight_kind(&self.net);
         let (node, mesh, contact) = self.normalized_inputs(&f, k);
         let is_gripper = self.gripper_mask(g);
@@ -517,7 +524,53 @@ impl GraspNet {
         sets: Option<&ContrastSets>,
     ) -> Tensor {
         let out = self.forward_normalized(g, positions, force);
-        self.loss_with_q(&out, targets, &g.object_counts, sets)
+        self.plain_loss(g, &out, targets, sets)
+    }
+
+    /// The training loss of outputs `out` of [`GraspNet::forward_normalized`] (one sample per
+    /// graph of `g`) against `targets`.
+    pub fn plain_loss(
+        &self,
+        g: &GraphInput,
+        out: &Tensor,
+        targets: &Tensor,
+        sets: Option<&ContrastSets>,
+    ) -> Tensor {
+        self.loss_with_q(out, targets, &g.object_counts, sets)
+    }
+
+    /// [`GraspNet::forward_normalized`]'s outputs (in kind `out`) from the node latents `h` of
+    /// `g` ([`GraspNet::latents_at`]), for a model without the force at the decoder.
+    pub fn decode_plain(&self, g: &GraphInput, h: &Tensor, out: Kind) -> Tensor {
+        assert!(
+            !self.config.force_at_decoder(),
+            "decode_plain is for a model without the force at the decoder"
+        );
+        self.net
+            .decode(&h.index_select(0, &g.object_index), None)
+            .to_kind(out)
+    }
+
+    /// The positions and targets of [`GraspNet::noisy_loss`]: the configured noise on the
+    /// interior-node positions of `g`, and the displacement targets reduced by it (unchanged
+    /// without noise).
+    pub fn plain_noise(
+        &self,
+        g: &GraphInput,
+        positions: &Tensor,
+        targets: &Tensor,
+    ) -> (Tensor, Tensor) {
+        if self.config.noise_std == 0.0 {
+            return (positions.shallow_clone(), targets.shallow_clone());
+        }
+        let noise = self.interior_noise(g, positions);
+        let noisy = positions + &noise;
+        let obj_noise = noise.index_select(0, &g.object_index);
+        let targets = Tensor::cat(
+            &[targets.narrow(1, 0, 1), targets.narrow(1, 1, 3) - obj_noise],
+            1,
+        );
+        (noisy, targets)
     }
 
     /// The loss with the configured Gaussian noise on interior-node positions (m); the
@@ -532,16 +585,7 @@ impl GraspNet {
         targets: &Tensor,
         sets: Option<&ContrastSets>,
     ) -> Tensor {
-        if self.config.noise_std == 0.0 {
-            return self.loss_in_sets(g, positions, force, targets, sets);
-        }
-        let noise = self.interior_noise(g, positions);
-        let noisy = positions + &noise;
-        let obj_noise = noise.index_select(0, &g.object_index);
-        let targets = Tensor::cat(
-            &[targets.narrow(1, 0, 1), targets.narrow(1, 1, 3) - obj_noise],
-            1,
-        );
+        let (noisy, targets) = self.plain_noise(g, positions, targets);
         self.loss_in_sets(g, &noisy, force, &targets, sets)
     }
 

@@ -699,6 +699,58 @@ fn a_step_split_between_two_threads_gives_the_plain_loss_and_gradients() {
 }
 
 #[test]
+fn a_split_step_of_samples_on_their_own_graphs_gives_the_plain_loss_and_gradients() {
+    let _rng = crate::test_rng();
+    // the `small` layout (force on the contact edges: one graph per sample), with noise
+    let rows: Vec<GraphRow> = (0..3).map(|i| box_graph(&BoxSpec::default(), i)).collect();
+    let cfg = ModelConfig {
+        noise_std: 2e-4,
+        ..small_config()
+    };
+    let m = model_with_stats(cfg, &rows);
+    tch::no_grad(|| {
+        for mut v in m.vs.trainable_variables() {
+            let _ = v.f_mul_scalar_(0.5).unwrap();
+        }
+    });
+    let data = Dataset::new(&rows, Device::Cpu).unwrap();
+    let samples: [crate::train::Sample; 5] = [(0, 0), (1, 2), (2, 1), (0, 3), (2, 2)];
+    tch::manual_seed(5);
+    let (g, pos, force, t) = data.batch(&samples);
+    let plain = m.noisy_loss(&g, &pos, &force, &t, None);
+    let gp = gradients(&m, &plain);
+    let mut by_threads = Vec::new();
+    for threads in [1, 2] {
+        let mut opt = crate::adam::Adam::new(&m.vs, 0.0);
+        let mut split = crate::split::SplitStep::new(&m, threads);
+        tch::manual_seed(5);
+        let (loss, n) = split.step_plain(&m, &data, &samples, None, &mut opt);
+        assert_eq!(n, g.n_object() as f64);
+        assert_close("loss", &loss, &plain.detach(), 1e-5);
+        let gs: Vec<Tensor> =
+            m.vs.trainable_variables()
+                .iter()
+                .map(|v| {
+                    let c = v.grad().copy();
+                    let _ = v.grad().zero_();
+                    c
+                })
+                .collect();
+        for (i, (a, b)) in gs.iter().zip(&gp).enumerate() {
+            assert_close(&format!("gradient {i} on {threads} thread(s)"), a, b, 1e-4);
+        }
+        by_threads.push(gs);
+    }
+    assert!(
+        gp.iter().map(max_abs).sum::<f64>() > 0.0,
+        "gradients flowed"
+    );
+    for (a, b) in by_threads[0].iter().zip(&by_threads[1]) {
+        assert!(a.equal(b), "one thread and two give the same gradients");
+    }
+}
+
+#[test]
 fn the_global_latent_reaches_every_object_node() {
     let _rng = crate::test_rng();
     let row = box_graph(&BoxSpec::default(), 1);

@@ -1,13 +1,13 @@
-//! Training steps of a model with the force at the decoder, with the encoder and processor
-//! pass split between two threads.
+//! Training steps with the encoder and processor pass split between two threads.
 //!
-//! A step's batch is a union of graphs (one per force ramp), and each graph's node latents
-//! depend on that graph alone ([`GraspNet::shared_latents`]). So the step runs the first half
-//! of the graphs on the calling thread with the model and the second half on a helper thread
-//! with a replica (its own autograd leaves over the model's weights, storage shared); the
-//! calling thread stacks the two halves' latents, decodes every sample and forms the loss
-//! exactly as [`GraspNet::noisy_loss_shared`] does, back-propagates it to the latents, and both
-//! threads back-propagate their half at once. The replica's gradients are added to the model's
+//! A step's batch is a union of graphs (one per force ramp with the force at the decoder, one
+//! per sample otherwise), and each graph's node latents depend on that graph alone
+//! ([`GraspNet::latents_at`]). So the step runs the first half of the graphs on the calling
+//! thread with the model and the second half on a helper thread with a replica (its own
+//! autograd leaves over the model's weights, storage shared); the calling thread stacks the two
+//! halves' latents, decodes every sample and forms the loss exactly as
+//! [`GraspNet::noisy_loss_shared`] (or [`GraspNet::noisy_loss`]) does, back-propagates it to the
+//! latents, and both threads back-propagate their half at once. The replica's gradients are added to the model's
 //! and Adam takes its step. Each thread runs half of libtorch's threads (one on a 2-core
 //! machine): a pass is a long chain of small operations, and splitting each over libtorch's
 //! threads spends much of the time waking and joining them (the split runs the demo's epochs
@@ -35,9 +35,16 @@ struct Half {
 }
 
 impl Half {
-    /// The latents of `g` at `positions` on `net`, detached (the autograd graph stays here).
-    fn latents(&mut self, net: &GraspNet, g: &GraphInput, positions: &Tensor) -> Tensor {
-        let h = net.shared_latents(g, positions);
+    /// The latents of `g` at `positions` under `force` (per graph) on `net`, detached (the
+    /// autograd graph stays here).
+    fn latents(
+        &mut self,
+        net: &GraspNet,
+        g: &GraphInput,
+        positions: &Tensor,
+        force: &Tensor,
+    ) -> Tensor {
+        let h = net.latents_at(g, positions, force);
         let out = h.detach();
         self.pending = Some(h);
         out
@@ -57,7 +64,7 @@ impl Half {
 }
 
 enum Job {
-    Latents(GraphInput, Tensor),
+    Latents(GraphInput, Tensor, Tensor),
     Backward(Tensor),
 }
 
@@ -133,8 +140,8 @@ impl SplitStep {
                 let mut half = Half { pending: None };
                 for job in jobs_rx {
                     match job {
-                        Job::Latents(g, pos) => {
-                            if lat_tx.send(half.latents(&r, &g, &pos)).is_err() {
+                        Job::Latents(g, pos, force) => {
+                            if lat_tx.send(half.latents(&r, &g, &pos, &force)).is_err() {
                                 break;
                             }
                         }
@@ -167,10 +174,10 @@ impl SplitStep {
         }
     }
 
-    /// One training step on the batch of `units` (at least two): the loss of
-    /// [`GraspNet::noisy_loss_shared`] on [`Dataset::batch_shared`]'s batch, back-propagated
-    /// into the model's gradients, then Adam's step. Returns the loss and the batch's samples'
-    /// object-node rows (as the plain step's `n`).
+    /// One training step on the batch of `units` (at least two), for a model with the force at
+    /// the decoder: the loss of [`GraspNet::noisy_loss_shared`] on [`Dataset::batch_shared`]'s
+    /// batch, back-propagated into the model's gradients, then Adam's step. Returns the loss and
+    /// the batch's samples' object-node rows (as the plain step's `n`).
     pub fn step(
         &mut self,
         model: &GraspNet,
@@ -182,34 +189,83 @@ impl SplitStep {
         assert!(units.len() >= 2, "a split step needs two graphs");
         let (g, pos, graph_of, force, t) = data.batch_shared(units);
         let (pos, t) = model.shared_noise(&g, &pos, &graph_of, &t);
-        let mid = units.len() / 2;
-        let half_of = |range: std::ops::Range<usize>| {
-            let parts: Vec<&GraphInput> =
-                units[range].iter().map(|u| &data.graphs[u[0].0]).collect();
-            GraphInput::union(&parts)
-        };
-        let (g_a, g_b) = (half_of(0..mid), half_of(mid..units.len()));
-        let n_a = g_a.n_nodes();
-        let pos_a = pos.narrow(0, 0, n_a);
-        let pos_b = pos.narrow(0, n_a, g_b.n_nodes());
-        // forward: the helper's half while this thread runs its own
-        if let Side::Thread { jobs, .. } = &self.side {
-            jobs.as_ref()
-                .expect("the helper runs")
-                .send(Job::Latents(g_b.shallow_clone(), pos_b.shallow_clone()))
-                .expect("the helper runs");
-        }
-        let h_a = self.own.latents(model, &g_a, &pos_a);
-        let h_b = match &mut self.side {
-            Side::Thread { latents, .. } => latents.recv().expect("the helper runs"),
-            Side::Inline { replica, half } => half.latents(replica, &g_b, &pos_b),
-        };
-        let (h_a, h_b) = (h_a.set_requires_grad(true), h_b.set_requires_grad(true));
+        let rows: Vec<usize> = units.iter().map(|u| u[0].0).collect();
+        // the processor does not read the force: any value per graph
+        let (h_a, h_b) = self.latents(model, data, &rows, &pos, &g.contact_count.ones_like());
         let h = Tensor::cat(&[&h_a, &h_b], 0);
         let out = model.decode_shared(&g, &h, &graph_of, &force, pos.kind());
         let loss = model.shared_loss(&g, &out, &graph_of, &t, sets);
-        let n = t.size()[0] as f64;
-        // backward: the loss to the latents (and the decoder), then both halves at once
+        self.backward_and_step(&loss, &h_a, &h_b, opt);
+        (loss.detach(), t.size()[0] as f64)
+    }
+
+    /// One training step on the batch of `samples` (at least two), for a model without the
+    /// force at the decoder: the loss of [`GraspNet::noisy_loss`] on [`Dataset::batch`]'s batch,
+    /// as [`SplitStep::step`]. Returns the loss and the batch's object nodes.
+    pub fn step_plain(
+        &mut self,
+        model: &GraspNet,
+        data: &Dataset,
+        samples: &[Sample],
+        sets: Option<&ContrastSets>,
+        opt: &mut Adam,
+    ) -> (Tensor, f64) {
+        assert!(samples.len() >= 2, "a split step needs two graphs");
+        let (g, pos, force, t) = data.batch(samples);
+        let (pos, t) = model.plain_noise(&g, &pos, &t);
+        let rows: Vec<usize> = samples.iter().map(|s| s.0).collect();
+        let (h_a, h_b) = self.latents(model, data, &rows, &pos, &force);
+        let h = Tensor::cat(&[&h_a, &h_b], 0);
+        let out = model.decode_plain(&g, &h, pos.kind());
+        let loss = model.plain_loss(&g, &out, &t, sets);
+        self.backward_and_step(&loss, &h_a, &h_b, opt);
+        (loss.detach(), g.n_object() as f64)
+    }
+
+    /// The latents of the union of the graphs of `rows` at `positions` (the union's) under
+    /// `force` (one per graph), as two halves: the first half of the graphs on this thread, the
+    /// second on the replica's; both leaves of the loss's autograd graph.
+    fn latents(
+        &mut self,
+        model: &GraspNet,
+        data: &Dataset,
+        rows: &[usize],
+        positions: &Tensor,
+        force: &Tensor,
+    ) -> (Tensor, Tensor) {
+        let mid = rows.len() / 2;
+        let half_of = |range: std::ops::Range<usize>| {
+            let parts: Vec<&GraphInput> = rows[range].iter().map(|&r| &data.graphs[r]).collect();
+            GraphInput::union(&parts)
+        };
+        let (g_a, g_b) = (half_of(0..mid), half_of(mid..rows.len()));
+        let n_a = g_a.n_nodes();
+        let pos_a = positions.narrow(0, 0, n_a);
+        let pos_b = positions.narrow(0, n_a, g_b.n_nodes());
+        let (ga, gb) = (g_a.n_graphs(), g_b.n_graphs());
+        let (f_a, f_b) = (force.narrow(0, 0, ga), force.narrow(0, ga, gb));
+        // the helper's half while this thread runs its own
+        if let Side::Thread { jobs, .. } = &self.side {
+            jobs.as_ref()
+                .expect("the helper runs")
+                .send(Job::Latents(
+                    g_b.shallow_clone(),
+                    pos_b.shallow_clone(),
+                    f_b.copy(),
+                ))
+                .expect("the helper runs");
+        }
+        let h_a = self.own.latents(model, &g_a, &pos_a, &f_a);
+        let h_b = match &mut self.side {
+            Side::Thread { latents, .. } => latents.recv().expect("the helper runs"),
+            Side::Inline { replica, half } => half.latents(replica, &g_b, &pos_b, &f_b),
+        };
+        (h_a.set_requires_grad(true), h_b.set_requires_grad(true))
+    }
+
+    /// Back-propagates `loss` to the latents `h_a`, `h_b` (and the decoder), then both halves at
+    /// once, adds the replica's gradients to the model's and takes Adam's step.
+    fn backward_and_step(&mut self, loss: &Tensor, h_a: &Tensor, h_b: &Tensor, opt: &mut Adam) {
         opt.zero_grad();
         for v in &mut self.replica_vars {
             v.zero_grad();
@@ -246,7 +302,6 @@ impl SplitStep {
             }
         });
         opt.step();
-        (loss.detach(), n)
     }
 }
 

@@ -58,8 +58,8 @@ pub struct TrainOptions {
     /// Within an epoch, checkpoint when this many seconds have passed since the last checkpoint
     /// (0: after every step; infinite: at the epochs' ends only).
     pub checkpoint_seconds: f64,
-    /// On the CPU, with the force at the decoder: each step's encoder and processor pass split
-    /// between two threads ([`crate::split`]; the same halves on one thread).
+    /// On the CPU: each step's encoder and processor pass split between two threads
+    /// ([`crate::split`]; the same halves on one thread).
     pub split: bool,
 }
 
@@ -945,11 +945,11 @@ pub fn train(
             cause,
         })?;
     }
-    // on the CPU, the shared pass split between two threads (see `split`), whatever the
+    // on the CPU, each step's pass split between two threads (see `split`), whatever the
     // thread count, each with half of libtorch's threads; all of them for validation
     let threads = tch::get_num_threads().max(1) as usize;
-    let mut split = (shared && opts.split && model.device() == Device::Cpu)
-        .then(|| SplitStep::new(model, threads));
+    let mut split =
+        (opts.split && model.device() == Device::Cpu).then(|| SplitStep::new(model, threads));
     let per_half = (threads / 2).max(1) as i32;
     let mut last_checkpoint = Instant::now();
     for epoch in state.epochs_done + 1..=opts.epochs {
@@ -977,9 +977,22 @@ pub fn train(
             opt.lr = learning_rate(opts.lr_start, opts.lr_end, state.steps_done, total);
             tch::manual_seed(step_seed(opts.seed, state.steps_done));
             let sets = contrast.then(|| contrast_sets(data, chunk, &scales));
-            let (loss, n) = if let Some(split) = split.as_mut().filter(|_| chunk.len() >= 2) {
-                let refs: Vec<&[Sample]> = chunk.iter().map(Vec::as_slice).collect();
-                split.step(model, data, &refs, sets.as_ref(), &mut opt)
+            // a split step takes Adam's step itself; it needs two graphs
+            let graphs = if shared {
+                chunk.len()
+            } else {
+                chunk.iter().map(Vec::len).sum()
+            };
+            let split_step = split.as_mut().filter(|_| graphs >= 2);
+            let stepped = split_step.is_some();
+            let (loss, n) = if let Some(split) = split_step {
+                if shared {
+                    let refs: Vec<&[Sample]> = chunk.iter().map(Vec::as_slice).collect();
+                    split.step(model, data, &refs, sets.as_ref(), &mut opt)
+                } else {
+                    let flat: Vec<Sample> = chunk.iter().flatten().copied().collect();
+                    split.step_plain(model, data, &flat, sets.as_ref(), &mut opt)
+                }
             } else if shared {
                 let refs: Vec<&[Sample]> = chunk.iter().map(Vec::as_slice).collect();
                 let (g, pos, graph_of, force, t) = data.batch_shared(&refs);
@@ -992,7 +1005,7 @@ pub fn train(
                 let n = g.n_object() as f64;
                 (model.noisy_loss(&g, &pos, &force, &t, sets.as_ref()), n)
             };
-            if split.is_none() || chunk.len() < 2 {
+            if !stepped {
                 opt.backward_step(&loss);
             }
             let l = loss.double_value(&[]);
