@@ -22,7 +22,7 @@ DEMO_PAD_SPACING ?= 0.005
 DEMO_PRESET ?= cpu
 # config fields over the preset's (empty for the preset as is): of the pads only the nodes with
 # a contact edge (368 nodes per graph instead of 641; the same ranking at 4 epochs on make
-# demo-fresh's grasps, training steps 1.8x as fast in make bench-nn), and the time spent on 6
+# demo-fresh's grasps, training steps 1.3x as fast in make bench-nn, split), and the time spent on 6
 # epochs instead of 4 (per-group tau there 0.45 / 0.48 at 4 epochs, 0.50 / 0.47 at 6)
 DEMO_CONFIG ?= pipelines/demo-model.json
 DEMO_EPOCHS ?= 6

@@ -446,14 +446,14 @@ fn the_cpu_preset_shares_a_ramps_substeps_and_predicts_every_substep() {
     let w = Workdir::new();
     // 4 train rows of 3 substeps: with 2 substeps per unit, units of 2 and 1 per row, 2 per step
     write_graphs(&w);
-    let r = w
-        .run(
+    let train = |dir: &str, threads: &str| {
+        w.run(
             "train",
             &[
                 "-i",
                 "graphs.parquet",
                 "--model-dir",
-                "model",
+                dir,
                 "--epochs",
                 "2",
                 "--preset",
@@ -463,10 +463,12 @@ fn the_cpu_preset_shares_a_ramps_substeps_and_predicts_every_substep() {
                 "--batch-size",
                 "2",
                 "-j",
-                "2",
+                threads,
             ],
         )
-        .ok();
+        .ok()
+    };
+    let r = train("model", "2");
     assert!(
         r.stderr()
             .contains("train: epochs 1..2 on 12 samples (6 validation)"),
@@ -499,26 +501,7 @@ fn the_cpu_preset_shares_a_ramps_substeps_and_predicts_every_substep() {
     );
     // each step's pass split between two threads, or its halves one after the other on one
     // thread: the same model
-    w.run(
-        "train",
-        &[
-            "-i",
-            "graphs.parquet",
-            "--model-dir",
-            "model-j1",
-            "--epochs",
-            "2",
-            "--preset",
-            "cpu",
-            "--substeps-per-graph",
-            "2",
-            "--batch-size",
-            "2",
-            "-j",
-            "1",
-        ],
-    )
-    .ok();
+    train("model-j1", "1");
     predict_test_split(&w, "model-j1").ok();
     assert_eq!(
         read_preds(&w, "preds.parquet"),

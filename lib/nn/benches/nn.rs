@@ -671,7 +671,7 @@ fn section_family(threads: usize, quick: bool, full: bool) {
 fn section_training(path: &str, device: Device, threads: usize, quick: bool, full: bool) {
     use defgrasp_core::io::{Location, read_rows};
     use defgrasp_core::schema::graphs;
-    use defgrasp_nn::train::{Sample, contrast_scales, contrast_sets, epoch_batches};
+    use defgrasp_nn::train::{Sample, contrast_scales, contrast_sets, epoch_batches, train_step};
     let rows: Vec<GraphRow> =
         read_rows(&Location::parse(path), &graphs::spec(), graphs::from_batch)
             .unwrap_or_else(|e| panic!("--train-graphs: {e}"));
@@ -798,37 +798,22 @@ fn section_training(path: &str, device: Device, threads: usize, quick: bool, ful
         let t0 = Instant::now();
         for chunk in &batches {
             let sets = contrast.then(|| contrast_sets(&data, chunk, &scales));
-            let graphs = if shared {
-                chunk.len()
+            // the split cases step as `train` does
+            let loss = if let Some((step, adam)) = split_step.as_mut() {
+                train_step(&m, &data, chunk, sets.as_ref(), Some(step), adam).0
             } else {
-                chunk.iter().map(Vec::len).sum()
-            };
-            if let Some((step, adam)) = split_step.as_mut().filter(|_| graphs >= 2) {
-                let (loss, _) = if shared {
+                let loss = if shared {
                     let refs: Vec<&[Sample]> = chunk.iter().map(Vec::as_slice).collect();
-                    step.step(&m, &data, &refs, sets.as_ref(), adam)
+                    let (g, pos, graph_of, force, t) = data.batch_shared(&refs);
+                    m.noisy_loss_shared(&g, &pos, &graph_of, &force, &t, sets.as_ref())
                 } else {
                     let flat: Vec<Sample> = chunk.iter().flatten().copied().collect();
-                    step.step_plain(&m, &data, &flat, sets.as_ref(), adam)
+                    let (g, pos, force, t) = data.batch(&flat);
+                    m.noisy_loss(&g, &pos, &force, &t, sets.as_ref())
                 };
-                let _ = loss.double_value(&[]);
-                done += chunk.iter().map(Vec::len).sum::<usize>();
-                steps += 1;
-                if t0.elapsed().as_secs_f64() > budget {
-                    break;
-                }
-                continue;
-            }
-            let loss = if shared {
-                let refs: Vec<&[Sample]> = chunk.iter().map(Vec::as_slice).collect();
-                let (g, pos, graph_of, force, t) = data.batch_shared(&refs);
-                m.noisy_loss_shared(&g, &pos, &graph_of, &force, &t, sets.as_ref())
-            } else {
-                let flat: Vec<Sample> = chunk.iter().flatten().copied().collect();
-                let (g, pos, force, t) = data.batch(&flat);
-                m.noisy_loss(&g, &pos, &force, &t, sets.as_ref())
+                opt.backward_step(&loss);
+                loss
             };
-            opt.backward_step(&loss);
             let _ = loss.double_value(&[]);
             done += chunk.iter().map(Vec::len).sum::<usize>();
             steps += 1;

@@ -324,11 +324,24 @@ impl GraspNet {
         graph_of: &[i64],
         targets: &Tensor,
     ) -> (Tensor, Tensor) {
+        self.with_noise(g, positions, targets, || sample_object_rows(g, graph_of))
+    }
+
+    /// The configured noise on the interior-node positions of `g` and the displacement
+    /// targets (rows: the node rows `target_rows()`) reduced by it; both unchanged without
+    /// noise.
+    fn with_noise(
+        &self,
+        g: &GraphInput,
+        positions: &Tensor,
+        targets: &Tensor,
+        target_rows: impl FnOnce() -> Tensor,
+    ) -> (Tensor, Tensor) {
         if self.config.noise_std == 0.0 {
             return (positions.shallow_clone(), targets.shallow_clone());
         }
         let noise = self.interior_noise(g, positions);
-        let obj_noise = noise.index_select(0, &sample_object_rows(g, graph_of));
+        let obj_noise = noise.index_select(0, &target_rows());
         let t = Tensor::cat(
             &[targets.narrow(1, 0, 1), targets.narrow(1, 1, 3) - obj_noise],
             1,
@@ -560,17 +573,7 @@ impl GraspNet {
         positions: &Tensor,
         targets: &Tensor,
     ) -> (Tensor, Tensor) {
-        if self.config.noise_std == 0.0 {
-            return (positions.shallow_clone(), targets.shallow_clone());
-        }
-        let noise = self.interior_noise(g, positions);
-        let noisy = positions + &noise;
-        let obj_noise = noise.index_select(0, &g.object_index);
-        let targets = Tensor::cat(
-            &[targets.narrow(1, 0, 1), targets.narrow(1, 1, 3) - obj_noise],
-            1,
-        );
-        (noisy, targets)
+        self.with_noise(g, positions, targets, || g.object_index.shallow_clone())
     }
 
     /// The loss with the configured Gaussian noise on interior-node positions (m); the

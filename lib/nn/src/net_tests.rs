@@ -574,6 +574,66 @@ fn cpu_config() -> ModelConfig {
 /// Every trainable variable's gradient after `loss.backward()`, the gradients then cleared.
 fn gradients(m: &GraspNet, loss: &Tensor) -> Vec<Tensor> {
     loss.backward();
+    take_gradients(m)
+}
+
+/// `model_with_stats` with every weight halved. PyTorch's default init without the
+/// zero-initialised residuals compounds through the blocks (outputs of about 1500 normalised
+/// units on the box graphs, whose log stress overflows float32): halved, the comparisons run
+/// where the losses and gradients are finite, with every weight still taking part.
+fn halved_model(cfg: ModelConfig, rows: &[GraphRow]) -> GraspNet {
+    let m = model_with_stats(cfg, rows);
+    tch::no_grad(|| {
+        for mut v in m.vs.trainable_variables() {
+            let _ = v.f_mul_scalar_(0.5).unwrap();
+        }
+    });
+    m
+}
+
+/// A split step's loss and the gradients it left in `m` match the plain step's (`plain`,
+/// `plain_grads`) on one thread and on two, and the two give the same bits. `step` runs one
+/// split step with the given split and Adam, after `tch::manual_seed(seed)` (the plain step's
+/// seed, so that the noise is the same); it returns the loss and the rows it is a mean over,
+/// which must be `n`.
+fn assert_split_matches_plain(
+    m: &GraspNet,
+    plain: &Tensor,
+    plain_grads: &[Tensor],
+    n: f64,
+    seed: i64,
+    step: impl Fn(&mut crate::split::SplitStep, &mut crate::adam::Adam) -> (Tensor, f64),
+) {
+    let mut by_threads = Vec::new();
+    for threads in [1, 2] {
+        // Adam at a zero learning rate leaves the weights, and the gradients it stepped on
+        let mut opt = crate::adam::Adam::new(&m.vs, 0.0);
+        let mut split = crate::split::SplitStep::new(m, threads);
+        tch::manual_seed(seed);
+        let (loss, rows) = step(&mut split, &mut opt);
+        assert_eq!(rows, n);
+        assert_close("loss", &loss, &plain.detach(), 1e-5);
+        let gs = take_gradients(m);
+        assert_eq!(gs.len(), plain_grads.len());
+        for (i, (a, b)) in gs.iter().zip(plain_grads).enumerate() {
+            assert_close(&format!("gradient {i} on {threads} thread(s)"), a, b, 1e-4);
+        }
+        by_threads.push((loss, gs));
+    }
+    assert!(
+        plain_grads.iter().map(max_abs).sum::<f64>() > 0.0,
+        "gradients flowed"
+    );
+    // the halves are the same on one thread or two: the same bits
+    let ((l1, g1), (l2, g2)) = (&by_threads[0], &by_threads[1]);
+    assert_eq!(l1.double_value(&[]), l2.double_value(&[]));
+    for (a, b) in g1.iter().zip(g2) {
+        assert!(a.equal(b), "one thread and two give the same gradients");
+    }
+}
+
+/// Every trainable variable's gradient, the gradients then cleared.
+fn take_gradients(m: &GraspNet) -> Vec<Tensor> {
     m.vs.trainable_variables()
         .iter()
         .map(|v| {
@@ -596,16 +656,7 @@ fn substeps_sharing_one_processor_pass_give_the_plain_losses_and_gradients() {
         box_graph(&BoxSpec::default(), 0),
         box_graph(&BoxSpec::default(), 1),
     ];
-    let m = model_with_stats(cpu_config(), &rows);
-    // PyTorch's default init without the zero-initialised residuals compounds through the
-    // blocks (outputs of about 1500 normalised units here, whose log stress overflows float32):
-    // halve every weight, so the comparison runs where the losses and gradients are finite,
-    // with every weight still taking part
-    tch::no_grad(|| {
-        for mut v in m.vs.trainable_variables() {
-            let _ = v.f_mul_scalar_(0.5).unwrap();
-        }
-    });
+    let m = halved_model(cpu_config(), &rows);
     let data = Dataset::new(&rows, Device::Cpu).unwrap();
     let units: [&[crate::train::Sample]; 2] = [&[(0, 0), (0, 2), (0, 3)], &[(1, 1), (1, 0)]];
     let (g, pos, graph_of, force, t) = data.batch_shared(&units);
@@ -645,13 +696,7 @@ fn a_step_split_between_two_threads_gives_the_plain_loss_and_gradients() {
         noise_std: 2e-4,
         ..cpu_config()
     };
-    let m = model_with_stats(cfg, &rows);
-    // as in the shared-substeps test: halved weights keep the losses finite
-    tch::no_grad(|| {
-        for mut v in m.vs.trainable_variables() {
-            let _ = v.f_mul_scalar_(0.5).unwrap();
-        }
-    });
+    let m = halved_model(cfg, &rows);
     let data = Dataset::new(&rows, Device::Cpu).unwrap();
     let units: [&[crate::train::Sample]; 3] = [&[(0, 0), (0, 2)], &[(1, 2)], &[(2, 0), (2, 2)]];
     let keys: Vec<usize> = units.iter().flat_map(|u| u.iter().map(|s| s.1)).collect();
@@ -662,40 +707,9 @@ fn a_step_split_between_two_threads_gives_the_plain_loss_and_gradients() {
     let (g, pos, graph_of, force, t) = data.batch_shared(&units);
     let plain = m.noisy_loss_shared(&g, &pos, &graph_of, &force, &t, Some(&sets));
     let gp = gradients(&m, &plain);
-    let mut by_threads = Vec::new();
-    for threads in [1, 2] {
-        // Adam at a zero learning rate leaves the weights, and the gradients it stepped on
-        let mut opt = crate::adam::Adam::new(&m.vs, 0.0);
-        let mut split = crate::split::SplitStep::new(&m, threads);
-        tch::manual_seed(11);
-        let (loss, n) = split.step(&m, &data, &units, Some(&sets), &mut opt);
-        assert_eq!(n, t.size()[0] as f64);
-        assert_close("loss", &loss, &plain.detach(), 1e-5);
-        let gs: Vec<Tensor> =
-            m.vs.trainable_variables()
-                .iter()
-                .map(|v| {
-                    let c = v.grad().copy();
-                    let _ = v.grad().zero_();
-                    c
-                })
-                .collect();
-        assert_eq!(gs.len(), gp.len());
-        for (i, (a, b)) in gs.iter().zip(&gp).enumerate() {
-            assert_close(&format!("gradient {i} on {threads} thread(s)"), a, b, 1e-4);
-        }
-        by_threads.push((loss, gs));
-    }
-    assert!(
-        gp.iter().map(max_abs).sum::<f64>() > 0.0,
-        "gradients flowed"
-    );
-    // the halves are the same on one thread or two: the same bits
-    let ((l1, g1), (l2, g2)) = (&by_threads[0], &by_threads[1]);
-    assert_eq!(l1.double_value(&[]), l2.double_value(&[]));
-    for (a, b) in g1.iter().zip(g2) {
-        assert!(a.equal(b), "one thread and two give the same gradients");
-    }
+    assert_split_matches_plain(&m, &plain, &gp, t.size()[0] as f64, 11, |split, opt| {
+        split.step(&m, &data, &units, Some(&sets), opt)
+    });
 }
 
 #[test]
@@ -707,47 +721,16 @@ fn a_split_step_of_samples_on_their_own_graphs_gives_the_plain_loss_and_gradient
         noise_std: 2e-4,
         ..small_config()
     };
-    let m = model_with_stats(cfg, &rows);
-    tch::no_grad(|| {
-        for mut v in m.vs.trainable_variables() {
-            let _ = v.f_mul_scalar_(0.5).unwrap();
-        }
-    });
+    let m = halved_model(cfg, &rows);
     let data = Dataset::new(&rows, Device::Cpu).unwrap();
     let samples: [crate::train::Sample; 5] = [(0, 0), (1, 2), (2, 1), (0, 3), (2, 2)];
     tch::manual_seed(5);
     let (g, pos, force, t) = data.batch(&samples);
     let plain = m.noisy_loss(&g, &pos, &force, &t, None);
     let gp = gradients(&m, &plain);
-    let mut by_threads = Vec::new();
-    for threads in [1, 2] {
-        let mut opt = crate::adam::Adam::new(&m.vs, 0.0);
-        let mut split = crate::split::SplitStep::new(&m, threads);
-        tch::manual_seed(5);
-        let (loss, n) = split.step_plain(&m, &data, &samples, None, &mut opt);
-        assert_eq!(n, g.n_object() as f64);
-        assert_close("loss", &loss, &plain.detach(), 1e-5);
-        let gs: Vec<Tensor> =
-            m.vs.trainable_variables()
-                .iter()
-                .map(|v| {
-                    let c = v.grad().copy();
-                    let _ = v.grad().zero_();
-                    c
-                })
-                .collect();
-        for (i, (a, b)) in gs.iter().zip(&gp).enumerate() {
-            assert_close(&format!("gradient {i} on {threads} thread(s)"), a, b, 1e-4);
-        }
-        by_threads.push(gs);
-    }
-    assert!(
-        gp.iter().map(max_abs).sum::<f64>() > 0.0,
-        "gradients flowed"
-    );
-    for (a, b) in by_threads[0].iter().zip(&by_threads[1]) {
-        assert!(a.equal(b), "one thread and two give the same gradients");
-    }
+    assert_split_matches_plain(&m, &plain, &gp, g.n_object() as f64, 5, |split, opt| {
+        split.step_plain(&m, &data, &samples, None, opt)
+    });
 }
 
 #[test]

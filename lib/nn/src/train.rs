@@ -25,7 +25,7 @@ use tch::{Device, Kind, Tensor};
 
 use crate::adam::Adam;
 use crate::graph::{GraphInput, targets};
-use crate::net::{GraspNet, NnError, write_atomic};
+use crate::net::{ContrastSets, GraspNet, NnError, write_atomic};
 use crate::normalize::Accumulators;
 use crate::split::SplitStep;
 
@@ -908,6 +908,41 @@ pub fn step_seed(seed: u64, step: u64) -> i64 {
     (seed ^ step.wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15)) as i64
 }
 
+/// One optimiser step on the batch `chunk` (units of samples of one row each): its loss,
+/// back-propagated, and Adam's step; with `split`, the encoder and processor pass in two halves
+/// on two threads ([`SplitStep`]) when the batch has two graphs (ramps with the force at the
+/// decoder, samples otherwise). Returns the loss and the object-node rows it is a mean over.
+pub fn train_step(
+    model: &GraspNet,
+    data: &Dataset,
+    chunk: &[Vec<Sample>],
+    sets: Option<&ContrastSets>,
+    split: Option<&mut SplitStep>,
+    opt: &mut Adam,
+) -> (Tensor, f64) {
+    let (loss, n) = if model.config.force_at_decoder() {
+        let units: Vec<&[Sample]> = chunk.iter().map(Vec::as_slice).collect();
+        if let Some(split) = split.filter(|_| units.len() >= 2) {
+            return split.step(model, data, &units, sets, opt);
+        }
+        let (g, pos, graph_of, force, t) = data.batch_shared(&units);
+        let loss = model.noisy_loss_shared(&g, &pos, &graph_of, &force, &t, sets);
+        (loss, t.size()[0] as f64)
+    } else {
+        let flat: Vec<Sample> = chunk.iter().flatten().copied().collect();
+        if let Some(split) = split.filter(|_| flat.len() >= 2) {
+            return split.step_plain(model, data, &flat, sets, opt);
+        }
+        let (g, pos, force, t) = data.batch(&flat);
+        (
+            model.noisy_loss(&g, &pos, &force, &t, sets),
+            g.n_object() as f64,
+        )
+    };
+    opt.backward_step(&loss);
+    (loss, n)
+}
+
 /// Trains `model` in place from `state` up to `opts.epochs`, checkpointing into `dir` after
 /// every epoch (and within one every `opts.checkpoint_seconds`); returns the whole history
 /// (`history` holds the epochs of earlier runs). `adam` is the optimiser state of the
@@ -927,7 +962,6 @@ pub fn train(
 ) -> Result<Vec<EpochRecord>, NnError> {
     let b = opts.batch_size.max(1);
     let k = opts.substeps_per_graph.max(1);
-    let shared = model.config.force_at_decoder();
     // the grasp-contrast term compares grasps of one object, modulus and substep in a batch
     let contrast = model.config.rank_loss_weight > 0.0;
     let groups = contrast.then_some((data.groups.as_slice(), opts.grasps_per_set.unwrap_or(b)));
@@ -977,37 +1011,7 @@ pub fn train(
             opt.lr = learning_rate(opts.lr_start, opts.lr_end, state.steps_done, total);
             tch::manual_seed(step_seed(opts.seed, state.steps_done));
             let sets = contrast.then(|| contrast_sets(data, chunk, &scales));
-            // a split step takes Adam's step itself; it needs two graphs
-            let graphs = if shared {
-                chunk.len()
-            } else {
-                chunk.iter().map(Vec::len).sum()
-            };
-            let split_step = split.as_mut().filter(|_| graphs >= 2);
-            let stepped = split_step.is_some();
-            let (loss, n) = if let Some(split) = split_step {
-                if shared {
-                    let refs: Vec<&[Sample]> = chunk.iter().map(Vec::as_slice).collect();
-                    split.step(model, data, &refs, sets.as_ref(), &mut opt)
-                } else {
-                    let flat: Vec<Sample> = chunk.iter().flatten().copied().collect();
-                    split.step_plain(model, data, &flat, sets.as_ref(), &mut opt)
-                }
-            } else if shared {
-                let refs: Vec<&[Sample]> = chunk.iter().map(Vec::as_slice).collect();
-                let (g, pos, graph_of, force, t) = data.batch_shared(&refs);
-                let n = t.size()[0] as f64;
-                let loss = model.noisy_loss_shared(&g, &pos, &graph_of, &force, &t, sets.as_ref());
-                (loss, n)
-            } else {
-                let flat: Vec<Sample> = chunk.iter().flatten().copied().collect();
-                let (g, pos, force, t) = data.batch(&flat);
-                let n = g.n_object() as f64;
-                (model.noisy_loss(&g, &pos, &force, &t, sets.as_ref()), n)
-            };
-            if !stepped {
-                opt.backward_step(&loss);
-            }
+            let (loss, n) = train_step(model, data, chunk, sets.as_ref(), split.as_mut(), &mut opt);
             let l = loss.double_value(&[]);
             sum += l * n;
             nodes += n;
