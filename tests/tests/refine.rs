@@ -191,6 +191,78 @@ fn refines_selected_groups_before_and_after_deterministically() {
 }
 
 #[test]
+fn zero_steps_rank_and_select_only_and_bf16_ranks_alike() {
+    let w = Workdir::new();
+    setup(&w);
+    let model = model_dir();
+    let run = |steps: &str, bf16: bool, out: &str| -> (String, Vec<RefinedRow>) {
+        let mut a = three_steps_of(&model, "low:2,high:2,random:1", out);
+        let k = a.iter().position(|x| *x == "--steps").unwrap();
+        a[k + 1] = steps;
+        if bf16 {
+            a.push("--bf16");
+        }
+        let r = w.run("refine", &a).ok();
+        (r.stderr().to_string(), read_refined(&w, out))
+    };
+    let (log, ranked) = run("0", false, "ranked.parquet");
+    assert!(log.contains("0 forward passes"), "{log}");
+    let (_, ranked16) = run("0", true, "ranked16.parquet");
+    for rows in [&ranked, &ranked16] {
+        assert_eq!(rows.len(), 10);
+        for pair in rows.chunks(2) {
+            let (b, a) = (&pair[0], &pair[1]);
+            assert_eq!(a.refine_status, "unchanged");
+            assert_eq!(a.grasp.pose, b.grasp.pose);
+            assert_eq!(a.q_history, vec![b.q_pred_before]);
+            assert_eq!(a.q_pred_after, a.q_pred_before);
+            assert!(a.accepted.is_empty());
+        }
+    }
+    // bfloat16 ranking: every grasp's predicted Q within a few percent of float32's
+    let q_of = |rows: &[RefinedRow]| -> Vec<(u32, f64)> {
+        rows.iter()
+            .filter(|r| r.stage == "before")
+            .map(|r| (r.source_grasp_id, r.q_pred_before))
+            .collect()
+    };
+    let q32 = q_of(&ranked);
+    let (mut compared, mut moved) = (0, 0);
+    for (id, q16) in q_of(&ranked16) {
+        if let Some((_, q)) = q32.iter().find(|(i, _)| *i == id) {
+            assert!(
+                (q16 - q).abs() <= 0.03 * q.abs(),
+                "grasp {id}: {q16} vs {q}"
+            );
+            compared += 1;
+            moved += usize::from(q16 != *q);
+        }
+    }
+    assert!(compared >= 3, "the two rankings share grasps");
+    assert!(moved > 0, "--bf16 ranks in bfloat16");
+    // refined after a bfloat16 ranking: the same float32 refinement of every grasp both select,
+    // from the float32 value of the start
+    let (_, refined) = run("3", false, "refined.parquet");
+    let (_, refined16) = run("3", true, "refined16.parquet");
+    let mut same = 0;
+    for pair in refined16.chunks(2) {
+        let Some(other) = refined.chunks(2).find(|o| {
+            o[0].source_grasp_id == pair[0].source_grasp_id && o[0].group == pair[0].group
+        }) else {
+            continue;
+        };
+        assert_eq!(pair[1].grasp, other[1].grasp);
+        assert_eq!(pair[1].q_history, other[1].q_history);
+        assert_eq!(pair[1].q_pred_after, other[1].q_pred_after);
+        let (q16, q) = (pair[0].q_pred_before, other[0].q_pred_before);
+        assert!((q16 - q).abs() <= 1e-4 * q.abs(), "{q16} vs {q}");
+        assert_eq!(q16, pair[1].q_history[0]);
+        same += 1;
+    }
+    assert!(same >= 3, "the two runs share selected grasps");
+}
+
+#[test]
 fn svgd_moves_a_group_jointly_and_refusal_keeps_the_starts() {
     let w = Workdir::new();
     setup(&w);

@@ -61,6 +61,7 @@ const EXAMPLES: &str = "Examples:
   refine --model-dir model/ --objects o.parquet --grasps g.parquet --objective mean-deformation \\
          --select low:10,high:10,random:10 --steps 12 --seed 1 --device cuda -o refined.parquet
   refine ... --select random:20 --maximize --no-anneal -o up.parquet   # pure ascent of 20 random grasps
+  refine ... --steps 0 --bf16 -o ranked.parquet  # rank and select only, ranking in bfloat16
   refine ... --select low:32 --method svgd --steps 50 -o modes.parquet  # 32 grasps spread over modes of low Q
   femsim --objects o.parquet --grasps refined.parquet -o sims-refined/  # ground truth of before and after";
 
@@ -158,6 +159,12 @@ struct Args {
     /// Candidates per forward pass when ranking.
     #[arg(long, value_name = "N", default_value_t = 8)]
     batch_size: usize,
+    /// Rank the candidates with the model in bfloat16 (refinement stays in float32): several
+    /// times faster where the CPU has bfloat16 units (AVX-512 BF16 or AMX), slower where it
+    /// has not. Predicted Q move by about a percent, so near-equal candidates may swap; the
+    /// selected grasps' `q_pred_before` is the float32 value their refinement starts from.
+    #[arg(long)]
+    bf16: bool,
     /// Seed of the random group and the annealing; the same inputs and seed give the same output.
     #[arg(long, value_name = "S", default_value_t = 0)]
     seed: u64,
@@ -353,6 +360,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         maximize: args.maximize,
         mode_radius: args.mode_radius,
         seed: args.seed,
+        rank_bf16: args.bf16,
     };
     let pb = defgrasp_cli::progress(0, "refine", quiet);
     let planned = session

@@ -171,10 +171,14 @@ fn main() {
         let n = n_refine * workers;
         // each worker: its own model, planner and context, one libtorch thread (as `refine`)
         let timed = |cfg: &RefineConfig,
+                     kind: Kind,
                      units: usize,
                      work: &(dyn Fn(&Planner, &ObjectContext, usize) + Sync)| {
             let init = || {
-                let m = GraspNet::load(dir.path(), device)?;
+                let mut m = GraspNet::load(dir.path(), device)?;
+                if kind != Kind::Float {
+                    m.set_kind(kind);
+                }
                 let ctx = ObjectContext::new(&obj, cfg, device).unwrap();
                 Ok::<_, defgrasp_nn::net::NnError>((m, ctx))
             };
@@ -188,15 +192,18 @@ fn main() {
         };
         // ranking: batches of candidates shared out to the workers
         let batches: Vec<&[_]> = poses.chunks(cfg.batch_size).collect();
-        rank_workers = Some(timed(&cfg, batches.len(), &|planner, ctx, k| {
-            let _ = planner.evaluate(ctx, batches[k]);
-        }));
+        let rank = |kind| {
+            timed(&cfg, kind, batches.len(), &|planner, ctx, k| {
+                let _ = planner.evaluate(ctx, batches[k]);
+            })
+        };
+        rank_workers = Some((rank(Kind::Float), rank(Kind::BFloat16)));
         for anneal in [true, false].into_iter().filter(|_| !rank_only) {
             let cfg = RefineConfig {
                 anneal: if anneal { cfg.anneal } else { None },
                 ..cfg.clone()
             };
-            let secs = timed(&cfg, n, &|planner, ctx, k| {
+            let secs = timed(&cfg, Kind::Float, n, &|planner, ctx, k| {
                 let _ = planner.refine(
                     ctx,
                     &poses[k],
@@ -218,13 +225,15 @@ fn main() {
         rank_s / 100.0,
         rank_s / 60.0
     );
-    if let Some(secs) = rank_workers {
-        println!(
-            "| rank (batches of {}), {workers} workers × 1 libtorch thread (as `refine` runs) | 100 | – | 100 | {secs:.1} | {:.2} | {:.2} |",
-            cfg.batch_size,
-            secs / 100.0,
-            secs / 60.0
-        );
+    if let Some((f32_s, bf16_s)) = rank_workers {
+        for (how, secs) in [("", f32_s), (", bfloat16 (`refine --bf16`)", bf16_s)] {
+            println!(
+                "| rank (batches of {}), {workers} workers × 1 libtorch thread (as `refine` runs){how} | 100 | – | 100 | {secs:.1} | {:.2} | {:.2} |",
+                cfg.batch_size,
+                secs / 100.0,
+                secs / 60.0
+            );
+        }
     }
     println!("| one forward + backward (∂Q/∂ξ) | 1 | – | 1 | {grad_s:.2} | {grad_s:.2} | – |");
     let refine_row = |anneal: bool, how: &str, grasps: &str, passes: &str, n: usize, secs: f64| {

@@ -1332,6 +1332,42 @@ impl<'a> Planner<'a> {
             forward_passes: passes,
         }
     }
+
+    /// `start` as a refinement of no steps at its already predicted `q` (the ranking's): what
+    /// [`Planner::refine`] gives with `steps` 0, without its forward pass. A start the ranking
+    /// could not evaluate (`q` not finite) goes through [`Planner::refine`], which says why.
+    pub fn unrefined(
+        &self,
+        ctx: &ObjectContext,
+        start: &Pose,
+        direction: Direction,
+        q: f64,
+        rng: &mut StreamRng,
+    ) -> Refinement {
+        if !q.is_finite() {
+            return self.refine(ctx, start, direction, rng);
+        }
+        let (finger_q, contacts, status) = match check_gripper(ctx, start) {
+            Ok(finger_q) => (
+                finger_q,
+                nearest_contacts(ctx, start),
+                RefineStatus::Unchanged,
+            ),
+            Err(e) => ([f64::NAN; 2], [f64::NAN; 6], RefineStatus::InvalidStart(e)),
+        };
+        Refinement {
+            direction,
+            q_before: q,
+            q_after: q,
+            pose: *start,
+            finger_q,
+            contacts,
+            q_history: vec![q],
+            accepted: Vec::new(),
+            forward_passes: 0,
+            status,
+        }
+    }
 }
 
 /// A standard normal draw (Box–Muller).
@@ -1539,6 +1575,93 @@ mod tests {
             .evaluate(&ctx, &poses[..1]);
         let id = ctx.latents.borrow().as_ref().unwrap().0;
         assert_eq!(id.0, &other as *const GraspNet as usize);
+    }
+
+    #[test]
+    fn zero_steps_without_a_pass_is_the_refinement_of_zero_steps() {
+        let _rng = crate::test_rng();
+        let model = small_model(Kind::Float);
+        let obj = cube(7, 0.006);
+        let cfg = RefineConfig {
+            kind: Kind::Float,
+            steps: 0,
+            ..config(Objective::MeanDeformation)
+        };
+        let planner = Planner::new(&model, cfg.clone()).unwrap();
+        let ctx = ObjectContext::new(&obj, &cfg, Device::Cpu).unwrap();
+        // valid starts, and one whose open gripper runs into the cube (the pads 8 cm lower)
+        let mut poses: Vec<Pose> = (0..3)
+            .map(|k| cube_grasp([0.1 * k as f64, -0.05], [0.001, 0.0, -0.001]))
+            .collect();
+        let mut low = poses[0];
+        low.translation.z -= 0.08;
+        poses.push(low);
+        let q = planner.evaluate(&ctx, &poses);
+        for (k, (p, q)) in poses.iter().zip(&q).enumerate() {
+            let q = q.as_ref().map_or(f64::NAN, |q| *q);
+            let mut rng = defgrasp_core::rng::stream(k as u64, "zero");
+            let full = planner.refine(&ctx, p, Direction::Minimize, &mut rng);
+            let quick = planner.unrefined(&ctx, p, Direction::Minimize, q, &mut rng);
+            assert_eq!(quick.status, full.status, "start {k}");
+            assert_eq!(quick.pose, full.pose);
+            let same = |a: &[f64], b: &[f64]| {
+                a.iter()
+                    .zip(b)
+                    .all(|(x, y)| x == y || (x.is_nan() && y.is_nan()))
+            };
+            assert!(same(&quick.finger_q, &full.finger_q) && same(&quick.contacts, &full.contacts));
+            assert_eq!((quick.q_history.len(), full.q_history.len()), (1, 1));
+            assert!(quick.accepted.is_empty() && full.accepted.is_empty());
+            if full.q_before.is_finite() {
+                // the ranking's value against the refinement's own pass
+                assert!(
+                    (quick.q_before - full.q_before).abs() <= 1e-5 * full.q_before.abs(),
+                    "start {k}: {} vs {}",
+                    quick.q_before,
+                    full.q_before
+                );
+                assert_eq!(quick.forward_passes, 0);
+            }
+        }
+        assert!(matches!(
+            planner
+                .unrefined(
+                    &ctx,
+                    &low,
+                    Direction::Minimize,
+                    1.0,
+                    &mut defgrasp_core::rng::stream(9, "zero")
+                )
+                .status,
+            RefineStatus::InvalidStart(_)
+        ));
+    }
+
+    #[test]
+    fn ranking_in_bfloat16_is_within_a_few_percent_of_float32() {
+        let _rng = crate::test_rng();
+        let model = small_model(Kind::Float);
+        let mut m16 = small_model(Kind::Float);
+        m16.vs.copy(&model.vs).unwrap();
+        m16.set_kind(Kind::BFloat16);
+        let obj = cube(7, 0.006);
+        let cfg = RefineConfig {
+            kind: Kind::Float,
+            ..config(Objective::MeanDeformation)
+        };
+        let ctx = ObjectContext::new(&obj, &cfg, Device::Cpu).unwrap();
+        let poses: Vec<Pose> = (0..4)
+            .map(|k| cube_grasp([0.1 * k as f64, 0.1], [0.0, 0.001, 0.0]))
+            .collect();
+        let q32 = Planner::new(&model, cfg.clone())
+            .unwrap()
+            .evaluate(&ctx, &poses);
+        let q16 = Planner::new(&m16, cfg).unwrap().evaluate(&ctx, &poses);
+        for (a, b) in q32.iter().zip(&q16) {
+            let (a, b) = (*a.as_ref().unwrap(), *b.as_ref().unwrap());
+            assert!(a != b, "the bfloat16 model computes in bfloat16");
+            assert!((a - b).abs() <= 0.03 * a.abs(), "{b} vs {a}");
+        }
     }
 
     #[test]

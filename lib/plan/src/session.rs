@@ -21,7 +21,7 @@ use defgrasp_grasp::contact::contact_width;
 use defgrasp_grasp::gripper::Pose;
 use defgrasp_nn::net::{GraspNet, NnError};
 use defgrasp_nn::workers::run_on_workers;
-use tch::Device;
+use tch::{Device, Kind};
 
 use crate::refine::{
     Direction, Group, ObjectContext, Planner, RefineConfig, RefineStatus, Refinement, select,
@@ -66,6 +66,12 @@ pub struct Session<'a> {
     /// Single-linkage radius of the modes (m).
     pub mode_radius: f64,
     pub seed: u64,
+    /// Rank the candidates with the model in bfloat16 (on the CPU, reusing each object's
+    /// latents); refinement stays in float32. Where the CPU has bfloat16 units (AVX-512 BF16,
+    /// AMX) this ranks several times faster; the predicted Q move by about a percent, so close
+    /// candidates may swap. The selected grasps' `q_pred_before` is then the float32 value
+    /// their refinement starts from (with `steps` 0, the ranking's own value).
+    pub rank_bf16: bool,
 }
 
 /// What [`Session::run`] reports as it goes.
@@ -199,7 +205,13 @@ impl Session<'_> {
             .collect();
         let slot_of: BTreeMap<usize, usize> =
             plans.iter().enumerate().map(|(k, p)| (p.0, k)).collect();
+        let rank_kind = if self.rank_bf16 {
+            Kind::BFloat16
+        } else {
+            Kind::Float
+        };
         let batch_q = pool.run(
+            rank_kind,
             batches.len(),
             |i| batches[i].0,
             |planner, ctx, i| {
@@ -245,8 +257,33 @@ impl Session<'_> {
             sets[k].push(i);
         }
         let (results, svgd_passes): (Vec<Refinement>, usize) = match self.method {
+            // rank and select only: each selected grasp as it is, at its ranking value
+            _ if cfg.steps == 0 => {
+                let r = pool.run(
+                    Kind::Float,
+                    total,
+                    |i| units[i].0,
+                    |planner, ctx, i| {
+                        let (o, g, q, group) = units[i];
+                        let obj = &objects[o];
+                        let mut rrng =
+                            rng::stream_of(self.seed, &[&"refine", &obj.object_id, &g.grasp_id]);
+                        let r = planner.unrefined(
+                            ctx,
+                            &Pose::from_row_major(&g.pose),
+                            group.direction(self.maximize),
+                            q,
+                            &mut rrng,
+                        );
+                        progress(Progress::Done(1));
+                        r
+                    },
+                )?;
+                (r, 0)
+            }
             Method::Descend => {
                 let r = pool.run(
+                    Kind::Float,
                     total,
                     |i| units[i].0,
                     |planner, ctx, i| {
@@ -268,6 +305,7 @@ impl Session<'_> {
             }
             Method::Svgd | Method::Langevin => {
                 let runs = pool.run(
+                    Kind::Float,
                     sets.len(),
                     |k| units[sets[k][0]].0,
                     |planner, ctx, k| {
@@ -334,6 +372,12 @@ impl Session<'_> {
         let mut gains = Vec::new();
         for (k, (&(_, g, q_rank, group), r)) in units.iter().zip(results).enumerate() {
             let dir = group.direction(self.maximize);
+            // ranked in bfloat16: the float32 value the refinement started from
+            let q_rank = if self.rank_bf16 && r.q_before.is_finite() {
+                r.q_before
+            } else {
+                q_rank
+            };
             summary.forward_passes += r.forward_passes;
             match r.status {
                 RefineStatus::Refined => summary.refined += 1,
@@ -414,16 +458,20 @@ struct Workers<'a> {
 }
 
 impl Workers<'_> {
-    /// `work(planner, context, unit)` for every unit in `0..n`, with the context of the object
+    /// `work(planner, context, unit)` for every unit in `0..n` with the model's weights in `kind`, with the context of the object
     /// (an index into `objects`) `object_of(unit)`; results in unit order.
     fn run<T: Send>(
         &self,
+        kind: Kind,
         n: usize,
         object_of: impl Fn(usize) -> usize + Sync,
         work: impl Fn(&Planner, &ObjectContext, usize) -> T + Sync,
     ) -> Result<Vec<T>, NnError> {
         let init = || {
-            let model = GraspNet::load(self.model_dir, self.device)?;
+            let mut model = GraspNet::load(self.model_dir, self.device)?;
+            if kind != Kind::Float {
+                model.set_kind(kind);
+            }
             Ok::<_, NnError>((model, BTreeMap::<usize, ObjectContext>::new()))
         };
         run_on_workers(self.workers, n, init, |(model, contexts), i| {
