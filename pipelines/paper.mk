@@ -56,6 +56,8 @@ endif
 PAPER_DEVICE ?= auto
 PAPER_GRAPHIFY_FLAGS ?=
 PAPER_FEMSIM_FLAGS ?=
+# further refine flags of the planning check, e.g. --bf16 to rank the candidates in bfloat16
+PAPER_REFINE_FLAGS ?=
 # The default modulus of the reference simulator, and ten log-spaced moduli in 1e4..1e7 Pa.
 PAPER_E0 ?= 5e5
 PAPER_MODULI ?= 1e4,2.15e4,4.64e4,1e5,2.15e5,4.64e5,1e6,2.15e6,4.64e6,1e7
@@ -200,7 +202,8 @@ $(P)/planning/refined.parquet: $(P)/real/model/config.json $(P)/grasps/real-$(PA
 	mkdir -p $(@D)
 	$(BIN)/refine --model-dir $(P)/real/model --objects $(P)/objects/real-$(PAPER_PLAN_OBJECT).parquet \
 	  --grasps $(P)/grasps/real-$(PAPER_PLAN_OBJECT).parquet --youngs-modulus $(PAPER_E0) \
-	  --objective mean-deformation --select $(PAPER_SELECT) --steps $(PAPER_STEPS) --seed $(SEED) -o $@
+	  --objective mean-deformation --select $(PAPER_SELECT) --steps $(PAPER_STEPS) --seed $(SEED) \
+	  $(PAPER_REFINE_FLAGS) -o $@
 $(P)/planning/sims.parquet: $(P)/planning/refined.parquet $(BIN)/femsim
 	$(BIN)/femsim --objects $(P)/objects/real-$(PAPER_PLAN_OBJECT).parquet --grasps $< --youngs $(PAPER_E0) $(PAPER_FEMSIM_FLAGS) -o $@
 $(P)/planning/table.md: $(P)/planning/sims.parquet $(P)/sims-e0/real-$(PAPER_PLAN_OBJECT).parquet
