@@ -66,6 +66,13 @@ pub struct FeatureConfig {
     /// sits on the object, the quantities that rank grasps within one object.
     #[serde(default)]
     pub grasp_descriptors: bool,
+    /// Six more node features: where the node sits relative to the grasp, its offset from the
+    /// plane midway between the pads along the closing axis and its offset from that axis
+    /// (3 + 3, m; see [`crate::features::grasp_frame`]). The squeeze moves the object's nodes
+    /// along and across the axis by amounts set by these offsets, which a node more than a few
+    /// edges from the pads otherwise cannot tell.
+    #[serde(default)]
+    pub grasp_frame: bool,
 }
 
 /// The full model configuration.
@@ -165,7 +172,8 @@ pub enum Preset {
     Paper,
     /// A CPU-sized model for tests and benchmarks: latent 64, 5 blocks, otherwise as `paper`.
     Small,
-    /// The CPU model for planning: `small` with the global block fed the grasp descriptors, the
+    /// The CPU model for planning: `small` with the global block fed the grasp descriptors, each
+    /// node's offsets along and across the closing axis ([`FeatureConfig::grasp_frame`]), the
     /// force at the decoder (a force ramp shares one processor pass), log stress, the grasp-level
     /// loss term (weight 3), the loaded-region term (weight 9) and the grasp-contrast term
     /// (weight 3); the demo's (with `gripper_hops` 1) and the study's model.
@@ -209,6 +217,7 @@ impl ModelConfig {
                     force_per_contact_edge: true,
                     log_modulus: false,
                     grasp_descriptors: false,
+                    grasp_frame: false,
                 },
             },
             Preset::Small => ModelConfig {
@@ -227,6 +236,7 @@ impl ModelConfig {
                     features: FeatureConfig {
                         force_placement: ForcePlacement::Decoder,
                         grasp_descriptors: true,
+                        grasp_frame: true,
                         ..small.features
                     },
                     ..small
@@ -238,6 +248,7 @@ impl ModelConfig {
     /// Width of the node features.
     pub fn node_features(&self) -> i64 {
         9 + i64::from(self.features.force_placement == ForcePlacement::AllNodes)
+            + 6 * i64::from(self.features.grasp_frame)
     }
     /// Width of the mesh-edge features: displacement (3), length, modulus.
     pub fn mesh_edge_features(&self) -> i64 {

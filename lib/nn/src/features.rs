@@ -2,8 +2,10 @@
 //! definition used by training, prediction and refinement. Everything is differentiable with
 //! respect to `positions`, so a grasp pose can be refined through the gripper node positions.
 //!
-//! - node (N, 9 or 10): one-hot type `[gripper, surface, interior]` (3), position (3, m), closing
-//!   direction (3, unit) [, force (N) when the force is placed on all nodes];
+//! - node (N, 9, 10, 15 or 16): one-hot type `[gripper, surface, interior]` (3), position (3, m),
+//!   closing direction (3, unit) [, force (N) when the force is placed on all nodes] [, the
+//!   node's offsets along and across the closing axis from the point between the pads (6, m),
+//!   with [`FeatureConfig::grasp_frame`], see [`grasp_frame`]];
 //! - mesh edge (Em, 5): x_s − x_r (3, m), its length (m), Young's modulus on object edges (Pa or
 //!   log10 Pa; 0 on gripper edges);
 //! - contact edge (Ec, 5 or 4): x_s − x_r (3, m), its length (m) [, F_g / |E^C| (N)];
@@ -103,6 +105,53 @@ pub fn grasp_descriptors(g: &GraphInput, positions: &Tensor) -> Tensor {
     )
 }
 
+/// Where every node of `g` sits relative to its graph's grasp, (N, 6) m: with d the closing
+/// axis (from the gripper nodes' directions, which are ±d: only d dᵀ is used, so swapping the
+/// fingers changes nothing) and c the point midway between the two pads (the mean of each
+/// pad's nodes; the mean of all gripper nodes where a pad has none), the node's offset from the
+/// plane through c normal to d, ((x − c)·d) d (3), and from the axis through c along d,
+/// (x − c) − ((x − c)·d) d (3). A graph without gripper nodes gets the offsets from its origin
+/// with d dᵀ = 0. Differentiable with respect to `positions`.
+pub fn grasp_frame(g: &GraphInput, positions: &Tensor) -> Tensor {
+    let kind = positions.kind();
+    let n_graphs = g.n_graphs();
+    let graph = &g.node_graph;
+    let mean = |x: &Tensor, w: &Tensor| crate::model::graph_mean(x, graph, Some(w), n_graphs);
+    let grip = g
+        .node_type
+        .eq(defgrasp_core::schema::graphs::NODE_GRIPPER as i64)
+        .to_kind(kind);
+    let dir = g.direction.to_kind(kind);
+    let n = dir.size()[0];
+    let outer = (dir.unsqueeze(2) * dir.unsqueeze(1)).reshape([n, 9]);
+    let dd = mean(&outer, &grip).reshape([n_graphs, 3, 3]);
+    let diag = dd.diagonal(0, 1, 2);
+    let trace = diag.sum_dim_intlist([1i64].as_slice(), true, kind);
+    let dd = dd / trace.clamp_min(1e-12).unsqueeze(2);
+    // one of ±d per graph (d dᵀ's column of largest diagonal entry, normalised), to tell the
+    // pads apart by the sign of their directions along it
+    let j = diag.argmax(1, true);
+    let col = dd
+        .gather(2, &j.unsqueeze(1).expand([n_graphs, 3, 1], false), false)
+        .squeeze_dim(2);
+    let d_ref = &col / dd.diagonal(0, 1, 2).gather(1, &j, false).clamp_min(1e-12).sqrt();
+    let side = (&dir * d_ref.index_select(0, graph)).sum_dim_intlist([1i64].as_slice(), false, kind);
+    let pad_a = side.gt(0.5).to_kind(kind) * &grip;
+    let pad_b = side.lt(-0.5).to_kind(kind) * &grip;
+    let ones = Tensor::ones([n, 1], (kind, positions.device()));
+    let both = mean(&ones, &pad_a) * mean(&ones, &pad_b);
+    let other = both.ones_like() - &both;
+    let c: Tensor = (mean(positions, &pad_a) + mean(positions, &pad_b)) * 0.5 * &both
+        + mean(positions, &grip) * other;
+    let rel = positions - c.index_select(0, graph);
+    let along = dd
+        .index_select(0, graph)
+        .matmul(&rel.unsqueeze(2))
+        .squeeze_dim(2);
+    let across = &rel - &along;
+    Tensor::cat(&[along, across], 1)
+}
+
 /// Displacement x_s − x_r and its length, (E, 4). The length is sqrt(|d|² + 1e-20) so its
 /// gradient stays finite for coincident nodes (it differs from |d| by at most 1e-10 m).
 fn edge_geometry(positions: &Tensor, senders: &Tensor, receivers: &Tensor) -> Tensor {
@@ -144,6 +193,9 @@ pub fn features(
     let f = force_value(g, &force, cfg);
     if cfg.force_placement == ForcePlacement::AllNodes {
         node.push(f.index_select(0, &g.node_graph).unsqueeze(1));
+    }
+    if cfg.grasp_frame {
+        node.push(grasp_frame(g, positions));
     }
     let node = Tensor::cat(&node, 1);
 
@@ -329,6 +381,83 @@ mod tests {
         let got = descriptors_of(&shut);
         assert!(got.iter().all(|x| x.is_finite()), "{got:?}");
         assert!(got[0] < 1e-8, "{}", got[0]);
+    }
+
+    fn frame_of(row: &GraphRow) -> Vec<[f64; 6]> {
+        let g = GraphInput::from_row(row, Device::Cpu).unwrap();
+        let f: Vec<f64> = Vec::try_from(grasp_frame(&g, &positions64(row)).reshape([-1])).unwrap();
+        f.chunks(6).map(|c| c.try_into().unwrap()).collect()
+    }
+
+    #[test]
+    fn grasp_frame_is_each_nodes_offset_along_and_across_the_axis_between_the_pads() {
+        let row = box_graph(&BoxSpec::default(), 1);
+        let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+        // by hand: d from the first gripper node, c midway between the two pads' means
+        let grip: Vec<usize> = (0..row.position.len())
+            .filter(|&i| row.node_type[i] == NODE_GRIPPER)
+            .collect();
+        let d = row.direction[grip[0]].map(f64::from);
+        let d = d.map(|x| x / dot(d, d).sqrt());
+        let pad_mean = |sign: f64| {
+            let pts: Vec<[f64; 3]> = grip
+                .iter()
+                .filter(|&&i| sign * dot(row.direction[i].map(f64::from), d) > 0.0)
+                .map(|&i| row.position[i])
+                .collect();
+            assert!(!pts.is_empty());
+            [0, 1, 2].map(|k| pts.iter().map(|p| p[k]).sum::<f64>() / pts.len() as f64)
+        };
+        let (a, b) = (pad_mean(1.0), pad_mean(-1.0));
+        let c = [0, 1, 2].map(|k| 0.5 * (a[k] + b[k]));
+        let got = frame_of(&row);
+        assert_eq!(got.len(), row.position.len());
+        for (i, f) in got.iter().enumerate() {
+            let r = [0, 1, 2].map(|k| row.position[i][k] - c[k]);
+            let s = dot(r, d);
+            for k in 0..3 {
+                assert!((f[k] - s * d[k]).abs() < 1e-9, "node {i} along {k}");
+                assert!((f[3 + k] - (r[k] - s * d[k])).abs() < 1e-9, "node {i} across {k}");
+            }
+        }
+        // each pad's nodes sit on average at ± half the distance between the pads' means
+        let half = 0.5 * dot([0, 1, 2].map(|k| a[k] - b[k]), d);
+        assert!(half.abs() > 1e-3);
+        for sign in [1.0, -1.0] {
+            let s: Vec<f64> = grip
+                .iter()
+                .filter(|&&i| sign * dot(row.direction[i].map(f64::from), d) > 0.0)
+                .map(|&i| dot([got[i][0], got[i][1], got[i][2]], d))
+                .collect();
+            let m = s.iter().sum::<f64>() / s.len() as f64;
+            assert!((m - sign * half).abs() < 1e-9, "pad {sign}: {m} vs {}", sign * half);
+        }
+        // swapping the fingers (every closing direction reversed) changes nothing
+        let mut swapped = row.clone();
+        for v in &mut swapped.direction {
+            *v = v.map(|x| -x);
+        }
+        for (f, h) in frame_of(&swapped).iter().zip(&got) {
+            assert!(f.iter().zip(h).all(|(x, y)| (x - y).abs() < 1e-12));
+        }
+        // finite gradients with respect to the positions
+        let g = GraphInput::from_row(&row, Device::Cpu).unwrap();
+        let pos = positions64(&row).set_requires_grad(true);
+        let y = grasp_frame(&g, &pos).square().sum(Kind::Double);
+        let grad = Tensor::run_backward(&[y], &[&pos], false, false)[0].shallow_clone();
+        assert!(bool::try_from(grad.isfinite().all()).unwrap());
+        // the feature is in the node features, after the closing direction
+        let cfg = FeatureConfig {
+            force_placement: crate::config::ForcePlacement::Decoder,
+            force_per_contact_edge: true,
+            log_modulus: true,
+            grasp_descriptors: false,
+            grasp_frame: true,
+        };
+        let f = features(&g, &positions64(&row), &Tensor::from_slice(&[15.0f64]), &cfg);
+        assert_eq!(f.node.size()[1], 15);
+        let tail: Vec<f64> = Vec::try_from(f.node.narrow(1, 9, 6).reshape([-1])).unwrap();
+        assert!(tail.chunks(6).zip(&got).all(|(a, b)| a == b));
     }
 
     #[test]

@@ -280,10 +280,12 @@ pub fn plan(rows: &[&GraphRow], blocks: usize, device: Device) -> Option<GraspPl
 
 impl GraspNet {
     /// Whether the object's latents can be shared by its grasps: the force must not be a node
-    /// feature, and no global latent may carry the grasp to every node.
+    /// feature, no global latent may carry the grasp to every node, and no node feature may
+    /// depend on the grasp ([`crate::config::FeatureConfig::grasp_frame`]).
     pub fn reuses_object(&self) -> bool {
         self.config.features.force_placement == ForcePlacement::ContactEdges
             && !self.config.prunes_input()
+            && !self.config.features.grasp_frame
     }
 
     /// The latents of `row`'s object alone (one pass over its nodes and mesh edges).
