@@ -23,7 +23,8 @@ DEMO_PRESET ?= cpu
 # config fields over the preset's (empty for the preset as is): of the pads only the nodes with
 # a contact edge (368 nodes per graph instead of 641; the same ranking at 4 epochs on make
 # demo-fresh's grasps, training steps 1.3x as fast in make bench-nn, split), and the time spent on 6
-# epochs instead of 4 (per-group tau there 0.45 / 0.48 at 4 epochs, 0.50 / 0.47 at 6)
+# epochs instead of 4 (per-group tau there 0.45 / 0.48 at 4 epochs, 0.50 / 0.47 at 6, before the
+# preset's grasp-frame node features; 0.54 / 0.50 at 6 with them)
 DEMO_CONFIG ?= pipelines/demo-model.json
 DEMO_EPOCHS ?= 6
 DEMO_MAX_SAMPLES ?= 6000

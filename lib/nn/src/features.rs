@@ -134,8 +134,13 @@ pub fn grasp_frame(g: &GraphInput, positions: &Tensor) -> Tensor {
     let col = dd
         .gather(2, &j.unsqueeze(1).expand([n_graphs, 3, 1], false), false)
         .squeeze_dim(2);
-    let d_ref = &col / dd.diagonal(0, 1, 2).gather(1, &j, false).clamp_min(1e-12).sqrt();
-    let side = (&dir * d_ref.index_select(0, graph)).sum_dim_intlist([1i64].as_slice(), false, kind);
+    let d_ref = &col
+        / dd.diagonal(0, 1, 2)
+            .gather(1, &j, false)
+            .clamp_min(1e-12)
+            .sqrt();
+    let side =
+        (&dir * d_ref.index_select(0, graph)).sum_dim_intlist([1i64].as_slice(), false, kind);
     let pad_a = side.gt(0.5).to_kind(kind) * &grip;
     let pad_b = side.lt(-0.5).to_kind(kind) * &grip;
     let ones = Tensor::ones([n, 1], (kind, positions.device()));
@@ -417,7 +422,10 @@ mod tests {
             let s = dot(r, d);
             for k in 0..3 {
                 assert!((f[k] - s * d[k]).abs() < 1e-9, "node {i} along {k}");
-                assert!((f[3 + k] - (r[k] - s * d[k])).abs() < 1e-9, "node {i} across {k}");
+                assert!(
+                    (f[3 + k] - (r[k] - s * d[k])).abs() < 1e-9,
+                    "node {i} across {k}"
+                );
             }
         }
         // each pad's nodes sit on average at ± half the distance between the pads' means
@@ -430,7 +438,11 @@ mod tests {
                 .map(|&i| dot([got[i][0], got[i][1], got[i][2]], d))
                 .collect();
             let m = s.iter().sum::<f64>() / s.len() as f64;
-            assert!((m - sign * half).abs() < 1e-9, "pad {sign}: {m} vs {}", sign * half);
+            assert!(
+                (m - sign * half).abs() < 1e-9,
+                "pad {sign}: {m} vs {}",
+                sign * half
+            );
         }
         // swapping the fingers (every closing direction reversed) changes nothing
         let mut swapped = row.clone();
@@ -454,7 +466,12 @@ mod tests {
             grasp_descriptors: false,
             grasp_frame: true,
         };
-        let f = features(&g, &positions64(&row), &Tensor::from_slice(&[15.0f64]), &cfg);
+        let f = features(
+            &g,
+            &positions64(&row),
+            &Tensor::from_slice(&[15.0f64]),
+            &cfg,
+        );
         assert_eq!(f.node.size()[1], 15);
         let tail: Vec<f64> = Vec::try_from(f.node.narrow(1, 9, 6).reshape([-1])).unwrap();
         assert!(tail.chunks(6).zip(&got).all(|(a, b)| a == b));

@@ -458,8 +458,9 @@ struct Workers<'a> {
 }
 
 impl Workers<'_> {
-    /// `work(planner, context, unit)` for every unit in `0..n` with the model's weights in `kind`, with the context of the object
-    /// (an index into `objects`) `object_of(unit)`; results in unit order.
+    /// `work(planner, context, unit)` for every unit in `0..n`, the model's weights in `kind`,
+    /// with the context of the object (an index into `objects`) `object_of(unit)`; results in
+    /// unit order.
     fn run<T: Send>(
         &self,
         kind: Kind,
