@@ -770,7 +770,7 @@ fn the_global_latent_reaches_every_object_node() {
         max_abs(&(moved - base))
     };
     // without the grasp descriptors, which would carry the pad's move to the global latent
-    // directly
+    // directly, and without the grasp frame, which carries it to every node's features
     let one_block = |global: bool| {
         let mut c = ModelConfig {
             blocks: 1,
@@ -778,6 +778,7 @@ fn the_global_latent_reaches_every_object_node() {
             ..cpu_config()
         };
         c.features.grasp_descriptors = false;
+        c.features.grasp_frame = false;
         c
     };
     assert_eq!(
