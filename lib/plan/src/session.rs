@@ -257,53 +257,7 @@ impl Session<'_> {
             sets[k].push(i);
         }
         let (results, svgd_passes): (Vec<Refinement>, usize) = match self.method {
-            // rank and select only: each selected grasp as it is, at its ranking value
-            _ if cfg.steps == 0 => {
-                let r = pool.run(
-                    Kind::Float,
-                    total,
-                    |i| units[i].0,
-                    |planner, ctx, i| {
-                        let (o, g, q, group) = units[i];
-                        let obj = &objects[o];
-                        let mut rrng =
-                            rng::stream_of(self.seed, &[&"refine", &obj.object_id, &g.grasp_id]);
-                        let r = planner.unrefined(
-                            ctx,
-                            &Pose::from_row_major(&g.pose),
-                            group.direction(self.maximize),
-                            q,
-                            &mut rrng,
-                        );
-                        progress(Progress::Done(1));
-                        r
-                    },
-                )?;
-                (r, 0)
-            }
-            Method::Descend => {
-                let r = pool.run(
-                    Kind::Float,
-                    total,
-                    |i| units[i].0,
-                    |planner, ctx, i| {
-                        let (o, g, _, group) = units[i];
-                        let obj = &objects[o];
-                        let mut rrng =
-                            rng::stream_of(self.seed, &[&"refine", &obj.object_id, &g.grasp_id]);
-                        let r = planner.refine(
-                            ctx,
-                            &Pose::from_row_major(&g.pose),
-                            group.direction(self.maximize),
-                            &mut rrng,
-                        );
-                        progress(Progress::Done(1));
-                        r
-                    },
-                )?;
-                (r, 0)
-            }
-            Method::Svgd | Method::Langevin => {
+            Method::Svgd | Method::Langevin if cfg.steps > 0 => {
                 let runs = pool.run(
                     Kind::Float,
                     sets.len(),
@@ -346,6 +300,33 @@ impl Session<'_> {
                         .collect(),
                     passes,
                 )
+            }
+            // each grasp on its own; with `steps` 0 (rank and select only), whatever the method,
+            // each selected grasp as it is, at its ranking value
+            Method::Descend | Method::Svgd | Method::Langevin => {
+                let r = pool.run(
+                    Kind::Float,
+                    total,
+                    |i| units[i].0,
+                    |planner, ctx, i| {
+                        let (o, g, q, group) = units[i];
+                        let obj = &objects[o];
+                        let mut rrng =
+                            rng::stream_of(self.seed, &[&"refine", &obj.object_id, &g.grasp_id]);
+                        let (start, dir) = (
+                            Pose::from_row_major(&g.pose),
+                            group.direction(self.maximize),
+                        );
+                        let r = if cfg.steps == 0 {
+                            planner.unrefined(ctx, &start, dir, q, &mut rrng)
+                        } else {
+                            planner.refine(ctx, &start, dir, &mut rrng)
+                        };
+                        progress(Progress::Done(1));
+                        r
+                    },
+                )?;
+                (r, 0)
             }
         };
         // modes: single-linkage clusters of each (object, group)'s refined poses
