@@ -57,25 +57,13 @@ pub const DESCRIPTORS: i64 = 8;
 pub fn grasp_descriptors(g: &GraphInput, positions: &Tensor) -> Tensor {
     let kind = positions.kind();
     let n_graphs = g.n_graphs();
-    let grip = g
-        .node_type
-        .eq(defgrasp_core::schema::graphs::NODE_GRIPPER as i64)
-        .to_kind(kind);
+    let (grip, dd) = closing_axis(g, kind);
     let obj = grip.ones_like() - &grip;
     let graph = &g.node_graph;
     // per-graph mean of the rows of x ((N, k)) weighted by w ((N,))
     let mean = |x: &Tensor, w: &Tensor| crate::model::graph_mean(x, graph, Some(w), n_graphs);
     // the quadratic forms below can round to just under 0
     let root = |x: &Tensor| (x.relu() + 1e-20).sqrt();
-    let dir = g.direction.to_kind(kind);
-    let n = dir.size()[0];
-    // d dᵀ per graph, scaled to trace 1 (the directions are unit, up to float rounding)
-    let outer = (dir.unsqueeze(2) * dir.unsqueeze(1)).reshape([n, 9]);
-    let dd = mean(&outer, &grip).reshape([n_graphs, 3, 3]);
-    let trace = dd
-        .diagonal(0, 1, 2)
-        .sum_dim_intlist([1i64].as_slice(), false, kind);
-    let dd = dd / trace.clamp_min(1e-12).reshape([n_graphs, 1, 1]);
     // (v·d)² of rows v ((n, 3)) against their graphs' d dᵀ ((n, 3, 3))
     let along_sq = |v: &Tensor, m: &Tensor| {
         Tensor::einsum("ni,nij,nj->n", &[v, m, v], None::<&[i64]>).unsqueeze(1)
@@ -105,6 +93,28 @@ pub fn grasp_descriptors(g: &GraphInput, positions: &Tensor) -> Tensor {
     )
 }
 
+/// The gripper-node mask of `g` ((N,) 0/1 in `kind`) and, per graph, d dᵀ for the closing axis
+/// d ((G, 3, 3)): the mean over the gripper nodes of their directions' outer products (the two
+/// fingers close along ±d), scaled to trace 1 (the directions are unit, up to float rounding);
+/// 0 for a graph without gripper nodes.
+fn closing_axis(g: &GraphInput, kind: tch::Kind) -> (Tensor, Tensor) {
+    let n_graphs = g.n_graphs();
+    let grip = g
+        .node_type
+        .eq(defgrasp_core::schema::graphs::NODE_GRIPPER as i64)
+        .to_kind(kind);
+    let dir = g.direction.to_kind(kind);
+    let n = dir.size()[0];
+    let outer = (dir.unsqueeze(2) * dir.unsqueeze(1)).reshape([n, 9]);
+    let dd = crate::model::graph_mean(&outer, &g.node_graph, Some(&grip), n_graphs)
+        .reshape([n_graphs, 3, 3]);
+    let trace = dd
+        .diagonal(0, 1, 2)
+        .sum_dim_intlist([1i64].as_slice(), false, kind);
+    let dd = dd / trace.clamp_min(1e-12).reshape([n_graphs, 1, 1]);
+    (grip, dd)
+}
+
 /// Where every node of `g` sits relative to its graph's grasp, (N, 6) m: with d the closing
 /// axis (from the gripper nodes' directions, which are ±d: only d dᵀ is used, so swapping the
 /// fingers changes nothing) and c the point midway between the two pads (the mean of each
@@ -117,28 +127,17 @@ pub fn grasp_frame(g: &GraphInput, positions: &Tensor) -> Tensor {
     let n_graphs = g.n_graphs();
     let graph = &g.node_graph;
     let mean = |x: &Tensor, w: &Tensor| crate::model::graph_mean(x, graph, Some(w), n_graphs);
-    let grip = g
-        .node_type
-        .eq(defgrasp_core::schema::graphs::NODE_GRIPPER as i64)
-        .to_kind(kind);
+    let (grip, dd) = closing_axis(g, kind);
     let dir = g.direction.to_kind(kind);
     let n = dir.size()[0];
-    let outer = (dir.unsqueeze(2) * dir.unsqueeze(1)).reshape([n, 9]);
-    let dd = mean(&outer, &grip).reshape([n_graphs, 3, 3]);
-    let diag = dd.diagonal(0, 1, 2);
-    let trace = diag.sum_dim_intlist([1i64].as_slice(), true, kind);
-    let dd = dd / trace.clamp_min(1e-12).unsqueeze(2);
     // one of ±d per graph (d dᵀ's column of largest diagonal entry, normalised), to tell the
     // pads apart by the sign of their directions along it
+    let diag = dd.diagonal(0, 1, 2);
     let j = diag.argmax(1, true);
     let col = dd
         .gather(2, &j.unsqueeze(1).expand([n_graphs, 3, 1], false), false)
         .squeeze_dim(2);
-    let d_ref = &col
-        / dd.diagonal(0, 1, 2)
-            .gather(1, &j, false)
-            .clamp_min(1e-12)
-            .sqrt();
+    let d_ref = &col / diag.gather(1, &j, false).clamp_min(1e-12).sqrt();
     let side =
         (&dir * d_ref.index_select(0, graph)).sum_dim_intlist([1i64].as_slice(), false, kind);
     let pad_a = side.gt(0.5).to_kind(kind) * &grip;
