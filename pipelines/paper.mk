@@ -21,7 +21,10 @@ PAPER_GRASPS ?= 60
 PAPER_FEMSIM_FLAGS ?= --substeps 10
 PAPER_VERTICES ?= 300
 PAPER_PRESET ?= cpu
-PAPER_EPOCHS ?= 3
+# 6 epochs at the grasp, object and real levels; the modulus level's 12000-sample epochs (5
+# moduli of every grasp) are larger, 3 of them keep the study within its hour
+PAPER_EPOCHS ?= 6
+PAPER_MODULUS_EPOCHS ?= 3
 PAPER_TRAIN_FLAGS ?= --max-samples 12000 --max-val-samples 300 --substeps-per-graph 10 --batch-size 4 \
   --lr-start 2e-3 --lr-end 1e-4
 PAPER_GRAPHIFY_FLAGS ?= --pad-spacing 0.005
@@ -54,6 +57,7 @@ PAPER_GROUPS ?= 3
 PAPER_GROUP_SIZE ?= 4
 endif
 PAPER_DEVICE ?= auto
+PAPER_MODULUS_EPOCHS ?= $(PAPER_EPOCHS)
 PAPER_GRAPHIFY_FLAGS ?=
 PAPER_FEMSIM_FLAGS ?=
 # further refine flags of the planning check, e.g. --bf16 to rank the candidates in bfloat16
@@ -66,7 +70,7 @@ TEST_MESHES ?= datasets/shapes/lemon.obj datasets/shapes/strawberry.obj datasets
 REAL_IDS := $(basename $(notdir $(TEST_MESHES)))
 
 P := $(PAPER)
-TRAIN_ARGS = --preset $(PAPER_PRESET) --epochs $(PAPER_EPOCHS) --device $(PAPER_DEVICE) --seed $(SEED) $(PAPER_TRAIN_FLAGS)
+TRAIN_ARGS = --preset $(PAPER_PRESET) --device $(PAPER_DEVICE) --seed $(SEED) $(PAPER_TRAIN_FLAGS)
 
 .PHONY: paper paper-table1 paper-table2 paper-table3 paper-planning study
 paper: paper-table1 paper-table2 paper-table3 paper-planning
@@ -137,7 +141,8 @@ $(P)/graphs-e0.parquet: $(SIMS_E0) $(BIN)/graphify
 define level
 $(P)/$(1)/model/config.json: $(P)/$(2) $(BIN)/train
 	rm -rf $(P)/$(1)/model
-	$(BIN)/train -i $(P)/$(2) --model-dir $(P)/$(1)/model --split-column $(3) $(TRAIN_ARGS) $(4)
+	$(BIN)/train -i $(P)/$(2) --model-dir $(P)/$(1)/model --split-column $(3) $(TRAIN_ARGS) \
+	  --epochs $(if $(filter modulus,$(1)),$(PAPER_MODULUS_EPOCHS),$(PAPER_EPOCHS)) $(4)
 $(P)/$(1)/preds.parquet: $(P)/$(1)/model/config.json $(BIN)/predict
 	$(BIN)/predict --model-dir $(P)/$(1)/model -i $(P)/$(2) --split-column $(3) --split test -o $$@
 endef
@@ -165,7 +170,7 @@ define group
 $(P)/table2/$(1)/model/config.json: $(P)/graphs-e0.parquet $(P)/groups.txt $(BIN)/train
 	rm -rf $(P)/table2/$(1)/model
 	$(BIN)/train -i $(P)/graphs-e0.parquet --model-dir $(P)/table2/$(1)/model --split-column split_object \
-	  --train-objects $$$$(sed -n 's/^$(1) //p' $(P)/groups.txt) $(TRAIN_ARGS)
+	  --train-objects $$$$(sed -n 's/^$(1) //p' $(P)/groups.txt) $(TRAIN_ARGS) --epochs $(PAPER_EPOCHS)
 $(P)/table2/$(1)/preds.parquet: $(P)/table2/$(1)/model/config.json $(BIN)/predict
 	$(BIN)/predict --model-dir $(P)/table2/$(1)/model -i $(P)/graphs-e0.parquet --split-column split_object --split test -o $$@
 endef
