@@ -105,6 +105,15 @@ pub struct ModelConfig {
     /// number of blocks. Off in the paper.
     #[serde(default)]
     pub global_block: bool,
+    /// A rigid-motion head (needs `global_block` and a displacement head): per sample, a
+    /// translation t and a rotation ω of the whole object, read by an MLP from the means of the
+    /// object's and the gripper's final node latents [and the force, with the force at the
+    /// decoder], added to every object node's predicted displacement as t + ω × (x − c), c the
+    /// object's centroid. A floating object squeezed between two pads shifts and turns as a
+    /// whole (about half of ‖u‖² on the study's ramps), which per-node outputs express only as
+    /// many separate guesses of one motion; this gives the network the motion itself.
+    #[serde(default)]
+    pub rigid_head: bool,
     pub heads: Heads,
     /// Stress targets as log10(1 + σ / Pa) instead of σ in Pa.
     pub log_stress: bool,
@@ -204,6 +213,7 @@ impl ModelConfig {
                 layer_norm: false,
                 zero_init_residual: true,
                 global_block: false,
+                rigid_head: false,
                 heads: Heads::Both,
                 log_stress: false,
                 noise_std: 3e-6,
@@ -323,6 +333,12 @@ impl ModelConfig {
         finite_non_negative("stress_mask_pa", self.stress_mask_pa, "")?;
         if self.features.grasp_descriptors && !self.global_block {
             return Err("features.grasp_descriptors needs global_block".into());
+        }
+        if self.rigid_head && !self.global_block {
+            return Err("rigid_head needs global_block".into());
+        }
+        if self.rigid_head && !self.heads.has_displacement() {
+            return Err("rigid_head needs a displacement head".into());
         }
         finite_non_negative("rank_loss_weight", self.rank_loss_weight, "")?;
         finite_non_negative("noise_std", self.noise_std, " m")?;

@@ -180,6 +180,11 @@ pub struct EncodeProcessDecode {
     mlps: Vec<Mlp>,
     steps: Vec<Step>,
     pub decoder: Mlp,
+    /// The rigid-motion head (with [`ModelConfig::rigid_head`]): 6 outputs (translation,
+    /// rotation) per sample from the means of the object's and the gripper's final node latents
+    /// [and the force]; its last layer starts at zero (no motion) with
+    /// [`ModelConfig::zero_init_residual`]. `GraspNet` applies it.
+    pub rigid: Option<Mlp>,
 }
 
 /// Which graph of a union each node belongs to, for the global block's per-graph means.
@@ -312,6 +317,27 @@ pub fn encode_process_decode(
             cfg.outputs(),
             false,
         ),
+        rigid: cfg.rigid_head.then(|| {
+            let m = mlp(
+                &p / "rigid",
+                2 * l + i64::from(cfg.force_at_decoder()),
+                l,
+                hl,
+                6,
+                false,
+            );
+            // no motion at the start, as the blocks start as the identity
+            if cfg.zero_init_residual {
+                tch::no_grad(|| {
+                    let last = m.layers.last().expect("an MLP has a layer");
+                    let _ = last.ws.shallow_clone().zero_();
+                    if let Some(b) = &last.bs {
+                        let _ = b.shallow_clone().zero_();
+                    }
+                });
+            }
+            m
+        }),
     }
 }
 

@@ -13,7 +13,7 @@ use crate::config::{Heads, ModelConfig};
 use crate::features::{Features, features};
 use crate::graph::GraphInput;
 use crate::model::{
-    EdgeIndex, EncodeProcessDecode, GraphIndex, encode_process_decode, weight_kind,
+    EdgeIndex, EncodeProcessDecode, GraphIndex, encode_process_decode, graph_mean, weight_kind,
 };
 use crate::normalize::Normalizers;
 
@@ -109,32 +109,117 @@ impl GraspNet {
     /// [`Heads::columns`].
     pub fn forward_normalized(&self, g: &GraphInput, positions: &Tensor, force: &Tensor) -> Tensor {
         let f = self.features(g, positions, force);
-        self.forward_features(g, &f)
+        self.forward_features(g, positions, &f)
     }
 
-    /// As [`GraspNet::forward_normalized`] from raw features already computed. The output has
-    /// the features' kind whatever the network's (bfloat16 inference returns float32).
-    pub fn forward_features(&self, g: &GraphInput, f: &Features) -> Tensor {
+    /// As [`GraspNet::forward_normalized`] from raw features already computed at `positions`.
+    /// The output has the features' kind whatever the network's (bfloat16 inference returns
+    /// float32).
+    pub fn forward_features(&self, g: &GraphInput, positions: &Tensor, f: &Features) -> Tensor {
         let k = weight_kind(&self.net);
         let (node, mesh, contact) = self.normalized_inputs(f, k);
         let is_gripper = self.gripper_mask(g);
         let descriptors = self.normalized_descriptors(f, k);
         let idx = self.edge_index(g, is_gripper.as_ref(), descriptors.as_ref());
-        // with the force at the decoder: each object node's graph's force value, normalised
-        let extra = f.decoder_force.as_ref().map(|fg| {
-            let graph = g.node_graph.index_select(0, &g.object_index);
-            self.decoder_force(&fg.index_select(0, &graph)).to_kind(k)
-        });
-        self.net
-            .forward(
-                &node,
-                &mesh,
-                &contact,
-                &idx,
-                Some(&g.object_index),
-                extra.as_ref(),
-            )
-            .to_kind(f.node.kind())
+        // with the force at the decoder: each graph's force value, normalised
+        let graph_force = f
+            .decoder_force
+            .as_ref()
+            .map(|fg| self.decoder_force(fg).to_kind(k));
+        let object_graph = g.node_graph.index_select(0, &g.object_index);
+        let extra = graph_force
+            .as_ref()
+            .map(|fg| fg.index_select(0, &object_graph));
+        if self.net.rigid.is_none() {
+            return self
+                .net
+                .forward(
+                    &node,
+                    &mesh,
+                    &contact,
+                    &idx,
+                    Some(&g.object_index),
+                    extra.as_ref(),
+                )
+                .to_kind(f.node.kind());
+        }
+        let h = self.net.latents(&node, &mesh, &contact, &idx);
+        let out = self
+            .net
+            .decode(&h.index_select(0, &g.object_index), extra.as_ref())
+            .to_kind(f.node.kind());
+        // one sample per graph
+        let graphs = Tensor::arange(g.n_graphs(), (Kind::Int64, h.device()));
+        self.with_rigid_motion(
+            g,
+            &h,
+            positions,
+            &graphs,
+            graph_force.as_ref(),
+            &g.object_index,
+            &object_graph,
+            out,
+        )
+    }
+
+    /// `out` (R, outputs; normalised, rows `rows` of `g`'s nodes, row r of sample
+    /// `row_sample[r]`) with the rigid-motion head's displacement added where the model has the
+    /// head ([`crate::config::ModelConfig::rigid_head`]): per sample s of graph
+    /// `sample_graph[s]`, from the means of the graph's object and gripper latents in `h`
+    /// [and its normalised force `force[s]`], a translation t = a·σ and a rotation vector
+    /// ω = b·σ/ℓ (a, b the head's outputs, σ the mean std of the displacement targets, ℓ the
+    /// RMS distance of the object's nodes from their centroid c), and each row's
+    /// t + ω × (x − c) at its position x in `positions`, normalised as the targets are.
+    #[allow(clippy::too_many_arguments)]
+    fn with_rigid_motion(
+        &self,
+        g: &GraphInput,
+        h: &Tensor,
+        positions: &Tensor,
+        sample_graph: &Tensor,
+        force: Option<&Tensor>,
+        rows: &Tensor,
+        row_sample: &Tensor,
+        out: Tensor,
+    ) -> Tensor {
+        let Some(head) = &self.net.rigid else {
+            return out;
+        };
+        let kind = out.kind();
+        let n_graphs = g.n_graphs();
+        let grip = g
+            .node_type
+            .eq(defgrasp_core::schema::graphs::NODE_GRIPPER as i64)
+            .to_kind(kind);
+        let obj = grip.ones_like() - &grip;
+        let mean = |x: &Tensor, w: &Tensor| graph_mean(x, &g.node_graph, Some(w), n_graphs);
+        let mut inputs = vec![
+            mean(h, &obj).index_select(0, sample_graph),
+            mean(h, &grip).index_select(0, sample_graph),
+        ];
+        if let Some(f) = force {
+            inputs.push(f.to_kind(h.kind()));
+        }
+        let ab = head.forward(&Tensor::cat(&inputs, 1)).to_kind(kind);
+        let pos = positions.to_kind(kind);
+        let centroid = mean(&pos, &obj);
+        let off = &pos - centroid.index_select(0, &g.node_graph);
+        let radius = (mean(
+            &off.square().sum_dim_intlist([1i64].as_slice(), true, kind),
+            &obj,
+        ) + 1e-12)
+            .sqrt();
+        let std = self.norms.output.std.narrow(0, 1, 3).to_kind(kind);
+        let sigma = std.mean(kind);
+        let row_graph = sample_graph.index_select(0, row_sample);
+        let d = off.index_select(0, rows) / radius.index_select(0, &row_graph);
+        let ab = ab.index_select(0, row_sample) * &sigma;
+        let u = ab.narrow(1, 0, 3) + ab.narrow(1, 3, 3).linalg_cross(&d, 1);
+        let u = u / std;
+        match self.config.heads {
+            Heads::Both => Tensor::cat(&[out.narrow(1, 0, 1), out.narrow(1, 1, 3) + u], 1),
+            _ => out + u,
+        }
     }
 
     /// The normalised node, mesh-edge and contact-edge features in the network's kind `k`.
@@ -231,7 +316,7 @@ impl GraspNet {
             "one force per sample"
         );
         let h = self.shared_latents(g, positions);
-        self.decode_shared(g, &h, graph_of, force, positions.kind())
+        self.decode_shared(g, &h, positions, graph_of, force)
     }
 
     /// The node latents of `g` (a union of graphs) at `positions` after the encoder and the
@@ -256,16 +341,18 @@ impl GraspNet {
         self.net.latents(&node, &mesh, &contact, &idx)
     }
 
-    /// [`GraspNet::forward_shared`]'s outputs (in kind `out`) from the node latents `h` of `g`
-    /// ([`GraspNet::shared_latents`]): each sample's decoder pass over its graph's object nodes.
+    /// [`GraspNet::forward_shared`]'s outputs (in the kind of `positions`) from the node latents
+    /// `h` of `g` ([`GraspNet::shared_latents`]) at `positions`: each sample's decoder pass over
+    /// its graph's object nodes.
     pub fn decode_shared(
         &self,
         g: &GraphInput,
         h: &Tensor,
+        positions: &Tensor,
         graph_of: &[i64],
         force: &Tensor,
-        out: Kind,
     ) -> Tensor {
+        let out = positions.kind();
         let dev = h.device();
         let k = weight_kind(&self.net);
         // object rows and force value of every sample's object nodes
@@ -291,9 +378,31 @@ impl GraspNet {
             .collect();
         let rows = sample_object_rows(g, graph_of);
         let extra = self.decoder_force(&Tensor::cat(&per_row, 0)).to_kind(k);
-        self.net
+        let decoded = self
+            .net
             .decode(&h.index_select(0, &rows), Some(&extra))
-            .to_kind(out)
+            .to_kind(out);
+        if self.net.rigid.is_none() {
+            return decoded;
+        }
+        let sample_graph = Tensor::from_slice(graph_of).to_device(dev);
+        let counts: Vec<i64> = graph_of
+            .iter()
+            .map(|&j| g.object_counts[j as usize])
+            .collect();
+        let row_sample = Tensor::arange(graph_of.len() as i64, (Kind::Int64, dev))
+            .repeat_interleave_self_tensor(&Tensor::from_slice(&counts).to_device(dev), 0, None);
+        let sample_force = self.decoder_force(&value);
+        self.with_rigid_motion(
+            g,
+            h,
+            positions,
+            &sample_graph,
+            Some(&sample_force),
+            &rows,
+            &row_sample,
+            decoded,
+        )
     }
 
     /// The training loss of [`GraspNet::forward_shared`] samples against their targets (rows as
@@ -552,16 +661,33 @@ impl GraspNet {
         self.loss_with_q(out, targets, &g.object_counts, sets)
     }
 
-    /// [`GraspNet::forward_normalized`]'s outputs (in kind `out`) from the node latents `h` of
-    /// `g` ([`GraspNet::latents_at`]), for a model without the force at the decoder.
-    pub fn decode_plain(&self, g: &GraphInput, h: &Tensor, out: Kind) -> Tensor {
+    /// [`GraspNet::forward_normalized`]'s outputs (in the kind of `positions`) from the node
+    /// latents `h` of `g` ([`GraspNet::latents_at`]) at `positions`, for a model without the
+    /// force at the decoder.
+    pub fn decode_plain(&self, g: &GraphInput, h: &Tensor, positions: &Tensor) -> Tensor {
         assert!(
             !self.config.force_at_decoder(),
             "decode_plain is for a model without the force at the decoder"
         );
-        self.net
+        let out = self
+            .net
             .decode(&h.index_select(0, &g.object_index), None)
-            .to_kind(out)
+            .to_kind(positions.kind());
+        if self.net.rigid.is_none() {
+            return out;
+        }
+        let graphs = Tensor::arange(g.n_graphs(), (Kind::Int64, h.device()));
+        let object_graph = g.node_graph.index_select(0, &g.object_index);
+        self.with_rigid_motion(
+            g,
+            h,
+            positions,
+            &graphs,
+            None,
+            &g.object_index,
+            &object_graph,
+            out,
+        )
     }
 
     /// The positions and targets of [`GraspNet::noisy_loss`]: the configured noise on the

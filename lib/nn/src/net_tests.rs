@@ -1018,3 +1018,128 @@ fn the_grasp_contrast_loss_sees_differences_within_a_set_and_not_its_level() {
         tch::no_grad(|| m.noisy_loss_shared(&g2, &pos2, &graph_of, &force2, &t2, Some(&pair)));
     assert_close("shared path with the term", &shared, &with, 1e-5);
 }
+
+/// `cpu_config` with the rigid-motion head.
+fn rigid_config() -> ModelConfig {
+    ModelConfig {
+        rigid_head: true,
+        ..cpu_config()
+    }
+}
+
+#[test]
+fn the_rigid_head_adds_one_rigid_motion_of_each_object() {
+    let _rng = crate::test_rng();
+    let rows = vec![
+        box_graph(&BoxSpec::default(), 0),
+        box_graph(&BoxSpec::default(), 1),
+    ];
+    let m = halved_model(rigid_config(), &rows);
+    let head = m.net.rigid.as_ref().expect("the model has the head");
+    let last = head.layers.last().unwrap();
+    // the head's outputs without its last layer's weights: its bias, (a, b), for every sample
+    let (a, b) = ([0.4f32, -0.2, 0.1], [0.3f32, 0.5, -0.6]);
+    let field = |with_motion: bool| {
+        tch::no_grad(|| {
+            let _ = last.ws.shallow_clone().zero_();
+            let bias: Vec<f32> = if with_motion {
+                a.iter().chain(&b).copied().collect()
+            } else {
+                vec![0.0; 6]
+            };
+            last.bs
+                .as_ref()
+                .unwrap()
+                .shallow_clone()
+                .copy_(&Tensor::from_slice(&bias));
+        });
+        let data = Dataset::new(&rows, Device::Cpu).unwrap();
+        let (g, pos, force, _) = data.batch(&[(0, 0), (1, 2)]);
+        let p = tch::no_grad(|| m.predict(&g, &pos, &force));
+        (p, pos, g)
+    };
+    let (moved, pos, g) = field(true);
+    let (still, _, _) = field(false);
+    // by hand: σ the mean std of the displacement targets, c and ℓ each object's centroid and
+    // RMS radius, t = a σ, ω = b σ / ℓ, Δu = t + ω × (x − c) at every object node
+    let std: Vec<f64> = Vec::<f64>::try_from(m.norms.output.std.to_kind(Kind::Double)).unwrap();
+    let sigma = (std[1] + std[2] + std[3]) / 3.0;
+    let object_pos = pos.index_select(0, &g.object_index).to_kind(Kind::Double);
+    let pos: Vec<Vec<f64>> = Vec::<Vec<f64>>::try_from(object_pos).unwrap();
+    let du: Vec<Vec<f64>> =
+        Vec::<Vec<f64>>::try_from((moved.displacement - still.displacement).to_kind(Kind::Double))
+            .unwrap();
+    let no = rows[0].n_object as usize;
+    assert_eq!(g.object_counts, [no as i64, no as i64]);
+    for s in 0..2 {
+        let x: Vec<&Vec<f64>> = (0..no).map(|i| &pos[s * no + i]).collect();
+        let c: Vec<f64> = (0..3)
+            .map(|k| x.iter().map(|p| p[k]).sum::<f64>() / no as f64)
+            .collect();
+        let ell = (x
+            .iter()
+            .map(|p| (0..3).map(|k| (p[k] - c[k]).powi(2)).sum::<f64>())
+            .sum::<f64>()
+            / no as f64)
+            .sqrt();
+        let t: Vec<f64> = a.iter().map(|&v| v as f64 * sigma).collect();
+        let w: Vec<f64> = b.iter().map(|&v| v as f64 * sigma / ell).collect();
+        for (i, p) in x.iter().enumerate() {
+            let d = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
+            let want = [
+                t[0] + w[1] * d[2] - w[2] * d[1],
+                t[1] + w[2] * d[0] - w[0] * d[2],
+                t[2] + w[0] * d[1] - w[1] * d[0],
+            ];
+            let got = &du[s * no + i];
+            for k in 0..3 {
+                assert!(
+                    (got[k] - want[k]).abs() <= 1e-4 * sigma,
+                    "sample {s} node {i} axis {k}: {} against {}",
+                    got[k],
+                    want[k]
+                );
+            }
+        }
+    }
+    // the stress is not moved
+    assert!(max_abs(&(moved.stress - still.stress)) == 0.0);
+}
+
+#[test]
+fn with_the_rigid_head_shared_and_split_steps_give_the_plain_losses_and_gradients() {
+    let _rng = crate::test_rng();
+    let rows: Vec<GraphRow> = (0..3).map(|i| box_graph(&BoxSpec::default(), i)).collect();
+    let cfg = ModelConfig {
+        noise_std: 2e-4,
+        ..rigid_config()
+    };
+    let m = halved_model(cfg, &rows);
+    assert!(!m.reuses_object());
+    let data = Dataset::new(&rows, Device::Cpu).unwrap();
+    let units: [&[crate::train::Sample]; 3] = [&[(0, 0), (0, 2)], &[(1, 2)], &[(2, 0), (2, 2)]];
+    // the ramp's shared pass against every sample's own graph (no noise on that comparison)
+    let (g, pos, graph_of, force, t) = data.batch_shared(&units);
+    let flat: Vec<crate::train::Sample> = units.iter().flat_map(|u| u.iter().copied()).collect();
+    let (g1, pos1, force1, t1) = data.batch(&flat);
+    let shared = tch::no_grad(|| m.forward_shared(&g, &pos, &graph_of, &force));
+    let plain = tch::no_grad(|| m.forward_normalized(&g1, &pos1, &force1));
+    assert_close("outputs", &shared, &plain, 1e-5);
+    let _ = t1;
+    // the split step against the plain one, noise and the grasp-contrast term included
+    let keys: Vec<usize> = units.iter().flat_map(|u| u.iter().map(|s| s.1)).collect();
+    let sets = ContrastSets::from_keys(&keys);
+    tch::manual_seed(11);
+    let plain = m.noisy_loss_shared(&g, &pos, &graph_of, &force, &t, Some(&sets));
+    let gp = gradients(&m, &plain);
+    // the head's weights take part
+    let names: Vec<String> = {
+        let mut v: Vec<String> = m.vs.variables().into_keys().collect();
+        v.sort();
+        v
+    };
+    assert!(names.iter().any(|n| n.starts_with("rigid.")));
+    assert_split_matches_plain(&m, &plain, &gp, t.size()[0] as f64, 11, |split, opt| {
+        split.step(&m, &data, &units, Some(&sets), opt)
+    });
+}

@@ -193,7 +193,7 @@ impl SplitStep {
         // the processor does not read the force: any value per graph
         let (h_a, h_b) = self.latents(model, data, &rows, &pos, &g.contact_count.ones_like());
         let h = Tensor::cat(&[&h_a, &h_b], 0);
-        let out = model.decode_shared(&g, &h, &graph_of, &force, pos.kind());
+        let out = model.decode_shared(&g, &h, &pos, &graph_of, &force);
         let loss = model.shared_loss(&g, &out, &graph_of, &t, sets);
         self.backward_and_step(&loss, &h_a, &h_b, opt);
         (loss.detach(), t.size()[0] as f64)
@@ -216,7 +216,7 @@ impl SplitStep {
         let rows: Vec<usize> = samples.iter().map(|s| s.0).collect();
         let (h_a, h_b) = self.latents(model, data, &rows, &pos, &force);
         let h = Tensor::cat(&[&h_a, &h_b], 0);
-        let out = model.decode_plain(&g, &h, pos.kind());
+        let out = model.decode_plain(&g, &h, &pos);
         let loss = model.plain_loss(&g, &out, &t, sets);
         self.backward_and_step(&loss, &h_a, &h_b, opt);
         (loss.detach(), g.n_object() as f64)
