@@ -100,11 +100,13 @@ fn run(args: Args) -> anyhow::Result<()> {
     }
     let device = args.device.resolve().map_err(bad_input)?;
     let quiet = args.quiet.quiet;
-    let mut model = GraspNet::load(&args.model_dir, device)
+    let kind = if args.bf16 {
+        tch::Kind::BFloat16
+    } else {
+        tch::Kind::Float
+    };
+    let model = GraspNet::load_as(&args.model_dir, device, kind)
         .map_err(|e| bad_input(format!("loading the model: {e}")))?;
-    if args.bf16 {
-        model.set_kind(tch::Kind::BFloat16);
-    }
 
     let mut prov = Provenance::new("predict", env!("CARGO_PKG_VERSION"));
     let table = io::read_table(&args.input.input, Some(&graphs::spec()))?;
@@ -133,13 +135,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     let workers = worker_count(device, args.threads.threads);
     let result = if workers > 1 {
         drop(model);
-        let load = || {
-            let mut m = GraspNet::load(&args.model_dir, device)?;
-            if args.bf16 {
-                m.set_kind(tch::Kind::BFloat16);
-            }
-            Ok(m)
-        };
+        let load = || GraspNet::load_as(&args.model_dir, device, kind);
         predict_rows_parallel(&load, &rows, &opts, workers, &|n| pb.inc(n as u64))
     } else {
         if device == tch::Device::Cpu {

@@ -754,6 +754,16 @@ impl GraspNet {
         m.norms.vs.load(&n).map_err(|e| file_err(&n, e))?;
         Ok(m)
     }
+
+    /// [`GraspNet::load`], then the weights converted to `kind` (bfloat16 for inference; float32
+    /// leaves them as stored).
+    pub fn load_as(dir: &Path, device: Device, kind: Kind) -> Result<Self, NnError> {
+        let mut m = GraspNet::load(dir, device)?;
+        if kind != Kind::Float {
+            m.set_kind(kind);
+        }
+        Ok(m)
+    }
 }
 
 #[cfg(test)]

@@ -175,10 +175,7 @@ fn main() {
                      units: usize,
                      work: &(dyn Fn(&Planner, &ObjectContext, usize) + Sync)| {
             let init = || {
-                let mut m = GraspNet::load(dir.path(), device)?;
-                if kind != Kind::Float {
-                    m.set_kind(kind);
-                }
+                let m = GraspNet::load_as(dir.path(), device, kind)?;
                 let ctx = ObjectContext::new(&obj, cfg, device).unwrap();
                 Ok::<_, defgrasp_nn::net::NnError>((m, ctx))
             };

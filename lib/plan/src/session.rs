@@ -450,10 +450,7 @@ impl Workers<'_> {
         work: impl Fn(&Planner, &ObjectContext, usize) -> T + Sync,
     ) -> Result<Vec<T>, NnError> {
         let init = || {
-            let mut model = GraspNet::load(self.model_dir, self.device)?;
-            if kind != Kind::Float {
-                model.set_kind(kind);
-            }
+            let model = GraspNet::load_as(self.model_dir, self.device, kind)?;
             Ok::<_, NnError>((model, BTreeMap::<usize, ObjectContext>::new()))
         };
         run_on_workers(self.workers, n, init, |(model, contexts), i| {
