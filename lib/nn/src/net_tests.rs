@@ -1121,24 +1121,18 @@ fn with_the_rigid_head_shared_and_split_steps_give_the_plain_losses_and_gradient
     // the ramp's shared pass against every sample's own graph (no noise on that comparison)
     let (g, pos, graph_of, force, t) = data.batch_shared(&units);
     let flat: Vec<crate::train::Sample> = units.iter().flat_map(|u| u.iter().copied()).collect();
-    let (g1, pos1, force1, t1) = data.batch(&flat);
+    let (g1, pos1, force1, _) = data.batch(&flat);
     let shared = tch::no_grad(|| m.forward_shared(&g, &pos, &graph_of, &force));
     let plain = tch::no_grad(|| m.forward_normalized(&g1, &pos1, &force1));
     assert_close("outputs", &shared, &plain, 1e-5);
-    let _ = t1;
     // the split step against the plain one, noise and the grasp-contrast term included
     let keys: Vec<usize> = units.iter().flat_map(|u| u.iter().map(|s| s.1)).collect();
     let sets = ContrastSets::from_keys(&keys);
     tch::manual_seed(11);
     let plain = m.noisy_loss_shared(&g, &pos, &graph_of, &force, &t, Some(&sets));
     let gp = gradients(&m, &plain);
-    // the head's weights take part
-    let names: Vec<String> = {
-        let mut v: Vec<String> = m.vs.variables().into_keys().collect();
-        v.sort();
-        v
-    };
-    assert!(names.iter().any(|n| n.starts_with("rigid.")));
+    // the head's weights are among the gradients compared
+    assert!(m.vs.variables().keys().any(|n| n.starts_with("rigid.")));
     assert_split_matches_plain(&m, &plain, &gp, t.size()[0] as f64, 11, |split, opt| {
         split.step(&m, &data, &units, Some(&sets), opt)
     });
