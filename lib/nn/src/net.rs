@@ -187,9 +187,9 @@ impl GraspNet {
         };
         let kind = out.kind();
         let n_graphs = g.n_graphs();
-        let grip = g
-            .node_type
-            .eq(defgrasp_core::schema::graphs::NODE_GRIPPER as i64)
+        let grip = self
+            .gripper_mask(g)
+            .expect("the rigid head needs the global block")
             .to_kind(kind);
         let obj = grip.ones_like() - &grip;
         let mean = |x: &Tensor, w: &Tensor| graph_mean(x, &g.node_graph, Some(w), n_graphs);
@@ -359,25 +359,21 @@ impl GraspNet {
         // F_g / |E^C| or F_g per sample, as `features::force_value` forms it per graph (the same
         // division, so the plain path's values bit for bit)
         let force = force.to_kind(out).to_device(dev);
+        let sample_graph = Tensor::from_slice(graph_of).to_device(dev);
         let value = if self.config.features.force_per_contact_edge {
             let counts = g
                 .contact_count
-                .index_select(0, &Tensor::from_slice(graph_of).to_device(dev))
+                .index_select(0, &sample_graph)
                 .to_kind(force.kind());
             &force / counts
         } else {
             force
         };
-        let per_row: Vec<Tensor> = graph_of
-            .iter()
-            .enumerate()
-            .map(|(s, &j)| {
-                let n = g.object_counts[j as usize];
-                value.narrow(0, s as i64, 1).expand([n], false)
-            })
-            .collect();
+        let row_sample = segment_ids(&sample_counts(g, graph_of), dev);
         let rows = sample_object_rows(g, graph_of);
-        let extra = self.decoder_force(&Tensor::cat(&per_row, 0)).to_kind(k);
+        let extra = self
+            .decoder_force(&value.index_select(0, &row_sample))
+            .to_kind(k);
         let decoded = self
             .net
             .decode(&h.index_select(0, &rows), Some(&extra))
@@ -385,13 +381,6 @@ impl GraspNet {
         if self.net.rigid.is_none() {
             return decoded;
         }
-        let sample_graph = Tensor::from_slice(graph_of).to_device(dev);
-        let counts: Vec<i64> = graph_of
-            .iter()
-            .map(|&j| g.object_counts[j as usize])
-            .collect();
-        let row_sample = Tensor::arange(graph_of.len() as i64, (Kind::Int64, dev))
-            .repeat_interleave_self_tensor(&Tensor::from_slice(&counts).to_device(dev), 0, None);
         let sample_force = self.decoder_force(&value);
         self.with_rigid_motion(
             g,
@@ -467,11 +456,7 @@ impl GraspNet {
         targets: &Tensor,
         sets: Option<&ContrastSets>,
     ) -> Tensor {
-        let counts: Vec<i64> = graph_of
-            .iter()
-            .map(|&j| g.object_counts[j as usize])
-            .collect();
-        self.loss_with_q(out, targets, &counts, sets)
+        self.loss_with_q(out, targets, &sample_counts(g, graph_of), sets)
     }
 
     /// The per-node loss of normalised outputs against physical targets (rows: samples of
@@ -814,6 +799,23 @@ fn sample_object_rows(g: &GraphInput, graph_of: &[i64]) -> Tensor {
     Tensor::cat(&rows, 0)
 }
 
+/// Object-node rows per sample of graphs `graph_of` of `g`.
+fn sample_counts(g: &GraphInput, graph_of: &[i64]) -> Vec<i64> {
+    graph_of
+        .iter()
+        .map(|&j| g.object_counts[j as usize])
+        .collect()
+}
+
+/// (Σ counts,) int64: each row's run, for runs of `counts` consecutive rows.
+fn segment_ids(counts: &[i64], device: Device) -> Tensor {
+    Tensor::arange(counts.len() as i64, (Kind::Int64, device)).repeat_interleave_self_tensor(
+        &Tensor::from_slice(counts).to_device(device),
+        0,
+        None,
+    )
+}
+
 /// The mean over each run of `counts` consecutive rows (one run per sample).
 pub(crate) struct SegmentMean {
     seg: Tensor,
@@ -824,10 +826,8 @@ pub(crate) struct SegmentMean {
 impl SegmentMean {
     pub(crate) fn new(counts: &[i64], kind: Kind, device: Device) -> Self {
         let n = counts.len() as i64;
-        let counts = Tensor::from_slice(counts).to_device(device);
-        let seg = Tensor::arange(n, (Kind::Int64, device))
-            .repeat_interleave_self_tensor(&counts, 0, None);
-        let size = counts.to_kind(kind);
+        let seg = segment_ids(counts, device);
+        let size = Tensor::from_slice(counts).to_device(device).to_kind(kind);
         Self { seg, size, n }
     }
 

@@ -686,30 +686,39 @@ fn substeps_sharing_one_processor_pass_give_the_plain_losses_and_gradients() {
     assert!(max_abs(&(out.narrow(0, 0, no) - out.narrow(0, no, no))) > 1e-6);
 }
 
-#[test]
-fn a_step_split_between_two_threads_gives_the_plain_loss_and_gradients() {
-    let _rng = crate::test_rng();
+/// Force ramps of 2, 1 and 2 substeps on the three box graphs of [`split_ramp_step_matches_plain`].
+const RAMPS: [&[crate::train::Sample]; 3] = [&[(0, 0), (0, 2)], &[(1, 2)], &[(2, 0), (2, 2)]];
+
+/// A model of `base` with noise on interior nodes, on three box graphs, whose split step on
+/// [`RAMPS`] gives the plain step's loss and gradients (`assert_split_matches_plain`), with the
+/// noise and the grasp-contrast term so that every part of the plain step's loss is split.
+/// Returns the model and its data.
+fn split_ramp_step_matches_plain(base: ModelConfig) -> (GraspNet, Dataset) {
     let rows: Vec<GraphRow> = (0..3).map(|i| box_graph(&BoxSpec::default(), i)).collect();
-    // with the noise on interior nodes and the grasp-contrast term, so that every part of the
-    // plain step's loss is split
     let cfg = ModelConfig {
         noise_std: 2e-4,
-        ..cpu_config()
+        ..base
     };
     let m = halved_model(cfg, &rows);
     let data = Dataset::new(&rows, Device::Cpu).unwrap();
-    let units: [&[crate::train::Sample]; 3] = [&[(0, 0), (0, 2)], &[(1, 2)], &[(2, 0), (2, 2)]];
-    let keys: Vec<usize> = units.iter().flat_map(|u| u.iter().map(|s| s.1)).collect();
+    let keys: Vec<usize> = RAMPS.iter().flat_map(|u| u.iter().map(|s| s.1)).collect();
     let sets = ContrastSets::from_keys(&keys);
     assert!(sets.pairs_exist());
     // the plain step: one union, one pass
     tch::manual_seed(11);
-    let (g, pos, graph_of, force, t) = data.batch_shared(&units);
+    let (g, pos, graph_of, force, t) = data.batch_shared(&RAMPS);
     let plain = m.noisy_loss_shared(&g, &pos, &graph_of, &force, &t, Some(&sets));
     let gp = gradients(&m, &plain);
     assert_split_matches_plain(&m, &plain, &gp, t.size()[0] as f64, 11, |split, opt| {
-        split.step(&m, &data, &units, Some(&sets), opt)
+        split.step(&m, &data, &RAMPS, Some(&sets), opt)
     });
+    (m, data)
+}
+
+#[test]
+fn a_step_split_between_two_threads_gives_the_plain_loss_and_gradients() {
+    let _rng = crate::test_rng();
+    split_ramp_step_matches_plain(cpu_config());
 }
 
 #[test]
@@ -1109,31 +1118,15 @@ fn the_rigid_head_adds_one_rigid_motion_of_each_object() {
 #[test]
 fn with_the_rigid_head_shared_and_split_steps_give_the_plain_losses_and_gradients() {
     let _rng = crate::test_rng();
-    let rows: Vec<GraphRow> = (0..3).map(|i| box_graph(&BoxSpec::default(), i)).collect();
-    let cfg = ModelConfig {
-        noise_std: 2e-4,
-        ..rigid_config()
-    };
-    let m = halved_model(cfg, &rows);
+    // the split step against the plain one; every gradient compared, the head's among them
+    let (m, data) = split_ramp_step_matches_plain(rigid_config());
+    assert!(m.vs.variables().keys().any(|n| n.starts_with("rigid.")));
     assert!(!m.reuses_object());
-    let data = Dataset::new(&rows, Device::Cpu).unwrap();
-    let units: [&[crate::train::Sample]; 3] = [&[(0, 0), (0, 2)], &[(1, 2)], &[(2, 0), (2, 2)]];
     // the ramp's shared pass against every sample's own graph (no noise on that comparison)
-    let (g, pos, graph_of, force, t) = data.batch_shared(&units);
-    let flat: Vec<crate::train::Sample> = units.iter().flat_map(|u| u.iter().copied()).collect();
+    let (g, pos, graph_of, force, _) = data.batch_shared(&RAMPS);
+    let flat: Vec<crate::train::Sample> = RAMPS.iter().flat_map(|u| u.iter().copied()).collect();
     let (g1, pos1, force1, _) = data.batch(&flat);
     let shared = tch::no_grad(|| m.forward_shared(&g, &pos, &graph_of, &force));
     let plain = tch::no_grad(|| m.forward_normalized(&g1, &pos1, &force1));
     assert_close("outputs", &shared, &plain, 1e-5);
-    // the split step against the plain one, noise and the grasp-contrast term included
-    let keys: Vec<usize> = units.iter().flat_map(|u| u.iter().map(|s| s.1)).collect();
-    let sets = ContrastSets::from_keys(&keys);
-    tch::manual_seed(11);
-    let plain = m.noisy_loss_shared(&g, &pos, &graph_of, &force, &t, Some(&sets));
-    let gp = gradients(&m, &plain);
-    // the head's weights are among the gradients compared
-    assert!(m.vs.variables().keys().any(|n| n.starts_with("rigid.")));
-    assert_split_matches_plain(&m, &plain, &gp, t.size()[0] as f64, 11, |split, opt| {
-        split.step(&m, &data, &units, Some(&sets), opt)
-    });
 }
