@@ -24,6 +24,7 @@ STAGES := meshgen antipodal femsim graphify train predict evaluate refine
 help:
 	@echo "make demo    run the whole pipeline on a small built-in configuration (out/demo/REPORT.md)"
 	@echo "make demo-fresh  after make demo: Table I of its model on 40 new grasps per object (out/demo/fresh/tables.md)"
+	@echo "make demo-ceiling  femsim against itself on the fresh grasps moved by 0.5 mm: the ceiling of any model's τ (out/demo/ceiling/tables.md)"
 	@echo "make test    install what is missing, then run every test (unit, torch, end-to-end)"
 	@echo "make test-slurm  the Slurm recipe for real on a throwaway one-node cluster, checked against one process (root or sudo)"
 	@echo "make setup   install Debian packages and the torch $(or $(TORCH_VERSION),2.13.0) venv ($(VENV))"

@@ -43,7 +43,7 @@ DEMO_REFINE_E ?= 5e5
 # What `demo` builds first (empty to use binaries already built, as the end-to-end test does).
 DEMO_BUILD ?= build
 
-.PHONY: demo demo-clean demo-fresh
+.PHONY: demo demo-clean demo-fresh demo-ceiling
 demo: $(DEMO_BUILD) $(DEMO)/REPORT.md
 	@echo "demo: report at $(DEMO)/REPORT.md"
 
@@ -56,6 +56,14 @@ DEMO_FRESH_SEED ?= 7
 DEMO_FRESH_SUBSTEPS ?= 10
 demo-fresh: $(DEMO_BUILD) $(DEMO)/fresh/tables.md
 	@echo "demo-fresh: Table I at $(DEMO)/fresh/tables.md"
+
+# `make demo-ceiling`: femsim on demo-fresh's grasps each moved DEMO_CEILING_SHIFT across its
+# closing axis, scored against femsim on the grasps themselves (Table I with femsim as the
+# "model"): how well the simulator's own Q ranks under a positioning error of that size, the
+# ceiling of any model's τ at it. About 2 min after demo-fresh's femsim (no model needed).
+DEMO_CEILING_SHIFT ?= 0.0005
+demo-ceiling: $(DEMO_BUILD) $(DEMO)/ceiling/tables.md
+	@echo "demo-ceiling: Table I of femsim moved by $(DEMO_CEILING_SHIFT) m at $(DEMO)/ceiling/tables.md"
 
 demo-clean:
 	rm -rf $(DEMO)
@@ -146,6 +154,22 @@ $(DEMO)/fresh/tables.md: $(DEMO)/fresh/preds.parquet $(DEMO)/fresh/sims.parquet 
 	$(BIN)/evaluate --split all --preds $< --truth $(DEMO)/fresh/sims.parquet \
 	  --objects $(DEMO)/objects.parquet --grasps $(DEMO)/fresh/grasps.parquet \
 	  -o $(DEMO)/fresh/metrics.parquet --markdown $@
+
+$(DEMO)/ceiling/grasps.parquet: $(DEMO)/fresh/grasps.parquet pipelines/jitter.py
+	mkdir -p $(@D)
+	python3 pipelines/jitter.py grasps $< $@ --shift $(DEMO_CEILING_SHIFT) --seed $(SEED)
+
+$(DEMO)/ceiling/sims.parquet: $(DEMO)/ceiling/grasps.parquet $(BIN)/femsim
+	$(BIN)/femsim --objects $(DEMO)/objects.parquet --grasps $< --youngs $(DEMO_YOUNGS) \
+	  --substeps $(DEMO_FRESH_SUBSTEPS) -o $@
+
+$(DEMO)/ceiling/preds.parquet: $(DEMO)/ceiling/sims.parquet pipelines/jitter.py
+	python3 pipelines/jitter.py as-preds $< $@
+
+$(DEMO)/ceiling/tables.md: $(DEMO)/ceiling/preds.parquet $(DEMO)/fresh/sims.parquet $(BIN)/evaluate
+	$(BIN)/evaluate --split all --preds $< --truth $(DEMO)/fresh/sims.parquet \
+	  --objects $(DEMO)/objects.parquet --grasps $(DEMO)/fresh/grasps.parquet \
+	  -o $(DEMO)/ceiling/metrics.parquet --markdown $@
 
 $(DEMO)/REPORT.md: $(DEMO)/metrics.parquet $(DEMO)/fields/.done $(DEMO)/refine/table.md pipelines/report.sh
 	bash pipelines/report.sh $(DEMO) > $@.tmp && mv $@.tmp $@
