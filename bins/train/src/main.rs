@@ -24,7 +24,7 @@ use defgrasp_core::io;
 use defgrasp_core::schema::graphs;
 use defgrasp_nn::config::{ModelConfig, Preset, with_overrides};
 use defgrasp_nn::device::DeviceChoice;
-use defgrasp_nn::graph::prune_unreachable;
+use defgrasp_nn::graph::{in_hand_frame, prune_unreachable};
 use defgrasp_nn::net::GraspNet;
 use defgrasp_nn::train::{self, Dataset, Event, SubstepRange, TrainOptions, TrainState};
 
@@ -395,7 +395,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     let mut prov = Provenance::new("train", env!("CARGO_PKG_VERSION")).seed(args.seed.seed);
     let table = io::read_table(&args.input.input, Some(&graphs::spec()))?;
     prov.input(&table);
-    let rows = table.rows(graphs::from_batch)?;
+    let mut rows = table.rows(graphs::from_batch)?;
     let opts = options(&args);
     let dataset = |rows: &[graphs::GraphRow]| {
         Dataset::new(rows, device)
@@ -409,6 +409,10 @@ fn run(args: Args) -> anyhow::Result<()> {
         let model = fresh(&args, device)?;
         (model, TrainState::default(), None, vec![])
     };
+    if model.config.features.hand_frame {
+        // every graph and target as seen from its gripper, as predict and refine give them
+        rows = rows.into_iter().map(|r| in_hand_frame(&r)).collect();
+    }
     let by_group = model.config.rank_loss_weight > 0.0;
     let (train_samples, val_samples) = samples(&args, &rows, &opts, by_group)?;
     if !args.resume {

@@ -73,6 +73,16 @@ pub struct FeatureConfig {
     /// edges from the pads otherwise cannot tell.
     #[serde(default)]
     pub grasp_frame: bool,
+    /// The network sees each grasp from its gripper: every node position, closing direction and
+    /// displacement target in the hand frame of the grasp's pose, from the grasp centre midway
+    /// between the pads (x_h = Rᵀ(x − o)), and the predicted displacements are turned back into
+    /// the object's frame ([`crate::graph::in_hand_frame`]). The pads then sit in the same place
+    /// in every sample and the predictions turn with the whole scene. Off in every preset: on the
+    /// demo's and the study's data it fits the fields closer, but ranks an object's grasps by
+    /// deformation no better and unseen objects worse than the object's frame (README, "The
+    /// `cpu` preset").
+    #[serde(default)]
+    pub hand_frame: bool,
 }
 
 /// The full model configuration.
@@ -228,6 +238,7 @@ impl ModelConfig {
                     log_modulus: false,
                     grasp_descriptors: false,
                     grasp_frame: false,
+                    hand_frame: false,
                 },
             },
             Preset::Small => ModelConfig {

@@ -464,6 +464,7 @@ mod tests {
             log_modulus: true,
             grasp_descriptors: false,
             grasp_frame: true,
+            hand_frame: false,
         };
         let f = features(
             &g,

@@ -323,3 +323,164 @@ pub fn prune_unreachable(row: &GraphRow, hops: usize) -> GraphRow {
         ..row.clone()
     }
 }
+
+/// The rotation R (row-major, R[i][j] = pose[4i + j]) of a row-major 4×4 pose of the hand in
+/// the object's frame, and the grasp centre o (object frame): the hand's origin moved along the
+/// closing axis (the hand's y) to midway between the two pads' inner faces, by (q₁ − q₀)/2 for
+/// finger 0 at +y closed by q₀ and finger 1 at −y by q₁ ([`grasp_centre_offset`]). A grasp slid
+/// along its closing axis closes onto the same contacts, and the same centre.
+fn hand_frame_of(pose: &[f64; 16], finger_q: [f64; 2]) -> ([[f64; 3]; 3], [f64; 3]) {
+    let r = rotation_of(pose);
+    let c = grasp_centre_offset(finger_q[0], finger_q[1]);
+    let o = std::array::from_fn(|i| pose[4 * i + 3] + c * r[i][1]);
+    (r, o)
+}
+
+/// The rotation block of a row-major 4×4 pose, R[i][j] = pose[4i + j].
+fn rotation_of(pose: &[f64; 16]) -> [[f64; 3]; 3] {
+    std::array::from_fn(|i| std::array::from_fn(|j| pose[4 * i + j]))
+}
+
+/// How far along the hand's y the grasp centre sits from the hand's origin: midway between the
+/// inner faces of finger 0 (at +y, closed by `q0` from fully open) and finger 1 (at −y, `q1`).
+pub fn grasp_centre_offset<T>(q0: T, q1: T) -> T
+where
+    T: std::ops::Sub<Output = T> + std::ops::Mul<f64, Output = T>,
+{
+    (q1 - q0) * 0.5
+}
+
+/// Rᵀv: a vector of the object's frame in the hand's.
+fn to_hand(r: &[[f64; 3]; 3], v: [f64; 3]) -> [f64; 3] {
+    std::array::from_fn(|j| r[0][j] * v[0] + r[1][j] * v[1] + r[2][j] * v[2])
+}
+
+/// Rv: a vector of the hand's frame in the object's.
+fn from_hand(r: &[[f64; 3]; 3], v: [f64; 3]) -> [f64; 3] {
+    std::array::from_fn(|i| r[i][0] * v[0] + r[i][1] * v[1] + r[i][2] * v[2])
+}
+
+/// `row` seen from its gripper ([`crate::config::FeatureConfig::hand_frame`]): every node
+/// position as Rᵀ(x − o), every closing direction and displacement target as Rᵀv, with R the
+/// rotation of the row's pose (the hand in the object's frame) and o the grasp centre
+/// ([`hand_frame_tensors`]); stress, edges, the pose and the closures unchanged, so
+/// [`displacements_from_hand_frame`] turns predictions back with the same pose.
+pub fn in_hand_frame(row: &GraphRow) -> GraphRow {
+    let (r, o) = hand_frame_of(&row.pose, row.finger_q);
+    let f32s = |v: [f64; 3]| v.map(|x| x as f32);
+    let f64s = |v: [f32; 3]| v.map(f64::from);
+    GraphRow {
+        position: row
+            .position
+            .iter()
+            .map(|p| to_hand(&r, [p[0] - o[0], p[1] - o[1], p[2] - o[2]]))
+            .collect(),
+        direction: row
+            .direction
+            .iter()
+            .map(|&d| f32s(to_hand(&r, f64s(d))))
+            .collect(),
+        displacement: row
+            .displacement
+            .iter()
+            .map(|u| u.iter().map(|&d| f32s(to_hand(&r, f64s(d)))).collect())
+            .collect(),
+        ..row.clone()
+    }
+}
+
+/// Displacements predicted in the hand frame of `pose` ([`in_hand_frame`]) in the object's frame:
+/// Ru for each.
+pub fn displacements_from_hand_frame(pose: &[f64; 16], u: &mut [[f32; 3]]) {
+    let r = rotation_of(pose);
+    for d in u {
+        *d = from_hand(&r, d.map(f64::from)).map(|x| x as f32);
+    }
+}
+
+/// The hand frame of [`in_hand_frame`] as tensors: the pose's rotation R ((3, 3) row-major) and
+/// the grasp centre o ((3,), m; float64), so that positions are (x − o) R and vectors v R as rows.
+pub fn hand_frame_tensors(
+    pose: &[f64; 16],
+    finger_q: [f64; 2],
+    device: Device,
+) -> (Tensor, Tensor) {
+    let (r, o) = hand_frame_of(pose, finger_q);
+    let flat: Vec<f64> = r.iter().flatten().copied().collect();
+    (
+        Tensor::from_slice(&flat).reshape([3, 3]).to_device(device),
+        Tensor::from_slice(&o).to_device(device),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use defgrasp_testkit::graphs::{BoxSpec, box_graph};
+
+    #[test]
+    fn the_hand_frame_is_the_pose_inverse_and_turns_back() {
+        let row = box_graph(&BoxSpec::default(), 2);
+        let h = in_hand_frame(&row);
+        let p = &row.pose;
+        let (_, o) = hand_frame_of(&row.pose, row.finger_q);
+        for (x, y) in row.position.iter().zip(&h.position) {
+            // x = R y + o
+            for i in 0..3 {
+                let back = p[4 * i] * y[0] + p[4 * i + 1] * y[1] + p[4 * i + 2] * y[2] + o[i];
+                assert!((back - x[i]).abs() < 1e-12, "{back} vs {}", x[i]);
+            }
+        }
+        // the gripper's closing directions are ±y of the hand
+        for (t, d) in row.node_type.iter().zip(&h.direction) {
+            if *t == defgrasp_core::schema::graphs::NODE_GRIPPER {
+                assert!(
+                    (d[1].abs() - 1.0).abs() < 1e-6 && d[0].abs() < 1e-6 && d[2].abs() < 1e-6,
+                    "{d:?}"
+                );
+            }
+        }
+        // the grasp centre is midway between the pads: each pad's nodes sit as far along +y as
+        // the other's along −y
+        let pad_mean_y = |sign: f32| {
+            let ys: Vec<f64> = h
+                .node_type
+                .iter()
+                .zip(h.direction.iter().zip(&h.position))
+                .filter(|(t, (d, _))| {
+                    **t == defgrasp_core::schema::graphs::NODE_GRIPPER && d[1] * sign > 0.0
+                })
+                .map(|(_, (_, p))| p[1])
+                .collect();
+            assert!(!ys.is_empty());
+            ys.iter().sum::<f64>() / ys.len() as f64
+        };
+        let (a, b) = (pad_mean_y(1.0), pad_mean_y(-1.0));
+        assert!(
+            (a + b).abs() < 1e-9 && a.abs() > 0.01,
+            "pads at y {a} and {b}"
+        );
+        // targets turn back to the row's own
+        for (u, v) in row.displacement.iter().zip(&h.displacement) {
+            let mut w = v.clone();
+            displacements_from_hand_frame(&row.pose, &mut w);
+            // to f32 rounding of the largest component
+            let scale = u.iter().flatten().fold(0f32, |m, x| m.max(x.abs()));
+            for (a, b) in u.iter().flatten().zip(w.iter().flatten()) {
+                assert!((a - b).abs() <= 1e-6 * scale, "{a} vs {b}");
+            }
+        }
+        assert_eq!(
+            (&h.stress, &h.mesh_edges, &h.pose),
+            (&row.stress, &row.mesh_edges, &row.pose)
+        );
+        // the tensor form gives the same positions
+        let (r, t) = hand_frame_tensors(&row.pose, row.finger_q, Device::Cpu);
+        let flat: Vec<f64> = row.position.iter().flatten().copied().collect();
+        let x = Tensor::from_slice(&flat).reshape([-1, 3]);
+        let y: Vec<f64> = Vec::try_from((x - t).matmul(&r).reshape([-1])).unwrap();
+        for (a, b) in y.iter().zip(h.position.iter().flatten()) {
+            assert!((a - b).abs() < 1e-12);
+        }
+    }
+}

@@ -10,7 +10,7 @@ use defgrasp_core::schema::graphs::GraphRow;
 use defgrasp_core::schema::preds::PredRow;
 use tch::Tensor;
 
-use crate::graph::{GraphInput, prune_unreachable};
+use crate::graph::{GraphInput, displacements_from_hand_frame, in_hand_frame, prune_unreachable};
 use crate::net::{GraspNet, NnError};
 use crate::workers::run_on_workers;
 
@@ -51,6 +51,8 @@ pub fn predict_rows(
     let device = model.device();
     let b = opts.batch_size.max(1);
     let mut out = Vec::new();
+    // a hand-frame model predicts in each grasp's hand frame: its displacements turn back
+    let hand = model.config.features.hand_frame;
     if opts.reuse && device == tch::Device::Cpu && model.reuses_object() {
         let mut cache = None;
         let samples: Vec<(&GraphRow, usize)> = rows
@@ -62,7 +64,7 @@ pub fn predict_rows(
                 chunk.iter().map(|&(r, s)| (r, r.force[s] as f32)).collect();
             let preds = model.predict_reusing(&mut cache, &pass)?;
             for (p, &(r, s)) in preds.iter().zip(chunk) {
-                out.push(pred_row(r, r.substep[s], p, &opts.split_column)?);
+                out.push(pred_row(r, r.substep[s], p, &opts.split_column, hand)?);
             }
             on_samples(chunk.len());
         }
@@ -78,6 +80,11 @@ pub fn predict_rows(
             let r = match model.config.kept_gripper_hops(opts.prune) {
                 Some(hops) => prune_unreachable(r, hops),
                 None => r.clone(),
+            };
+            let r = if model.config.features.hand_frame {
+                in_hand_frame(&r)
+            } else {
+                r
             };
             inputs.push((
                 GraphInput::from_row(&r, device)?,
@@ -106,7 +113,7 @@ pub fn predict_rows(
             let parts = samples
                 .iter()
                 .map(|&(i, s)| (&group[i], s, g.object_counts[i]));
-            push_pred_rows(&mut out, &p, parts, &opts.split_column)?;
+            push_pred_rows(&mut out, &p, parts, &opts.split_column, hand)?;
             on_samples(samples.len());
             continue;
         }
@@ -127,7 +134,7 @@ pub fn predict_rows(
                 .iter()
                 .zip(&g.object_counts)
                 .map(|(&(i, s), &no)| (&group[i], s, no));
-            push_pred_rows(&mut out, &p, parts, &opts.split_column)?;
+            push_pred_rows(&mut out, &p, parts, &opts.split_column, hand)?;
             on_samples(chunk.len());
         }
     }
@@ -141,6 +148,7 @@ fn push_pred_rows<'a>(
     p: &crate::net::Prediction,
     parts: impl Iterator<Item = (&'a GraphRow, usize, i64)>,
     split_column: &str,
+    hand_frame: bool,
 ) -> Result<(), NnError> {
     let mut off = 0i64;
     for (r, s, no) in parts {
@@ -148,18 +156,20 @@ fn push_pred_rows<'a>(
             stress: p.stress.narrow(0, off, no),
             displacement: p.displacement.narrow(0, off, no),
         };
-        out.push(pred_row(r, r.substep[s], &one, split_column)?);
+        out.push(pred_row(r, r.substep[s], &one, split_column, hand_frame)?);
         off += no;
     }
     Ok(())
 }
 
-/// The `preds` row of one sample from its prediction.
+/// The `preds` row of one sample from its prediction (made in the hand frame of the row's pose
+/// with `hand_frame`: its displacements are turned back into the object's frame).
 fn pred_row(
     r: &GraphRow,
     substep: u16,
     p: &crate::net::Prediction,
     split_column: &str,
+    hand_frame: bool,
 ) -> Result<PredRow, NnError> {
     let stress: Vec<f32> = Vec::try_from(p.stress.to_device(tch::Device::Cpu).contiguous())?;
     let disp: Vec<f32> = Vec::try_from(
@@ -168,6 +178,11 @@ fn pred_row(
             .contiguous()
             .view(-1),
     )?;
+    let mut displacement: Vec<[f32; 3]> =
+        disp.chunks_exact(3).map(|d| [d[0], d[1], d[2]]).collect();
+    if hand_frame {
+        displacements_from_hand_frame(&r.pose, &mut displacement);
+    }
     Ok(PredRow {
         object_id: r.object_id.clone(),
         grasp_id: r.grasp_id,
@@ -175,7 +190,7 @@ fn pred_row(
         substep,
         split: r.split(split_column).unwrap_or("").to_string(),
         stress,
-        displacement: disp.chunks_exact(3).map(|d| [d[0], d[1], d[2]]).collect(),
+        displacement,
     })
 }
 
@@ -274,6 +289,104 @@ mod tests {
             assert_eq!(done.load(Ordering::SeqCst), 15, "{workers} workers");
             assert_eq!(par, serial, "{workers} workers");
         }
+    }
+
+    /// `row` with the whole scene turned by `q` (row-major 3×3): positions, closing directions,
+    /// displacement targets and the pose (Q·T).
+    fn turned(row: &GraphRow, q: &[[f64; 3]; 3]) -> GraphRow {
+        let mul = |v: [f64; 3]| -> [f64; 3] {
+            std::array::from_fn(|i| q[i][0] * v[0] + q[i][1] * v[1] + q[i][2] * v[2])
+        };
+        let mul32 = |v: [f32; 3]| mul(v.map(f64::from)).map(|x| x as f32);
+        let mut pose = row.pose;
+        for c in 0..4 {
+            let col = mul([row.pose[c], row.pose[4 + c], row.pose[8 + c]]);
+            for i in 0..3 {
+                pose[4 * i + c] = col[i];
+            }
+        }
+        GraphRow {
+            pose,
+            position: row.position.iter().map(|&p| mul(p)).collect(),
+            direction: row.direction.iter().map(|&d| mul32(d)).collect(),
+            displacement: row
+                .displacement
+                .iter()
+                .map(|u| u.iter().map(|&d| mul32(d)).collect())
+                .collect(),
+            ..row.clone()
+        }
+    }
+
+    #[test]
+    fn a_hand_frame_model_turns_its_predictions_with_the_whole_scene() {
+        let _rng = crate::test_rng();
+        // a turn of 0.7 rad about (1, 2, 2)/3
+        let q = {
+            let (a, n) = (0.7f64, [1.0 / 3.0, 2.0 / 3.0, 2.0 / 3.0]);
+            let (c, s) = (a.cos(), a.sin());
+            let k = [[0.0, -n[2], n[1]], [n[2], 0.0, -n[0]], [-n[1], n[0], 0.0]];
+            std::array::from_fn::<_, 3, _>(|i| {
+                std::array::from_fn::<_, 3, _>(|j| {
+                    let kk: f64 = (0..3).map(|m| k[i][m] * k[m][j]).sum();
+                    f64::from(u8::from(i == j)) + s * k[i][j] + (1.0 - c) * kk
+                })
+            })
+        };
+        let rows = rows();
+        let turned_rows: Vec<GraphRow> = rows.iter().map(|r| turned(r, &q)).collect();
+        let opts = PredictOptions {
+            batch_size: 2,
+            ..Default::default()
+        };
+        // the cpu preset's features (grasp frame, descriptors, global block), small
+        let model = |hand_frame: bool| {
+            tch::manual_seed(5);
+            let base = ModelConfig::preset(Preset::Cpu);
+            let cfg = ModelConfig {
+                latent: 16,
+                blocks: 3,
+                zero_init_residual: false,
+                features: crate::config::FeatureConfig {
+                    hand_frame,
+                    ..base.features
+                },
+                ..base
+            };
+            GraspNet::new(cfg, tch::Device::Cpu).unwrap()
+        };
+        // the largest difference between Q·u of the rows and u of the turned rows, against the
+        // largest |u|; and the same for stress
+        let gap = |m: &GraspNet| {
+            let a = predict_rows(m, &rows, &opts, &mut |_| {}).unwrap();
+            let b = predict_rows(m, &turned_rows, &opts, &mut |_| {}).unwrap();
+            assert_eq!(a.len(), 15);
+            let (mut du, mut su, mut ds, mut ss) = (0f64, 0f64, 0f64, 0f64);
+            for (x, y) in a.iter().zip(&b) {
+                for (u, v) in x.displacement.iter().zip(&y.displacement) {
+                    let qu: [f64; 3] =
+                        std::array::from_fn(|i| (0..3).map(|j| q[i][j] * f64::from(u[j])).sum());
+                    for i in 0..3 {
+                        du = du.max((qu[i] - f64::from(v[i])).abs());
+                        su = su.max(f64::from(v[i]).abs());
+                    }
+                }
+                for (s, t) in x.stress.iter().zip(&y.stress) {
+                    ds = ds.max(f64::from(s - t).abs());
+                    ss = ss.max(f64::from(t.abs()));
+                }
+            }
+            assert!(su > 0.0 && ss > 0.0);
+            (du / su, ds / ss)
+        };
+        let (du, ds) = gap(&model(true));
+        assert!(
+            du < 1e-4 && ds < 1e-4,
+            "hand frame: displacement {du}, stress {ds}"
+        );
+        // in the object's frame the same turn changes what the network sees
+        let (du, _) = gap(&model(false));
+        assert!(du > 1e-2, "object frame: displacement {du}");
     }
 
     #[test]

@@ -286,6 +286,7 @@ impl GraspNet {
         self.config.features.force_placement == ForcePlacement::ContactEdges
             && !self.config.prunes_input()
             && !self.config.features.grasp_frame
+            && !self.config.features.hand_frame
     }
 
     /// The latents of `row`'s object alone (one pass over its nodes and mesh edges).

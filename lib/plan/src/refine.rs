@@ -95,7 +95,7 @@ use defgrasp_grasp::surface::ObjectSurface;
 use nalgebra::{Matrix3, Point3, Rotation3, Vector3};
 use tch::{Device, Kind, Tensor};
 
-use defgrasp_nn::graph::{GraphInput, within_hops};
+use defgrasp_nn::graph::{GraphInput, grasp_centre_offset, hand_frame_tensors, within_hops};
 use defgrasp_nn::net::{GraspNet, NnError, Prediction};
 use defgrasp_nn::reuse::ObjectCache;
 
@@ -488,9 +488,21 @@ struct Placement {
     masks: [Tensor; 2],
     /// Kept gripper nodes: (finger, pad vertex) of each, in node order after the object nodes.
     kept_pad: [Tensor; 2],
-    /// Kept node positions (N, 3) f64, m.
+    /// Kept node positions (N, 3) f64, m (in the hand frame for a hand-frame model).
     positions: Tensor,
     input: GraphInput,
+    /// For a hand-frame model, the pose's rotation R ((3, 3) f64, row-major): its predicted
+    /// displacements u_h are R u_h in the object's frame.
+    hand_rotation: Option<Tensor>,
+}
+
+/// Displacements `u` ((n, 3)) predicted in a hand frame of rotation `r` ((3, 3) row-major) in
+/// the object's frame, rows R u (`u` itself without a hand frame).
+fn from_hand_frame(u: Tensor, r: Option<&Tensor>) -> Tensor {
+    match r {
+        Some(r) => u.matmul(&r.to_kind(u.kind()).tr()),
+        None => u,
+    }
 }
 
 /// Under-face vertex lists and gaps per finger (as [`defgrasp_grasp::contact::open_gaps`]).
@@ -910,6 +922,14 @@ impl<'a> Planner<'a> {
         input.direction = Tensor::from_slice(&dir)
             .reshape([keep.len() as i64, 3])
             .to_device(dev);
+        // a hand-frame model sees the grasp from its gripper (as `in_hand_frame` gives its rows)
+        let (positions, hand_rotation) = if self.model.config.features.hand_frame {
+            let (r, o) = hand_frame_tensors(&pose.to_row_major(), row.finger_q, dev);
+            input.direction = input.direction.matmul(&r);
+            ((positions - o).matmul(&r), Some(r))
+        } else {
+            (positions, None)
+        };
         let [(m0, _), (m1, _)] = gaps;
         Ok(Placement {
             masks: [
@@ -919,6 +939,7 @@ impl<'a> Planner<'a> {
             kept_pad,
             positions,
             input,
+            hand_rotation,
         })
     }
 
@@ -993,10 +1014,11 @@ impl<'a> Planner<'a> {
                 let pred = self.model.predict(&g, &pos, &self.force(chunk.len()));
                 let mut off = 0i64;
                 let mut qs = Vec::with_capacity(chunk.len());
-                for &no in &g.object_counts {
+                for (part, &no) in parts.iter().zip(&g.object_counts) {
+                    let u = pred.displacement.narrow(0, off, no);
                     let p = Prediction {
                         stress: pred.stress.narrow(0, off, no),
-                        displacement: pred.displacement.narrow(0, off, no),
+                        displacement: from_hand_frame(u, part.hand_rotation.as_ref()),
                     };
                     qs.push(self.objective(ctx, &p).double_value(&[]));
                     off += no;
@@ -1087,6 +1109,7 @@ impl<'a> Planner<'a> {
         let mut node_dir = vec![Tensor::zeros([ctx.n_object() as i64, 3], dd)];
         let surface = self.surface_tensor(ctx);
         let tau = self.cfg.gap_temperature;
+        let mut closures = Vec::with_capacity(2);
         for f in 0..2 {
             let s = finger_sign(f);
             let x = surface.index_select(0, &pl.masks[f]);
@@ -1098,6 +1121,7 @@ impl<'a> Planner<'a> {
                 d.min()
             };
             let q = gap + FIRST_CONTACT_SQUEEZE;
+            closures.push(q.shallow_clone());
             let shift = Tensor::from_slice(&[0.0, -s, 0.0]).to_device(dev);
             let hand = ctx.pad_hand[f].index_select(0, &pl.kept_pad[f]) + shift.unsqueeze(0) * q;
             node_pos.push(hand.matmul(&r.tr()) + &t);
@@ -1107,12 +1131,25 @@ impl<'a> Planner<'a> {
                     .expand([pl.kept_pad[f].size()[0], 3], false),
             );
         }
-        let positions = Tensor::cat(&node_pos, 0);
+        let mut positions = Tensor::cat(&node_pos, 0);
         let mut g = pl.input;
         g.direction = Tensor::cat(&node_dir, 0);
-        let pred = self
+        // a hand-frame model sees the grasp from the gripper at the twisted pose, from the grasp
+        // centre its closures give: the object's nodes then move with ξ, and the displacements
+        // turn back with the same R
+        let hand = self.model.config.features.hand_frame;
+        if hand {
+            let c = grasp_centre_offset(closures[0].shallow_clone(), closures[1].shallow_clone());
+            let o = &t + r.select(1, 1) * c;
+            positions = (positions - o).matmul(&r);
+            g.direction = g.direction.matmul(&r);
+        }
+        let mut pred = self
             .model
             .predict(&g, &positions.to_kind(self.cfg.kind), &self.force(1));
+        if hand {
+            pred.displacement = from_hand_frame(pred.displacement, Some(&r));
+        }
         let q_tensor = self.objective(ctx, &pred);
         let q = q_tensor.double_value(&[]);
         Ok(Eval { q, q_tensor, xi })
@@ -1398,8 +1435,14 @@ mod tests {
     use defgrasp_nn::config::{ModelConfig, Preset};
 
     fn small_model(kind: Kind) -> GraspNet {
+        small_model_in(kind, false)
+    }
+
+    /// [`small_model`], seeing the grasp from its gripper with `hand_frame`.
+    fn small_model_in(kind: Kind, hand_frame: bool) -> GraspNet {
         tch::manual_seed(7);
         let mut cfg = ModelConfig::preset(Preset::Small);
+        cfg.features.hand_frame = hand_frame;
         cfg.latent = 16;
         cfg.blocks = 3;
         cfg.zero_init_residual = false; // the processor must carry contact information
@@ -1460,11 +1503,18 @@ mod tests {
     }
 
     /// ∂Q/∂ξ by autograd against central differences of the forward pass (the full rebuild of
-    /// the graph at the moved pose), for every objective and both first-contact forms.
+    /// the graph at the moved pose), for every objective and both first-contact forms, in the
+    /// object's frame and in the hand's.
     #[test]
     fn twist_gradient_matches_finite_differences() {
         let _rng = crate::test_rng();
-        let model = small_model(Kind::Double);
+        for hand_frame in [false, true] {
+            twist_gradient_matches_finite_differences_in(hand_frame);
+        }
+    }
+
+    fn twist_gradient_matches_finite_differences_in(hand_frame: bool) {
+        let model = small_model_in(Kind::Double, hand_frame);
         let obj = cube(7, 0.006); // 3.6 cm cube
         let pose = cube_grasp([0.12, 0.07], [0.002, -0.001, 0.003]);
         for (objective, tau) in [
@@ -1492,13 +1542,16 @@ mod tests {
             };
             assert!(
                 (q(&pose) - g.q).abs() <= 1e-9 * g.q.abs(),
-                "{objective:?}: ranking and refinement agree on Q"
+                "{objective:?} (hand frame {hand_frame}): ranking and refinement agree on Q"
             );
             // the largest gradient component per metre of pad motion (rotations over ℓ)
             let scale = (0..6)
                 .map(|i| g.dq_dxi[i].abs() / if i < 3 { cfg.rotation_length } else { 1.0 })
                 .fold(0.0, f64::max);
-            assert!(scale > 0.0, "{objective:?}: the gradient is not zero");
+            assert!(
+                scale > 0.0,
+                "{objective:?} (hand frame {hand_frame}): the gradient is not zero"
+            );
             for i in 0..6 {
                 // 0.1 µm of pad motion: small enough that no contact edge appears or vanishes
                 // (the contact set is piecewise constant), large enough for f64 rounding
@@ -1515,14 +1568,14 @@ mod tests {
                 let fd = (plus - minus) / (2.0 * h);
                 let err = (fd - g.dq_dxi[i]).abs();
                 eprintln!(
-                    "{objective:?} τ {tau} ∂Q/∂ξ_{i}: autograd {:+.6e}, finite difference {fd:+.6e}",
+                    "{objective:?} (hand frame {hand_frame}) τ {tau} ∂Q/∂ξ_{i}: autograd {:+.6e}, finite difference {fd:+.6e}",
                     g.dq_dxi[i]
                 );
                 // compared per metre of pad motion: rotation components over ℓ
                 let per_m = |x: f64| if i < 3 { x / cfg.rotation_length } else { x };
                 assert!(
                     per_m(err) <= 1e-6 * scale,
-                    "{objective:?} τ {tau} component {i}: autograd {} vs finite difference {fd} (scale {scale})",
+                    "{objective:?} (hand frame {hand_frame}) τ {tau} component {i}: autograd {} vs finite difference {fd} (scale {scale})",
                     g.dq_dxi[i]
                 );
             }
@@ -1530,9 +1583,45 @@ mod tests {
             // invariant, which holds only if the first-contact closures are differentiated
             assert!(
                 g.dq_dxi[4].abs() <= 1e-6 * scale,
-                "{objective:?}: ∂Q/∂v_y = {} (scale {scale})",
+                "{objective:?} (hand frame {hand_frame}): ∂Q/∂v_y = {} (scale {scale})",
                 g.dq_dxi[4]
             );
+        }
+    }
+
+    /// A hand-frame model's planner input at a pose is the row `predict` would see there: the
+    /// positions and closing directions of `in_hand_frame` of the planner's own row.
+    #[test]
+    fn the_planner_gives_a_hand_frame_model_the_rows_predict_gives_it() {
+        let _rng = crate::test_rng();
+        let model = small_model_in(Kind::Double, true);
+        let obj = cube(7, 0.006);
+        let cfg = config(Objective::MeanDeformation);
+        let planner = Planner::new(&model, cfg.clone()).unwrap();
+        let ctx = ObjectContext::new(&obj, &cfg, Device::Cpu).unwrap();
+        let pose = cube_grasp([0.3, -0.2], [0.001, 0.002, -0.001]);
+        let row = defgrasp_nn::graph::in_hand_frame(&planner.row_at(&ctx, &pose).unwrap());
+        let (g, pos) = planner.graph_at(&ctx, &pose).unwrap();
+        let pos: Vec<f64> = Vec::try_from(pos.reshape([-1])).unwrap();
+        let want: Vec<f64> = row.position.iter().flatten().copied().collect();
+        assert_eq!(pos.len(), want.len());
+        for (a, b) in pos.iter().zip(&want) {
+            assert!((a - b).abs() < 1e-12, "{a} vs {b}");
+        }
+        let dir: Vec<f64> = Vec::try_from(g.direction.to_kind(Kind::Double).reshape([-1])).unwrap();
+        for (a, b) in dir.iter().zip(row.direction.iter().flatten()) {
+            assert!((a - f64::from(*b)).abs() < 1e-6, "{a} vs {b}");
+        }
+        // and the pads are where the hand frame puts them whatever the pose: the gripper nodes'
+        // directions are ±y
+        let kinds: Vec<i64> = Vec::try_from(&g.node_type).unwrap();
+        for (k, d) in kinds.iter().zip(dir.chunks(3)) {
+            if *k == i64::from(defgrasp_core::schema::graphs::NODE_GRIPPER) {
+                assert!(
+                    (d[1].abs() - 1.0).abs() < 1e-9 && d[0].abs() < 1e-9,
+                    "{d:?}"
+                );
+            }
         }
     }
 
