@@ -7,6 +7,8 @@
 use defgrasp_core::schema::graphs::{
     GraphRow, KeptNodes, NODE_GRIPPER, NODE_INTERIOR, NODE_SURFACE,
 };
+use defgrasp_grasp::gripper::Pose;
+use nalgebra::Vector3;
 use tch::{Device, Kind, Tensor};
 
 /// A graph (or a disjoint union of graphs) on one device. Positions are kept apart (see
@@ -324,21 +326,13 @@ pub fn prune_unreachable(row: &GraphRow, hops: usize) -> GraphRow {
     }
 }
 
-/// The rotation R (row-major, R[i][j] = pose[4i + j]) of a row-major 4×4 pose of the hand in
-/// the object's frame, and the grasp centre o (object frame): the hand's origin moved along the
-/// closing axis (the hand's y) to midway between the two pads' inner faces, by (q₁ − q₀)/2 for
-/// finger 0 at +y closed by q₀ and finger 1 at −y by q₁ ([`grasp_centre_offset`]). A grasp slid
-/// along its closing axis closes onto the same contacts, and the same centre.
-fn hand_frame_of(pose: &[f64; 16], finger_q: [f64; 2]) -> ([[f64; 3]; 3], [f64; 3]) {
-    let r = rotation_of(pose);
-    let c = grasp_centre_offset(finger_q[0], finger_q[1]);
-    let o = std::array::from_fn(|i| pose[4 * i + 3] + c * r[i][1]);
-    (r, o)
-}
-
-/// The rotation block of a row-major 4×4 pose, R[i][j] = pose[4i + j].
-fn rotation_of(pose: &[f64; 16]) -> [[f64; 3]; 3] {
-    std::array::from_fn(|i| std::array::from_fn(|j| pose[4 * i + j]))
+/// The grasp centre o of a hand at `pose` (the hand in the object's frame) with finger closures
+/// `finger_q`: the hand's origin moved along the closing axis (the hand's y) to midway between
+/// the two pads' inner faces, by (q₁ − q₀)/2 for finger 0 at +y closed by q₀ and finger 1 at −y
+/// by q₁ ([`grasp_centre_offset`]). A grasp slid along its closing axis closes onto the same
+/// contacts, and the same centre.
+fn grasp_centre(pose: &Pose, finger_q: [f64; 2]) -> Vector3<f64> {
+    pose.translation + pose.closing_axis() * grasp_centre_offset(finger_q[0], finger_q[1])
 }
 
 /// How far along the hand's y the grasp centre sits from the hand's origin: midway between the
@@ -350,40 +344,30 @@ where
     (q1 - q0) * 0.5
 }
 
-/// Rᵀv: a vector of the object's frame in the hand's.
-fn to_hand(r: &[[f64; 3]; 3], v: [f64; 3]) -> [f64; 3] {
-    std::array::from_fn(|j| r[0][j] * v[0] + r[1][j] * v[1] + r[2][j] * v[2])
-}
-
-/// Rv: a vector of the hand's frame in the object's.
-fn from_hand(r: &[[f64; 3]; 3], v: [f64; 3]) -> [f64; 3] {
-    std::array::from_fn(|i| r[i][0] * v[0] + r[i][1] * v[1] + r[i][2] * v[2])
-}
-
 /// `row` seen from its gripper ([`crate::config::FeatureConfig::hand_frame`]): every node
 /// position as Rᵀ(x − o), every closing direction and displacement target as Rᵀv, with R the
 /// rotation of the row's pose (the hand in the object's frame) and o the grasp centre
 /// ([`hand_frame_tensors`]); stress, edges, the pose and the closures unchanged, so
 /// [`displacements_from_hand_frame`] turns predictions back with the same pose.
 pub fn in_hand_frame(row: &GraphRow) -> GraphRow {
-    let (r, o) = hand_frame_of(&row.pose, row.finger_q);
-    let f32s = |v: [f64; 3]| v.map(|x| x as f32);
-    let f64s = |v: [f32; 3]| v.map(f64::from);
+    let pose = Pose::from_row_major(&row.pose);
+    let o = grasp_centre(&pose, row.finger_q);
+    let rt = pose.rotation.transpose();
+    let to_hand32 = |d: [f32; 3]| {
+        let v = rt * Vector3::from(d.map(f64::from));
+        [v.x as f32, v.y as f32, v.z as f32]
+    };
     GraphRow {
         position: row
             .position
             .iter()
-            .map(|p| to_hand(&r, [p[0] - o[0], p[1] - o[1], p[2] - o[2]]))
+            .map(|&p| (rt * (Vector3::from(p) - o)).into())
             .collect(),
-        direction: row
-            .direction
-            .iter()
-            .map(|&d| f32s(to_hand(&r, f64s(d))))
-            .collect(),
+        direction: row.direction.iter().map(|&d| to_hand32(d)).collect(),
         displacement: row
             .displacement
             .iter()
-            .map(|u| u.iter().map(|&d| f32s(to_hand(&r, f64s(d)))).collect())
+            .map(|u| u.iter().map(|&d| to_hand32(d)).collect())
             .collect(),
         ..row.clone()
     }
@@ -392,24 +376,23 @@ pub fn in_hand_frame(row: &GraphRow) -> GraphRow {
 /// Displacements predicted in the hand frame of `pose` ([`in_hand_frame`]) in the object's frame:
 /// Ru for each.
 pub fn displacements_from_hand_frame(pose: &[f64; 16], u: &mut [[f32; 3]]) {
-    let r = rotation_of(pose);
+    let r = Pose::from_row_major(pose).rotation;
     for d in u {
-        *d = from_hand(&r, d.map(f64::from)).map(|x| x as f32);
+        let v = r * Vector3::from(d.map(f64::from));
+        *d = [v.x as f32, v.y as f32, v.z as f32];
     }
 }
 
 /// The hand frame of [`in_hand_frame`] as tensors: the pose's rotation R ((3, 3) row-major) and
 /// the grasp centre o ((3,), m; float64), so that positions are (x − o) R and vectors v R as rows.
-pub fn hand_frame_tensors(
-    pose: &[f64; 16],
-    finger_q: [f64; 2],
-    device: Device,
-) -> (Tensor, Tensor) {
-    let (r, o) = hand_frame_of(pose, finger_q);
-    let flat: Vec<f64> = r.iter().flatten().copied().collect();
+pub fn hand_frame_tensors(pose: &Pose, finger_q: [f64; 2], device: Device) -> (Tensor, Tensor) {
+    let o = grasp_centre(pose, finger_q);
     (
-        Tensor::from_slice(&flat).reshape([3, 3]).to_device(device),
-        Tensor::from_slice(&o).to_device(device),
+        // nalgebra stores columns: Rᵀ's storage is R row by row
+        Tensor::from_slice(pose.rotation.transpose().as_slice())
+            .reshape([3, 3])
+            .to_device(device),
+        Tensor::from_slice(o.as_slice()).to_device(device),
     )
 }
 
@@ -423,7 +406,7 @@ mod tests {
         let row = box_graph(&BoxSpec::default(), 2);
         let h = in_hand_frame(&row);
         let p = &row.pose;
-        let (_, o) = hand_frame_of(&row.pose, row.finger_q);
+        let o = grasp_centre(&Pose::from_row_major(p), row.finger_q);
         for (x, y) in row.position.iter().zip(&h.position) {
             // x = R y + o
             for i in 0..3 {
@@ -475,7 +458,8 @@ mod tests {
             (&row.stress, &row.mesh_edges, &row.pose)
         );
         // the tensor form gives the same positions
-        let (r, t) = hand_frame_tensors(&row.pose, row.finger_q, Device::Cpu);
+        let (r, t) =
+            hand_frame_tensors(&Pose::from_row_major(&row.pose), row.finger_q, Device::Cpu);
         let flat: Vec<f64> = row.position.iter().flatten().copied().collect();
         let x = Tensor::from_slice(&flat).reshape([-1, 3]);
         let y: Vec<f64> = Vec::try_from((x - t).matmul(&r).reshape([-1])).unwrap();

@@ -81,11 +81,7 @@ pub fn predict_rows(
                 Some(hops) => prune_unreachable(r, hops),
                 None => r.clone(),
             };
-            let r = if model.config.features.hand_frame {
-                in_hand_frame(&r)
-            } else {
-                r
-            };
+            let r = if hand { in_hand_frame(&r) } else { r };
             inputs.push((
                 GraphInput::from_row(&r, device)?,
                 GraphInput::positions(&r, device),

@@ -924,7 +924,7 @@ impl<'a> Planner<'a> {
             .to_device(dev);
         // a hand-frame model sees the grasp from its gripper (as `in_hand_frame` gives its rows)
         let (positions, hand_rotation) = if self.model.config.features.hand_frame {
-            let (r, o) = hand_frame_tensors(&pose.to_row_major(), row.finger_q, dev);
+            let (r, o) = hand_frame_tensors(pose, row.finger_q, dev);
             input.direction = input.direction.matmul(&r);
             ((positions - o).matmul(&r), Some(r))
         } else {
