@@ -4,55 +4,46 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
-use defgrasp_core::io::{Location, read_table};
+use defgrasp_core::io::{Location, read_rows};
 use defgrasp_core::schema::grasps::{self, GraspRow};
 use defgrasp_core::schema::metrics::{self, MetricRow};
-
-fn python() -> PathBuf {
-    std::env::var_os("VIRTUAL_ENV")
-        .map(|v| PathBuf::from(v).join("bin").join("python"))
-        .unwrap_or_else(|| "python3".into())
-}
 
 fn jitter(args: &[&str]) -> std::process::Output {
     let script = common::manifest_dir()
         .join("..")
         .join("pipelines")
         .join("jitter.py");
-    Command::new(python())
+    let python = common::venv_python();
+    Command::new(&python)
         .arg(script)
         .args(args)
         .output()
-        .unwrap_or_else(|e| panic!("{} did not start ({e}): run make setup", python().display()))
+        .unwrap_or_else(|e| panic!("{} did not start ({e}): run make setup", python.display()))
 }
 
 fn read_grasps(path: &Path) -> Vec<GraspRow> {
-    read_table(&Location::Path(path.to_path_buf()), Some(&grasps::spec()))
-        .unwrap()
-        .rows(grasps::from_batch)
-        .unwrap()
+    read_rows(
+        &Location::Path(path.to_path_buf()),
+        &grasps::spec(),
+        grasps::from_batch,
+    )
+    .unwrap()
 }
 
 #[test]
 fn demo_ceiling_at_zero_shift_is_femsim_itself_and_a_shift_moves_grasps_across_the_closing_axis() {
-    let root = common::manifest_dir().join("..");
-    let bin = common::bin_dir();
     for stage in ["meshgen", "antipodal", "femsim", "evaluate"] {
         common::bin(stage);
     }
     let dir = tempfile::tempdir().unwrap();
     let demo = dir.path().join("demo");
-    let out = Command::new("make")
-        .arg("-C")
-        .arg(&root)
-        .arg("demo-ceiling")
-        .arg(format!("DEMO={}", demo.display()))
-        .arg(format!("BIN={}", bin.display()))
-        .args([
-            "DEMO_BUILD=",
+    let log = common::make_demo_target(
+        "demo-ceiling",
+        &demo,
+        &[
             "DEMO_FAMILIES=cuboid,ellipsoid",
             "DEMO_PER_FAMILY=1",
             "DEMO_VERTICES=200",
@@ -60,24 +51,13 @@ fn demo_ceiling_at_zero_shift_is_femsim_itself_and_a_shift_moves_grasps_across_t
             "DEMO_FRESH_SUBSTEPS=3",
             "DEMO_YOUNGS=5e5",
             "DEMO_CEILING_SHIFT=0",
-        ])
-        .env_remove("MAKEFLAGS")
-        .env_remove("MFLAGS")
-        .env_remove("MAKELEVEL")
-        .output()
-        .unwrap();
-    let log = format!(
-        "{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
+        ],
     );
-    assert!(out.status.success(), "make demo-ceiling failed:\n{log}");
-    let rows: Vec<MetricRow> = read_table(
+    let rows: Vec<MetricRow> = read_rows(
         &Location::Path(demo.join("ceiling").join("metrics.parquet")),
-        Some(&metrics::spec()),
+        &metrics::spec(),
+        metrics::from_batch,
     )
-    .unwrap()
-    .rows(metrics::from_batch)
     .unwrap();
     let all = |m: &str| {
         rows.iter()

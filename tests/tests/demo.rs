@@ -9,7 +9,6 @@ use std::process::Command;
 #[test]
 fn tiny_demo_pipeline_writes_a_report_with_numeric_taus() {
     let root = common::manifest_dir().join("..");
-    let bin = common::bin_dir();
     for stage in [
         "meshgen",
         "antipodal",
@@ -25,14 +24,10 @@ fn tiny_demo_pipeline_writes_a_report_with_numeric_taus() {
     }
     let dir = tempfile::tempdir().unwrap();
     let demo = dir.path().join("demo");
-    let out = Command::new("make")
-        .arg("-C")
-        .arg(&root)
-        .arg("demo")
-        .arg(format!("DEMO={}", demo.display()))
-        .arg(format!("BIN={}", bin.display()))
-        .arg("DEMO_BUILD=")
-        .args([
+    let log = common::make_demo_target(
+        "demo",
+        &demo,
+        &[
             "DEMO_FAMILIES=cuboid,ellipsoid,cylinder",
             "DEMO_PER_FAMILY=1",
             "DEMO_VERTICES=200",
@@ -45,18 +40,8 @@ fn tiny_demo_pipeline_writes_a_report_with_numeric_taus() {
             "DEMO_HELDOUT_GRASPS=8",
             "DEMO_REFINE_SELECT=low:1,high:1,random:1",
             "DEMO_REFINE_STEPS=2",
-        ])
-        .env_remove("MAKEFLAGS")
-        .env_remove("MFLAGS")
-        .env_remove("MAKELEVEL")
-        .output()
-        .unwrap();
-    let log = format!(
-        "{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
+        ],
     );
-    assert!(out.status.success(), "make demo failed:\n{log}");
     let report = std::fs::read_to_string(demo.join("REPORT.md"))
         .unwrap_or_else(|e| panic!("no REPORT.md ({e}):\n{log}"));
     // Table I: the unseen-grasp row's pooled τ_s and τ_d (ours, not the paper's) are numbers in [-1, 1]
@@ -110,9 +95,7 @@ fn tiny_demo_pipeline_writes_a_report_with_numeric_taus() {
         "no planning check in the report:\n{report}"
     );
     // Every table and mesh written, read by the tools users open them in (installed by make setup)
-    let python = std::env::var_os("VIRTUAL_ENV")
-        .map(|v| std::path::PathBuf::from(v).join("bin").join("python"))
-        .unwrap_or_else(|| "python3".into());
+    let python = common::venv_python();
     let read = Command::new(&python)
         .arg(root.join("tests").join("python").join("read_outputs.py"))
         .arg(&demo)

@@ -244,3 +244,37 @@ pub fn expect_full_disk(dir: &Path, kib: u32, stage: &str, args: &[&str], target
         "nothing left on the full disk: {stdout}"
     );
 }
+
+/// `make -C <project> <target> DEMO=<demo> BIN=<built stages> DEMO_BUILD= <vars>` with the
+/// caller's make flags removed (a test run under make must not join its job server); panics with
+/// the whole log unless it succeeds, else returns it.
+pub fn make_demo_target(target: &str, demo: &Path, vars: &[&str]) -> String {
+    let out = Command::new("make")
+        .arg("-C")
+        .arg(manifest_dir().join(".."))
+        .arg(target)
+        .arg(format!("DEMO={}", demo.display()))
+        .arg(format!("BIN={}", bin_dir().display()))
+        .arg("DEMO_BUILD=")
+        .args(vars)
+        .env_remove("MAKEFLAGS")
+        .env_remove("MFLAGS")
+        .env_remove("MAKELEVEL")
+        .output()
+        .unwrap();
+    let log = format!(
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(out.status.success(), "make {target} failed:\n{log}");
+    log
+}
+
+/// The Python of the environment `make setup` installs (`$VIRTUAL_ENV`, which the Makefile
+/// exports), else `python3`.
+pub fn venv_python() -> PathBuf {
+    std::env::var_os("VIRTUAL_ENV")
+        .map(|v| PathBuf::from(v).join("bin").join("python"))
+        .unwrap_or_else(|| "python3".into())
+}
