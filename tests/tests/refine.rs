@@ -207,7 +207,15 @@ fn zero_steps_rank_and_select_only_and_bf16_ranks_alike() {
     };
     let (log, ranked) = run("0", false, "ranked.parquet");
     assert!(log.contains("0 forward passes"), "{log}");
-    let (_, ranked16) = run("0", true, "ranked16.parquet");
+    let (log16, ranked16) = run("0", true, "ranked16.parquet");
+    // a note on stderr where the CPU has no bfloat16 units (libtorch emulates them, slowly)
+    if let Ok(info) = std::fs::read_to_string("/proc/cpuinfo") {
+        let units = info
+            .split_whitespace()
+            .any(|f| f == "avx512_bf16" || f == "bf16");
+        assert_eq!(log16.contains("no bfloat16 units"), !units, "{log16}");
+        assert!(!log.contains("no bfloat16 units"), "{log}");
+    }
     for rows in [&ranked, &ranked16] {
         assert_eq!(rows.len(), 10);
         for pair in rows.chunks(2) {

@@ -105,6 +105,9 @@ fn run(args: Args) -> anyhow::Result<()> {
     } else {
         tch::Kind::Float
     };
+    if args.bf16 && device == tch::Device::Cpu && !defgrasp_nn::device::cpu_has_bf16_units() {
+        eprintln!("predict: note: {}", defgrasp_nn::device::NO_BF16_UNITS);
+    }
     let model = GraspNet::load_as(&args.model_dir, device, kind)
         .map_err(|e| bad_input(format!("loading the model: {e}")))?;
 

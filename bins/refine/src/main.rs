@@ -340,6 +340,9 @@ fn run(args: Args) -> anyhow::Result<()> {
     let quiet = args.quiet.quiet;
     let (cfg, svgd_cfg) = configs(&args, device)?;
     let min_gain = cfg.min_gain;
+    if args.bf16 && device == tch::Device::Cpu && !defgrasp_nn::device::cpu_has_bf16_units() {
+        eprintln!("refine: note: {}", defgrasp_nn::device::NO_BF16_UNITS);
+    }
 
     let mut prov = Provenance::new("refine", env!("CARGO_PKG_VERSION")).seed(args.seed);
     let t = io::read_table(&args.objects, Some(&objects::spec()))?;

@@ -467,6 +467,14 @@ fn section_inference(device: Device, threads: usize, quick: bool, full: bool) {
             ("bfloat16", 1, 10, l, false),
         ]);
     }
+    // bfloat16 is emulated (and many times slower) without bfloat16 units: not timed there
+    let bf16 = device != Device::Cpu || defgrasp_nn::device::cpu_has_bf16_units();
+    if !bf16 {
+        println!(
+            "| bfloat16 | – | – | – | – | not timed: this CPU has no bfloat16 units (AVX-512 BF16, AMX) | – | – | – | – |"
+        );
+    }
+    variants.retain(|v| bf16 || v.0 != "bfloat16");
     for &(kind, workers, batch, k, reuse) in &variants {
         let (t, f) = if workers > 1 {
             let kd = if kind == "float32" {
@@ -616,7 +624,14 @@ fn section_family(threads: usize, quick: bool, full: bool) {
         } else {
             &[("bfloat16", Kind::BFloat16)]
         };
-        for &(kname, kind) in kinds {
+        // bfloat16 is emulated (and many times slower) without bfloat16 units: not timed there
+        let bf16 = defgrasp_nn::device::cpu_has_bf16_units();
+        if !bf16 && !kinds.iter().any(|k| k.1 == Kind::Float) {
+            println!(
+                "| {name} | | {nodes} | | | bfloat16 not timed: this CPU has no bfloat16 units (AVX-512 BF16, AMX) | | | | | | |"
+            );
+        }
+        for &(kname, kind) in kinds.iter().filter(|k| bf16 || k.1 != Kind::BFloat16) {
             let run = |reuse, batch| Run {
                 batch,
                 hops: l,

@@ -194,7 +194,9 @@ fn main() {
                 let _ = planner.evaluate(ctx, batches[k]);
             })
         };
-        rank_workers = Some((rank(Kind::Float), rank(Kind::BFloat16)));
+        // bfloat16 is emulated (and many times slower) without bfloat16 units: not timed there
+        let bf16 = defgrasp_nn::device::cpu_has_bf16_units().then(|| rank(Kind::BFloat16));
+        rank_workers = Some((rank(Kind::Float), bf16));
         for anneal in [true, false].into_iter().filter(|_| !rank_only) {
             let cfg = RefineConfig {
                 anneal: if anneal { cfg.anneal } else { None },
@@ -223,7 +225,13 @@ fn main() {
         rank_s / 60.0
     );
     if let Some((f32_s, bf16_s)) = rank_workers {
-        for (how, secs) in [("", f32_s), (", bfloat16 (`refine --bf16`)", bf16_s)] {
+        for (how, secs) in [("", Some(f32_s)), (", bfloat16 (`refine --bf16`)", bf16_s)] {
+            let Some(secs) = secs else {
+                println!(
+                    "| rank, {workers} workers, bfloat16 (`refine --bf16`) | not timed: this CPU has no bfloat16 units (AVX-512 BF16, AMX) | – | – | – | – | – |"
+                );
+                continue;
+            };
             println!(
                 "| rank (batches of {}), {workers} workers × 1 libtorch thread (as `refine` runs){how} | 100 | – | 100 | {secs:.1} | {:.2} | {:.2} |",
                 cfg.batch_size,
