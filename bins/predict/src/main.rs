@@ -105,7 +105,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     } else {
         tch::Kind::Float
     };
-    if args.bf16 && device == tch::Device::Cpu && !defgrasp_nn::device::cpu_has_bf16_units() {
+    if args.bf16 && defgrasp_nn::device::bf16_is_emulated(device) {
         eprintln!("predict: note: {}", defgrasp_nn::device::NO_BF16_UNITS);
     }
     let model = GraspNet::load_as(&args.model_dir, device, kind)

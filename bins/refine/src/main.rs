@@ -340,7 +340,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     let quiet = args.quiet.quiet;
     let (cfg, svgd_cfg) = configs(&args, device)?;
     let min_gain = cfg.min_gain;
-    if args.bf16 && device == tch::Device::Cpu && !defgrasp_nn::device::cpu_has_bf16_units() {
+    if args.bf16 && defgrasp_nn::device::bf16_is_emulated(device) {
         eprintln!("refine: note: {}", defgrasp_nn::device::NO_BF16_UNITS);
     }
 

@@ -468,7 +468,7 @@ fn section_inference(device: Device, threads: usize, quick: bool, full: bool) {
         ]);
     }
     // bfloat16 is emulated (and many times slower) without bfloat16 units: not timed there
-    let bf16 = device != Device::Cpu || defgrasp_nn::device::cpu_has_bf16_units();
+    let bf16 = !defgrasp_nn::device::bf16_is_emulated(device);
     if !bf16 {
         println!(
             "| bfloat16 | – | – | – | – | not timed: this CPU has no bfloat16 units (AVX-512 BF16, AMX) | – | – | – | – |"
@@ -625,7 +625,7 @@ fn section_family(threads: usize, quick: bool, full: bool) {
             &[("bfloat16", Kind::BFloat16)]
         };
         // bfloat16 is emulated (and many times slower) without bfloat16 units: not timed there
-        let bf16 = defgrasp_nn::device::cpu_has_bf16_units();
+        let bf16 = !defgrasp_nn::device::bf16_is_emulated(Device::Cpu);
         if !bf16 && !kinds.iter().any(|k| k.1 == Kind::Float) {
             println!(
                 "| {name} | | {nodes} | | | bfloat16 not timed: this CPU has no bfloat16 units (AVX-512 BF16, AMX) | | | | | | |"

@@ -56,7 +56,12 @@ pub fn cpu_has_bf16_units() -> bool {
     }
 }
 
-/// The note `predict --bf16` and `refine --bf16` print on a CPU without bfloat16 units.
+/// Whether a bfloat16 network on `device` runs emulated: on the CPU, without bfloat16 units.
+pub fn bf16_is_emulated(device: tch::Device) -> bool {
+    device == tch::Device::Cpu && !cpu_has_bf16_units()
+}
+
+/// The note `predict --bf16` and `refine --bf16` print where [`bf16_is_emulated`].
 pub const NO_BF16_UNITS: &str = "this CPU has no bfloat16 units (AVX-512 BF16, AMX); libtorch emulates bfloat16 and runs many times slower than float32: leave out --bf16 here";
 
 #[cfg(test)]

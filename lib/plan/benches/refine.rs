@@ -195,7 +195,7 @@ fn main() {
             })
         };
         // bfloat16 is emulated (and many times slower) without bfloat16 units: not timed there
-        let bf16 = defgrasp_nn::device::cpu_has_bf16_units().then(|| rank(Kind::BFloat16));
+        let bf16 = (!defgrasp_nn::device::bf16_is_emulated(device)).then(|| rank(Kind::BFloat16));
         rank_workers = Some((rank(Kind::Float), bf16));
         for anneal in [true, false].into_iter().filter(|_| !rank_only) {
             let cfg = RefineConfig {
