@@ -544,6 +544,47 @@ fn wait_for_state(
 
 #[test]
 fn a_run_killed_mid_epoch_resumes_to_the_uninterrupted_model() {
+    killed_mid_epoch_resumes(&[]);
+}
+
+#[test]
+fn a_run_killed_mid_epoch_resumes_with_its_weight_average() {
+    // the saved model is the average; a resumed run restores it from resume.safetensors
+    let w = killed_mid_epoch_resumes(&["--weight-average", "0.9"]);
+    // the same run without the average saves other weights
+    let mut plain = vec![
+        "-i",
+        "graphs.parquet",
+        "--model-dir",
+        "plain",
+        "--epochs",
+        "3",
+    ];
+    plain.extend_from_slice(FAST);
+    w.run("train", &plain).ok();
+    let weights = |d: &str| std::fs::read(w.path(d).join("weights.safetensors")).unwrap();
+    assert!(
+        weights("plain") != weights("whole"),
+        "the saved model is the average, not the last step's weights"
+    );
+    let mut bad = vec![
+        "-i",
+        "graphs.parquet",
+        "--model-dir",
+        "bad",
+        "--weight-average",
+        "1",
+    ];
+    bad.extend_from_slice(FAST);
+    w.run("train", &bad)
+        .status(2)
+        .stderr_has("--weight-average");
+    assert!(!w.path("bad/config.json").exists());
+}
+
+/// Trains 3 epochs uninterrupted and, with the same `options`, killed in the second epoch and
+/// resumed: the two end with the same model files and history (the first in `whole`).
+fn killed_mid_epoch_resumes(options: &[&'static str]) -> Workdir {
     let w = Workdir::new();
     // 24 rows of 3 substeps: 48 training samples, one step each (about a second an epoch)
     let rows: Vec<GraphRow> = (0..24)
@@ -557,6 +598,7 @@ fn a_run_killed_mid_epoch_resumes_to_the_uninterrupted_model() {
     let args = |dir: &'static str, extra: &[&'static str]| {
         let mut a = vec!["-i", "graphs.parquet", "--model-dir", dir, "--epochs", "3"];
         a.extend_from_slice(FAST);
+        a.extend_from_slice(options);
         a.extend_from_slice(extra);
         a
     };
@@ -626,6 +668,7 @@ fn a_run_killed_mid_epoch_resumes_to_the_uninterrupted_model() {
         .filter(|n| n.starts_with('.') && n.contains(".partial"))
         .collect();
     assert!(stray.is_empty(), "unfinished writes left behind: {stray:?}");
+    w
 }
 
 #[test]

@@ -123,6 +123,11 @@ struct Args {
     /// libtorch's threads, instead of its two halves on two threads.
     #[arg(long = "no-split")]
     no_split: bool,
+    /// Validate and save an exponential moving average of the weights, taken after every step
+    /// with this decay (e.g. 0.998: about the last 500 steps), instead of the last step's
+    /// weights. Pass it again with --resume.
+    #[arg(long = "weight-average", value_name = "DECAY", value_parser = decay)]
+    weight_average: Option<f64>,
     #[command(flatten)]
     seed: SeedArg,
     #[command(flatten)]
@@ -345,6 +350,14 @@ fn reporter<'a>(
     }
 }
 
+/// A decay of the weight average: a number in [0, 1).
+fn decay(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(d) if (0.0..1.0).contains(&d) => Ok(d),
+        _ => Err(format!("expected a decay in [0, 1), got '{s}'")),
+    }
+}
+
 fn options(args: &Args) -> TrainOptions {
     TrainOptions {
         epochs: args.epochs,
@@ -358,6 +371,7 @@ fn options(args: &Args) -> TrainOptions {
         seed: args.seed.seed,
         checkpoint_seconds: args.checkpoint_every,
         split: !args.no_split,
+        weight_average: args.weight_average,
     }
 }
 

@@ -133,6 +133,103 @@ impl Adam {
     }
 }
 
+/// An exponential moving average of the trainable variables of one `VarStore` (Polyak
+/// averaging, as TensorFlow's `ExponentialMovingAverage` and timm's `ModelEmaV2`): after each
+/// optimiser step, a ← d·a + (1 − d)·p with d = min(decay, (1 + n)/(10 + n)) at the n-th update
+/// (0-based), so the early averages follow the weights closely. The average of the last few
+/// hundred steps of a noisy small-batch run is a closer fit than the last step's weights alone.
+pub struct WeightAverage {
+    pub decay: f64,
+    updates: i64,
+    vars: Vec<(String, Tensor)>,
+    avg: Vec<Tensor>,
+}
+
+/// Prefixes of the tensors [`WeightAverage::state`] names: the averages, the update count.
+const AVG: &str = "average.";
+const AVG_UPDATES: &str = "average_updates";
+
+impl WeightAverage {
+    /// The average of the trainable variables of `vs`, starting at their values.
+    pub fn new(vs: &nn::VarStore, decay: f64) -> Self {
+        let mut vars: Vec<(String, Tensor)> = vs
+            .variables()
+            .into_iter()
+            .filter(|(_, t)| t.requires_grad())
+            .collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let avg = vars.iter().map(|(_, t)| t.detach().copy()).collect();
+        WeightAverage {
+            decay,
+            updates: 0,
+            vars,
+            avg,
+        }
+    }
+
+    /// Takes the variables' current values into the average.
+    pub fn update(&mut self) {
+        let n = self.updates as f64;
+        let d = self.decay.min((1.0 + n) / (10.0 + n));
+        tch::no_grad(|| {
+            for ((_, p), a) in self.vars.iter().zip(&mut self.avg) {
+                let _ = a.g_mul_scalar_(d);
+                let _ = a.g_add_(&(p * (1.0 - d)));
+            }
+        });
+        self.updates += 1;
+    }
+
+    /// Exchanges the variables' values with the average: the model then holds the averaged
+    /// weights, and a second call puts the trained ones back.
+    pub fn swap(&mut self) {
+        tch::no_grad(|| {
+            for ((_, p), a) in self.vars.iter_mut().zip(&mut self.avg) {
+                let current = p.detach().copy();
+                p.copy_(a);
+                a.copy_(&current);
+            }
+        });
+    }
+
+    /// The averages and the update count as named tensors, for a checkpoint.
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        let mut out: Vec<(String, Tensor)> = self
+            .vars
+            .iter()
+            .zip(&self.avg)
+            .map(|((name, _), a)| (format!("{AVG}{name}"), a.shallow_clone()))
+            .collect();
+        out.push((
+            AVG_UPDATES.into(),
+            Tensor::from_slice(&[self.updates]).to_kind(Kind::Int64),
+        ));
+        out
+    }
+
+    /// Restores what [`WeightAverage::state`] saved; every variable must be there with its shape.
+    pub fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
+        for ((name, p), a) in self.vars.iter().zip(&mut self.avg) {
+            let s = saved
+                .get(&format!("{AVG}{name}"))
+                .ok_or_else(|| format!("no weight average for variable '{name}'"))?;
+            if s.size() != p.size() {
+                return Err(format!(
+                    "weight average of '{name}' has shape {:?}, the variable {:?}",
+                    s.size(),
+                    p.size()
+                ));
+            }
+            *a = s.to_device(p.device()).to_kind(p.kind()).detach().copy();
+        }
+        self.updates = saved
+            .get(AVG_UPDATES)
+            .ok_or("no weight average update count")?
+            .int64_value(&[0]);
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -156,6 +253,63 @@ mod tests {
 
     fn loss(f: &impl Module, x: &Tensor, y: &Tensor) -> Tensor {
         (f.forward(x) - y).square().mean(Kind::Float)
+    }
+
+    #[test]
+    fn the_weight_average_follows_its_formula_swaps_and_restores() {
+        tch::manual_seed(7);
+        let x = Tensor::randn([16, 3], (Kind::Float, Device::Cpu));
+        let y = Tensor::randn([16, 2], (Kind::Float, Device::Cpu));
+        let vs = nn::VarStore::new(Device::Cpu);
+        let f = net(&vs);
+        let name = "b.bias";
+        let value = |vs: &nn::VarStore| Vec::<f32>::try_from(&vs.variables()[name]).unwrap();
+        let mut adam = Adam::new(&vs, 1e-2);
+        let mut avg = WeightAverage::new(&vs, 0.5);
+        // the average by hand: a₀ = p₀, then a ← d·a + (1 − d)·p, d = min(0.5, (1 + n)/(10 + n))
+        let mut expect: Vec<f64> = value(&vs).iter().map(|&v| v as f64).collect();
+        for n in 0..12 {
+            adam.backward_step(&loss(&f, &x, &y));
+            avg.update();
+            let d = 0.5f64.min((1.0 + n as f64) / (10.0 + n as f64));
+            for (e, p) in expect.iter_mut().zip(value(&vs)) {
+                *e = d * *e + (1.0 - d) * p as f64;
+            }
+        }
+        let trained = value(&vs);
+        avg.swap();
+        let averaged = value(&vs);
+        for (a, e) in averaged.iter().zip(&expect) {
+            assert!((*a as f64 - e).abs() < 1e-6, "average {a}, by hand {e}");
+        }
+        assert_ne!(
+            averaged, trained,
+            "the average is not the last step's weights"
+        );
+        avg.swap();
+        assert_eq!(
+            value(&vs),
+            trained,
+            "a second swap puts the trained weights back"
+        );
+        // a restored average goes on as the uninterrupted one
+        let saved: HashMap<String, Tensor> = avg
+            .state()
+            .into_iter()
+            .map(|(k, t)| (k, t.copy()))
+            .collect();
+        let (vs2, _) = copy_of(&vs);
+        let mut restored = WeightAverage::new(&vs2, 0.5);
+        restored.load_state(&saved).unwrap();
+        avg.update();
+        restored.update();
+        avg.swap();
+        restored.swap();
+        assert_eq!(value(&vs), value(&vs2));
+        let mut bad = saved;
+        bad.remove(&format!("{AVG}a.weight"));
+        let e = WeightAverage::new(&vs2, 0.5).load_state(&bad).unwrap_err();
+        assert!(e.contains("a.weight"), "{e}");
     }
 
     #[test]

@@ -23,7 +23,7 @@ use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use crate::adam::Adam;
+use crate::adam::{Adam, WeightAverage};
 use crate::graph::{GraphInput, targets};
 use crate::net::{ContrastSets, GraspNet, NnError, write_atomic};
 use crate::normalize::Accumulators;
@@ -61,6 +61,10 @@ pub struct TrainOptions {
     /// On the CPU: each step's encoder and processor pass split between two threads
     /// ([`crate::split`]; the same halves on one thread).
     pub split: bool,
+    /// The decay of an exponential moving average of the weights taken after every step
+    /// ([`WeightAverage`]); validation and the saved model use the average (None: the last
+    /// step's weights).
+    pub weight_average: Option<f64>,
 }
 
 impl Default for TrainOptions {
@@ -77,6 +81,7 @@ impl Default for TrainOptions {
             seed: 0,
             checkpoint_seconds: 600.0,
             split: true,
+            weight_average: None,
         }
     }
 }
@@ -979,6 +984,15 @@ pub fn train(
             cause,
         })?;
     }
+    let mut average = opts
+        .weight_average
+        .map(|d| WeightAverage::new(&model.vs, d));
+    if let (Some(avg), Some(saved)) = (average.as_mut(), adam) {
+        avg.load_state(saved).map_err(|cause| NnError::File {
+            path: dir.join(RESUME_FILE).display().to_string(),
+            cause,
+        })?;
+    }
     // on the CPU, each step's pass split between two threads (see `split`), whatever the
     // thread count, each with half of libtorch's threads; all of them for validation
     let threads = tch::get_num_threads().max(1) as usize;
@@ -1012,6 +1026,9 @@ pub fn train(
             tch::manual_seed(step_seed(opts.seed, state.steps_done));
             let sets = contrast.then(|| contrast_sets(data, chunk, &scales));
             let (loss, n) = train_step(model, data, chunk, sets.as_ref(), split.as_mut(), &mut opt);
+            if let Some(avg) = average.as_mut() {
+                avg.update();
+            }
             let l = loss.double_value(&[]);
             sum += l * n;
             nodes += n;
@@ -1027,12 +1044,16 @@ pub fn train(
                 state.epoch_loss_sum = sum;
                 state.epoch_loss_nodes = nodes;
                 state.epoch_seconds = seconds_before + t0.elapsed().as_secs_f64();
-                save_resume(model, &opt, &state, dir)?;
+                save_resume(model, &opt, average.as_ref(), &state, dir)?;
                 state.save(dir)?;
                 last_checkpoint = Instant::now();
             }
         }
         tch::set_num_threads(threads as i32);
+        // validated and saved with the averaged weights, trained on with its own
+        if let Some(avg) = average.as_mut() {
+            avg.swap();
+        }
         let val_loss = evaluate_loss(model, data, val_samples, 4 * b);
         let check = ranking_check(model, data, val_samples);
         state.epochs_done = epoch;
@@ -1062,9 +1083,16 @@ pub fn train(
         };
         history.push(rec);
         checkpoint(model, dir, &state, &history)?;
-        save_resume(model, &opt, &state, dir)?;
+        if let Some(avg) = average.as_mut() {
+            avg.swap();
+        }
+        save_resume(model, &opt, average.as_ref(), &state, dir)?;
         last_checkpoint = Instant::now();
         on_event(Event::EpochEnd(history.last().expect("just pushed")));
+    }
+    // the model leaves holding the weights it was saved with
+    if let Some(avg) = average.as_mut() {
+        avg.swap();
     }
     Ok(history)
 }
@@ -1080,6 +1108,7 @@ pub struct Resume {
 fn save_resume(
     model: &GraspNet,
     opt: &Adam,
+    average: Option<&WeightAverage>,
     state: &TrainState,
     dir: &Path,
 ) -> Result<(), NnError> {
@@ -1091,6 +1120,9 @@ fn save_resume(
         .collect();
     named.sort_by(|a, b| a.0.cmp(&b.0));
     named.extend(opt.state());
+    if let Some(avg) = average {
+        named.extend(avg.state());
+    }
     let json = serde_json::to_vec(state).expect("state serialises");
     named.push(("run.state".into(), Tensor::from_slice(&json)));
     write_atomic(&dir.join(RESUME_FILE), |p| {
