@@ -4,7 +4,9 @@
 //! `loss.png`) and, on long epochs, within one. Every checkpoint ends with `resume.safetensors`,
 //! one atomic snapshot of the weights, Adam's moments and the place in the epoch, from which
 //! `--resume` goes on exactly as the uninterrupted run would (each step draws its noise from a
-//! generator seeded by the run's seed and the step's number).
+//! generator seeded by the run's seed and the step's number). With
+//! [`TrainOptions::weight_average`], validation and the saved model use a moving average of the
+//! weights ([`WeightAverage`]), which the snapshot holds beside the trained weights.
 //!
 //! Cost: every epoch is one forward and backward pass per training sample; a sample of a graph
 //! with N nodes and E directed edges costs about 2·latent²·(3L + 1)·(3E + N) flops forward
