@@ -134,10 +134,11 @@ impl Adam {
 }
 
 /// An exponential moving average of the trainable variables of one `VarStore` (Polyak
-/// averaging, as TensorFlow's `ExponentialMovingAverage` and timm's `ModelEmaV2`): after each
+/// averaging, as TensorFlow's `ExponentialMovingAverage` with `num_updates`): after each
 /// optimiser step, a ← d·a + (1 − d)·p with d = min(decay, (1 + n)/(10 + n)) at the n-th update
-/// (0-based), so the early averages follow the weights closely. The average of the last few
-/// hundred steps of a noisy small-batch run is a closer fit than the last step's weights alone.
+/// (0-based), so the early averages follow the weights closely. Where a run ends at a learning
+/// rate that leaves the last steps' weights noisy, their average over the last few hundred
+/// steps fits closer than the last step's weights (README, "The demo").
 pub struct WeightAverage {
     pub decay: f64,
     updates: i64,
