@@ -23,6 +23,17 @@ pub struct Adam {
     steps: Vec<i64>,
 }
 
+/// The trainable variables of `vs` with their names, in the order of the names.
+fn trainable(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
+    let mut vars: Vec<(String, Tensor)> = vs
+        .variables()
+        .into_iter()
+        .filter(|(_, t)| t.requires_grad())
+        .collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    vars
+}
+
 /// Prefixes of the tensors [`Adam::state`] names: first moment, second moment, step count.
 const M: &str = "adam.m.";
 const V: &str = "adam.v.";
@@ -31,12 +42,7 @@ const T: &str = "adam.t.";
 impl Adam {
     /// Adam at learning rate `lr` over the trainable variables of `vs`, moments at zero.
     pub fn new(vs: &nn::VarStore, lr: f64) -> Self {
-        let mut vars: Vec<(String, Tensor)> = vs
-            .variables()
-            .into_iter()
-            .filter(|(_, t)| t.requires_grad())
-            .collect();
-        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let vars = trainable(vs);
         let zeros = |vars: &[(String, Tensor)]| {
             vars.iter()
                 .map(|(_, t)| t.zeros_like().detach())
@@ -153,12 +159,7 @@ const AVG_UPDATES: &str = "average_updates";
 impl WeightAverage {
     /// The average of the trainable variables of `vs`, starting at their values.
     pub fn new(vs: &nn::VarStore, decay: f64) -> Self {
-        let mut vars: Vec<(String, Tensor)> = vs
-            .variables()
-            .into_iter()
-            .filter(|(_, t)| t.requires_grad())
-            .collect();
-        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let vars = trainable(vs);
         let avg = vars.iter().map(|(_, t)| t.detach().copy()).collect();
         WeightAverage {
             decay,
